@@ -1,0 +1,289 @@
+//! The simulated world's own reading of a rig config.
+//!
+//! The world is the physical truth, so it does not share the controller's types: it reads
+//! the geometry, device timings and `[simulator]` section of the same TOML file with types
+//! of its own. Sections that belong to the controller alone are ignored here, but inside
+//! `[simulator]` every key must be known.
+
+use serde::Deserialize;
+
+/// What can be wrong with the simulator's part of a rig config.
+#[derive(Debug, thiserror::Error)]
+pub enum SimConfigError {
+    /// The TOML did not match the schema; the error carries the byte span.
+    #[error("{0}")]
+    Toml(#[from] toml::de::Error),
+    /// A value that parses but makes no physical sense.
+    #[error("{key}: found {found}, expected {expected}")]
+    Invalid { key: String, found: String, expected: String },
+}
+
+fn invalid(key: &str, found: impl std::fmt::Display, expected: &str) -> SimConfigError {
+    SimConfigError::Invalid { key: key.into(), found: found.to_string(), expected: expected.into() }
+}
+
+/// The scenes the world can put on the turntable.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ScenePreset {
+    /// A diffuse floor with a diffuse, a glossy and a sharp specular sphere and a raised bar.
+    Spheres,
+    /// A height field of stones with strong self-shadowing.
+    Stones,
+}
+
+impl ScenePreset {
+    /// The name a rig config uses for it.
+    pub fn name(self) -> &'static str {
+        match self {
+            ScenePreset::Spheres => "spheres",
+            ScenePreset::Stones => "stones",
+        }
+    }
+}
+
+/// Faults the world injects on purpose, each deterministic given `seed`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Faults {
+    pub seed: u64,
+    /// Probability that a byte the firmware sends is lost.
+    pub drop_rate: f64,
+    /// Probability that a byte the firmware sends is replaced by another.
+    pub garble_rate: f64,
+    /// Probability that a reply is held back by `delay_s`.
+    pub delay_rate: f64,
+    pub delay_s: f64,
+    /// GRBL raises `ALARM:1` in the middle of these moves (1-based move counts).
+    pub alarm_at_move: Vec<u64>,
+    /// GRBL resets spontaneously (banner, position lost) before these moves.
+    pub reset_at_move: Vec<u64>,
+    /// The turntable port disappears at these commands (1-based) and returns after `vanish_s`.
+    pub vanish_at_command: Vec<u64>,
+    pub vanish_s: f64,
+    /// The brace answers `ERR` to these commands (1-based).
+    pub brace_error_at_command: Vec<u64>,
+    /// The camera is busy at these captures (1-based): that capture fails once.
+    pub camera_busy_at_capture: Vec<u64>,
+    /// The camera ignores the requested exposure at these captures (1-based).
+    pub ignore_exposure_at_capture: Vec<u64>,
+    /// These lights do not come on the first `dark_light_tries` times they are switched on.
+    pub dark_lights: Vec<u32>,
+    pub dark_light_tries: u32,
+}
+
+impl Default for Faults {
+    fn default() -> Self {
+        Faults {
+            seed: 1,
+            drop_rate: 0.0,
+            garble_rate: 0.0,
+            delay_rate: 0.0,
+            delay_s: 5.0,
+            alarm_at_move: Vec::new(),
+            reset_at_move: Vec::new(),
+            vanish_at_command: Vec::new(),
+            vanish_s: 1.0,
+            brace_error_at_command: Vec::new(),
+            camera_busy_at_capture: Vec::new(),
+            ignore_exposure_at_capture: Vec::new(),
+            dark_lights: Vec::new(),
+            dark_light_tries: 1,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSimulator {
+    scene: ScenePreset,
+    #[serde(default = "one")]
+    seed: u64,
+    width: u32,
+    height: u32,
+    #[serde(default = "one_f")]
+    time_scale: f64,
+    gain: Option<f64>,
+    #[serde(default = "default_read_noise")]
+    read_noise_dn: f64,
+    #[serde(default = "one_f")]
+    electrons_per_dn: f64,
+    #[serde(default)]
+    ambient: f64,
+    #[serde(default)]
+    light_jitter_deg: f64,
+    #[serde(default)]
+    intensity_spread: f64,
+    #[serde(default)]
+    faults: Faults,
+}
+
+fn one() -> u64 {
+    1
+}
+fn one_f() -> f64 {
+    1.0
+}
+fn default_read_noise() -> f64 {
+    2.0
+}
+
+// The controller's sections, as far as the world needs them; other keys are not ours.
+#[derive(Debug, Deserialize)]
+struct RawRig {
+    turntable_steps: u32,
+    sweep_deg: f64,
+    lights: u32,
+}
+#[derive(Debug, Deserialize)]
+struct RawTurntable {
+    max_rate_deg_per_min: f64,
+    acceleration_deg_per_s2: f64,
+}
+#[derive(Debug, Deserialize)]
+struct RawBrace {
+    #[serde(default = "one_f")]
+    irradiance: f64,
+}
+#[derive(Debug, Deserialize)]
+struct RawCamera {
+    black_level: u16,
+    saturation_level: u16,
+    gain: f64,
+    readout_s: f64,
+    azimuth_deg: f64,
+    elevation_deg: f64,
+    blocked_radius_deg: f64,
+}
+#[derive(Debug, Deserialize)]
+struct RawFile {
+    rig: RawRig,
+    turntable: RawTurntable,
+    brace: RawBrace,
+    camera: RawCamera,
+    simulator: Option<RawSimulator>,
+}
+
+/// The simulated world, as a rig config describes it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimConfig {
+    pub scene: ScenePreset,
+    pub seed: u64,
+    pub width: u32,
+    pub height: u32,
+    /// Real seconds per simulated second: 0 makes every move and exposure instant.
+    pub time_scale: f64,
+    pub turntable_steps: u32,
+    pub sweep_deg: f64,
+    pub lights: u32,
+    /// GRBL `$110` and `$120` of the rotary axis.
+    pub max_rate_deg_per_min: f64,
+    pub acceleration_deg_per_s2: f64,
+    /// Irradiance of a light at full level before per-light spread.
+    pub irradiance: f64,
+    /// Digital numbers per unit radiance per second of exposure.
+    pub gain: f64,
+    pub black_level: u16,
+    pub saturation_level: u16,
+    pub read_noise_dn: f64,
+    pub electrons_per_dn: f64,
+    pub readout_s: f64,
+    /// Ambient radiance reaching every pixel, lights on or off.
+    pub ambient: f64,
+    pub camera_azimuth_deg: f64,
+    pub camera_elevation_deg: f64,
+    pub camera_blocked_radius_deg: f64,
+    /// How far each light really sits from its nominal place on the arc.
+    pub light_jitter_deg: f64,
+    /// Relative spread of the lights' intensities and colours.
+    pub intensity_spread: f64,
+    pub faults: Faults,
+}
+
+impl SimConfig {
+    /// Reads the world from a rig config's text; `Ok(None)` when it has no `[simulator]`.
+    pub fn parse(text: &str) -> Result<Option<SimConfig>, SimConfigError> {
+        let raw: RawFile = toml::from_str(text)?;
+        let Some(sim) = raw.simulator else { return Ok(None) };
+        let config = SimConfig {
+            scene: sim.scene,
+            seed: sim.seed,
+            width: sim.width,
+            height: sim.height,
+            time_scale: sim.time_scale,
+            turntable_steps: raw.rig.turntable_steps,
+            sweep_deg: raw.rig.sweep_deg,
+            lights: raw.rig.lights,
+            max_rate_deg_per_min: raw.turntable.max_rate_deg_per_min,
+            acceleration_deg_per_s2: raw.turntable.acceleration_deg_per_s2,
+            irradiance: raw.brace.irradiance,
+            gain: sim.gain.unwrap_or(raw.camera.gain),
+            black_level: raw.camera.black_level,
+            saturation_level: raw.camera.saturation_level,
+            read_noise_dn: sim.read_noise_dn,
+            electrons_per_dn: sim.electrons_per_dn,
+            readout_s: raw.camera.readout_s,
+            ambient: sim.ambient,
+            camera_azimuth_deg: raw.camera.azimuth_deg,
+            camera_elevation_deg: raw.camera.elevation_deg,
+            camera_blocked_radius_deg: raw.camera.blocked_radius_deg,
+            light_jitter_deg: sim.light_jitter_deg,
+            intensity_spread: sim.intensity_spread,
+            faults: sim.faults,
+        };
+        config.validate()?;
+        Ok(Some(config))
+    }
+
+    fn validate(&self) -> Result<(), SimConfigError> {
+        let s = "simulator";
+        if !(1..=8192).contains(&self.width) {
+            return Err(invalid(&format!("{s}.width"), self.width, "an image width from 1 to 8192 pixels"));
+        }
+        if !(1..=8192).contains(&self.height) {
+            return Err(invalid(&format!("{s}.height"), self.height, "an image height from 1 to 8192 pixels"));
+        }
+        let non_negative = [
+            ("time_scale", self.time_scale),
+            ("read_noise_dn", self.read_noise_dn),
+            ("ambient", self.ambient),
+            ("light_jitter_deg", self.light_jitter_deg),
+            ("intensity_spread", self.intensity_spread),
+            ("faults.delay_s", self.faults.delay_s),
+            ("faults.vanish_s", self.faults.vanish_s),
+        ];
+        for (key, v) in non_negative {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(invalid(&format!("{s}.{key}"), v, "a finite number ≥ 0"));
+            }
+        }
+        if !(self.gain.is_finite() && self.gain > 0.0) {
+            return Err(invalid(&format!("{s}.gain"), self.gain, "a sensor gain > 0"));
+        }
+        if !(self.electrons_per_dn.is_finite() && self.electrons_per_dn > 0.0) {
+            return Err(invalid(&format!("{s}.electrons_per_dn"), self.electrons_per_dn, "a number > 0"));
+        }
+        if self.intensity_spread >= 0.5 {
+            return Err(invalid(&format!("{s}.intensity_spread"), self.intensity_spread, "a relative spread below 0.5"));
+        }
+        for (key, v) in [
+            ("drop_rate", self.faults.drop_rate),
+            ("garble_rate", self.faults.garble_rate),
+            ("delay_rate", self.faults.delay_rate),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(invalid(&format!("{s}.faults.{key}"), v, "a probability from 0 to 1"));
+            }
+        }
+        for (n, &light) in self.faults.dark_lights.iter().enumerate() {
+            if light >= self.lights {
+                return Err(invalid(
+                    &format!("{s}.faults.dark_lights[{n}]"),
+                    light,
+                    &format!("a light index below {}", self.lights),
+                ));
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,112 @@
+//! `reflectrig check-config`: validate a rig config and summarise what a capture with it
+//! would do. It opens no port and starts no device.
+
+use std::fmt::Write as _;
+use std::time::Duration;
+
+use crate::rig::config::{BraceProtocol, CameraBackend, TurntableProtocol};
+use crate::rig::timing::hardware_time;
+use crate::rig::{DirectionSet, RigConfig};
+
+/// `1 h 02 min`, `3 min 05 s`, `12.5 s`.
+pub fn human_duration(d: Duration) -> String {
+    let s = d.as_secs_f64();
+    if s >= 3600.0 {
+        let m = (s / 60.0).round() as u64;
+        format!("{} h {:02} min", m / 60, m % 60)
+    } else if s >= 60.0 {
+        let r = s.round() as u64;
+        format!("{} min {:02} s", r / 60, r % 60)
+    } else {
+        format!("{s:.1} s")
+    }
+}
+
+fn exposure(d: Duration) -> String {
+    let s = d.as_secs_f64();
+    if s < 1.0 {
+        format!("1/{:.0} s", 1.0 / s)
+    } else {
+        format!("{s} s")
+    }
+}
+
+/// The summary `check-config` prints for a valid config.
+pub fn summary(config: &RigConfig) -> String {
+    let set = DirectionSet::from_config(config);
+    let time = hardware_time(config);
+    let cam = &config.camera;
+    let mut out = String::new();
+    let _ = writeln!(out, "{}: valid rig config", config.source.display());
+    let _ = writeln!(out, "  rig:            {}", config.rig.name);
+    let _ = writeln!(
+        out,
+        "  directions:     {} ({} turntable steps × {} lights), {} calibrated, direction set {}",
+        set.len(),
+        config.rig.turntable_steps,
+        config.rig.lights,
+        config.brace.lights.iter().filter(|l| l.calibration_entry.is_some()).count(),
+        set.hash()
+    );
+    let _ = writeln!(out, "  regular subset: {}", set.regular_subset().len());
+    let _ = writeln!(
+        out,
+        "  exposures:      {} per direction ({} … {}), {} bracketing",
+        cam.exposures.len(),
+        exposure(cam.exposures[0]),
+        exposure(*cam.exposures.last().unwrap_or(&cam.exposures[0])),
+        match config.capture.bracketing {
+            crate::rig::config::Bracketing::Full => "full",
+            crate::rig::config::Bracketing::Adaptive => "adaptive (the estimate is for the full bracket)",
+        }
+    );
+    let _ = writeln!(
+        out,
+        "  estimated time: {} (moves {}, settling {}, exposures {}, readouts {})",
+        human_duration(time.total()),
+        human_duration(time.moves),
+        human_duration(time.settles),
+        human_duration(time.exposures),
+        human_duration(time.readouts)
+    );
+    let simulated = config.is_simulated();
+    let port = |p: &str| if simulated { "the simulator's pseudo-terminal".to_string() } else { p.to_string() };
+    let _ = writeln!(
+        out,
+        "  turntable:      {} on {} at {} baud",
+        match config.turntable.protocol {
+            TurntableProtocol::Grbl => "GRBL",
+        },
+        port(&config.turntable.port),
+        config.turntable.baud
+    );
+    let _ = writeln!(
+        out,
+        "  brace:          {} on {}",
+        match config.brace.protocol {
+            BraceProtocol::Line => "line protocol",
+            BraceProtocol::EnttecDmx => "ENTTEC DMX USB Pro",
+        },
+        port(&config.brace.port)
+    );
+    match (cam.backend, &config.simulator) {
+        (CameraBackend::Simulated, Some(sim)) => {
+            let _ = writeln!(
+                out,
+                "  camera:         simulated, {} × {} pixels, scene {}, time scale {}{}",
+                sim.width,
+                sim.height,
+                sim.scene.name(),
+                sim.time_scale,
+                if sim.time_scale == 0.0 { " (moves and exposures take no real time)" } else { "" }
+            );
+        }
+        _ => {
+            let _ = writeln!(out, "  camera:         gphoto2 (`{}`)", cam.command);
+        }
+    }
+    if let Some(p) = &config.processing {
+        let _ = writeln!(out, "  processing:     {} reconstruction, {} basis, {}", p.method, p.basis, p.selection);
+    }
+    out
+}

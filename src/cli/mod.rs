@@ -1,0 +1,97 @@
+//! The `reflectrig` command line: argument definitions and the dispatch to each
+//! subcommand. Subcommands whose capability has not been built yet say so and exit with
+//! status 2; none of them pretends to work.
+
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand, ValueEnum};
+
+pub mod check_config;
+pub mod logging;
+
+#[derive(Debug, Parser)]
+#[command(name = "reflectrig", version, about = "Image-based-relighting rig: capture, reconstruct, compress, relight")]
+pub struct Cli {
+    /// How log lines look: `human` for a terminal, `json` for machines.
+    #[arg(long, value_enum, default_value_t = LogFormat::Human, global = true)]
+    pub log_format: LogFormat,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    Human,
+    Json,
+}
+
+/// Arguments of a subcommand that is not built yet, accepted so that it can say so.
+#[derive(Debug, clap::Args)]
+pub struct NotBuiltArgs {
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
+    pub args: Vec<String>,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the whole chain on the simulated rig and print where the results are.
+    Demo {
+        /// Where to put the results (default: a fresh folder under the system's temp dir).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Validate a rig config and summarise it, without touching any hardware.
+    CheckConfig {
+        /// The rig config TOML.
+        file: PathBuf,
+    },
+    /// Run a capture session (`--dry-run` on the simulator, `--resume DIR` to continue one).
+    Capture(NotBuiltArgs),
+    /// Serve the control API over a Unix socket.
+    Daemon(NotBuiltArgs),
+    /// Show the daemon's current session.
+    Status(NotBuiltArgs),
+    /// Pause the daemon's session.
+    Pause(NotBuiltArgs),
+    /// Resume the daemon's paused session.
+    Resume(NotBuiltArgs),
+    /// Abort the daemon's session (lights off, dataset left resumable).
+    Abort(NotBuiltArgs),
+    /// Build a dataset from images and an `.lp` light file of another rig.
+    Import(NotBuiltArgs),
+    /// Reconstruct and compress a dataset into a field file.
+    Process(NotBuiltArgs),
+    /// Relight a field under new lighting.
+    Relight(NotBuiltArgs),
+    /// Measure reconstruction error (E_avg) per method and pixel class.
+    Eval(NotBuiltArgs),
+    /// Plot reconstructed reflectance functions of chosen pixels.
+    Inspect(NotBuiltArgs),
+    /// Export a field to .ptm, .rti or relight's info.json.
+    Export(NotBuiltArgs),
+    /// Run a study (such as compression) and write its tables and plots.
+    Study(NotBuiltArgs),
+}
+
+/// Which issue builds each subcommand that is not built yet.
+pub fn not_built(command: &Command) -> Option<(&'static str, &'static str)> {
+    let capture = "issue 4 (capture engine and daemon)";
+    let recon = "issue 5 (reconstruction and evaluation)";
+    let field = "issue 6 (compression and relighting)";
+    Some(match command {
+        Command::Demo { .. } | Command::CheckConfig { .. } => return None,
+        Command::Capture(_) => ("capture", capture),
+        Command::Daemon(_) => ("daemon", capture),
+        Command::Status(_) => ("status", capture),
+        Command::Pause(_) => ("pause", capture),
+        Command::Resume(_) => ("resume", capture),
+        Command::Abort(_) => ("abort", capture),
+        Command::Import(_) => ("import", recon),
+        Command::Eval(_) => ("eval", recon),
+        Command::Inspect(_) => ("inspect", recon),
+        Command::Process(_) => ("process", field),
+        Command::Relight(_) => ("relight", field),
+        Command::Study(_) => ("study", field),
+        Command::Export(_) => ("export", "a later issue (export to RTIViewer and relight)"),
+    })
+}

@@ -1,0 +1,6 @@
+//! reflectrig: the controller of an image-based-relighting acquisition rig and the
+//! processing that turns its captures into relightable objects (DESIGN.md).
+
+pub mod cli;
+pub mod rig;
+pub mod sphere;

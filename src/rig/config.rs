@@ -1,0 +1,673 @@
+//! Rig config: the TOML a lab writes, read in two steps.
+//!
+//! `raw` is exactly what serde parsed (unknown keys are errors); [`RigConfig`] is what the
+//! rest of the program may rely on: validated, in SI units and `Duration`s, every light's
+//! calibrated direction resolved. A bad config never gets past [`RigConfig::load`], and
+//! its error says file, line, column, key, what was found and what was expected.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde::Deserialize;
+
+use super::config_error::{ConfigError, Invalid, SourceMap};
+use crate::sphere::direction_from_az_el;
+
+/// The protocol the turntable's controller speaks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TurntableProtocol {
+    /// GRBL 1.1 with the rotary axis as X, in degrees.
+    Grbl,
+}
+
+/// What the turntable driver does after the banner to get a known position.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TurntableStartup {
+    /// `$H`: run the homing cycle (needs homing switches).
+    Home,
+    /// `$X`: unlock and take the current position as it is.
+    Unlock,
+}
+
+/// The protocol the light brace speaks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BraceProtocol {
+    /// The acknowledged ASCII line protocol (`L <i> <level>` → `OK L <i> <level>`).
+    Line,
+    /// ENTTEC DMX USB Pro: label-6 frames, no acknowledgement.
+    EnttecDmx,
+}
+
+/// Where the camera's frames come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CameraBackend {
+    /// The simulator's camera, in-process.
+    Simulated,
+    /// A real camera through the `gphoto2` command line.
+    Gphoto2,
+}
+
+/// How many exposures of the bracket each direction gets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Bracketing {
+    /// Every exposure of the bracket, always.
+    #[default]
+    Full,
+    /// Only the exposures a direction needs.
+    Adaptive,
+}
+
+/// Reconstruction methods `[processing] method` may name (see `recon/`).
+pub const METHODS: &[&str] = &[
+    "zoh", "linear", "idw", "ptm", "sh5", "sh15", "sh25", "wavelet53", "wavelet97", "mba",
+];
+/// Wavelet bases `[processing] basis` may name (see `wavelet/`).
+pub const BASES: &[&str] = &["haar", "legall53", "cdf97"];
+
+mod raw {
+    use super::*;
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct File {
+        pub rig: Rig,
+        pub turntable: Turntable,
+        pub brace: Brace,
+        pub camera: Camera,
+        #[serde(default)]
+        pub capture: Capture,
+        pub processing: Option<Processing>,
+        // Validated by the simulator's own types: see `reflectrig_sim::config`.
+        #[serde(rename = "simulator")]
+        pub _simulator: Option<serde::de::IgnoredAny>,
+    }
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Rig {
+        pub name: String,
+        pub turntable_steps: u32,
+        pub sweep_deg: f64,
+        pub lights: u32,
+    }
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Turntable {
+        pub protocol: TurntableProtocol,
+        pub port: String,
+        pub baud: u32,
+        pub startup: TurntableStartup,
+        pub reply_timeout_s: f64,
+        pub move_timeout_s: f64,
+        pub max_rate_deg_per_min: f64,
+        pub acceleration_deg_per_s2: f64,
+        pub degrees_per_step: Option<f64>,
+    }
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Brace {
+        pub protocol: BraceProtocol,
+        pub port: String,
+        pub baud: u32,
+        pub reply_timeout_s: f64,
+        pub settle_s: f64,
+        #[serde(default = "full_level")]
+        pub level: u32,
+        #[serde(default = "one")]
+        pub irradiance: f64,
+        #[serde(default)]
+        pub light: Vec<LightCalibration>,
+    }
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct LightCalibration {
+        pub index: u32,
+        pub azimuth_deg: Option<f64>,
+        pub elevation_deg: Option<f64>,
+        pub irradiance: Option<f64>,
+    }
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Camera {
+        pub backend: CameraBackend,
+        pub exposures_s: Vec<f64>,
+        pub black_level: u32,
+        pub saturation_level: u32,
+        pub gain: f64,
+        pub readout_s: f64,
+        pub azimuth_deg: f64,
+        pub elevation_deg: f64,
+        pub blocked_radius_deg: f64,
+        #[serde(default = "gphoto2")]
+        pub command: String,
+        #[serde(default = "capture_timeout")]
+        pub capture_timeout_s: f64,
+    }
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields, default)]
+    pub struct Capture {
+        pub bracketing: Bracketing,
+        pub keep_raw: bool,
+        pub retries: u32,
+        pub queue_depth: u32,
+        pub ambient_limit: f64,
+    }
+
+    impl Default for Capture {
+        fn default() -> Self {
+            Capture {
+                bracketing: Bracketing::Full,
+                keep_raw: false,
+                retries: 3,
+                queue_depth: 4,
+                ambient_limit: 0.01,
+            }
+        }
+    }
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Processing {
+        pub method: String,
+        pub basis: String,
+        pub coeffs: Option<u32>,
+        pub threshold: Option<f64>,
+    }
+
+    fn full_level() -> u32 {
+        255
+    }
+    fn one() -> f64 {
+        1.0
+    }
+    fn gphoto2() -> String {
+        "gphoto2".into()
+    }
+    fn capture_timeout() -> f64 {
+        30.0
+    }
+}
+
+/// The validated rig: every field here is usable as it stands.
+#[derive(Debug, Clone)]
+pub struct RigConfig {
+    /// The file it was read from.
+    pub source: PathBuf,
+    pub rig: Rig,
+    pub turntable: Turntable,
+    pub brace: Brace,
+    pub camera: Camera,
+    pub capture: Capture,
+    pub processing: Option<Processing>,
+    /// The simulated world, for rigs that have one (and dry runs of those that do not).
+    pub simulator: Option<reflectrig_sim::config::SimConfig>,
+}
+
+#[derive(Debug, Clone)]
+pub struct Rig {
+    pub name: String,
+    pub turntable_steps: u32,
+    pub sweep_deg: f64,
+    /// Lights on the brace; even, half on each side.
+    pub lights: u32,
+}
+
+#[derive(Debug, Clone)]
+pub struct Turntable {
+    pub protocol: TurntableProtocol,
+    pub port: String,
+    pub baud: u32,
+    pub startup: TurntableStartup,
+    pub reply_timeout: Duration,
+    pub move_timeout: Duration,
+    pub max_rate_deg_per_s: f64,
+    pub acceleration_deg_per_s2: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct Brace {
+    pub protocol: BraceProtocol,
+    pub port: String,
+    pub baud: u32,
+    pub reply_timeout: Duration,
+    pub settle: Duration,
+    pub level: u8,
+    /// One per light, index = light number; nominal where the config has no override.
+    pub lights: Vec<Light>,
+}
+
+/// A light's calibration: where it is and how strongly it lights the object.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Light {
+    /// Unit vector toward the light in the world frame (turntable at 0°).
+    pub world_direction: [f64; 3],
+    /// Irradiance at the object at full level, the unit that samples are divided by.
+    pub irradiance: f64,
+    /// Which `[[brace.light]]` entry (0-based, in file order) moved this light off its
+    /// nominal place, if any.
+    pub calibration_entry: Option<usize>,
+}
+
+#[derive(Debug, Clone)]
+pub struct Camera {
+    pub backend: CameraBackend,
+    /// Strictly ascending, every one > 0.
+    pub exposures: Vec<Duration>,
+    pub black_level: u16,
+    pub saturation_level: u16,
+    /// Digital numbers per unit radiance per second of exposure.
+    pub gain: f64,
+    pub readout: Duration,
+    /// Unit vector toward the camera in the object frame.
+    pub direction: [f64; 3],
+    pub blocked_radius_deg: f64,
+    pub command: String,
+    pub capture_timeout: Duration,
+}
+
+#[derive(Debug, Clone)]
+pub struct Capture {
+    pub bracketing: Bracketing,
+    pub keep_raw: bool,
+    pub retries: u32,
+    pub queue_depth: usize,
+    /// Highest dark-frame signal, as a fraction of the sensor's range, before a session pauses.
+    pub ambient_limit: f64,
+}
+
+/// How many coefficients each pixel keeps.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Selection {
+    /// The K largest.
+    Coeffs(u32),
+    /// The fewest that keep the relative L2 error under this fraction.
+    Threshold(f64),
+}
+
+impl std::fmt::Display for Selection {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Selection::Coeffs(k) => write!(f, "{k} coefficients per pixel"),
+            Selection::Threshold(t) => write!(f, "relative L2 error under {} %", t * 100.0),
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Processing {
+    pub method: String,
+    pub basis: String,
+    pub selection: Selection,
+}
+
+/// Angular separation under which two sample directions count as the same one.
+const DUPLICATE_DEG: f64 = 0.01;
+
+impl RigConfig {
+    /// Reads and validates a rig config file.
+    pub fn load(path: &Path) -> Result<RigConfig, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Read { file: path.to_path_buf(), source })?;
+        RigConfig::parse(path, &text)
+    }
+
+    /// Validates a rig config given as text; `path` only names it in errors.
+    pub fn parse(path: &Path, text: &str) -> Result<RigConfig, ConfigError> {
+        let map = SourceMap::new(path.to_path_buf(), text)?;
+        let raw: raw::File = toml::from_str(text).map_err(|e| map.from_serde(&e))?;
+        // The controller's sections first, so that their errors speak the controller's terms;
+        // then the world's, in its own types.
+        let mut config = validate(path, raw).map_err(|e| map.locate(e))?;
+        config.simulator = reflectrig_sim::config::SimConfig::parse(text).map_err(|e| match e {
+            reflectrig_sim::config::SimConfigError::Toml(e) => map.from_serde(&e),
+            reflectrig_sim::config::SimConfigError::Invalid { key, found, expected } => {
+                map.locate(Invalid::new(&key, found, expected))
+            }
+        })?;
+        if config.camera.backend == CameraBackend::Simulated && config.simulator.is_none() {
+            return Err(map.locate(Invalid::new(
+                "camera.backend",
+                "\"simulated\"",
+                "a [simulator] section to go with the simulated camera (see rig-configs/sim.toml)",
+            )));
+        }
+        Ok(config)
+    }
+
+    /// Whether the camera is the simulator's.
+    pub fn is_simulated(&self) -> bool {
+        self.camera.backend == CameraBackend::Simulated
+    }
+}
+
+fn finite_positive(key: &str, v: f64, what: &str) -> Result<f64, Invalid> {
+    if v.is_finite() && v > 0.0 {
+        Ok(v)
+    } else {
+        Err(Invalid::new(key, v, format!("{what} > 0")))
+    }
+}
+
+fn seconds(key: &str, v: f64, what: &str) -> Result<Duration, Invalid> {
+    finite_positive(key, v, what).map(Duration::from_secs_f64)
+}
+
+fn seconds_or_zero(key: &str, v: f64, what: &str) -> Result<Duration, Invalid> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(Duration::from_secs_f64(v))
+    } else {
+        Err(Invalid::new(key, v, format!("{what} ≥ 0")))
+    }
+}
+
+fn port(key: &str, v: String) -> Result<String, Invalid> {
+    if v.trim().is_empty() {
+        Err(Invalid::new(key, "an empty string", "a serial port path such as /dev/ttyUSB0"))
+    } else {
+        Ok(v)
+    }
+}
+
+fn baud(key: &str, v: u32) -> Result<u32, Invalid> {
+    if (300..=4_000_000).contains(&v) {
+        Ok(v)
+    } else {
+        Err(Invalid::new(key, v, "a baud rate from 300 to 4000000"))
+    }
+}
+
+/// Validates the controller's sections; the simulator's are left to `parse`.
+fn validate(path: &Path, raw: raw::File) -> Result<RigConfig, Invalid> {
+    let rig = validate_rig(raw.rig)?;
+    let turntable = validate_turntable(raw.turntable, &rig)?;
+    let brace = validate_brace(raw.brace, &rig)?;
+    let camera = validate_camera(raw.camera)?;
+    let capture = validate_capture(raw.capture)?;
+    let processing = raw.processing.map(validate_processing).transpose()?;
+    let config = RigConfig {
+        source: path.to_path_buf(),
+        rig,
+        turntable,
+        brace,
+        camera,
+        capture,
+        processing,
+        simulator: None,
+    };
+    check_distinct_directions(&config)?;
+    Ok(config)
+}
+
+fn validate_rig(raw: raw::Rig) -> Result<Rig, Invalid> {
+    if raw.name.trim().is_empty() {
+        return Err(Invalid::new("rig.name", "an empty name", "a name for the rig"));
+    }
+    if !(1..=720).contains(&raw.turntable_steps) {
+        return Err(Invalid::new("rig.turntable_steps", raw.turntable_steps, "from 1 to 720 steps"));
+    }
+    if raw.lights < 2 || raw.lights % 2 != 0 || raw.lights > 512 {
+        return Err(Invalid::new(
+            "rig.lights",
+            raw.lights,
+            "an even number of lights from 2 to 512 (the brace is a semicircle, half on each side)",
+        ));
+    }
+    if raw.sweep_deg != 180.0 {
+        return Err(Invalid::new(
+            "rig.sweep_deg",
+            raw.sweep_deg,
+            "180: a two-sided brace covers every azimuth once when the table turns 180°",
+        ));
+    }
+    Ok(Rig {
+        name: raw.name,
+        turntable_steps: raw.turntable_steps,
+        sweep_deg: raw.sweep_deg,
+        lights: raw.lights,
+    })
+}
+
+fn validate_turntable(raw: raw::Turntable, rig: &Rig) -> Result<Turntable, Invalid> {
+    let step = rig.sweep_deg / f64::from(rig.turntable_steps);
+    if let Some(check) = raw.degrees_per_step {
+        if !((check - step).abs() <= 1e-9) {
+            return Err(Invalid::new(
+                "turntable.degrees_per_step",
+                check,
+                format!("{step} (rig.sweep_deg / rig.turntable_steps), or leave it out"),
+            ));
+        }
+    }
+    Ok(Turntable {
+        protocol: raw.protocol,
+        port: port("turntable.port", raw.port)?,
+        baud: baud("turntable.baud", raw.baud)?,
+        startup: raw.startup,
+        reply_timeout: seconds("turntable.reply_timeout_s", raw.reply_timeout_s, "a timeout in seconds")?,
+        move_timeout: seconds("turntable.move_timeout_s", raw.move_timeout_s, "a timeout in seconds")?,
+        max_rate_deg_per_s: finite_positive(
+            "turntable.max_rate_deg_per_min",
+            raw.max_rate_deg_per_min,
+            "a rate in degrees per minute",
+        )? / 60.0,
+        acceleration_deg_per_s2: finite_positive(
+            "turntable.acceleration_deg_per_s2",
+            raw.acceleration_deg_per_s2,
+            "an acceleration in degrees per second²",
+        )?,
+    })
+}
+
+/// Nominal world direction of brace light `i` (DESIGN.md, conventions).
+pub fn nominal_light_direction(i: u32, lights: u32) -> [f64; 3] {
+    let beta = (f64::from(i) + 0.5) * 180.0 / f64::from(lights);
+    let beta = beta.to_radians();
+    [beta.cos(), 0.0, beta.sin()]
+}
+
+fn validate_brace(raw: raw::Brace, rig: &Rig) -> Result<Brace, Invalid> {
+    let irradiance = finite_positive("brace.irradiance", raw.irradiance, "an irradiance")?;
+    if !(1..=255).contains(&raw.level) {
+        return Err(Invalid::new("brace.level", raw.level, "a light level from 1 to 255"));
+    }
+    let mut lights: Vec<Light> = (0..rig.lights)
+        .map(|i| Light {
+            world_direction: nominal_light_direction(i, rig.lights),
+            irradiance,
+            calibration_entry: None,
+        })
+        .collect();
+    let mut seen = vec![false; lights.len()];
+    for (n, cal) in raw.light.iter().enumerate() {
+        let key = |k: &str| format!("brace.light[{n}].{k}");
+        let i = cal.index as usize;
+        if i >= lights.len() {
+            return Err(Invalid::new(&key("index"), cal.index, format!("a light index below {}", rig.lights)));
+        }
+        if std::mem::replace(&mut seen[i], true) {
+            return Err(Invalid::new(&key("index"), cal.index, "each light calibrated at most once"));
+        }
+        let light = &mut lights[i];
+        if cal.azimuth_deg.is_some() != cal.elevation_deg.is_some() {
+            return Err(Invalid::new(
+                &key(if cal.azimuth_deg.is_some() { "elevation_deg" } else { "azimuth_deg" }),
+                "nothing",
+                "both azimuth_deg and elevation_deg, or neither",
+            ));
+        }
+        if let (Some(az), Some(el)) = (cal.azimuth_deg, cal.elevation_deg) {
+            if !az.is_finite() {
+                return Err(Invalid::new(&key("azimuth_deg"), az, "a finite azimuth in degrees"));
+            }
+            if !(el.is_finite() && el > 0.0 && el <= 90.0) {
+                return Err(Invalid::new(
+                    &key("elevation_deg"),
+                    el,
+                    "an elevation above the horizon, in (0, 90] degrees",
+                ));
+            }
+            light.world_direction = direction_from_az_el(az.to_radians(), el.to_radians());
+            light.calibration_entry = Some(n);
+        }
+        if let Some(e) = cal.irradiance {
+            light.irradiance = finite_positive(&key("irradiance"), e, "an irradiance")?;
+        }
+    }
+    Ok(Brace {
+        protocol: raw.protocol,
+        port: port("brace.port", raw.port)?,
+        baud: baud("brace.baud", raw.baud)?,
+        reply_timeout: seconds("brace.reply_timeout_s", raw.reply_timeout_s, "a timeout in seconds")?,
+        settle: seconds_or_zero("brace.settle_s", raw.settle_s, "a settle time in seconds")?,
+        level: raw.level as u8,
+        lights,
+    })
+}
+
+fn validate_camera(raw: raw::Camera) -> Result<Camera, Invalid> {
+    if raw.exposures_s.is_empty() {
+        return Err(Invalid::new("camera.exposures_s", "[]", "at least one exposure time in seconds"));
+    }
+    for (n, &t) in raw.exposures_s.iter().enumerate() {
+        let key = format!("camera.exposures_s[{n}]");
+        if !(t.is_finite() && t > 0.0 && t <= 3600.0) {
+            return Err(Invalid::new(&key, t, "an exposure time in seconds, > 0 and at most 3600"));
+        }
+        if n > 0 && t <= raw.exposures_s[n - 1] {
+            return Err(Invalid::new(
+                &key,
+                t,
+                format!("an exposure longer than the one before it ({}): brackets go from short to long", raw.exposures_s[n - 1]),
+            ));
+        }
+    }
+    if raw.saturation_level > 65535 {
+        return Err(Invalid::new("camera.saturation_level", raw.saturation_level, "a 16-bit level, at most 65535"));
+    }
+    if raw.saturation_level <= raw.black_level {
+        return Err(Invalid::new(
+            "camera.saturation_level",
+            raw.saturation_level,
+            format!("a level above camera.black_level ({})", raw.black_level),
+        ));
+    }
+    if !(raw.elevation_deg.is_finite() && raw.elevation_deg > 0.0 && raw.elevation_deg <= 90.0) {
+        return Err(Invalid::new(
+            "camera.elevation_deg",
+            raw.elevation_deg,
+            "an elevation above the horizon, in (0, 90] degrees",
+        ));
+    }
+    if !raw.azimuth_deg.is_finite() {
+        return Err(Invalid::new("camera.azimuth_deg", raw.azimuth_deg, "a finite azimuth in degrees"));
+    }
+    if !(raw.blocked_radius_deg.is_finite() && (0.0..45.0).contains(&raw.blocked_radius_deg)) {
+        return Err(Invalid::new(
+            "camera.blocked_radius_deg",
+            raw.blocked_radius_deg,
+            "an angular radius in [0, 45) degrees",
+        ));
+    }
+    if raw.command.trim().is_empty() {
+        return Err(Invalid::new("camera.command", "an empty string", "the gphoto2 program to run"));
+    }
+    Ok(Camera {
+        backend: raw.backend,
+        exposures: raw.exposures_s.iter().map(|&t| Duration::from_secs_f64(t)).collect(),
+        black_level: raw.black_level as u16,
+        saturation_level: raw.saturation_level as u16,
+        gain: finite_positive("camera.gain", raw.gain, "a gain in digital numbers per unit radiance·second")?,
+        readout: seconds_or_zero("camera.readout_s", raw.readout_s, "a readout time in seconds")?,
+        direction: direction_from_az_el(raw.azimuth_deg.to_radians(), raw.elevation_deg.to_radians()),
+        blocked_radius_deg: raw.blocked_radius_deg,
+        command: raw.command,
+        capture_timeout: seconds("camera.capture_timeout_s", raw.capture_timeout_s, "a timeout in seconds")?,
+    })
+}
+
+fn validate_capture(raw: raw::Capture) -> Result<Capture, Invalid> {
+    if raw.retries > 100 {
+        return Err(Invalid::new("capture.retries", raw.retries, "at most 100 retries"));
+    }
+    if !(1..=256).contains(&raw.queue_depth) {
+        return Err(Invalid::new("capture.queue_depth", raw.queue_depth, "a queue of 1 to 256 brackets"));
+    }
+    if !(raw.ambient_limit.is_finite() && raw.ambient_limit > 0.0 && raw.ambient_limit < 1.0) {
+        return Err(Invalid::new(
+            "capture.ambient_limit",
+            raw.ambient_limit,
+            "a fraction of the sensor's range, in (0, 1)",
+        ));
+    }
+    Ok(Capture {
+        bracketing: raw.bracketing,
+        keep_raw: raw.keep_raw,
+        retries: raw.retries,
+        queue_depth: raw.queue_depth as usize,
+        ambient_limit: raw.ambient_limit,
+    })
+}
+
+fn validate_processing(raw: raw::Processing) -> Result<Processing, Invalid> {
+    if !METHODS.contains(&raw.method.as_str()) {
+        return Err(Invalid::new("processing.method", format!("{:?}", raw.method), format!("one of {}", METHODS.join(", "))));
+    }
+    if !BASES.contains(&raw.basis.as_str()) {
+        return Err(Invalid::new("processing.basis", format!("{:?}", raw.basis), format!("one of {}", BASES.join(", "))));
+    }
+    let selection = match (raw.coeffs, raw.threshold) {
+        (Some(k), None) if (1..=16384).contains(&k) => Selection::Coeffs(k),
+        (Some(k), None) => {
+            return Err(Invalid::new("processing.coeffs", k, "from 1 to 16384 coefficients per pixel"))
+        }
+        (None, Some(t)) if t.is_finite() && t > 0.0 && t < 1.0 => Selection::Threshold(t),
+        (None, Some(t)) => {
+            return Err(Invalid::new("processing.threshold", t, "a relative L2 error in (0, 1), such as 0.002"))
+        }
+        (Some(_), Some(_)) => {
+            return Err(Invalid::new("processing.threshold", "both coeffs and threshold", "one of coeffs or threshold"))
+        }
+        (None, None) => {
+            return Err(Invalid::new("processing", "neither coeffs nor threshold", "coeffs = K or threshold = T"))
+        }
+    };
+    Ok(Processing { method: raw.method, basis: raw.basis, selection })
+}
+
+/// Rejects a rig whose calibration puts two samples in the same direction: the
+/// reconstructions' triangulations and least squares would be singular.
+fn check_distinct_directions(config: &RigConfig) -> Result<(), Invalid> {
+    let set = super::geometry::DirectionSet::from_config(config);
+    let cos_min = DUPLICATE_DEG.to_radians().cos();
+    let d = set.directions();
+    for a in 0..d.len() {
+        for b in a + 1..d.len() {
+            let dot = d[a][0] * d[b][0] + d[a][1] * d[b][1] + d[a][2] * d[b][2];
+            if dot > cos_min {
+                let (sa, sb) = (set.sample(a), set.sample(b));
+                let lights = &config.brace.lights;
+                let entry = lights[sb.light as usize].calibration_entry.or(lights[sa.light as usize].calibration_entry);
+                let key = match entry {
+                    Some(n) => format!("brace.light[{n}]"),
+                    None => "brace.light".into(),
+                };
+                return Err(Invalid::new(
+                    &key,
+                    format!("sample {a} (step {}, light {}) and sample {b} (step {}, light {}) in the same direction", sa.step, sa.light, sb.step, sb.light),
+                    format!("directions at least {DUPLICATE_DEG}° apart"),
+                ));
+            }
+        }
+    }
+    Ok(())
+}

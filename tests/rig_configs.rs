@@ -1,0 +1,234 @@
+//! Rig configs: every shipped file validates, and each way a config can be wrong is caught
+//! with an error that names the line and the key, through the library and the CLI alike.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use reflectrig::rig::{ConfigError, DirectionSet, RigConfig};
+
+fn configs_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs")
+}
+
+fn sim_small() -> String {
+    std::fs::read_to_string(configs_dir().join("sim-small.toml")).unwrap()
+}
+
+fn lightstage() -> String {
+    std::fs::read_to_string(configs_dir().join("lightstage.toml")).unwrap()
+}
+
+/// `text` with the first line starting with `from` replaced by `to`.
+fn edit(text: &str, from: &str, to: &str) -> String {
+    let mut done = false;
+    let out: Vec<String> = text
+        .lines()
+        .map(|l| {
+            if !done && l.starts_with(from) {
+                done = true;
+                to.to_string()
+            } else {
+                l.to_string()
+            }
+        })
+        .collect();
+    assert!(done, "no line starts with {from:?}");
+    out.join("\n") + "\n"
+}
+
+fn error_of(text: &str) -> ConfigError {
+    match RigConfig::parse(Path::new("test.toml"), text) {
+        Ok(_) => panic!("config was accepted:\n{text}"),
+        Err(e) => e,
+    }
+}
+
+#[test]
+fn every_shipped_rig_config_validates() {
+    let mut n = 0;
+    for entry in std::fs::read_dir(configs_dir()).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            let config = RigConfig::load(&path).unwrap_or_else(|e| panic!("{e}"));
+            assert_eq!(DirectionSet::from_config(&config).len(), 1280, "{}", path.display());
+            n += 1;
+        }
+    }
+    assert!(n >= 3, "expected lightstage, sim and sim-small; found {n} configs");
+}
+
+#[test]
+fn shipped_configs_describe_what_their_names_promise() {
+    let small = RigConfig::load(&configs_dir().join("sim-small.toml")).unwrap();
+    let sim = small.simulator.as_ref().unwrap();
+    assert_eq!((sim.width, sim.height, sim.time_scale), (48, 36, 0.0));
+    let full = RigConfig::load(&configs_dir().join("sim.toml")).unwrap();
+    let sim = full.simulator.as_ref().unwrap();
+    assert_eq!((sim.width, sim.height, sim.time_scale), (256, 192, 1.0));
+    let stage = RigConfig::load(&configs_dir().join("lightstage.toml")).unwrap();
+    assert!(!stage.is_simulated());
+    assert!(stage.simulator.is_none());
+    assert_eq!(stage.camera.exposures.len(), 5);
+}
+
+/// Each broken config: (line to replace, its replacement, key path named, words the message has).
+const BROKEN: &[(&str, &str, &str, &str)] = &[
+    ("exposures_s", "exposures_s = [0.0005, -1, 0.008]", "camera.exposures_s[1]", "found -1"),
+    ("exposures_s", "exposures_s = [0.0, 0.002]", "camera.exposures_s[0]", "> 0"),
+    ("exposures_s", "exposures_s = [0.008, 0.002]", "camera.exposures_s[1]", "short to long"),
+    ("exposures_s", "exposures_s = [0.002, 0.002]", "camera.exposures_s[1]", "longer than the one before"),
+    ("exposures_s", "exposures_s = []", "camera.exposures_s", "at least one exposure"),
+    ("exposures_s", "exposures_s = [nan]", "camera.exposures_s[0]", "found nan"),
+    ("saturation_level", "saturation_level = 1000", "camera.saturation_level", "above camera.black_level"),
+    ("saturation_level", "saturation_level = 70000", "camera.saturation_level", "65535"),
+    ("lights", "lights = 39", "rig.lights", "even number"),
+    ("lights", "lights = 0", "rig.lights", "even number"),
+    ("sweep_deg", "sweep_deg = 360.0", "rig.sweep_deg", "two-sided brace"),
+    ("turntable_steps", "turntable_steps = 0", "rig.turntable_steps", "from 1"),
+    ("elevation_deg", "elevation_deg = -5.0", "camera.elevation_deg", "above the horizon"),
+    ("blocked_radius_deg", "blocked_radius_deg = 50.0", "camera.blocked_radius_deg", "[0, 45)"),
+    ("gain", "gain = 0.0", "camera.gain", "> 0"),
+    ("reply_timeout_s", "reply_timeout_s = -2.0", "turntable.reply_timeout_s", "timeout"),
+    ("baud", "baud = 7", "turntable.baud", "baud rate"),
+    ("port", "port = \"\"", "turntable.port", "serial port path"),
+    ("settle_s", "settle_s = -0.1", "brace.settle_s", "≥ 0"),
+    ("protocol = \"line\"", "protocol = \"dmx\"", "brace.protocol", "enttec-dmx"),
+    ("backend", "backend = \"webcam\"", "camera.backend", "gphoto2"),
+    ("method", "method = \"spline\"", "processing.method", "mba"),
+    ("basis", "basis = \"db4\"", "processing.basis", "cdf97"),
+    ("threshold", "threshold = 1.5", "processing.threshold", "(0, 1)"),
+    ("threshold", "threshold = 0.002\ncoeffs = 256", "processing.threshold", "one of coeffs or threshold"),
+    ("time_scale", "time_scale = -1.0", "simulator.time_scale", "≥ 0"),
+    ("width", "width = 0", "simulator.width", "image width"),
+    ("scene", "scene = \"teapot\"", "simulator.scene", "spheres"),
+    ("black_level", "blak_level = 1024", "camera.blak_level", "did you mean `black_level`"),
+    ("read_noise_dn", "read_nose_dn = 3.0", "simulator.read_nose_dn", "did you mean `read_noise_dn`"),
+    ("[capture]", "[captur]", "captur", "did you mean `capture`"),
+    ("baud", "baud = \"fast\"", "turntable.baud", "invalid type"),
+];
+
+#[test]
+fn each_broken_config_is_refused_naming_its_line_and_key() {
+    for &(from, to, key, words) in BROKEN {
+        let text = edit(&sim_small(), from, to);
+        let err = error_of(&text);
+        let message = err.to_string();
+        assert!(message.contains(&format!(": {key}: ")), "{to:?}: {message}");
+        assert!(message.contains(words), "{to:?}: {message}");
+        let at = err.location().unwrap_or_else(|| panic!("{to:?}: no location in {message}"));
+        let first_line = to.lines().next().unwrap();
+        let line = text.lines().position(|l| l == first_line).unwrap() + 1;
+        // Unknown and invalid values point at their own line; a missing key at its table.
+        assert_eq!(at.line, line, "{to:?}: {message}");
+    }
+}
+
+#[test]
+fn a_simulated_camera_needs_a_simulator_section() {
+    let text = sim_small();
+    let cut = text.find("[simulator]").unwrap();
+    let message = error_of(&text[..cut]).to_string();
+    assert!(message.contains("camera.backend") && message.contains("[simulator]"), "{message}");
+}
+
+#[test]
+fn a_missing_key_names_its_table() {
+    let text: String = sim_small().lines().filter(|l| !l.starts_with("gain")).collect::<Vec<_>>().join("\n");
+    let err = error_of(&text);
+    let message = err.to_string();
+    assert!(message.contains("camera.gain: missing"), "{message}");
+    let line = text.lines().position(|l| l == "[camera]").unwrap() + 1;
+    assert_eq!(err.location().unwrap().line, line);
+}
+
+#[test]
+fn calibrated_lights_move_their_samples_and_bad_calibrations_are_refused() {
+    let base = lightstage();
+    let ok = format!("{base}\n[[brace.light]]\nindex = 3\nazimuth_deg = 0.5\nelevation_deg = 16.0\nirradiance = 0.9\n");
+    let config = RigConfig::parse(Path::new("t.toml"), &ok).unwrap();
+    let light = config.brace.lights[3];
+    assert_eq!(light.calibration_entry, Some(0));
+    assert_eq!(light.irradiance, 0.9);
+    let set = DirectionSet::from_config(&config);
+    assert!(!set.is_regular());
+    assert_ne!(set.hash(), DirectionSet::nominal(32, 40).hash());
+    let el = set.directions()[3][2].asin().to_degrees();
+    assert!((el - 16.0).abs() < 1e-9);
+
+    let cases = [
+        ("index = 40\nazimuth_deg = 0.0\nelevation_deg = 10.0", "brace.light[0].index", "below 40"),
+        ("index = 2\nazimuth_deg = 0.0\nelevation_deg = 0.0", "brace.light[0].elevation_deg", "above the horizon"),
+        ("index = 2\nazimuth_deg = 0.0", "brace.light[0].elevation_deg", "both azimuth_deg and elevation_deg"),
+        ("index = 2\nirradiance = -1.0", "brace.light[0].irradiance", "> 0"),
+        ("index = 5\nazimuth_deg = 0.0\nelevation_deg = 2.25", "brace.light[0]", "same direction"),
+        ("index = 2\nbrightness = 3", "brace.light[0].brightness", "expected one of index, azimuth_deg"),
+        ("index = 2\nirradiance = 0.9\nelevaton_deg = 3", "brace.light[0].elevaton_deg", "did you mean `elevation_deg`"),
+    ];
+    for (entry, key, words) in cases {
+        let message = error_of(&format!("{base}\n[[brace.light]]\n{entry}\n")).to_string();
+        assert!(message.contains(&format!(": {key}: ")) && message.contains(words), "{entry:?}: {message}");
+    }
+    let twice = format!("{base}\n[[brace.light]]\nindex = 2\nirradiance = 0.9\n[[brace.light]]\nindex = 2\nirradiance = 0.8\n");
+    let message = error_of(&twice).to_string();
+    assert!(message.contains("brace.light[1].index") && message.contains("at most once"), "{message}");
+}
+
+#[test]
+fn a_syntax_error_names_its_line() {
+    let text = edit(&sim_small(), "[rig]", "[rig");
+    let err = error_of(&text);
+    assert!(matches!(err, ConfigError::Syntax { .. }), "{err}");
+    assert_eq!(err.location().unwrap().line, text.lines().position(|l| l == "[rig").unwrap() + 1);
+}
+
+fn reflectrig(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_reflectrig")).args(args).output().unwrap()
+}
+
+#[test]
+fn check_config_summarises_the_small_simulated_rig() {
+    let out = reflectrig(&["check-config", configs_dir().join("sim-small.toml").to_str().unwrap()]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    for words in ["1280 (32 turntable steps × 40 lights)", "4 per direction", "48 × 36 pixels", "estimated time", "simulated rig (small)"] {
+        assert!(stdout.contains(words), "missing {words:?} in\n{stdout}");
+    }
+}
+
+#[test]
+fn check_config_exits_2_with_line_and_key_for_a_misspelt_key_and_a_negative_exposure() {
+    let dir = tempfile::tempdir().unwrap();
+    for (name, from, to, expect) in [
+        ("typo.toml", "black_level", "blak_level = 1024", "camera.blak_level: unknown key; did you mean `black_level`?"),
+        ("negative.toml", "exposures_s", "exposures_s = [-1, 0.002]", "camera.exposures_s[0]: found -1"),
+    ] {
+        let text = edit(&sim_small(), from, to);
+        let path = dir.path().join(name);
+        std::fs::write(&path, &text).unwrap();
+        let out = reflectrig(&["check-config", path.to_str().unwrap()]);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{stderr}");
+        let line = text.lines().position(|l| l == to).unwrap() + 1;
+        assert!(stderr.contains(&format!("{name}:{line}:")), "{stderr}");
+        assert!(stderr.contains(expect), "{stderr}");
+        assert!(out.stdout.is_empty());
+    }
+}
+
+#[test]
+fn subcommands_not_built_yet_say_so_and_exit_2() {
+    for cmd in ["capture", "daemon", "process", "relight", "eval", "inspect", "study", "export", "import", "status"] {
+        let out = reflectrig(&[cmd, "--anything", "x"]);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{cmd}: {stderr}");
+        assert!(stderr.contains("not built yet") && stderr.contains("issue"), "{cmd}: {stderr}");
+    }
+}
+
+#[test]
+fn demo_summarises_the_rig_it_runs_on() {
+    let out = reflectrig(&["demo"]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("1280"), "{stdout}");
+}
