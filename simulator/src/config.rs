@@ -42,6 +42,14 @@ impl ScenePreset {
     }
 }
 
+/// Which serial port a `vanish_at_command` fault unplugs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum VanishPort {
+    Turntable,
+    Brace,
+}
+
 /// Faults the world injects on purpose, each deterministic given `seed`.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -58,8 +66,10 @@ pub struct Faults {
     pub alarm_at_move: Vec<u64>,
     /// GRBL resets spontaneously (banner, position lost) before these moves.
     pub reset_at_move: Vec<u64>,
-    /// The turntable port disappears at these commands (1-based) and returns after `vanish_s`.
+    /// The `vanish_port` disappears at these commands (1-based lines it received) and
+    /// returns as a new pty after `vanish_s`; a turntable that returns has rebooted.
     pub vanish_at_command: Vec<u64>,
+    pub vanish_port: VanishPort,
     pub vanish_s: f64,
     /// The brace answers `ERR` to these commands (1-based).
     pub brace_error_at_command: Vec<u64>,
@@ -83,6 +93,7 @@ impl Default for Faults {
             alarm_at_move: Vec::new(),
             reset_at_move: Vec::new(),
             vanish_at_command: Vec::new(),
+            vanish_port: VanishPort::Turntable,
             vanish_s: 1.0,
             brace_error_at_command: Vec::new(),
             camera_busy_at_capture: Vec::new(),
@@ -140,8 +151,17 @@ struct RawTurntable {
     max_rate_deg_per_min: f64,
     acceleration_deg_per_s2: f64,
 }
+/// How the brace's controller is spoken to (the world's own name for it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BraceWire {
+    Line,
+    EnttecDmx,
+}
+
 #[derive(Debug, Deserialize)]
 struct RawBrace {
+    protocol: BraceWire,
     #[serde(default = "one_f")]
     irradiance: f64,
 }
@@ -181,6 +201,7 @@ pub struct SimConfig {
     pub acceleration_deg_per_s2: f64,
     /// Irradiance of a light at full level before per-light spread.
     pub irradiance: f64,
+    pub brace_wire: BraceWire,
     /// Digital numbers per unit radiance per second of exposure.
     pub gain: f64,
     pub black_level: u16,
@@ -217,6 +238,7 @@ impl SimConfig {
             max_rate_deg_per_min: raw.turntable.max_rate_deg_per_min,
             acceleration_deg_per_s2: raw.turntable.acceleration_deg_per_s2,
             irradiance: raw.brace.irradiance,
+            brace_wire: raw.brace.protocol,
             gain: sim.gain.unwrap_or(raw.camera.gain),
             black_level: raw.camera.black_level,
             saturation_level: raw.camera.saturation_level,
