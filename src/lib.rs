@@ -1,6 +1,8 @@
 //! reflectrig: the controller of an image-based-relighting acquisition rig and the
 //! processing that turns its captures into relightable objects (DESIGN.md).
 
+pub mod capture;
 pub mod cli;
+pub mod devices;
 pub mod rig;
 pub mod sphere;

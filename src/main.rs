@@ -1,10 +1,11 @@
 //! The `reflectrig` binary: parses the command line and hands each subcommand to the
 //! library. Exit status: 0 done, 1 failed, 2 bad input or a subcommand not built yet.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::Parser;
+use reflectrig::cli::capture::CaptureArgs;
 use reflectrig::cli::{self, Cli, Command};
 use reflectrig::rig::RigConfig;
 
@@ -23,6 +24,43 @@ fn main() -> ExitCode {
     }
 }
 
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread().enable_all().build()?)
+}
+
+/// The whole chain on the small simulated rig, as far as it is built.
+fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
+    let out = match out {
+        Some(d) => d,
+        None => {
+            let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+            PathBuf::from("reflectrig-demo").join(format!("run-{secs}"))
+        }
+    };
+    let dir = tempfile::tempdir()?;
+    let config_path = dir.path().join("sim-small.toml");
+    std::fs::write(&config_path, SIM_SMALL)?;
+    let config = RigConfig::parse(Path::new("rig-configs/sim-small.toml"), SIM_SMALL)?;
+    println!("reflectrig demo: a dry-run capture on the simulated rig\n");
+    print!("{}", cli::check_config::summary(&config));
+    println!();
+    let args = CaptureArgs { config: Some(config_path), out: Some(out.join("dataset")), resume: None, dry_run: true, verify: false };
+    let started = std::time::Instant::now();
+    let (dataset, outcome) = runtime()?.block_on(cli::capture::run(args))?;
+    let (message, code) = cli::capture::report(&dataset, &outcome, true);
+    println!("{message} ({:.1} s)", started.elapsed().as_secs_f64());
+    if code != 0 {
+        return Ok(ExitCode::from(code));
+    }
+    println!("\nthe dataset: {}", dataset.display());
+    println!("  manifest.toml, journal.jsonl, samples/NNNN.exr (f32 RGB, radiance per unit irradiance), classes.png");
+    println!(
+        "\nNot built yet: reconstruction and evaluation (issue 5), compression and relighting (issue 6).\n\
+         The demo goes on to them as they land."
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
 fn run(command: Command) -> anyhow::Result<ExitCode> {
     match command {
         Command::CheckConfig { file } => Ok(match RigConfig::load(&file) {
@@ -35,17 +73,14 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
                 ExitCode::from(2)
             }
         }),
-        Command::Demo { out: _ } => {
-            let config = RigConfig::parse(Path::new("rig-configs/sim-small.toml"), SIM_SMALL)?;
-            println!("reflectrig demo: the simulated rig it will capture\n");
-            print!("{}", cli::check_config::summary(&config));
-            println!(
-                "\nNot built yet: the simulated world (issue 3), capture (issue 4), \
-                 reconstruction and evaluation (issue 5), compression and relighting (issue 6).\n\
-                 The demo will run the whole chain on this rig as each lands."
-            );
-            Ok(ExitCode::SUCCESS)
+        Command::Capture { config, out, resume, dry_run, verify } => {
+            let args = CaptureArgs { config, out, resume, dry_run, verify };
+            let (dir, outcome) = runtime()?.block_on(cli::capture::run(args))?;
+            let (message, code) = cli::capture::report(&dir, &outcome, dry_run);
+            println!("{message}");
+            Ok(ExitCode::from(code))
         }
+        Command::Demo { out } => demo(out),
         other => {
             let (name, issue) = cli::not_built(&other).unwrap_or(("this subcommand", "a later issue"));
             eprintln!("reflectrig {name}: not built yet; it comes with {issue}. Nothing was done.");

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 use clap::{Parser, Subcommand, ValueEnum};
 
+pub mod capture;
 pub mod check_config;
 pub mod logging;
 
@@ -46,7 +47,23 @@ pub enum Command {
         file: PathBuf,
     },
     /// Run a capture session (`--dry-run` on the simulator, `--resume DIR` to continue one).
-    Capture(NotBuiltArgs),
+    Capture {
+        /// The rig config (when resuming, the dataset's own by default).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// The new dataset's folder.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Continue the interrupted capture in this folder.
+        #[arg(long)]
+        resume: Option<PathBuf>,
+        /// Capture on the simulated rig, started in-process on pseudo-terminals.
+        #[arg(long)]
+        dry_run: bool,
+        /// When resuming, check every written sample's sha256, not just its size.
+        #[arg(long)]
+        verify: bool,
+    },
     /// Serve the control API over a Unix socket.
     Daemon(NotBuiltArgs),
     /// Show the daemon's current session.
@@ -79,8 +96,7 @@ pub fn not_built(command: &Command) -> Option<(&'static str, &'static str)> {
     let recon = "issue 5 (reconstruction and evaluation)";
     let field = "issue 6 (compression and relighting)";
     Some(match command {
-        Command::Demo { .. } | Command::CheckConfig { .. } => return None,
-        Command::Capture(_) => ("capture", capture),
+        Command::Demo { .. } | Command::CheckConfig { .. } | Command::Capture { .. } => return None,
         Command::Daemon(_) => ("daemon", capture),
         Command::Status(_) => ("status", capture),
         Command::Pause(_) => ("pause", capture),

@@ -1,0 +1,540 @@
+//! The capture session: drives the turntable, the brace and the camera through the plan,
+//! and hands each bracket to a writer thread that merges it and writes it crash-safe.
+//!
+//! The rig moves on to the next light while the last bracket is merged and written (a
+//! bounded queue between them). Faults are met in proportion: a timeout or garbage is
+//! retried, a vanished port is reopened, an alarm or a reset re-homes the table and
+//! retakes the sample in flight, a camera or light failure is retried, and only what
+//! keeps failing pauses the session, with its reason. Whatever ends the session, every
+//! light is switched off, and the dataset is left resumable.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use tokio::sync::{mpsc, watch};
+
+use super::dataset::{self, DatasetError, Manifest, PlannedSample};
+use super::hdr::{self, DarkStats, Sensor};
+use super::journal::{Entry, Journal};
+use crate::devices::brace::{Brace, DmxBrace, LineBrace};
+use crate::devices::camera::{Camera, CameraError, Frame};
+use crate::devices::grbl::Grbl;
+use crate::devices::serial::{self, BoxPort};
+use crate::devices::DeviceError;
+use crate::rig::config::BraceProtocol;
+use crate::rig::RigConfig;
+use crate::sphere::angle_between;
+
+/// Where the two serial devices are.
+#[derive(Debug, Clone)]
+pub struct PortPaths {
+    pub turntable: String,
+    pub brace: String,
+}
+
+/// What a client may ask of a running session.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Command {
+    Run,
+    Pause,
+    Abort,
+}
+
+/// How a session ended. Every one but `Complete` leaves a resumable dataset.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Outcome {
+    Complete,
+    /// Stopped for a reason someone must look at (ambient light, a disk, a device).
+    Paused(String),
+    /// Stopped because it was told to.
+    Aborted,
+}
+
+/// The session's state, as clients and progress bars see it.
+#[derive(Debug, Clone, Default)]
+pub struct Progress {
+    pub state: String,
+    pub done: usize,
+    pub total: usize,
+    pub current: Option<(usize, u32, u32)>,
+    pub warnings: Vec<String>,
+    pub paused_reason: Option<String>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CaptureError {
+    /// The dataset could not be set up or read.
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    /// A device could not be brought up at the start.
+    #[error("{0}; check the port and that the device is powered, then try again")]
+    Device(#[from] DeviceError),
+    /// The camera failed at the start (the dark frame).
+    #[error("camera: {0}")]
+    Camera(#[from] CameraError),
+}
+
+#[derive(Debug)]
+enum SampleError {
+    Device(DeviceError),
+    Camera(CameraError),
+    LightDark(u32),
+}
+
+impl std::fmt::Display for SampleError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SampleError::Device(e) => write!(f, "{e}"),
+            SampleError::Camera(e) => write!(f, "camera: {e}"),
+            SampleError::LightDark(i) => write!(f, "light {i} did not come on (the frame is no brighter than the dark frame)"),
+        }
+    }
+}
+
+impl From<DeviceError> for SampleError {
+    fn from(e: DeviceError) -> Self {
+        SampleError::Device(e)
+    }
+}
+impl From<CameraError> for SampleError {
+    fn from(e: CameraError) -> Self {
+        SampleError::Camera(e)
+    }
+}
+
+fn now_s() -> f64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
+}
+
+/// Opens a port, retrying with bounded exponential backoff (a USB device re-enumerating
+/// after a glitch takes a moment to come back).
+async fn open_with_backoff(device: &'static str, path: &str, baud: u32) -> Result<BoxPort, DeviceError> {
+    let mut delay = Duration::from_millis(50);
+    let mut last = None;
+    for _ in 0..9 {
+        match serial::open(device, path, baud) {
+            Ok(p) => return Ok(p),
+            Err(e) => last = Some(e),
+        }
+        tokio::time::sleep(delay).await;
+        delay = (delay * 2).min(Duration::from_secs(4));
+    }
+    Err(last.unwrap_or(DeviceError::Mismatch { device, message: "could not open".into() }))
+}
+
+/// The dataset as it stands: the manifest and what is already safely written.
+pub struct Prepared {
+    pub dir: PathBuf,
+    pub manifest: Manifest,
+    pub done: BTreeMap<usize, Entry>,
+    journal: Option<Journal>,
+}
+
+impl Prepared {
+    /// A new dataset in an empty (or new) folder: manifest first.
+    pub fn create(config: &RigConfig, config_toml: &str, dir: &Path) -> Result<Prepared, DatasetError> {
+        dataset::create(dir)?;
+        let (w, h) = config.simulator.as_ref().map(|s| (s.width as usize, s.height as usize)).unwrap_or((0, 0));
+        let manifest = Manifest::plan(config, config_toml, w, h);
+        manifest.write(dir)?;
+        let (journal, done) = Journal::open(dir)?;
+        Ok(Prepared { dir: dir.to_path_buf(), manifest, done, journal: Some(journal) })
+    }
+
+    /// An interrupted dataset: its manifest must match `config`; journaled files are
+    /// checked (size always, sha256 when `verify`) and what is missing or bad is taken
+    /// again.
+    pub fn resume(config: &RigConfig, dir: &Path, verify: bool) -> Result<Prepared, DatasetError> {
+        let manifest = Manifest::read(dir)?;
+        manifest.check_config(dir, config)?;
+        dataset::remove_leftovers(dir);
+        let (journal, mut done) = Journal::open(dir)?;
+        done.retain(|_, e| {
+            let path = dir.join(&e.file);
+            match std::fs::metadata(&path) {
+                Ok(m) if m.len() == e.size => !verify || std::fs::read(&path).map(|b| dataset::sha256_hex(&b) == e.sha256).unwrap_or(false),
+                _ => false,
+            }
+        });
+        Ok(Prepared { dir: dir.to_path_buf(), manifest, done, journal: Some(journal) })
+    }
+
+    pub fn todo(&self) -> Vec<PlannedSample> {
+        self.manifest.sample.iter().filter(|s| !self.done.contains_key(&s.index)).cloned().collect()
+    }
+}
+
+struct Bracket {
+    planned: PlannedSample,
+    frames: Vec<Frame>,
+    started: f64,
+    retries: u32,
+    warnings: Vec<String>,
+}
+
+/// The writer thread: merge, encode, write, journal, in order. Its first error stops it
+/// and is kept for the engine, which pauses.
+fn spawn_writer(
+    mut journal: Journal,
+    dir: PathBuf,
+    sensor: Sensor,
+    exposures: Vec<f64>,
+    depth: usize,
+    failed: Arc<Mutex<Option<String>>>,
+    written: watch::Sender<usize>,
+) -> (mpsc::Sender<Bracket>, std::thread::JoinHandle<()>) {
+    let (tx, mut rx) = mpsc::channel::<Bracket>(depth);
+    let handle = std::thread::Builder::new()
+        .name("dataset-writer".into())
+        .spawn(move || {
+            while let Some(b) = rx.blocking_recv() {
+                let merged = hdr::merge(&b.frames, &sensor, b.planned.irradiance);
+                let result = dataset::encode_sample(&merged, &b.planned, &exposures)
+                    .map_err(|e| format!("cannot encode sample {}: {e}", b.planned.index))
+                    .and_then(|bytes| {
+                        let path = dir.join(&b.planned.file);
+                        dataset::write_atomic(&path, &bytes).map_err(|e| e.to_string())?;
+                        let mut warnings = b.warnings.clone();
+                        if merged.clipped_pixels() > 0 {
+                            warnings.push(format!("{} pixels clipped in every exposure", merged.clipped_pixels()));
+                        }
+                        let entry = Entry {
+                            index: b.planned.index,
+                            file: b.planned.file.clone(),
+                            size: bytes.len() as u64,
+                            sha256: dataset::sha256_hex(&bytes),
+                            exposures_s: b.frames.iter().map(|f| f.exposure_s).collect(),
+                            clipped_pixels: merged.clipped_pixels(),
+                            started: b.started,
+                            finished: now_s(),
+                            retries: b.retries,
+                            warnings,
+                        };
+                        journal.append(&entry).map_err(|e| e.to_string())
+                    });
+                match result {
+                    Ok(()) => written.send_modify(|n| *n += 1),
+                    Err(e) => {
+                        *failed.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
+                        return;
+                    }
+                }
+            }
+        })
+        .expect("spawn the dataset writer thread");
+    (tx, handle)
+}
+
+/// The devices of one session.
+struct Rig<C> {
+    config: Arc<RigConfig>,
+    paths: PortPaths,
+    turntable: Grbl<BoxPort>,
+    brace: Brace<BoxPort>,
+    camera: C,
+    /// Where the table stands, when that is known.
+    at_deg: Option<f64>,
+}
+
+impl<C: Camera> Rig<C> {
+    async fn connect(config: Arc<RigConfig>, paths: PortPaths, camera: C) -> Result<Rig<C>, DeviceError> {
+        let turntable = Self::open_turntable(&config, &paths).await?;
+        let brace = Self::open_brace(&config, &paths).await?;
+        let mut rig = Rig { config, paths, turntable, brace, camera, at_deg: None };
+        rig.brace.start().await?;
+        rig.turntable.start().await?;
+        rig.at_deg = Some(0.0);
+        Ok(rig)
+    }
+
+    async fn open_turntable(config: &RigConfig, paths: &PortPaths) -> Result<Grbl<BoxPort>, DeviceError> {
+        let t = &config.turntable;
+        let port = open_with_backoff("turntable", &paths.turntable, t.baud).await?;
+        Ok(Grbl::new(port, t.reply_timeout, t.move_timeout, t.startup))
+    }
+
+    async fn open_brace(config: &RigConfig, paths: &PortPaths) -> Result<Brace<BoxPort>, DeviceError> {
+        let b = &config.brace;
+        let port = open_with_backoff("brace", &paths.brace, b.baud).await?;
+        Ok(match b.protocol {
+            BraceProtocol::Line => Brace::Line(LineBrace::new(port, b.reply_timeout, config.rig.lights)),
+            BraceProtocol::EnttecDmx => Brace::Dmx(DmxBrace::new(port, config.rig.lights)),
+        })
+    }
+
+    /// A bracket with every light off.
+    async fn dark_bracket(&mut self) -> Result<Vec<Frame>, CameraError> {
+        let mut frames = Vec::new();
+        for t in self.config.camera.exposures.clone() {
+            frames.push(self.camera.capture(t.as_secs_f64()).await?);
+        }
+        Ok(frames)
+    }
+
+    /// Whether the camera's body hides this light from the object.
+    fn camera_blocks(&self, s: &PlannedSample) -> bool {
+        let cam = self.config.camera.direction;
+        // A margin for the calibration: near the edge the frame may or may not be dark.
+        angle_between(cam, s.direction).to_degrees() < self.config.camera.blocked_radius_deg + 1.0
+    }
+
+    async fn take(&mut self, s: &PlannedSample, dark: &[Frame], dark_stats: DarkStats, control: &watch::Receiver<Command>) -> Result<Vec<Frame>, SampleError> {
+        if self.at_deg != Some(s.table_deg) {
+            self.at_deg = None;
+            self.turntable.move_to(s.table_deg).await?;
+            self.at_deg = Some(s.table_deg);
+        }
+        self.brace.set(s.light, self.config.brace.level).await?;
+        tokio::time::sleep(self.config.brace.settle).await;
+        let mut frames = Vec::with_capacity(self.config.camera.exposures.len());
+        for t in self.config.camera.exposures.clone() {
+            if *control.borrow() == Command::Abort {
+                break;
+            }
+            frames.push(self.camera.capture(t.as_secs_f64()).await?);
+        }
+        self.brace.set(s.light, 0).await?;
+        if frames.len() == dark.len() && !self.camera_blocks(s) {
+            let longest = frames.len() - 1;
+            if !hdr::shows_light(&frames[longest], &dark[longest], dark_stats.sigma_dn) {
+                return Err(SampleError::LightDark(s.light));
+            }
+        }
+        Ok(frames)
+    }
+
+    /// Puts the rig back in order after a failed attempt, as the failure calls for.
+    async fn recover(&mut self, error: &SampleError) -> Result<(), DeviceError> {
+        match error {
+            SampleError::Device(e) if e.needs_reopen() => {
+                let device = match e {
+                    DeviceError::PortLost { device, .. } | DeviceError::Open { device, .. } => *device,
+                    _ => "turntable",
+                };
+                if device == "brace" {
+                    self.brace = Self::open_brace(&self.config, &self.paths).await?;
+                    self.brace.start().await?;
+                } else {
+                    // A controller on a port that came back has rebooted: home it.
+                    self.at_deg = None;
+                    self.turntable = Self::open_turntable(&self.config, &self.paths).await?;
+                    self.turntable.rehome().await?;
+                    self.at_deg = Some(0.0);
+                }
+            }
+            SampleError::Device(e) if e.loses_position() => {
+                self.at_deg = None;
+                self.turntable.rehome().await?;
+                self.at_deg = Some(0.0);
+            }
+            SampleError::Device(DeviceError::Timeout { device, .. } | DeviceError::Refused { device, .. }) => {
+                if *device == "turntable" {
+                    // It may or may not have moved: find out by moving again.
+                    self.at_deg = None;
+                    self.turntable.resync().await?;
+                } else {
+                    self.brace.resync().await?;
+                }
+            }
+            SampleError::Device(_) => {}
+            SampleError::Camera(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+            SampleError::LightDark(_) => {}
+        }
+        self.brace.off().await
+    }
+
+    /// Switches every light off, reopening the brace's port once if it has to.
+    async fn lights_off(&mut self) -> Result<(), DeviceError> {
+        if self.brace.off().await.is_ok() {
+            return Ok(());
+        }
+        self.brace = Self::open_brace(&self.config, &self.paths).await?;
+        self.brace.start().await
+    }
+}
+
+/// Switches every light off with a fresh connection: for when a session died without
+/// doing it (a panic).
+pub async fn emergency_lights_off(config: &RigConfig, brace_path: &str) -> Result<(), DeviceError> {
+    let port = serial::open("brace", brace_path, config.brace.baud)?;
+    let mut brace = match config.brace.protocol {
+        BraceProtocol::Line => Brace::Line(LineBrace::new(port, config.brace.reply_timeout, config.rig.lights)),
+        BraceProtocol::EnttecDmx => Brace::Dmx(DmxBrace::new(port, config.rig.lights)),
+    };
+    brace.off().await
+}
+
+/// Runs a session on a prepared dataset until it completes, pauses or is aborted.
+pub async fn run<C: Camera>(
+    config: Arc<RigConfig>,
+    mut prepared: Prepared,
+    camera: C,
+    paths: PortPaths,
+    mut control: watch::Receiver<Command>,
+    progress: watch::Sender<Progress>,
+) -> Result<Outcome, CaptureError> {
+    let total = prepared.manifest.sample.len();
+    let todo = prepared.todo();
+    progress.send_modify(|p| {
+        p.state = "starting".into();
+        p.total = total;
+        p.done = total - todo.len();
+    });
+    let mut rig = Rig::connect(config.clone(), paths, camera).await?;
+    let outcome = session(&config, &mut prepared, &mut rig, todo, &mut control, &progress).await;
+    let off = rig.lights_off().await;
+    let outcome = outcome?;
+    if let Err(e) = off {
+        tracing::error!("could not switch the lights off at the end of the session: {e}");
+    }
+    let state = match &outcome {
+        Outcome::Complete => "complete".to_string(),
+        Outcome::Paused(_) => "paused".to_string(),
+        Outcome::Aborted => "aborted".to_string(),
+    };
+    progress.send_modify(|p| {
+        p.state = state;
+        p.current = None;
+        if let Outcome::Paused(r) = &outcome {
+            p.paused_reason = Some(r.clone());
+        }
+    });
+    Ok(outcome)
+}
+
+async fn session<C: Camera>(
+    config: &RigConfig,
+    prepared: &mut Prepared,
+    rig: &mut Rig<C>,
+    todo: Vec<PlannedSample>,
+    control: &mut watch::Receiver<Command>,
+    progress: &watch::Sender<Progress>,
+) -> Result<Outcome, CaptureError> {
+    let cam = &config.camera;
+    let black = f64::from(cam.black_level);
+    progress.send_modify(|p| p.state = "dark frame".into());
+    let dark = rig.dark_bracket().await?;
+    let longest = dark.len() - 1;
+    let stats = hdr::dark_stats(&dark[longest], black);
+    let range = f64::from(cam.saturation_level) - black;
+    if stats.mean_dn / range > config.capture.ambient_limit {
+        return Ok(Outcome::Paused(format!(
+            "too much ambient light: the dark frame at {} s reads {:.2} % of the sensor's range (limit {:.2} %); darken the room, then resume",
+            cam.exposures[longest].as_secs_f64(),
+            100.0 * stats.mean_dn / range,
+            100.0 * config.capture.ambient_limit
+        )));
+    }
+    if prepared.manifest.width == 0 {
+        prepared.manifest.width = dark[0].width;
+        prepared.manifest.height = dark[0].height;
+        prepared.manifest.write(&prepared.dir)?;
+    }
+    if (dark[0].width, dark[0].height) != (prepared.manifest.width, prepared.manifest.height) {
+        return Ok(Outcome::Paused(format!(
+            "the camera gives {} × {} frames but the dataset is {} × {}; check the camera's image size setting",
+            dark[0].width, dark[0].height, prepared.manifest.width, prepared.manifest.height
+        )));
+    }
+    let sensor = Sensor {
+        black_level: black,
+        saturation_level: f64::from(cam.saturation_level),
+        noise_floor_dn: (3.0 * stats.sigma_dn).max(1.0),
+        gain: cam.gain,
+    };
+    let failed = Arc::new(Mutex::new(None::<String>));
+    let (written_tx, written_rx) = watch::channel(0usize);
+    let done_before = prepared.done.len();
+    let Some(journal) = prepared.journal.take() else {
+        return Ok(Outcome::Paused("the dataset's journal is already in use by another session".into()));
+    };
+    let (queue, writer) = spawn_writer(
+        journal,
+        prepared.dir.clone(),
+        sensor,
+        prepared.manifest.exposures_s.clone(),
+        config.capture.queue_depth,
+        failed.clone(),
+        written_tx,
+    );
+    let writer_failed = || failed.lock().unwrap_or_else(|p| p.into_inner()).clone();
+    let mut outcome = Outcome::Complete;
+    'samples: for s in todo {
+        if let Some(e) = writer_failed() {
+            outcome = Outcome::Paused(format!("{e}; free the space or fix the disk, then resume"));
+            break;
+        }
+        loop {
+            match *control.borrow_and_update() {
+                Command::Run => break,
+                Command::Abort => {
+                    outcome = Outcome::Aborted;
+                    break 'samples;
+                }
+                Command::Pause => {}
+            }
+            let _ = rig.lights_off().await;
+            progress.send_modify(|p| p.state = "paused".into());
+            if control.changed().await.is_err() {
+                outcome = Outcome::Aborted;
+                break 'samples;
+            }
+        }
+        progress.send_modify(|p| {
+            p.state = "capturing".into();
+            p.current = Some((s.index, s.step, s.light));
+            p.done = done_before + *written_rx.borrow();
+        });
+        let started = now_s();
+        let mut warnings = Vec::new();
+        let mut frames = None;
+        for attempt in 0..=config.capture.retries {
+            match rig.take(&s, &dark, stats, control).await {
+                Ok(f) => {
+                    frames = Some((f, attempt));
+                    break;
+                }
+                Err(e) => {
+                    tracing::warn!("sample {} (step {}, light {}), attempt {}: {e}", s.index, s.step, s.light, attempt + 1);
+                    warnings.push(e.to_string());
+                    if let Err(r) = rig.recover(&e).await {
+                        warnings.push(format!("recovery failed: {r}"));
+                    }
+                }
+            }
+        }
+        if *control.borrow() == Command::Abort {
+            outcome = Outcome::Aborted;
+            break;
+        }
+        let Some((frames, retries)) = frames else {
+            outcome = Outcome::Paused(format!(
+                "sample {} (step {}, light {}) failed {} times; last: {}",
+                s.index,
+                s.step,
+                s.light,
+                config.capture.retries + 1,
+                warnings.last().map(String::as_str).unwrap_or("?")
+            ));
+            break;
+        };
+        if !warnings.is_empty() {
+            progress.send_modify(|p| p.warnings.push(format!("sample {}: {}", s.index, warnings.join("; "))));
+        }
+        if queue.send(Bracket { planned: s, frames, started, retries, warnings }).await.is_err() {
+            outcome = Outcome::Paused(format!("{}; free the space or fix the disk, then resume", writer_failed().unwrap_or_else(|| "the dataset writer stopped".into())));
+            break;
+        }
+    }
+    drop(queue);
+    let _ = tokio::task::spawn_blocking(move || writer.join()).await;
+    if let Some(e) = writer_failed() {
+        if outcome == Outcome::Complete || outcome == Outcome::Aborted {
+            outcome = Outcome::Paused(format!("{e}; free the space or fix the disk, then resume"));
+        }
+    }
+    progress.send_modify(|p| p.done = done_before + *written_rx.borrow());
+    Ok(outcome)
+}

@@ -1,0 +1,160 @@
+//! `reflectrig capture`: a session in the foreground, fresh or resumed, on the rig or
+//! (`--dry-run`) on the simulated rig. Progress on a terminal, log lines otherwise;
+//! SIGINT and SIGTERM stop it after the exposure in flight, lights off, resumable.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{bail, Context, Result};
+use tokio::sync::watch;
+
+use crate::capture::dataset::Manifest;
+use crate::capture::dry_run::DryRun;
+use crate::capture::engine::{self, Command, Outcome, PortPaths, Prepared, Progress};
+use crate::devices::camera::Gphoto2Camera;
+use crate::rig::RigConfig;
+
+/// What `capture` was asked to do.
+#[derive(Debug, Clone)]
+pub struct CaptureArgs {
+    pub config: Option<PathBuf>,
+    pub out: Option<PathBuf>,
+    pub resume: Option<PathBuf>,
+    pub dry_run: bool,
+    pub verify: bool,
+}
+
+/// Exit status of a session that stopped but can be resumed.
+pub const EXIT_RESUMABLE: u8 = 3;
+
+/// The config of a session and its text, from a file or (resuming) the dataset's manifest.
+fn load_config(args: &CaptureArgs) -> Result<(RigConfig, String)> {
+    match (&args.config, &args.resume) {
+        (Some(path), _) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+            Ok((RigConfig::parse(path, &text)?, text))
+        }
+        (None, Some(dir)) => {
+            let manifest = Manifest::read(dir)?;
+            let source = dir.join("manifest.toml#config_toml");
+            Ok((RigConfig::parse(&source, &manifest.config_toml)?, manifest.config_toml))
+        }
+        (None, None) => bail!("give --config FILE (with --out DIR), or --resume DIR"),
+    }
+}
+
+/// Runs a session and reports how it ended. Returns the dataset folder and the outcome.
+pub async fn run(args: CaptureArgs) -> Result<(PathBuf, Outcome)> {
+    let (config, text) = load_config(&args)?;
+    let config = Arc::new(config);
+    let dir = match (&args.out, &args.resume) {
+        (Some(_), Some(_)) => bail!("give either --out DIR (a new capture) or --resume DIR, not both"),
+        (Some(d), None) | (None, Some(d)) => d.clone(),
+        (None, None) => bail!("give --out DIR for a new capture"),
+    };
+    if config.is_simulated() && !args.dry_run {
+        bail!("{}: the camera is simulated; add --dry-run to capture on the simulated rig", config.source.display());
+    }
+    // Resuming a capture killed before its manifest was written is starting it.
+    let nothing_yet = args.resume.is_some() && args.config.is_some() && !dir.join(crate::capture::dataset::MANIFEST).exists();
+    let prepared = if args.resume.is_some() && !nothing_yet {
+        Prepared::resume(&config, &dir, args.verify)?
+    } else {
+        Prepared::create(&config, &text, &dir)?
+    };
+    let todo = prepared.todo().len();
+    tracing::info!("{}: {} of {} samples to take", dir.display(), todo, prepared.manifest.sample.len());
+
+    let (control_tx, control_rx) = watch::channel(Command::Run);
+    let (progress_tx, progress_rx) = watch::channel(Progress::default());
+    let signals = tokio::spawn(stop_on_signal(control_tx));
+    let shown = tokio::spawn(show_progress(progress_rx));
+
+    let dry_run = if args.dry_run { Some(DryRun::start(&config)?) } else { None };
+    let (paths, brace_path) = match &dry_run {
+        Some(d) => {
+            let p = d.paths();
+            let b = p.brace.clone();
+            (p, b)
+        }
+        None => (PortPaths { turntable: config.turntable.port.clone(), brace: config.brace.port.clone() }, config.brace.port.clone()),
+    };
+    if let Some(d) = &dry_run {
+        d.write_classes(&dir).map_err(anyhow::Error::msg)?;
+    }
+    let session_config = if dry_run.is_some() { Arc::new(DryRun::scaled(&config)) } else { config.clone() };
+    // Without a dry run the camera is gphoto2: a simulated one was refused above.
+    let session = match &dry_run {
+        Some(d) => tokio::spawn(engine::run(session_config, prepared, d.camera(), paths, control_rx, progress_tx)),
+        None => {
+            let camera = Gphoto2Camera::new(&config.camera.command, std::env::temp_dir(), config.camera.capture_timeout);
+            tokio::spawn(engine::run(session_config, prepared, camera, paths, control_rx, progress_tx))
+        }
+    };
+    let outcome = match session.await {
+        Ok(result) => result,
+        Err(e) => {
+            // A panic in the session: the lights may still be on.
+            let off = engine::emergency_lights_off(&config, &brace_path).await;
+            signals.abort();
+            bail!("the capture session failed unexpectedly ({e}); lights off: {}", if off.is_ok() { "yes" } else { "FAILED, switch them off by hand" });
+        }
+    };
+    signals.abort();
+    let _ = shown.await;
+    Ok((dir, outcome?))
+}
+
+async fn stop_on_signal(control: watch::Sender<Command>) {
+    use tokio::signal::unix::{signal, SignalKind};
+    let (Ok(mut term), Ok(mut int)) = (signal(SignalKind::terminate()), signal(SignalKind::interrupt())) else { return };
+    tokio::select! {
+        _ = term.recv() => tracing::warn!("SIGTERM: stopping after the exposure in flight"),
+        _ = int.recv() => tracing::warn!("SIGINT: stopping after the exposure in flight"),
+    }
+    let _ = control.send(Command::Abort);
+}
+
+/// A progress bar on a terminal; a log line every 5 % otherwise.
+async fn show_progress(mut progress: watch::Receiver<Progress>) {
+    let terminal = std::io::stderr().is_terminal();
+    let bar = indicatif::ProgressBar::new(0);
+    if terminal {
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("{spinner} {msg:28} [{bar:40}] {pos}/{len} samples, ETA {eta}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+                .progress_chars("=> "),
+        );
+        bar.enable_steady_tick(Duration::from_millis(200));
+    } else {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let mut last_logged = 0;
+    while progress.changed().await.is_ok() {
+        let p = progress.borrow_and_update().clone();
+        bar.set_length(p.total as u64);
+        bar.set_position(p.done as u64);
+        let msg = match p.current {
+            Some((n, k, i)) => format!("{} n={n} step {k} light {i}", p.state),
+            None => p.state.clone(),
+        };
+        bar.set_message(msg);
+        if !terminal && p.total > 0 && (p.done * 20 / p.total > last_logged || p.done == p.total) && p.done > 0 {
+            last_logged = p.done * 20 / p.total;
+            tracing::info!("{} / {} samples ({})", p.done, p.total, p.state);
+        }
+    }
+    bar.finish_and_clear();
+}
+
+/// What to tell the user once a session has ended; the exit status goes with it.
+pub fn report(dir: &Path, outcome: &Outcome, dry_run: bool) -> (String, u8) {
+    let resume = format!("reflectrig capture --resume {}{}", dir.display(), if dry_run { " --dry-run" } else { "" });
+    match outcome {
+        Outcome::Complete => (format!("capture complete: {}", dir.display()), 0),
+        Outcome::Paused(reason) => (format!("capture paused: {reason}\nthe dataset is safe; continue with: {resume}"), EXIT_RESUMABLE),
+        Outcome::Aborted => (format!("capture stopped, lights off; the dataset is safe; continue with: {resume}"), EXIT_RESUMABLE),
+    }
+}

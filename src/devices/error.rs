@@ -1,0 +1,53 @@
+//! What can go wrong with a device, so that the engine can tell a retry from a re-home
+//! from a pause.
+
+use std::time::Duration;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DeviceError {
+    /// The port could not be opened (wrong path, unplugged, in use).
+    #[error("{device}: cannot open {path}: {source}")]
+    Open {
+        device: &'static str,
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The port failed or closed under us: the device was probably unplugged.
+    #[error("{device}: port lost: {source}")]
+    PortLost {
+        device: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    /// No recognisable reply within the timeout (lost, garbled or late bytes).
+    #[error("{device}: no reply to {command} within {timeout:?}")]
+    Timeout { device: &'static str, command: String, timeout: Duration },
+    /// The device answered with an error.
+    #[error("{device}: {command} was refused: {reply}")]
+    Refused { device: &'static str, command: String, reply: String },
+    /// The turntable's controller reset (banner seen): its position is lost.
+    #[error("turntable: the controller reset; its position is lost")]
+    Reset,
+    /// GRBL raised an alarm: motion stopped, the position is no longer trusted.
+    #[error("turntable: ALARM:{0}")]
+    Alarm(u32),
+    /// The turntable stopped somewhere other than where it was sent.
+    #[error("turntable: at {found:.3}° after a move to {target:.3}°")]
+    Position { target: f64, found: f64 },
+    /// The device is not the one the config describes.
+    #[error("{device}: {message}")]
+    Mismatch { device: &'static str, message: String },
+}
+
+impl DeviceError {
+    /// Whether the position of the turntable must be re-established before going on.
+    pub fn loses_position(&self) -> bool {
+        matches!(self, DeviceError::Reset | DeviceError::Alarm(_) | DeviceError::Position { .. })
+    }
+
+    /// Whether the port itself must be reopened.
+    pub fn needs_reopen(&self) -> bool {
+        matches!(self, DeviceError::PortLost { .. } | DeviceError::Open { .. })
+    }
+}

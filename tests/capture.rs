@@ -1,0 +1,296 @@
+//! Capture on the simulated rig, end to end: the dataset it writes, that its samples are
+//! the world's reflectance in physical units, that SIGKILL anywhere resumes to the very
+//! same bytes, and that every fault ends in a complete dataset or a resumable pause.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use reflectrig::capture::dataset::{self, Manifest};
+use reflectrig::capture::dry_run::DryRun;
+use reflectrig::capture::engine::{self, Command as Control, Outcome, Prepared, Progress};
+use reflectrig::rig::RigConfig;
+use tokio::sync::watch;
+
+fn sim_small() -> String {
+    std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim-small.toml")).unwrap()
+}
+
+/// sim-small with short reply timeouts, so that injected faults cost little time.
+fn quick(extra: &str) -> String {
+    sim_small().replace("reply_timeout_s = 2.0", "reply_timeout_s = 0.3").replace("reply_timeout_s = 0.5", "reply_timeout_s = 0.3") + "\n" + extra
+}
+
+fn reflectrig(args: &[&str], env: &[(&str, &str)]) -> std::process::Output {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_reflectrig"));
+    cmd.args(args).env("RUST_LOG", "warn");
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    cmd.output().unwrap()
+}
+
+fn files(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    let mut out = BTreeMap::new();
+    for e in std::fs::read_dir(dir.join("samples")).unwrap() {
+        let e = e.unwrap();
+        out.insert(e.file_name().to_string_lossy().to_string(), std::fs::read(e.path()).unwrap());
+    }
+    out
+}
+
+/// An uninterrupted, fault-free dry run of sim-small: what every other run must equal.
+fn reference() -> &'static (PathBuf, BTreeMap<String, Vec<u8>>) {
+    static REFERENCE: OnceLock<(PathBuf, BTreeMap<String, Vec<u8>>)> = OnceLock::new();
+    REFERENCE.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap().keep().join("reference");
+        let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim-small.toml");
+        let out = reflectrig(&["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", dir.to_str().unwrap()], &[]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let f = files(&dir);
+        (dir, f)
+    })
+}
+
+#[test]
+fn a_dry_run_writes_1280_samples_a_full_manifest_and_journal_and_the_class_mask() {
+    let (dir, samples) = reference();
+    assert_eq!(samples.len(), 1280);
+    let manifest = Manifest::read(dir).unwrap();
+    assert_eq!(manifest.sample.len(), 1280);
+    assert_eq!((manifest.width, manifest.height), (48, 36));
+    let journal = std::fs::read_to_string(dir.join("journal.jsonl")).unwrap();
+    assert_eq!(journal.lines().count(), 1280);
+    assert!(dir.join("classes.png").exists());
+    let (w, h, rgb) = dataset::read_sample_rgb(&dir.join("samples/0000.exr")).unwrap();
+    assert_eq!((w, h, rgb.len()), (48, 36, 48 * 36 * 3));
+    assert!(rgb.iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn samples_are_the_worlds_reflectance_per_unit_irradiance() {
+    let (dir, _) = reference();
+    let manifest = Manifest::read(dir).unwrap();
+    let config = RigConfig::parse(Path::new("sim-small.toml"), &sim_small()).unwrap();
+    let world = reflectrig_sim::world::World::new(config.simulator.clone().unwrap());
+    let mut ratios = Vec::new();
+    for planned in manifest.sample.iter().step_by(37) {
+        let (_, _, rgb) = dataset::read_sample_rgb(&dir.join(&planned.file)).unwrap();
+        for p in 0..world.optics.pixels() {
+            let truth = world.optics.reflectance(p, planned.direction);
+            for c in 0..3 {
+                // Well-lit pixels only: there the sensor noise is far below the light's spread.
+                if truth[c] > 0.1 {
+                    ratios.push(f64::from(rgb[3 * p + c]) / truth[c]);
+                }
+            }
+        }
+    }
+    assert!(ratios.len() > 1000, "{} well-lit pixel samples", ratios.len());
+    ratios.sort_by(f64::total_cmp);
+    let median = ratios[ratios.len() / 2];
+    let p01 = ratios[ratios.len() / 100];
+    let p99 = ratios[ratios.len() * 99 / 100];
+    // The world's lights differ from their calibration by up to 2 % (intensity_spread).
+    assert!((median - 1.0).abs() < 0.02, "median ratio {median}");
+    // Shot noise of the dimmest of these, at the longest exposure: about 2.5 %.
+    assert!(p01 > 0.92 && p99 < 1.08, "1st and 99th percentile ratios {p01} {p99}");
+}
+
+fn capture_until_done(dir: &Path, config: &Path, kills: &[&str]) -> usize {
+    let mut runs = 0;
+    for (n, kill) in kills.iter().enumerate() {
+        let args: Vec<&str> = if n == 0 {
+            vec!["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", dir.to_str().unwrap()]
+        } else {
+            // The config as well: the first kill may come before the manifest is written.
+            vec!["capture", "--resume", dir.to_str().unwrap(), "--config", config.to_str().unwrap(), "--dry-run"]
+        };
+        let out = if let Some(ms) = kill.strip_prefix("after-ms:") {
+            // SIGKILL from outside, at whatever the capture is doing then.
+            let mut child = Command::new(env!("CARGO_BIN_EXE_reflectrig")).args(&args).env("RUST_LOG", "warn").spawn().unwrap();
+            std::thread::sleep(Duration::from_millis(ms.parse().unwrap()));
+            let _ = child.kill();
+            child.wait_with_output().unwrap()
+        } else {
+            reflectrig(&args, &[("REFLECTRIG_KILL_AT", kill)])
+        };
+        assert!(!out.status.success(), "run {n} ({kill}) was not killed: {}", String::from_utf8_lossy(&out.stdout));
+        runs += 1;
+    }
+    let out = reflectrig(&["capture", "--resume", dir.to_str().unwrap(), "--dry-run", "--verify"], &[]);
+    assert!(out.status.success(), "final resume: {}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    runs + 1
+}
+
+#[test]
+fn a_capture_killed_at_ten_points_resumes_to_the_same_bytes() {
+    let (_, expected) = reference();
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("dataset");
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim-small.toml");
+    // Each kill counts from the start of its own run: a file write is the manifest or a
+    // sample, a journal append a sample's line.
+    let kills = [
+        "file-write:1",
+        "journal-append:40",
+        "file-write:120",
+        "after-ms:900",
+        "journal-append:150",
+        "file-write:200",
+        "after-ms:1500",
+        "journal-append:1",
+        "file-write:90",
+        "journal-append:230",
+    ];
+    let runs = capture_until_done(&data, &config, &kills);
+    assert_eq!(runs, 11);
+    let got = files(&data);
+    assert_eq!(got.len(), 1280, "leftover or missing files");
+    for (name, bytes) in expected.iter() {
+        assert!(got.get(name) == Some(bytes), "{name} differs from the uninterrupted capture");
+    }
+    let journal = std::fs::read_to_string(data.join("journal.jsonl")).unwrap();
+    let indices: std::collections::BTreeSet<usize> =
+        journal.lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["index"].as_u64().unwrap() as usize).collect();
+    assert_eq!(indices.len(), 1280);
+}
+
+/// A capture in this process, on a world whose lights can be looked at afterwards.
+async fn in_process(text: &str, dir: &Path, resume: bool, abort_after: Option<usize>) -> (Outcome, Arc<reflectrig_sim::world::World>) {
+    let config = RigConfig::parse(Path::new("test.toml"), text).unwrap();
+    let dry = DryRun::start(&config).unwrap();
+    let prepared = if resume { Prepared::resume(&config, dir, false).unwrap() } else { Prepared::create(&config, text, dir).unwrap() };
+    let (control_tx, control_rx) = watch::channel(Control::Run);
+    let (progress_tx, mut progress_rx) = watch::channel(Progress::default());
+    if let Some(n) = abort_after {
+        tokio::spawn(async move {
+            while progress_rx.changed().await.is_ok() {
+                if progress_rx.borrow().done >= n {
+                    let _ = control_tx.send(Control::Abort);
+                    return;
+                }
+            }
+        });
+    } else {
+        std::mem::forget(control_tx);
+    }
+    let outcome = engine::run(Arc::new(DryRun::scaled(&config)), prepared, dry.camera(), dry.paths(), control_rx, progress_tx).await.unwrap();
+    (outcome, dry.served.world.clone())
+}
+
+fn assert_same_as_reference(dir: &Path) {
+    let (_, expected) = reference();
+    let got = files(dir);
+    assert_eq!(got.len(), 1280);
+    for (name, bytes) in expected {
+        assert!(got.get(name) == Some(bytes), "{name} differs from the fault-free capture");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn garbled_dropped_and_late_serial_bytes_are_retried_to_the_same_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = quick("[simulator.faults]\nseed = 3\ngarble_rate = 0.0003\ndrop_rate = 0.0003\ndelay_rate = 0.0005\ndelay_s = 0.4\n");
+    let (outcome, world) = in_process(&text, dir.path(), false, None).await;
+    assert_eq!(outcome, Outcome::Complete);
+    assert!(!world.any_light_on());
+    assert_same_as_reference(dir.path());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn alarms_resets_and_a_vanished_turntable_port_are_rehomed_and_retaken() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = quick("[simulator.faults]\nalarm_at_move = [5]\nreset_at_move = [12]\nvanish_at_command = [60]\nvanish_s = 0.3\n");
+    let (outcome, world) = in_process(&text, dir.path(), false, None).await;
+    assert_eq!(outcome, Outcome::Complete);
+    assert!(!world.any_light_on());
+    let journal = std::fs::read_to_string(dir.path().join("journal.jsonl")).unwrap();
+    assert!(journal.contains("ALARM:1") && journal.contains("reset"), "the faults are in the journal's warnings");
+    assert_same_as_reference(dir.path());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn brace_errors_and_a_vanished_brace_port_are_retried() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = quick("[simulator.faults]\nbrace_error_at_command = [30, 31, 500]\nvanish_at_command = [700]\nvanish_port = \"brace\"\nvanish_s = 0.3\n");
+    let (outcome, world) = in_process(&text, dir.path(), false, None).await;
+    assert_eq!(outcome, Outcome::Complete);
+    assert!(!world.any_light_on());
+    assert_same_as_reference(dir.path());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_busy_camera_a_wrong_exposure_and_a_dark_light_are_retried() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = quick("[simulator.faults]\ncamera_busy_at_capture = [7, 300]\nignore_exposure_at_capture = [42]\ndark_lights = [9]\ndark_light_tries = 1\n");
+    let (outcome, world) = in_process(&text, dir.path(), false, None).await;
+    assert_eq!(outcome, Outcome::Complete);
+    assert!(!world.any_light_on());
+    let journal = std::fs::read_to_string(dir.path().join("journal.jsonl")).unwrap();
+    assert!(journal.contains("did not come on") && journal.contains("camera busy"), "warnings journaled");
+    assert_same_as_reference(dir.path());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_light_that_stays_dark_pauses_the_session_and_a_resume_finishes_it() {
+    let dir = tempfile::tempdir().unwrap();
+    // Light 9 stays dark for more tries than the retries allow.
+    let text = quick("[simulator.faults]\ndark_lights = [9]\ndark_light_tries = 10\n");
+    let (outcome, world) = in_process(&text, dir.path(), false, None).await;
+    let Outcome::Paused(reason) = outcome else { panic!("{outcome:?}") };
+    assert!(reason.contains("light 9 did not come on"), "{reason}");
+    assert!(!world.any_light_on(), "lights off on a pause");
+    // The light is fixed: the same rig without the fault resumes to a complete dataset.
+    let (outcome, _) = in_process(&quick(""), dir.path(), true, None).await;
+    assert_eq!(outcome, Outcome::Complete);
+    assert_same_as_reference(dir.path());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_aborted_session_switches_the_lights_off_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (outcome, world) = in_process(&sim_small(), dir.path(), false, Some(100)).await;
+    assert_eq!(outcome, Outcome::Aborted);
+    assert!(!world.any_light_on());
+    let (outcome, _) = in_process(&sim_small(), dir.path(), true, None).await;
+    assert_eq!(outcome, Outcome::Complete);
+    assert_same_as_reference(dir.path());
+}
+
+#[test]
+fn a_full_disk_pauses_with_a_clear_message_and_no_partial_sample_is_taken() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("dataset");
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim-small.toml");
+    let out = reflectrig(&["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()], &[("REFLECTRIG_FAIL_WRITE_AT", "300")]);
+    assert_eq!(out.status.code(), Some(3), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("capture paused") && stdout.contains("No space left on device") && stdout.contains("--resume"), "{stdout}");
+    // Sample files are either whole and journaled, or absent; no temporary is left.
+    let journal = std::fs::read_to_string(data.join("journal.jsonl")).unwrap();
+    assert_eq!(journal.lines().count(), files(&data).len());
+    let out = reflectrig(&["capture", "--resume", data.to_str().unwrap(), "--dry-run"], &[]);
+    assert!(out.status.success());
+    assert_same_as_reference(&data);
+}
+
+#[test]
+fn a_resume_refuses_a_config_that_changes_the_data() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("dataset");
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim-small.toml");
+    let out = reflectrig(&["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()], &[("REFLECTRIG_KILL_AT", "journal-append:5")]);
+    assert!(!out.status.success());
+    let other = dir.path().join("other.toml");
+    std::fs::write(&other, sim_small().replace("seed = 1", "seed = 2")).unwrap();
+    let out = reflectrig(&["capture", "--resume", data.to_str().unwrap(), "--config", other.to_str().unwrap(), "--dry-run"], &[]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("differs from the one") && stderr.contains("simulator"), "{stderr}");
+    // A fresh capture into it is refused too.
+    let out = reflectrig(&["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()], &[]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("already holds a dataset"));
+}
