@@ -3,6 +3,7 @@
 
 pub mod capture;
 pub mod cli;
+pub mod daemon;
 pub mod devices;
 pub mod rig;
 pub mod sphere;

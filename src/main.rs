@@ -24,6 +24,27 @@ fn main() -> ExitCode {
     }
 }
 
+async fn shutdown_signal() {
+    use tokio::signal::unix::{signal, SignalKind};
+    match (signal(SignalKind::terminate()), signal(SignalKind::interrupt())) {
+        (Ok(mut term), Ok(mut int)) => {
+            tokio::select! {
+                _ = term.recv() => tracing::info!("SIGTERM: finishing the exposure in flight"),
+                _ = int.recv() => tracing::info!("SIGINT: finishing the exposure in flight"),
+            }
+        }
+        _ => std::future::pending().await,
+    }
+}
+
+/// One request to the daemon; prints its JSON answer. Exit 0 on 2xx, 1 otherwise.
+fn client(socket: Option<PathBuf>, method: &str, uri: &str) -> anyhow::Result<ExitCode> {
+    let socket = socket.unwrap_or_else(reflectrig::daemon::default_socket);
+    let (status, body) = runtime()?.block_on(reflectrig::daemon::client::request(&socket, method, uri, None))?;
+    println!("{}", serde_json::to_string_pretty(&body)?);
+    Ok(if (200..300).contains(&status) { ExitCode::SUCCESS } else { ExitCode::from(1) })
+}
+
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_multi_thread().enable_all().build()?)
 }
@@ -81,6 +102,22 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::from(code))
         }
         Command::Demo { out } => demo(out),
+        Command::Daemon { socket } => {
+            let socket = socket.unwrap_or_else(reflectrig::daemon::default_socket);
+            runtime()?.block_on(async {
+                let listener = reflectrig::daemon::bind(&socket).map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", socket.display()))?;
+                tracing::info!("listening on {}", socket.display());
+                reflectrig::daemon::serve(listener, shutdown_signal()).await?;
+                let _ = std::fs::remove_file(&socket);
+                tracing::info!("stopped; lights off");
+                anyhow::Ok(())
+            })?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Status { socket } => client(socket, "GET", "/sessions/current"),
+        Command::Pause { socket } => client(socket, "POST", "/sessions/current/pause"),
+        Command::Resume { socket } => client(socket, "POST", "/sessions/current/resume"),
+        Command::Abort { socket } => client(socket, "POST", "/sessions/current/abort"),
         other => {
             let (name, issue) = cli::not_built(&other).unwrap_or(("this subcommand", "a later issue"));
             eprintln!("reflectrig {name}: not built yet; it comes with {issue}. Nothing was done.");

@@ -45,8 +45,22 @@ fn load_config(args: &CaptureArgs) -> Result<(RigConfig, String)> {
     }
 }
 
-/// Runs a session and reports how it ended. Returns the dataset folder and the outcome.
+/// Runs a session in the foreground: stops on SIGINT or SIGTERM, shows progress.
+/// Returns the dataset folder and the outcome.
 pub async fn run(args: CaptureArgs) -> Result<(PathBuf, Outcome)> {
+    let (control_tx, control_rx) = watch::channel(Command::Run);
+    let (progress_tx, progress_rx) = watch::channel(Progress::default());
+    let signals = tokio::spawn(stop_on_signal(control_tx));
+    let shown = tokio::spawn(show_progress(progress_rx));
+    let result = run_with(args, control_rx, progress_tx).await;
+    signals.abort();
+    let _ = shown.await;
+    result
+}
+
+/// Runs a session under the given control, reporting to `progress`: the part the
+/// foreground command and the daemon share.
+pub async fn run_with(args: CaptureArgs, control_rx: watch::Receiver<Command>, progress_tx: watch::Sender<Progress>) -> Result<(PathBuf, Outcome)> {
     let (config, text) = load_config(&args)?;
     let config = Arc::new(config);
     let dir = match (&args.out, &args.resume) {
@@ -64,13 +78,7 @@ pub async fn run(args: CaptureArgs) -> Result<(PathBuf, Outcome)> {
     } else {
         Prepared::create(&config, &text, &dir)?
     };
-    let todo = prepared.todo().len();
-    tracing::info!("{}: {} of {} samples to take", dir.display(), todo, prepared.manifest.sample.len());
-
-    let (control_tx, control_rx) = watch::channel(Command::Run);
-    let (progress_tx, progress_rx) = watch::channel(Progress::default());
-    let signals = tokio::spawn(stop_on_signal(control_tx));
-    let shown = tokio::spawn(show_progress(progress_rx));
+    tracing::info!("{}: {} of {} samples to take", dir.display(), prepared.todo().len(), prepared.manifest.sample.len());
 
     let dry_run = if args.dry_run { Some(DryRun::start(&config)?) } else { None };
     let (paths, brace_path) = match &dry_run {
@@ -93,18 +101,14 @@ pub async fn run(args: CaptureArgs) -> Result<(PathBuf, Outcome)> {
             tokio::spawn(engine::run(session_config, prepared, camera, paths, control_rx, progress_tx))
         }
     };
-    let outcome = match session.await {
-        Ok(result) => result,
+    match session.await {
+        Ok(result) => Ok((dir, result?)),
         Err(e) => {
             // A panic in the session: the lights may still be on.
             let off = engine::emergency_lights_off(&config, &brace_path).await;
-            signals.abort();
             bail!("the capture session failed unexpectedly ({e}); lights off: {}", if off.is_ok() { "yes" } else { "FAILED, switch them off by hand" });
         }
-    };
-    signals.abort();
-    let _ = shown.await;
-    Ok((dir, outcome?))
+    }
 }
 
 async fn stop_on_signal(control: watch::Sender<Command>) {

@@ -64,16 +64,32 @@ pub enum Command {
         #[arg(long)]
         verify: bool,
     },
-    /// Serve the control API over a Unix socket.
-    Daemon(NotBuiltArgs),
+    /// Serve the control API (HTTP/JSON) over a Unix socket.
+    Daemon {
+        /// The socket (default: $REFLECTRIG_SOCKET, $XDG_RUNTIME_DIR/reflectrig.sock, /tmp/reflectrig-UID.sock).
+        #[arg(long)]
+        socket: Option<PathBuf>,
+    },
     /// Show the daemon's current session.
-    Status(NotBuiltArgs),
-    /// Pause the daemon's session.
-    Pause(NotBuiltArgs),
+    Status {
+        #[arg(long)]
+        socket: Option<PathBuf>,
+    },
+    /// Pause the daemon's session (lights off between samples).
+    Pause {
+        #[arg(long)]
+        socket: Option<PathBuf>,
+    },
     /// Resume the daemon's paused session.
-    Resume(NotBuiltArgs),
+    Resume {
+        #[arg(long)]
+        socket: Option<PathBuf>,
+    },
     /// Abort the daemon's session (lights off, dataset left resumable).
-    Abort(NotBuiltArgs),
+    Abort {
+        #[arg(long)]
+        socket: Option<PathBuf>,
+    },
     /// Build a dataset from images and an `.lp` light file of another rig.
     Import(NotBuiltArgs),
     /// Reconstruct and compress a dataset into a field file.
@@ -92,16 +108,17 @@ pub enum Command {
 
 /// Which issue builds each subcommand that is not built yet.
 pub fn not_built(command: &Command) -> Option<(&'static str, &'static str)> {
-    let capture = "issue 4 (capture engine and daemon)";
     let recon = "issue 5 (reconstruction and evaluation)";
     let field = "issue 6 (compression and relighting)";
     Some(match command {
-        Command::Demo { .. } | Command::CheckConfig { .. } | Command::Capture { .. } => return None,
-        Command::Daemon(_) => ("daemon", capture),
-        Command::Status(_) => ("status", capture),
-        Command::Pause(_) => ("pause", capture),
-        Command::Resume(_) => ("resume", capture),
-        Command::Abort(_) => ("abort", capture),
+        Command::Demo { .. }
+        | Command::CheckConfig { .. }
+        | Command::Capture { .. }
+        | Command::Daemon { .. }
+        | Command::Status { .. }
+        | Command::Pause { .. }
+        | Command::Resume { .. }
+        | Command::Abort { .. } => return None,
         Command::Import(_) => ("import", recon),
         Command::Eval(_) => ("eval", recon),
         Command::Inspect(_) => ("inspect", recon),

@@ -1,0 +1,313 @@
+//! The control daemon: HTTP/JSON over a Unix socket (mode 0600), one capture session at
+//! a time.
+//!
+//! `POST /sessions` starts one (`{"config", "out", "dry_run"}`, or `{"resume"}`);
+//! `GET /sessions/current` tells its state; `POST /sessions/current/pause|resume|abort`
+//! steers it; `GET /events` streams its progress as server-sent events. Like mini-redis,
+//! [`serve`] takes its listener and a shutdown future, so tests drive it directly. On
+//! shutdown the session in flight finishes its exposure, switches the lights off and is
+//! left resumable.
+
+pub mod client;
+
+use std::future::Future;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use axum::body::Bytes;
+use axum::extract::State;
+use axum::http::StatusCode;
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde::{Deserialize, Serialize};
+use tokio::net::UnixListener;
+use tokio::sync::watch;
+use tokio_stream::StreamExt;
+
+use crate::capture::engine::{Command, Outcome, Progress};
+use crate::cli::capture::{run_with, CaptureArgs};
+
+/// What `POST /sessions` takes.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StartRequest {
+    pub config: Option<PathBuf>,
+    pub out: Option<PathBuf>,
+    pub resume: Option<PathBuf>,
+    #[serde(default)]
+    pub dry_run: bool,
+    #[serde(default)]
+    pub verify: bool,
+}
+
+/// What `GET /sessions/current` and every event tell.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Status {
+    pub id: u64,
+    pub dataset: PathBuf,
+    /// starting, dark frame, capturing, paused, complete, aborted, failed.
+    pub state: String,
+    pub done: usize,
+    pub total: usize,
+    pub eta_seconds: Option<f64>,
+    pub current: Option<(usize, u32, u32)>,
+    pub warnings: Vec<String>,
+    pub paused_reason: Option<String>,
+    pub error: Option<String>,
+}
+
+struct Session {
+    id: u64,
+    dataset: PathBuf,
+    dry_run: bool,
+    control: watch::Sender<Command>,
+    progress: watch::Receiver<Progress>,
+    started: Instant,
+    done_at_start: Option<usize>,
+    end: Arc<Mutex<Option<Result<Outcome, String>>>>,
+}
+
+impl Session {
+    fn finished(&self) -> bool {
+        self.end.lock().unwrap_or_else(|p| p.into_inner()).is_some()
+    }
+
+    fn status(&self) -> Status {
+        let p = self.progress.borrow().clone();
+        let end = self.end.lock().unwrap_or_else(|e| e.into_inner()).clone();
+        let (state, error, reason) = match &end {
+            None => (p.state.clone(), None, p.paused_reason.clone()),
+            Some(Ok(Outcome::Complete)) => ("complete".into(), None, None),
+            Some(Ok(Outcome::Paused(r))) => ("paused".into(), None, Some(r.clone())),
+            Some(Ok(Outcome::Aborted)) => ("aborted".into(), None, None),
+            Some(Err(e)) => ("failed".into(), Some(e.clone()), None),
+        };
+        let eta = self.done_at_start.and_then(|d0| {
+            let taken = p.done.saturating_sub(d0);
+            (taken > 0 && end.is_none()).then(|| self.started.elapsed().as_secs_f64() / taken as f64 * (p.total - p.done) as f64)
+        });
+        Status {
+            id: self.id,
+            dataset: self.dataset.clone(),
+            state,
+            done: p.done,
+            total: p.total,
+            eta_seconds: eta,
+            current: p.current,
+            warnings: p.warnings.clone(),
+            paused_reason: reason,
+            error,
+        }
+    }
+}
+
+#[derive(Default)]
+struct Shared {
+    session: Mutex<Option<Session>>,
+    next_id: Mutex<u64>,
+    /// The latest status of whichever session, for `/events`.
+    events: Option<watch::Sender<Option<Status>>>,
+}
+
+type App = Arc<Shared>;
+
+fn error(status: StatusCode, message: impl Into<String>) -> Response {
+    (status, Json(serde_json::json!({ "error": message.into() }))).into_response()
+}
+
+/// Starts a session from a request; refuses bad requests before anything is touched.
+fn start(app: &App, request: StartRequest) -> Result<Status, Response> {
+    let mut slot = app.session.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some(s) = slot.as_ref().filter(|s| !s.finished()) {
+        return Err(error(
+            StatusCode::CONFLICT,
+            format!("a session is already running on {} ({}); abort it or wait for it to end", s.dataset.display(), s.status().state),
+        ));
+    }
+    let dataset = match (&request.out, &request.resume) {
+        (Some(d), None) | (None, Some(d)) => d.clone(),
+        _ => return Err(error(StatusCode::BAD_REQUEST, "give \"out\" (with \"config\") for a new capture, or \"resume\"")),
+    };
+    if request.resume.is_none() {
+        let Some(config) = &request.config else {
+            return Err(error(StatusCode::BAD_REQUEST, "a new capture needs \"config\": the rig config's path"));
+        };
+        if let Err(e) = crate::rig::RigConfig::load(config) {
+            return Err(error(StatusCode::BAD_REQUEST, e.to_string()));
+        }
+        if dataset.join(crate::capture::dataset::MANIFEST).exists() {
+            return Err(error(StatusCode::BAD_REQUEST, format!("{} already holds a dataset; send {{\"resume\": …}} to continue it", dataset.display())));
+        }
+    } else if !dataset.join(crate::capture::dataset::MANIFEST).exists() {
+        return Err(error(StatusCode::BAD_REQUEST, format!("{} holds no dataset to resume", dataset.display())));
+    }
+    let args = CaptureArgs { config: request.config, out: request.out, resume: request.resume, dry_run: request.dry_run, verify: request.verify };
+    Ok(spawn_session(app, &mut slot, dataset, args))
+}
+
+fn spawn_session(app: &App, slot: &mut Option<Session>, dataset: PathBuf, args: CaptureArgs) -> Status {
+    let id = {
+        let mut n = app.next_id.lock().unwrap_or_else(|p| p.into_inner());
+        *n += 1;
+        *n
+    };
+    let dry_run = args.dry_run;
+    let (control, control_rx) = watch::channel(Command::Run);
+    let (progress_tx, progress) = watch::channel(Progress { state: "starting".into(), ..Progress::default() });
+    let end = Arc::new(Mutex::new(None));
+    let session_end = end.clone();
+    let session_app = app.clone();
+    tokio::spawn(async move {
+        let result = run_with(args, control_rx, progress_tx).await.map(|(_, o)| o).map_err(|e| format!("{e:#}"));
+        *session_end.lock().unwrap_or_else(|p| p.into_inner()) = Some(result);
+        publish(&session_app);
+    });
+    // Forward progress to `/events` for as long as the session reports.
+    let mut watch_progress = progress.clone();
+    let forward_app = app.clone();
+    tokio::spawn(async move {
+        while watch_progress.changed().await.is_ok() {
+            publish(&forward_app);
+        }
+    });
+    *slot = Some(Session { id, dataset, dry_run, control, progress, started: Instant::now(), done_at_start: None, end });
+    let status = slot.as_ref().map(Session::status).expect("just set");
+    status
+}
+
+fn publish(app: &App) {
+    let mut slot = app.session.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some(s) = slot.as_mut() {
+        // The ETA counts from the first sample this session takes, not from the dark frame.
+        if s.done_at_start.is_none() && s.progress.borrow().state == "capturing" {
+            s.done_at_start = Some(s.progress.borrow().done);
+            s.started = Instant::now();
+        }
+    }
+    let status = slot.as_ref().map(Session::status);
+    if let Some(tx) = &app.events {
+        tx.send_replace(status);
+    }
+}
+
+async fn post_sessions(State(app): State<App>, body: Bytes) -> Response {
+    let request: StartRequest = match serde_json::from_slice(&body) {
+        Ok(r) => r,
+        Err(e) => return error(StatusCode::BAD_REQUEST, format!("not a session request: {e}")),
+    };
+    match start(&app, request) {
+        Ok(status) => (StatusCode::CREATED, Json(status)).into_response(),
+        Err(response) => response,
+    }
+}
+
+async fn get_current(State(app): State<App>) -> Response {
+    match app.session.lock().unwrap_or_else(|p| p.into_inner()).as_ref() {
+        Some(s) => Json(s.status()).into_response(),
+        None => error(StatusCode::NOT_FOUND, "no session yet; start one with POST /sessions"),
+    }
+}
+
+async fn steer(app: App, command: Command) -> Response {
+    let mut slot = app.session.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(s) = slot.as_ref() else { return error(StatusCode::NOT_FOUND, "no session to steer") };
+    if s.finished() {
+        let status = s.status();
+        let resumable = matches!(status.state.as_str(), "paused" | "aborted" | "failed");
+        if command == Command::Run && resumable {
+            // A session that stopped on its own is continued as a resume of its dataset.
+            let dataset = s.dataset.clone();
+            let args = CaptureArgs { config: None, out: None, resume: Some(dataset.clone()), dry_run: s.dry_run, verify: false };
+            let status = spawn_session(&app, &mut slot, dataset, args);
+            return Json(status).into_response();
+        }
+        return error(StatusCode::CONFLICT, format!("the session has ended ({})", status.state));
+    }
+    let _ = s.control.send(command);
+    Json(s.status()).into_response()
+}
+
+/// Serves the control API on `listener` until `shutdown` resolves; then stops the
+/// session in flight (lights off, resumable) and returns.
+pub async fn serve(listener: UnixListener, shutdown: impl Future<Output = ()> + Send + 'static) -> std::io::Result<()> {
+    let (events, _) = watch::channel(None);
+    let app: App = Arc::new(Shared { events: Some(events), ..Shared::default() });
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let router = Router::new()
+        .route("/sessions", post(post_sessions))
+        .route("/sessions/current", get(get_current))
+        .route("/sessions/current/pause", post(|State(app): State<App>| steer(app, Command::Pause)))
+        .route("/sessions/current/resume", post(|State(app): State<App>| steer(app, Command::Run)))
+        .route("/sessions/current/abort", post(|State(app): State<App>| steer(app, Command::Abort)))
+        .route(
+            "/events",
+            get(|State(app): State<App>| async move {
+                let Some(tx) = &app.events else { return error(StatusCode::INTERNAL_SERVER_ERROR, "no event channel") };
+                let mut stop = stop_rx.clone();
+                let stream = tokio_stream::wrappers::WatchStream::new(tx.subscribe())
+                    .filter_map(|s| s)
+                    .map(|s| Event::default().event("status").json_data(s))
+                    .take_while(move |_| !*stop.borrow_and_update());
+                Sse::new(stream).keep_alive(KeepAlive::default()).into_response()
+            }),
+        )
+        .with_state(app.clone());
+    let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
+    let graceful_app = app.clone();
+    axum::serve(listener, router)
+        .with_graceful_shutdown(async move {
+            shutdown.await;
+            let _ = stop_tx.send(true);
+            let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
+            stop_session(&graceful_app).await;
+        })
+        .await
+}
+
+/// Asks the session in flight to stop and waits until it has (lights off).
+async fn stop_session(app: &App) {
+    let end = {
+        let slot = app.session.lock().unwrap_or_else(|p| p.into_inner());
+        slot.as_ref().map(|s| {
+            let _ = s.control.send(Command::Abort);
+            s.end.clone()
+        })
+    };
+    if let Some(end) = end {
+        while end.lock().unwrap_or_else(|p| p.into_inner()).is_none() {
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        }
+    }
+}
+
+/// Binds the daemon's socket, readable and writable by its owner only.
+pub fn bind(path: &Path) -> std::io::Result<UnixListener> {
+    use std::os::unix::fs::PermissionsExt;
+    if path.exists() {
+        if std::os::unix::net::UnixStream::connect(path).is_ok() {
+            return Err(std::io::Error::new(std::io::ErrorKind::AddrInUse, format!("{}: a daemon is already listening there", path.display())));
+        }
+        std::fs::remove_file(path)?;
+    }
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let listener = UnixListener::bind(path)?;
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600))?;
+    Ok(listener)
+}
+
+/// Where the daemon listens unless told: `$REFLECTRIG_SOCKET`, else
+/// `$XDG_RUNTIME_DIR/reflectrig.sock`, else `/tmp/reflectrig-$UID.sock`.
+pub fn default_socket() -> PathBuf {
+    if let Some(p) = std::env::var_os("REFLECTRIG_SOCKET") {
+        return PathBuf::from(p);
+    }
+    if let Some(dir) = std::env::var_os("XDG_RUNTIME_DIR") {
+        return PathBuf::from(dir).join("reflectrig.sock");
+    }
+    PathBuf::from(format!("/tmp/reflectrig-{}.sock", nix::unistd::getuid()))
+}

@@ -1,0 +1,139 @@
+//! The control daemon over its Unix socket: sessions started, steered and watched;
+//! malformed requests refused without harm; shutdown leaves a resumable dataset.
+
+use std::os::unix::fs::PermissionsExt;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use reflectrig::daemon::{self, client::request};
+use serde_json::json;
+
+fn sim_small() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim-small.toml")
+}
+
+async fn wait_for(socket: &Path, what: &str, pred: impl Fn(&serde_json::Value) -> bool) -> serde_json::Value {
+    let t0 = Instant::now();
+    loop {
+        let (_, status) = request(socket, "GET", "/sessions/current", None).await.unwrap();
+        if pred(&status) {
+            return status;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(120), "timed out waiting for {what}: {status}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_daemon_runs_one_session_at_a_time_and_refuses_bad_requests_without_harm() {
+    let dir = tempfile::tempdir().unwrap();
+    let socket = dir.path().join("d.sock");
+    let listener = daemon::bind(&socket).unwrap();
+    assert_eq!(std::fs::metadata(&socket).unwrap().permissions().mode() & 0o777, 0o600);
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(daemon::serve(listener, async move {
+        let _ = stop_rx.await;
+    }));
+
+    let (code, body) = request(&socket, "GET", "/sessions/current", None).await.unwrap();
+    assert_eq!(code, 404, "{body}");
+    // Malformed: not JSON, unknown keys, a config that does not exist.
+    let (code, body) = request(&socket, "POST", "/sessions", Some(json!("{{{"))).await.unwrap();
+    assert_eq!(code, 400);
+    assert!(body["error"].as_str().unwrap().contains("not a session request"), "{body}");
+    let (code, _) = request(&socket, "POST", "/sessions", Some(json!({"confg": "x"}))).await.unwrap();
+    assert_eq!(code, 400);
+    let (code, body) = request(&socket, "POST", "/sessions", Some(json!({"config": "/nonexistent.toml", "out": dir.path().join("x")}))).await.unwrap();
+    assert_eq!(code, 400);
+    assert!(body["error"].as_str().unwrap().contains("cannot read"), "{body}");
+
+    let data = dir.path().join("dataset");
+    let start = json!({"config": sim_small(), "out": data, "dry_run": true});
+    let (code, body) = request(&socket, "POST", "/sessions", Some(start.clone())).await.unwrap();
+    assert_eq!(code, 201, "{body}");
+    let (code, body) = request(&socket, "POST", "/sessions", Some(start)).await.unwrap();
+    assert_eq!(code, 409, "{body}");
+    assert!(body["error"].as_str().unwrap().contains("already running"));
+
+    wait_for(&socket, "capturing", |s| s["state"] == "capturing" && s["done"].as_u64().unwrap() > 20).await;
+    let (code, _) = request(&socket, "POST", "/sessions/current/pause", None).await.unwrap();
+    assert_eq!(code, 200);
+    let paused = wait_for(&socket, "paused", |s| s["state"] == "paused").await;
+    let done = paused["done"].as_u64().unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let (_, still) = request(&socket, "GET", "/sessions/current", None).await.unwrap();
+    assert!(still["done"].as_u64().unwrap() <= done + 4, "a paused session takes no more samples: {done} then {}", still["done"]);
+    let (code, _) = request(&socket, "POST", "/sessions/current/resume", None).await.unwrap();
+    assert_eq!(code, 200);
+    let end = wait_for(&socket, "complete", |s| s["state"] == "complete").await;
+    assert_eq!(end["done"], 1280);
+    assert_eq!(end["total"], 1280);
+    assert_eq!(std::fs::read_dir(data.join("samples")).unwrap().count(), 1280);
+
+    // The events stream tells the same story.
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut stream = tokio::net::UnixStream::connect(&socket).await.unwrap();
+    stream.write_all(b"GET /events HTTP/1.1\r\nHost: x\r\n\r\n").await.unwrap();
+    let mut seen = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while !String::from_utf8_lossy(&seen).contains("\"complete\"") {
+        let mut buf = [0u8; 1024];
+        let left = deadline.saturating_duration_since(Instant::now());
+        let n = tokio::time::timeout(left, stream.read(&mut buf)).await.expect("an event within 5 s").unwrap();
+        assert!(n > 0, "the stream closed: {}", String::from_utf8_lossy(&seen));
+        seen.extend_from_slice(&buf[..n]);
+    }
+    let text = String::from_utf8_lossy(&seen);
+    assert!(text.contains("content-type: text/event-stream") && text.contains("event: status"), "{text}");
+
+    let _ = stop_tx.send(());
+    tokio::time::timeout(Duration::from_secs(10), server).await.unwrap().unwrap().unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_stops_the_session_in_flight_and_leaves_it_resumable() {
+    let dir = tempfile::tempdir().unwrap();
+    let socket = dir.path().join("d.sock");
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(daemon::serve(daemon::bind(&socket).unwrap(), async move {
+        let _ = stop_rx.await;
+    }));
+    let data = dir.path().join("dataset");
+    let (code, _) = request(&socket, "POST", "/sessions", Some(json!({"config": sim_small(), "out": data, "dry_run": true}))).await.unwrap();
+    assert_eq!(code, 201);
+    wait_for(&socket, "capturing", |s| s["done"].as_u64().unwrap() > 50).await;
+    let _ = stop_tx.send(());
+    tokio::time::timeout(Duration::from_secs(20), server).await.unwrap().unwrap().unwrap();
+    let journaled = std::fs::read_to_string(data.join("journal.jsonl")).unwrap().lines().count();
+    assert!(journaled > 50 && journaled < 1280, "{journaled}");
+
+    // A new daemon resumes it.
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(daemon::serve(daemon::bind(&socket).unwrap(), async move {
+        let _ = stop_rx.await;
+    }));
+    let (code, body) = request(&socket, "POST", "/sessions", Some(json!({"resume": data, "dry_run": true}))).await.unwrap();
+    assert_eq!(code, 201, "{body}");
+    wait_for(&socket, "complete", |s| s["state"] == "complete").await;
+    let _ = stop_tx.send(());
+    server.await.unwrap().unwrap();
+}
+
+#[test]
+fn the_daemon_binary_exits_0_on_sigterm_and_its_clients_talk_to_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let socket = dir.path().join("d.sock");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_reflectrig")).args(["daemon", "--socket"]).arg(&socket).spawn().unwrap();
+    let t0 = Instant::now();
+    while !socket.exists() {
+        assert!(t0.elapsed() < Duration::from_secs(10));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_reflectrig")).args(["status", "--socket"]).arg(&socket).output().unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("no session yet"));
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGTERM).unwrap();
+    assert!(child.wait().unwrap().success());
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_reflectrig")).args(["status", "--socket"]).arg(&socket).output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("is `reflectrig daemon` running?"));
+}

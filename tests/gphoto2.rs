@@ -1,0 +1,66 @@
+//! The gphoto2 backend end to end: a capture that is not a dry run, over the served
+//! world's ptys, with `reflectrig-sim gphoto2` as the camera program, writes the same
+//! samples as a dry run of the same rig.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Command, Stdio};
+
+fn sim_bin() -> std::path::PathBuf {
+    // The simulator's binary sits beside ours in the target folder.
+    Path::new(env!("CARGO_BIN_EXE_reflectrig")).with_file_name("reflectrig-sim")
+}
+
+fn small_rig() -> String {
+    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim-small.toml")).unwrap();
+    text.replace("turntable_steps = 32", "turntable_steps = 2").replace("lights = 40", "lights = 4")
+}
+
+#[test]
+fn a_gphoto2_capture_over_real_ptys_writes_what_a_dry_run_writes() {
+    let sim = sim_bin();
+    if !sim.exists() {
+        // `cargo test --workspace` builds it; a lone `cargo test -p reflectrig` may not.
+        let status = Command::new(env!("CARGO")).args(["build", "--release", "-p", "reflectrig-sim"]).status().unwrap();
+        assert!(status.success());
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let world_config = dir.path().join("world.toml");
+    std::fs::write(&world_config, small_rig()).unwrap();
+    let served = dir.path().join("served");
+    let mut child = Command::new(&sim)
+        .args(["serve", "--config", world_config.to_str().unwrap(), "--dir", served.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let announced: Vec<String> = (0..3).map(|_| lines.next().unwrap().unwrap()).collect();
+    let socket = announced[2].strip_prefix("camera: ").unwrap().to_string();
+
+    let rig = small_rig()
+        .replace("backend = \"simulated\"", &format!("backend = \"gphoto2\"\ncommand = \"{} gphoto2 --socket {socket}\"", sim.display()))
+        .replacen("port = \"simulated\"", &format!("port = \"{}\"", served.join("turntable").display()), 1)
+        .replacen("port = \"simulated\"", &format!("port = \"{}\"", served.join("brace").display()), 1);
+    let rig_config = dir.path().join("rig.toml");
+    std::fs::write(&rig_config, &rig).unwrap();
+    let real = dir.path().join("real");
+    let out = Command::new(env!("CARGO_BIN_EXE_reflectrig"))
+        .args(["capture", "--config", rig_config.to_str().unwrap(), "--out", real.to_str().unwrap()])
+        .output()
+        .unwrap();
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGTERM).unwrap();
+    child.wait().unwrap();
+    assert!(out.status.success(), "{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+
+    let dry = dir.path().join("dry");
+    let out = Command::new(env!("CARGO_BIN_EXE_reflectrig"))
+        .args(["capture", "--config", world_config.to_str().unwrap(), "--dry-run", "--out", dry.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    for n in 0..8 {
+        let name = format!("samples/{n:04}.exr");
+        assert_eq!(std::fs::read(real.join(&name)).unwrap(), std::fs::read(dry.join(&name)).unwrap(), "{name}");
+    }
+}
