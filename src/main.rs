@@ -114,6 +114,10 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             })?;
             Ok(ExitCode::SUCCESS)
         }
+        Command::Study { study: cli::Study::Bracketing { config, every } } => {
+            print!("{}", cli::study::bracketing(&config, every)?);
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Status { socket } => client(socket, "GET", "/sessions/current"),
         Command::Pause { socket } => client(socket, "POST", "/sessions/current/pause"),
         Command::Resume { socket } => client(socket, "POST", "/sessions/current/resume"),

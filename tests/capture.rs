@@ -133,17 +133,19 @@ fn a_capture_killed_at_ten_points_resumes_to_the_same_bytes() {
     let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim-small.toml");
     // Each kill counts from the start of its own run: a file write is the manifest or a
     // sample, a journal append a sample's line.
+    // Counted kills add up to 492 samples and the timed ones to a few hundred at most,
+    // so every kill lands before the capture could finish.
     let kills = [
         "file-write:1",
         "journal-append:40",
+        "file-write:80",
+        "after-ms:400",
+        "journal-append:100",
         "file-write:120",
-        "after-ms:900",
-        "journal-append:150",
-        "file-write:200",
-        "after-ms:1500",
+        "after-ms:600",
         "journal-append:1",
-        "file-write:90",
-        "journal-append:230",
+        "file-write:60",
+        "journal-append:90",
     ];
     let runs = capture_until_done(&data, &config, &kills);
     assert_eq!(runs, 11);
@@ -293,4 +295,59 @@ fn a_resume_refuses_a_config_that_changes_the_data() {
     // A fresh capture into it is refused too.
     let out = reflectrig(&["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()], &[]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("already holds a dataset"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn too_much_ambient_light_pauses_before_any_sample_is_taken() {
+    let dir = tempfile::tempdir().unwrap();
+    // [simulator] is the last section of sim-small: this key lands in it.
+    let text = sim_small() + "ambient = 2.0\n";
+    let (outcome, world) = in_process(&text, dir.path(), false, None).await;
+    let Outcome::Paused(reason) = outcome else { panic!("{outcome:?}") };
+    assert!(reason.contains("ambient light") && reason.contains("darken the room"), "{reason}");
+    assert!(!world.any_light_on());
+    assert_eq!(std::fs::read_dir(dir.path().join("samples")).unwrap().count(), 0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn adaptive_bracketing_takes_fewer_exposures_and_resumes_to_the_same_bytes() {
+    let text = sim_small().replace("bracketing = \"full\"", "bracketing = \"adaptive\"");
+    let whole = tempfile::tempdir().unwrap();
+    let (outcome, _) = in_process(&text, whole.path(), false, None).await;
+    assert_eq!(outcome, Outcome::Complete);
+    let journal = std::fs::read_to_string(whole.path().join("journal.jsonl")).unwrap();
+    let taken: usize = journal.lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["exposures_s"].as_array().unwrap().len()).sum();
+    assert!(taken < 1280 * 4, "adaptive took {taken} exposures, the full bracket 5120");
+    let split = tempfile::tempdir().unwrap();
+    let (outcome, _) = in_process(&text, split.path(), false, Some(300)).await;
+    assert_eq!(outcome, Outcome::Aborted);
+    let (outcome, _) = in_process(&text, split.path(), true, None).await;
+    assert_eq!(outcome, Outcome::Complete);
+    assert_eq!(files(whole.path()), files(split.path()));
+}
+
+#[test]
+fn sigint_stops_a_foreground_capture_resumably() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("dataset");
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim-small.toml");
+    let child = Command::new(env!("CARGO_BIN_EXE_reflectrig"))
+        .args(["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()])
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while std::fs::read_to_string(data.join("journal.jsonl")).map(|j| j.lines().count()).unwrap_or(0) < 50 {
+        assert!(t0.elapsed() < Duration::from_secs(60));
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGINT).unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(3));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("capture stopped, lights off") && stdout.contains("--resume"), "{stdout}");
+    let out = reflectrig(&["capture", "--resume", data.to_str().unwrap(), "--dry-run"], &[]);
+    assert!(out.status.success());
+    assert_same_as_reference(&data);
 }

@@ -5,6 +5,8 @@
 //! turntable, so in the object frame its view never changes: [`View`] traces it once and
 //! keeps, per pixel, the point, normal and material that every later frame shades.
 
+use rayon::prelude::*;
+
 use crate::brdf::{dot, normalize, Material};
 use crate::config::ScenePreset;
 use crate::rng::{key, Rng};
@@ -281,7 +283,7 @@ impl View {
                 }));
             }
         }
-        let classes = surfaces.iter().map(|s| classify(scene, s.as_ref())).collect();
+        let classes = surfaces.par_iter().map(|s| classify(scene, s.as_ref())).collect();
         View { width, height, camera, surfaces, classes }
     }
 }

@@ -16,6 +16,19 @@ use crate::optics::Optics;
 use crate::rng::key;
 use crate::sensor::{expose, Frame};
 
+/// Waits until `deadline` without the few milliseconds a plain sleep overshoots on a busy
+/// machine: the simulated camera must take as long as the real one, no more, whatever
+/// else the computer is doing. Sleeps to 2 ms before, then spins.
+fn wait_until(deadline: Instant) {
+    let margin = std::time::Duration::from_millis(2);
+    if let Some(left) = deadline.checked_duration_since(Instant::now()).and_then(|d| d.checked_sub(margin)) {
+        std::thread::sleep(left);
+    }
+    while Instant::now() < deadline {
+        std::hint::spin_loop();
+    }
+}
+
 /// Why a capture failed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum CameraError {
@@ -169,8 +182,9 @@ impl World {
     }
 
     /// Captures one frame at the current shutter setting. It takes the exposure and the
-    /// readout, times the time scale, in real time.
+    /// readout, times the time scale, in real time (rendering included, as long as it fits).
     pub fn capture_at_shutter(&self) -> Result<Frame, CameraError> {
+        let began = Instant::now();
         let now = self.now();
         let (angle, lit, exposure_s, cached) = {
             let mut s = self.lock();
@@ -193,11 +207,11 @@ impl World {
                 r
             }
         };
-        let real = (exposure_s + self.config.readout_s) * self.config.time_scale;
-        if real > 0.0 {
-            std::thread::sleep(std::time::Duration::from_secs_f64(real));
-        }
         let v = &self.optics.view;
-        Ok(expose(&self.config, &radiance, v.width, v.height, exposure_s, scene_key))
+        let frame = expose(&self.config, &radiance, v.width, v.height, exposure_s, scene_key);
+        // The frame is ready after exposure and readout, however long rendering it took.
+        let real = std::time::Duration::from_secs_f64((exposure_s + self.config.readout_s) * self.config.time_scale);
+        wait_until(began + real);
+        Ok(frame)
     }
 }

@@ -23,7 +23,8 @@ use crate::devices::camera::{Camera, CameraError, Frame};
 use crate::devices::grbl::Grbl;
 use crate::devices::serial::{self, BoxPort};
 use crate::devices::DeviceError;
-use crate::rig::config::BraceProtocol;
+use super::bracketing::next_exposure;
+use crate::rig::config::{BraceProtocol, Bracketing};
 use crate::rig::RigConfig;
 use crate::sphere::angle_between;
 
@@ -180,7 +181,6 @@ fn spawn_writer(
     mut journal: Journal,
     dir: PathBuf,
     sensor: Sensor,
-    exposures: Vec<f64>,
     depth: usize,
     failed: Arc<Mutex<Option<String>>>,
     written: watch::Sender<usize>,
@@ -189,9 +189,16 @@ fn spawn_writer(
     let handle = std::thread::Builder::new()
         .name("dataset-writer".into())
         .spawn(move || {
+            // The writer only has to keep pace on average (the queue absorbs the rest);
+            // the rig's own loop must never wait for a core behind it.
+            // SAFETY: setpriority on this thread's own id; no memory is touched.
+            unsafe {
+                nix::libc::setpriority(nix::libc::PRIO_PROCESS, nix::libc::gettid() as nix::libc::id_t, 10);
+            }
             while let Some(b) = rx.blocking_recv() {
                 let merged = hdr::merge(&b.frames, &sensor, b.planned.irradiance);
-                let result = dataset::encode_sample(&merged, &b.planned, &exposures)
+                let used: Vec<f64> = b.frames.iter().map(|f| f.exposure_s).collect();
+                let result = dataset::encode_sample(&merged, &b.planned, &used)
                     .map_err(|e| format!("cannot encode sample {}: {e}", b.planned.index))
                     .and_then(|bytes| {
                         let path = dir.join(&b.planned.file);
@@ -205,7 +212,7 @@ fn spawn_writer(
                             file: b.planned.file.clone(),
                             size: bytes.len() as u64,
                             sha256: dataset::sha256_hex(&bytes),
-                            exposures_s: b.frames.iter().map(|f| f.exposure_s).collect(),
+                            exposures_s: used.clone(),
                             clipped_pixels: merged.clipped_pixels(),
                             started: b.started,
                             finished: now_s(),
@@ -280,7 +287,15 @@ impl<C: Camera> Rig<C> {
         angle_between(cam, s.direction).to_degrees() < self.config.camera.blocked_radius_deg + 1.0
     }
 
-    async fn take(&mut self, s: &PlannedSample, dark: &[Frame], dark_stats: DarkStats, control: &watch::Receiver<Command>) -> Result<Vec<Frame>, SampleError> {
+    /// Takes one sample's bracket; `None` when told to abort in the middle of it.
+    async fn take(
+        &mut self,
+        s: &PlannedSample,
+        dark: &[Frame],
+        dark_stats: DarkStats,
+        sensor: &Sensor,
+        control: &watch::Receiver<Command>,
+    ) -> Result<Option<Vec<Frame>>, SampleError> {
         if self.at_deg != Some(s.table_deg) {
             self.at_deg = None;
             self.turntable.move_to(s.table_deg).await?;
@@ -288,21 +303,28 @@ impl<C: Camera> Rig<C> {
         }
         self.brace.set(s.light, self.config.brace.level).await?;
         tokio::time::sleep(self.config.brace.settle).await;
-        let mut frames = Vec::with_capacity(self.config.camera.exposures.len());
-        for t in self.config.camera.exposures.clone() {
+        let exposures: Vec<f64> = self.config.camera.exposures.iter().map(|t| t.as_secs_f64()).collect();
+        let mut taken: Vec<(usize, Frame)> = Vec::with_capacity(exposures.len());
+        loop {
+            let next = match self.config.capture.bracketing {
+                Bracketing::Full => (taken.len() < exposures.len()).then_some(taken.len()),
+                Bracketing::Adaptive => next_exposure(exposures.len(), &taken, sensor),
+            };
+            let Some(j) = next else { break };
             if *control.borrow() == Command::Abort {
-                break;
+                self.brace.set(s.light, 0).await?;
+                return Ok(None);
             }
-            frames.push(self.camera.capture(t.as_secs_f64()).await?);
+            taken.push((j, self.camera.capture(exposures[j]).await?));
         }
         self.brace.set(s.light, 0).await?;
-        if frames.len() == dark.len() && !self.camera_blocks(s) {
-            let longest = frames.len() - 1;
-            if !hdr::shows_light(&frames[longest], &dark[longest], dark_stats.sigma_dn) {
+        taken.sort_by_key(|(j, _)| *j);
+        if let Some((j, longest)) = taken.last() {
+            if !self.camera_blocks(s) && !hdr::shows_light(longest, &dark[*j], dark_stats.sigma_dn) {
                 return Err(SampleError::LightDark(s.light));
             }
         }
-        Ok(frames)
+        Ok(Some(taken.into_iter().map(|(_, f)| f).collect()))
     }
 
     /// Puts the rig back in order after a failed attempt, as the failure calls for.
@@ -454,7 +476,6 @@ async fn session<C: Camera>(
         journal,
         prepared.dir.clone(),
         sensor,
-        prepared.manifest.exposures_s.clone(),
         config.capture.queue_depth,
         failed.clone(),
         written_tx,
@@ -491,11 +512,12 @@ async fn session<C: Camera>(
         let mut warnings = Vec::new();
         let mut frames = None;
         for attempt in 0..=config.capture.retries {
-            match rig.take(&s, &dark, stats, control).await {
-                Ok(f) => {
+            match rig.take(&s, &dark, stats, &sensor, control).await {
+                Ok(Some(f)) => {
                     frames = Some((f, attempt));
                     break;
                 }
+                Ok(None) => break,
                 Err(e) => {
                     tracing::warn!("sample {} (step {}, light {}), attempt {}: {e}", s.index, s.step, s.light, attempt + 1);
                     warnings.push(e.to_string());

@@ -2,6 +2,7 @@
 //! merge, crash-safe files and journal, the engine that drives the rig, and the dry run
 //! on the simulated rig.
 
+pub mod bracketing;
 pub mod dataset;
 pub mod dry_run;
 pub mod engine;

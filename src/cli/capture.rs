@@ -102,7 +102,19 @@ pub async fn run_with(args: CaptureArgs, control_rx: watch::Receiver<Command>, p
         }
     };
     match session.await {
-        Ok(result) => Ok((dir, result?)),
+        Ok(result) => {
+            let outcome = result?;
+            if let (Outcome::Complete, Some(p)) = (&outcome, &config.processing) {
+                // The built-in hand-off, once reconstruction and compression exist.
+                tracing::warn!(
+                    "[processing] asks for {} reconstruction and {} compression ({}); they are not built yet (issues 5 and 6), so the dataset is left as captured",
+                    p.method,
+                    p.basis,
+                    p.selection
+                );
+            }
+            Ok((dir, outcome))
+        }
         Err(e) => {
             // A panic in the session: the lights may still be on.
             let off = engine::emergency_lights_off(&config, &brace_path).await;

@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 pub mod capture;
 pub mod check_config;
 pub mod logging;
+pub mod study;
 
 #[derive(Debug, Parser)]
 #[command(name = "reflectrig", version, about = "Image-based-relighting rig: capture, reconstruct, compress, relight")]
@@ -102,8 +103,26 @@ pub enum Command {
     Inspect(NotBuiltArgs),
     /// Export a field to .ptm, .rti or relight's info.json.
     Export(NotBuiltArgs),
-    /// Run a study (such as compression) and write its tables and plots.
-    Study(NotBuiltArgs),
+    /// Run a study and print (or write) what it measured.
+    Study {
+        #[command(subcommand)]
+        study: Study,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Study {
+    /// Time saved and HDR error of adaptive bracketing against the full bracket.
+    Bracketing {
+        /// A simulated rig config.
+        #[arg(long, default_value = "rig-configs/sim-small.toml")]
+        config: PathBuf,
+        /// Study every N-th direction of the plan.
+        #[arg(long, default_value_t = 10)]
+        every: usize,
+    },
+    /// Compression: errors, sizes and relighting time per basis and selection rule.
+    Compression(NotBuiltArgs),
 }
 
 /// Which issue builds each subcommand that is not built yet.
@@ -124,7 +143,8 @@ pub fn not_built(command: &Command) -> Option<(&'static str, &'static str)> {
         Command::Inspect(_) => ("inspect", recon),
         Command::Process(_) => ("process", field),
         Command::Relight(_) => ("relight", field),
-        Command::Study(_) => ("study", field),
+        Command::Study { study: Study::Compression(_) } => ("study compression", field),
+        Command::Study { .. } => return None,
         Command::Export(_) => ("export", "a later issue (export to RTIViewer and relight)"),
     })
 }
