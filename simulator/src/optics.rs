@@ -102,14 +102,21 @@ impl Optics {
                 (rotate_z(self.lights.world_direction[i], -table_deg), self.lights.irradiance[i].map(|e| e * scale))
             })
             .collect();
+        self.shade(&lit)
+    }
+
+    /// The image made by light arriving from each direction `d` with weight `w` (per
+    /// channel: irradiance for a light, radiance × solid angle for a cell of the sky):
+    /// Σ R(d) w for every pixel.
+    pub fn shade(&self, weights: &[([f64; 3], Rgb)]) -> Vec<[f32; 3]> {
         (0..self.pixels())
             .into_par_iter()
             .map(|p| {
                 let mut out = [0.0f64; 3];
-                for (d, e) in &lit {
+                for (d, w) in weights {
                     let r = self.reflectance(p, *d);
                     for c in 0..3 {
-                        out[c] += r[c] * e[c];
+                        out[c] += r[c] * w[c];
                     }
                 }
                 out.map(|v| v as f32)

@@ -7,8 +7,6 @@
 use std::f64::consts::{FRAC_PI_2, TAU};
 use std::path::Path;
 
-use rayon::prelude::*;
-
 use crate::optics::Optics;
 
 /// Columns (azimuth) and rows (zenith angle) of the integration grid.
@@ -113,19 +111,7 @@ pub fn render(optics: &Optics, lighting: &Lighting) -> Vec<[f32; 3]> {
             .filter(|(_, w)| w.iter().any(|&v| v != 0.0))
             .collect(),
     };
-    (0..optics.pixels())
-        .into_par_iter()
-        .map(|p| {
-            let mut out = [0.0f64; 3];
-            for (d, w) in &weights {
-                let r = optics.reflectance(p, *d);
-                for k in 0..3 {
-                    out[k] += r[k] * w[k];
-                }
-            }
-            out.map(|v| v as f32)
-        })
-        .collect()
+    optics.shade(&weights)
 }
 
 #[cfg(test)]

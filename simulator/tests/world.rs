@@ -26,6 +26,18 @@ fn mean(frame: &reflectrig_sim::sensor::Frame) -> f64 {
     frame.data.iter().map(|&v| f64::from(v)).sum::<f64>() / frame.data.len() as f64
 }
 
+/// Waits until `link` points somewhere other than `first`: the port came back.
+fn wait_for_new_pty(link: &std::path::Path, first: &std::path::Path) -> std::path::PathBuf {
+    let t0 = Instant::now();
+    loop {
+        assert!(t0.elapsed() < Duration::from_secs(5), "the port never came back");
+        match std::fs::read_link(link) {
+            Ok(p) if p != first => return p,
+            _ => std::thread::sleep(Duration::from_millis(20)),
+        }
+    }
+}
+
 fn clients(served: &Served) -> (Client, Client) {
     let (t, b) = served.links();
     let mut table = Client::open(&t);
@@ -137,13 +149,7 @@ fn a_vanished_port_comes_back_as_a_new_pty_behind_the_same_link_and_the_controll
     table.send(b"G4 P0\n");
     // The link goes, then comes back pointing at a new pty.
     let t0 = Instant::now();
-    let second = loop {
-        assert!(t0.elapsed() < Duration::from_secs(5), "the port never came back");
-        match std::fs::read_link(&link) {
-            Ok(p) if p != first => break p,
-            _ => std::thread::sleep(Duration::from_millis(20)),
-        }
-    };
+    let second = wait_for_new_pty(&link, &first);
     assert!(t0.elapsed() >= Duration::from_millis(250));
     let mut again = Client::open(&second);
     again.expect(Duration::from_secs(5), |l| l.starts_with("Grbl 1.1h"));
@@ -251,13 +257,6 @@ fn the_brace_port_can_vanish_too() {
     let first = std::fs::read_link(&link).unwrap();
     let mut brace = Client::open(&link);
     brace.send(b"ID?\n");
-    let t0 = Instant::now();
-    let second = loop {
-        assert!(t0.elapsed() < Duration::from_secs(5), "the port never came back");
-        match std::fs::read_link(&link) {
-            Ok(p) if p != first => break p,
-            _ => std::thread::sleep(Duration::from_millis(20)),
-        }
-    };
+    let second = wait_for_new_pty(&link, &first);
     assert_eq!(Client::open(&second).ask("ID?\n"), "BRACE 40 reflectrig-sim-1.0");
 }

@@ -440,7 +440,7 @@ fn validate_rig(raw: raw::Rig) -> Result<Rig, Invalid> {
 fn validate_turntable(raw: raw::Turntable, rig: &Rig) -> Result<Turntable, Invalid> {
     let step = rig.sweep_deg / f64::from(rig.turntable_steps);
     if let Some(check) = raw.degrees_per_step {
-        if !((check - step).abs() <= 1e-9) {
+        if check.is_nan() || (check - step).abs() > 1e-9 {
             return Err(Invalid::new(
                 "turntable.degrees_per_step",
                 check,

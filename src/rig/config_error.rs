@@ -154,6 +154,9 @@ impl Invalid {
     }
 }
 
+/// Called with a key path, its key's span, its value's span and whether it is a table.
+type Visit<'v> = &'v mut dyn FnMut(&KeyPath, Range<usize>, Range<usize>, bool);
+
 /// The source text of a config and its spanned tree, for turning paths and spans into places.
 pub struct SourceMap<'a> {
     pub file: PathBuf,
@@ -228,12 +231,12 @@ impl<'a> SourceMap<'a> {
     }
 
     /// Calls `visit(path, key span, value span, is table)` for every value in the file.
-    fn walk(&self, visit: &mut dyn FnMut(&KeyPath, Range<usize>, Range<usize>, bool)) {
+    fn walk(&self, visit: Visit<'_>) {
         fn value(
             v: &toml::Spanned<DeValue>,
             key_span: Range<usize>,
             path: &mut KeyPath,
-            visit: &mut dyn FnMut(&KeyPath, Range<usize>, Range<usize>, bool),
+            visit: Visit<'_>,
         ) {
             visit(path, key_span, v.span(), matches!(v.get_ref(), DeValue::Table(_)));
             match v.get_ref() {
@@ -251,7 +254,7 @@ impl<'a> SourceMap<'a> {
         fn table(
             t: &DeTable,
             path: &mut KeyPath,
-            visit: &mut dyn FnMut(&KeyPath, Range<usize>, Range<usize>, bool),
+            visit: Visit<'_>,
         ) {
             for (k, v) in t.iter() {
                 path.0.push(KeySegment::Key(k.get_ref().to_string()));
