@@ -58,11 +58,14 @@ async fn the_daemon_runs_one_session_at_a_time_and_refuses_bad_requests_without_
     wait_for(&socket, "capturing", |s| s["state"] == "capturing" && s["done"].as_u64().unwrap() > 20).await;
     let (code, _) = request(&socket, "POST", "/sessions/current/pause", None).await.unwrap();
     assert_eq!(code, 200);
-    let paused = wait_for(&socket, "paused", |s| s["state"] == "paused").await;
-    let done = paused["done"].as_u64().unwrap();
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    let (_, still) = request(&socket, "GET", "/sessions/current", None).await.unwrap();
-    assert!(still["done"].as_u64().unwrap() <= done + 4, "a paused session takes no more samples: {done} then {}", still["done"]);
+    wait_for(&socket, "paused", |s| s["state"] == "paused").await;
+    // Brackets already queued for the writer may still land; then nothing more does.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let (_, a) = request(&socket, "GET", "/sessions/current", None).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let (_, b) = request(&socket, "GET", "/sessions/current", None).await.unwrap();
+    assert_eq!(a["done"], b["done"], "a paused session takes no more samples");
+    assert_eq!(b["state"], "paused");
     let (code, _) = request(&socket, "POST", "/sessions/current/resume", None).await.unwrap();
     assert_eq!(code, 200);
     let end = wait_for(&socket, "complete", |s| s["state"] == "complete").await;

@@ -246,11 +246,13 @@ pub async fn serve(listener: UnixListener, shutdown: impl Future<Output = ()> + 
             "/events",
             get(|State(app): State<App>| async move {
                 let Some(tx) = &app.events else { return error(StatusCode::INTERNAL_SERVER_ERROR, "no event channel") };
-                let mut stop = stop_rx.clone();
-                let stream = tokio_stream::wrappers::WatchStream::new(tx.subscribe())
+                // Shutdown must end every stream at once, not at its next event: graceful
+                // shutdown waits for open connections.
+                let stop = tokio_stream::wrappers::WatchStream::from_changes(stop_rx.clone()).map(|_| None);
+                let statuses = tokio_stream::wrappers::WatchStream::new(tx.subscribe())
                     .filter_map(|s| s)
-                    .map(|s| Event::default().event("status").json_data(s))
-                    .take_while(move |_| !*stop.borrow_and_update());
+                    .map(|s| Some(Event::default().event("status").json_data(s)));
+                let stream = statuses.merge(stop).take_while(Option::is_some).filter_map(|e| e);
                 Sse::new(stream).keep_alive(KeepAlive::default()).into_response()
             }),
         )
