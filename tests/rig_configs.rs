@@ -217,18 +217,22 @@ fn check_config_exits_2_with_line_and_key_for_a_misspelt_key_and_a_negative_expo
 
 #[test]
 fn subcommands_not_built_yet_say_so_and_exit_2() {
-    for cmd in ["capture", "daemon", "process", "relight", "eval", "inspect", "study", "export", "import", "status"] {
-        let out = reflectrig(&[cmd, "--anything", "x"]);
+    for cmd in [&["process"][..], &["relight"], &["eval"], &["inspect"], &["export"], &["import"], &["study", "compression"]] {
+        let mut args = cmd.to_vec();
+        args.extend(["--anything", "x"]);
+        let out = reflectrig(&args);
         let stderr = String::from_utf8_lossy(&out.stderr);
-        assert_eq!(out.status.code(), Some(2), "{cmd}: {stderr}");
-        assert!(stderr.contains("not built yet") && stderr.contains("issue"), "{cmd}: {stderr}");
+        assert_eq!(out.status.code(), Some(2), "{cmd:?}: {stderr}");
+        assert!(stderr.contains("not built yet") && stderr.contains("issue"), "{cmd:?}: {stderr}");
     }
 }
 
 #[test]
-fn demo_summarises_the_rig_it_runs_on() {
-    let out = reflectrig(&["demo"]);
+fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = reflectrig(&["demo", "--out", dir.path().to_str().unwrap()]);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(stdout.contains("1280"), "{stdout}");
+    assert!(stdout.contains("capture complete") && stdout.contains(&dir.path().join("dataset").display().to_string()), "{stdout}");
+    assert_eq!(std::fs::read_dir(dir.path().join("dataset/samples")).unwrap().count(), 1280);
 }
