@@ -16,19 +16,6 @@ use crate::optics::Optics;
 use crate::rng::key;
 use crate::sensor::{expose, Frame};
 
-/// Waits until `deadline` without the few milliseconds a plain sleep overshoots on a busy
-/// machine: the simulated camera must take as long as the real one, no more, whatever
-/// else the computer is doing. Sleeps to 2 ms before, then spins.
-fn wait_until(deadline: Instant) {
-    let margin = std::time::Duration::from_millis(2);
-    if let Some(left) = deadline.checked_duration_since(Instant::now()).and_then(|d| d.checked_sub(margin)) {
-        std::thread::sleep(left);
-    }
-    while Instant::now() < deadline {
-        std::hint::spin_loop();
-    }
-}
-
 /// Why a capture failed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum CameraError {
@@ -211,7 +198,9 @@ impl World {
         let frame = expose(&self.config, &radiance, v.width, v.height, exposure_s, scene_key);
         // The frame is ready after exposure and readout, however long rendering it took.
         let real = std::time::Duration::from_secs_f64((exposure_s + self.config.readout_s) * self.config.time_scale);
-        wait_until(began + real);
+        if let Some(left) = real.checked_sub(began.elapsed()) {
+            std::thread::sleep(left);
+        }
         Ok(frame)
     }
 }
