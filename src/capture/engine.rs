@@ -263,12 +263,8 @@ impl<C: Camera> Rig<C> {
     }
 
     async fn open_brace(config: &RigConfig, paths: &PortPaths) -> Result<Brace<BoxPort>, DeviceError> {
-        let b = &config.brace;
-        let port = open_with_backoff("brace", &paths.brace, b.baud).await?;
-        Ok(match b.protocol {
-            BraceProtocol::Line => Brace::Line(LineBrace::new(port, b.reply_timeout, config.rig.lights)),
-            BraceProtocol::EnttecDmx => Brace::Dmx(DmxBrace::new(port, config.rig.lights)),
-        })
+        let port = open_with_backoff("brace", &paths.brace, config.brace.baud).await?;
+        Ok(brace_driver(config, port))
     }
 
     /// A bracket with every light off.
@@ -381,11 +377,15 @@ impl<C: Camera> Rig<C> {
 /// doing it (a panic).
 pub async fn emergency_lights_off(config: &RigConfig, brace_path: &str) -> Result<(), DeviceError> {
     let port = serial::open("brace", brace_path, config.brace.baud)?;
-    let mut brace = match config.brace.protocol {
+    brace_driver(config, port).off().await
+}
+
+/// The brace driver the config's protocol calls for, on an open port.
+fn brace_driver(config: &RigConfig, port: BoxPort) -> Brace<BoxPort> {
+    match config.brace.protocol {
         BraceProtocol::Line => Brace::Line(LineBrace::new(port, config.brace.reply_timeout, config.rig.lights)),
         BraceProtocol::EnttecDmx => Brace::Dmx(DmxBrace::new(port, config.rig.lights)),
-    };
-    brace.off().await
+    }
 }
 
 /// Runs a session on a prepared dataset until it completes, pauses or is aborted.
@@ -460,12 +460,7 @@ async fn session<C: Camera>(
             dark[0].width, dark[0].height, prepared.manifest.width, prepared.manifest.height
         )));
     }
-    let sensor = Sensor {
-        black_level: black,
-        saturation_level: f64::from(cam.saturation_level),
-        noise_floor_dn: (3.0 * stats.sigma_dn).max(1.0),
-        gain: cam.gain,
-    };
+    let sensor = Sensor::from_dark(config, &stats);
     let failed = Arc::new(Mutex::new(None::<String>));
     let (written_tx, written_rx) = watch::channel(0usize);
     let done_before = prepared.done.len();

@@ -21,6 +21,20 @@ pub struct Sensor {
     pub gain: f64,
 }
 
+impl Sensor {
+    /// The sensor of `config`, with its noise floor (three sigmas of read noise) measured
+    /// on a dark frame. The engine and the studies take it from here, so they agree.
+    pub fn from_dark(config: &crate::rig::RigConfig, dark: &DarkStats) -> Sensor {
+        let cam = &config.camera;
+        Sensor {
+            black_level: f64::from(cam.black_level),
+            saturation_level: f64::from(cam.saturation_level),
+            noise_floor_dn: (3.0 * dark.sigma_dn).max(1.0),
+            gain: cam.gain,
+        }
+    }
+}
+
 /// A merged sample: RGB interleaved f32, and a per-pixel mask of channels clipped in every
 /// exposure (bit 0 red, bit 1 green, bit 2 blue).
 #[derive(Debug, Clone, PartialEq)]

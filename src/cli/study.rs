@@ -42,12 +42,7 @@ pub fn bracketing(config_path: &Path, every: usize) -> Result<String> {
     let dark: Vec<Frame> = exposures.iter().map(|&t| shoot(t)).collect::<Result<_>>()?;
     let black = f64::from(config.camera.black_level);
     let stats = hdr::dark_stats(dark.last().expect("a bracket has an exposure"), black);
-    let sensor = Sensor {
-        black_level: black,
-        saturation_level: f64::from(config.camera.saturation_level),
-        noise_floor_dn: (3.0 * stats.sigma_dn).max(1.0),
-        gain: config.camera.gain,
-    };
+    let sensor = Sensor::from_dark(&config, &stats);
     let manifest = Manifest::plan(&config, "", sim.width as usize, sim.height as usize);
     let (mut err_full, mut err_adaptive, mut norm, mut diff) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
     let (mut time_full, mut time_adaptive, mut studied) = (0.0, 0.0, 0usize);
