@@ -5,5 +5,8 @@ pub mod capture;
 pub mod cli;
 pub mod daemon;
 pub mod devices;
+pub mod eval;
 pub mod rig;
+pub mod recon;
 pub mod sphere;
+pub mod wavelet;

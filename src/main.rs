@@ -118,6 +118,17 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             print!("{}", cli::study::bracketing(&config, every)?);
             Ok(ExitCode::SUCCESS)
         }
+        Command::Eval(args) => {
+            let (report, chart) = cli::eval::eval(&args)?;
+            print!("{report}");
+            eprintln!("chart: {}", chart.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Inspect(args) => {
+            let sheet = cli::eval::inspect(&args)?;
+            println!("contact sheet: {}", sheet.display());
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Status { socket } => client(socket, "GET", "/sessions/current"),
         Command::Pause { socket } => client(socket, "POST", "/sessions/current/pause"),
         Command::Resume { socket } => client(socket, "POST", "/sessions/current/resume"),

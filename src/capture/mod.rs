@@ -10,3 +10,4 @@ pub mod hdr;
 pub mod journal;
 pub mod kill_point;
 pub mod plan;
+pub mod read;

@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 
 pub mod capture;
 pub mod check_config;
+pub mod eval;
 pub mod logging;
 pub mod study;
 
@@ -98,9 +99,9 @@ pub enum Command {
     /// Relight a field under new lighting.
     Relight(NotBuiltArgs),
     /// Measure reconstruction error (E_avg) per method and pixel class.
-    Eval(NotBuiltArgs),
-    /// Plot reconstructed reflectance functions of chosen pixels.
-    Inspect(NotBuiltArgs),
+    Eval(eval::EvalArgs),
+    /// Draw reconstructed reflectance functions of chosen pixels.
+    Inspect(eval::InspectArgs),
     /// Export a field to .ptm, .rti or relight's info.json.
     Export(NotBuiltArgs),
     /// Run a study and print (or write) what it measured.
@@ -137,10 +138,10 @@ pub fn not_built(command: &Command) -> Option<(&'static str, &'static str)> {
         | Command::Status { .. }
         | Command::Pause { .. }
         | Command::Resume { .. }
-        | Command::Abort { .. } => return None,
+        | Command::Abort { .. }
+        | Command::Eval(_)
+        | Command::Inspect(_) => return None,
         Command::Import(_) => ("import", recon),
-        Command::Eval(_) => ("eval", recon),
-        Command::Inspect(_) => ("inspect", recon),
         Command::Process(_) => ("process", field),
         Command::Relight(_) => ("relight", field),
         Command::Study { study: Study::Compression(_) } => ("study compression", field),

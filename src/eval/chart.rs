@@ -1,0 +1,164 @@
+//! Bar charts as PNG (the paper's figure 7: E_avg per method and pixel class).
+//!
+//! Drawn with `image` and a built-in 5 × 7 pixel font: plotters needs a system font
+//! library for any text (font-kit and fontconfig), which a fresh machine here lacks.
+
+use std::path::Path;
+
+use image::{Rgb, RgbImage};
+
+/// The 5 × 7 glyphs: 7 rows of 5 bits each, most significant bit on the left.
+fn glyph(c: char) -> [u8; 7] {
+    match c.to_ascii_uppercase() {
+        '0' => [14, 17, 19, 21, 25, 17, 14],
+        '1' => [4, 12, 4, 4, 4, 4, 14],
+        '2' => [14, 17, 1, 2, 4, 8, 31],
+        '3' => [31, 2, 4, 2, 1, 17, 14],
+        '4' => [2, 6, 10, 18, 31, 2, 2],
+        '5' => [31, 16, 30, 1, 1, 17, 14],
+        '6' => [6, 8, 16, 30, 17, 17, 14],
+        '7' => [31, 1, 2, 4, 8, 8, 8],
+        '8' => [14, 17, 17, 14, 17, 17, 14],
+        '9' => [14, 17, 17, 15, 1, 2, 12],
+        'A' => [14, 17, 17, 31, 17, 17, 17],
+        'B' => [30, 17, 17, 30, 17, 17, 30],
+        'C' => [14, 17, 16, 16, 16, 17, 14],
+        'D' => [28, 18, 17, 17, 17, 18, 28],
+        'E' => [31, 16, 16, 30, 16, 16, 31],
+        'F' => [31, 16, 16, 30, 16, 16, 16],
+        'G' => [14, 17, 16, 23, 17, 17, 15],
+        'H' => [17, 17, 17, 31, 17, 17, 17],
+        'I' => [14, 4, 4, 4, 4, 4, 14],
+        'J' => [7, 2, 2, 2, 2, 18, 12],
+        'K' => [17, 18, 20, 24, 20, 18, 17],
+        'L' => [16, 16, 16, 16, 16, 16, 31],
+        'M' => [17, 27, 21, 21, 17, 17, 17],
+        'N' => [17, 17, 25, 21, 19, 17, 17],
+        'O' => [14, 17, 17, 17, 17, 17, 14],
+        'P' => [30, 17, 17, 30, 16, 16, 16],
+        'Q' => [14, 17, 17, 17, 21, 18, 13],
+        'R' => [30, 17, 17, 30, 20, 18, 17],
+        'S' => [15, 16, 16, 14, 1, 1, 30],
+        'T' => [31, 4, 4, 4, 4, 4, 4],
+        'U' => [17, 17, 17, 17, 17, 17, 14],
+        'V' => [17, 17, 17, 17, 17, 10, 4],
+        'W' => [17, 17, 17, 21, 21, 21, 10],
+        'X' => [17, 17, 10, 4, 10, 17, 17],
+        'Y' => [17, 17, 17, 10, 4, 4, 4],
+        'Z' => [31, 1, 2, 4, 8, 16, 31],
+        '.' => [0, 0, 0, 0, 0, 12, 12],
+        ',' => [0, 0, 0, 0, 12, 4, 8],
+        '%' => [24, 25, 2, 4, 8, 19, 3],
+        '-' => [0, 0, 0, 31, 0, 0, 0],
+        '_' => [0, 0, 0, 0, 0, 0, 31],
+        ':' => [0, 12, 12, 0, 12, 12, 0],
+        '/' => [0, 1, 2, 4, 8, 16, 0],
+        '(' => [2, 4, 8, 8, 8, 4, 2],
+        ')' => [8, 4, 2, 2, 2, 4, 8],
+        '=' => [0, 0, 31, 0, 31, 0, 0],
+        '×' => [0, 17, 10, 4, 10, 17, 0],
+        _ => [0; 7],
+    }
+}
+
+/// Draws `text` with its top-left corner at (x, y), each font pixel `scale` pixels wide.
+pub fn text(img: &mut RgbImage, x: i64, y: i64, text: &str, scale: i64, colour: Rgb<u8>) {
+    for (i, c) in text.chars().enumerate() {
+        let rows = glyph(c);
+        for (r, bits) in rows.iter().enumerate() {
+            for col in 0..5 {
+                if bits & (16 >> col) != 0 {
+                    let x0 = x + (i as i64 * 6 + col) * scale;
+                    let y0 = y + r as i64 * scale;
+                    fill(img, x0, y0, scale, scale, colour);
+                }
+            }
+        }
+    }
+}
+
+/// Width in pixels of `text` at `scale`.
+pub fn text_width(text: &str, scale: i64) -> i64 {
+    text.chars().count() as i64 * 6 * scale
+}
+
+pub fn fill(img: &mut RgbImage, x: i64, y: i64, w: i64, h: i64, colour: Rgb<u8>) {
+    for yy in y.max(0)..(y + h).min(img.height() as i64) {
+        for xx in x.max(0)..(x + w).min(img.width() as i64) {
+            img.put_pixel(xx as u32, yy as u32, colour);
+        }
+    }
+}
+
+/// Colours for the series, distinct on white.
+const PALETTE: [[u8; 3]; 4] = [[55, 90, 160], [90, 160, 90], [200, 140, 40], [180, 60, 60]];
+
+/// A grouped bar chart: one group per label, one bar per series, values as percentages.
+pub fn grouped_bars(path: &Path, title: &str, groups: &[String], series: &[String], values: &[Vec<f64>]) -> Result<(), String> {
+    let (bar, gap, left, top, bottom) = (14i64, 18i64, 70i64, 50i64, 60i64);
+    let group_w = bar * series.len().max(1) as i64 + gap;
+    let width = (left + group_w * groups.len() as i64 + 20).max(320) + 150;
+    let height = 360i64;
+    let plot_h = height - top - bottom;
+    let mut img = RgbImage::from_pixel(width as u32, height as u32, Rgb([255, 255, 255]));
+    let black = Rgb([0, 0, 0]);
+    let grey = Rgb([200, 200, 200]);
+    let finite: Vec<f64> = values.iter().flatten().copied().filter(|v| v.is_finite()).collect();
+    let max = finite.iter().copied().fold(0.0, f64::max);
+    // A round top for the axis: 1, 2 or 5 × 10^k, in percent.
+    let top_pct = nice_ceiling(max * 100.0);
+    text(&mut img, left, 14, title, 2, black);
+    for tick in 0..=4 {
+        let v = top_pct * tick as f64 / 4.0;
+        let y = top + plot_h - (plot_h as f64 * tick as f64 / 4.0) as i64;
+        fill(&mut img, left, y, width - left - 150, 1, grey);
+        let label = format!("{}%", trim(v));
+        text(&mut img, left - 6 - text_width(&label, 1), y - 3, &label, 1, black);
+    }
+    for (g, name) in groups.iter().enumerate() {
+        let x0 = left + 10 + g as i64 * group_w;
+        for (s, v) in values[g].iter().enumerate() {
+            if !v.is_finite() {
+                continue;
+            }
+            let h = ((v * 100.0 / top_pct).min(1.0) * plot_h as f64).round() as i64;
+            let c = PALETTE[s % PALETTE.len()];
+            fill(&mut img, x0 + s as i64 * bar, top + plot_h - h, bar - 2, h, Rgb(c));
+        }
+        let lw = text_width(name, 1);
+        text(&mut img, x0 + (group_w - gap - lw) / 2, top + plot_h + 8, name, 1, black);
+    }
+    fill(&mut img, left, top + plot_h, width - left - 150, 1, black);
+    for (s, name) in series.iter().enumerate() {
+        let y = top + 10 + s as i64 * 18;
+        fill(&mut img, width - 140, y, 10, 10, Rgb(PALETTE[s % PALETTE.len()]));
+        text(&mut img, width - 124, y + 1, name, 1, black);
+    }
+    img.save_with_format(path, image::ImageFormat::Png).map_err(|e| format!("cannot write {}: {e}", path.display()))
+}
+
+fn nice_ceiling(v: f64) -> f64 {
+    if v <= 0.0 || !v.is_finite() {
+        return 1.0;
+    }
+    let p = 10f64.powf(v.log10().floor());
+    [1.0, 2.0, 5.0, 10.0].iter().map(|m| m * p).find(|&c| c >= v).unwrap_or(10.0 * p)
+}
+
+fn trim(v: f64) -> String {
+    let s = format!("{v:.3}");
+    s.trim_end_matches('0').trim_end_matches('.').to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn axis_tops_are_round() {
+        assert_eq!(nice_ceiling(3.2), 5.0);
+        assert_eq!(nice_ceiling(0.031), 0.05);
+        assert_eq!(nice_ceiling(10.0), 10.0);
+        assert_eq!(nice_ceiling(0.0), 1.0);
+    }
+}

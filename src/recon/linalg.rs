@@ -1,0 +1,73 @@
+//! Least squares for the global methods (PTM, spherical harmonics) by a thin SVD in f64:
+//! stable where the normal equations would square the condition number, and able to
+//! regularise (Tikhonov) and to leave out directions the samples cannot see (a rank
+//! deficiency, such as harmonics above the subset's azimuthal Nyquist limit).
+
+/// Singular values below this fraction of the largest are treated as zero.
+const RANK_TOLERANCE: f64 = 1e-10;
+
+/// The regularised pseudo-inverse of `a` (`rows × cols`, row-major) as a `cols × rows`
+/// row-major matrix: x = P s minimises ‖A x − s‖² + (λ σ₁)² ‖x‖², σ₁ the largest singular
+/// value (so λ does not depend on the scale of A), with singular values under the rank
+/// tolerance dropped.
+pub fn pseudo_inverse(a: &[f64], rows: usize, cols: usize, lambda: f64) -> Result<Vec<f64>, String> {
+    let m = faer::Mat::<f64>::from_fn(rows, cols, |i, j| a[i * cols + j]);
+    let svd = m.thin_svd().map_err(|e| format!("SVD: {e:?}"))?;
+    let (u, v, s) = (svd.U(), svd.V(), svd.S().column_vector());
+    let k = s.nrows();
+    let largest = (0..k).map(|i| s[i]).fold(0.0, f64::max);
+    let gains: Vec<f64> = (0..k)
+        .map(|i| {
+            let sigma = s[i];
+            if sigma <= RANK_TOLERANCE * largest || largest == 0.0 {
+                0.0
+            } else {
+                sigma / (sigma * sigma + (lambda * largest).powi(2))
+            }
+        })
+        .collect();
+    let mut p = vec![0f64; cols * rows];
+    for c in 0..cols {
+        for (i, &g) in gains.iter().enumerate() {
+            if g == 0.0 {
+                continue;
+            }
+            let vg = v[(c, i)] * g;
+            let row = &mut p[c * rows..(c + 1) * rows];
+            for (r, out) in row.iter_mut().enumerate() {
+                *out += vg * u[(r, i)];
+            }
+        }
+    }
+    Ok(p)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pseudo_inverse_solves_an_overdetermined_system_exactly_when_consistent() {
+        let (rows, cols) = (7, 3);
+        let a: Vec<f64> = (0..rows * cols).map(|i| ((i * 7 + 3) % 11) as f64 - 5.0).collect();
+        let x = [1.5, -2.0, 0.25];
+        let s: Vec<f64> = (0..rows).map(|r| (0..cols).map(|c| a[r * cols + c] * x[c]).sum()).collect();
+        let p = pseudo_inverse(&a, rows, cols, 0.0).unwrap();
+        for c in 0..cols {
+            let got: f64 = (0..rows).map(|r| p[c * rows + r] * s[r]).sum();
+            assert!((got - x[c]).abs() < 1e-12, "{got} vs {}", x[c]);
+        }
+    }
+
+    #[test]
+    fn a_repeated_column_gets_the_minimum_norm_split() {
+        // Two equal columns: the data cannot tell them apart, so each gets half.
+        let a = vec![1.0, 1.0, 2.0, 2.0, 3.0, 3.0];
+        let p = pseudo_inverse(&a, 3, 2, 0.0).unwrap();
+        let s = [2.0, 4.0, 6.0];
+        for c in 0..2 {
+            let got: f64 = (0..3).map(|r| p[c * 3 + r] * s[r]).sum();
+            assert!((got - 1.0).abs() < 1e-12);
+        }
+    }
+}

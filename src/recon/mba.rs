@@ -1,0 +1,245 @@
+//! Multilevel B-splines (Lee, Wolberg and Shin 1997) on the paraboloid map (paper §4).
+//!
+//! Level 0 fits a uniform cubic B-spline with 2 × 2 patches to the samples by B-spline
+//! approximation (each sample proposes the control values that would make the spline pass
+//! through it; each control takes the w²-weighted mean of the proposals); each next level,
+//! with twice the patches per side, fits what the previous levels left over. The levels'
+//! control lattices are collapsed into one by B-spline refinement, so R is a single C2
+//! cubic spline with 64 × 64 patches after 6 levels.
+//!
+//! B-spline approximation does not reproduce a constant (a lone sample proposes controls
+//! in proportion to its weights), and the levels only shrink that error where samples
+//! are; so the samples' mean is taken out first and added back, which makes a constant
+//! exact and lets R tend to the mean beyond the samples' reach (as in LWS97's practice).
+//!
+//! Every step is linear in the sample values with weights fixed by the directions, so the
+//! operator is the level-by-level sequence of sparse steps, applied to all pixels at once.
+
+use super::operator::{axpy, Operator, Sparse};
+use super::{ReconError, Reconstruction, Target};
+use crate::sphere::paraboloid;
+
+#[derive(Debug, Clone, Copy)]
+pub struct Multilevel {
+    /// Patches per side at level 0.
+    pub start: usize,
+    /// Number of levels; the finest has `start · 2^(levels−1)` patches per side.
+    pub levels: usize,
+}
+
+impl Multilevel {
+    /// The paper's: 2 × 2 patches to start, 6 levels, 64 × 64 at the finest.
+    pub const PAPER: Multilevel = Multilevel { start: 2, levels: 6 };
+}
+
+/// The uniform cubic B-spline basis at fraction `s` of a patch.
+fn basis(s: f64) -> [f64; 4] {
+    let s2 = s * s;
+    let s3 = s2 * s;
+    [(1.0 - s).powi(3) / 6.0, (3.0 * s3 - 6.0 * s2 + 4.0) / 6.0, (-3.0 * s3 + 3.0 * s2 + 3.0 * s + 1.0) / 6.0, s3 / 6.0]
+}
+
+/// A control lattice of `patches` × `patches` over the square [−extent, extent]².
+#[derive(Debug, Clone, Copy)]
+struct Lattice {
+    patches: usize,
+    extent: f64,
+}
+
+impl Lattice {
+    fn side(&self) -> usize {
+        self.patches + 3
+    }
+
+    fn len(&self) -> usize {
+        self.side() * self.side()
+    }
+
+    /// The 16 (control, weight) pairs of the spline at disk point `uv`.
+    fn weights(&self, uv: [f64; 2]) -> [(usize, f64); 16] {
+        let h = 2.0 * self.extent / self.patches as f64;
+        let axis = |x: f64| {
+            let t = ((x + self.extent) / h).clamp(0.0, self.patches as f64);
+            let i = (t.floor() as usize).min(self.patches - 1);
+            (i, basis(t - i as f64))
+        };
+        let ((iu, bu), (iv, bv)) = (axis(uv[0]), axis(uv[1]));
+        let mut out = [(0, 0.0); 16];
+        for a in 0..4 {
+            for b in 0..4 {
+                out[a * 4 + b] = ((iu + a) * self.side() + iv + b, bu[a] * bv[b]);
+            }
+        }
+        out
+    }
+}
+
+/// One level: the B-spline approximation (controls × samples) and, but for the last
+/// level, the spline's values at the samples (samples × controls) for the residual.
+struct Level {
+    lattice: Lattice,
+    approximate: Sparse,
+    at_samples: Option<Sparse>,
+}
+
+pub struct MbaOperator {
+    inputs: usize,
+    levels: Vec<Level>,
+    evaluate: Sparse,
+}
+
+/// B-spline approximation of samples at `points` on `lattice` (LWS97, eqs. 3 and 5).
+fn approximation(lattice: Lattice, points: &[[f64; 2]]) -> Sparse {
+    let mut numer: Vec<Vec<(usize, f64)>> = vec![Vec::new(); lattice.len()];
+    let mut denom = vec![0f64; lattice.len()];
+    for (c, &p) in points.iter().enumerate() {
+        let w = lattice.weights(p);
+        let sum2: f64 = w.iter().map(|(_, x)| x * x).sum();
+        for &(k, x) in &w {
+            numer[k].push((c, x * x * x / sum2));
+            denom[k] += x * x;
+        }
+    }
+    let rows = numer.into_iter().zip(denom).map(|(row, d)| {
+        if d > 0.0 {
+            row.into_iter().map(|(c, x)| (c, x / d)).collect()
+        } else {
+            Vec::new()
+        }
+    });
+    Sparse::from_rows(points.len(), rows.collect::<Vec<_>>())
+}
+
+/// Refines a control lattice of `patches` per side (as `side² × lanes`) to twice the
+/// patches, representing the same spline (cubic B-spline subdivision).
+fn refine(coarse: &[f32], patches: usize, lanes: usize) -> Vec<f32> {
+    let (cs, fs) = (patches + 3, 2 * patches + 3);
+    // Fine node K from coarse nodes: odd K = 2k−1 → (c[k−1] + 6c[k] + c[k+1]) / 8;
+    // even K = 2k → (c[k] + c[k+1]) / 2.
+    let stencil = |k_fine: usize| -> Vec<(usize, f32)> {
+        if k_fine % 2 == 1 {
+            let k = k_fine.div_ceil(2);
+            vec![(k - 1, 0.125), (k, 0.75), (k + 1, 0.125)]
+        } else {
+            let k = k_fine / 2;
+            vec![(k, 0.5), (k + 1, 0.5)]
+        }
+    };
+    // Along the first index: rows of cs·lanes values.
+    let mut half = vec![0f32; fs * cs * lanes];
+    let row = cs * lanes;
+    for kf in 0..fs {
+        let out = &mut half[kf * row..(kf + 1) * row];
+        for (k, w) in stencil(kf) {
+            axpy(out, w, &coarse[k * row..(k + 1) * row]);
+        }
+    }
+    // Along the second index, within each row.
+    let mut fine = vec![0f32; fs * fs * lanes];
+    for r in 0..fs {
+        for kf in 0..fs {
+            let out = &mut fine[(r * fs + kf) * lanes..(r * fs + kf + 1) * lanes];
+            for (k, w) in stencil(kf) {
+                axpy(out, w, &half[(r * cs + k) * lanes..(r * cs + k + 1) * lanes]);
+            }
+        }
+    }
+    fine
+}
+
+impl Reconstruction for Multilevel {
+    fn name(&self) -> String {
+        if self.start == Self::PAPER.start && self.levels == Self::PAPER.levels {
+            "mba".into()
+        } else {
+            format!("mba{}x{}", self.start, self.levels)
+        }
+    }
+
+    fn operator(&self, samples: &[[f64; 3]], target: &Target) -> Result<Box<dyn Operator>, ReconError> {
+        if samples.is_empty() {
+            return Err(ReconError::TooFewSamples { method: self.name(), needed: 1, got: 0 });
+        }
+        let points: Vec<[f64; 2]> = samples.iter().map(|&d| paraboloid::to_disk(d)).collect();
+        // The unit disk holds the hemisphere; a calibrated light just below the horizon
+        // lands a little outside it.
+        let extent = points.iter().flat_map(|p| [p[0].abs(), p[1].abs()]).fold(1.0, f64::max) * (1.0 + 1e-9);
+        let mut levels = Vec::with_capacity(self.levels);
+        for l in 0..self.levels {
+            let lattice = Lattice { patches: self.start << l, extent };
+            let approximate = approximation(lattice, &points);
+            let at_samples = (l + 1 < self.levels).then(|| Sparse::from_rows(lattice.len(), points.iter().map(|&p| lattice.weights(p).to_vec())));
+            levels.push(Level { lattice, approximate, at_samples });
+        }
+        let finest = levels[levels.len() - 1].lattice;
+        let evaluate = Sparse::from_rows(
+            finest.len(),
+            target.directions().into_iter().map(|d| finest.weights(paraboloid::to_disk(d)).to_vec()).collect::<Vec<_>>(),
+        );
+        Ok(Box::new(MbaOperator { inputs: samples.len(), levels, evaluate }))
+    }
+}
+
+impl Operator for MbaOperator {
+    fn inputs(&self) -> usize {
+        self.inputs
+    }
+
+    fn outputs(&self) -> usize {
+        self.evaluate.outputs()
+    }
+
+    fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
+        let mut mean = vec![0f32; lanes];
+        for row in input.chunks_exact(lanes) {
+            axpy(&mut mean, 1.0 / self.inputs as f32, row);
+        }
+        let mut residual = input.to_vec();
+        for row in residual.chunks_exact_mut(lanes) {
+            row.iter_mut().zip(&mean).for_each(|(r, m)| *r -= m);
+        }
+        let mut control: Vec<f32> = Vec::new();
+        let mut scratch = vec![0f32; self.inputs * lanes];
+        for (l, level) in self.levels.iter().enumerate() {
+            let mut phi = vec![0f32; level.lattice.len() * lanes];
+            level.approximate.apply(&residual, lanes, &mut phi);
+            control = if l == 0 { phi.clone() } else { refine(&control, self.levels[l - 1].lattice.patches, lanes) };
+            if l > 0 {
+                control.iter_mut().zip(&phi).for_each(|(c, p)| *c += p);
+            }
+            if let Some(at) = &level.at_samples {
+                at.apply(&phi, lanes, &mut scratch);
+                residual.iter_mut().zip(&scratch).for_each(|(r, s)| *r -= s);
+            }
+        }
+        self.evaluate.apply(&control, lanes, out);
+        for row in out.chunks_exact_mut(lanes) {
+            row.iter_mut().zip(&mean).for_each(|(o, m)| *o += m);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn refinement_keeps_the_spline() {
+        let coarse_lattice = Lattice { patches: 3, extent: 1.0 };
+        let fine_lattice = Lattice { patches: 6, extent: 1.0 };
+        let coarse: Vec<f32> = (0..coarse_lattice.len()).map(|i| ((i * 37) % 11) as f32 - 5.0).collect();
+        let fine = refine(&coarse, 3, 1);
+        for &(u, v) in &[(0.1, -0.3), (-0.99, 0.99), (0.5, 0.5), (0.0, 0.0), (0.77, -0.2)] {
+            let at = |lat: Lattice, c: &[f32]| -> f64 { lat.weights([u, v]).iter().map(|&(k, w)| w * f64::from(c[k])).sum() };
+            let (a, b) = (at(coarse_lattice, &coarse), at(fine_lattice, &fine));
+            assert!((a - b).abs() < 1e-5, "({u}, {v}): {a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn basis_is_a_partition_of_unity() {
+        for s in [0.0, 0.25, 0.5, 0.999, 1.0] {
+            assert!((basis(s).iter().sum::<f64>() - 1.0).abs() < 1e-15);
+        }
+    }
+}

@@ -1,0 +1,132 @@
+//! Reconstruction of each pixel's reflectance function R(ω) from its samples, by every
+//! method of the paper (§4), one file each.
+//!
+//! A method is a [`Reconstruction`]: given the sample directions and where R is wanted
+//! (the lat-long grid, or scattered directions such as the captured ones for E_avg), it
+//! builds an [`Operator`], the same linear map for every pixel. [`tile`] applies it to
+//! many pixels at once and falls back to a per-pixel operator only for pixels that have
+//! samples of their own to leave out.
+
+pub mod idw;
+pub mod linalg;
+pub mod linear;
+pub mod mba;
+pub mod operator;
+pub mod ptm;
+pub mod sh;
+pub mod tile;
+pub mod wavelet;
+pub mod zoh;
+
+pub use operator::Operator;
+
+use crate::sphere::LatLong;
+
+/// Where R is evaluated.
+#[derive(Debug, Clone)]
+pub enum Target {
+    /// Every cell centre of a lat-long grid, row-major (the grid of compression and
+    /// relighting).
+    Grid(LatLong),
+    /// Scattered unit directions, in order.
+    Points(Vec<[f64; 3]>),
+}
+
+impl Target {
+    pub fn len(&self) -> usize {
+        match self {
+            Target::Grid(g) => g.len(),
+            Target::Points(p) => p.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The target's directions, in output order.
+    pub fn directions(&self) -> Vec<[f64; 3]> {
+        match self {
+            Target::Grid(g) => (0..g.rows).flat_map(|r| (0..g.cols).map(move |c| g.direction(r, c))).collect(),
+            Target::Points(p) => p.clone(),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReconError {
+    /// The method name is none of the known ones.
+    #[error("unknown method `{name}`; the methods are {}", METHOD_NAMES.join(", "))]
+    UnknownMethod { name: String },
+    /// The method needs the rig's regular lattice of directions and this set is not one.
+    #[error("{method} needs the rig's regular lattice of directions (evenly spaced azimuths × evenly spaced elevations, every pair present): {why}; use linear or mba for irregular directions")]
+    Irregular { method: String, why: String },
+    /// Too few samples for the method.
+    #[error("{method} needs at least {needed} samples, got {got}")]
+    TooFewSamples { method: String, needed: usize, got: usize },
+    /// A factorisation failed to converge (should not happen on finite input).
+    #[error("{method}: {what} did not converge")]
+    Factorisation { method: String, what: String },
+}
+
+/// The method names `parse` accepts, for help and errors.
+pub const METHOD_NAMES: &[&str] =
+    &["zoh", "linear", "idw", "idw<K>", "idw-all", "ptm", "sh<BANDS>", "sh<BANDS>:<TIKHONOV>", "wavelet53", "wavelet97", "mba"];
+
+/// The methods `--methods all` runs, in the paper's order.
+pub const ALL: &[&str] = &["zoh", "linear", "idw", "ptm", "sh5", "sh15", "sh25", "wavelet53", "wavelet97", "mba"];
+
+/// One reconstruction method.
+pub trait Reconstruction: Send + Sync {
+    /// The name it is selected by and reported under (`sh15`, `idw`, …).
+    fn name(&self) -> String;
+    /// The operator from samples taken at `samples` (unit vectors) to R at `target`.
+    fn operator(&self, samples: &[[f64; 3]], target: &Target) -> Result<Box<dyn Operator>, ReconError>;
+}
+
+/// The method named `name` (see [`METHOD_NAMES`]).
+pub fn parse(name: &str) -> Result<Box<dyn Reconstruction>, ReconError> {
+    let unknown = || ReconError::UnknownMethod { name: name.to_string() };
+    Ok(match name {
+        "zoh" => Box::new(zoh::ZeroOrderHold),
+        "linear" => Box::new(linear::Linear),
+        "idw" => Box::new(idw::Idw { nearest: Some(idw::DEFAULT_NEAREST) }),
+        "idw-all" => Box::new(idw::Idw { nearest: None }),
+        "ptm" => Box::new(ptm::Ptm),
+        "wavelet53" => Box::new(wavelet::WaveletInterpolation { kernel: crate::wavelet::Kernel::LeGall53 }),
+        "wavelet97" => Box::new(wavelet::WaveletInterpolation { kernel: crate::wavelet::Kernel::Cdf97 }),
+        "mba" => Box::new(mba::Multilevel::PAPER),
+        _ => {
+            if let Some(k) = name.strip_prefix("idw") {
+                let k: usize = k.parse().map_err(|_| unknown())?;
+                if k == 0 {
+                    return Err(unknown());
+                }
+                Box::new(idw::Idw { nearest: Some(k) })
+            } else if let Some(spec) = name.strip_prefix("sh") {
+                let (bands, tikhonov) = match spec.split_once(':') {
+                    Some((b, t)) => (b, t.parse::<f64>().ok().filter(|t| t.is_finite() && *t >= 0.0).ok_or_else(unknown)?),
+                    None => (spec, sh::DEFAULT_TIKHONOV),
+                };
+                let bands: usize = bands.parse().map_err(|_| unknown())?;
+                if !(1..=sh::MAX_BANDS).contains(&bands) {
+                    return Err(unknown());
+                }
+                Box::new(sh::SphericalHarmonics { bands, tikhonov })
+            } else {
+                return Err(unknown());
+            }
+        }
+    })
+}
+
+/// The methods of a `--methods` list: names separated by commas, or `all`.
+pub fn parse_list(list: &str) -> Result<Vec<Box<dyn Reconstruction>>, ReconError> {
+    if list.trim() == "all" {
+        return ALL.iter().map(|n| parse(n)).collect();
+    }
+    list.split(',').map(|n| parse(n.trim())).collect()
+}
+
+#[cfg(test)]
+mod tests;

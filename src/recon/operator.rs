@@ -1,0 +1,275 @@
+//! The shared linear operators every reconstruction method is built from.
+//!
+//! With the sample directions fixed, a method is a linear map from a pixel's N sample
+//! values to M values of R(ω), the same for every pixel (DESIGN.md). An operator applies
+//! that map to many pixels at once: its input holds N rows of `lanes` values (one lane per
+//! pixel and colour channel), its output M rows, so that every inner loop runs over lanes
+//! with a weight shared by all of them. Weights are f32, as is the bulk data; they are
+//! computed in f64 by the methods.
+
+/// A linear map from `inputs()` rows of lanes to `outputs()` rows of lanes.
+pub trait Operator: Send + Sync {
+    fn inputs(&self) -> usize;
+    fn outputs(&self) -> usize;
+    /// Overwrites `out` (`outputs() × lanes`) with the map applied to `input`
+    /// (`inputs() × lanes`), both row-major.
+    fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]);
+}
+
+/// `out += w · x`, the one inner loop of every operator.
+#[inline]
+pub fn axpy(out: &mut [f32], w: f32, x: &[f32]) {
+    for (o, &v) in out.iter_mut().zip(x) {
+        *o += w * v;
+    }
+}
+
+/// A sparse matrix in compressed rows: each output row is a short weighted sum of inputs
+/// (zero-order hold, linear interpolation, IDW, the B-spline steps).
+#[derive(Debug, Clone)]
+pub struct Sparse {
+    inputs: usize,
+    offsets: Vec<u32>,
+    columns: Vec<u32>,
+    weights: Vec<f32>,
+}
+
+impl Sparse {
+    /// Builds from one list of `(input, weight)` per output row; exact zeros are dropped.
+    pub fn from_rows(inputs: usize, rows: impl IntoIterator<Item = Vec<(usize, f64)>>) -> Sparse {
+        let mut s = Sparse { inputs, offsets: vec![0], columns: Vec::new(), weights: Vec::new() };
+        for row in rows {
+            for (c, w) in row {
+                debug_assert!(c < inputs && w.is_finite());
+                if w != 0.0 {
+                    s.columns.push(c as u32);
+                    s.weights.push(w as f32);
+                }
+            }
+            s.offsets.push(s.columns.len() as u32);
+        }
+        s
+    }
+
+    pub fn nonzeros(&self) -> usize {
+        self.weights.len()
+    }
+
+    /// The `(input, weight)` pairs of output row `row`.
+    pub fn row(&self, row: usize) -> impl Iterator<Item = (usize, f32)> + '_ {
+        let (a, b) = (self.offsets[row] as usize, self.offsets[row + 1] as usize);
+        self.columns[a..b].iter().zip(&self.weights[a..b]).map(|(&c, &w)| (c as usize, w))
+    }
+
+    /// `out += self · input` without clearing `out` first.
+    pub fn accumulate(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
+        for (row, o) in out.chunks_exact_mut(lanes).enumerate() {
+            for (c, w) in self.row(row) {
+                axpy(o, w, &input[c * lanes..(c + 1) * lanes]);
+            }
+        }
+    }
+}
+
+impl Operator for Sparse {
+    fn inputs(&self) -> usize {
+        self.inputs
+    }
+    fn outputs(&self) -> usize {
+        self.offsets.len() - 1
+    }
+    fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
+        out.fill(0.0);
+        self.accumulate(input, lanes, out);
+    }
+}
+
+/// A dense matrix, rows × columns, row-major: the projections of the least-squares methods
+/// and their syntheses at scattered points.
+#[derive(Debug, Clone)]
+pub struct Dense {
+    pub rows: usize,
+    pub cols: usize,
+    pub values: Vec<f32>,
+}
+
+impl Dense {
+    pub fn from_fn(rows: usize, cols: usize, f: impl Fn(usize, usize) -> f64) -> Dense {
+        let mut values = Vec::with_capacity(rows * cols);
+        for r in 0..rows {
+            for c in 0..cols {
+                values.push(f(r, c) as f32);
+            }
+        }
+        Dense { rows, cols, values }
+    }
+
+    pub fn get(&self, r: usize, c: usize) -> f32 {
+        self.values[r * self.cols + c]
+    }
+}
+
+impl Operator for Dense {
+    fn inputs(&self) -> usize {
+        self.cols
+    }
+    fn outputs(&self) -> usize {
+        self.rows
+    }
+    fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
+        out.fill(0.0);
+        for (r, o) in out.chunks_exact_mut(lanes).enumerate() {
+            for (c, &w) in self.values[r * self.cols..(r + 1) * self.cols].iter().enumerate() {
+                if w != 0.0 {
+                    axpy(o, w, &input[c * lanes..(c + 1) * lanes]);
+                }
+            }
+        }
+    }
+}
+
+/// The same dense matrix applied to each of `blocks` consecutive blocks of rows
+/// (I ⊗ M): the azimuthal synthesis of spherical harmonics, row by row of the grid.
+pub struct BlockDiagonal {
+    pub blocks: usize,
+    pub matrix: Dense,
+}
+
+impl Operator for BlockDiagonal {
+    fn inputs(&self) -> usize {
+        self.blocks * self.matrix.cols
+    }
+    fn outputs(&self) -> usize {
+        self.blocks * self.matrix.rows
+    }
+    fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
+        let (bi, bo) = (self.matrix.cols * lanes, self.matrix.rows * lanes);
+        for b in 0..self.blocks {
+            self.matrix.apply(&input[b * bi..(b + 1) * bi], lanes, &mut out[b * bo..(b + 1) * bo]);
+        }
+    }
+}
+
+/// A separable map on a 2-D array of inputs (`left.cols` rows × `right.cols` columns,
+/// row-major): out = left · X · rightᵀ. The wavelet interpolation on the grid.
+pub struct Kronecker {
+    pub left: Dense,
+    pub right: Dense,
+}
+
+impl Operator for Kronecker {
+    fn inputs(&self) -> usize {
+        self.left.cols * self.right.cols
+    }
+    fn outputs(&self) -> usize {
+        self.left.rows * self.right.rows
+    }
+    fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
+        let (b, d, c) = (self.left.cols, self.right.cols, self.right.rows);
+        // Along the rows first: each input row of d values becomes c values.
+        let mut t = vec![0f32; b * c * lanes];
+        for j in 0..b {
+            let x = &input[j * d * lanes..(j + 1) * d * lanes];
+            self.right.apply(x, lanes, &mut t[j * c * lanes..(j + 1) * c * lanes]);
+        }
+        // Then down the columns, whole rows of c·lanes at a time.
+        out.fill(0.0);
+        for r in 0..self.left.rows {
+            let o = &mut out[r * c * lanes..(r + 1) * c * lanes];
+            for j in 0..b {
+                let w = self.left.get(r, j);
+                if w != 0.0 {
+                    axpy(o, w, &t[j * c * lanes..(j + 1) * c * lanes]);
+                }
+            }
+        }
+    }
+}
+
+/// Operators applied one after the other (a projection, then a synthesis).
+pub struct Chain(pub Vec<Box<dyn Operator>>);
+
+impl Operator for Chain {
+    fn inputs(&self) -> usize {
+        self.0[0].inputs()
+    }
+    fn outputs(&self) -> usize {
+        self.0[self.0.len() - 1].outputs()
+    }
+    fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
+        let mut current = input.to_vec();
+        for (i, op) in self.0.iter().enumerate() {
+            if i + 1 == self.0.len() {
+                op.apply(&current, lanes, out);
+            } else {
+                let mut next = vec![0f32; op.outputs() * lanes];
+                op.apply(&current, lanes, &mut next);
+                current = next;
+            }
+        }
+    }
+}
+
+/// Picks input rows by index: the reordering of samples into a lattice.
+pub struct Gather(pub Vec<usize>, pub usize);
+
+impl Operator for Gather {
+    fn inputs(&self) -> usize {
+        self.1
+    }
+    fn outputs(&self) -> usize {
+        self.0.len()
+    }
+    fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
+        for (o, &i) in out.chunks_exact_mut(lanes).zip(&self.0) {
+            o.copy_from_slice(&input[i * lanes..(i + 1) * lanes]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn naive(m: &Dense, x: &[f32], lanes: usize) -> Vec<f32> {
+        let mut out = vec![0f32; m.rows * lanes];
+        for r in 0..m.rows {
+            for l in 0..lanes {
+                out[r * lanes + l] = (0..m.cols).map(|c| m.get(r, c) * x[c * lanes + l]).sum();
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn kronecker_equals_the_dense_product_it_factors() {
+        let left = Dense::from_fn(3, 2, |r, c| (r * 2 + c) as f64 * 0.5 - 1.0);
+        let right = Dense::from_fn(4, 3, |r, c| ((r + 1) * (c + 2)) as f64 * 0.1);
+        let full = Dense::from_fn(12, 6, |r, c| {
+            f64::from(left.get(r / 4, c / 3)) * f64::from(right.get(r % 4, c % 3))
+        });
+        let lanes = 5;
+        let x: Vec<f32> = (0..6 * lanes).map(|i| (i as f32 * 0.37).sin()).collect();
+        let mut out = vec![0f32; 12 * lanes];
+        Kronecker { left, right }.apply(&x, lanes, &mut out);
+        for (a, b) in out.iter().zip(naive(&full, &x, lanes)) {
+            assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn sparse_and_chain_agree_with_dense() {
+        let a = Dense::from_fn(3, 4, |r, c| if (r + c) % 2 == 0 { (r + c) as f64 } else { 0.0 });
+        let s = Sparse::from_rows(4, (0..3).map(|r| (0..4).map(|c| (c, f64::from(a.get(r, c)))).collect()));
+        assert_eq!(s.nonzeros(), 5);
+        let lanes = 2;
+        let x: Vec<f32> = (0..4 * lanes).map(|i| i as f32).collect();
+        let mut out = vec![0f32; 3 * lanes];
+        s.apply(&x, lanes, &mut out);
+        assert_eq!(out, naive(&a, &x, lanes));
+        let b = Dense::from_fn(2, 3, |r, c| (r as f64) - (c as f64));
+        let mut chained = vec![0f32; 2 * lanes];
+        Chain(vec![Box::new(s), Box::new(b.clone())]).apply(&x, lanes, &mut chained);
+        assert_eq!(chained, naive(&b, &out, lanes));
+    }
+}

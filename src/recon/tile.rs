@@ -1,0 +1,174 @@
+//! Applying a method to many pixels: the samples of a capture as one stack, split into
+//! tiles of pixels, each tile through the shared operator in parallel (rayon).
+//!
+//! A pixel with a sample of its own to leave out (clipped in every exposure, NaN, infinite
+//! or negative beyond noise) is reconstructed alone from its valid samples, so that a
+//! highlight in one pixel does not change any other. Operators for those are built once per
+//! distinct set of left-out samples within a tile. A method that needs every sample (the
+//! wavelet lattice) gets the missing ones filled by linear interpolation of the valid ones.
+
+use std::collections::HashMap;
+use std::ops::Range;
+
+use rayon::prelude::*;
+
+use super::{linear::Linear, zoh::ZeroOrderHold, Operator, ReconError, Reconstruction, Target};
+
+/// A negative sample counts as noise down to this fraction of the pixel's largest sample.
+pub const NEGATIVE_NOISE: f32 = 0.05;
+
+/// The samples of a set of pixels: `values[(sample · pixels + pixel) · 3 + channel]`.
+#[derive(Debug, Clone)]
+pub struct SampleStack {
+    /// The direction of each sample (unit vectors, object frame).
+    pub directions: Vec<[f64; 3]>,
+    pub pixels: usize,
+    pub values: Vec<f32>,
+    /// `valid[sample · pixels + pixel]`.
+    pub valid: Vec<bool>,
+}
+
+impl SampleStack {
+    pub fn samples(&self) -> usize {
+        self.directions.len()
+    }
+
+    pub fn rgb(&self, sample: usize, pixel: usize) -> [f32; 3] {
+        let i = (sample * self.pixels + pixel) * 3;
+        [self.values[i], self.values[i + 1], self.values[i + 2]]
+    }
+
+    /// Marks as invalid what no method may use: non-finite values, and negatives beyond
+    /// noise (relative to the pixel's largest finite sample, so scale does not matter).
+    /// Already-invalid samples (clipped) stay invalid.
+    pub fn validate(&mut self) {
+        let (n, p) = (self.samples(), self.pixels);
+        let mut largest = vec![0f32; p];
+        for s in 0..n {
+            for (px, l) in largest.iter_mut().enumerate() {
+                for v in self.rgb(s, px) {
+                    if v.is_finite() {
+                        *l = l.max(v);
+                    }
+                }
+            }
+        }
+        for s in 0..n {
+            for (px, &l) in largest.iter().enumerate() {
+                let rgb = self.rgb(s, px);
+                if rgb.iter().any(|v| !v.is_finite() || *v < -NEGATIVE_NOISE * l) {
+                    self.valid[s * p + px] = false;
+                }
+            }
+        }
+    }
+
+    /// The stack of only `samples`, in that order.
+    pub fn select(&self, samples: &[usize]) -> SampleStack {
+        let p = self.pixels;
+        let mut values = Vec::with_capacity(samples.len() * p * 3);
+        let mut valid = Vec::with_capacity(samples.len() * p);
+        for &s in samples {
+            values.extend_from_slice(&self.values[s * p * 3..(s + 1) * p * 3]);
+            valid.extend_from_slice(&self.valid[s * p..(s + 1) * p]);
+        }
+        SampleStack { directions: samples.iter().map(|&s| self.directions[s]).collect(), pixels: p, values, valid }
+    }
+
+    /// The tile of pixels `range` as operator input (`samples × 3·len`), invalid values as 0.
+    fn tile(&self, range: Range<usize>) -> Vec<f32> {
+        let (p, len) = (self.pixels, range.len());
+        let mut out = vec![0f32; self.samples() * len * 3];
+        for s in 0..self.samples() {
+            let src = &self.values[(s * p + range.start) * 3..(s * p + range.end) * 3];
+            let dst = &mut out[s * len * 3..(s + 1) * len * 3];
+            for (i, (d, v)) in dst.iter_mut().zip(src).enumerate() {
+                *d = if self.valid[s * p + range.start + i / 3] { *v } else { 0.0 };
+            }
+        }
+        out
+    }
+}
+
+/// Pixels per tile so that a tile's output stays around a few MB (cache-friendly).
+pub fn tile_pixels(outputs: usize) -> usize {
+    (1_000_000 / (outputs * 3).max(1)).clamp(4, 64)
+}
+
+/// Reconstructs every pixel of `stack` at `target` and hands each tile's result
+/// (`target.len() × 3·tile`, row-major) to `visit`, in parallel; returns what `visit`
+/// returned, in tile order, and how many pixels fell back to a per-pixel operator.
+pub fn for_each_tile<T: Send>(
+    method: &dyn Reconstruction,
+    stack: &SampleStack,
+    target: &Target,
+    visit: impl Fn(Range<usize>, &[f32]) -> T + Sync,
+) -> Result<(Vec<T>, usize), ReconError> {
+    let shared = method.operator(&stack.directions, target)?;
+    let tile = tile_pixels(target.len());
+    let tiles: Vec<Range<usize>> = (0..stack.pixels.div_ceil(tile)).map(|t| t * tile..((t + 1) * tile).min(stack.pixels)).collect();
+    let results: Result<Vec<(T, usize)>, ReconError> = tiles
+        .into_par_iter()
+        .map(|range| {
+            let (out, fallbacks) = reconstruct_tile(method, shared.as_ref(), stack, target, range.clone())?;
+            Ok((visit(range, &out), fallbacks))
+        })
+        .collect();
+    let results = results?;
+    let fallbacks = results.iter().map(|r| r.1).sum();
+    Ok((results.into_iter().map(|r| r.0).collect(), fallbacks))
+}
+
+/// One tile through the shared operator, then its pixels with invalid samples one by one.
+pub fn reconstruct_tile(
+    method: &dyn Reconstruction,
+    shared: &dyn Operator,
+    stack: &SampleStack,
+    target: &Target,
+    range: Range<usize>,
+) -> Result<(Vec<f32>, usize), ReconError> {
+    let lanes = range.len() * 3;
+    let input = stack.tile(range.clone());
+    let mut out = vec![0f32; target.len() * lanes];
+    shared.apply(&input, lanes, &mut out);
+    let n = stack.samples();
+    let mut cache: HashMap<Vec<bool>, Option<Box<dyn Operator>>> = HashMap::new();
+    let mut fallbacks = 0;
+    for (i, px) in range.clone().enumerate() {
+        let mask: Vec<bool> = (0..n).map(|s| stack.valid[s * stack.pixels + px]).collect();
+        if mask.iter().all(|&v| v) {
+            continue;
+        }
+        fallbacks += 1;
+        let kept: Vec<usize> = (0..n).filter(|&s| mask[s]).collect();
+        let values: Vec<f32> = kept.iter().flat_map(|&s| stack.rgb(s, px)).collect();
+        let mut single = vec![0f32; target.len() * 3];
+        if !kept.is_empty() {
+            if !cache.contains_key(&mask) {
+                let dirs: Vec<[f64; 3]> = kept.iter().map(|&s| stack.directions[s]).collect();
+                let op = match method.operator(&dirs, target) {
+                    Ok(op) => Some(op),
+                    Err(ReconError::Irregular { .. }) | Err(ReconError::TooFewSamples { .. }) => None,
+                    Err(e) => return Err(e),
+                };
+                cache.insert(mask.clone(), op);
+            }
+            match cache.get(&mask).and_then(|o| o.as_ref()) {
+                Some(op) => op.apply(&values, 3, &mut single),
+                None => {
+                    // Fill the left-out samples from the kept ones, then the shared operator.
+                    let dirs: Vec<[f64; 3]> = kept.iter().map(|&s| stack.directions[s]).collect();
+                    let all = Target::Points(stack.directions.clone());
+                    let fill = if dirs.len() >= 3 { Linear.operator(&dirs, &all) } else { ZeroOrderHold.operator(&dirs, &all) }?;
+                    let mut filled = vec![0f32; n * 3];
+                    fill.apply(&values, 3, &mut filled);
+                    shared.apply(&filled, 3, &mut single);
+                }
+            }
+        }
+        for (m, v) in single.chunks_exact(3).enumerate() {
+            out[m * lanes + i * 3..m * lanes + i * 3 + 3].copy_from_slice(v);
+        }
+    }
+    Ok((out, fallbacks))
+}

@@ -1,0 +1,197 @@
+//! The wavelets of the processing by lifting: Haar, LeGall 5/3 and CDF 9/7 (the JPEG2000
+//! filters), one level forward and inverse on a 1-D signal of even length, with a periodic
+//! or a (whole-sample) symmetric boundary.
+//!
+//! Conventions: the low band has DC gain 1 (a constant signal has all its energy in the
+//! low band, at the same value), as in JPEG2000.
+
+/// How a signal continues beyond its ends.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Boundary {
+    /// x[n + i] = x[i]: the azimuth of the lat-long grid.
+    Periodic,
+    /// x[−i] = x[i], x[n − 1 + i] = x[n − 1 − i]: the zenith angle of the lat-long grid.
+    Symmetric,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kernel {
+    Haar,
+    LeGall53,
+    Cdf97,
+}
+
+/// One lifting step. Predict: d[i] += here·s[i] + next·s[i+1]. Update: s[i] += prev·d[i−1] + here·d[i].
+#[derive(Debug, Clone, Copy)]
+enum Step {
+    Predict { here: f64, next: f64 },
+    Update { prev: f64, here: f64 },
+}
+
+// CDF 9/7 lifting constants (Daubechies–Sweldens factorisation, as in JPEG2000).
+const ALPHA: f64 = -1.586_134_342_059_924;
+const BETA: f64 = -0.052_980_118_572_961;
+const GAMMA: f64 = 0.882_911_075_530_934;
+const DELTA: f64 = 0.443_506_852_043_971;
+const K97: f64 = 1.230_174_104_914_001;
+
+impl Kernel {
+    pub const ALL: [Kernel; 3] = [Kernel::Haar, Kernel::LeGall53, Kernel::Cdf97];
+
+    /// The name used on the command line and in files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernel::Haar => "haar",
+            Kernel::LeGall53 => "legall53",
+            Kernel::Cdf97 => "cdf97",
+        }
+    }
+
+    fn steps(self) -> &'static [Step] {
+        match self {
+            Kernel::Haar => &[Step::Predict { here: -1.0, next: 0.0 }, Step::Update { prev: 0.0, here: 0.5 }],
+            Kernel::LeGall53 => &[Step::Predict { here: -0.5, next: -0.5 }, Step::Update { prev: 0.25, here: 0.25 }],
+            Kernel::Cdf97 => &[
+                Step::Predict { here: ALPHA, next: ALPHA },
+                Step::Update { prev: BETA, here: BETA },
+                Step::Predict { here: GAMMA, next: GAMMA },
+                Step::Update { prev: DELTA, here: DELTA },
+            ],
+        }
+    }
+
+    /// (low, high) band scale after the steps.
+    fn scale(self) -> (f64, f64) {
+        match self {
+            Kernel::Cdf97 => (1.0 / K97, K97),
+            _ => (1.0, 1.0),
+        }
+    }
+}
+
+fn lift(step: Step, s: &mut [f64], d: &mut [f64], boundary: Boundary, sign: f64) {
+    let n = s.len();
+    match step {
+        Step::Predict { here, next } => {
+            for i in 0..n {
+                let right = if i + 1 < n {
+                    s[i + 1]
+                } else {
+                    match boundary {
+                        Boundary::Periodic => s[0],
+                        Boundary::Symmetric => s[n - 1],
+                    }
+                };
+                d[i] += sign * (here * s[i] + next * right);
+            }
+        }
+        Step::Update { prev, here } => {
+            for i in (0..n).rev() {
+                let left = if i > 0 {
+                    d[i - 1]
+                } else {
+                    match boundary {
+                        Boundary::Periodic => d[n - 1],
+                        Boundary::Symmetric => d[0],
+                    }
+                };
+                s[i] += sign * (prev * left + here * d[i]);
+            }
+        }
+    }
+}
+
+/// One level forward: `x` (even length) → (low band, high band), each half as long.
+pub fn forward(kernel: Kernel, boundary: Boundary, x: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    assert!(x.len() % 2 == 0 && !x.is_empty(), "lifting needs an even, non-empty length");
+    let mut s: Vec<f64> = x.iter().step_by(2).copied().collect();
+    let mut d: Vec<f64> = x.iter().skip(1).step_by(2).copied().collect();
+    for &step in kernel.steps() {
+        lift(step, &mut s, &mut d, boundary, 1.0);
+    }
+    let (ks, kd) = kernel.scale();
+    s.iter_mut().for_each(|v| *v *= ks);
+    d.iter_mut().for_each(|v| *v *= kd);
+    (s, d)
+}
+
+/// One level inverse: (low band, high band) → the signal, twice as long.
+pub fn inverse(kernel: Kernel, boundary: Boundary, low: &[f64], high: &[f64]) -> Vec<f64> {
+    assert_eq!(low.len(), high.len());
+    let (ks, kd) = kernel.scale();
+    let mut s: Vec<f64> = low.iter().map(|v| v / ks).collect();
+    let mut d: Vec<f64> = high.iter().map(|v| v / kd).collect();
+    for &step in kernel.steps().iter().rev() {
+        lift(step, &mut s, &mut d, boundary, -1.0);
+    }
+    s.iter().zip(&d).flat_map(|(&a, &b)| [a, b]).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn patterns(n: usize) -> Vec<Vec<f64>> {
+        let mut out = vec![vec![1.0; n], (0..n).map(|i| if i == n / 3 { 1.0 } else { 0.0 }).collect()];
+        out.push((0..n).map(|i| if i < n / 2 { -2.0 } else { 3.0 }).collect());
+        out.push((0..n).map(|i| ((i * 7919) % 101) as f64 / 50.0 - 1.0).collect());
+        out
+    }
+
+    #[test]
+    fn every_kernel_reconstructs_perfectly_with_either_boundary() {
+        for kernel in Kernel::ALL {
+            for boundary in [Boundary::Periodic, Boundary::Symmetric] {
+                for n in [2, 4, 6, 10, 64, 256] {
+                    for x in patterns(n) {
+                        let (s, d) = forward(kernel, boundary, &x);
+                        let y = inverse(kernel, boundary, &s, &d);
+                        for (a, b) in x.iter().zip(&y) {
+                            assert!((a - b).abs() < 1e-12, "{kernel:?} {boundary:?} n={n}: {a} vs {b}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_constant_lands_in_the_low_band_unchanged() {
+        for kernel in Kernel::ALL {
+            let (s, d) = forward(kernel, Boundary::Periodic, &[2.5; 16]);
+            assert!(s.iter().all(|v| (v - 2.5).abs() < 1e-12), "{kernel:?}: {s:?}");
+            assert!(d.iter().all(|v| v.abs() < 1e-12), "{kernel:?}: {d:?}");
+        }
+    }
+
+    /// The analysis filters, read off the transform of an impulse, against the taps
+    /// published for JPEG2000 (ISO/IEC 15444-1, tables F.4 and F.5, low band DC gain 1).
+    #[test]
+    fn analysis_filters_match_the_published_taps() {
+        let cases: [(Kernel, &[f64], &[f64]); 2] = [
+            (Kernel::LeGall53, &[0.75, 0.25, -0.125], &[1.0, -0.5]),
+            (
+                Kernel::Cdf97,
+                &[0.602_949_018_236_357_9, 0.266_864_118_442_872_3, -0.078_223_266_528_987_8, -0.016_864_118_442_874_95, 0.026_748_757_410_809_76],
+                &[1.115_087_052_456_994, -0.591_271_763_114_247, -0.057_543_526_228_499_6, 0.091_271_763_114_249_48],
+            ),
+        ];
+        let n = 32;
+        for (kernel, low, high) in cases {
+            // Low taps: response of s[8] (sample 16) to an impulse at 16 + k.
+            for (k, &tap) in low.iter().enumerate() {
+                let mut x = vec![0.0; n];
+                x[16 + k] = 1.0;
+                let (s, _) = forward(kernel, Boundary::Periodic, &x);
+                assert!((s[8] - tap).abs() < 1e-9, "{kernel:?} low tap {k}: {} vs {tap}", s[8]);
+            }
+            // High taps: response of d[8] (sample 17) to an impulse at 17 + k.
+            for (k, &tap) in high.iter().enumerate() {
+                let mut x = vec![0.0; n];
+                x[17 + k] = 1.0;
+                let (_, d) = forward(kernel, Boundary::Periodic, &x);
+                assert!((d[8] - tap).abs() < 1e-9, "{kernel:?} high tap {k}: {} vs {tap}", d[8]);
+            }
+        }
+    }
+}

@@ -1,0 +1,54 @@
+//! Reconstruction against the simulator's ground truth: the paper's ordering of the
+//! methods on the `spheres` scene, from exact reflectance samples.
+
+use reflectrig::eval::e_avg;
+use reflectrig::recon::tile::SampleStack;
+use reflectrig::rig::DirectionSet;
+use reflectrig_sim::config::SimConfig;
+use reflectrig_sim::optics::Optics;
+
+const SIM_SMALL: &str = include_str!("../rig-configs/sim-small.toml");
+
+/// Every object pixel of the small simulated rig, sampled exactly at the 1280 directions,
+/// with its class grey level.
+fn spheres() -> (SampleStack, Vec<u8>) {
+    let config = SimConfig::parse(SIM_SMALL).unwrap().unwrap();
+    let optics = Optics::new(&config);
+    let pixels: Vec<usize> = (0..optics.pixels()).filter(|&p| optics.view.classes[p].grey() != 0).collect();
+    let directions = DirectionSet::nominal(32, 40).directions().to_vec();
+    let mut values = Vec::with_capacity(directions.len() * pixels.len() * 3);
+    for &d in &directions {
+        for &p in &pixels {
+            values.extend(optics.reflectance(p, d).map(|v| v as f32));
+        }
+    }
+    let classes = pixels.iter().map(|&p| optics.view.classes[p].grey()).collect();
+    let n = directions.len() * pixels.len();
+    (SampleStack { directions, pixels: pixels.len(), values, valid: vec![true; n] }, classes)
+}
+
+#[test]
+fn the_papers_ordering_holds_for_the_whole_object_of_the_spheres_scene() {
+    let (stack, classes) = spheres();
+    let subset = DirectionSet::nominal(32, 40).regular_subset();
+    let mut e = std::collections::BTreeMap::new();
+    for method in reflectrig::recon::parse_list("all").unwrap() {
+        let (errors, _, seconds) = e_avg::pixel_errors(method.as_ref(), &stack, &subset).unwrap();
+        let rows = e_avg::rows(&method.name(), &errors, Some(&classes), seconds);
+        assert_eq!(rows.iter().map(|r| r.class.as_str()).collect::<Vec<_>>(), ["all", "diffuse", "shadowed", "specular"]);
+        e.insert(method.name(), rows[0].e_avg);
+    }
+    let table: Vec<String> = e.iter().map(|(m, v)| format!("{m} {:.2}%", v * 100.0)).collect();
+    let table = table.join(", ");
+    let good = ["linear", "idw", "wavelet53", "wavelet97", "mba"];
+    for worst in ["ptm", "sh5"] {
+        for other in good.iter().chain(&["zoh"]) {
+            assert!(e[worst] > e[*other], "{worst} should be worse than {other}: {table}");
+        }
+    }
+    for m in good {
+        assert!(e[m] < e["zoh"], "{m} should beat zero-order hold: {table}");
+    }
+    let best = e.values().copied().fold(f64::INFINITY, f64::min);
+    assert!(e["mba"] <= 1.1 * best, "mba should be best or within 10 % of it: {table}");
+}
