@@ -75,11 +75,56 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
     }
     println!("\nthe dataset: {}", dataset.display());
     println!("  manifest.toml, journal.jsonl, samples/NNNN.exr (f32 RGB, radiance per unit irradiance), classes.png");
-    println!(
-        "\nNot built yet: reconstruction and evaluation (issue 5), compression and relighting (issue 6).\n\
-         The demo goes on to them as they land."
-    );
+
+    println!("\nreflectrig eval: E_avg of every method, reconstructed from the 320 regular samples, against all 1280\n");
+    let chart = out.join("e_avg.png");
+    let eval = cli::eval::EvalArgs {
+        dataset: dataset.clone(),
+        methods: "all".into(),
+        subset: "320".into(),
+        format: cli::eval::Format::Table,
+        chart: Some(chart.clone()),
+    };
+    let (report, chart) = cli::eval::eval(&eval)?;
+    print!("{report}");
+    println!("the chart: {}", chart.display());
+
+    // A glossy pixel (the highlight's lobe) and a shadowed one, for the pictures.
+    let captured = reflectrig::capture::read::Captured::open(&dataset)?;
+    let pixels = demo_pixels(&captured);
+    let inspect = cli::eval::InspectArgs {
+        dataset: dataset.clone(),
+        pixels: pixels.clone(),
+        methods: "zoh,linear,ptm,sh5,sh15,wavelet97,mba".into(),
+        subset: "all".into(),
+        false_colour: false,
+        out: out.join("inspect"),
+    };
+    let sheet = cli::eval::inspect(&inspect)?;
+    let listed: Vec<String> = pixels.iter().map(|(x, y)| format!("{x},{y}")).collect();
+    println!("\nreflectrig inspect: reconstructed functions of pixels {} on the paraboloid disk", listed.join(" and "));
+    println!("the contact sheet: {}", sheet.display());
+    println!("\nNot built yet: compression and relighting (issue 6); the demo goes on to them as they land.");
     Ok(ExitCode::SUCCESS)
+}
+
+/// The first specular and the first shadowed pixel of the class mask (or the centre).
+fn demo_pixels(captured: &reflectrig::capture::read::Captured) -> Vec<(usize, usize)> {
+    let w = captured.width;
+    let mut out = Vec::new();
+    if let Some(classes) = &captured.classes {
+        for grey in [255u8, 170] {
+            // The middle one of the class, away from its edges.
+            let of: Vec<usize> = (0..classes.len()).filter(|&p| classes[p] == grey).collect();
+            if let Some(&p) = of.get(of.len() / 2) {
+                out.push((p % w, p / w));
+            }
+        }
+    }
+    if out.is_empty() {
+        out.push((w / 2, captured.height / 2));
+    }
+    out
 }
 
 fn run(command: Command) -> anyhow::Result<ExitCode> {
@@ -116,6 +161,11 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         }
         Command::Study { study: cli::Study::Bracketing { config, every } } => {
             print!("{}", cli::study::bracketing(&config, every)?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Import { lp, out } => {
+            let n = reflectrig::capture::import::import(&lp, &out)?;
+            println!("imported {n} samples into {}; next: reflectrig eval {} --subset every:4", out.display(), out.display());
             Ok(ExitCode::SUCCESS)
         }
         Command::Eval(args) => {

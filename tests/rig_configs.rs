@@ -217,7 +217,7 @@ fn check_config_exits_2_with_line_and_key_for_a_misspelt_key_and_a_negative_expo
 
 #[test]
 fn subcommands_not_built_yet_say_so_and_exit_2() {
-    for cmd in [&["process"][..], &["relight"], &["eval"], &["inspect"], &["export"], &["import"], &["study", "compression"]] {
+    for cmd in [&["process"][..], &["relight"], &["export"], &["study", "compression"]] {
         let mut args = cmd.to_vec();
         args.extend(["--anything", "x"]);
         let out = reflectrig(&args);
@@ -235,4 +235,43 @@ fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("capture complete") && stdout.contains(&dir.path().join("dataset").display().to_string()), "{stdout}");
     assert_eq!(std::fs::read_dir(dir.path().join("dataset/samples")).unwrap().count(), 1280);
+    // The demo goes on to eval and inspect, and says where their pictures are.
+    for line in ["method", "mba", "specular", "the chart:", "the contact sheet:"] {
+        assert!(stdout.contains(line), "no `{line}` in:\n{stdout}");
+    }
+    assert!(dir.path().join("e_avg.png").is_file() && dir.path().join("inspect/contact-sheet.png").is_file());
+
+    // eval as JSON: one object per (method, class) with the documented keys.
+    let dataset = dir.path().join("dataset");
+    let chart = dir.path().join("chart.png");
+    let out = reflectrig(&["eval", dataset.to_str().unwrap(), "--methods", "zoh,mba", "--format", "json", "--chart", chart.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rows: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 8, "{rows:?}");
+    for r in rows {
+        for key in ["method", "class", "e_avg", "seconds"] {
+            assert!(r.get(key).is_some(), "{r}");
+        }
+        let e = r["e_avg"].as_f64().unwrap();
+        assert!(e.is_finite() && e > 0.0 && e < 1.0, "{r}");
+    }
+    let e = |m: &str| rows.iter().find(|r| r["method"] == m && r["class"] == "all").unwrap()["e_avg"].as_f64().unwrap();
+    assert!(e("mba") < e("zoh"), "{rows:?}");
+    assert!(chart.is_file());
+
+    // Bad input says what is wrong and what to do.
+    let out = reflectrig(&["eval", dataset.to_str().unwrap(), "--methods", "spline"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("unknown method `spline`") && stderr.contains("mba"), "{stderr}");
+    let out = reflectrig(&["eval", dataset.to_str().unwrap(), "--subset", "100"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("--subset 320"), "{stderr}");
+    let out = reflectrig(&["inspect", dataset.to_str().unwrap(), "--pixel", "48,0", "--out", dir.path().join("x").to_str().unwrap()]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("outside the 48×36 image"), "{stderr}");
+    std::fs::remove_file(dataset.join("samples/0007.exr")).unwrap();
+    let out = reflectrig(&["eval", dataset.to_str().unwrap()]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("capture --resume"), "{stderr}");
 }

@@ -150,6 +150,24 @@ impl Manifest {
         }
     }
 
+    /// The manifest of a dataset made by `import` from another rig's images: no rig
+    /// config, no exposures; `data` says where it came from.
+    pub fn imported(data: BTreeMap<String, String>, width: usize, height: usize, sample: Vec<PlannedSample>) -> Manifest {
+        Manifest {
+            format: FORMAT.into(),
+            version: VERSION,
+            rig_name: "imported".into(),
+            direction_set: data.get("directions").cloned().unwrap_or_default(),
+            width,
+            height,
+            exposures_s: Vec::new(),
+            bracketing: "imported".into(),
+            data,
+            config_toml: String::new(),
+            sample,
+        }
+    }
+
     pub fn read(dir: &Path) -> Result<Manifest, DatasetError> {
         let path = dir.join(MANIFEST);
         let text = std::fs::read_to_string(&path).map_err(|source| DatasetError::Read { path: path.clone(), source })?;

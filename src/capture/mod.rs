@@ -7,6 +7,7 @@ pub mod dataset;
 pub mod dry_run;
 pub mod engine;
 pub mod hdr;
+pub mod import;
 pub mod journal;
 pub mod kill_point;
 pub mod plan;

@@ -105,9 +105,9 @@ pub async fn run_with(args: CaptureArgs, control_rx: watch::Receiver<Command>, p
         Ok(result) => {
             let outcome = result?;
             if let (Outcome::Complete, Some(p)) = (&outcome, &config.processing) {
-                // The built-in hand-off, once reconstruction and compression exist.
+                // The built-in hand-off needs the field file, which comes with compression.
                 tracing::warn!(
-                    "[processing] asks for {} reconstruction and {} compression ({}); they are not built yet (issues 5 and 6), so the dataset is left as captured",
+                    "[processing] asks for {} reconstruction and {} compression ({}); compression is not built yet (issue 6), so the dataset is left as captured; `reflectrig eval` and `reflectrig inspect` work on it now",
                     p.method,
                     p.basis,
                     p.selection

@@ -52,7 +52,8 @@ pub fn subset(spec: &str, captured: &Captured) -> anyhow::Result<Vec<usize>> {
     let want: usize = spec.parse().with_context(|| format!("--subset is `320`, `all` or `every:K`, got `{spec}`"))?;
     let steps = captured.manifest.sample.iter().map(|s| s.step).max().unwrap_or(0) + 1;
     let lights = captured.manifest.sample.iter().map(|s| s.light).max().unwrap_or(0) + 1;
-    let regular = steps as usize * lights as usize == n
+    let regular = !captured.manifest.data.contains_key(crate::capture::import::IMPORTED_FROM)
+        && steps as usize * lights as usize == n
         && captured.manifest.sample.iter().enumerate().all(|(i, s)| (s.step * lights + s.light) as usize == i)
         && lights % 2 == 0;
     if !regular {
@@ -98,7 +99,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<(String, PathBuf)> {
         progress.set_message(method.name());
         let (errors, fallbacks, seconds) = e_avg::pixel_errors(method.as_ref(), &stack, &sub)?;
         if fallbacks > 0 {
-            tracing::info!("{}: {fallbacks} pixels with invalid samples reconstructed on their own", method.name());
+            tracing::debug!("{}: {fallbacks} pixels with invalid samples reconstructed on their own", method.name());
         }
         rows.extend(e_avg::rows(&method.name(), &errors, classes.as_deref(), seconds));
         progress.inc(1);

@@ -93,7 +93,15 @@ pub enum Command {
         socket: Option<PathBuf>,
     },
     /// Build a dataset from images and an `.lp` light file of another rig.
-    Import(NotBuiltArgs),
+    Import {
+        /// The `.lp` file: the image count, then `filename x y z` per image (paths relative
+        /// to the file; EXR or 16-bit PNG/TIFF, taken as linear).
+        #[arg(long)]
+        lp: PathBuf,
+        /// The new dataset's folder (must not hold a dataset).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Reconstruct and compress a dataset into a field file.
     Process(NotBuiltArgs),
     /// Relight a field under new lighting.
@@ -128,7 +136,6 @@ pub enum Study {
 
 /// Which issue builds each subcommand that is not built yet.
 pub fn not_built(command: &Command) -> Option<(&'static str, &'static str)> {
-    let recon = "issue 5 (reconstruction and evaluation)";
     let field = "issue 6 (compression and relighting)";
     Some(match command {
         Command::Demo { .. }
@@ -140,8 +147,8 @@ pub fn not_built(command: &Command) -> Option<(&'static str, &'static str)> {
         | Command::Resume { .. }
         | Command::Abort { .. }
         | Command::Eval(_)
+        | Command::Import { .. }
         | Command::Inspect(_) => return None,
-        Command::Import(_) => ("import", recon),
         Command::Process(_) => ("process", field),
         Command::Relight(_) => ("relight", field),
         Command::Study { study: Study::Compression(_) } => ("study compression", field),

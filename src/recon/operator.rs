@@ -78,9 +78,29 @@ impl Operator for Sparse {
     fn outputs(&self) -> usize {
         self.offsets.len() - 1
     }
+    /// Each output row is summed in registers, 16 lanes at a time, and written once: the
+    /// B-spline evaluation's 16 taps would otherwise read and write the row 16 times.
     fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
-        out.fill(0.0);
-        self.accumulate(input, lanes, out);
+        const CHUNK: usize = 16;
+        for (row, o) in out.chunks_exact_mut(lanes).enumerate() {
+            let (a, b) = (self.offsets[row] as usize, self.offsets[row + 1] as usize);
+            let (cols, ws) = (&self.columns[a..b], &self.weights[a..b]);
+            let mut start = 0;
+            while start + CHUNK <= lanes {
+                let mut acc = [0f32; CHUNK];
+                for (&c, &w) in cols.iter().zip(ws) {
+                    let x = &input[c as usize * lanes + start..c as usize * lanes + start + CHUNK];
+                    for i in 0..CHUNK {
+                        acc[i] += w * x[i];
+                    }
+                }
+                o[start..start + CHUNK].copy_from_slice(&acc);
+                start += CHUNK;
+            }
+            for (l, v) in o.iter_mut().enumerate().skip(start) {
+                *v = cols.iter().zip(ws).map(|(&c, &w)| w * input[c as usize * lanes + l]).sum();
+            }
+        }
     }
 }
 

@@ -90,9 +90,10 @@ impl SampleStack {
     }
 }
 
-/// Pixels per tile so that a tile's output stays around a few MB (cache-friendly).
+/// Pixels per tile so that a tile's output stays around a few MB (cache-friendly), and a
+/// multiple of 16 so that the lanes (3 per pixel) split into the operators' 16-lane chunks.
 pub fn tile_pixels(outputs: usize) -> usize {
-    (1_000_000 / (outputs * 3).max(1)).clamp(4, 64)
+    ((1_000_000 / (outputs * 3).max(1)).clamp(16, 64) / 16) * 16
 }
 
 /// Reconstructs every pixel of `stack` at `target` and hands each tile's result

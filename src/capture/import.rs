@@ -1,0 +1,162 @@
+//! `reflectrig import`: a dataset from another rig's captures, described by an `.lp` light
+//! file (the RTI community's convention: a line with the image count, then one line
+//! `filename x y z` per image, the unit direction toward the light with +z toward the
+//! camera, which is this project's +z). Images are EXR (linear f32/f16 RGB) or 16-bit PNG
+//! or TIFF, taken as linear; a 16-bit channel at its maximum counts as clipped. Directions
+//! may be irregular; the samples then suit every method but wavelet interpolation.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+
+use super::dataset::{self, sample_file, Manifest, PlannedSample};
+use super::hdr::Merged;
+use super::read::read_sample;
+
+/// What the imported dataset's manifest records as its source, in `data`.
+pub const IMPORTED_FROM: &str = "imported_from";
+
+#[derive(Debug, thiserror::Error)]
+pub enum ImportError {
+    /// The `.lp` file cannot be read.
+    #[error("cannot read {}: {source}", path.display())]
+    Read { path: PathBuf, source: std::io::Error },
+    /// A line of the `.lp` file is not what the format says.
+    #[error("{}:{line}: {message}", path.display())]
+    Syntax { path: PathBuf, line: usize, message: String },
+    /// An image cannot be read, or its size differs from the first image's.
+    #[error("{}: {message}", path.display())]
+    Image { path: PathBuf, message: String },
+    /// The dataset cannot be written.
+    #[error(transparent)]
+    Dataset(#[from] dataset::DatasetError),
+}
+
+/// One light of an `.lp` file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Light {
+    pub file: PathBuf,
+    pub direction: [f64; 3],
+}
+
+/// Parses an `.lp` file; image paths are relative to the file's folder.
+pub fn parse_lp(path: &Path, text: &str) -> Result<Vec<Light>, ImportError> {
+    let syntax = |line: usize, message: String| ImportError::Syntax { path: path.to_path_buf(), line, message };
+    let base = path.parent().unwrap_or(Path::new("."));
+    let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty() && !l.starts_with('#'));
+    let (first, count) = lines.next().ok_or_else(|| syntax(1, "empty file; an .lp file starts with the number of images".into()))?;
+    let count: usize = count.parse().map_err(|_| syntax(first, format!("expected the number of images, found `{count}`")))?;
+    let mut lights = Vec::with_capacity(count);
+    for (line, l) in lines {
+        let fields: Vec<&str> = l.split_whitespace().collect();
+        if fields.len() != 4 {
+            return Err(syntax(line, format!("expected `filename x y z`, found `{l}`")));
+        }
+        let mut d = [0f64; 3];
+        for (k, f) in fields[1..].iter().enumerate() {
+            d[k] = f.parse().ok().filter(|v: &f64| v.is_finite()).ok_or_else(|| syntax(line, format!("`{f}` is not a number")))?;
+        }
+        let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        if norm < 1e-9 {
+            return Err(syntax(line, "the direction is zero".into()));
+        }
+        if d[2] / norm < -1e-6 {
+            return Err(syntax(line, format!("the light is below the horizon (z = {})", d[2] / norm)));
+        }
+        lights.push(Light { file: base.join(fields[0]), direction: d.map(|v| v / norm) });
+    }
+    if lights.len() != count {
+        return Err(syntax(first, format!("says {count} images but lists {}", lights.len())));
+    }
+    Ok(lights)
+}
+
+/// An image as linear RGB and its clipped mask.
+fn read_image(path: &Path) -> Result<Merged, String> {
+    let ext = path.extension().map(|e| e.to_string_lossy().to_lowercase()).unwrap_or_default();
+    if ext == "exr" {
+        let s = read_sample(path)?;
+        return Ok(Merged { width: s.width, height: s.height, rgb: s.rgb, clipped: s.clipped.iter().map(|&c| u8::from(c) * 7).collect() });
+    }
+    let img = image::open(path).map_err(|e| e.to_string())?;
+    let img = match img {
+        image::DynamicImage::ImageRgb16(i) => i,
+        image::DynamicImage::ImageLuma16(_) | image::DynamicImage::ImageRgba16(_) | image::DynamicImage::ImageLumaA16(_) => img.to_rgb16(),
+        other => return Err(format!("{:?} pixels: import takes EXR or 16-bit PNG/TIFF (8-bit images are tone-mapped, not radiance)", other.color())),
+    };
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let raw = img.into_raw();
+    let clipped = raw.chunks_exact(3).map(|p| p.iter().enumerate().fold(0u8, |m, (c, &v)| if v == u16::MAX { m | (1 << c) } else { m })).collect();
+    Ok(Merged { width: w, height: h, rgb: raw.iter().map(|&v| f32::from(v) / f32::from(u16::MAX)).collect(), clipped })
+}
+
+/// Builds the dataset in `out` (which must not hold one) from the `.lp` file at `lp`;
+/// returns the number of samples.
+pub fn import(lp: &Path, out: &Path) -> Result<usize, ImportError> {
+    let text = std::fs::read_to_string(lp).map_err(|source| ImportError::Read { path: lp.to_path_buf(), source })?;
+    let lights = parse_lp(lp, &text)?;
+    // Read (and check) every image before writing anything.
+    let images: Vec<Merged> = lights
+        .par_iter()
+        .map(|l| read_image(&l.file).map_err(|message| ImportError::Image { path: l.file.clone(), message }))
+        .collect::<Result<_, _>>()?;
+    let (width, height) = (images[0].width, images[0].height);
+    if let Some((l, m)) = lights.iter().zip(&images).find(|(_, m)| (m.width, m.height) != (width, height)) {
+        return Err(ImportError::Image { path: l.file.clone(), message: format!("{}×{}, the first image is {width}×{height}", m.width, m.height) });
+    }
+    let directions: Vec<[f64; 3]> = lights.iter().map(|l| l.direction).collect();
+    let mut data = BTreeMap::new();
+    data.insert("directions".to_string(), crate::rig::geometry::hash_directions(&directions));
+    data.insert(IMPORTED_FROM.to_string(), lp.display().to_string());
+    let sample: Vec<PlannedSample> = lights
+        .iter()
+        .enumerate()
+        .map(|(i, l)| PlannedSample {
+            index: i,
+            step: 0,
+            light: i as u32,
+            table_deg: 0.0,
+            direction: l.direction,
+            irradiance: 1.0,
+            file: sample_file(i),
+        })
+        .collect();
+    let manifest = Manifest::imported(data, width, height, sample);
+    dataset::create(out)?;
+    manifest.write(out)?;
+    for (planned, merged) in manifest.sample.iter().zip(&images) {
+        let bytes = dataset::encode_sample(merged, planned, &[]).map_err(|message| ImportError::Image { path: out.join(&planned.file), message })?;
+        dataset::write_atomic(&out.join(&planned.file), &bytes)?;
+    }
+    Ok(manifest.sample.len())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lp_files_parse_with_relative_paths_and_normalised_directions() {
+        let lights = parse_lp(Path::new("/data/set/lights.lp"), "2\nimg_0.png 0 0 2\n\n img_1.png 0.6 0 0.8 \n").unwrap();
+        assert_eq!(lights[0], Light { file: PathBuf::from("/data/set/img_0.png"), direction: [0.0, 0.0, 1.0] });
+        assert_eq!(lights[1].direction, [0.6, 0.0, 0.8]);
+    }
+
+    #[test]
+    fn bad_lp_lines_are_refused_with_their_line_numbers() {
+        let p = Path::new("l.lp");
+        for (text, want) in [
+            ("", "empty file"),
+            ("two\n", "l.lp:1: expected the number of images"),
+            ("1\na.png 0 0\n", "l.lp:2: expected `filename x y z`"),
+            ("1\na.png 0 x 1\n", "l.lp:2: `x` is not a number"),
+            ("1\na.png 0 0 0\n", "the direction is zero"),
+            ("1\na.png 0 0 -1\n", "below the horizon"),
+            ("3\na.png 0 0 1\n", "says 3 images but lists 1"),
+        ] {
+            let e = parse_lp(p, text).unwrap_err().to_string();
+            assert!(e.contains(want), "{text:?}: {e}");
+        }
+    }
+}

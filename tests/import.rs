@@ -1,0 +1,83 @@
+//! Importing another rig's captures (`.lp` + 16-bit PNG) and evaluating them.
+
+use std::path::Path;
+use std::process::Command;
+
+fn reflectrig(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_reflectrig")).args(args).output().unwrap()
+}
+
+/// 120 irregular directions (a spiral over the hemisphere) and Lambertian pixels of
+/// different normals, as 16-bit PNGs; one light clips pixel (0, 0).
+fn write_rti_folder(dir: &Path) {
+    let (w, h) = (6u32, 4u32);
+    let n = 120;
+    let mut lp = format!("{n}\n");
+    for i in 0..n {
+        let z = 0.05 + 0.95 * (i as f64 + 0.5) / n as f64;
+        let phi = i as f64 * 2.399_963; // golden angle: no lattice
+        let r = (1.0 - z * z).sqrt();
+        let d = [r * phi.cos(), r * phi.sin(), z];
+        let img = image::ImageBuffer::from_fn(w, h, |x, y| {
+            let nx = (x as f64 - 2.5) * 0.15;
+            let ny = (y as f64 - 1.5) * 0.15;
+            let nz = (1.0 - nx * nx - ny * ny).sqrt();
+            let v = 0.8 * (nx * d[0] + ny * d[1] + nz * d[2]).max(0.0);
+            let v = if i == 7 && x == 0 && y == 0 { 1.0 } else { v };
+            image::Rgb([(v * 65535.0) as u16, (v * 0.5 * 65535.0) as u16, (v * 0.25 * 65535.0) as u16])
+        });
+        let name = format!("img_{i:03}.png");
+        img.save(dir.join(&name)).unwrap();
+        lp += &format!("{name} {} {} {}\n", d[0], d[1], d[2]);
+    }
+    std::fs::write(dir.join("lights.lp"), lp).unwrap();
+}
+
+#[test]
+fn an_lp_folder_imports_and_evaluates_with_the_methods_that_take_irregular_directions() {
+    let dir = tempfile::tempdir().unwrap();
+    write_rti_folder(dir.path());
+    let lp = dir.path().join("lights.lp");
+    let out = dir.path().join("dataset");
+    let o = reflectrig(&["import", "--lp", lp.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("imported 120 samples"));
+    assert_eq!(std::fs::read_dir(out.join("samples")).unwrap().count(), 120);
+
+    let chart = dir.path().join("e.png");
+    let o = reflectrig(&["eval", out.to_str().unwrap(), "--subset", "every:3", "--methods", "linear,mba,sh5", "--format", "csv", "--chart", chart.to_str().unwrap()]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // No class mask: only `all`. Lambertian pixels: small errors.
+    let rows: Vec<&str> = stdout.lines().skip(1).collect();
+    assert_eq!(rows.len(), 3, "{stdout}");
+    for row in rows {
+        let f: Vec<&str> = row.split(',').collect();
+        assert_eq!(f[1], "all");
+        let e: f64 = f[2].parse().unwrap();
+        assert!(e < 0.1, "{row}");
+    }
+
+    // The regular subset and wavelet interpolation need the rig's lattice, and say so.
+    let o = reflectrig(&["eval", out.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--subset every:4"), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = reflectrig(&["eval", out.to_str().unwrap(), "--subset", "all", "--methods", "wavelet53", "--chart", chart.to_str().unwrap()]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && stderr.contains("regular lattice") && stderr.contains("linear or mba"), "{stderr}");
+
+    // Importing over a dataset is refused, and changes nothing.
+    let o = reflectrig(&["import", "--lp", lp.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("already holds a dataset"));
+}
+
+#[test]
+fn an_8_bit_image_is_refused_before_anything_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    image::RgbImage::new(4, 4).save(dir.path().join("a.png")).unwrap();
+    std::fs::write(dir.path().join("l.lp"), "1\na.png 0 0 1\n").unwrap();
+    let out = dir.path().join("dataset");
+    let o = reflectrig(&["import", "--lp", dir.path().join("l.lp").to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && stderr.contains("16-bit"), "{stderr}");
+    assert!(!out.exists());
+}
