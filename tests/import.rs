@@ -65,6 +65,12 @@ fn an_lp_folder_imports_and_evaluates_with_the_methods_that_take_irregular_direc
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && stderr.contains("regular lattice") && stderr.contains("linear or mba"), "{stderr}");
 
+    // `all` skips the lattice methods on irregular directions, and runs the rest.
+    let o = reflectrig(&["eval", out.to_str().unwrap(), "--subset", "every:2", "--format", "csv", "--chart", chart.to_str().unwrap()]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && stdout.contains("mba,all") && !stdout.contains("wavelet53"), "{stdout}");
+    assert!(String::from_utf8_lossy(&o.stderr).contains("skipping wavelet53"));
+
     // Importing over a dataset is refused, and changes nothing.
     let o = reflectrig(&["import", "--lp", lp.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("already holds a dataset"));

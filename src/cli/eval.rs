@@ -97,7 +97,16 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<(String, PathBuf)> {
     let mut rows: Vec<Row> = Vec::new();
     for method in &methods {
         progress.set_message(method.name());
-        let (errors, fallbacks, seconds) = e_avg::pixel_errors(method.as_ref(), &stack, &sub)?;
+        let (errors, fallbacks, seconds) = match e_avg::pixel_errors(method.as_ref(), &stack, &sub) {
+            // `all` on a calibrated or imported direction set: the lattice methods cannot
+            // run, the others can; say so and go on. Asked for by name, it is an error.
+            Err(e @ recon::ReconError::Irregular { .. }) if args.methods.trim() == "all" => {
+                tracing::warn!("skipping {}: {e}", method.name());
+                progress.inc(1);
+                continue;
+            }
+            other => other?,
+        };
         if fallbacks > 0 {
             tracing::debug!("{}: {fallbacks} pixels with invalid samples reconstructed on their own", method.name());
         }
