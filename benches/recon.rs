@@ -17,7 +17,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 use reflectrig::eval::e_avg;
-use reflectrig::recon::tile::{for_each_tile, SampleStack};
+use reflectrig::recon::tile::{apply_tiles, SampleStack};
 use reflectrig::recon::{self, Target};
 use reflectrig::rig::DirectionSet;
 use reflectrig::sphere::LatLong;
@@ -55,14 +55,14 @@ fn main() {
         "method", "build s", "tiled px/s", "per-px px/s", "speed-up", "untiled px/s", "speed-up", "E_avg"
     );
     for method in recon::parse_list(&names).expect("method list") {
-        // Tiled: the shared operator over every pixel (build included in the first figure).
+        // Tiled: the shared operator over every pixel (its build timed on its own).
         let t = Instant::now();
         let op = method.operator(&stack.directions, &grid).expect("operator");
         let build = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let (sums, _) = for_each_tile(method.as_ref(), &stack, &grid, |_, out| out.iter().map(|&v| f64::from(v)).sum::<f64>()).expect("tiles");
-        let tiled = t.elapsed().as_secs_f64() - build; // for_each_tile builds its own operator too
-        let tiled = tiled.max(1e-9);
+        let (sums, _) =
+            apply_tiles(method.as_ref(), op.as_ref(), &stack, &grid, |_, out| out.iter().map(|&v| f64::from(v)).sum::<f64>()).expect("tiles");
+        let tiled = t.elapsed().as_secs_f64().max(1e-9);
         let checksum: f64 = sums.iter().sum();
         // Per pixel: build and apply for each pixel, as many pixels as fit in ~2 s.
         let rate = |f: &(dyn Fn(usize) -> f64 + Sync)| -> f64 {

@@ -138,16 +138,7 @@ fn beside(dir: &Path, suffix: &str) -> PathBuf {
 
 /// The report as a table: a row per method, a column per class, E_avg in percent.
 pub fn table(rows: &[Row]) -> String {
-    let mut classes: Vec<String> = Vec::new();
-    let mut methods: Vec<String> = Vec::new();
-    for r in rows {
-        if !classes.contains(&r.class) {
-            classes.push(r.class.clone());
-        }
-        if !methods.contains(&r.method) {
-            methods.push(r.method.clone());
-        }
-    }
+    let (methods, classes) = methods_and_classes(rows);
     let mut s = format!("{:<10}", "method");
     for c in &classes {
         s += &format!(" {c:>10}");
@@ -170,7 +161,8 @@ pub fn table(rows: &[Row]) -> String {
     s
 }
 
-fn write_chart(path: &Path, rows: &[Row], from: usize, of: usize) -> anyhow::Result<()> {
+/// The methods and the classes of the report, each in order of first appearance.
+fn methods_and_classes(rows: &[Row]) -> (Vec<String>, Vec<String>) {
     let mut methods: Vec<String> = Vec::new();
     let mut classes: Vec<String> = Vec::new();
     for r in rows {
@@ -181,6 +173,11 @@ fn write_chart(path: &Path, rows: &[Row], from: usize, of: usize) -> anyhow::Res
             classes.push(r.class.clone());
         }
     }
+    (methods, classes)
+}
+
+fn write_chart(path: &Path, rows: &[Row], from: usize, of: usize) -> anyhow::Result<()> {
+    let (methods, classes) = methods_and_classes(rows);
     let values: Vec<Vec<f64>> = methods
         .iter()
         .map(|m| classes.iter().map(|c| rows.iter().find(|r| &r.method == m && &r.class == c).map_or(f64::NAN, |r| r.e_avg)).collect())

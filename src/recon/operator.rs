@@ -217,16 +217,14 @@ impl Operator for Chain {
         self.0[self.0.len() - 1].outputs()
     }
     fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
-        let mut current = input.to_vec();
-        for (i, op) in self.0.iter().enumerate() {
-            if i + 1 == self.0.len() {
-                op.apply(&current, lanes, out);
-            } else {
-                let mut next = vec![0f32; op.outputs() * lanes];
-                op.apply(&current, lanes, &mut next);
-                current = next;
-            }
+        let Some((last, first)) = self.0.split_last() else { return };
+        let mut current: Option<Vec<f32>> = None;
+        for op in first {
+            let mut next = vec![0f32; op.outputs() * lanes];
+            op.apply(current.as_deref().unwrap_or(input), lanes, &mut next);
+            current = Some(next);
         }
+        last.apply(current.as_deref().unwrap_or(input), lanes, out);
     }
 }
 

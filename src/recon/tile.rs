@@ -106,12 +106,24 @@ pub fn for_each_tile<T: Send>(
     visit: impl Fn(Range<usize>, &[f32]) -> T + Sync,
 ) -> Result<(Vec<T>, usize), ReconError> {
     let shared = method.operator(&stack.directions, target)?;
+    apply_tiles(method, shared.as_ref(), stack, target, visit)
+}
+
+/// [`for_each_tile`] with the shared operator already built (`method`'s, for `stack`'s
+/// directions and `target`); `method` builds the per-pixel ones.
+pub fn apply_tiles<T: Send>(
+    method: &dyn Reconstruction,
+    shared: &dyn Operator,
+    stack: &SampleStack,
+    target: &Target,
+    visit: impl Fn(Range<usize>, &[f32]) -> T + Sync,
+) -> Result<(Vec<T>, usize), ReconError> {
     let tile = tile_pixels(target.len());
     let tiles: Vec<Range<usize>> = (0..stack.pixels.div_ceil(tile)).map(|t| t * tile..((t + 1) * tile).min(stack.pixels)).collect();
     let results: Result<Vec<(T, usize)>, ReconError> = tiles
         .into_par_iter()
         .map(|range| {
-            let (out, fallbacks) = reconstruct_tile(method, shared.as_ref(), stack, target, range.clone())?;
+            let (out, fallbacks) = reconstruct_tile(method, shared, stack, target, range.clone())?;
             Ok((visit(range, &out), fallbacks))
         })
         .collect();
@@ -143,10 +155,10 @@ pub fn reconstruct_tile(
         fallbacks += 1;
         let kept: Vec<usize> = (0..n).filter(|&s| mask[s]).collect();
         let values: Vec<f32> = kept.iter().flat_map(|&s| stack.rgb(s, px)).collect();
+        let dirs: Vec<[f64; 3]> = kept.iter().map(|&s| stack.directions[s]).collect();
         let mut single = vec![0f32; target.len() * 3];
         if !kept.is_empty() {
             if !cache.contains_key(&mask) {
-                let dirs: Vec<[f64; 3]> = kept.iter().map(|&s| stack.directions[s]).collect();
                 let op = match method.operator(&dirs, target) {
                     Ok(op) => Some(op),
                     Err(ReconError::Irregular { .. }) | Err(ReconError::TooFewSamples { .. }) => None,
@@ -158,7 +170,6 @@ pub fn reconstruct_tile(
                 Some(op) => op.apply(&values, 3, &mut single),
                 None => {
                     // Fill the left-out samples from the kept ones, then the shared operator.
-                    let dirs: Vec<[f64; 3]> = kept.iter().map(|&s| stack.directions[s]).collect();
                     let all = Target::Points(stack.directions.clone());
                     let fill = if dirs.len() >= 3 { Linear.operator(&dirs, &all) } else { ZeroOrderHold.operator(&dirs, &all) }?;
                     let mut filled = vec![0f32; n * 3];

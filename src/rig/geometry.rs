@@ -148,24 +148,24 @@ impl DirectionSet {
         h.update(b"reflectrig direction set v1\n");
         h.update(self.steps.to_le_bytes());
         h.update(self.lights.to_le_bytes());
-        hash_into(&mut h, &self.directions)
+        hash_into(h, &self.directions)
     }
 }
 
-fn hash_into(h: &mut Sha256, directions: &[[f64; 3]]) -> String {
+fn hash_into(mut h: Sha256, directions: &[[f64; 3]]) -> String {
     for d in directions {
         for c in d {
             h.update(((c * 1e9).round() as i64).to_le_bytes());
         }
     }
-    h.clone().finalize().iter().take(8).map(|b| format!("{b:02x}")).collect()
+    h.finalize().iter().take(8).map(|b| format!("{b:02x}")).collect()
 }
 
 /// The identifier of a list of directions that is not a rig's (an imported `.lp` set).
 pub fn hash_directions(directions: &[[f64; 3]]) -> String {
     let mut h = Sha256::new();
     h.update(b"reflectrig direction list v1\n");
-    hash_into(&mut h, directions)
+    hash_into(h, directions)
 }
 
 #[cfg(test)]
