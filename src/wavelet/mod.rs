@@ -3,7 +3,10 @@
 //! or a (whole-sample) symmetric boundary.
 //!
 //! Conventions: the low band has DC gain 1 (a constant signal has all its energy in the
-//! low band, at the same value), as in JPEG2000.
+//! low band, at the same value), as in JPEG2000. `grid` does the 2-D transforms of the
+//! lat-long grid on top of these.
+
+pub mod grid;
 
 /// How a signal continues beyond its ends.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -101,6 +104,57 @@ fn lift(step: Step, s: &mut [f64], d: &mut [f64], boundary: Boundary, sign: f64)
     }
 }
 
+/// The transpose of [`lift`]: for a predict (d += σ P s) it adds σ Pᵀ d to s, for an
+/// update (s += σ U d) σ Uᵀ s to d. The transposed synthesis projects lighting.
+fn lift_transposed(step: Step, s: &mut [f64], d: &mut [f64], boundary: Boundary, sign: f64) {
+    let n = s.len();
+    match step {
+        Step::Predict { here, next } => {
+            for i in 0..n {
+                let right = if i + 1 < n {
+                    i + 1
+                } else {
+                    match boundary {
+                        Boundary::Periodic => 0,
+                        Boundary::Symmetric => n - 1,
+                    }
+                };
+                s[i] += sign * here * d[i];
+                s[right] += sign * next * d[i];
+            }
+        }
+        Step::Update { prev, here } => {
+            for i in 0..n {
+                let left = if i > 0 {
+                    i - 1
+                } else {
+                    match boundary {
+                        Boundary::Periodic => n - 1,
+                        Boundary::Symmetric => 0,
+                    }
+                };
+                d[left] += sign * prev * s[i];
+                d[i] += sign * here * s[i];
+            }
+        }
+    }
+}
+
+/// The transpose of [`inverse`]: `x` (even length) → (low, high) such that
+/// ⟨inverse(l, h), x⟩ = ⟨(l, h), inverse_transposed(x)⟩.
+pub fn inverse_transposed(kernel: Kernel, boundary: Boundary, x: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    assert!(x.len() % 2 == 0 && !x.is_empty(), "lifting needs an even, non-empty length");
+    let mut s: Vec<f64> = x.iter().step_by(2).copied().collect();
+    let mut d: Vec<f64> = x.iter().skip(1).step_by(2).copied().collect();
+    for &step in kernel.steps() {
+        lift_transposed(step, &mut s, &mut d, boundary, -1.0);
+    }
+    let (ks, kd) = kernel.scale();
+    s.iter_mut().for_each(|v| *v /= ks);
+    d.iter_mut().for_each(|v| *v /= kd);
+    (s, d)
+}
+
 /// One level forward: `x` (even length) → (low band, high band), each half as long.
 pub fn forward(kernel: Kernel, boundary: Boundary, x: &[f64]) -> (Vec<f64>, Vec<f64>) {
     assert!(x.len() % 2 == 0 && !x.is_empty(), "lifting needs an even, non-empty length");
@@ -150,6 +204,23 @@ mod tests {
                             assert!((a - b).abs() < 1e-12, "{kernel:?} {boundary:?} n={n}: {a} vs {b}");
                         }
                     }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_transposed_synthesis_is_the_adjoint_of_the_synthesis() {
+        for kernel in Kernel::ALL {
+            for boundary in [Boundary::Periodic, Boundary::Symmetric] {
+                for n in [2, 8, 34] {
+                    let l: Vec<f64> = (0..n / 2).map(|i| ((i * 31 + 7) % 13) as f64 - 6.0).collect();
+                    let h: Vec<f64> = (0..n / 2).map(|i| ((i * 17 + 3) % 11) as f64 * 0.3).collect();
+                    let x: Vec<f64> = (0..n).map(|i| ((i * 7919) % 23) as f64 / 7.0 - 1.0).collect();
+                    let sx: f64 = inverse(kernel, boundary, &l, &h).iter().zip(&x).map(|(a, b)| a * b).sum();
+                    let (tl, th) = inverse_transposed(kernel, boundary, &x);
+                    let tx: f64 = l.iter().zip(&tl).chain(h.iter().zip(&th)).map(|(a, b)| a * b).sum();
+                    assert!((sx - tx).abs() < 1e-9 * sx.abs().max(1.0), "{kernel:?} {boundary:?} n={n}: {sx} vs {tx}");
                 }
             }
         }

@@ -1,0 +1,198 @@
+//! The 2-D wavelet transform of a function on the lat-long grid (rows in θ, columns in φ,
+//! row-major), separable and multilevel (Mallat's layout): each level transforms the rows
+//! of the current low band (periodic in φ) and then its columns (symmetric in θ), as long
+//! as each is longer than 1, down to a single coefficient. Coefficient (r, c) of the
+//! result sits at index r · cols + c, low bands first along each axis.
+//!
+//! Besides forward and inverse (synthesis), the transpose of the synthesis: relighting
+//! projects the lighting with it, so that Σ rᵢ lᵢ is the grid's inner product exactly.
+
+use super::{forward, inverse, inverse_transposed, Boundary, Kernel};
+use crate::sphere::LatLong;
+
+/// The band sizes (rows, cols) before each level, finest first.
+fn levels(grid: &LatLong) -> Vec<(usize, usize)> {
+    let (mut h, mut w) = (grid.rows, grid.cols);
+    let mut out = Vec::new();
+    while h > 1 || w > 1 {
+        out.push((h, w));
+        h = if h > 1 { h / 2 } else { 1 };
+        w = if w > 1 { w / 2 } else { 1 };
+    }
+    out
+}
+
+/// Whether the grid's sides are powers of two, as the transform needs.
+pub fn supports(grid: &LatLong) -> bool {
+    grid.rows.is_power_of_two() && grid.cols.is_power_of_two()
+}
+
+/// One 1-D pass over a row or column of `data`: `line(i)` gives the `len` indices.
+fn pass(data: &mut [f32], len: usize, index: impl Fn(usize) -> usize, f: &dyn Fn(&[f64]) -> Vec<f64>) {
+    let x: Vec<f64> = (0..len).map(|i| f64::from(data[index(i)])).collect();
+    for (i, v) in f(&x).into_iter().enumerate() {
+        data[index(i)] = v as f32;
+    }
+}
+
+fn split(kernel: Kernel, boundary: Boundary, transposed: bool) -> impl Fn(&[f64]) -> Vec<f64> {
+    move |x: &[f64]| {
+        let (s, d) = if transposed { inverse_transposed(kernel, boundary, x) } else { forward(kernel, boundary, x) };
+        s.into_iter().chain(d).collect()
+    }
+}
+
+fn merge(kernel: Kernel, boundary: Boundary) -> impl Fn(&[f64]) -> Vec<f64> {
+    move |x: &[f64]| {
+        let (s, d) = x.split_at(x.len() / 2);
+        inverse(kernel, boundary, s, d)
+    }
+}
+
+/// Fine-to-coarse traversal shared by the forward transform and the transposed synthesis.
+fn analyse(kernel: Kernel, grid: &LatLong, data: &mut [f32], transposed: bool) {
+    let cols = grid.cols;
+    let along_phi = split(kernel, Boundary::Periodic, transposed);
+    let along_theta = split(kernel, Boundary::Symmetric, transposed);
+    for (h, w) in levels(grid) {
+        if w > 1 {
+            for r in 0..h {
+                pass(data, w, |i| r * cols + i, &along_phi);
+            }
+        }
+        if h > 1 {
+            for c in 0..w {
+                pass(data, h, |i| i * cols + c, &along_theta);
+            }
+        }
+    }
+}
+
+/// Forward transform in place: grid values → coefficients.
+pub fn forward_2d(kernel: Kernel, grid: &LatLong, data: &mut [f32]) {
+    analyse(kernel, grid, data, false);
+}
+
+/// The transpose of the synthesis in place: lighting (already multiplied by each cell's
+/// solid angle) → its coefficients lᵢ, with Σ rᵢ lᵢ = Σ R(cell) L(cell) dω(cell).
+pub fn synthesis_transposed_2d(kernel: Kernel, grid: &LatLong, data: &mut [f32]) {
+    analyse(kernel, grid, data, true);
+}
+
+/// Synthesis in place: coefficients → grid values.
+pub fn inverse_2d(kernel: Kernel, grid: &LatLong, data: &mut [f32]) {
+    let cols = grid.cols;
+    let along_phi = merge(kernel, Boundary::Periodic);
+    let along_theta = merge(kernel, Boundary::Symmetric);
+    for (h, w) in levels(grid).into_iter().rev() {
+        if h > 1 {
+            for c in 0..w {
+                pass(data, h, |i| i * cols + c, &along_theta);
+            }
+        }
+        if w > 1 {
+            for r in 0..h {
+                pass(data, w, |i| r * cols + i, &along_phi);
+            }
+        }
+    }
+}
+
+/// ‖ψᵢ‖ of every coefficient's synthesis function in the solid-angle-weighted L2 norm of
+/// the grid, so that |cᵢ| ‖ψᵢ‖ is coefficient i's L2 contribution. Functions in one band
+/// segment of φ are translates of each other in φ and the weights depend only on θ, so one
+/// synthesis per (row, φ segment) gives them all.
+pub fn synthesis_norms(kernel: Kernel, grid: &LatLong) -> Vec<f32> {
+    // Column segments: [0,1), [1,2), [2,4), …, [cols/2, cols).
+    let segment = |c: usize| if c == 0 { 0 } else { c.ilog2() as usize + 1 };
+    let first = |s: usize| if s == 0 { 0 } else { 1usize << (s - 1) };
+    let segments = segment(grid.cols - 1) + 1;
+    let weights: Vec<f64> = (0..grid.rows).map(|r| grid.solid_angle(r)).collect();
+    let mut norm = vec![vec![0f32; segments]; grid.rows];
+    for (r, row) in norm.iter_mut().enumerate() {
+        for (s, out) in row.iter_mut().enumerate() {
+            let mut unit = vec![0f32; grid.len()];
+            unit[r * grid.cols + first(s)] = 1.0;
+            inverse_2d(kernel, grid, &mut unit);
+            let e: f64 = unit.iter().enumerate().map(|(i, &v)| f64::from(v).powi(2) * weights[i / grid.cols]).sum();
+            *out = e.sqrt() as f32;
+        }
+    }
+    (0..grid.len()).map(|i| norm[i / grid.cols][segment(i % grid.cols)]).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GRIDS: [LatLong; 3] = [LatLong::RIG, LatLong { cols: 8, rows: 2 }, LatLong { cols: 4, rows: 16 }];
+
+    fn patterns(grid: &LatLong) -> Vec<Vec<f32>> {
+        let n = grid.len();
+        vec![
+            vec![0.5; n],
+            (0..n).map(|i| if i == n / 3 { 1.0 } else { 0.0 }).collect(),
+            (0..n).map(|i| if i % grid.cols < grid.cols / 2 { -1.0 } else { 2.0 }).collect(),
+            (0..n).map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0).collect(),
+        ]
+    }
+
+    #[test]
+    fn the_2d_transform_reconstructs_perfectly_within_f32_rounding() {
+        for grid in GRIDS {
+            for kernel in Kernel::ALL {
+                for x in patterns(&grid) {
+                    let mut y = x.clone();
+                    forward_2d(kernel, &grid, &mut y);
+                    inverse_2d(kernel, &grid, &mut y);
+                    for (a, b) in x.iter().zip(&y) {
+                        assert!((a - b).abs() < 1e-5, "{kernel:?} {grid:?}: {a} vs {b}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_constant_becomes_a_single_coefficient() {
+        for kernel in Kernel::ALL {
+            let grid = LatLong::RIG;
+            let mut y = vec![0.25f32; grid.len()];
+            forward_2d(kernel, &grid, &mut y);
+            assert!((y[0] - 0.25).abs() < 1e-6, "{kernel:?}: {}", y[0]);
+            assert!(y[1..].iter().all(|v| v.abs() < 1e-5), "{kernel:?}");
+        }
+    }
+
+    #[test]
+    fn the_transposed_synthesis_is_the_adjoint_of_the_2d_synthesis() {
+        for grid in GRIDS {
+            for kernel in Kernel::ALL {
+                let pats = patterns(&grid);
+                let (c, x) = (&pats[3], &pats[2]);
+                let mut sc = c.clone();
+                inverse_2d(kernel, &grid, &mut sc);
+                let mut tx = x.clone();
+                synthesis_transposed_2d(kernel, &grid, &mut tx);
+                let a: f64 = sc.iter().zip(x).map(|(p, q)| f64::from(*p) * f64::from(*q)).sum();
+                let b: f64 = c.iter().zip(&tx).map(|(p, q)| f64::from(*p) * f64::from(*q)).sum();
+                assert!((a - b).abs() < 1e-4 * a.abs().max(1.0), "{kernel:?} {grid:?}: {a} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn synthesis_norms_match_a_synthesis_of_each_coefficient() {
+        let grid = LatLong::RIG;
+        for kernel in Kernel::ALL {
+            let norms = synthesis_norms(kernel, &grid);
+            for i in [0, 1, 3, 200, 255, 256 + 77, 40 * 256 + 130, grid.len() - 1] {
+                let mut unit = vec![0f32; grid.len()];
+                unit[i] = 1.0;
+                inverse_2d(kernel, &grid, &mut unit);
+                let e: f64 = unit.iter().enumerate().map(|(k, &v)| f64::from(v).powi(2) * grid.solid_angle(k / grid.cols)).sum();
+                assert!((e.sqrt() as f32 / norms[i] - 1.0).abs() < 1e-4, "{kernel:?} coefficient {i}: {} vs {}", e.sqrt(), norms[i]);
+            }
+        }
+    }
+}
