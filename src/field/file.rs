@@ -1,0 +1,383 @@
+//! The field file: a compressed reflectance field on disk.
+//!
+//! ```text
+//! "RRFIELD\0"            magic, 8 bytes
+//! u32                    format version (1)
+//! u32 n, n bytes         header: JSON (image size, grid, basis, method, rule, value,
+//!                        precision, direction-set hash, source dataset, pixels per tile)
+//! u32 t                  number of tiles
+//! t × (u64, u64, [u8;8]) each tile's offset and length in bytes, and the first 8 bytes
+//!                        of its SHA-256
+//! [u8; 32]               SHA-256 of everything above
+//! tiles                  per pixel of the tile, in image order: u16 count, count × u16
+//!                        index, count × 3 values (f16 or f32, RGB)
+//! ```
+//! All integers little-endian. A tile can be read alone (seek to its offset) and is
+//! checked against its hash; the header and table against theirs. A truncated, corrupted
+//! or foreign file is refused with an error saying which, never read as data.
+
+use std::fs::File;
+use std::io::{BufWriter, Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use super::{Field, Sparse};
+
+const MAGIC: &[u8; 8] = b"RRFIELD\0";
+const VERSION: u32 = 1;
+const TABLE_ENTRY: usize = 24;
+
+/// Value precision in the file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    F16,
+    F32,
+}
+
+impl Precision {
+    fn bytes(self) -> usize {
+        match self {
+            Precision::F16 => 2,
+            Precision::F32 => 4,
+        }
+    }
+}
+
+/// What a field file says about itself.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Header {
+    pub width: usize,
+    pub height: usize,
+    pub grid_cols: usize,
+    pub grid_rows: usize,
+    /// `haar`, `legall53` or `cdf97`.
+    pub basis: String,
+    /// The reconstruction method (`mba`, …).
+    pub method: String,
+    /// `coeffs` or `threshold`.
+    pub rule: String,
+    /// K, or T as a fraction.
+    pub value: f64,
+    pub precision: Precision,
+    /// The direction set's hash, as in the dataset's manifest.
+    pub directions: String,
+    /// The dataset it was made from.
+    pub source: String,
+    pub tile_pixels: usize,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum FieldError {
+    /// The file could not be read or written.
+    #[error("{}: {source}", path.display())]
+    Io { path: PathBuf, source: std::io::Error },
+    /// Not a field file (wrong magic) or a version this build does not read.
+    #[error("{}: not a reflectrig field file ({what})", path.display())]
+    Foreign { path: PathBuf, what: String },
+    /// The file ends early, or a length or offset points outside it.
+    #[error("{}: truncated ({what}); write it again with `reflectrig process`", path.display())]
+    Truncated { path: PathBuf, what: String },
+    /// A checksum does not match: the bytes changed since they were written.
+    #[error("{}: corrupted ({what}: checksum mismatch); write it again with `reflectrig process`", path.display())]
+    Corrupted { path: PathBuf, what: String },
+    /// The content contradicts the header (an index outside the grid, a wrong count).
+    #[error("{}: invalid ({what})", path.display())]
+    Invalid { path: PathBuf, what: String },
+}
+
+fn sha8(bytes: &[u8]) -> [u8; 8] {
+    let h = Sha256::digest(bytes);
+    let mut out = [0u8; 8];
+    out.copy_from_slice(&h[..8]);
+    out
+}
+
+/// Writes a field file tile by tile: tiles are appended as they come, the table is filled
+/// in at the end, and the file appears under its name only when complete.
+pub struct Writer {
+    path: PathBuf,
+    temp: tempfile::NamedTempFile,
+    out: BufWriter<File>,
+    header: Header,
+    table_at: u64,
+    tiles: Vec<(u64, u64, [u8; 8])>,
+    position: u64,
+    expected_tiles: usize,
+}
+
+impl Writer {
+    pub fn create(path: &Path, header: Header) -> Result<Writer, FieldError> {
+        let io = |source| FieldError::Io { path: path.to_path_buf(), source };
+        let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        let temp = tempfile::NamedTempFile::new_in(dir).map_err(io)?;
+        let mut out = BufWriter::new(temp.reopen().map_err(io)?);
+        let json = serde_json::to_vec(&header).map_err(|e| io(std::io::Error::other(e)))?;
+        let pixels = header.width * header.height;
+        let expected_tiles = pixels.div_ceil(header.tile_pixels.max(1));
+        out.write_all(MAGIC).map_err(io)?;
+        out.write_all(&VERSION.to_le_bytes()).map_err(io)?;
+        out.write_all(&(json.len() as u32).to_le_bytes()).map_err(io)?;
+        out.write_all(&json).map_err(io)?;
+        out.write_all(&(expected_tiles as u32).to_le_bytes()).map_err(io)?;
+        let table_at = (8 + 4 + 4 + json.len() + 4) as u64;
+        out.write_all(&vec![0u8; expected_tiles * TABLE_ENTRY + 32]).map_err(io)?;
+        let position = table_at + (expected_tiles * TABLE_ENTRY + 32) as u64;
+        Ok(Writer { path: path.to_path_buf(), temp, out, header, table_at, tiles: Vec::new(), position, expected_tiles })
+    }
+
+    /// Appends the next tile: its pixels' kept coefficients, in image order.
+    pub fn tile(&mut self, pixels: &[Sparse]) -> Result<(), FieldError> {
+        let mut bytes = Vec::new();
+        for p in pixels {
+            bytes.extend_from_slice(&(p.indices.len() as u16).to_le_bytes());
+            for i in &p.indices {
+                bytes.extend_from_slice(&i.to_le_bytes());
+            }
+            for &v in &p.values {
+                match self.header.precision {
+                    Precision::F16 => bytes.extend_from_slice(&half::f16::from_f32(v).to_le_bytes()),
+                    Precision::F32 => bytes.extend_from_slice(&v.to_le_bytes()),
+                }
+            }
+        }
+        self.out.write_all(&bytes).map_err(|source| FieldError::Io { path: self.path.clone(), source })?;
+        self.tiles.push((self.position, bytes.len() as u64, sha8(&bytes)));
+        self.position += bytes.len() as u64;
+        Ok(())
+    }
+
+    /// Fills in the table and its checksum, syncs, and puts the file in place.
+    pub fn finish(mut self) -> Result<(), FieldError> {
+        let io = |source| FieldError::Io { path: self.path.clone(), source };
+        if self.tiles.len() != self.expected_tiles {
+            return Err(FieldError::Invalid { path: self.path.clone(), what: format!("{} tiles written of {}", self.tiles.len(), self.expected_tiles) });
+        }
+        self.out.flush().map_err(io)?;
+        let mut file = self.out.into_inner().map_err(|e| io(e.into_error()))?;
+        let mut table = Vec::with_capacity(self.tiles.len() * TABLE_ENTRY);
+        for (offset, len, hash) in &self.tiles {
+            table.extend_from_slice(&offset.to_le_bytes());
+            table.extend_from_slice(&len.to_le_bytes());
+            table.extend_from_slice(hash);
+        }
+        file.seek(SeekFrom::Start(0)).map_err(io)?;
+        let mut head = vec![0u8; self.table_at as usize];
+        file.read_exact(&mut head).map_err(io)?;
+        let mut h = Sha256::new();
+        h.update(&head);
+        h.update(&table);
+        file.seek(SeekFrom::Start(self.table_at)).map_err(io)?;
+        file.write_all(&table).map_err(io)?;
+        file.write_all(&h.finalize()).map_err(io)?;
+        file.sync_all().map_err(io)?;
+        self.temp.persist(&self.path).map_err(|e| io(e.error))?;
+        Ok(())
+    }
+}
+
+/// An open field file: its header and tile table, checked.
+pub struct Reader {
+    path: PathBuf,
+    file: File,
+    pub header: Header,
+    tiles: Vec<(u64, u64, [u8; 8])>,
+}
+
+impl Reader {
+    pub fn open(path: &Path) -> Result<Reader, FieldError> {
+        let io = |source| FieldError::Io { path: path.to_path_buf(), source };
+        let truncated = |what: &str| FieldError::Truncated { path: path.to_path_buf(), what: what.to_string() };
+        let mut file = File::open(path).map_err(io)?;
+        let len = file.metadata().map_err(io)?.len();
+        let mut read = |n: usize, what: &str| -> Result<Vec<u8>, FieldError> {
+            let mut buf = vec![0u8; n];
+            file.read_exact(&mut buf).map_err(|_| truncated(what))?;
+            Ok(buf)
+        };
+        let magic = read(8, "magic")?;
+        if magic != MAGIC {
+            return Err(FieldError::Foreign { path: path.to_path_buf(), what: "no RRFIELD magic".into() });
+        }
+        let u32_of = |b: &[u8]| u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+        let version = u32_of(&read(4, "version")?);
+        if version != VERSION {
+            return Err(FieldError::Foreign { path: path.to_path_buf(), what: format!("version {version}, this build reads {VERSION}") });
+        }
+        let n = u32_of(&read(4, "header length")?) as u64;
+        if n > len {
+            return Err(truncated("header"));
+        }
+        let json = read(n as usize, "header")?;
+        let tiles_count = u32_of(&read(4, "tile count")?) as u64;
+        if tiles_count * TABLE_ENTRY as u64 > len {
+            return Err(truncated("tile table"));
+        }
+        let table = read(tiles_count as usize * TABLE_ENTRY, "tile table")?;
+        let check = read(32, "table checksum")?;
+        let mut h = Sha256::new();
+        h.update(MAGIC);
+        h.update(VERSION.to_le_bytes());
+        h.update((n as u32).to_le_bytes());
+        h.update(&json);
+        h.update((tiles_count as u32).to_le_bytes());
+        h.update(&table);
+        if h.finalize().as_slice() != check.as_slice() {
+            return Err(FieldError::Corrupted { path: path.to_path_buf(), what: "header and tile table".into() });
+        }
+        let header: Header = serde_json::from_slice(&json).map_err(|e| FieldError::Invalid { path: path.to_path_buf(), what: format!("header: {e}") })?;
+        let tiles: Vec<(u64, u64, [u8; 8])> = table
+            .chunks_exact(TABLE_ENTRY)
+            .map(|e| {
+                let mut hash = [0u8; 8];
+                hash.copy_from_slice(&e[16..24]);
+                (u64::from_le_bytes(e[0..8].try_into().unwrap_or_default()), u64::from_le_bytes(e[8..16].try_into().unwrap_or_default()), hash)
+            })
+            .collect();
+        let expected = (header.width * header.height).div_ceil(header.tile_pixels.max(1));
+        if tiles.len() != expected || header.grid_cols * header.grid_rows > usize::from(u16::MAX) + 1 {
+            return Err(FieldError::Invalid { path: path.to_path_buf(), what: format!("{} tiles for {expected}", tiles.len()) });
+        }
+        if let Some((o, l, _)) = tiles.iter().find(|(o, l, _)| o + l > len) {
+            return Err(truncated(&format!("a tile at byte {o} of {l} bytes, the file has {len}")));
+        }
+        Ok(Reader { path: path.to_path_buf(), file, header, tiles })
+    }
+
+    pub fn tiles(&self) -> usize {
+        self.tiles.len()
+    }
+
+    /// The pixels of tile `t`, checked against the tile's hash and the grid.
+    pub fn tile(&mut self, t: usize) -> Result<Vec<Sparse>, FieldError> {
+        let (offset, len, hash) = self.tiles[t];
+        let invalid = |what: String| FieldError::Invalid { path: self.path.clone(), what };
+        let mut bytes = vec![0u8; len as usize];
+        self.file.seek(SeekFrom::Start(offset)).map_err(|source| FieldError::Io { path: self.path.clone(), source })?;
+        self.file.read_exact(&mut bytes).map_err(|_| FieldError::Truncated { path: self.path.clone(), what: format!("tile {t}") })?;
+        if sha8(&bytes) != hash {
+            return Err(FieldError::Corrupted { path: self.path.clone(), what: format!("tile {t}") });
+        }
+        let pixels = self.header.tile_pixels.min(self.header.width * self.header.height - t * self.header.tile_pixels);
+        let size = self.header.precision.bytes();
+        let cells = self.header.grid_cols * self.header.grid_rows;
+        let mut at = 0usize;
+        let mut take = |n: usize| -> Result<&[u8], FieldError> {
+            let s = bytes.get(at..at + n).ok_or_else(|| invalid(format!("tile {t} ends inside a pixel")))?;
+            at += n;
+            Ok(s)
+        };
+        let mut out = Vec::with_capacity(pixels);
+        for _ in 0..pixels {
+            let count = u16::from_le_bytes(take(2)?.try_into().unwrap_or_default()) as usize;
+            let indices: Vec<u16> = take(2 * count)?.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect();
+            if let Some(i) = indices.iter().find(|&&i| i as usize >= cells) {
+                return Err(invalid(format!("tile {t}: index {i} outside the {cells}-cell grid")));
+            }
+            let values: Vec<f32> = take(3 * count * size)?
+                .chunks_exact(size)
+                .map(|b| if size == 2 { half::f16::from_le_bytes([b[0], b[1]]).to_f32() } else { f32::from_le_bytes([b[0], b[1], b[2], b[3]]) })
+                .collect();
+            out.push(Sparse { indices, values });
+        }
+        if at != bytes.len() {
+            return Err(invalid(format!("tile {t} has {} bytes past its last pixel", bytes.len() - at)));
+        }
+        Ok(out)
+    }
+
+    /// The whole field in memory.
+    pub fn read_all(&mut self) -> Result<Field, FieldError> {
+        let mut field = Field { width: self.header.width, height: self.header.height, ..Field::default() };
+        for t in 0..self.tiles() {
+            for p in self.tile(t)? {
+                field.push(&p);
+            }
+        }
+        Ok(field)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn header(precision: Precision) -> Header {
+        Header {
+            width: 5,
+            height: 3,
+            grid_cols: 256,
+            grid_rows: 64,
+            basis: "cdf97".into(),
+            method: "mba".into(),
+            rule: "coeffs".into(),
+            value: 3.0,
+            precision,
+            directions: "574801cc053cfe29".into(),
+            source: "somewhere".into(),
+            tile_pixels: 4,
+        }
+    }
+
+    fn pixels() -> Vec<Sparse> {
+        (0..15)
+            .map(|p| {
+                let n = p % 4;
+                Sparse { indices: (0..n).map(|i| (i * 1000 + p) as u16).collect(), values: (0..3 * n).map(|v| v as f32 * 0.5 - p as f32).collect() }
+            })
+            .collect()
+    }
+
+    fn write(path: &Path, precision: Precision) {
+        let mut w = Writer::create(path, header(precision)).unwrap();
+        for chunk in pixels().chunks(4) {
+            w.tile(chunk).unwrap();
+        }
+        w.finish().unwrap();
+    }
+
+    #[test]
+    fn a_field_file_round_trips_in_f32_and_f16_and_tiles_read_alone() {
+        let dir = tempfile::tempdir().unwrap();
+        for precision in [Precision::F32, Precision::F16] {
+            let path = dir.path().join("f.field");
+            write(&path, precision);
+            let mut r = Reader::open(&path).unwrap();
+            assert_eq!(r.header, header(precision));
+            assert_eq!(r.tiles(), 4);
+            assert_eq!(r.tile(2).unwrap(), pixels()[8..12].to_vec());
+            let field = r.read_all().unwrap();
+            assert_eq!(field.pixels(), 15);
+            assert_eq!(field.indices.len(), pixels().iter().map(|p| p.indices.len()).sum::<usize>());
+        }
+    }
+
+    #[test]
+    fn truncated_corrupted_and_foreign_files_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("f.field");
+        write(&path, Precision::F32);
+        let good = std::fs::read(&path).unwrap();
+        let bad = dir.path().join("bad.field");
+        let check = |bytes: &[u8], want: &str| {
+            std::fs::write(&bad, bytes).unwrap();
+            let r = Reader::open(&bad).and_then(|mut r| r.read_all());
+            let e = r.err().map(|e| e.to_string()).unwrap_or_default();
+            assert!(e.contains(want), "want `{want}`, got `{e}`");
+        };
+        check(&good[..good.len() - 5], "truncated");
+        check(&good[..20], "truncated");
+        let mut flipped = good.clone();
+        let last = flipped.len() - 3;
+        flipped[last] ^= 0x40;
+        check(&flipped, "corrupted (tile 3");
+        let mut flipped = good.clone();
+        flipped[30] ^= 1;
+        check(&flipped, "corrupted (header and tile table");
+        check(b"P6 not a field at all", "not a reflectrig field file");
+        check(&[], "truncated");
+    }
+}

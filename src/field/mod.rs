@@ -1,0 +1,223 @@
+//! The compressed reflectance field (paper §5.2): each pixel's R on the lat-long grid,
+//! transformed to a wavelet basis, keeps only the coefficients that matter.
+//!
+//! Selection ranks coefficient i by its L2 contribution |cᵢ| ‖ψᵢ‖ (‖ψᵢ‖: the solid-angle
+//! weighted norm of its synthesis function). Colour: the three channels share one set of
+//! indices per pixel, ranked by √(Σ_c cᵢ,c²) ‖ψᵢ‖, and each kept index stores all three
+//! values; one index list instead of three costs little, since a highlight or a shadow
+//! moves all channels together. `--coeffs K` keeps the K largest; `--threshold T` keeps
+//! the fewest largest whose dropped contributions, summed in squares, stay under T² times
+//! the total (an estimate of the relative L2 error: exact for an orthogonal basis, close
+//! for the biorthogonal ones; `study compression` measures the true one).
+
+pub mod file;
+
+use crate::wavelet::{grid, Kernel};
+use crate::sphere::LatLong;
+
+/// Which coefficients a pixel keeps.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Rule {
+    /// The K largest.
+    Coeffs(usize),
+    /// The fewest largest that keep the estimated relative L2 error under this fraction.
+    Threshold(f64),
+}
+
+impl Rule {
+    /// `coeffs` or `threshold`, and the value, as files and reports name them.
+    pub fn describe(&self) -> (&'static str, f64) {
+        match *self {
+            Rule::Coeffs(k) => ("coeffs", k as f64),
+            Rule::Threshold(t) => ("threshold", t),
+        }
+    }
+}
+
+/// One pixel's kept coefficients: indices ascending, values RGB interleaved.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Sparse {
+    pub indices: Vec<u16>,
+    pub values: Vec<f32>,
+}
+
+/// Turns R on the grid into kept wavelet coefficients.
+pub struct Compressor {
+    pub kernel: Kernel,
+    pub grid: LatLong,
+    pub rule: Rule,
+    norms: Vec<f32>,
+}
+
+impl Compressor {
+    pub fn new(kernel: Kernel, grid: LatLong, rule: Rule) -> Compressor {
+        Compressor { kernel, grid, rule, norms: grid::synthesis_norms(kernel, &grid) }
+    }
+
+    /// The full coefficients of R given per channel (`rgb[c]` on the grid, row-major).
+    pub fn transform(&self, mut rgb: [Vec<f32>; 3]) -> [Vec<f32>; 3] {
+        for ch in &mut rgb {
+            grid::forward_2d(self.kernel, &self.grid, ch);
+        }
+        rgb
+    }
+
+    /// Selects from full coefficients.
+    pub fn select(&self, coeffs: &[Vec<f32>; 3]) -> Sparse {
+        let n = self.grid.len();
+        let weight: Vec<f64> = (0..n)
+            .map(|i| {
+                let e: f64 = coeffs.iter().map(|c| f64::from(c[i]).powi(2)).sum::<f64>() * f64::from(self.norms[i]).powi(2);
+                if e.is_finite() {
+                    e
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let mut order: Vec<usize> = (0..n).filter(|&i| weight[i] > 0.0).collect();
+        order.sort_by(|&a, &b| weight[b].total_cmp(&weight[a]).then(a.cmp(&b)));
+        let keep = match self.rule {
+            Rule::Coeffs(k) => k.min(order.len()),
+            Rule::Threshold(t) => {
+                let total: f64 = order.iter().map(|&i| weight[i]).sum();
+                let allowed = t * t * total;
+                // Drop from the smallest up while the dropped energy stays allowed.
+                let mut dropped = 0.0;
+                let mut keep = order.len();
+                while keep > 0 && dropped + weight[order[keep - 1]] <= allowed {
+                    dropped += weight[order[keep - 1]];
+                    keep -= 1;
+                }
+                keep
+            }
+        };
+        let mut kept: Vec<usize> = order[..keep].to_vec();
+        kept.sort_unstable();
+        Sparse {
+            indices: kept.iter().map(|&i| i as u16).collect(),
+            values: kept.iter().flat_map(|&i| [coeffs[0][i], coeffs[1][i], coeffs[2][i]]).collect(),
+        }
+    }
+
+    /// Transform and select.
+    pub fn compress(&self, rgb: [Vec<f32>; 3]) -> Sparse {
+        self.select(&self.transform(rgb))
+    }
+
+    /// R on the grid from kept coefficients (for errors and tests).
+    pub fn decompress(&self, sparse: &Sparse) -> [Vec<f32>; 3] {
+        let mut out = [vec![0f32; self.grid.len()], vec![0f32; self.grid.len()], vec![0f32; self.grid.len()]];
+        for (k, &i) in sparse.indices.iter().enumerate() {
+            for (c, ch) in out.iter_mut().enumerate() {
+                ch[i as usize] = sparse.values[3 * k + c];
+            }
+        }
+        for ch in &mut out {
+            grid::inverse_2d(self.kernel, &self.grid, ch);
+        }
+        out
+    }
+}
+
+/// A whole field in memory, as relighting reads it: per pixel, a run of kept coefficients.
+#[derive(Debug, Clone, Default)]
+pub struct Field {
+    pub width: usize,
+    pub height: usize,
+    /// `offsets[p]..offsets[p+1]` are pixel p's entries.
+    pub offsets: Vec<usize>,
+    pub indices: Vec<u16>,
+    /// RGB interleaved, three per entry.
+    pub values: Vec<f32>,
+}
+
+impl Field {
+    pub fn push(&mut self, pixel: &Sparse) {
+        if self.offsets.is_empty() {
+            self.offsets.push(0);
+        }
+        self.indices.extend_from_slice(&pixel.indices);
+        self.values.extend_from_slice(&pixel.values);
+        self.offsets.push(self.indices.len());
+    }
+
+    pub fn pixels(&self) -> usize {
+        self.offsets.len().saturating_sub(1)
+    }
+
+    /// Average kept coefficients per pixel.
+    pub fn average_coefficients(&self) -> f64 {
+        self.indices.len() as f64 / self.pixels().max(1) as f64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lobe(grid: &LatLong) -> [Vec<f32>; 3] {
+        let n = crate::sphere::direction_from_az_el(0.7, 0.9);
+        let v: Vec<f32> = (0..grid.len())
+            .map(|i| {
+                let d = grid.direction(i / grid.cols, i % grid.cols);
+                (crate::sphere::dot(d, n).max(0.0).powi(20) + 0.1 * d[2]) as f32
+            })
+            .collect();
+        [v.clone(), v.iter().map(|x| 0.5 * x).collect(), v.iter().map(|x| 0.25 * x).collect()]
+    }
+
+    fn relative_l2(grid: &LatLong, a: &[f32], b: &[f32]) -> f64 {
+        let (mut num, mut den) = (0.0, 0.0);
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            let w = grid.solid_angle(i / grid.cols);
+            num += w * f64::from(x - y).powi(2);
+            den += w * f64::from(*x).powi(2);
+        }
+        (num / den).sqrt()
+    }
+
+    #[test]
+    fn the_error_falls_as_more_coefficients_are_kept_for_every_basis() {
+        let grid = LatLong::RIG;
+        let r = lobe(&grid);
+        for kernel in Kernel::ALL {
+            let mut last = f64::INFINITY;
+            for k in [64, 128, 256, 512, 1024, 4096] {
+                let c = Compressor::new(kernel, grid, Rule::Coeffs(k));
+                let s = c.compress(r.clone());
+                assert_eq!(s.indices.len(), k);
+                let e = relative_l2(&grid, &r[0], &c.decompress(&s)[0]);
+                assert!(e < last, "{kernel:?} K={k}: {e} after {last}");
+                last = e;
+            }
+            let all = Compressor::new(kernel, grid, Rule::Coeffs(grid.len()));
+            assert!(relative_l2(&grid, &r[0], &all.decompress(&all.compress(r.clone()))[0]) < 1e-5);
+        }
+    }
+
+    #[test]
+    fn the_threshold_rule_keeps_the_estimated_error_under_its_bound() {
+        let grid = LatLong::RIG;
+        let r = lobe(&grid);
+        let haar = Compressor::new(Kernel::Haar, grid, Rule::Threshold(0.01));
+        let s = haar.compress(r.clone());
+        // Haar here is orthogonal up to per-band scale, so the estimate is close to exact.
+        let e = relative_l2(&grid, &r[0], &haar.decompress(&s)[0]);
+        assert!(e < 0.0105, "haar at 1 %: {e}");
+        for kernel in Kernel::ALL {
+            let loose = Compressor::new(kernel, grid, Rule::Threshold(0.05)).compress(r.clone()).indices.len();
+            let tight = Compressor::new(kernel, grid, Rule::Threshold(0.002)).compress(r.clone()).indices.len();
+            assert!(loose < tight, "{kernel:?}: {loose} at 5 %, {tight} at 0.2 %");
+        }
+    }
+
+    #[test]
+    fn a_zero_pixel_keeps_nothing_and_decompresses_to_zero() {
+        let grid = LatLong::RIG;
+        let c = Compressor::new(Kernel::Cdf97, grid, Rule::Threshold(0.001));
+        let s = c.compress([vec![0.0; grid.len()], vec![0.0; grid.len()], vec![0.0; grid.len()]]);
+        assert!(s.indices.is_empty());
+        assert!(c.decompress(&s).iter().flatten().all(|&v| v == 0.0));
+    }
+}

@@ -1,0 +1,256 @@
+//! Relighting a compressed field (paper §5.1): the lighting L on the lat-long grid,
+//! weighted by each cell's solid angle and projected with the transpose of the wavelet
+//! synthesis, gives coefficients lᵢ such that a pixel's Σ rᵢ lᵢ over all coefficients is the
+//! grid's inner product ∫ R L dω exactly; with only the kept rᵢ it is a short sparse dot
+//! product. The lighting is projected once per frame and shared by every pixel.
+
+use std::f64::consts::{FRAC_PI_2, TAU};
+use std::path::PathBuf;
+
+use rayon::prelude::*;
+use reflectrig_sim::truth::{in_sliver, EnvMap};
+
+use crate::field::Field;
+use crate::sphere::LatLong;
+use crate::wavelet::{grid, Kernel};
+
+#[derive(Debug, thiserror::Error)]
+pub enum RelightError {
+    /// The `--light` text is none of the forms.
+    #[error("`{spec}`: {why}; the forms are dir:THETA:PHI, sliver:AZIMUTH:WIDTH, sliver-anim:FRAMES:WIDTH and env:FILE.exr[:ROTATION] (degrees)")]
+    Spec { spec: String, why: String },
+    /// The environment map cannot be read.
+    #[error("{0}")]
+    Env(String),
+}
+
+/// Incident lighting, in the object frame, angles in degrees.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Light {
+    /// A distant light of unit irradiance from zenith angle θ, azimuth φ.
+    Directional { theta_deg: f64, phi_deg: f64 },
+    /// Radiance 1 from every direction of the hemisphere with |φ − azimuth| < width/2 (the
+    /// simulator's definition).
+    Sliver { azimuth_deg: f64, width_deg: f64 },
+    /// `frames` slivers, frame f at azimuth f · 360° / frames (the simulator's
+    /// `render --azimuths N`).
+    SliverAnimation { frames: usize, width_deg: f64 },
+    /// The upper hemisphere of a full-sphere lat-long EXR map, turned about +z.
+    Env { path: PathBuf, rotation_deg: f64 },
+}
+
+impl Light {
+    pub fn parse(spec: &str) -> Result<Light, RelightError> {
+        let bad = |why: &str| RelightError::Spec { spec: spec.to_string(), why: why.to_string() };
+        let number = |s: &str| s.trim().parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| bad(&format!("`{s}` is not a number")));
+        let (kind, rest) = spec.split_once(':').ok_or_else(|| bad("no `:`"))?;
+        let parts: Vec<&str> = rest.split(':').collect();
+        Ok(match (kind, parts.as_slice()) {
+            ("dir", [t, p]) => {
+                let theta_deg = number(t)?;
+                if !(0.0..=90.0).contains(&theta_deg) {
+                    return Err(bad("THETA is a zenith angle from 0 to 90"));
+                }
+                Light::Directional { theta_deg, phi_deg: number(p)? }
+            }
+            ("sliver", [a, w]) => Light::Sliver { azimuth_deg: number(a)?, width_deg: positive(number(w)?, &bad)? },
+            ("sliver-anim", [n, w]) => {
+                let frames = n.trim().parse::<usize>().ok().filter(|&n| n > 0).ok_or_else(|| bad("FRAMES is a whole number ≥ 1"))?;
+                Light::SliverAnimation { frames, width_deg: positive(number(w)?, &bad)? }
+            }
+            ("env", [file]) => Light::Env { path: PathBuf::from(file), rotation_deg: 0.0 },
+            ("env", [file, r]) => Light::Env { path: PathBuf::from(file), rotation_deg: number(r)? },
+            _ => return Err(bad("unknown form")),
+        })
+    }
+
+    /// The radiance of each frame on `grid`, per channel.
+    pub fn frames(&self, grid: &LatLong) -> Result<Vec<[Vec<f64>; 3]>, RelightError> {
+        Ok(match self {
+            Light::Directional { theta_deg, phi_deg } => {
+                let d = crate::sphere::direction_from_theta_phi(theta_deg.to_radians(), phi_deg.to_radians());
+                let (row, col) = grid.cell_of(d);
+                let mut l = vec![0f64; grid.len()];
+                // Unit irradiance: the cell's radiance times its solid angle is 1.
+                l[row * grid.cols + col] = 1.0 / grid.solid_angle(row);
+                vec![[l.clone(), l.clone(), l]]
+            }
+            Light::Sliver { azimuth_deg, width_deg } => vec![sliver(grid, *azimuth_deg, *width_deg)],
+            Light::SliverAnimation { frames, width_deg } => {
+                (0..*frames).map(|f| sliver(grid, f as f64 * 360.0 / *frames as f64, *width_deg)).collect()
+            }
+            Light::Env { path, rotation_deg } => vec![environment(&EnvMap::read(path).map_err(RelightError::Env)?, grid, *rotation_deg)],
+        })
+    }
+}
+
+fn positive(v: f64, bad: &dyn Fn(&str) -> RelightError) -> Result<f64, RelightError> {
+    if v > 0.0 {
+        Ok(v)
+    } else {
+        Err(bad("WIDTH must be positive"))
+    }
+}
+
+fn sliver(grid: &LatLong, azimuth_deg: f64, width_deg: f64) -> [Vec<f64>; 3] {
+    let l: Vec<f64> = (0..grid.len()).map(|i| if in_sliver(grid.phi(i % grid.cols), azimuth_deg, width_deg) { 1.0 } else { 0.0 }).collect();
+    [l.clone(), l.clone(), l]
+}
+
+/// Sub-samples per cell side when resampling an environment map.
+const SUPERSAMPLE: usize = 4;
+
+/// The map's mean radiance over each cell, weighted by solid angle (sin θ), from
+/// SUPERSAMPLE² bilinear samples; any map resolution.
+fn environment(map: &EnvMap, grid: &LatLong, rotation_deg: f64) -> [Vec<f64>; 3] {
+    let mut out = [vec![0f64; grid.len()], vec![0f64; grid.len()], vec![0f64; grid.len()]];
+    let rot = rotation_deg.to_radians();
+    for r in 0..grid.rows {
+        for c in 0..grid.cols {
+            let (mut sum, mut wsum) = ([0f64; 3], 0f64);
+            for i in 0..SUPERSAMPLE {
+                for j in 0..SUPERSAMPLE {
+                    let theta = (r as f64 + (i as f64 + 0.5) / SUPERSAMPLE as f64) * FRAC_PI_2 / grid.rows as f64;
+                    let phi = (c as f64 + (j as f64 + 0.5) / SUPERSAMPLE as f64) * TAU / grid.cols as f64;
+                    let w = theta.sin();
+                    let v = map.sample(theta, phi - rot);
+                    for k in 0..3 {
+                        sum[k] += w * v[k];
+                    }
+                    wsum += w;
+                }
+            }
+            for k in 0..3 {
+                out[k][r * grid.cols + c] = sum[k] / wsum;
+            }
+        }
+    }
+    out
+}
+
+/// The lighting's coefficients lᵢ per channel: Sᵀ (L · dω).
+pub fn project(kernel: Kernel, grid: &LatLong, radiance: &[Vec<f64>; 3]) -> [Vec<f32>; 3] {
+    radiance.clone().map(|l| {
+        let mut x: Vec<f32> = l.iter().enumerate().map(|(i, v)| (v * grid.solid_angle(i / grid.cols)) as f32).collect();
+        grid::synthesis_transposed_2d(kernel, grid, &mut x);
+        x
+    })
+}
+
+/// The relit image (RGB per pixel, row-major): Σ rᵢ lᵢ for every pixel of the field.
+pub fn relight(field: &Field, light: &[Vec<f32>; 3]) -> Vec<[f32; 3]> {
+    (0..field.pixels())
+        .into_par_iter()
+        .with_min_len(1024)
+        .map(|p| {
+            let mut acc = [0f32; 3];
+            for k in field.offsets[p]..field.offsets[p + 1] {
+                let i = field.indices[k] as usize;
+                let v = &field.values[3 * k..3 * k + 3];
+                acc[0] += v[0] * light[0][i];
+                acc[1] += v[1] * light[1][i];
+                acc[2] += v[2] * light[2][i];
+            }
+            acc
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::field::{Compressor, Rule};
+
+    fn field_of(pixels: &[[Vec<f32>; 3]], kernel: Kernel, rule: Rule) -> Field {
+        let c = Compressor::new(kernel, LatLong::RIG, rule);
+        let mut f = Field { width: pixels.len(), height: 1, ..Field::default() };
+        for p in pixels {
+            f.push(&c.compress(p.clone()));
+        }
+        f
+    }
+
+    fn function(grid: &LatLong, f: impl Fn([f64; 3]) -> f64) -> Vec<f32> {
+        (0..grid.len()).map(|i| f(grid.direction(i / grid.cols, i % grid.cols)) as f32).collect()
+    }
+
+    #[test]
+    fn with_every_coefficient_kept_relighting_is_the_grids_inner_product() {
+        let grid = LatLong::RIG;
+        let r = function(&grid, |d| (3.0 * d[0]).sin().abs() * d[2] + 0.2 * d[1].max(0.0));
+        let light = Light::Sliver { azimuth_deg: 33.0, width_deg: 20.0 }.frames(&grid).unwrap().remove(0);
+        let want: f64 = (0..grid.len()).map(|i| f64::from(r[i]) * light[0][i] * grid.solid_angle(i / grid.cols)).sum();
+        for kernel in Kernel::ALL {
+            let field = field_of(&[[r.clone(), r.clone(), r.clone()]], kernel, Rule::Coeffs(grid.len()));
+            let got = relight(&field, &project(kernel, &grid, &light))[0][0];
+            assert!((f64::from(got) / want - 1.0).abs() < 1e-5, "{kernel:?}: {got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn a_lambertian_surface_under_a_unit_sky_gives_its_albedo() {
+        let grid = LatLong::RIG;
+        let albedo = 0.6;
+        let r = function(&grid, |d| albedo / std::f64::consts::PI * d[2]);
+        let sky = [vec![1.0; grid.len()], vec![1.0; grid.len()], vec![1.0; grid.len()]];
+        for kernel in Kernel::ALL {
+            let field = field_of(&[[r.clone(), r.clone(), r.clone()]], kernel, Rule::Coeffs(grid.len()));
+            let got = relight(&field, &project(kernel, &grid, &sky))[0];
+            for v in got {
+                // The midpoint rule in θ over 64 rows: about 1e-4 relative.
+                assert!((f64::from(v) / albedo - 1.0).abs() < 5e-4, "{kernel:?}: {v}");
+            }
+        }
+    }
+
+    #[test]
+    fn extremes_keep_their_relative_error_and_never_make_nan() {
+        let grid = LatLong::RIG;
+        let highlight = function(&grid, |d| if d[0] > 0.95 { 1e6 } else { 1e-3 });
+        let zeros = vec![0f32; grid.len()];
+        let light = Light::SliverAnimation { frames: 8, width_deg: 30.0 }.frames(&grid).unwrap();
+        for kernel in Kernel::ALL {
+            let field = field_of(&[[highlight.clone(), highlight.clone(), highlight.clone()], [zeros.clone(), zeros.clone(), zeros.clone()]], kernel, Rule::Coeffs(256));
+            let full = field_of(&[[highlight.clone(), highlight.clone(), highlight.clone()]], kernel, Rule::Coeffs(grid.len()));
+            for frame in &light {
+                let base = project(kernel, &grid, frame);
+                let (a, t) = (relight(&field, &base), relight(&full, &base)[0][0]);
+                assert_eq!(a[1], [0.0; 3], "{kernel:?}: the zero pixel");
+                let e = (a[0][0] - t).abs() / t.abs().max(f32::MIN_POSITIVE);
+                for scale in [1e-8, 1e8] {
+                    let scaled = frame.clone().map(|l| l.iter().map(|v| v * scale).collect::<Vec<_>>());
+                    let p = project(kernel, &grid, &scaled);
+                    let (b, ts) = (relight(&field, &p)[0][0], relight(&full, &p)[0][0]);
+                    assert!(b.is_finite() && ts.is_finite(), "{kernel:?} at {scale}");
+                    let es = (b - ts).abs() / ts.abs().max(f32::MIN_POSITIVE);
+                    // f32 rounding of the scaled lighting moves an error by ~1e-7 in absolute terms.
+                    assert!((es - e).abs() <= 1e-4 * e + 1e-6, "{kernel:?} at {scale}: {es} vs {e}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn light_specs_parse_and_bad_ones_say_the_forms() {
+        assert_eq!(Light::parse("dir:30:45").unwrap(), Light::Directional { theta_deg: 30.0, phi_deg: 45.0 });
+        assert_eq!(Light::parse("sliver-anim:32:11.25").unwrap(), Light::SliverAnimation { frames: 32, width_deg: 11.25 });
+        assert_eq!(Light::parse("env:sky.exr:90").unwrap(), Light::Env { path: "sky.exr".into(), rotation_deg: 90.0 });
+        for bad in ["sliver", "dir:100:0", "sliver:0:-1", "sliver-anim:0:10", "point:1:2", "dir:x:1"] {
+            let e = Light::parse(bad).unwrap_err().to_string();
+            assert!(e.contains("sliver-anim:FRAMES:WIDTH"), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn sliver_frames_match_the_simulators_azimuths() {
+        let grid = LatLong::RIG;
+        let frames = Light::SliverAnimation { frames: 32, width_deg: 11.25 }.frames(&grid).unwrap();
+        assert_eq!(frames.len(), 32);
+        for (f, l) in frames.iter().enumerate() {
+            // 11.25° is 8 columns of 1.40625°, centred on f · 11.25°.
+            let lit: Vec<usize> = (0..grid.cols).filter(|&c| l[0][c] > 0.0).collect();
+            assert_eq!(lit.len(), 8, "frame {f}");
+            assert!(lit.iter().all(|&c| in_sliver(grid.phi(c), f as f64 * 11.25, 11.25)));
+        }
+    }
+}
