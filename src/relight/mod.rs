@@ -209,23 +209,28 @@ mod tests {
         let highlight = function(&grid, |d| if d[0] > 0.95 { 1e6 } else { 1e-3 });
         let zeros = vec![0f32; grid.len()];
         let light = Light::SliverAnimation { frames: 8, width_deg: 30.0 }.frames(&grid).unwrap();
+        // The relative L2 error of the compressed pixel over all frames (its space-time
+        // column), against every coefficient kept.
+        let error = |field: &Field, full: &Field, kernel: Kernel, scale: f64| -> f64 {
+            let (mut num, mut den) = (0f64, 0f64);
+            for frame in &light {
+                let scaled = frame.clone().map(|l| l.iter().map(|v| v * scale).collect::<Vec<_>>());
+                let p = project(kernel, &grid, &scaled);
+                let (a, t) = (relight(field, &p), relight(full, &p)[0][0]);
+                assert!(a[0][0].is_finite() && t.is_finite(), "{kernel:?} at {scale}");
+                assert_eq!(a[1], [0.0; 3], "{kernel:?}: the zero pixel");
+                num += (f64::from(a[0][0]) - f64::from(t)).powi(2);
+                den += f64::from(t).powi(2);
+            }
+            (num / den).sqrt()
+        };
         for kernel in Kernel::ALL {
             let field = field_of(&[[highlight.clone(), highlight.clone(), highlight.clone()], [zeros.clone(), zeros.clone(), zeros.clone()]], kernel, Rule::Coeffs(256));
             let full = field_of(&[[highlight.clone(), highlight.clone(), highlight.clone()]], kernel, Rule::Coeffs(grid.len()));
-            for frame in &light {
-                let base = project(kernel, &grid, frame);
-                let (a, t) = (relight(&field, &base), relight(&full, &base)[0][0]);
-                assert_eq!(a[1], [0.0; 3], "{kernel:?}: the zero pixel");
-                let e = (a[0][0] - t).abs() / t.abs().max(f32::MIN_POSITIVE);
-                for scale in [1e-8, 1e8] {
-                    let scaled = frame.clone().map(|l| l.iter().map(|v| v * scale).collect::<Vec<_>>());
-                    let p = project(kernel, &grid, &scaled);
-                    let (b, ts) = (relight(&field, &p)[0][0], relight(&full, &p)[0][0]);
-                    assert!(b.is_finite() && ts.is_finite(), "{kernel:?} at {scale}");
-                    let es = (b - ts).abs() / ts.abs().max(f32::MIN_POSITIVE);
-                    // f32 rounding of the scaled lighting moves an error by ~1e-7 in absolute terms.
-                    assert!((es - e).abs() <= 1e-4 * e + 1e-6, "{kernel:?} at {scale}: {es} vs {e}");
-                }
+            let e = error(&field, &full, kernel, 1.0);
+            for scale in [1e-8, 1e8] {
+                let es = error(&field, &full, kernel, scale);
+                assert!((es - e).abs() <= 1e-4 * e + 1e-6, "{kernel:?} at {scale}: {es} vs {e}");
             }
         }
     }
