@@ -104,7 +104,17 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
     let listed: Vec<String> = pixels.iter().map(|(x, y)| format!("{x},{y}")).collect();
     println!("\nreflectrig inspect: reconstructed functions of pixels {} on the paraboloid disk", listed.join(" and "));
     println!("the contact sheet: {}", sheet.display());
-    println!("\nNot built yet: compression and relighting (issue 6); the demo goes on to them as they land.");
+
+    let field = cli::field::processed_field(&dataset);
+    if let Some(p) = &config.processing {
+        println!("\nthe capture's [processing] hand-off: {} reconstruction, {} coefficients, {}", p.method, p.basis, p.selection);
+    }
+    println!("the field: {}", field.display());
+    let relight = cli::field::RelightArgs { field, light: "sliver-anim:32:11.25".into(), out: out.join("relit") };
+    let (frames, seconds) = cli::field::relight_frames(&relight)?;
+    println!("\nreflectrig relight: a light sliver 11.25° wide turning around the object, {frames} frames, {:.2} ms each", seconds * 1e3);
+    println!("the frames: {} (frame_NNNN.exr linear, frame_NNNN.png tone-mapped)", relight.out.display());
+    println!("\nNot built yet: study compression and export.");
     Ok(ExitCode::SUCCESS)
 }
 
@@ -166,6 +176,24 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Import { lp, out } => {
             let n = reflectrig::capture::import::import(&lp, &out)?;
             println!("imported {n} samples into {}; next: reflectrig eval {} --subset every:4", out.display(), out.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Process(args) => {
+            let p = cli::field::process(&args)?;
+            println!(
+                "{}: {} pixels, {:.1} coefficients per pixel on average, {} bytes ({:.1} per pixel), {:.1} s",
+                args.out.display(),
+                p.pixels,
+                p.average_coefficients,
+                p.bytes,
+                p.bytes as f64 / p.pixels.max(1) as f64,
+                p.seconds
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Relight(args) => {
+            let (frames, seconds) = cli::field::relight_frames(&args)?;
+            println!("{frames} frames in {} (frame_NNNN.exr, frame_NNNN.png), {:.4} s per frame to relight", args.out.display(), seconds);
             Ok(ExitCode::SUCCESS)
         }
         Command::Eval(args) => {

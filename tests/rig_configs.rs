@@ -217,7 +217,7 @@ fn check_config_exits_2_with_line_and_key_for_a_misspelt_key_and_a_negative_expo
 
 #[test]
 fn subcommands_not_built_yet_say_so_and_exit_2() {
-    for cmd in [&["process"][..], &["relight"], &["export"], &["study", "compression"]] {
+    for cmd in [&["export"][..], &["study", "compression"]] {
         let mut args = cmd.to_vec();
         args.extend(["--anything", "x"]);
         let out = reflectrig(&args);
@@ -240,6 +240,35 @@ fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
         assert!(stdout.contains(line), "no `{line}` in:\n{stdout}");
     }
     assert!(dir.path().join("e_avg.png").is_file() && dir.path().join("inspect/contact-sheet.png").is_file());
+
+    // The capture's [processing] wrote a field, and the demo relit it.
+    for line in ["the field:", "the frames:", "32 frames"] {
+        assert!(stdout.contains(line), "no `{line}` in:\n{stdout}");
+    }
+    let relit = dir.path().join("relit");
+    assert!(relit.join("frame_0031.exr").is_file() && relit.join("frame_0031.png").is_file());
+    let field = dir.path().join("dataset.field");
+    let frames = dir.path().join("frames");
+    let out = reflectrig(&["relight", field.to_str().unwrap(), "--light", "dir:30:45", "--out", frames.to_str().unwrap()]);
+    assert!(out.status.success() && frames.join("frame_0000.exr").is_file(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = reflectrig(&["relight", field.to_str().unwrap(), "--light", "lamp:1", "--out", frames.to_str().unwrap()]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("sliver-anim:FRAMES:WIDTH"));
+    // A damaged field is refused, never relit.
+    let mut bytes = std::fs::read(&field).unwrap();
+    let at = bytes.len() - 100;
+    bytes[at] ^= 0xff;
+    let damaged = dir.path().join("damaged.field");
+    std::fs::write(&damaged, &bytes).unwrap();
+    let out = reflectrig(&["relight", damaged.to_str().unwrap(), "--light", "dir:0:0", "--out", dir.path().join("no").to_str().unwrap()]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("corrupted"), "{stderr}");
+    // process by hand, with K coefficients in f32.
+    let small = dir.path().join("k64.field");
+    let out = reflectrig(&["process", dir.path().join("dataset").to_str().unwrap(), "--basis", "haar", "--coeffs", "64", "--precision", "f32", "--out", small.to_str().unwrap()]);
+    let stdout_p = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && stdout_p.contains("64.0 coefficients per pixel"), "{stdout_p}{}", String::from_utf8_lossy(&out.stderr));
+    let out = reflectrig(&["process", dir.path().join("dataset").to_str().unwrap(), "--coeffs", "0", "--out", small.to_str().unwrap()]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--coeffs 0"));
 
     // eval as JSON: one object per (method, class) with the documented keys.
     let dataset = dir.path().join("dataset");

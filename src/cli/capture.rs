@@ -105,13 +105,29 @@ pub async fn run_with(args: CaptureArgs, control_rx: watch::Receiver<Command>, p
         Ok(result) => {
             let outcome = result?;
             if let (Outcome::Complete, Some(p)) = (&outcome, &config.processing) {
-                // The built-in hand-off needs the field file, which comes with compression.
-                tracing::warn!(
-                    "[processing] asks for {} reconstruction and {} compression ({}); compression is not built yet (issue 6), so the dataset is left as captured; `reflectrig eval` and `reflectrig inspect` work on it now",
-                    p.method,
-                    p.basis,
-                    p.selection
-                );
+                // The built-in hand-off: reconstruct and compress, off the runtime's threads.
+                let (coeffs, threshold) = match p.selection {
+                    crate::field::Rule::Coeffs(k) => (Some(k), None),
+                    crate::field::Rule::Threshold(t) => (None, Some(t)),
+                };
+                let basis = super::field::Basis::from_name(&p.basis).unwrap_or(super::field::Basis::Cdf97);
+                let args = super::field::ProcessArgs {
+                    dataset: dir.clone(),
+                    method: p.method.clone(),
+                    basis,
+                    coeffs,
+                    threshold,
+                    precision: crate::field::file::Precision::F16,
+                    out: super::field::processed_field(&dir),
+                };
+                tracing::info!("[processing]: {} reconstruction, {} compression ({}) into {}", p.method, p.basis, p.selection, args.out.display());
+                let out = args.out.clone();
+                match tokio::task::spawn_blocking(move || super::field::process(&args)).await {
+                    Ok(Ok(done)) => tracing::info!("{}: {:.1} coefficients per pixel, {:.1} s", out.display(), done.average_coefficients, done.seconds),
+                    // The capture itself is complete and safe; only the processing is to redo.
+                    Ok(Err(e)) => tracing::error!("[processing] failed: {e:#}; the dataset is complete, run `reflectrig process {} …` again", dir.display()),
+                    Err(e) => tracing::error!("[processing] stopped: {e}; the dataset is complete, run `reflectrig process {} …` again", dir.display()),
+                }
             }
             Ok((dir, outcome))
         }

@@ -131,7 +131,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<(String, PathBuf)> {
 }
 
 /// `<dir><suffix>` beside `dir`.
-fn beside(dir: &Path, suffix: &str) -> PathBuf {
+pub fn beside(dir: &Path, suffix: &str) -> PathBuf {
     let name = dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "dataset".into());
     dir.with_file_name(format!("{name}{suffix}"))
 }

@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 pub mod capture;
 pub mod check_config;
 pub mod eval;
+pub mod field;
 pub mod logging;
 pub mod study;
 
@@ -103,9 +104,9 @@ pub enum Command {
         out: PathBuf,
     },
     /// Reconstruct and compress a dataset into a field file.
-    Process(NotBuiltArgs),
+    Process(field::ProcessArgs),
     /// Relight a field under new lighting.
-    Relight(NotBuiltArgs),
+    Relight(field::RelightArgs),
     /// Measure reconstruction error (E_avg) per method and pixel class.
     Eval(eval::EvalArgs),
     /// Draw reconstructed reflectance functions of chosen pixels.
@@ -148,9 +149,9 @@ pub fn not_built(command: &Command) -> Option<(&'static str, &'static str)> {
         | Command::Abort { .. }
         | Command::Eval(_)
         | Command::Import { .. }
+        | Command::Process(_)
+        | Command::Relight(_)
         | Command::Inspect(_) => return None,
-        Command::Process(_) => ("process", field),
-        Command::Relight(_) => ("relight", field),
         Command::Study { study: Study::Compression(_) } => ("study compression", field),
         Command::Study { .. } => return None,
         Command::Export(_) => ("export", "a later issue (export to RTIViewer and relight)"),

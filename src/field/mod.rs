@@ -24,7 +24,45 @@ pub enum Rule {
     Threshold(f64),
 }
 
+/// Why `--coeffs` / `--threshold` (or `[processing]`) name no rule.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum RuleError {
+    /// K is 0 or more than the grid has cells.
+    #[error("--coeffs {0}: keep between 1 and the grid's cell count")]
+    Coeffs(usize),
+    /// T is not a fraction in (0, 1).
+    #[error("--threshold {0}: a fraction between 0 and 1 (0.002 is 0.2 %)")]
+    Threshold(f64),
+    /// Both were given.
+    #[error("give one of --coeffs K or --threshold T, not both")]
+    Both,
+    /// Neither was given.
+    #[error("give one of --coeffs K or --threshold T")]
+    Neither,
+}
+
+impl std::fmt::Display for Rule {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Rule::Coeffs(k) => write!(f, "{k} coefficients per pixel"),
+            Rule::Threshold(t) => write!(f, "relative L2 error under {} %", t * 100.0),
+        }
+    }
+}
+
 impl Rule {
+    /// The rule of a K or a T, for a grid of `cells` cells.
+    pub fn from_options(coeffs: Option<usize>, threshold: Option<f64>, cells: usize) -> Result<Rule, RuleError> {
+        match (coeffs, threshold) {
+            (Some(k), None) if (1..=cells).contains(&k) => Ok(Rule::Coeffs(k)),
+            (Some(k), None) => Err(RuleError::Coeffs(k)),
+            (None, Some(t)) if t.is_finite() && t > 0.0 && t < 1.0 => Ok(Rule::Threshold(t)),
+            (None, Some(t)) => Err(RuleError::Threshold(t)),
+            (Some(_), Some(_)) => Err(RuleError::Both),
+            (None, None) => Err(RuleError::Neither),
+        }
+    }
+
     /// `coeffs` or `threshold`, and the value, as files and reports name them.
     pub fn describe(&self) -> (&'static str, f64) {
         match *self {

@@ -62,13 +62,6 @@ pub enum Bracketing {
     Adaptive,
 }
 
-/// Reconstruction methods `[processing] method` may name (see `recon/`).
-pub const METHODS: &[&str] = &[
-    "zoh", "linear", "idw", "ptm", "sh5", "sh15", "sh25", "wavelet53", "wavelet97", "mba",
-];
-/// Wavelet bases `[processing] basis` may name (see `wavelet/`).
-pub const BASES: &[&str] = &["haar", "legall53", "cdf97"];
-
 mod raw {
     use super::*;
 
@@ -285,29 +278,11 @@ pub struct Capture {
     pub ambient_limit: f64,
 }
 
-/// How many coefficients each pixel keeps.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Selection {
-    /// The K largest.
-    Coeffs(u32),
-    /// The fewest that keep the relative L2 error under this fraction.
-    Threshold(f64),
-}
-
-impl std::fmt::Display for Selection {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Selection::Coeffs(k) => write!(f, "{k} coefficients per pixel"),
-            Selection::Threshold(t) => write!(f, "relative L2 error under {} %", t * 100.0),
-        }
-    }
-}
-
 #[derive(Debug, Clone)]
 pub struct Processing {
     pub method: String,
     pub basis: String,
-    pub selection: Selection,
+    pub selection: crate::field::Rule,
 }
 
 /// Angular separation under which two sample directions count as the same one.
@@ -619,28 +594,24 @@ fn validate_capture(raw: raw::Capture) -> Result<Capture, Invalid> {
 }
 
 fn validate_processing(raw: raw::Processing) -> Result<Processing, Invalid> {
-    if !METHODS.contains(&raw.method.as_str()) {
-        return Err(Invalid::new("processing.method", format!("{:?}", raw.method), format!("one of {}", METHODS.join(", "))));
+    if crate::recon::parse(&raw.method).is_err() {
+        let names = crate::recon::METHOD_NAMES.join(", ");
+        return Err(Invalid::new("processing.method", format!("{:?}", raw.method), format!("one of {names}")));
     }
-    if !BASES.contains(&raw.basis.as_str()) {
-        return Err(Invalid::new("processing.basis", format!("{:?}", raw.basis), format!("one of {}", BASES.join(", "))));
+    if !crate::wavelet::Kernel::ALL.iter().any(|k| k.name() == raw.basis) {
+        let names: Vec<&str> = crate::wavelet::Kernel::ALL.iter().map(|k| k.name()).collect();
+        return Err(Invalid::new("processing.basis", format!("{:?}", raw.basis), format!("one of {}", names.join(", "))));
     }
-    let selection = match (raw.coeffs, raw.threshold) {
-        (Some(k), None) if (1..=16384).contains(&k) => Selection::Coeffs(k),
-        (Some(k), None) => {
-            return Err(Invalid::new("processing.coeffs", k, "from 1 to 16384 coefficients per pixel"))
+    let cells = crate::sphere::LatLong::RIG.len();
+    let selection = crate::field::Rule::from_options(raw.coeffs.map(|k| k as usize), raw.threshold, cells).map_err(|e| {
+        use crate::field::RuleError;
+        match e {
+            RuleError::Coeffs(k) => Invalid::new("processing.coeffs", k, format!("from 1 to {cells} coefficients per pixel")),
+            RuleError::Threshold(t) => Invalid::new("processing.threshold", t, "a relative L2 error in (0, 1), such as 0.002"),
+            RuleError::Both => Invalid::new("processing.threshold", "both coeffs and threshold", "one of coeffs or threshold"),
+            RuleError::Neither => Invalid::new("processing", "neither coeffs nor threshold", "coeffs = K or threshold = T"),
         }
-        (None, Some(t)) if t.is_finite() && t > 0.0 && t < 1.0 => Selection::Threshold(t),
-        (None, Some(t)) => {
-            return Err(Invalid::new("processing.threshold", t, "a relative L2 error in (0, 1), such as 0.002"))
-        }
-        (Some(_), Some(_)) => {
-            return Err(Invalid::new("processing.threshold", "both coeffs and threshold", "one of coeffs or threshold"))
-        }
-        (None, None) => {
-            return Err(Invalid::new("processing", "neither coeffs nor threshold", "coeffs = K or threshold = T"))
-        }
-    };
+    })?;
     Ok(Processing { method: raw.method, basis: raw.basis, selection })
 }
 
