@@ -114,7 +114,7 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
     let (frames, seconds) = cli::field::relight_frames(&relight)?;
     println!("\nreflectrig relight: a light sliver 11.25° wide turning around the object, {frames} frames, {:.2} ms each", seconds * 1e3);
     println!("the frames: {} (frame_NNNN.exr linear, frame_NNNN.png tone-mapped)", relight.out.display());
-    println!("\nNot built yet: study compression and export.");
+    println!("\nNot built yet: export (to RTIViewer and relight).");
     Ok(ExitCode::SUCCESS)
 }
 
@@ -205,6 +205,11 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Inspect(args) => {
             let sheet = cli::eval::inspect(&args)?;
             println!("contact sheet: {}", sheet.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Study { study: cli::Study::Compression(args) } => {
+            print!("{}", cli::study::compression(&args)?);
+            println!("written to {}: compression.csv, compression.json, h1_vs_coeffs.png, l2_vs_coeffs.png, h1_by_threshold.png, spacetime.png", args.out.display());
             Ok(ExitCode::SUCCESS)
         }
         Command::Status { socket } => client(socket, "GET", "/sessions/current"),

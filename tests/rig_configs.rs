@@ -217,14 +217,10 @@ fn check_config_exits_2_with_line_and_key_for_a_misspelt_key_and_a_negative_expo
 
 #[test]
 fn subcommands_not_built_yet_say_so_and_exit_2() {
-    for cmd in [&["export"][..], &["study", "compression"]] {
-        let mut args = cmd.to_vec();
-        args.extend(["--anything", "x"]);
-        let out = reflectrig(&args);
-        let stderr = String::from_utf8_lossy(&out.stderr);
-        assert_eq!(out.status.code(), Some(2), "{cmd:?}: {stderr}");
-        assert!(stderr.contains("not built yet") && stderr.contains("issue"), "{cmd:?}: {stderr}");
-    }
+    let out = reflectrig(&["export", "--anything", "x"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("not built yet") && stderr.contains("issue"), "{stderr}");
 }
 
 #[test]
@@ -269,6 +265,24 @@ fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
     assert!(out.status.success() && stdout_p.contains("64.0 coefficients per pixel"), "{stdout_p}{}", String::from_utf8_lossy(&out.stderr));
     let out = reflectrig(&["process", dir.path().join("dataset").to_str().unwrap(), "--coeffs", "0", "--out", small.to_str().unwrap()]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--coeffs 0"));
+
+    // The compression study writes its table, JSON rows with the documented keys, and plots.
+    let study = dir.path().join("study");
+    let out = reflectrig(&["study", "compression", dir.path().join("dataset").to_str().unwrap(), "--frames", "8", "--width", "45", "--out", study.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rows: serde_json::Value = serde_json::from_slice(&std::fs::read(study.join("compression.json")).unwrap()).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 30);
+    for r in rows {
+        for key in ["basis", "rule", "value", "l2", "h1", "avg_coeffs", "bytes_per_pixel", "ratio", "relight_seconds"] {
+            assert!(r.get(key).is_some(), "{key} missing in {r}");
+        }
+        // A simulated capture has ground truth.
+        assert!(r["h1_truth"].as_f64().is_some_and(|e| e.is_finite() && e > 0.0), "{r}");
+    }
+    for file in ["compression.csv", "h1_vs_coeffs.png", "l2_vs_coeffs.png", "h1_by_threshold.png", "spacetime.png"] {
+        assert!(study.join(file).is_file(), "{file}");
+    }
 
     // eval as JSON: one object per (method, class) with the documented keys.
     let dataset = dir.path().join("dataset");

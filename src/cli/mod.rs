@@ -132,12 +132,11 @@ pub enum Study {
         every: usize,
     },
     /// Compression: errors, sizes and relighting time per basis and selection rule.
-    Compression(NotBuiltArgs),
+    Compression(study::CompressionArgs),
 }
 
 /// Which issue builds each subcommand that is not built yet.
 pub fn not_built(command: &Command) -> Option<(&'static str, &'static str)> {
-    let field = "issue 6 (compression and relighting)";
     Some(match command {
         Command::Demo { .. }
         | Command::CheckConfig { .. }
@@ -152,7 +151,6 @@ pub fn not_built(command: &Command) -> Option<(&'static str, &'static str)> {
         | Command::Process(_)
         | Command::Relight(_)
         | Command::Inspect(_) => return None,
-        Command::Study { study: Study::Compression(_) } => ("study compression", field),
         Command::Study { .. } => return None,
         Command::Export(_) => ("export", "a later issue (export to RTIViewer and relight)"),
     })

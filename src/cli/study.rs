@@ -10,7 +10,7 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 
 use crate::capture::bracketing::next_exposure;
 use crate::capture::dataset::Manifest;
@@ -100,4 +100,145 @@ pub fn bracketing(config_path: &Path, every: usize) -> Result<String> {
     let _ = writeln!(out, "    adaptive          {:.4} %", 100.0 * (err_adaptive / norm).sqrt());
     let _ = writeln!(out, "    adaptive vs full  {:.4} %", 100.0 * (diff / norm).sqrt());
     Ok(out)
+}
+
+/// `study compression`: the compression study on a dataset, written to `out`
+/// (`compression.csv`, `compression.json`, the plots and the space-time figure); returns
+/// the table to print.
+pub fn compression(args: &CompressionArgs) -> anyhow::Result<String> {
+    use crate::eval::compression::{self, Input, COEFFS, THRESHOLDS};
+    use crate::field::Rule;
+    use crate::recon::tile::for_each_tile;
+    use crate::recon::Target;
+    use crate::relight::Light;
+    use crate::sphere::LatLong;
+
+    let captured = crate::capture::read::Captured::open(&args.dataset)?;
+    let method = crate::recon::parse(&args.method)?;
+    let grid = LatLong::RIG;
+    let pixels = captured.object_pixels();
+    let stack = captured.stack(&pixels)?;
+    tracing::info!("reconstructing {} pixels by {}", pixels.len(), method.name());
+    let (tiles, _) = for_each_tile(method.as_ref(), &stack, &Target::Grid(grid), |range, out| {
+        let lanes = range.len() * 3;
+        (0..range.len())
+            .map(|i| std::array::from_fn::<Vec<f32>, 3, _>(|c| (0..grid.len()).map(|m| out[m * lanes + 3 * i + c]).collect()))
+            .collect::<Vec<_>>()
+    })?;
+    let grids: Vec<[Vec<f32>; 3]> = tiles.into_iter().flatten().collect();
+    let frames = Light::SliverAnimation { frames: args.frames, width_deg: args.width }.frames(&grid)?;
+    // Ground truth when the dataset comes from the simulator: the same slivers, rendered.
+    let sim = reflectrig_sim::config::SimConfig::parse(&captured.manifest.config_toml).ok().flatten();
+    let truth: Option<compression::Video> = sim.map(|sim| {
+        tracing::info!("rendering the ground truth of {} frames", args.frames);
+        let optics = reflectrig_sim::optics::Optics::new(&sim);
+        (0..args.frames)
+            .map(|f| {
+                let lighting = reflectrig_sim::truth::Lighting::Sliver { azimuth_deg: f as f64 * 360.0 / args.frames as f64, width_deg: args.width };
+                reflectrig_sim::truth::render(&optics, &lighting)
+            })
+            .collect()
+    });
+    if truth.is_none() {
+        tracing::warn!("{}: not a simulated capture, so no ground truth; only the compression's own errors", args.dataset.display());
+    }
+    let input = Input { width: captured.width, height: captured.height, pixels: &pixels, grids: &grids, grid, frames: &frames, truth: truth.as_ref() };
+    tracing::info!("compressing and relighting: 3 bases × {} rules", COEFFS.len() + THRESHOLDS.len());
+    let shown_rule = Rule::Coeffs(256);
+    let (rows, shown, reference) = compression::study(&input, shown_rule);
+
+    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    let mut csv = String::from("basis,rule,value,l2,h1,l2_truth,h1_truth,avg_coeffs,bytes_per_pixel,ratio,relight_seconds\n");
+    for r in &rows {
+        csv += &format!(
+            "{},{},{},{},{},{},{},{},{},{},{}\n",
+            r.basis, r.rule, r.value, r.l2, r.h1, r.l2_truth, r.h1_truth, r.avg_coeffs, r.bytes_per_pixel, r.ratio, r.relight_seconds
+        );
+    }
+    std::fs::write(args.out.join("compression.csv"), csv)?;
+    std::fs::write(args.out.join("compression.json"), serde_json::to_string_pretty(&rows)? + "\n")?;
+    let series = |rule: &str, pick: &dyn Fn(&compression::Row) -> f64| -> Vec<(String, Vec<f64>)> {
+        crate::wavelet::Kernel::ALL
+            .iter()
+            .map(|k| (k.name().to_string(), rows.iter().filter(|r| r.basis == k.name() && r.rule == rule).map(pick).collect()))
+            .collect()
+    };
+    let xs: Vec<f64> = COEFFS.iter().map(|&k| k as f64).collect();
+    let chart = |e: String| anyhow::anyhow!(e);
+    crate::eval::chart::lines(&args.out.join("h1_vs_coeffs.png"), "H1 error of the relit sliver, vs K", "coefficients per pixel", &xs, &series("coeffs", &|r| r.h1)).map_err(chart)?;
+    crate::eval::chart::lines(&args.out.join("l2_vs_coeffs.png"), "L2 error of the relit sliver, vs K", "coefficients per pixel", &xs, &series("coeffs", &|r| r.l2)).map_err(chart)?;
+    let groups: Vec<String> = THRESHOLDS.iter().map(|t| format!("{}%", t * 100.0)).collect();
+    let names: Vec<String> = crate::wavelet::Kernel::ALL.iter().map(|k| k.name().to_string()).collect();
+    let values: Vec<Vec<f64>> = THRESHOLDS
+        .iter()
+        .map(|&t| names.iter().map(|b| rows.iter().find(|r| &r.basis == b && r.rule == "threshold" && r.value == t).map_or(f64::NAN, |r| r.h1)).collect())
+        .collect();
+    crate::eval::chart::grouped_bars(&args.out.join("h1_by_threshold.png"), "H1 error by threshold", &groups, &names, &values).map_err(chart)?;
+    let mut columns = Vec::new();
+    if let Some(t) = &truth {
+        columns.push(("truth".to_string(), t.clone()));
+    }
+    columns.push(("uncompressed".to_string(), reference));
+    columns.extend(shown.into_iter().map(|(k, v)| (format!("{} k=256", k.name()), v)));
+    spacetime(&args.out.join("spacetime.png"), captured.width, captured.height, &columns)?;
+
+    let mut s = format!("{:<9} {:<9} {:>7} {:>8} {:>8} {:>9} {:>9} {:>8} {:>7} {:>7} {:>9}\n", "basis", "rule", "value", "l2", "h1", "l2 truth", "h1 truth", "coeffs", "B/px", "ratio", "relight s");
+    for r in &rows {
+        let value = if r.rule == "threshold" { format!("{}%", r.value * 100.0) } else { format!("{}", r.value) };
+        s += &format!(
+            "{:<9} {:<9} {:>7} {:>7.3}% {:>7.3}% {:>8.3}% {:>8.3}% {:>8.1} {:>7.0} {:>7.1} {:>9.5}\n",
+            r.basis, r.rule, value, r.l2 * 100.0, r.h1 * 100.0, r.l2_truth * 100.0, r.h1_truth * 100.0, r.avg_coeffs, r.bytes_per_pixel, r.ratio, r.relight_seconds
+        );
+    }
+    Ok(s)
+}
+
+/// The space-time images of the middle column (figure 12): for each video, the column over
+/// the frames (time to the right), side by side, each scaled to its own 99th percentile.
+fn spacetime(path: &std::path::Path, width: usize, height: usize, columns: &[(String, crate::eval::compression::Video)]) -> anyhow::Result<()> {
+    use crate::eval::chart::{text, text_width};
+    let x = width / 2;
+    let frames = columns.first().map_or(0, |c| c.1.len());
+    let (sx, sy) = (6usize, 4usize);
+    let (cell_w, cell_h, pad, head) = (frames * sx, height * sy, 12usize, 20usize);
+    let total_w = columns.len() * (cell_w.max(110) + pad) + pad;
+    let mut img = image::RgbImage::from_pixel(total_w as u32, (cell_h + head + pad) as u32, image::Rgb([255, 255, 255]));
+    // One exposure for all: the reference's 99th percentile.
+    let mut lum: Vec<f32> = columns[0].1.iter().flat_map(|f| (0..height).map(move |y| f[y * width + x].iter().sum::<f32>() / 3.0)).collect();
+    lum.sort_by(f32::total_cmp);
+    let white = lum.get(lum.len() * 99 / 100).copied().filter(|v| *v > 0.0).unwrap_or(1.0);
+    for (k, (name, video)) in columns.iter().enumerate() {
+        let x0 = pad + k * (cell_w.max(110) + pad);
+        text(&mut img, x0 as i64 + (cell_w as i64 - text_width(name, 1)) / 2, 6, name, 1, image::Rgb([0, 0, 0]));
+        for (f, frame) in video.iter().enumerate() {
+            for y in 0..height {
+                let v = frame[y * width + x].map(|c| {
+                    let t = (c / white).clamp(0.0, 1.0);
+                    (t.powf(1.0 / 2.2) * 255.0) as u8
+                });
+                for dy in 0..sy {
+                    for dx in 0..sx {
+                        img.put_pixel((x0 + f * sx + dx) as u32, (head + y * sy + dy) as u32, image::Rgb(v));
+                    }
+                }
+            }
+        }
+    }
+    img.save_with_format(path, image::ImageFormat::Png).with_context(|| format!("cannot write {}", path.display()))
+}
+
+#[derive(Debug, clap::Args)]
+pub struct CompressionArgs {
+    pub dataset: std::path::PathBuf,
+    /// The reconstruction to compress (as for eval).
+    #[arg(long, default_value = "mba")]
+    pub method: String,
+    /// Frames of the rotating sliver.
+    #[arg(long, default_value_t = 32)]
+    pub frames: usize,
+    /// The sliver's width in degrees.
+    #[arg(long, default_value_t = 11.25)]
+    pub width: f64,
+    #[arg(long)]
+    pub out: std::path::PathBuf,
 }

@@ -150,6 +150,53 @@ fn trim(v: f64) -> String {
     s.trim_end_matches('0').trim_end_matches('.').to_string()
 }
 
+/// A line chart of percentages against x on a log₂ axis (the paper's figures 9 and 10):
+/// one line per series, a dot at each point.
+pub fn lines(path: &Path, title: &str, x_label: &str, xs: &[f64], series: &[(String, Vec<f64>)]) -> Result<(), String> {
+    let (left, top, right, bottom, width, height) = (70i64, 50i64, 150i64, 50i64, 640i64, 360i64);
+    let (plot_w, plot_h) = (width - left - right, height - top - bottom);
+    let mut img = RgbImage::from_pixel(width as u32, height as u32, Rgb([255, 255, 255]));
+    let (black, grey) = (Rgb([0, 0, 0]), Rgb([200, 200, 200]));
+    let max = series.iter().flat_map(|s| s.1.iter()).copied().filter(|v| v.is_finite()).fold(0.0, f64::max);
+    let top_pct = nice_ceiling(max * 100.0);
+    let (lx0, lx1) = (xs.iter().copied().fold(f64::INFINITY, f64::min).log2(), xs.iter().copied().fold(0.0, f64::max).log2());
+    let x_at = |x: f64| left + ((x.log2() - lx0) / (lx1 - lx0).max(1e-9) * plot_w as f64) as i64;
+    let y_at = |v: f64| top + plot_h - ((v * 100.0 / top_pct).clamp(0.0, 1.0) * plot_h as f64) as i64;
+    text(&mut img, left, 14, title, 2, black);
+    for tick in 0..=4 {
+        let v = top_pct * tick as f64 / 4.0;
+        let y = top + plot_h - (plot_h as f64 * tick as f64 / 4.0) as i64;
+        fill(&mut img, left, y, plot_w, 1, grey);
+        let label = format!("{}%", trim(v));
+        text(&mut img, left - 6 - text_width(&label, 1), y - 3, &label, 1, black);
+    }
+    for &x in xs {
+        let label = trim(x);
+        text(&mut img, x_at(x) - text_width(&label, 1) / 2, top + plot_h + 8, &label, 1, black);
+    }
+    text(&mut img, left + plot_w / 2 - text_width(x_label, 1) / 2, top + plot_h + 24, x_label, 1, black);
+    for (s, (name, ys)) in series.iter().enumerate() {
+        let c = Rgb(PALETTE[s % PALETTE.len()]);
+        let points: Vec<(i64, i64)> = xs.iter().zip(ys).filter(|(_, y)| y.is_finite()).map(|(&x, &y)| (x_at(x), y_at(y))).collect();
+        for w in points.windows(2) {
+            let steps = (w[1].0 - w[0].0).abs().max((w[1].1 - w[0].1).abs()).max(1);
+            for k in 0..=steps {
+                let x = w[0].0 + (w[1].0 - w[0].0) * k / steps;
+                let y = w[0].1 + (w[1].1 - w[0].1) * k / steps;
+                fill(&mut img, x - 1, y - 1, 2, 2, c);
+            }
+        }
+        for &(x, y) in &points {
+            fill(&mut img, x - 3, y - 3, 6, 6, c);
+        }
+        let ly = top + 10 + s as i64 * 18;
+        fill(&mut img, width - right + 10, ly, 10, 10, c);
+        text(&mut img, width - right + 26, ly + 1, name, 1, black);
+    }
+    fill(&mut img, left, top + plot_h, plot_w, 1, black);
+    img.save_with_format(path, image::ImageFormat::Png).map_err(|e| format!("cannot write {}: {e}", path.display()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

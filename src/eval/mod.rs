@@ -3,5 +3,6 @@
 //! reconstructed functions of single pixels that `inspect` draws.
 
 pub mod chart;
+pub mod compression;
 pub mod e_avg;
 pub mod inspect;

@@ -79,6 +79,13 @@ pub struct Sparse {
     pub values: Vec<f32>,
 }
 
+/// A pixel's coefficients by contribution: indices, largest first, and their squared
+/// contributions in the same order.
+pub struct Ranking {
+    pub order: Vec<usize>,
+    pub energy: Vec<f64>,
+}
+
 /// Turns R on the grid into kept wavelet coefficients.
 pub struct Compressor {
     pub kernel: Kernel,
@@ -92,6 +99,11 @@ impl Compressor {
         Compressor { kernel, grid, rule, norms: grid::synthesis_norms(kernel, &grid) }
     }
 
+    /// The same transform with another rule (the norms are not computed again).
+    pub fn with_rule(&self, rule: Rule) -> Compressor {
+        Compressor { kernel: self.kernel, grid: self.grid, rule, norms: self.norms.clone() }
+    }
+
     /// The full coefficients of R given per channel (`rgb[c]` on the grid, row-major).
     pub fn transform(&self, mut rgb: [Vec<f32>; 3]) -> [Vec<f32>; 3] {
         for ch in &mut rgb {
@@ -100,8 +112,9 @@ impl Compressor {
         rgb
     }
 
-    /// Selects from full coefficients.
-    pub fn select(&self, coeffs: &[Vec<f32>; 3]) -> Sparse {
+    /// The coefficients that carry anything, largest contribution first, with the squared
+    /// contributions: what every rule selects from.
+    pub fn rank(&self, coeffs: &[Vec<f32>; 3]) -> Ranking {
         let n = self.grid.len();
         let weight: Vec<f64> = (0..n)
             .map(|i| {
@@ -115,16 +128,28 @@ impl Compressor {
             .collect();
         let mut order: Vec<usize> = (0..n).filter(|&i| weight[i] > 0.0).collect();
         order.sort_by(|&a, &b| weight[b].total_cmp(&weight[a]).then(a.cmp(&b)));
-        let keep = match self.rule {
+        let energy = order.iter().map(|&i| weight[i]).collect();
+        Ranking { order, energy }
+    }
+
+    /// Selects from full coefficients by this compressor's rule.
+    pub fn select(&self, coeffs: &[Vec<f32>; 3]) -> Sparse {
+        self.select_ranked(coeffs, &self.rank(coeffs), self.rule)
+    }
+
+    /// Selects by `rule` from coefficients already ranked.
+    pub fn select_ranked(&self, coeffs: &[Vec<f32>; 3], ranking: &Ranking, rule: Rule) -> Sparse {
+        let Ranking { order, energy } = ranking;
+        let keep = match rule {
             Rule::Coeffs(k) => k.min(order.len()),
             Rule::Threshold(t) => {
-                let total: f64 = order.iter().map(|&i| weight[i]).sum();
+                let total: f64 = energy.iter().sum();
                 let allowed = t * t * total;
                 // Drop from the smallest up while the dropped energy stays allowed.
                 let mut dropped = 0.0;
                 let mut keep = order.len();
-                while keep > 0 && dropped + weight[order[keep - 1]] <= allowed {
-                    dropped += weight[order[keep - 1]];
+                while keep > 0 && dropped + energy[keep - 1] <= allowed {
+                    dropped += energy[keep - 1];
                     keep -= 1;
                 }
                 keep

@@ -1,0 +1,206 @@
+//! The compression study (paper §5.2, figures 9, 10 and 12): for each wavelet basis and
+//! selection rule, how far the relit images of a rotating light sliver move from the
+//! uncompressed reconstruction's (the compression's own error) and from the simulator's
+//! ground truth, beside the coefficients, bytes and relighting time it costs.
+//!
+//! Errors are over the space-time images: every column of the relit image over the
+//! frames (figure 12). Relative L2, and relative Sobolev H1, which adds the differences
+//! down the column and from frame to frame (periodic), so that flicker under the moving
+//! light counts.
+
+use std::time::Instant;
+
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::field::{Compressor, Field, Rule};
+use crate::relight::{project, relight};
+use crate::sphere::LatLong;
+use crate::wavelet::Kernel;
+
+/// A relit video: frames × (width · height) RGB.
+pub type Video = Vec<Vec<[f32; 3]>>;
+
+/// The K values and thresholds of the study.
+pub const COEFFS: [usize; 6] = [64, 128, 256, 512, 1024, 4096];
+pub const THRESHOLDS: [f64; 4] = [0.001, 0.002, 0.005, 0.01];
+
+/// One line of the study.
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    pub basis: String,
+    pub rule: String,
+    pub value: f64,
+    /// Against the uncompressed reconstruction.
+    pub l2: f64,
+    pub h1: f64,
+    /// Against the simulator's ground truth (NaN without one).
+    pub l2_truth: f64,
+    pub h1_truth: f64,
+    pub avg_coeffs: f64,
+    /// Of an f16 field file, per object pixel.
+    pub bytes_per_pixel: f64,
+    /// The f32 grid's size (16384 × 3 × 4 bytes) over `bytes_per_pixel`.
+    pub ratio: f64,
+    /// Mean time to relight one frame.
+    pub relight_seconds: f64,
+}
+
+/// Relative L2 and H1 errors of `video` against `reference`, over space-time images.
+pub fn errors(video: &Video, reference: &Video, width: usize, height: usize) -> (f64, f64) {
+    let frames = reference.len();
+    let at = |v: &Video, f: usize, x: usize, y: usize| v[f][y * width + x];
+    let (mut e0, mut r0, mut e1, mut r1) = (0f64, 0f64, 0f64, 0f64);
+    for f in 0..frames {
+        let next = (f + 1) % frames;
+        for y in 0..height {
+            for x in 0..width {
+                let (a, r) = (at(video, f, x, y), at(reference, f, x, y));
+                for c in 0..3 {
+                    let e = f64::from(a[c]) - f64::from(r[c]);
+                    e0 += e * e;
+                    r0 += f64::from(r[c]).powi(2);
+                    let mut grad = |a2: [f32; 3], r2: [f32; 3]| {
+                        let de = (f64::from(a2[c]) - f64::from(r2[c])) - e;
+                        let dr = f64::from(r2[c]) - f64::from(r[c]);
+                        e1 += de * de;
+                        r1 += dr * dr;
+                    };
+                    if y + 1 < height {
+                        grad(at(video, f, x, y + 1), at(reference, f, x, y + 1));
+                    }
+                    if frames > 1 {
+                        grad(at(video, next, x, y), at(reference, next, x, y));
+                    }
+                }
+            }
+        }
+    }
+    let ratio = |n: f64, d: f64| if d > 0.0 { (n / d).sqrt() } else if n == 0.0 { 0.0 } else { f64::INFINITY };
+    (ratio(e0, r0), ratio(e0 + e1, r0 + r1))
+}
+
+/// What the study needs: the reconstructed R of the object pixels on the grid, and the
+/// lighting frames.
+pub struct Input<'a> {
+    pub width: usize,
+    pub height: usize,
+    /// Image index of each object pixel.
+    pub pixels: &'a [usize],
+    /// R per object pixel, per channel, on `grid`.
+    pub grids: &'a [[Vec<f32>; 3]],
+    pub grid: LatLong,
+    /// Radiance of each frame on the grid.
+    pub frames: &'a [[Vec<f64>; 3]],
+    pub truth: Option<&'a Video>,
+}
+
+fn video_of(input: &Input, per_pixel: impl Fn(usize, usize) -> [f32; 3]) -> Video {
+    (0..input.frames.len())
+        .map(|f| {
+            let mut img = vec![[0f32; 3]; input.width * input.height];
+            for (k, &p) in input.pixels.iter().enumerate() {
+                img[p] = per_pixel(f, k);
+            }
+            img
+        })
+        .collect()
+}
+
+/// The uncompressed reconstruction relit: the grid inner product of R and each frame.
+pub fn uncompressed(input: &Input) -> Video {
+    let g = &input.grid;
+    // Each frame's lit cells, with radiance × solid angle.
+    let lit: Vec<Vec<(usize, [f64; 3])>> = input
+        .frames
+        .iter()
+        .map(|l| {
+            (0..g.len())
+                .filter(|&i| l.iter().any(|c| c[i] != 0.0))
+                .map(|i| (i, std::array::from_fn(|c| l[c][i] * g.solid_angle(i / g.cols))))
+                .collect()
+        })
+        .collect();
+    video_of(input, |f, k| {
+        let mut acc = [0f64; 3];
+        for &(i, w) in &lit[f] {
+            for c in 0..3 {
+                acc[c] += f64::from(input.grids[k][c][i]) * w[c];
+            }
+        }
+        acc.map(|v| v as f32)
+    })
+}
+
+/// Every basis × rule of the study; also hands back each basis's video at `keep` (for the
+/// space-time figure).
+pub fn study(input: &Input, keep: Rule) -> (Vec<Row>, Vec<(Kernel, Video)>, Video) {
+    let reference = uncompressed(input);
+    let rules: Vec<Rule> = COEFFS.iter().map(|&k| Rule::Coeffs(k)).chain(THRESHOLDS.iter().map(|&t| Rule::Threshold(t))).collect();
+    let mut rows = Vec::new();
+    let mut shown = Vec::new();
+    for kernel in Kernel::ALL {
+        let compressor = Compressor::new(kernel, input.grid, Rule::Coeffs(1));
+        let ranked: Vec<([Vec<f32>; 3], crate::field::Ranking)> = input
+            .grids
+            .par_iter()
+            .map(|r| {
+                let c = compressor.transform(r.clone());
+                let rank = compressor.rank(&c);
+                (c, rank)
+            })
+            .collect();
+        let lights: Vec<[Vec<f32>; 3]> = input.frames.iter().map(|l| project(kernel, &input.grid, l)).collect();
+        for &rule in &rules {
+            let mut field = Field { width: input.pixels.len(), height: 1, ..Field::default() };
+            for kept in ranked.par_iter().map(|(coeffs, rank)| compressor.select_ranked(coeffs, rank, rule)).collect::<Vec<_>>() {
+                field.push(&kept);
+            }
+            let t = Instant::now();
+            let relit: Vec<Vec<[f32; 3]>> = lights.iter().map(|l| relight(&field, l)).collect();
+            let relight_seconds = t.elapsed().as_secs_f64() / lights.len().max(1) as f64;
+            let video = video_of(input, |f, k| relit[f][k]);
+            let (l2, h1) = errors(&video, &reference, input.width, input.height);
+            let (l2_truth, h1_truth) = input.truth.map_or((f64::NAN, f64::NAN), |t| errors(&video, t, input.width, input.height));
+            let avg = field.average_coefficients();
+            // f16 file: a u16 count, then per coefficient a u16 index and three f16 values.
+            let bytes = 2.0 + avg * 8.0;
+            let (name, value) = rule.describe();
+            rows.push(Row {
+                basis: kernel.name().into(),
+                rule: name.into(),
+                value,
+                l2,
+                h1,
+                l2_truth,
+                h1_truth,
+                avg_coeffs: avg,
+                bytes_per_pixel: bytes,
+                ratio: (input.grid.len() * 12) as f64 / bytes,
+                relight_seconds,
+            });
+            if rule == keep {
+                shown.push((kernel, video));
+            }
+        }
+    }
+    (rows, shown, reference)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn identical_videos_have_no_error_and_flicker_counts_in_h1_only_beyond_l2() {
+        let v: Video = (0..4).map(|f| (0..6).map(|p| [f as f32 + p as f32, 1.0, 2.0]).collect()).collect();
+        assert_eq!(errors(&v, &v, 2, 3), (0.0, 0.0));
+        // Alternating frames: the same L2 error per frame, but H1 sees the flicker.
+        let flicker: Video = v.iter().enumerate().map(|(f, img)| img.iter().map(|p| p.map(|c| c * if f % 2 == 0 { 1.1 } else { 0.9 })).collect()).collect();
+        let steady: Video = v.iter().map(|img| img.iter().map(|p| p.map(|c| c * 1.1)).collect()).collect();
+        let (l2f, h1f) = errors(&flicker, &v, 2, 3);
+        let (l2s, h1s) = errors(&steady, &v, 2, 3);
+        assert!((l2f - l2s).abs() < 1e-6);
+        assert!(h1f > h1s, "flicker {h1f} vs steady {h1s}");
+    }
+}

@@ -1,0 +1,58 @@
+//! The compression study on the simulator's `spheres` scene, from exact reflectance
+//! samples reconstructed by MBA: the errors fall as K grows, and at 256 coefficients
+//! Haar's H1 error exceeds both 5/3's and 9/7's (paper §5.2).
+
+use reflectrig::eval::compression::{study, Input, COEFFS};
+use reflectrig::field::Rule;
+use reflectrig::recon::tile::{for_each_tile, SampleStack};
+use reflectrig::recon::Target;
+use reflectrig::relight::Light;
+use reflectrig::rig::DirectionSet;
+use reflectrig::sphere::LatLong;
+use reflectrig_sim::config::SimConfig;
+use reflectrig_sim::optics::Optics;
+
+const SIM_SMALL: &str = include_str!("../rig-configs/sim-small.toml");
+
+#[test]
+fn errors_fall_with_k_and_haar_flickers_most_at_256_coefficients() {
+    let config = SimConfig::parse(SIM_SMALL).unwrap().unwrap();
+    let optics = Optics::new(&config);
+    let pixels: Vec<usize> = (0..optics.pixels()).filter(|&p| optics.view.classes[p].grey() != 0).collect();
+    let directions = DirectionSet::nominal(32, 40).directions().to_vec();
+    let mut values = Vec::new();
+    for &d in &directions {
+        for &p in &pixels {
+            values.extend(optics.reflectance(p, d).map(|v| v as f32));
+        }
+    }
+    let n = directions.len() * pixels.len();
+    let stack = SampleStack { directions, pixels: pixels.len(), values, valid: vec![true; n] };
+    let grid = LatLong::RIG;
+    let mba = reflectrig::recon::parse("mba").unwrap();
+    let (tiles, _) = for_each_tile(mba.as_ref(), &stack, &Target::Grid(grid), |range, out| {
+        let lanes = range.len() * 3;
+        (0..range.len()).map(|i| std::array::from_fn::<Vec<f32>, 3, _>(|c| (0..grid.len()).map(|m| out[m * lanes + 3 * i + c]).collect())).collect::<Vec<_>>()
+    })
+    .unwrap();
+    let grids: Vec<[Vec<f32>; 3]> = tiles.into_iter().flatten().collect();
+    let frames = Light::SliverAnimation { frames: 32, width_deg: 11.25 }.frames(&grid).unwrap();
+    let input = Input { width: config.width as usize, height: config.height as usize, pixels: &pixels, grids: &grids, grid, frames: &frames, truth: None };
+    let (rows, shown, _) = study(&input, Rule::Coeffs(256));
+    assert_eq!(rows.len(), 30);
+    assert_eq!(shown.len(), 3);
+    let table: Vec<String> = rows.iter().map(|r| format!("{} {} {}: l2 {:.3}% h1 {:.3}%", r.basis, r.rule, r.value, r.l2 * 100.0, r.h1 * 100.0)).collect();
+    let table = table.join("\n");
+    for basis in ["haar", "legall53", "cdf97"] {
+        let l2: Vec<f64> = COEFFS.iter().map(|&k| rows.iter().find(|r| r.basis == basis && r.rule == "coeffs" && r.value == k as f64).unwrap().l2).collect();
+        for w in l2.windows(2) {
+            assert!(w[1] < w[0], "{basis}: L2 by K {l2:?}\n{table}");
+        }
+    }
+    let h1 = |basis: &str| rows.iter().find(|r| r.basis == basis && r.rule == "coeffs" && r.value == 256.0).unwrap().h1;
+    assert!(h1("haar") > h1("legall53") && h1("haar") > h1("cdf97"), "at 256 coefficients:\n{table}");
+    for r in &rows {
+        assert!(r.l2.is_finite() && r.h1.is_finite() && r.l2_truth.is_nan(), "{r:?}");
+        assert!(r.ratio > 1.0 && r.bytes_per_pixel > 0.0, "{r:?}");
+    }
+}
