@@ -150,9 +150,12 @@ pub fn study(input: &Input, keep: Rule) -> (Vec<Row>, Vec<(Kernel, Video)>, Vide
                 (c, rank)
             })
             .collect();
+        let largest = ranked.iter().flat_map(|(c, _)| c.iter().flatten()).fold(0f32, |m, v| m.max(v.abs()));
+        let precision = if largest <= crate::field::file::F16_MAX { crate::field::file::Precision::F16 } else { crate::field::file::Precision::F32 };
         let lights: Vec<[Vec<f32>; 3]> = input.frames.iter().map(|l| project(kernel, &input.grid, l)).collect();
         for &rule in &rules {
-            let mut field = Field { width: input.pixels.len(), height: 1, ..Field::default() };
+            // f16 values, as the field file stores them by default, unless they do not fit.
+            let mut field = Field::new(input.pixels.len(), 1, precision);
             for kept in ranked.par_iter().map(|(coeffs, rank)| compressor.select_ranked(coeffs, rank, rule)).collect::<Vec<_>>() {
                 field.push(&kept);
             }

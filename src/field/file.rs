@@ -28,6 +28,8 @@ use super::{Field, Sparse};
 const MAGIC: &[u8; 8] = b"RRFIELD\0";
 const VERSION: u32 = 1;
 const TABLE_ENTRY: usize = 24;
+/// The largest finite f16.
+pub const F16_MAX: f32 = 65504.0;
 
 /// Value precision in the file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -139,6 +141,12 @@ impl Writer {
             }
             for &v in &p.values {
                 match self.header.precision {
+                    Precision::F16 if !(v.abs() <= F16_MAX) => {
+                        return Err(FieldError::Invalid {
+                            path: self.path.clone(),
+                            what: format!("a coefficient of {v} is beyond f16's range (±{F16_MAX}); write the field with --precision f32"),
+                        })
+                    }
                     Precision::F16 => bytes.extend_from_slice(&half::f16::from_f32(v).to_le_bytes()),
                     Precision::F32 => bytes.extend_from_slice(&v.to_le_bytes()),
                 }
@@ -291,7 +299,7 @@ impl Reader {
 
     /// The whole field in memory.
     pub fn read_all(&mut self) -> Result<Field, FieldError> {
-        let mut field = Field { width: self.header.width, height: self.header.height, ..Field::default() };
+        let mut field = Field::new(self.header.width, self.header.height, self.header.precision);
         for t in 0..self.tiles() {
             for p in self.tile(t)? {
                 field.push(&p);
@@ -353,6 +361,17 @@ mod tests {
             assert_eq!(field.pixels(), 15);
             assert_eq!(field.indices.len(), pixels().iter().map(|p| p.indices.len()).sum::<usize>());
         }
+    }
+
+    #[test]
+    fn an_f16_file_refuses_a_value_beyond_f16_instead_of_storing_infinity() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("f.field");
+        let mut w = Writer::create(&path, Header { width: 1, height: 1, tile_pixels: 1, ..header(Precision::F16) }).unwrap();
+        let e = w.tile(&[Sparse { indices: vec![0], values: vec![1.0, 7e4, 0.0] }]).unwrap_err().to_string();
+        assert!(e.contains("--precision f32"), "{e}");
+        drop(w);
+        assert!(!path.exists(), "nothing is left under the file's name");
     }
 
     #[test]

@@ -183,25 +183,41 @@ impl Compressor {
     }
 }
 
+/// Kept coefficient values in memory, RGB interleaved: f16 (as files store them by
+/// default; half the memory traffic of relighting) or f32.
+#[derive(Debug, Clone)]
+pub enum Values {
+    F16(Vec<half::f16>),
+    F32(Vec<f32>),
+}
+
 /// A whole field in memory, as relighting reads it: per pixel, a run of kept coefficients.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct Field {
     pub width: usize,
     pub height: usize,
     /// `offsets[p]..offsets[p+1]` are pixel p's entries.
     pub offsets: Vec<usize>,
     pub indices: Vec<u16>,
-    /// RGB interleaved, three per entry.
-    pub values: Vec<f32>,
+    /// Three per entry.
+    pub values: Values,
 }
 
 impl Field {
+    pub fn new(width: usize, height: usize, precision: file::Precision) -> Field {
+        let values = match precision {
+            file::Precision::F16 => Values::F16(Vec::new()),
+            file::Precision::F32 => Values::F32(Vec::new()),
+        };
+        Field { width, height, offsets: vec![0], indices: Vec::new(), values }
+    }
+
     pub fn push(&mut self, pixel: &Sparse) {
-        if self.offsets.is_empty() {
-            self.offsets.push(0);
-        }
         self.indices.extend_from_slice(&pixel.indices);
-        self.values.extend_from_slice(&pixel.values);
+        match &mut self.values {
+            Values::F16(v) => v.extend(pixel.values.iter().map(|&x| half::f16::from_f32(x))),
+            Values::F32(v) => v.extend_from_slice(&pixel.values),
+        }
         self.offsets.push(self.indices.len());
     }
 

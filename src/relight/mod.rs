@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use rayon::prelude::*;
 use reflectrig_sim::truth::{in_sliver, EnvMap};
 
-use crate::field::Field;
+use crate::field::{Field, Values};
 use crate::sphere::LatLong;
 use crate::wavelet::{grid, Kernel};
 
@@ -137,23 +137,42 @@ pub fn project(kernel: Kernel, grid: &LatLong, radiance: &[Vec<f64>; 3]) -> [Vec
     })
 }
 
+/// Pixels per parallel task of relighting.
+const CHUNK: usize = 4096;
+
 /// The relit image (RGB per pixel, row-major): Σ rᵢ lᵢ for every pixel of the field.
+/// f16 values are widened a pixel at a time into a buffer that stays in L1 (F16C where
+/// the CPU has it), so memory is read once, at half the bytes of f32.
 pub fn relight(field: &Field, light: &[Vec<f32>; 3]) -> Vec<[f32; 3]> {
-    (0..field.pixels())
-        .into_par_iter()
-        .with_min_len(1024)
-        .map(|p| {
-            let mut acc = [0f32; 3];
-            for k in field.offsets[p]..field.offsets[p + 1] {
-                let i = field.indices[k] as usize;
-                let v = &field.values[3 * k..3 * k + 3];
-                acc[0] += v[0] * light[0][i];
-                acc[1] += v[1] * light[1][i];
-                acc[2] += v[2] * light[2][i];
-            }
-            acc
-        })
-        .collect()
+    use half::slice::HalfFloatSliceExt;
+    let dot = |indices: &[u16], values: &[f32]| -> [f32; 3] {
+        let mut acc = [0f32; 3];
+        for (&index, v) in indices.iter().zip(values.chunks_exact(3)) {
+            let i = index as usize;
+            acc[0] += v[0] * light[0][i];
+            acc[1] += v[1] * light[1][i];
+            acc[2] += v[2] * light[2][i];
+        }
+        acc
+    };
+    let mut out = vec![[0f32; 3]; field.pixels()];
+    out.par_chunks_mut(CHUNK).enumerate().for_each(|(chunk, pixels)| {
+        let mut widened: Vec<f32> = Vec::new();
+        for (i, px) in pixels.iter_mut().enumerate() {
+            let p = chunk * CHUNK + i;
+            let (a, b) = (field.offsets[p], field.offsets[p + 1]);
+            let indices = &field.indices[a..b];
+            *px = match &field.values {
+                Values::F32(v) => dot(indices, &v[3 * a..3 * b]),
+                Values::F16(v) => {
+                    widened.resize(3 * (b - a), 0.0);
+                    v[3 * a..3 * b].convert_to_f32_slice(&mut widened);
+                    dot(indices, &widened)
+                }
+            };
+        }
+    });
+    out
 }
 
 #[cfg(test)]
@@ -163,7 +182,7 @@ mod tests {
 
     fn field_of(pixels: &[[Vec<f32>; 3]], kernel: Kernel, rule: Rule) -> Field {
         let c = Compressor::new(kernel, LatLong::RIG, rule);
-        let mut f = Field { width: pixels.len(), height: 1, ..Field::default() };
+        let mut f = Field::new(pixels.len(), 1, crate::field::file::Precision::F32);
         for p in pixels {
             f.push(&c.compress(p.clone()));
         }
@@ -184,6 +203,27 @@ mod tests {
             let field = field_of(&[[r.clone(), r.clone(), r.clone()]], kernel, Rule::Coeffs(grid.len()));
             let got = relight(&field, &project(kernel, &grid, &light))[0][0];
             assert!((f64::from(got) / want - 1.0).abs() < 1e-5, "{kernel:?}: {got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn an_f16_field_relights_as_its_f32_twin_within_f16_rounding() {
+        let grid = LatLong::RIG;
+        let r = function(&grid, |d| 0.3 * d[2] + (8.0 * (d[0] - 0.4)).exp().recip().min(2.0));
+        let c = Compressor::new(Kernel::Cdf97, grid, Rule::Coeffs(512));
+        let light = project(Kernel::Cdf97, &grid, &Light::Sliver { azimuth_deg: 10.0, width_deg: 40.0 }.frames(&grid).unwrap()[0]);
+        let mut images = Vec::new();
+        for precision in [crate::field::file::Precision::F32, crate::field::file::Precision::F16] {
+            // More pixels than one relighting chunk, so that chunk boundaries are crossed.
+            let mut f = Field::new(5000, 1, precision);
+            let s = c.compress([r.clone(), r.clone(), r.clone()]);
+            for _ in 0..5000 {
+                f.push(&s);
+            }
+            images.push(relight(&f, &light));
+        }
+        for (a, b) in images[0].iter().zip(&images[1]) {
+            assert!((a[0] - b[0]).abs() <= 2e-3 * a[0].abs(), "{a:?} vs {b:?}");
         }
     }
 
