@@ -156,3 +156,87 @@ impl Captured {
         Ok(stack)
     }
 }
+
+/// A dataset's samples rearranged on disk tile by tile (a tile: the object pixels of a run
+/// of image pixels), so that processing reads each tile's samples in one piece and holds
+/// one tile at a time, whatever the image size. Built in one pass over the sample files;
+/// the temporary file goes away with the store.
+pub struct TileStore {
+    file: tempfile::NamedTempFile,
+    directions: Vec<[f64; 3]>,
+    /// `bounds[t]..bounds[t+1]`: tile t's pixels, as indices into `pixels`.
+    bounds: Vec<usize>,
+    pixels: Vec<usize>,
+}
+
+/// Bytes per pixel and sample in the store: f32 RGB and a validity byte.
+const STORED: usize = 13;
+
+impl TileStore {
+    pub fn tiles(&self) -> usize {
+        self.bounds.len() - 1
+    }
+
+    /// Image indices of tile `t`'s pixels.
+    pub fn pixels(&self, t: usize) -> &[usize] {
+        &self.pixels[self.bounds[t]..self.bounds[t + 1]]
+    }
+
+    fn offset(&self, t: usize) -> u64 {
+        (self.bounds[t] * self.directions.len() * STORED) as u64
+    }
+
+    /// The samples of tile `t`, validated.
+    pub fn stack(&self, t: usize) -> Result<SampleStack, ReadError> {
+        use std::os::unix::fs::FileExt;
+        let (n, len) = (self.directions.len(), self.bounds[t + 1] - self.bounds[t]);
+        let mut bytes = vec![0u8; n * len * STORED];
+        self.file.as_file().read_exact_at(&mut bytes, self.offset(t)).map_err(|e| ReadError::Sample { path: self.file.path().to_path_buf(), message: e.to_string() })?;
+        let mut values = Vec::with_capacity(n * len * 3);
+        let mut valid = Vec::with_capacity(n * len);
+        for block in bytes.chunks_exact(len * STORED) {
+            let (v, m) = block.split_at(len * 12);
+            values.extend(v.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])));
+            valid.extend(m.iter().map(|&b| b != 0));
+        }
+        let mut stack = SampleStack { directions: self.directions.clone(), pixels: len, values, valid };
+        stack.validate();
+        Ok(stack)
+    }
+}
+
+impl Captured {
+    /// Rearranges the samples of `pixels` (image indices, ascending) into a [`TileStore`]
+    /// in `dir`, one tile per `tile_pixels` image pixels.
+    pub fn tile_store(&self, pixels: &[usize], tile_pixels: usize, dir: &Path) -> Result<TileStore, ReadError> {
+        use std::os::unix::fs::FileExt;
+        let io = |e: std::io::Error| ReadError::Sample { path: dir.to_path_buf(), message: format!("temporary tile store: {e}") };
+        let file = tempfile::NamedTempFile::new_in(dir).map_err(io)?;
+        let tiles = (self.width * self.height).div_ceil(tile_pixels.max(1));
+        let bounds: Vec<usize> = (0..=tiles).map(|t| pixels.partition_point(|&p| p < t * tile_pixels)).collect();
+        let n = self.manifest.sample.len();
+        let store = TileStore { file, directions: self.directions(), bounds, pixels: pixels.to_vec() };
+        store.file.as_file().set_len((pixels.len() * n * STORED) as u64).map_err(io)?;
+        self.manifest.sample.par_iter().enumerate().try_for_each(|(s, planned)| {
+            let path = self.dir.join(&planned.file);
+            let img = read_sample(&path).map_err(|message| ReadError::Sample { path: path.clone(), message })?;
+            if (img.width, img.height) != (self.width, self.height) {
+                return Err(ReadError::Sample { path, message: format!("{}×{}, the dataset's samples are {}×{}", img.width, img.height, self.width, self.height) });
+            }
+            for t in 0..tiles {
+                let px = store.pixels(t);
+                let mut block = Vec::with_capacity(px.len() * STORED);
+                for &p in px {
+                    for c in 0..3 {
+                        block.extend_from_slice(&img.rgb[3 * p + c].to_le_bytes());
+                    }
+                }
+                block.extend(px.iter().map(|&p| u8::from(!img.clipped[p])));
+                let at = store.offset(t) + (s * px.len() * STORED) as u64;
+                store.file.as_file().write_all_at(&block, at).map_err(io)?;
+            }
+            Ok(())
+        })?;
+        Ok(store)
+    }
+}

@@ -96,10 +96,17 @@ pub fn process(args: &ProcessArgs) -> anyhow::Result<Processed> {
     let method = recon::parse(&args.method)?;
     let captured = Captured::open(&args.dataset)?;
     let object = captured.object_pixels();
-    tracing::info!("reading {} samples of {} pixels", captured.manifest.sample.len(), object.len());
-    let stack = captured.stack(&object)?;
+    let scratch = args.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    tracing::info!(
+        "rearranging {} samples of {} pixels into tiles ({:.1} MB of temporary file in {})",
+        captured.manifest.sample.len(),
+        object.len(),
+        (object.len() * captured.manifest.sample.len() * 13) as f64 / 1e6,
+        scratch.display()
+    );
+    let store = captured.tile_store(&object, TILE_PIXELS, scratch)?;
     let target = Target::Grid(grid);
-    let shared = method.operator(&stack.directions, &target)?;
+    let shared = method.operator(&captured.directions(), &target)?;
     let compressor = Compressor::new(args.basis.kernel(), grid, rule);
     let (kind, value) = rule.describe();
     let header = Header {
@@ -127,19 +134,17 @@ pub fn process(args: &ProcessArgs) -> anyhow::Result<Processed> {
         let out: Vec<Vec<Sparse>> = (first..(first + batch).min(tiles))
             .into_par_iter()
             .map(|t| -> anyhow::Result<Vec<Sparse>> {
-                let range = t * TILE_PIXELS..((t + 1) * TILE_PIXELS).min(pixels);
-                // The object pixels of this tile are a run of the (sorted) stack.
-                let a = object.partition_point(|&p| p < range.start);
-                let b = object.partition_point(|&p| p < range.end);
-                let mut cells: Vec<Sparse> = vec![Sparse::default(); range.len()];
+                let start = t * TILE_PIXELS;
+                let stack = store.stack(t)?;
+                let mut cells: Vec<Sparse> = vec![Sparse::default(); ((t + 1) * TILE_PIXELS).min(pixels) - start];
                 let step = crate::recon::tile::tile_pixels(grid.len());
-                for s in (a..b).step_by(step) {
-                    let sub = s..(s + step).min(b);
+                for s in (0..stack.pixels).step_by(step) {
+                    let sub = s..(s + step).min(stack.pixels);
                     let (values, _) = reconstruct_tile(method.as_ref(), shared.as_ref(), &stack, &target, sub.clone())?;
                     let lanes = sub.len() * 3;
                     for (i, k) in sub.enumerate() {
                         let rgb: [Vec<f32>; 3] = std::array::from_fn(|c| (0..grid.len()).map(|m| values[m * lanes + 3 * i + c]).collect());
-                        cells[object[k] - range.start] = compressor.compress(rgb);
+                        cells[store.pixels(t)[k] - start] = compressor.compress(rgb);
                     }
                 }
                 Ok(cells)
@@ -154,12 +159,18 @@ pub fn process(args: &ProcessArgs) -> anyhow::Result<Processed> {
     writer.finish()?;
     progress.finish_and_clear();
     let bytes = std::fs::metadata(&args.out).map(|m| m.len()).unwrap_or(0);
+    tracing::info!("peak memory {:.0} MB", peak_memory_mb());
     Ok(Processed {
         pixels: object.len(),
         average_coefficients: kept as f64 / object.len().max(1) as f64,
         bytes,
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+/// This process's peak resident memory so far, in MB.
+pub fn peak_memory_mb() -> f64 {
+    nix::sys::resource::getrusage(nix::sys::resource::UsageWho::RUSAGE_SELF).map_or(f64::NAN, |u| u.max_rss() as f64 / 1024.0)
 }
 
 #[derive(Debug, clap::Args)]
