@@ -127,7 +127,8 @@ impl Compressor {
             })
             .collect();
         let mut order: Vec<usize> = (0..n).filter(|&i| weight[i] > 0.0).collect();
-        order.sort_by(|&a, &b| weight[b].total_cmp(&weight[a]).then(a.cmp(&b)));
+        // A total order (ties by index), so the unstable sort is deterministic.
+        order.sort_unstable_by(|&a, &b| weight[b].total_cmp(&weight[a]).then(a.cmp(&b)));
         let energy = order.iter().map(|&i| weight[i]).collect();
         Ranking { order, energy }
     }

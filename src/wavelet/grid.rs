@@ -7,7 +7,7 @@
 //! Besides forward and inverse (synthesis), the transpose of the synthesis: relighting
 //! projects the lighting with it, so that Σ rᵢ lᵢ is the grid's inner product exactly.
 
-use super::{forward, inverse, inverse_transposed, Boundary, Kernel};
+use super::{forward_bands, inverse_bands, inverse_transposed_bands, Boundary, Kernel};
 use crate::sphere::LatLong;
 
 /// The band sizes (rows, cols) before each level, finest first.
@@ -27,42 +27,62 @@ pub fn supports(grid: &LatLong) -> bool {
     grid.rows.is_power_of_two() && grid.cols.is_power_of_two()
 }
 
-/// One 1-D pass over a row or column of `data`: `line(i)` gives the `len` indices.
-fn pass(data: &mut [f32], len: usize, index: impl Fn(usize) -> usize, f: &dyn Fn(&[f64]) -> Vec<f64>) {
-    let x: Vec<f64> = (0..len).map(|i| f64::from(data[index(i)])).collect();
-    for (i, v) in f(&x).into_iter().enumerate() {
-        data[index(i)] = v as f32;
-    }
+/// Which 1-D level a pass applies.
+#[derive(Clone, Copy)]
+enum Op {
+    Forward,
+    Inverse,
+    Transposed,
 }
 
-fn split(kernel: Kernel, boundary: Boundary, transposed: bool) -> impl Fn(&[f64]) -> Vec<f64> {
-    move |x: &[f64]| {
-        let (s, d) = if transposed { inverse_transposed(kernel, boundary, x) } else { forward(kernel, boundary, x) };
-        s.into_iter().chain(d).collect()
-    }
-}
-
-fn merge(kernel: Kernel, boundary: Boundary) -> impl Fn(&[f64]) -> Vec<f64> {
-    move |x: &[f64]| {
-        let (s, d) = x.split_at(x.len() / 2);
-        inverse(kernel, boundary, s, d)
+/// One 1-D level over `len` values of `data` at `index(0..len)`, through the reused line
+/// buffer `buf`: samples are split into even and odd halves, or bands merged back.
+fn pass(data: &mut [f32], len: usize, index: impl Fn(usize) -> usize, kernel: Kernel, boundary: Boundary, op: Op, buf: &mut Vec<f64>) {
+    buf.resize(len, 0.0);
+    let half = len / 2;
+    match op {
+        Op::Forward | Op::Transposed => {
+            for i in 0..len {
+                let at = if i % 2 == 0 { i / 2 } else { half + i / 2 };
+                buf[at] = f64::from(data[index(i)]);
+            }
+            let (s, d) = buf.split_at_mut(half);
+            match op {
+                Op::Forward => forward_bands(kernel, boundary, s, d),
+                _ => inverse_transposed_bands(kernel, boundary, s, d),
+            }
+            for (i, v) in buf.iter().enumerate() {
+                data[index(i)] = *v as f32;
+            }
+        }
+        Op::Inverse => {
+            for (i, v) in buf.iter_mut().enumerate() {
+                *v = f64::from(data[index(i)]);
+            }
+            let (s, d) = buf.split_at_mut(half);
+            inverse_bands(kernel, boundary, s, d);
+            for i in 0..len {
+                let at = if i % 2 == 0 { i / 2 } else { half + i / 2 };
+                data[index(i)] = buf[at] as f32;
+            }
+        }
     }
 }
 
 /// Fine-to-coarse traversal shared by the forward transform and the transposed synthesis.
 fn analyse(kernel: Kernel, grid: &LatLong, data: &mut [f32], transposed: bool) {
     let cols = grid.cols;
-    let along_phi = split(kernel, Boundary::Periodic, transposed);
-    let along_theta = split(kernel, Boundary::Symmetric, transposed);
+    let op = if transposed { Op::Transposed } else { Op::Forward };
+    let mut buf = Vec::with_capacity(cols.max(grid.rows));
     for (h, w) in levels(grid) {
         if w > 1 {
             for r in 0..h {
-                pass(data, w, |i| r * cols + i, &along_phi);
+                pass(data, w, |i| r * cols + i, kernel, Boundary::Periodic, op, &mut buf);
             }
         }
         if h > 1 {
             for c in 0..w {
-                pass(data, h, |i| i * cols + c, &along_theta);
+                pass(data, h, |i| i * cols + c, kernel, Boundary::Symmetric, op, &mut buf);
             }
         }
     }
@@ -82,17 +102,16 @@ pub fn synthesis_transposed_2d(kernel: Kernel, grid: &LatLong, data: &mut [f32])
 /// Synthesis in place: coefficients → grid values.
 pub fn inverse_2d(kernel: Kernel, grid: &LatLong, data: &mut [f32]) {
     let cols = grid.cols;
-    let along_phi = merge(kernel, Boundary::Periodic);
-    let along_theta = merge(kernel, Boundary::Symmetric);
+    let mut buf = Vec::with_capacity(cols.max(grid.rows));
     for (h, w) in levels(grid).into_iter().rev() {
         if h > 1 {
             for c in 0..w {
-                pass(data, h, |i| i * cols + c, &along_theta);
+                pass(data, h, |i| i * cols + c, kernel, Boundary::Symmetric, Op::Inverse, &mut buf);
             }
         }
         if w > 1 {
             for r in 0..h {
-                pass(data, w, |i| r * cols + i, &along_phi);
+                pass(data, w, |i| r * cols + i, kernel, Boundary::Periodic, Op::Inverse, &mut buf);
             }
         }
     }

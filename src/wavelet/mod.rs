@@ -140,44 +140,63 @@ fn lift_transposed(step: Step, s: &mut [f64], d: &mut [f64], boundary: Boundary,
     }
 }
 
-/// The transpose of [`inverse`]: `x` (even length) → (low, high) such that
-/// ⟨inverse(l, h), x⟩ = ⟨(l, h), inverse_transposed(x)⟩.
-pub fn inverse_transposed(kernel: Kernel, boundary: Boundary, x: &[f64]) -> (Vec<f64>, Vec<f64>) {
-    assert!(x.len() % 2 == 0 && !x.is_empty(), "lifting needs an even, non-empty length");
-    let mut s: Vec<f64> = x.iter().step_by(2).copied().collect();
-    let mut d: Vec<f64> = x.iter().skip(1).step_by(2).copied().collect();
+/// Lifting in place on the bands of one level: `s` (even samples) and `d` (odd samples)
+/// become the low and high bands.
+pub fn forward_bands(kernel: Kernel, boundary: Boundary, s: &mut [f64], d: &mut [f64]) {
     for &step in kernel.steps() {
-        lift_transposed(step, &mut s, &mut d, boundary, -1.0);
+        lift(step, s, d, boundary, 1.0);
+    }
+    let (ks, kd) = kernel.scale();
+    s.iter_mut().for_each(|v| *v *= ks);
+    d.iter_mut().for_each(|v| *v *= kd);
+}
+
+/// The inverse of [`forward_bands`] in place: the low and high bands become the even and
+/// odd samples.
+pub fn inverse_bands(kernel: Kernel, boundary: Boundary, s: &mut [f64], d: &mut [f64]) {
+    let (ks, kd) = kernel.scale();
+    s.iter_mut().for_each(|v| *v /= ks);
+    d.iter_mut().for_each(|v| *v /= kd);
+    for &step in kernel.steps().iter().rev() {
+        lift(step, s, d, boundary, -1.0);
+    }
+}
+
+/// The transpose of [`inverse_bands`] in place: even and odd samples of x become the
+/// coefficients (l, h) with ⟨inverse(l, h), x⟩ = ⟨(l, h), inverse_transposed(x)⟩.
+pub fn inverse_transposed_bands(kernel: Kernel, boundary: Boundary, s: &mut [f64], d: &mut [f64]) {
+    for &step in kernel.steps() {
+        lift_transposed(step, s, d, boundary, -1.0);
     }
     let (ks, kd) = kernel.scale();
     s.iter_mut().for_each(|v| *v /= ks);
     d.iter_mut().for_each(|v| *v /= kd);
+}
+
+fn split(x: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    assert!(x.len() % 2 == 0 && !x.is_empty(), "lifting needs an even, non-empty length");
+    (x.iter().step_by(2).copied().collect(), x.iter().skip(1).step_by(2).copied().collect())
+}
+
+/// The transpose of [`inverse`]: `x` (even length) → (low, high).
+pub fn inverse_transposed(kernel: Kernel, boundary: Boundary, x: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    let (mut s, mut d) = split(x);
+    inverse_transposed_bands(kernel, boundary, &mut s, &mut d);
     (s, d)
 }
 
 /// One level forward: `x` (even length) → (low band, high band), each half as long.
 pub fn forward(kernel: Kernel, boundary: Boundary, x: &[f64]) -> (Vec<f64>, Vec<f64>) {
-    assert!(x.len() % 2 == 0 && !x.is_empty(), "lifting needs an even, non-empty length");
-    let mut s: Vec<f64> = x.iter().step_by(2).copied().collect();
-    let mut d: Vec<f64> = x.iter().skip(1).step_by(2).copied().collect();
-    for &step in kernel.steps() {
-        lift(step, &mut s, &mut d, boundary, 1.0);
-    }
-    let (ks, kd) = kernel.scale();
-    s.iter_mut().for_each(|v| *v *= ks);
-    d.iter_mut().for_each(|v| *v *= kd);
+    let (mut s, mut d) = split(x);
+    forward_bands(kernel, boundary, &mut s, &mut d);
     (s, d)
 }
 
 /// One level inverse: (low band, high band) → the signal, twice as long.
 pub fn inverse(kernel: Kernel, boundary: Boundary, low: &[f64], high: &[f64]) -> Vec<f64> {
     assert_eq!(low.len(), high.len());
-    let (ks, kd) = kernel.scale();
-    let mut s: Vec<f64> = low.iter().map(|v| v / ks).collect();
-    let mut d: Vec<f64> = high.iter().map(|v| v / kd).collect();
-    for &step in kernel.steps().iter().rev() {
-        lift(step, &mut s, &mut d, boundary, -1.0);
-    }
+    let (mut s, mut d) = (low.to_vec(), high.to_vec());
+    inverse_bands(kernel, boundary, &mut s, &mut d);
     s.iter().zip(&d).flat_map(|(&a, &b)| [a, b]).collect()
 }
 
