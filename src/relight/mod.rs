@@ -276,6 +276,28 @@ mod tests {
     }
 
     #[test]
+    fn an_environment_map_is_resampled_with_solid_angle_weights_and_turned() {
+        let dir = tempfile::tempdir().unwrap();
+        // A 40 × 20 full-sphere map: radiance 2 for azimuths in [0°, 180°), 0 elsewhere,
+        // and nothing from below the horizon, which must not leak in.
+        let (w, h) = (40usize, 20usize);
+        let map: Vec<[f32; 3]> = (0..w * h).map(|i| if i % w < w / 2 && i / w < h / 2 { [2.0; 3] } else { [0.0; 3] }).collect();
+        let path = dir.path().join("sky.exr");
+        reflectrig_sim::output::write_exr(&path, w, h, &map).unwrap();
+        let grid = LatLong::RIG;
+        for (rotation, lit_col) in [(0.0, 64), (180.0, 192)] {
+            let l = Light::parse(&format!("env:{}:{rotation}", path.display())).unwrap().frames(&grid).unwrap().remove(0);
+            assert!((l[0][10 * grid.cols + lit_col] - 2.0).abs() < 1e-9, "rotation {rotation}");
+            assert!(l[0][10 * grid.cols + (lit_col + 128) % 256].abs() < 1e-9, "rotation {rotation}");
+            // The hemisphere's irradiance on a horizontal surface: half the sky at 2 → 2π/2·… = π.
+            let e: f64 = (0..grid.len()).map(|i| l[1][i] * grid.solid_angle(i / grid.cols) * grid.direction(i / grid.cols, i % grid.cols)[2]).sum();
+            assert!((e - std::f64::consts::PI).abs() < 0.05, "rotation {rotation}: {e}");
+        }
+        let missing = Light::parse("env:/no/such.exr").unwrap().frames(&grid).unwrap_err().to_string();
+        assert!(missing.contains("/no/such.exr"), "{missing}");
+    }
+
+    #[test]
     fn light_specs_parse_and_bad_ones_say_the_forms() {
         assert_eq!(Light::parse("dir:30:45").unwrap(), Light::Directional { theta_deg: 30.0, phi_deg: 45.0 });
         assert_eq!(Light::parse("sliver-anim:32:11.25").unwrap(), Light::SliverAnimation { frames: 32, width_deg: 11.25 });
