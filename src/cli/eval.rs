@@ -1,7 +1,6 @@
 //! `reflectrig eval` and `reflectrig inspect`: reconstruction error per method and pixel
 //! class, and pictures of single pixels' reconstructed functions.
 
-use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
@@ -66,21 +65,6 @@ pub fn subset(spec: &str, captured: &Captured) -> anyhow::Result<Vec<usize>> {
     Ok(sub)
 }
 
-fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
-    let bar = indicatif::ProgressBar::new(len);
-    if std::io::stderr().is_terminal() {
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(&format!("{{spinner}} {{msg:12}} [{{bar:30}}] {{pos}}/{{len}} {what}"))
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-                .progress_chars("=> "),
-        );
-        bar.enable_steady_tick(std::time::Duration::from_millis(200));
-    } else {
-        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
-    bar
-}
-
 /// Runs `eval`; returns the report text (in the chosen format) and the chart's path.
 pub fn eval(args: &EvalArgs) -> anyhow::Result<(String, PathBuf)> {
     let methods = recon::parse_list(&args.methods)?;
@@ -93,7 +77,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<(String, PathBuf)> {
     tracing::info!("reading {} samples of {} pixels", captured.manifest.sample.len(), pixels.len());
     let stack = captured.stack(&pixels)?;
     let classes: Option<Vec<u8>> = captured.classes.as_ref().map(|c| pixels.iter().map(|&p| c[p]).collect());
-    let progress = bar(methods.len() as u64, "methods");
+    let progress = super::progress_bar(methods.len() as u64, "methods");
     let mut rows: Vec<Row> = Vec::new();
     for method in &methods {
         progress.set_message(method.name());

@@ -1,7 +1,6 @@
 //! `reflectrig process` (reconstruct → transform → select → write, tile by tile) and
 //! `reflectrig relight` (a field under new lighting, frame by frame).
 
-use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -75,20 +74,6 @@ pub struct Processed {
     pub seconds: f64,
 }
 
-fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
-    let bar = indicatif::ProgressBar::new(len);
-    if std::io::stderr().is_terminal() {
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(&format!("{{spinner}} [{{bar:40}}] {{pos}}/{{len}} {what}, ETA {{eta}}"))
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-                .progress_chars("=> "),
-        );
-    } else {
-        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
-    bar
-}
-
 pub fn process(args: &ProcessArgs) -> anyhow::Result<Processed> {
     let started = std::time::Instant::now();
     let grid = LatLong::RIG;
@@ -126,7 +111,7 @@ pub fn process(args: &ProcessArgs) -> anyhow::Result<Processed> {
     let mut writer = Writer::create(&args.out, header)?;
     let pixels = captured.width * captured.height;
     let tiles = pixels.div_ceil(TILE_PIXELS);
-    let progress = bar(tiles as u64, "tiles");
+    let progress = super::progress_bar(tiles as u64, "tiles");
     let mut kept = 0usize;
     // A batch of field tiles in parallel, written in order; memory holds one batch.
     let batch = 2 * rayon::current_num_threads();
@@ -196,7 +181,7 @@ pub fn relight_frames(args: &RelightArgs) -> anyhow::Result<(usize, f64)> {
     let field = reader.read_all()?;
     let frames = light.frames(&grid)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
-    let progress = bar(frames.len() as u64, "frames");
+    let progress = super::progress_bar(frames.len() as u64, "frames");
     let mut busy = 0.0;
     for (f, radiance) in frames.iter().enumerate() {
         let t = std::time::Instant::now();

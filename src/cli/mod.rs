@@ -29,6 +29,24 @@ pub enum LogFormat {
     Json,
 }
 
+/// A progress bar of `len` steps on a terminal's stderr (`{pos}/{len} what, ETA`), hidden
+/// elsewhere, for the long processing commands.
+pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
+    use std::io::IsTerminal;
+    let bar = indicatif::ProgressBar::new(len);
+    if std::io::stderr().is_terminal() {
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(&format!("{{spinner}} {{msg:12}} [{{bar:30}}] {{pos}}/{{len}} {what}, ETA {{eta}}"))
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+                .progress_chars("=> "),
+        );
+        bar.enable_steady_tick(std::time::Duration::from_millis(200));
+    } else {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    bar
+}
+
 /// Arguments of a subcommand that is not built yet, accepted so that it can say so.
 #[derive(Debug, clap::Args)]
 pub struct NotBuiltArgs {

@@ -140,6 +140,7 @@ pub fn study(input: &Input, keep: Rule) -> (Vec<Row>, Vec<(Kernel, Video)>, Vide
     let mut rows = Vec::new();
     let mut shown = Vec::new();
     for kernel in Kernel::ALL {
+        // Its own rule is not used: every rule selects from the same ranking.
         let compressor = Compressor::new(kernel, input.grid, Rule::Coeffs(1));
         let ranked: Vec<([Vec<f32>; 3], crate::field::Ranking)> = input
             .grids

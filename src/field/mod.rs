@@ -99,11 +99,6 @@ impl Compressor {
         Compressor { kernel, grid, rule, norms: grid::synthesis_norms(kernel, &grid) }
     }
 
-    /// The same transform with another rule (the norms are not computed again).
-    pub fn with_rule(&self, rule: Rule) -> Compressor {
-        Compressor { kernel: self.kernel, grid: self.grid, rule, norms: self.norms.clone() }
-    }
-
     /// The full coefficients of R given per channel (`rgb[c]` on the grid, row-major).
     pub fn transform(&self, mut rgb: [Vec<f32>; 3]) -> [Vec<f32>; 3] {
         for ch in &mut rgb {
