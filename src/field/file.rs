@@ -141,7 +141,8 @@ impl Writer {
             }
             for &v in &p.values {
                 match self.header.precision {
-                    Precision::F16 if !(v.abs() <= F16_MAX) => {
+                    // NaN fails this too: neither is storable.
+                    Precision::F16 if v.is_nan() || v.abs() > F16_MAX => {
                         return Err(FieldError::Invalid {
                             path: self.path.clone(),
                             what: format!("a coefficient of {v} is beyond f16's range (±{F16_MAX}); write the field with --precision f32"),
