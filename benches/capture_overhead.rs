@@ -3,8 +3,9 @@
 //! against the hardware time summed from the config, in the same run.
 //!
 //! `cargo bench --bench capture_overhead` runs a reduced rig (4 steps × 8 lights, about
-//! 15 s); `REFLECTRIG_BENCH_FULL=1` runs all 1280 directions of `rig-configs/sim.toml`
-//! (about 7 minutes). The target is a ratio of at most 1.03.
+//! 25 s); `REFLECTRIG_BENCH_FULL=1` runs all 1280 directions of `rig-configs/sim.toml`
+//! (about 6 minutes). The target is a ratio of at most 1.03; below 1 is the readouts the
+//! engine overlaps with switching and settling the next light.
 
 use std::path::Path;
 use std::time::Instant;
@@ -20,6 +21,8 @@ fn main() {
     let full = std::env::var_os("REFLECTRIG_BENCH_FULL").is_some();
     let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim.toml")).expect("rig-configs/sim.toml");
     let text = if full { text } else { text.replace("turntable_steps = 32", "turntable_steps = 4").replace("lights = 40", "lights = 8") };
+    // The capture alone: the [processing] hand-off after it is no part of the rig's time.
+    let text = without_section(&text, "processing");
     let dir = tempfile::tempdir().expect("temp dir");
     let config_path = dir.path().join("rig.toml");
     std::fs::write(&config_path, &text).expect("write config");
@@ -30,19 +33,23 @@ fn main() {
     let (_control, control_rx) = watch::channel(Command::Run);
     let (progress_tx, mut progress) = watch::channel(Progress::default());
     let t0 = Instant::now();
-    // The session starts when the engine does: the simulator's own start-up (tracing its
-    // view, classifying pixels) is no part of the rig's capture.
-    let started = runtime.spawn(async move {
+    // The session starts when the engine does and ends when it reports its outcome: the
+    // simulator's own start-up (tracing its view, classifying pixels) and shut-down are no
+    // part of the rig's capture.
+    let session = runtime.spawn(async move {
+        let mut started = None;
         while progress.changed().await.is_ok() {
-            if progress.borrow().state == "starting" {
-                return Instant::now();
+            let state = progress.borrow().state.clone();
+            match state.as_str() {
+                "complete" | "paused" | "aborted" => return started.map(|s| (s, Instant::now())),
+                // "starting", or what followed it if the watch skipped it.
+                _ => started = started.or(Some(Instant::now())),
             }
         }
-        Instant::now()
+        None
     });
     let (_, outcome) = runtime.block_on(run_with(args, control_rx, progress_tx)).expect("capture");
-    let end = Instant::now();
-    let session_start = runtime.block_on(started).expect("progress watcher");
+    let (session_start, end) = runtime.block_on(session).expect("progress watcher").expect("the session reported its start and end");
     let startup = session_start - t0;
     let took = end - session_start;
     assert_eq!(outcome, Outcome::Complete);
@@ -52,4 +59,21 @@ fn main() {
     println!("  capture took:        {:>10} ({:.3} s; the simulator's start-up before it: {:.2} s)", human_duration(took), took.as_secs_f64(), startup.as_secs_f64());
     let ratio = took.as_secs_f64() / hardware.total().as_secs_f64();
     println!("  ratio:               {ratio:>10.4} (target ≤ 1.03)");
+}
+
+/// `text` without its `[name]` table.
+fn without_section(text: &str, name: &str) -> String {
+    let mut skipping = false;
+    let mut out = String::new();
+    for line in text.lines() {
+        let trimmed = line.trim();
+        if trimmed.starts_with('[') {
+            skipping = trimmed == format!("[{name}]");
+        }
+        if !skipping {
+            out += line;
+            out.push('\n');
+        }
+    }
+    out
 }

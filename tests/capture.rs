@@ -326,6 +326,68 @@ async fn adaptive_bracketing_takes_fewer_exposures_and_resumes_to_the_same_bytes
     assert_eq!(files(whole.path()), files(split.path()));
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn in_real_time_the_rig_moves_on_during_readouts_but_never_during_an_exposure() {
+    // 2 steps × 4 lights, in real time at a quarter of the speed, against the same rig at
+    // time scale 0. Exposures long enough that a light switched early would fall in one,
+    // readouts long enough that a loaded machine still switches within one.
+    let tiny = sim_small()
+        .replace("turntable_steps = 32", "turntable_steps = 2")
+        .replace("lights = 40", "lights = 4")
+        .replace("exposures_s = [0.0005, 0.002, 0.008, 0.032]", "exposures_s = [0.04, 0.08, 0.16, 0.32]")
+        .replace("readout_s = 0.05", "readout_s = 0.2");
+    let instant = tempfile::tempdir().unwrap();
+    let (outcome, _) = in_process(&tiny, instant.path(), false, None).await;
+    assert_eq!(outcome, Outcome::Complete);
+    let timed = tempfile::tempdir().unwrap();
+    let (outcome, world) = in_process(&tiny.replace("time_scale = 0.0", "time_scale = 0.25"), timed.path(), false, None).await;
+    assert_eq!(outcome, Outcome::Complete);
+    assert_eq!(world.disturbed_exposures(), 0, "a light changed while the shutter was open");
+    assert!(world.changes_in_readout() > 0, "the lights never changed during a readout: nothing overlapped");
+    assert_eq!(files(instant.path()), files(timed.path()));
+}
+
+/// The simulator's camera, but it panics at its `at`-th exposure, saying whether a light was on.
+struct PanickingCamera {
+    inner: reflectrig::devices::camera::SimulatedCamera,
+    world: Arc<reflectrig_sim::world::World>,
+    exposures: usize,
+    at: usize,
+}
+
+impl reflectrig::devices::camera::Camera for PanickingCamera {
+    async fn expose(&mut self, exposure_s: f64) -> Result<reflectrig::devices::camera::Readout, reflectrig::devices::camera::CameraError> {
+        self.exposures += 1;
+        if self.exposures == self.at {
+            panic!("injected camera panic, a light on: {}", self.world.any_light_on());
+        }
+        self.inner.expose(exposure_s).await
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_panic_in_the_session_still_switches_every_light_off() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = sim_small();
+    let config = RigConfig::parse(Path::new("test.toml"), &text).unwrap();
+    let dry = DryRun::start(&config).unwrap();
+    let prepared = Prepared::create(&config, &text, dir.path()).unwrap();
+    let world = dry.served.world.clone();
+    // The dark bracket is 4 exposures; the 30th is inside a lit sample's bracket.
+    let camera = PanickingCamera { inner: dry.camera(), world: world.clone(), exposures: 0, at: 30 };
+    let (_control, control_rx) = watch::channel(Control::Run);
+    let (progress_tx, _progress) = watch::channel(Progress::default());
+    let result = engine::run_guarded(Arc::new(DryRun::scaled(&config)), prepared, camera, dry.paths(), control_rx, progress_tx).await;
+    let Err(engine::CaptureError::Panicked { message, lights_off }) = result else { panic!("{result:?}") };
+    assert_eq!(message, "injected camera panic, a light on: true");
+    assert!(lights_off);
+    assert!(!world.any_light_on());
+    // What was written before the panic is sound: a resume completes the same dataset.
+    let (outcome, _) = in_process(&text, dir.path(), true, None).await;
+    assert_eq!(outcome, Outcome::Complete);
+    assert_same_as_reference(dir.path());
+}
+
 #[test]
 fn sigint_stops_a_foreground_capture_resumably() {
     let dir = tempfile::tempdir().unwrap();

@@ -16,8 +16,9 @@ fn small_rig() -> String {
     text.replace("turntable_steps = 32", "turntable_steps = 2").replace("lights = 40", "lights = 4")
 }
 
-#[test]
-fn a_gphoto2_capture_over_real_ptys_writes_what_a_dry_run_writes() {
+/// A capture through `reflectrig-sim gphoto2` (`env` goes to it) of a world with
+/// `faults`, against a dry run of the same rig; returns the capture's log.
+fn gphoto2_capture_writes_what_a_dry_run_writes(faults: &str, env: &[(&str, &str)]) -> String {
     let sim = sim_bin();
     if !sim.exists() {
         // `cargo test --workspace` builds it; a lone `cargo test -p reflectrig` may not.
@@ -26,7 +27,7 @@ fn a_gphoto2_capture_over_real_ptys_writes_what_a_dry_run_writes() {
     }
     let dir = tempfile::tempdir().unwrap();
     let world_config = dir.path().join("world.toml");
-    std::fs::write(&world_config, small_rig()).unwrap();
+    std::fs::write(&world_config, small_rig() + faults).unwrap();
     let served = dir.path().join("served");
     let mut child = Command::new(&sim)
         .args(["serve", "--config", world_config.to_str().unwrap(), "--dir", served.to_str().unwrap()])
@@ -38,7 +39,7 @@ fn a_gphoto2_capture_over_real_ptys_writes_what_a_dry_run_writes() {
     let announced: Vec<String> = (0..3).map(|_| lines.next().unwrap().unwrap()).collect();
     let socket = announced[2].strip_prefix("camera: ").unwrap().to_string();
 
-    let rig = small_rig()
+    let rig = (small_rig() + faults)
         .replace("backend = \"simulated\"", &format!("backend = \"gphoto2\"\ncommand = \"{} gphoto2 --socket {socket}\"", sim.display()))
         .replacen("port = \"simulated\"", &format!("port = \"{}\"", served.join("turntable").display()), 1)
         .replacen("port = \"simulated\"", &format!("port = \"{}\"", served.join("brace").display()), 1);
@@ -47,8 +48,11 @@ fn a_gphoto2_capture_over_real_ptys_writes_what_a_dry_run_writes() {
     let real = dir.path().join("real");
     let out = Command::new(env!("CARGO_BIN_EXE_reflectrig"))
         .args(["capture", "--config", rig_config.to_str().unwrap(), "--out", real.to_str().unwrap()])
+        .env("RUST_LOG", "info")
+        .envs(env.iter().copied())
         .output()
         .unwrap();
+    let log = String::from_utf8_lossy(&out.stderr).to_string();
     nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGTERM).unwrap();
     child.wait().unwrap();
     assert!(out.status.success(), "{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
@@ -63,4 +67,19 @@ fn a_gphoto2_capture_over_real_ptys_writes_what_a_dry_run_writes() {
         let name = format!("samples/{n:04}.exr");
         assert_eq!(std::fs::read(real.join(&name)).unwrap(), std::fs::read(dry.join(&name)).unwrap(), "{name}");
     }
+    log
+}
+
+#[test]
+fn a_gphoto2_capture_over_real_ptys_writes_what_a_dry_run_writes() {
+    // The camera is busy at its 10th frame: the shell reports it, the frame is retaken.
+    let log = gphoto2_capture_writes_what_a_dry_run_writes("\n[simulator.faults]\ncamera_busy_at_capture = [10]\n", &[]);
+    assert!(log.contains("one --shell session for the capture"), "{log}");
+    assert!(log.contains("camera busy"), "{log}");
+}
+
+#[test]
+fn a_gphoto2_without_a_shell_is_run_once_per_frame_to_the_same_samples() {
+    let log = gphoto2_capture_writes_what_a_dry_run_writes("", &[("REFLECTRIG_SIM_GPHOTO2_NO_SHELL", "1")]);
+    assert!(log.contains("--shell would not start") && log.contains("once per frame"), "{log}");
 }

@@ -87,3 +87,22 @@ fn an_8_bit_image_is_refused_before_anything_is_written() {
     assert!(!o.status.success() && stderr.contains("16-bit"), "{stderr}");
     assert!(!out.exists());
 }
+
+#[test]
+fn a_tile_with_no_object_pixels_reads_as_an_empty_stack() {
+    let dir = tempfile::tempdir().unwrap();
+    write_rti_folder(dir.path());
+    let out = dir.path().join("dataset");
+    let o = reflectrig(&["import", "--lp", dir.path().join("lights.lp").to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let captured = reflectrig::capture::read::Captured::open(&out).unwrap();
+    // 24 pixels in tiles of 8; the middle tile is background (no object pixels).
+    let object: Vec<usize> = (0..8).chain(16..24).collect();
+    let store = captured.tile_store(&object, 8, dir.path()).unwrap();
+    assert_eq!(store.tiles(), 3);
+    let empty = store.stack(1).unwrap();
+    assert_eq!((empty.pixels, empty.values.len(), empty.valid.len()), (0, 0, 0));
+    let last = store.stack(2).unwrap();
+    assert_eq!(last.pixels, 8);
+    assert_eq!(last.values, captured.stack(&object[8..]).unwrap().values);
+}

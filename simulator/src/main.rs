@@ -190,10 +190,83 @@ fn gphoto2_error(message: &str) -> ExitCode {
     ExitCode::from(1)
 }
 
+/// One gphoto2 action on the camera, printing what gphoto2 prints; `Err` is the text of
+/// gphoto2's `*** Error (…) ***`.
+fn gphoto2_action(camera: &mut CameraClient, action: &str, arg: &str, filename: Option<&str>) -> Result<(), String> {
+    match action {
+        "set" => {
+            let Some(("shutterspeed", v)) = arg.split_once('=').or_else(|| arg.split_once(' ')) else {
+                return Err(format!("-2: 'Bad parameters': only shutterspeed=VALUE is supported, got {arg}"));
+            };
+            let seconds = parse_shutter(v).ok_or_else(|| format!("-2: 'Bad parameters': shutterspeed {v}"))?;
+            camera.request(&format!("SET shutterspeed {seconds}")).map_err(|e| format!("-1: '{e}'"))?;
+        }
+        "get" => {
+            if arg != "shutterspeed" {
+                return Err(format!("-2: 'Bad parameters': {arg} not found in configuration tree"));
+            }
+            let seconds = camera.request("GET shutterspeed").map_err(|e| format!("-1: '{e}'"))?;
+            let seconds: f64 = seconds.parse().map_err(|e| format!("-1: '{e}'"))?;
+            println!("Label: Shutter Speed\nReadonly: 0\nType: RADIO\nCurrent: {}\nEND", shutter_text(seconds));
+        }
+        _ => {
+            let name = filename.unwrap_or("capt0000.png");
+            let format = if name.ends_with(".tif") || name.ends_with(".tiff") { "tiff" } else { "png" };
+            let path = std::path::absolute(name).unwrap_or_else(|_| PathBuf::from(name));
+            match camera.request(&format!("CAPTURE {format} {}", path.display())) {
+                Ok(_) => {
+                    println!("New file is in location /capt0000.cr2 on the camera");
+                    println!("Saving file as {name}");
+                    println!("Deleting file /capt0000.cr2 on the camera");
+                }
+                Err(e) if e.contains("busy") => return Err("-110: 'I/O in progress'".into()),
+                Err(e) => return Err(format!("-1: '{e}'")),
+            }
+        }
+    }
+    Ok(())
+}
+
+/// `gphoto2 --shell` with input that is not a terminal: a prompt, the command echoed,
+/// its output, errors on standard output, until `exit` or the end of the input.
+fn gphoto2_shell(camera: &mut CameraClient, filename: Option<&str>) -> ExitCode {
+    use std::io::{BufRead, Write};
+    let cwd = std::env::current_dir().map(|d| d.display().to_string()).unwrap_or_else(|_| "./".into());
+    let mut lines = std::io::stdin().lock().lines();
+    loop {
+        print!("gphoto2: {{{cwd}}} /> ");
+        let _ = std::io::stdout().flush();
+        let Some(Ok(line)) = lines.next() else {
+            println!();
+            return ExitCode::SUCCESS;
+        };
+        println!("{line}");
+        let line = line.trim();
+        let (command, arg) = line.split_once(' ').map_or((line, ""), |(c, a)| (c, a.trim()));
+        let action = match command {
+            "" => continue,
+            "exit" | "quit" | "q" => return ExitCode::SUCCESS,
+            "set-config" | "set-config-value" => "set",
+            "get-config" => "get",
+            "capture-image-and-download" => "capture",
+            _ => {
+                eprintln!("*** Error: Invalid command. ***");
+                continue;
+            }
+        };
+        if let Err(e) = gphoto2_action(camera, action, arg, filename) {
+            println!("*** Error ({e}) ***");
+        }
+    }
+}
+
 fn gphoto2(args: &[String]) -> ExitCode {
     let mut socket = std::env::var_os("REFLECTRIG_SIM_CAMERA").map(PathBuf::from);
     let mut filename: Option<String> = None;
     let mut actions = Vec::new();
+    let mut shell = false;
+    // Stands in for a gphoto2 built without its shell.
+    let refuse_shell = std::env::var_os("REFLECTRIG_SIM_GPHOTO2_NO_SHELL").is_some();
     let mut it = args.iter();
     while let Some(a) = it.next() {
         let (flag, inline) = match a.split_once('=') {
@@ -207,6 +280,7 @@ fn gphoto2(args: &[String]) -> ExitCode {
             "--set-config-value" | "--set-config" => actions.push(("set", value().unwrap_or_default())),
             "--get-config" => actions.push(("get", value().unwrap_or_default())),
             "--capture-image-and-download" => actions.push(("capture", String::new())),
+            "--shell" if !refuse_shell => shell = true,
             "--force-overwrite" | "--quiet" | "--keep" => {}
             "--port" | "--camera" => {
                 value();
@@ -222,43 +296,12 @@ fn gphoto2(args: &[String]) -> ExitCode {
         Err(e) => return gphoto2_error(&format!("-105: 'Unknown model': {}: {e}", socket.display())),
     };
     for (action, arg) in actions {
-        match action {
-            "set" => {
-                let Some(("shutterspeed", v)) = arg.split_once('=') else {
-                    return gphoto2_error(&format!("-2: 'Bad parameters': only shutterspeed=VALUE is supported, got {arg}"));
-                };
-                let Some(seconds) = parse_shutter(v) else {
-                    return gphoto2_error(&format!("-2: 'Bad parameters': shutterspeed {v}"));
-                };
-                if let Err(e) = camera.request(&format!("SET shutterspeed {seconds}")) {
-                    return gphoto2_error(&format!("-1: '{e}'"));
-                }
-            }
-            "get" => {
-                if arg != "shutterspeed" {
-                    return gphoto2_error(&format!("-2: 'Bad parameters': {arg} not found in configuration tree"));
-                }
-                match camera.request("GET shutterspeed").map(|v| v.parse::<f64>()) {
-                    Ok(Ok(s)) => println!("Label: Shutter Speed\nReadonly: 0\nType: RADIO\nCurrent: {}\nEND", shutter_text(s)),
-                    Ok(Err(e)) => return gphoto2_error(&format!("-1: '{e}'")),
-                    Err(e) => return gphoto2_error(&format!("-1: '{e}'")),
-                }
-            }
-            _ => {
-                let name = filename.clone().unwrap_or_else(|| "capt0000.png".into());
-                let format = if name.ends_with(".tif") || name.ends_with(".tiff") { "tiff" } else { "png" };
-                let path = std::path::absolute(&name).unwrap_or_else(|_| PathBuf::from(&name));
-                match camera.request(&format!("CAPTURE {format} {}", path.display())) {
-                    Ok(_) => {
-                        println!("New file is in location /capt0000.cr2 on the camera");
-                        println!("Saving file as {name}");
-                        println!("Deleting file /capt0000.cr2 on the camera");
-                    }
-                    Err(e) if e.contains("busy") => return gphoto2_error("-110: 'I/O in progress'"),
-                    Err(e) => return gphoto2_error(&format!("-1: '{e}'")),
-                }
-            }
+        if let Err(e) = gphoto2_action(&mut camera, action, &arg, filename.as_deref()) {
+            return gphoto2_error(&e);
         }
+    }
+    if shell {
+        return gphoto2_shell(&mut camera, filename.as_deref());
     }
     ExitCode::SUCCESS
 }

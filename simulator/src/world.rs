@@ -35,6 +35,15 @@ struct State {
     commanded: Vec<u8>,
     /// Levels really lit: a dead light stays dark whatever it is told.
     lit: Vec<u8>,
+    /// The last changes of `lit` (world time, levels after), so that a frame integrates
+    /// the lights over its exposure window, whenever its readout asks.
+    lit_changes: std::collections::VecDeque<(f64, Vec<u8>)>,
+    /// Exposures during which the lights changed (a controller's fault: the frame mixes
+    /// two lightings).
+    disturbed: u64,
+    /// Frames whose readout saw the lights change after their exposure had ended (what a
+    /// pipelined controller does, harmlessly).
+    changed_in_readout: u64,
     switch_ons: Vec<u32>,
     captures: u64,
     shutter_s: f64,
@@ -58,6 +67,9 @@ impl World {
             dmx_brace: DmxBrace::default(),
             commanded: vec![0; n],
             lit: vec![0; n],
+            lit_changes: std::collections::VecDeque::new(),
+            disturbed: 0,
+            changed_in_readout: 0,
             switch_ons: vec![0; n],
             captures: 0,
             shutter_s: 1.0 / 60.0,
@@ -106,7 +118,7 @@ impl World {
         s.line_brace.reboot();
         s.dmx_brace = DmxBrace::default();
         s.commanded.iter_mut().for_each(|l| *l = 0);
-        s.lit.iter_mut().for_each(|l| *l = 0);
+        s.set_lit(self.now(), vec![0; self.config.lights as usize]);
     }
 
     /// Bytes from the controller to the brace; returns its replies (none for DMX).
@@ -121,13 +133,15 @@ impl World {
             }
         }
         let faults = &self.config.faults;
+        let mut lit = s.lit.clone();
         for i in 0..s.commanded.len() {
             if before[i] == 0 && s.commanded[i] > 0 {
                 s.switch_ons[i] += 1;
             }
             let dead = faults.dark_lights.contains(&(i as u32)) && s.switch_ons[i] <= faults.dark_light_tries;
-            s.lit[i] = if dead { 0 } else { s.commanded[i] };
+            lit[i] = if dead { 0 } else { s.commanded[i] };
         }
+        s.set_lit(self.now(), lit);
         s.line_brace.take_output()
     }
 
@@ -171,36 +185,135 @@ impl World {
     /// Captures one frame at the current shutter setting. It takes the exposure and the
     /// readout, times the time scale, in real time (rendering included, as long as it fits).
     pub fn capture_at_shutter(&self) -> Result<Frame, CameraError> {
+        let exposure = self.begin_exposure()?;
+        Ok(self.read_out(exposure))
+    }
+
+    /// Opens the shutter at the current setting. The exposure has ended at
+    /// [`Exposure::ends`]; from then on the lights may change without touching the frame,
+    /// which [`World::read_out`] delivers after the readout.
+    pub fn begin_exposure(&self) -> Result<Exposure, CameraError> {
         let began = Instant::now();
-        let now = self.now();
-        let (angle, lit, exposure_s, cached) = {
-            let mut s = self.lock();
-            s.captures += 1;
-            if self.config.faults.camera_busy_at_capture.contains(&s.captures) {
-                return Err(CameraError::Busy);
-            }
-            (s.grbl.physical_angle(now), s.lit.clone(), s.shutter_s, s.radiance.clone())
-        };
-        let scene_key = key(&[
-            self.config.seed,
-            (angle * 1e6).round() as i64 as u64,
-            key(&lit.iter().map(|&l| u64::from(l)).collect::<Vec<_>>()),
-        ]);
-        let radiance = match cached {
-            Some((k, r)) if k == scene_key => r,
-            _ => {
-                let r = Arc::new(self.optics.radiance(angle, &lit));
-                self.lock().radiance = Some((scene_key, r.clone()));
-                r
-            }
-        };
-        let v = &self.optics.view;
-        let frame = expose(&self.config, &radiance, v.width, v.height, exposure_s, scene_key);
-        // The frame is ready after exposure and readout, however long rendering it took.
-        let real = std::time::Duration::from_secs_f64((exposure_s + self.config.readout_s) * self.config.time_scale);
-        if let Some(left) = real.checked_sub(began.elapsed()) {
+        let began_s = self.now();
+        let mut s = self.lock();
+        s.captures += 1;
+        if self.config.faults.camera_busy_at_capture.contains(&s.captures) {
+            return Err(CameraError::Busy);
+        }
+        let angle = s.grbl.physical_angle(began_s);
+        let scale = self.config.time_scale;
+        let exposure_s = s.shutter_s;
+        Ok(Exposure {
+            began_s,
+            ends: began + std::time::Duration::from_secs_f64(exposure_s * scale),
+            ready: began + std::time::Duration::from_secs_f64((exposure_s + self.config.readout_s) * scale),
+            angle,
+            lit: s.lit.clone(),
+            exposure_s,
+        })
+    }
+
+    /// Reads an exposure out: waits for its end, integrates the lights over its window,
+    /// renders, and returns the frame once the readout time is over (rendering included,
+    /// as long as it fits).
+    pub fn read_out(&self, exposure: Exposure) -> Frame {
+        if let Some(left) = exposure.ends.checked_duration_since(Instant::now()) {
             std::thread::sleep(left);
         }
-        Ok(frame)
+        let ends_s = exposure.began_s + exposure.exposure_s * self.config.time_scale;
+        // The lightings the exposure saw, each with its share of the window.
+        let mut lightings: Vec<(f64, Vec<u8>)> = vec![(1.0, exposure.lit.clone())];
+        let cached = {
+            let mut s = self.lock();
+            let during: Vec<&(f64, Vec<u8>)> = s.lit_changes.iter().filter(|(t, _)| *t > exposure.began_s && *t < ends_s).collect();
+            if !during.is_empty() {
+                let window = ends_s - exposure.began_s;
+                let mut from = exposure.began_s;
+                lightings.clear();
+                let mut levels = exposure.lit.clone();
+                for (t, next) in during {
+                    lightings.push(((t - from) / window, levels));
+                    from = *t;
+                    levels = next.clone();
+                }
+                lightings.push(((ends_s - from) / window, levels));
+            }
+            if lightings.len() > 1 {
+                s.disturbed += 1;
+            }
+            s.radiance.clone()
+        };
+        let angle_key = (exposure.angle * 1e6).round() as i64 as u64;
+        let lit_key = |lit: &[u8]| key(&lit.iter().map(|&l| u64::from(l)).collect::<Vec<_>>());
+        let radiance = if let [(_, lit)] = lightings.as_slice() {
+            let scene_key = key(&[self.config.seed, angle_key, lit_key(lit)]);
+            match cached {
+                Some((k, r)) if k == scene_key => (scene_key, r),
+                _ => {
+                    let r = Arc::new(self.optics.radiance(exposure.angle, lit));
+                    self.lock().radiance = Some((scene_key, r.clone()));
+                    (scene_key, r)
+                }
+            }
+        } else {
+            let mut parts = vec![self.config.seed, angle_key];
+            let mut mixed = vec![[0.0f32; 3]; self.optics.view.width * self.optics.view.height];
+            for (share, lit) in &lightings {
+                parts.extend([share.to_bits(), lit_key(lit)]);
+                for (m, r) in mixed.iter_mut().zip(self.optics.radiance(exposure.angle, lit)) {
+                    for c in 0..3 {
+                        m[c] += *share as f32 * r[c];
+                    }
+                }
+            }
+            (key(&parts), Arc::new(mixed))
+        };
+        let v = &self.optics.view;
+        let frame = expose(&self.config, &radiance.1, v.width, v.height, exposure.exposure_s, radiance.0);
+        if let Some(left) = exposure.ready.checked_duration_since(Instant::now()) {
+            std::thread::sleep(left);
+        }
+        let mut s = self.lock();
+        if lightings.len() == 1 && s.lit_changes.iter().any(|(t, _)| *t >= ends_s) {
+            s.changed_in_readout += 1;
+        }
+        frame
+    }
+
+    /// How many exposures saw the lights change while the shutter was open.
+    pub fn disturbed_exposures(&self) -> u64 {
+        self.lock().disturbed
+    }
+
+    /// How many frames saw the lights change during their readout (after their exposure).
+    pub fn changes_in_readout(&self) -> u64 {
+        self.lock().changed_in_readout
+    }
+}
+
+/// An exposure under way: what the shutter saw open, and when the frame is ready.
+#[derive(Debug, Clone)]
+pub struct Exposure {
+    began_s: f64,
+    /// When the shutter closes.
+    pub ends: Instant,
+    /// When the frame has been read out.
+    pub ready: Instant,
+    angle: f64,
+    lit: Vec<u8>,
+    exposure_s: f64,
+}
+
+impl State {
+    /// Sets the levels really lit, remembering when they changed.
+    fn set_lit(&mut self, now: f64, lit: Vec<u8>) {
+        if lit != self.lit {
+            self.lit_changes.push_back((now, lit.clone()));
+            // Older changes than any exposure in flight can still ask for.
+            while self.lit_changes.len() > 64 {
+                self.lit_changes.pop_front();
+            }
+            self.lit = lit;
+        }
     }
 }

@@ -260,3 +260,32 @@ fn the_brace_port_can_vanish_too() {
     let second = wait_for_new_pty(&link, &first);
     assert_eq!(Client::open(&second).ask("ID?\n"), "BRACE 40 reflectrig-sim-1.0");
 }
+
+#[test]
+fn a_frame_integrates_the_lights_over_its_exposure_and_not_its_readout() {
+    let text = sim_small_text().replace("time_scale = 0.0", "time_scale = 1.0");
+    let world = reflectrig_sim::world::World::new(SimConfig::parse(&text).unwrap().unwrap());
+    let black = f64::from(world.config.black_level);
+    world.set_shutter(0.2).unwrap();
+    let lit = |world: &reflectrig_sim::world::World| assert_eq!(world.brace_feed(b"L 20 255\n"), b"OK L 20 255\n");
+    let off = |world: &reflectrig_sim::world::World| assert_eq!(world.brace_feed(b"OFF\n"), b"OK OFF\n");
+
+    lit(&world);
+    let steady = world.read_out(world.begin_exposure().unwrap());
+    // Switched off once the shutter has closed: the very same frame.
+    let exposure = world.begin_exposure().unwrap();
+    std::thread::sleep(exposure.ends.saturating_duration_since(Instant::now()) + Duration::from_millis(5));
+    off(&world);
+    assert_eq!(world.read_out(exposure), steady);
+    assert_eq!((world.disturbed_exposures(), world.changes_in_readout()), (0, 1));
+
+    // Switched off halfway through the exposure: about half the light.
+    lit(&world);
+    let exposure = world.begin_exposure().unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    off(&world);
+    let halved = world.read_out(exposure);
+    assert_eq!(world.disturbed_exposures(), 1);
+    let share = (mean(&halved) - black) / (mean(&steady) - black);
+    assert!((0.3..0.7).contains(&share), "{share}");
+}

@@ -2,7 +2,9 @@
 //! and hands each bracket to a writer thread that merges it and writes it crash-safe.
 //!
 //! The rig moves on to the next light while the last bracket is merged and written (a
-//! bounded queue between them). Faults are met in proportion: a timeout or garbage is
+//! bounded queue between them), and while the bracket's last frame is still being read
+//! out: a full bracket is taken longest exposure first, so its shortest, last frame
+//! reads out while the light is switched and settles. Faults are met in proportion: a timeout or garbage is
 //! retried, a vanished port is reopened, an alarm or a reset re-homes the table and
 //! retakes the sample in flight, a camera or light failure is retried, and only what
 //! keeps failing pauses the session, with its reason. Whatever ends the session, every
@@ -19,7 +21,7 @@ use super::dataset::{self, DatasetError, Manifest, PlannedSample};
 use super::hdr::{self, DarkStats, Sensor};
 use super::journal::{Entry, Journal};
 use crate::devices::brace::{Brace, DmxBrace, LineBrace};
-use crate::devices::camera::{Camera, CameraError, Frame};
+use crate::devices::camera::{Camera, CameraError, Frame, Readout};
 use crate::devices::grbl::Grbl;
 use crate::devices::serial::{self, BoxPort};
 use crate::devices::DeviceError;
@@ -75,6 +77,10 @@ pub enum CaptureError {
     /// The camera failed at the start (the dark frame).
     #[error("camera: {0}")]
     Camera(#[from] CameraError),
+    /// The session's task panicked (a bug). The lights were then switched off over a
+    /// fresh connection to the brace, unless `lights_off` says that failed too.
+    #[error("the capture session failed unexpectedly ({message}); lights off: {}", if *.lights_off { "yes" } else { "FAILED, switch them off by hand" })]
+    Panicked { message: String, lights_off: bool },
 }
 
 #[derive(Debug)]
@@ -164,6 +170,43 @@ impl Prepared {
 
     pub fn todo(&self) -> Vec<PlannedSample> {
         self.manifest.sample.iter().filter(|s| !self.done.contains_key(&s.index)).cloned().collect()
+    }
+}
+
+/// A sample's frames as taken, by exposure index; the last may still be reading out.
+struct Taken {
+    frames: Vec<(usize, Frame)>,
+    reading: Option<(usize, Readout)>,
+}
+
+impl Taken {
+    /// Every frame, shortest exposure first, once the last is read out.
+    async fn frames(mut self) -> Result<Vec<Frame>, CameraError> {
+        if let Some((j, readout)) = self.reading {
+            self.frames.push((j, readout.frame().await?));
+        }
+        self.frames.sort_by_key(|(j, _)| *j);
+        Ok(self.frames.into_iter().map(|(_, f)| f).collect())
+    }
+}
+
+/// A sample taken whose last frame may still be reading out: it goes to the writer once
+/// the next sample has been taken, so the rig never waits for a readout.
+struct Pending {
+    planned: PlannedSample,
+    taken: Taken,
+    started: f64,
+    retries: u32,
+    warnings: Vec<String>,
+}
+
+impl Pending {
+    /// Hands the sample to the writer. `Err` is the reason to pause.
+    async fn send(self, queue: &mpsc::Sender<Bracket>) -> Result<(), String> {
+        let index = self.planned.index;
+        let frames = self.taken.frames().await.map_err(|e| format!("sample {index}: the camera lost its frame in readout ({e}); resume to take it again"))?;
+        let bracket = Bracket { planned: self.planned, frames, started: self.started, retries: self.retries, warnings: self.warnings };
+        queue.send(bracket).await.map_err(|_| "the dataset writer stopped".to_string())
     }
 }
 
@@ -291,7 +334,7 @@ impl<C: Camera> Rig<C> {
         dark_stats: DarkStats,
         sensor: &Sensor,
         control: &watch::Receiver<Command>,
-    ) -> Result<Option<Vec<Frame>>, SampleError> {
+    ) -> Result<Option<Taken>, SampleError> {
         if self.at_deg != Some(s.table_deg) {
             self.at_deg = None;
             self.turntable.move_to(s.table_deg).await?;
@@ -300,27 +343,34 @@ impl<C: Camera> Rig<C> {
         self.brace.set(s.light, self.config.brace.level).await?;
         tokio::time::sleep(self.config.brace.settle).await;
         let exposures: Vec<f64> = self.config.camera.exposures.iter().map(|t| t.as_secs_f64()).collect();
-        let mut taken: Vec<(usize, Frame)> = Vec::with_capacity(exposures.len());
+        let n = exposures.len();
+        let mut taken = Taken { frames: Vec::with_capacity(n), reading: None };
         loop {
             let next = match self.config.capture.bracketing {
-                Bracketing::Full => (taken.len() < exposures.len()).then_some(taken.len()),
-                Bracketing::Adaptive => next_exposure(exposures.len(), &taken, sensor),
+                // Longest first: the light check has it early, and the shortest, last, is
+                // read out while the rig moves on to the next light.
+                Bracketing::Full => (taken.frames.len() < n).then(|| n - 1 - taken.frames.len()),
+                Bracketing::Adaptive => next_exposure(n, &taken.frames, sensor),
             };
             let Some(j) = next else { break };
             if *control.borrow() == Command::Abort {
                 self.brace.set(s.light, 0).await?;
                 return Ok(None);
             }
-            taken.push((j, self.camera.capture(exposures[j]).await?));
+            let last = self.config.capture.bracketing == Bracketing::Full && j == 0 && n > 1;
+            if last {
+                taken.reading = Some((j, self.camera.expose(exposures[j]).await?));
+                break;
+            }
+            taken.frames.push((j, self.camera.capture(exposures[j]).await?));
         }
         self.brace.set(s.light, 0).await?;
-        taken.sort_by_key(|(j, _)| *j);
-        if let Some((j, longest)) = taken.last() {
+        if let Some((j, longest)) = taken.frames.iter().max_by_key(|(j, _)| *j) {
             if !self.camera_blocks(s) && !hdr::shows_light(longest, &dark[*j], dark_stats.sigma_dn) {
                 return Err(SampleError::LightDark(s.light));
             }
         }
-        Ok(Some(taken.into_iter().map(|(_, f)| f).collect()))
+        Ok(Some(taken))
     }
 
     /// Puts the rig back in order after a failed attempt, as the failure calls for.
@@ -375,8 +425,8 @@ impl<C: Camera> Rig<C> {
 
 /// Switches every light off with a fresh connection: for when a session died without
 /// doing it (a panic).
-pub async fn emergency_lights_off(config: &RigConfig, brace_path: &str) -> Result<(), DeviceError> {
-    let port = serial::open("brace", brace_path, config.brace.baud)?;
+async fn emergency_lights_off(config: &RigConfig, brace_path: &str) -> Result<(), DeviceError> {
+    let port = open_with_backoff("brace", brace_path, config.brace.baud).await?;
     brace_driver(config, port).off().await
 }
 
@@ -385,6 +435,38 @@ fn brace_driver(config: &RigConfig, port: BoxPort) -> Brace<BoxPort> {
     match config.brace.protocol {
         BraceProtocol::Line => Brace::Line(LineBrace::new(port, config.brace.reply_timeout, config.rig.lights)),
         BraceProtocol::EnttecDmx => Brace::Dmx(DmxBrace::new(port, config.rig.lights)),
+    }
+}
+
+/// [`run`] in a task of its own: a panic anywhere in the session still ends with every
+/// light off (switched over a fresh connection) and is reported as an error.
+pub async fn run_guarded<C: Camera + 'static>(
+    config: Arc<RigConfig>,
+    prepared: Prepared,
+    camera: C,
+    paths: PortPaths,
+    control: watch::Receiver<Command>,
+    progress: watch::Sender<Progress>,
+) -> Result<Outcome, CaptureError> {
+    let brace_path = paths.brace.clone();
+    let session = tokio::spawn(run(config.clone(), prepared, camera, paths, control, progress));
+    match session.await {
+        Ok(result) => result,
+        Err(e) => {
+            let message = match e.try_into_panic() {
+                Ok(panic) => panic
+                    .downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "a panic".into()),
+                Err(e) => e.to_string(),
+            };
+            let off = emergency_lights_off(&config, &brace_path).await;
+            if let Err(e) = &off {
+                tracing::error!("could not switch the lights off after the session failed: {e}");
+            }
+            Err(CaptureError::Panicked { message, lights_off: off.is_ok() })
+        }
     }
 }
 
@@ -476,7 +558,10 @@ async fn session<C: Camera>(
         written_tx,
     );
     let writer_failed = || failed.lock().unwrap_or_else(|p| p.into_inner()).clone();
+    // A failed hand-over to the writer: the writer's own reason, when it has one.
+    let not_sent = |e: String| Outcome::Paused(writer_failed().map_or(e, |w| format!("{w}; free the space or fix the disk, then resume")));
     let mut outcome = Outcome::Complete;
+    let mut pending: Option<Pending> = None;
     'samples: for s in todo {
         if let Some(e) = writer_failed() {
             outcome = Outcome::Paused(format!("{e}; free the space or fix the disk, then resume"));
@@ -492,6 +577,13 @@ async fn session<C: Camera>(
                 Command::Pause => {}
             }
             let _ = rig.lights_off().await;
+            // What was taken is written while the session waits.
+            if let Some(p) = pending.take() {
+                if let Err(e) = p.send(&queue).await {
+                    outcome = not_sent(e);
+                    break 'samples;
+                }
+            }
             progress.send_modify(|p| p.state = "paused".into());
             if control.changed().await.is_err() {
                 outcome = Outcome::Aborted;
@@ -505,11 +597,11 @@ async fn session<C: Camera>(
         });
         let started = now_s();
         let mut warnings = Vec::new();
-        let mut frames = None;
+        let mut taken = None;
         for attempt in 0..=config.capture.retries {
             match rig.take(&s, &dark, stats, &sensor, control).await {
-                Ok(Some(f)) => {
-                    frames = Some((f, attempt));
+                Ok(Some(t)) => {
+                    taken = Some((t, attempt));
                     break;
                 }
                 Ok(None) => break,
@@ -526,7 +618,7 @@ async fn session<C: Camera>(
             outcome = Outcome::Aborted;
             break;
         }
-        let Some((frames, retries)) = frames else {
+        let Some((taken, retries)) = taken else {
             outcome = Outcome::Paused(format!(
                 "sample {} (step {}, light {}) failed {} times; last: {}",
                 s.index,
@@ -540,9 +632,20 @@ async fn session<C: Camera>(
         if !warnings.is_empty() {
             progress.send_modify(|p| p.warnings.push(format!("sample {}: {}", s.index, warnings.join("; "))));
         }
-        if queue.send(Bracket { planned: s, frames, started, retries, warnings }).await.is_err() {
-            outcome = Outcome::Paused(format!("{}; free the space or fix the disk, then resume", writer_failed().unwrap_or_else(|| "the dataset writer stopped".into())));
-            break;
+        // The sample before this one has long been read out: it goes to the writer now.
+        let before = pending.replace(Pending { planned: s, taken, started, retries, warnings });
+        if let Some(p) = before {
+            if let Err(e) = p.send(&queue).await {
+                outcome = not_sent(e);
+                break;
+            }
+        }
+    }
+    if let Some(p) = pending.take() {
+        if let Err(e) = p.send(&queue).await {
+            if outcome == Outcome::Complete || outcome == Outcome::Aborted {
+                outcome = not_sent(e);
+            }
         }
     }
     drop(queue);

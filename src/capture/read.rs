@@ -190,6 +190,10 @@ impl TileStore {
     pub fn stack(&self, t: usize) -> Result<SampleStack, ReadError> {
         use std::os::unix::fs::FileExt;
         let (n, len) = (self.directions.len(), self.bounds[t + 1] - self.bounds[t]);
+        if len == 0 {
+            // A tile of background only (the rows above an object) stores nothing.
+            return Ok(SampleStack { directions: self.directions.clone(), pixels: 0, values: Vec::new(), valid: Vec::new() });
+        }
         let mut bytes = vec![0u8; n * len * STORED];
         self.file.as_file().read_exact_at(&mut bytes, self.offset(t)).map_err(|e| ReadError::Sample { path: self.file.path().to_path_buf(), message: e.to_string() })?;
         let mut values = Vec::with_capacity(n * len * 3);

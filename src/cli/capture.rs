@@ -13,7 +13,7 @@ use tokio::sync::watch;
 use crate::capture::dataset::Manifest;
 use crate::capture::dry_run::DryRun;
 use crate::capture::engine::{self, Command, Outcome, PortPaths, Prepared, Progress};
-use crate::devices::camera::Gphoto2Camera;
+use crate::devices::gphoto2::Gphoto2Camera;
 use crate::rig::RigConfig;
 
 /// What `capture` was asked to do.
@@ -81,61 +81,53 @@ pub async fn run_with(args: CaptureArgs, control_rx: watch::Receiver<Command>, p
     tracing::info!("{}: {} of {} samples to take", dir.display(), prepared.todo().len(), prepared.manifest.sample.len());
 
     let dry_run = if args.dry_run { Some(DryRun::start(&config)?) } else { None };
-    let (paths, brace_path) = match &dry_run {
-        Some(d) => {
-            let p = d.paths();
-            let b = p.brace.clone();
-            (p, b)
-        }
-        None => (PortPaths { turntable: config.turntable.port.clone(), brace: config.brace.port.clone() }, config.brace.port.clone()),
+    let paths = match &dry_run {
+        Some(d) => d.paths(),
+        None => PortPaths { turntable: config.turntable.port.clone(), brace: config.brace.port.clone() },
     };
     if let Some(d) = &dry_run {
         d.write_classes(&dir).map_err(anyhow::Error::msg)?;
     }
     let session_config = if dry_run.is_some() { Arc::new(DryRun::scaled(&config)) } else { config.clone() };
     // Without a dry run the camera is gphoto2: a simulated one was refused above.
-    let session = match &dry_run {
-        Some(d) => tokio::spawn(engine::run(session_config, prepared, d.camera(), paths, control_rx, progress_tx)),
+    let outcome = match &dry_run {
+        Some(d) => engine::run_guarded(session_config, prepared, d.camera(), paths, control_rx, progress_tx).await,
         None => {
             let camera = Gphoto2Camera::new(&config.camera.command, std::env::temp_dir(), config.camera.capture_timeout);
-            tokio::spawn(engine::run(session_config, prepared, camera, paths, control_rx, progress_tx))
+            engine::run_guarded(session_config, prepared, camera, paths, control_rx, progress_tx).await
         }
     };
-    match session.await {
-        Ok(result) => {
-            let outcome = result?;
-            if let (Outcome::Complete, Some(p)) = (&outcome, &config.processing) {
-                // The built-in hand-off: reconstruct and compress, off the runtime's threads.
-                let (coeffs, threshold) = match p.selection {
-                    crate::field::Rule::Coeffs(k) => (Some(k), None),
-                    crate::field::Rule::Threshold(t) => (None, Some(t)),
-                };
-                let basis = super::field::Basis::from_name(&p.basis).unwrap_or(super::field::Basis::Cdf97);
-                let args = super::field::ProcessArgs {
-                    dataset: dir.clone(),
-                    method: p.method.clone(),
-                    basis,
-                    coeffs,
-                    threshold,
-                    precision: crate::field::file::Precision::F16,
-                    out: super::field::processed_field(&dir),
-                };
-                tracing::info!("[processing]: {} reconstruction, {} compression ({}) into {}", p.method, p.basis, p.selection, args.out.display());
-                let out = args.out.clone();
-                match tokio::task::spawn_blocking(move || super::field::process(&args)).await {
-                    Ok(Ok(done)) => tracing::info!("{}: {:.1} coefficients per pixel, {:.1} s", out.display(), done.average_coefficients, done.seconds),
-                    // The capture itself is complete and safe; only the processing is to redo.
-                    Ok(Err(e)) => tracing::error!("[processing] failed: {e:#}; the dataset is complete, run `reflectrig process {} …` again", dir.display()),
-                    Err(e) => tracing::error!("[processing] stopped: {e}; the dataset is complete, run `reflectrig process {} …` again", dir.display()),
-                }
-            }
-            Ok((dir, outcome))
-        }
-        Err(e) => {
-            // A panic in the session: the lights may still be on.
-            let off = engine::emergency_lights_off(&config, &brace_path).await;
-            bail!("the capture session failed unexpectedly ({e}); lights off: {}", if off.is_ok() { "yes" } else { "FAILED, switch them off by hand" });
-        }
+    let outcome = outcome?;
+    if let (Outcome::Complete, Some(p)) = (&outcome, &config.processing) {
+        hand_off(&dir, p).await;
+    }
+    Ok((dir, outcome))
+}
+
+/// The built-in hand-off of a completed capture: reconstruct and compress as the config's
+/// `[processing]` says, off the runtime's threads. A failure leaves the dataset complete
+/// and says how to run it again.
+async fn hand_off(dir: &Path, p: &crate::rig::config::Processing) {
+    let (coeffs, threshold) = match p.selection {
+        crate::field::Rule::Coeffs(k) => (Some(k), None),
+        crate::field::Rule::Threshold(t) => (None, Some(t)),
+    };
+    let basis = super::field::Basis::from_name(&p.basis).unwrap_or(super::field::Basis::Cdf97);
+    let args = super::field::ProcessArgs {
+        dataset: dir.to_path_buf(),
+        method: p.method.clone(),
+        basis,
+        coeffs,
+        threshold,
+        precision: crate::field::file::Precision::F16,
+        out: super::field::processed_field(dir),
+    };
+    tracing::info!("[processing]: {} reconstruction, {} compression ({}) into {}", p.method, p.basis, p.selection, args.out.display());
+    let out = args.out.clone();
+    match tokio::task::spawn_blocking(move || super::field::process(&args)).await {
+        Ok(Ok(done)) => tracing::info!("{}: {:.1} coefficients per pixel, {:.1} s", out.display(), done.average_coefficients, done.seconds),
+        Ok(Err(e)) => tracing::error!("[processing] failed: {e:#}; the dataset is complete, run `reflectrig process {} …` again", dir.display()),
+        Err(e) => tracing::error!("[processing] stopped: {e}; the dataset is complete, run `reflectrig process {} …` again", dir.display()),
     }
 }
 

@@ -6,6 +6,7 @@
 pub mod brace;
 pub mod camera;
 pub mod error;
+pub mod gphoto2;
 pub mod grbl;
 pub mod serial;
 

@@ -1,7 +1,9 @@
 //! How long the hardware itself needs for a capture, summed from the config's timings:
 //! turntable moves (trapezoidal profile at GRBL's $110 rate and $120 acceleration), light
-//! settle times, exposures and readouts. It is the estimate `check-config` prints and the
-//! floor the capture engine's own overhead is measured against.
+//! settle times, exposures and readouts, one after another. It is the estimate
+//! `check-config` prints and what the capture engine's own overhead is measured against;
+//! the engine overlaps each bracket's last readout with the next light's switching and
+//! settling, so a capture can take less.
 
 use std::time::Duration;
 
