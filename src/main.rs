@@ -209,7 +209,8 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         }
         Command::Study { study: cli::Study::Compression(args) } => {
             print!("{}", cli::study::compression(&args)?);
-            println!("written to {}: compression.csv, compression.json, h1_vs_coeffs.png, l2_vs_coeffs.png, h1_by_threshold.png, spacetime.png", args.out.display());
+            let by_class = if args.out.join("truth_by_class.csv").is_file() { ", truth_by_class.csv" } else { "" };
+            println!("written to {}: compression.csv, compression.json, h1_vs_coeffs.png, l2_vs_coeffs.png, h1_by_threshold.png, spacetime.png{by_class}", args.out.display());
             Ok(ExitCode::SUCCESS)
         }
         Command::Status { socket } => client(socket, "GET", "/sessions/current"),

@@ -280,8 +280,15 @@ fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
         // A simulated capture has ground truth.
         assert!(r["h1_truth"].as_f64().is_some_and(|e| e.is_finite() && e > 0.0), "{r}");
     }
-    for file in ["compression.csv", "h1_vs_coeffs.png", "l2_vs_coeffs.png", "h1_by_threshold.png", "spacetime.png"] {
+    for file in ["compression.csv", "h1_vs_coeffs.png", "l2_vs_coeffs.png", "h1_by_threshold.png", "spacetime.png", "truth_by_class.csv"] {
         assert!(study.join(file).is_file(), "{file}");
+    }
+    // The truth error by class: the reconstruction's, beside the grid's own (exact R), which is smaller.
+    let by_class = std::fs::read_to_string(study.join("truth_by_class.csv")).unwrap();
+    for (line, class) in by_class.lines().skip(1).zip(["diffuse", "shadowed", "specular"]) {
+        let f: Vec<&str> = line.split(',').collect();
+        let (recon, exact): (f64, f64) = (f[1].parse().unwrap(), f[2].parse().unwrap());
+        assert!(f[0] == class && exact.is_finite() && exact < recon, "{line}");
     }
 
     // eval as JSON: one object per (method, class) with the documented keys.

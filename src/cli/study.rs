@@ -107,6 +107,7 @@ pub fn bracketing(config_path: &Path, every: usize) -> Result<String> {
 /// the table to print.
 pub fn compression(args: &CompressionArgs) -> anyhow::Result<String> {
     use crate::eval::compression::{self, Input, COEFFS, THRESHOLDS};
+    use rayon::prelude::*;
     use crate::field::Rule;
     use crate::recon::tile::for_each_tile;
     use crate::recon::Target;
@@ -129,13 +130,13 @@ pub fn compression(args: &CompressionArgs) -> anyhow::Result<String> {
     let frames = Light::SliverAnimation { frames: args.frames, width_deg: args.width }.frames(&grid)?;
     // Ground truth when the dataset comes from the simulator: the same slivers, rendered.
     let sim = reflectrig_sim::config::SimConfig::parse(&captured.manifest.config_toml).ok().flatten();
-    let truth: Option<compression::Video> = sim.map(|sim| {
+    let optics = sim.map(|sim| reflectrig_sim::optics::Optics::new(&sim));
+    let truth: Option<compression::Video> = optics.as_ref().map(|optics| {
         tracing::info!("rendering the ground truth of {} frames", args.frames);
-        let optics = reflectrig_sim::optics::Optics::new(&sim);
         (0..args.frames)
             .map(|f| {
                 let lighting = reflectrig_sim::truth::Lighting::Sliver { azimuth_deg: f as f64 * 360.0 / args.frames as f64, width_deg: args.width };
-                reflectrig_sim::truth::render(&optics, &lighting)
+                reflectrig_sim::truth::render(optics, &lighting)
             })
             .collect()
     });
@@ -174,6 +175,33 @@ pub fn compression(args: &CompressionArgs) -> anyhow::Result<String> {
         .map(|&t| names.iter().map(|b| rows.iter().find(|r| &r.basis == b && r.rule == "threshold" && r.value == t).map_or(f64::NAN, |r| r.h1)).collect())
         .collect();
     crate::eval::chart::grouped_bars(&args.out.join("h1_by_threshold.png"), "H1 error by threshold", &groups, &names, &values).map_err(chart)?;
+    // Where the error against the truth comes from: the uncompressed reconstruction, per
+    // class, beside the world's exact reflectance on the same grid (the grid's own share).
+    let by_class = match (&truth, &optics, &captured.classes) {
+        (Some(truth), Some(optics), Some(classes)) => {
+            let exact: Vec<[Vec<f32>; 3]> = pixels
+                .par_iter()
+                .map(|&p| {
+                    let r: Vec<[f64; 3]> = (0..grid.len()).map(|i| optics.reflectance(p, grid.direction(i / grid.cols, i % grid.cols))).collect();
+                    std::array::from_fn(|c| r.iter().map(|v| v[c] as f32).collect())
+                })
+                .collect();
+            let exact = compression::uncompressed(&Input { grids: &exact, ..input });
+            let rows: Vec<(&str, f64, f64)> = compression::l2_by_class(&reference, truth, classes)
+                .into_iter()
+                .zip(compression::l2_by_class(&exact, truth, classes))
+                .map(|((name, recon), (_, floor))| (name, recon, floor))
+                .collect();
+            let mut csv = String::from("class,l2_uncompressed,l2_exact_on_grid\n");
+            for (name, recon, floor) in &rows {
+                csv += &format!("{name},{recon},{floor}\n");
+            }
+            std::fs::write(args.out.join("truth_by_class.csv"), csv)?;
+            rows
+        }
+        _ => Vec::new(),
+    };
+
     let mut columns = Vec::new();
     if let Some(t) = &truth {
         columns.push(("truth".to_string(), t.clone()));
@@ -189,6 +217,13 @@ pub fn compression(args: &CompressionArgs) -> anyhow::Result<String> {
             "{:<9} {:<9} {:>7} {:>7.3}% {:>7.3}% {:>8.3}% {:>8.3}% {:>8.1} {:>7.0} {:>7.1} {:>9.5}\n",
             r.basis, r.rule, value, r.l2 * 100.0, r.h1 * 100.0, r.l2_truth * 100.0, r.h1_truth * 100.0, r.avg_coeffs, r.bytes_per_pixel, r.ratio, r.relight_seconds
         );
+    }
+    if !by_class.is_empty() {
+        s += &format!("\nL2 against the ground truth by class, before compression ({}):\n", method.name());
+        s += &format!("{:<9} {:>13} {:>18}\n", "class", "reconstructed", "exact R on grid");
+        for (name, recon, floor) in &by_class {
+            s += &format!("{:<9} {:>12.3}% {:>17.3}%\n", name, recon * 100.0, floor * 100.0);
+        }
     }
     Ok(s)
 }

@@ -137,7 +137,7 @@ impl Shell {
 /// How frames are taken.
 enum Mode {
     /// Through one shell; `None` until it is (re)opened.
-    Shell(Option<Shell>),
+    Shell(Option<Box<Shell>>),
     /// One run of gphoto2 per frame: its shell would not start.
     PerFrame,
 }
@@ -177,7 +177,7 @@ impl Gphoto2Camera {
                 Ok(shell) => {
                     tracing::info!("{}: one --shell session for the capture", self.program);
                     self.shell_opened = true;
-                    *slot = Some(shell);
+                    *slot = Some(Box::new(shell));
                 }
                 Err(e) if !self.shell_opened => {
                     tracing::warn!("{} --shell would not start ({e}); running {} once per frame", self.program, self.program);

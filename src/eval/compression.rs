@@ -80,6 +80,26 @@ pub fn errors(video: &Video, reference: &Video, width: usize, height: usize) -> 
     (ratio(e0, r0), ratio(e0 + e1, r0 + r1))
 }
 
+/// Relative L2 error of `video` against `reference` over the pixels of each class
+/// (`classes[p]`, the class mask's grey), all frames together; NaN for an empty class.
+pub fn l2_by_class(video: &Video, reference: &Video, classes: &[u8]) -> Vec<(&'static str, f64)> {
+    crate::eval::e_avg::CLASSES
+        .iter()
+        .map(|&(name, grey)| {
+            let (mut e, mut r) = (0f64, 0f64);
+            for (v, t) in video.iter().zip(reference) {
+                for p in (0..classes.len()).filter(|&p| classes[p] == grey) {
+                    for c in 0..3 {
+                        e += (f64::from(v[p][c]) - f64::from(t[p][c])).powi(2);
+                        r += f64::from(t[p][c]).powi(2);
+                    }
+                }
+            }
+            (name, if r > 0.0 { (e / r).sqrt() } else { f64::NAN })
+        })
+        .collect()
+}
+
 /// What the study needs: the reconstructed R of the object pixels on the grid, and the
 /// lighting frames.
 pub struct Input<'a> {
@@ -206,5 +226,17 @@ mod tests {
         let (l2s, h1s) = errors(&steady, &v, 2, 3);
         assert!((l2f - l2s).abs() < 1e-6);
         assert!(h1f > h1s, "flicker {h1f} vs steady {h1s}");
+    }
+
+    #[test]
+    fn class_errors_count_only_their_own_pixels() {
+        // Pixel 0 diffuse and exact, pixel 1 specular and 10 % high, pixel 2 background and wrong.
+        let classes = [85u8, 255, 0];
+        let truth: Video = vec![vec![[1.0; 3], [2.0; 3], [0.0; 3]]; 2];
+        let video: Video = vec![vec![[1.0; 3], [2.2; 3], [5.0; 3]]; 2];
+        let e = l2_by_class(&video, &truth, &classes);
+        assert_eq!(e[0], ("diffuse", 0.0));
+        assert!(e[1].1.is_nan() && e[1].0 == "shadowed");
+        assert!((e[2].1 - 0.1).abs() < 1e-6 && e[2].0 == "specular");
     }
 }
