@@ -173,6 +173,22 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             print!("{}", cli::study::bracketing(&config, every)?);
             Ok(ExitCode::SUCCESS)
         }
+        Command::LightsOff { rig } => {
+            let config = if rig.is_dir() {
+                let manifest = reflectrig::capture::dataset::Manifest::read(&rig)?;
+                RigConfig::parse(&rig.join("manifest.toml#config_toml"), &manifest.config_toml)?
+            } else {
+                RigConfig::load(&rig)?
+            };
+            if config.brace.port == "simulated" {
+                anyhow::bail!("{}: the brace is simulated; a dry run's lights end with its simulator, so there is nothing to switch off", config.source.display());
+            }
+            runtime()?
+                .block_on(reflectrig::capture::engine::emergency_lights_off(&config, &config.brace.port))
+                .map_err(|e| anyhow::anyhow!("{e}; switch the lights off at the brace's power"))?;
+            println!("every light of the brace on {} is off", config.brace.port);
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Import { lp, out } => {
             let n = reflectrig::capture::import::import(&lp, &out)?;
             println!("imported {n} samples into {}; next: reflectrig eval {} --subset every:4", out.display(), out.display());

@@ -413,3 +413,27 @@ fn sigint_stops_a_foreground_capture_resumably() {
     assert!(out.status.success());
     assert_same_as_reference(&data);
 }
+
+#[test]
+fn lights_off_switches_off_what_a_killed_controller_left_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = RigConfig::parse(Path::new("sim-small.toml"), &sim_small()).unwrap().simulator.unwrap();
+    let served = reflectrig_sim::serve::Served::start(sim, &dir.path().join("served")).unwrap();
+    let (turntable, brace) = served.links();
+    served.world.brace_feed(b"L 3 255\n");
+    assert!(served.world.any_light_on());
+    let rig = sim_small()
+        .replacen("port = \"simulated\"", &format!("port = \"{}\"", turntable.display()), 1)
+        .replacen("port = \"simulated\"", &format!("port = \"{}\"", brace.display()), 1);
+    let config = dir.path().join("rig.toml");
+    std::fs::write(&config, rig).unwrap();
+    let out = reflectrig(&["lights-off", config.to_str().unwrap()], &[]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("is off"));
+    assert!(!served.world.any_light_on());
+
+    // A dry run's dataset names no real brace: said, and nothing is opened.
+    let (dataset, _) = reference();
+    let out = reflectrig(&["lights-off", dataset.to_str().unwrap()], &[]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("the brace is simulated"), "{}", String::from_utf8_lossy(&out.stderr));
+}

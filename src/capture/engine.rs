@@ -424,8 +424,8 @@ impl<C: Camera> Rig<C> {
 }
 
 /// Switches every light off with a fresh connection: for when a session died without
-/// doing it (a panic).
-async fn emergency_lights_off(config: &RigConfig, brace_path: &str) -> Result<(), DeviceError> {
+/// doing it (a panic, or a controller killed outright: `reflectrig lights-off`).
+pub async fn emergency_lights_off(config: &RigConfig, brace_path: &str) -> Result<(), DeviceError> {
     let port = open_with_backoff("brace", brace_path, config.brace.baud).await?;
     brace_driver(config, port).off().await
 }

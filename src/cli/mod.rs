@@ -111,6 +111,12 @@ pub enum Command {
         #[arg(long)]
         socket: Option<PathBuf>,
     },
+    /// Switch every light of a rig's brace off: for when a crash, a SIGKILL or a power cut
+    /// of the controller left one on.
+    LightsOff {
+        /// The rig config, or a dataset folder (the config its manifest holds).
+        rig: PathBuf,
+    },
     /// Build a dataset from images and an `.lp` light file of another rig.
     Import {
         /// The `.lp` file: the image count, then `filename x y z` per image (paths relative
@@ -164,6 +170,7 @@ pub fn not_built(command: &Command) -> Option<(&'static str, &'static str)> {
         | Command::Pause { .. }
         | Command::Resume { .. }
         | Command::Abort { .. }
+        | Command::LightsOff { .. }
         | Command::Eval(_)
         | Command::Import { .. }
         | Command::Process(_)
