@@ -6,6 +6,7 @@ pub mod cli;
 pub mod daemon;
 pub mod devices;
 pub mod eval;
+pub mod export;
 pub mod field;
 pub mod rig;
 pub mod recon;

@@ -114,7 +114,12 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
     let (frames, seconds) = cli::field::relight_frames(&relight)?;
     println!("\nreflectrig relight: a light sliver 11.25° wide turning around the object, {frames} frames, {:.2} ms each", seconds * 1e3);
     println!("the frames: {} (frame_NNNN.exr linear, frame_NNNN.png tone-mapped)", relight.out.display());
-    println!("\nNot built yet: export (to RTIViewer and relight).");
+    let ptm = cli::export::ExportArgs { dataset: dataset.clone(), format: "ptm".into(), exposure: None, out: out.join("object.ptm") };
+    if let Some(done) = cli::export::export(&ptm)? {
+        println!("\nreflectrig export: the biquadratic PTM of every pixel for RTIViewer, white at {:.4}", done.exposure);
+        println!("the PTM: {}", ptm.out.display());
+    }
+    println!("\nNot built yet: export to .rti (HSH) and relight's info.json.");
     Ok(ExitCode::SUCCESS)
 }
 
@@ -233,10 +238,22 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Pause { socket } => client(socket, "POST", "/sessions/current/pause"),
         Command::Resume { socket } => client(socket, "POST", "/sessions/current/resume"),
         Command::Abort { socket } => client(socket, "POST", "/sessions/current/abort"),
-        other => {
-            let (name, issue) = cli::not_built(&other).unwrap_or(("this subcommand", "a later issue"));
-            eprintln!("reflectrig {name}: not built yet; it comes with {issue}. Nothing was done.");
-            Ok(ExitCode::from(2))
-        }
+        Command::Export(args) => match cli::export::export(&args)? {
+            Some(done) => {
+                println!(
+                    "{}: PTM_FORMAT_RGB, {} × {} pixels, white at {:.4} radiance per unit irradiance, {} bytes",
+                    args.out.display(),
+                    done.width,
+                    done.height,
+                    done.exposure,
+                    done.bytes
+                );
+                Ok(ExitCode::SUCCESS)
+            }
+            None => {
+                eprintln!("reflectrig export --format {}: not built yet (only ptm is). Nothing was done.", args.format);
+                Ok(ExitCode::from(2))
+            }
+        },
     }
 }

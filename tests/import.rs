@@ -106,3 +106,44 @@ fn a_tile_with_no_object_pixels_reads_as_an_empty_stack() {
     assert_eq!(last.pixels, 8);
     assert_eq!(last.values, captured.stack(&object[8..]).unwrap().values);
 }
+
+#[test]
+fn a_ptm_export_reads_back_as_its_fit_with_rows_bottom_to_top() {
+    use reflectrig::export::ptm;
+    let dir = tempfile::tempdir().unwrap();
+    write_rti_folder(dir.path());
+    let dataset = dir.path().join("dataset");
+    let o = reflectrig(&["import", "--lp", dir.path().join("lights.lp").to_str().unwrap(), "--out", dataset.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let file = dir.path().join("object.ptm");
+    let o = reflectrig(&["export", dataset.to_str().unwrap(), "--exposure", "0.8", "--out", file.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("6 × 4 pixels"));
+
+    let bytes = std::fs::read(&file).unwrap();
+    assert!(bytes.starts_with(b"PTM_1.2\nPTM_FORMAT_RGB\n6 4\n"));
+    let read = ptm::decode(&bytes).unwrap();
+    let captured = reflectrig::capture::read::Captured::open(&dataset).unwrap();
+    let fitted = ptm::fit(&captured, 0.8, dir.path()).unwrap();
+    // Dequantised coefficients are the fit's to within half a step of each coefficient's scale.
+    let header_lines: Vec<&[u8]> = bytes.splitn(6, |&b| b == b'\n').collect();
+    let scales: Vec<f32> = String::from_utf8_lossy(header_lines[3]).split_whitespace().map(|s| s.parse().unwrap()).collect();
+    for (i, (a, b)) in read.coefficients.iter().zip(&fitted.coefficients).enumerate() {
+        assert!((a - b).abs() <= 0.5001 * scales[i % 6], "coefficient {i}: {a} vs {b}");
+    }
+    // The file's first pixel is the bottom-left one (x 0, y 3): its constant term, the
+    // value lit from straight above, is that pixel's.
+    let bottom_left = 3 * 6;
+    let up = [0.0, 0.0, 1.0];
+    let biases: Vec<f32> = String::from_utf8_lossy(header_lines[4]).split_whitespace().map(|s| s.parse().unwrap()).collect();
+    let raw = &bytes[bytes.len() - 3 * 24 * 6..][..6];
+    let constant = f64::from(scales[5] * (f32::from(raw[5]) - biases[5]));
+    assert!((constant - fitted.evaluate(bottom_left, 0, up)).abs() <= f64::from(scales[5]), "{constant}");
+    // That Lambertian pixel (normal (-0.375, 0.225, nz), albedo 0.8, white at 0.8) lit from
+    // above, in display units: the biquadratic, fitted over the whole hemisphere to a
+    // clipped cosine, comes within its known limits (the paper's E_avg for PTM is 30 %).
+    let nz = (1.0f32 - 0.375 * 0.375 - 0.225 * 0.225).sqrt();
+    let expected = 255.0 * f64::from(reflectrig::eval::inspect::srgb_encode(nz));
+    let got = fitted.evaluate(bottom_left, 0, up);
+    assert!((got - expected).abs() < 0.15 * 255.0, "{got} vs {expected}");
+}

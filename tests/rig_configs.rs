@@ -216,11 +216,17 @@ fn check_config_exits_2_with_line_and_key_for_a_misspelt_key_and_a_negative_expo
 }
 
 #[test]
-fn subcommands_not_built_yet_say_so_and_exit_2() {
-    let out = reflectrig(&["export", "--anything", "x"]);
+fn export_formats_not_built_yet_say_so_and_exit_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_file = dir.path().join("x.rti");
+    let out = reflectrig(&["export", "no-such-dataset", "--format", "rti", "--out", out_file.to_str().unwrap()]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{stderr}");
-    assert!(stderr.contains("not built yet") && stderr.contains("issue"), "{stderr}");
+    assert!(stderr.contains("not built yet") && stderr.contains("only ptm"), "{stderr}");
+    assert!(!out_file.exists());
+    let out = reflectrig(&["export", "no-such-dataset", "--format", "jpeg", "--out", out_file.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("the formats are ptm"));
 }
 
 #[test]
@@ -243,6 +249,11 @@ fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
     }
     let relit = dir.path().join("relit");
     assert!(relit.join("frame_0031.exr").is_file() && relit.join("frame_0031.png").is_file());
+    // And exported the PTM: 48 × 36 pixels, three blocks of six bytes each.
+    assert!(stdout.contains("the PTM:"), "{stdout}");
+    let ptm = std::fs::read(dir.path().join("object.ptm")).unwrap();
+    let read = reflectrig::export::ptm::decode(&ptm).unwrap();
+    assert_eq!((read.width, read.height), (48, 36));
     let field = dir.path().join("dataset.field");
     let frames = dir.path().join("frames");
     let out = reflectrig(&["relight", field.to_str().unwrap(), "--light", "dir:30:45", "--out", frames.to_str().unwrap()]);

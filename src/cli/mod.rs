@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 pub mod capture;
 pub mod check_config;
 pub mod eval;
+pub mod export;
 pub mod field;
 pub mod logging;
 pub mod study;
@@ -45,13 +46,6 @@ pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
         bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
     bar
-}
-
-/// Arguments of a subcommand that is not built yet, accepted so that it can say so.
-#[derive(Debug, clap::Args)]
-pub struct NotBuiltArgs {
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    pub args: Vec<String>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -135,8 +129,8 @@ pub enum Command {
     Eval(eval::EvalArgs),
     /// Draw reconstructed reflectance functions of chosen pixels.
     Inspect(eval::InspectArgs),
-    /// Export a field to .ptm, .rti or relight's info.json.
-    Export(NotBuiltArgs),
+    /// Export a dataset to .ptm for RTIViewer (.rti and relight's info.json: not yet).
+    Export(export::ExportArgs),
     /// Run a study and print (or write) what it measured.
     Study {
         #[command(subcommand)]
@@ -159,24 +153,3 @@ pub enum Study {
     Compression(study::CompressionArgs),
 }
 
-/// Which issue builds each subcommand that is not built yet.
-pub fn not_built(command: &Command) -> Option<(&'static str, &'static str)> {
-    Some(match command {
-        Command::Demo { .. }
-        | Command::CheckConfig { .. }
-        | Command::Capture { .. }
-        | Command::Daemon { .. }
-        | Command::Status { .. }
-        | Command::Pause { .. }
-        | Command::Resume { .. }
-        | Command::Abort { .. }
-        | Command::LightsOff { .. }
-        | Command::Eval(_)
-        | Command::Import { .. }
-        | Command::Process(_)
-        | Command::Relight(_)
-        | Command::Inspect(_) => return None,
-        Command::Study { .. } => return None,
-        Command::Export(_) => ("export", "a later issue (export to RTIViewer and relight)"),
-    })
-}

@@ -41,10 +41,18 @@ fn disk() -> (Vec<[f64; 3]>, Vec<usize>) {
     (dirs, at)
 }
 
-fn srgb(v: f32) -> u8 {
+/// The sRGB transfer function of a linear value, clamped to [0, 1].
+pub fn srgb_encode(v: f32) -> f32 {
     let v = v.clamp(0.0, 1.0);
-    let s = if v <= 0.003_130_8 { 12.92 * v } else { 1.055 * v.powf(1.0 / 2.4) - 0.055 };
-    (s * 255.0).round() as u8
+    if v <= 0.003_130_8 {
+        12.92 * v
+    } else {
+        1.055 * v.powf(1.0 / 2.4) - 0.055
+    }
+}
+
+fn srgb(v: f32) -> u8 {
+    (srgb_encode(v) * 255.0).round() as u8
 }
 
 fn ramp(t: f32) -> [u8; 3] {
