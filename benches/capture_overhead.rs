@@ -59,6 +59,9 @@ fn main() {
     println!("  capture took:        {:>10} ({:.3} s; the simulator's start-up before it: {:.2} s)", human_duration(took), took.as_secs_f64(), startup.as_secs_f64());
     let ratio = took.as_secs_f64() / hardware.total().as_secs_f64();
     println!("  ratio:               {ratio:>10.4} (target ≤ 1.03)");
+    // How close the engine comes to the best its overlap allows.
+    let floor = hardware.pipelined();
+    println!("  pipelined floor:     {:>10} (each bracket's last readout overlapping the next light); capture / floor {:.4}", human_duration(floor), took.as_secs_f64() / floor.as_secs_f64());
 }
 
 /// `text` without its `[name]` table.

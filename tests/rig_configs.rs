@@ -65,6 +65,13 @@ fn shipped_configs_describe_what_their_names_promise() {
     let full = RigConfig::load(&configs_dir().join("sim.toml")).unwrap();
     let sim = full.simulator.as_ref().unwrap();
     assert_eq!((sim.width, sim.height, sim.time_scale), (256, 192, 1.0));
+    // Its 50 ms readouts overlap its 50 ms settling: all but the last sample's.
+    let time = reflectrig::rig::timing::hardware_time(&full);
+    assert!((time.overlapped.as_secs_f64() - 0.05 * 1279.0).abs() < 1e-9, "{:?}", time.overlapped);
+    assert_eq!(time.pipelined(), time.total() - time.overlapped);
+    let mut one_exposure = full.clone();
+    one_exposure.camera.exposures.truncate(1);
+    assert_eq!(reflectrig::rig::timing::hardware_time(&one_exposure).overlapped, std::time::Duration::ZERO);
     let stage = RigConfig::load(&configs_dir().join("lightstage.toml")).unwrap();
     assert!(!stage.is_simulated());
     assert!(stage.simulator.is_none());

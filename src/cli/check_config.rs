@@ -69,6 +69,9 @@ pub fn summary(config: &RigConfig) -> String {
         human_duration(time.exposures),
         human_duration(time.readouts)
     );
+    if time.overlapped > Duration::ZERO {
+        let _ = writeln!(out, "                  {} with each bracket's last readout overlapping the next light", human_duration(time.pipelined()));
+    }
     let simulated = config.is_simulated();
     let port = |p: &str| if simulated { "the simulator's pseudo-terminal".to_string() } else { p.to_string() };
     let _ = writeln!(

@@ -32,11 +32,21 @@ pub struct HardwareTime {
     pub settles: Duration,
     pub exposures: Duration,
     pub readouts: Duration,
+    /// Of that, what a full bracket's last readout can overlap: the next light's settling
+    /// and the table's move before it.
+    pub overlapped: Duration,
 }
 
 impl HardwareTime {
+    /// Every part one after another.
     pub fn total(&self) -> Duration {
         self.moves + self.settles + self.exposures + self.readouts
+    }
+
+    /// The least a capture can take when each bracket's last readout overlaps the way to
+    /// the next sample, as the capture engine does.
+    pub fn pipelined(&self) -> Duration {
+        self.total().saturating_sub(self.overlapped)
     }
 }
 
@@ -46,18 +56,22 @@ impl HardwareTime {
 pub fn hardware_time(config: &RigConfig) -> HardwareTime {
     let t = &config.turntable;
     let step_deg = config.rig.sweep_deg / f64::from(config.rig.turntable_steps);
-    let moves = move_time(step_deg, t.max_rate_deg_per_s, t.acceleration_deg_per_s2)
-        * (config.rig.turntable_steps - 1);
+    let one_move = move_time(step_deg, t.max_rate_deg_per_s, t.acceleration_deg_per_s2);
+    let moves = one_move * (config.rig.turntable_steps - 1);
     let samples = config.rig.turntable_steps * config.rig.lights;
     let brackets = samples + 1;
     let bracket: Duration = config.camera.exposures.iter().sum();
     let frames = brackets * config.camera.exposures.len() as u32;
-    HardwareTime {
-        moves,
-        settles: config.brace.settle * samples,
-        exposures: bracket * brackets,
-        readouts: config.camera.readout * frames,
-    }
+    let (settle, readout) = (config.brace.settle, config.camera.readout);
+    // Between samples at one step, the readout overlaps the settling; before a move, the
+    // move too. Only a bracket of two or more frames has a last frame to overlap.
+    let overlapped = if config.camera.exposures.len() > 1 {
+        let at_step = samples - config.rig.turntable_steps;
+        readout.min(settle) * at_step + readout.min(settle + one_move) * (config.rig.turntable_steps - 1)
+    } else {
+        Duration::ZERO
+    };
+    HardwareTime { moves, settles: settle * samples, exposures: bracket * brackets, readouts: readout * frames, overlapped }
 }
 
 #[cfg(test)]
