@@ -179,19 +179,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::LightsOff { rig } => {
-            let config = if rig.is_dir() {
-                let manifest = reflectrig::capture::dataset::Manifest::read(&rig)?;
-                RigConfig::parse(&rig.join("manifest.toml#config_toml"), &manifest.config_toml)?
-            } else {
-                RigConfig::load(&rig)?
-            };
-            if config.brace.port == "simulated" {
-                anyhow::bail!("{}: the brace is simulated; a dry run's lights end with its simulator, so there is nothing to switch off", config.source.display());
-            }
-            runtime()?
-                .block_on(reflectrig::capture::engine::emergency_lights_off(&config, &config.brace.port))
-                .map_err(|e| anyhow::anyhow!("{e}; switch the lights off at the brace's power"))?;
-            println!("every light of the brace on {} is off", config.brace.port);
+            println!("{}", runtime()?.block_on(cli::capture::lights_off(&rig))?);
             Ok(ExitCode::SUCCESS)
         }
         Command::Import { lp, out } => {
@@ -229,9 +217,9 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Study { study: cli::Study::Compression(args) } => {
-            print!("{}", cli::study::compression(&args)?);
-            let by_class = if args.out.join("truth_by_class.csv").is_file() { ", truth_by_class.csv" } else { "" };
-            println!("written to {}: compression.csv, compression.json, h1_vs_coeffs.png, l2_vs_coeffs.png, h1_by_threshold.png, spacetime.png{by_class}", args.out.display());
+            let (table, files) = cli::study::compression(&args)?;
+            print!("{table}");
+            println!("written to {}: {}", args.out.display(), files.join(", "));
             Ok(ExitCode::SUCCESS)
         }
         Command::Status { socket } => client(socket, "GET", "/sessions/current"),

@@ -182,3 +182,19 @@ pub fn report(dir: &Path, outcome: &Outcome, dry_run: bool) -> (String, u8) {
         Outcome::Aborted => (format!("capture stopped, lights off; the dataset is safe; continue with: {resume}"), EXIT_RESUMABLE),
     }
 }
+
+/// `lights-off`: switches every light of the brace of `rig` (a config, or a dataset whose
+/// manifest holds one) off over a fresh connection; returns what to tell the user.
+pub async fn lights_off(rig: &Path) -> Result<String> {
+    let config = if rig.is_dir() {
+        let manifest = Manifest::read(rig)?;
+        RigConfig::parse(&rig.join("manifest.toml#config_toml"), &manifest.config_toml)?
+    } else {
+        RigConfig::load(rig)?
+    };
+    if config.brace.port == "simulated" {
+        bail!("{}: the brace is simulated; a dry run's lights end with its simulator, so there is nothing to switch off", config.source.display());
+    }
+    engine::emergency_lights_off(&config, &config.brace.port).await.map_err(|e| anyhow::anyhow!("{e}; switch the lights off at the brace's power"))?;
+    Ok(format!("every light of the brace on {} is off", config.brace.port))
+}

@@ -65,8 +65,8 @@ pub fn bracketing(config_path: &Path, every: usize) -> Result<String> {
         let adaptive = hdr::merge(&subset, &sensor, planned.irradiance);
         for p in 0..world.optics.pixels() {
             let truth = world.optics.reflectance(p, planned.direction);
-            for c in 0..3 {
-                let (t, f, a) = (truth[c], f64::from(full.rgb[3 * p + c]), f64::from(adaptive.rgb[3 * p + c]));
+            for (c, &t) in truth.iter().enumerate() {
+                let (f, a) = (f64::from(full.rgb[3 * p + c]), f64::from(adaptive.rgb[3 * p + c]));
                 norm += t * t;
                 err_full += (f - t) * (f - t);
                 err_adaptive += (a - t) * (a - t);
@@ -103,9 +103,9 @@ pub fn bracketing(config_path: &Path, every: usize) -> Result<String> {
 }
 
 /// `study compression`: the compression study on a dataset, written to `out`
-/// (`compression.csv`, `compression.json`, the plots and the space-time figure); returns
-/// the table to print.
-pub fn compression(args: &CompressionArgs) -> anyhow::Result<String> {
+/// (`compression.csv`, `compression.json`, the plots, the space-time figure and, with
+/// ground truth, `truth_by_class.csv`); returns the table to print and the files written.
+pub fn compression(args: &CompressionArgs) -> anyhow::Result<(String, Vec<String>)> {
     use crate::eval::compression::{self, Input, COEFFS, THRESHOLDS};
     use rayon::prelude::*;
     use crate::field::Rule;
@@ -225,7 +225,11 @@ pub fn compression(args: &CompressionArgs) -> anyhow::Result<String> {
             s += &format!("{:<9} {:>12.3}% {:>17.3}%\n", name, recon * 100.0, floor * 100.0);
         }
     }
-    Ok(s)
+    let mut files: Vec<String> = ["compression.csv", "compression.json", "h1_vs_coeffs.png", "l2_vs_coeffs.png", "h1_by_threshold.png", "spacetime.png"].map(String::from).to_vec();
+    if !by_class.is_empty() {
+        files.push("truth_by_class.csv".into());
+    }
+    Ok((s, files))
 }
 
 /// The space-time images of the middle column (figure 12): for each video, the column over

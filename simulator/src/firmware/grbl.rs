@@ -394,7 +394,7 @@ impl Grbl {
             if motion.is_none() && !matches!(self.state, State::Idle | State::Run) {
                 return self.reply("error:9");
             }
-            let last = self.planner.back().copied().unwrap_or_else(|| match &self.motion {
+            let last = self.planner.back().copied().unwrap_or(match &self.motion {
                 Some(m) => m.to - self.offset,
                 None => self.physical - self.offset,
             });
