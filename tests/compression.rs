@@ -4,7 +4,7 @@
 
 use reflectrig::eval::compression::{study, Input, COEFFS};
 use reflectrig::field::Rule;
-use reflectrig::recon::tile::{for_each_tile, SampleStack};
+use reflectrig::recon::tile::{for_each_tile, pixel_channels, SampleStack};
 use reflectrig::recon::Target;
 use reflectrig::relight::Light;
 use reflectrig::rig::DirectionSet;
@@ -30,11 +30,7 @@ fn errors_fall_with_k_and_haar_flickers_most_at_256_coefficients() {
     let stack = SampleStack { directions, pixels: pixels.len(), values, valid: vec![true; n] };
     let grid = LatLong::RIG;
     let mba = reflectrig::recon::parse("mba").unwrap();
-    let (tiles, _) = for_each_tile(mba.as_ref(), &stack, &Target::Grid(grid), |range, out| {
-        let lanes = range.len() * 3;
-        (0..range.len()).map(|i| std::array::from_fn::<Vec<f32>, 3, _>(|c| (0..grid.len()).map(|m| out[m * lanes + 3 * i + c]).collect())).collect::<Vec<_>>()
-    })
-    .unwrap();
+    let (tiles, _) = for_each_tile(mba.as_ref(), &stack, &Target::Grid(grid), |range, out| pixel_channels(out, range.len(), grid.len())).unwrap();
     let grids: Vec<[Vec<f32>; 3]> = tiles.into_iter().flatten().collect();
     let frames = Light::SliverAnimation { frames: 32, width_deg: 11.25 }.frames(&grid).unwrap();
     let input = Input { width: config.width as usize, height: config.height as usize, pixels: &pixels, grids: &grids, grid, frames: &frames, truth: None };

@@ -88,13 +88,19 @@ fn an_8_bit_image_is_refused_before_anything_is_written() {
     assert!(!out.exists());
 }
 
+/// The RTI folder of [`write_rti_folder`] imported into `dir/dataset`.
+fn imported(dir: &Path) -> std::path::PathBuf {
+    write_rti_folder(dir);
+    let out = dir.join("dataset");
+    let o = reflectrig(&["import", "--lp", dir.join("lights.lp").to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    out
+}
+
 #[test]
 fn a_tile_with_no_object_pixels_reads_as_an_empty_stack() {
     let dir = tempfile::tempdir().unwrap();
-    write_rti_folder(dir.path());
-    let out = dir.path().join("dataset");
-    let o = reflectrig(&["import", "--lp", dir.path().join("lights.lp").to_str().unwrap(), "--out", out.to_str().unwrap()]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = imported(dir.path());
     let captured = reflectrig::capture::read::Captured::open(&out).unwrap();
     // 24 pixels in tiles of 8; the middle tile is background (no object pixels).
     let object: Vec<usize> = (0..8).chain(16..24).collect();
@@ -111,10 +117,7 @@ fn a_tile_with_no_object_pixels_reads_as_an_empty_stack() {
 fn a_ptm_export_reads_back_as_its_fit_with_rows_bottom_to_top() {
     use reflectrig::export::ptm;
     let dir = tempfile::tempdir().unwrap();
-    write_rti_folder(dir.path());
-    let dataset = dir.path().join("dataset");
-    let o = reflectrig(&["import", "--lp", dir.path().join("lights.lp").to_str().unwrap(), "--out", dataset.to_str().unwrap()]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let dataset = imported(dir.path());
     let file = dir.path().join("object.ptm");
     let o = reflectrig(&["export", dataset.to_str().unwrap(), "--exposure", "0.8", "--out", file.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

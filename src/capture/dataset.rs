@@ -214,6 +214,11 @@ pub fn sync_dir(dir: &Path) -> Result<(), DatasetError> {
     File::open(dir).and_then(|d| d.sync_all()).map_err(write_error(dir))
 }
 
+/// The folder a file `path` is in: `.` for a bare file name (whose parent is "").
+pub fn folder_of(path: &Path) -> &Path {
+    path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."))
+}
+
 /// Writes `bytes` to `path` so that a crash leaves the old file or the new one.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
     let dir = path.parent().unwrap_or(Path::new("."));

@@ -36,13 +36,16 @@ fn load_config(args: &CaptureArgs) -> Result<(RigConfig, String)> {
             let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
             Ok((RigConfig::parse(path, &text)?, text))
         }
-        (None, Some(dir)) => {
-            let manifest = Manifest::read(dir)?;
-            let source = dir.join("manifest.toml#config_toml");
-            Ok((RigConfig::parse(&source, &manifest.config_toml)?, manifest.config_toml))
-        }
+        (None, Some(dir)) => dataset_config(dir),
         (None, None) => bail!("give --config FILE (with --out DIR), or --resume DIR"),
     }
+}
+
+/// The rig config a dataset's manifest holds, and its text.
+fn dataset_config(dir: &Path) -> Result<(RigConfig, String)> {
+    let manifest = Manifest::read(dir)?;
+    let source = dir.join("manifest.toml#config_toml");
+    Ok((RigConfig::parse(&source, &manifest.config_toml)?, manifest.config_toml))
 }
 
 /// Runs a session in the foreground: stops on SIGINT or SIGTERM, shows progress.
@@ -186,12 +189,7 @@ pub fn report(dir: &Path, outcome: &Outcome, dry_run: bool) -> (String, u8) {
 /// `lights-off`: switches every light of the brace of `rig` (a config, or a dataset whose
 /// manifest holds one) off over a fresh connection; returns what to tell the user.
 pub async fn lights_off(rig: &Path) -> Result<String> {
-    let config = if rig.is_dir() {
-        let manifest = Manifest::read(rig)?;
-        RigConfig::parse(&rig.join("manifest.toml#config_toml"), &manifest.config_toml)?
-    } else {
-        RigConfig::load(rig)?
-    };
+    let config = if rig.is_dir() { dataset_config(rig)?.0 } else { RigConfig::load(rig)? };
     if config.brace.port == "simulated" {
         bail!("{}: the brace is simulated; a dry run's lights end with its simulator, so there is nothing to switch off", config.source.display());
     }

@@ -45,12 +45,13 @@ pub fn export(args: &ExportArgs) -> Result<Option<Exported>> {
         }
     }
     let captured = Captured::open(&args.dataset)?;
+    let object = captured.object_pixels();
     let exposure = match args.exposure {
         Some(e) => e,
-        None => ptm::auto_exposure(&captured, &captured.object_pixels())?,
+        None => ptm::auto_exposure(&captured, &object)?,
     };
-    let scratch = args.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
-    tracing::info!("fitting the PTM of {} pixels, white at {exposure:.4}", captured.object_pixels().len());
+    let scratch = crate::capture::dataset::folder_of(&args.out);
+    tracing::info!("fitting the PTM of {} pixels, white at {exposure:.4}", object.len());
     let fitted = ptm::fit(&captured, exposure, scratch)?;
     ptm::write(&fitted, &args.out)?;
     let bytes = std::fs::metadata(&args.out).map(|m| m.len()).unwrap_or(0);

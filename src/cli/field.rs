@@ -81,7 +81,7 @@ pub fn process(args: &ProcessArgs) -> anyhow::Result<Processed> {
     let method = recon::parse(&args.method)?;
     let captured = Captured::open(&args.dataset)?;
     let object = captured.object_pixels();
-    let scratch = args.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let scratch = crate::capture::dataset::folder_of(&args.out);
     tracing::info!(
         "rearranging {} samples of {} pixels into tiles ({:.1} MB of temporary file in {})",
         captured.manifest.sample.len(),
@@ -126,9 +126,7 @@ pub fn process(args: &ProcessArgs) -> anyhow::Result<Processed> {
                 for s in (0..stack.pixels).step_by(step) {
                     let sub = s..(s + step).min(stack.pixels);
                     let (values, _) = reconstruct_tile(method.as_ref(), shared.as_ref(), &stack, &target, sub.clone())?;
-                    let lanes = sub.len() * 3;
-                    for (i, k) in sub.enumerate() {
-                        let rgb: [Vec<f32>; 3] = std::array::from_fn(|c| (0..grid.len()).map(|m| values[m * lanes + 3 * i + c]).collect());
+                    for (rgb, k) in crate::recon::tile::pixel_channels(&values, sub.len(), grid.len()).into_iter().zip(sub) {
                         cells[store.pixels(t)[k] - start] = compressor.compress(rgb);
                     }
                 }

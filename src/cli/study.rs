@@ -120,12 +120,7 @@ pub fn compression(args: &CompressionArgs) -> anyhow::Result<(String, Vec<String
     let pixels = captured.object_pixels();
     let stack = captured.stack(&pixels)?;
     tracing::info!("reconstructing {} pixels by {}", pixels.len(), method.name());
-    let (tiles, _) = for_each_tile(method.as_ref(), &stack, &Target::Grid(grid), |range, out| {
-        let lanes = range.len() * 3;
-        (0..range.len())
-            .map(|i| std::array::from_fn::<Vec<f32>, 3, _>(|c| (0..grid.len()).map(|m| out[m * lanes + 3 * i + c]).collect()))
-            .collect::<Vec<_>>()
-    })?;
+    let (tiles, _) = for_each_tile(method.as_ref(), &stack, &Target::Grid(grid), |range, out| crate::recon::tile::pixel_channels(out, range.len(), grid.len()))?;
     let grids: Vec<[Vec<f32>; 3]> = tiles.into_iter().flatten().collect();
     let frames = Light::SliverAnimation { frames: args.frames, width_deg: args.width }.frames(&grid)?;
     // Ground truth when the dataset comes from the simulator: the same slivers, rendered.

@@ -114,7 +114,7 @@ pub struct Writer {
 impl Writer {
     pub fn create(path: &Path, header: Header) -> Result<Writer, FieldError> {
         let io = |source| FieldError::Io { path: path.to_path_buf(), source };
-        let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        let dir = crate::capture::dataset::folder_of(path);
         let temp = tempfile::NamedTempFile::new_in(dir).map_err(io)?;
         let mut out = BufWriter::new(temp.reopen().map_err(io)?);
         let json = serde_json::to_vec(&header).map_err(|e| io(std::io::Error::other(e)))?;

@@ -96,6 +96,13 @@ pub fn tile_pixels(outputs: usize) -> usize {
     ((1_000_000 / (outputs * 3).max(1)).clamp(16, 64) / 16) * 16
 }
 
+/// A tile's result (`cells × 3·pixels`, lanes interleaved) split per pixel into its three
+/// channels, each `cells` long.
+pub fn pixel_channels(out: &[f32], pixels: usize, cells: usize) -> Vec<[Vec<f32>; 3]> {
+    let lanes = pixels * 3;
+    (0..pixels).map(|i| std::array::from_fn(|c| (0..cells).map(|m| out[m * lanes + 3 * i + c]).collect())).collect()
+}
+
 /// Reconstructs every pixel of `stack` at `target` and hands each tile's result
 /// (`target.len() × 3·tile`, row-major) to `visit`, in parallel; returns what `visit`
 /// returned, in tile order, and how many pixels fell back to a per-pixel operator.

@@ -72,33 +72,37 @@ impl Kernel {
     }
 }
 
+impl Boundary {
+    /// The neighbour after `i` of `n` samples, past the end as the boundary says.
+    fn right(self, i: usize, n: usize) -> usize {
+        match self {
+            _ if i + 1 < n => i + 1,
+            Boundary::Periodic => 0,
+            Boundary::Symmetric => n - 1,
+        }
+    }
+
+    /// The neighbour before `i`, before the start as the boundary says.
+    fn left(self, i: usize, n: usize) -> usize {
+        match self {
+            _ if i > 0 => i - 1,
+            Boundary::Periodic => n - 1,
+            Boundary::Symmetric => 0,
+        }
+    }
+}
+
 fn lift(step: Step, s: &mut [f64], d: &mut [f64], boundary: Boundary, sign: f64) {
     let n = s.len();
     match step {
         Step::Predict { here, next } => {
             for i in 0..n {
-                let right = if i + 1 < n {
-                    s[i + 1]
-                } else {
-                    match boundary {
-                        Boundary::Periodic => s[0],
-                        Boundary::Symmetric => s[n - 1],
-                    }
-                };
-                d[i] += sign * (here * s[i] + next * right);
+                d[i] += sign * (here * s[i] + next * s[boundary.right(i, n)]);
             }
         }
         Step::Update { prev, here } => {
             for i in (0..n).rev() {
-                let left = if i > 0 {
-                    d[i - 1]
-                } else {
-                    match boundary {
-                        Boundary::Periodic => d[n - 1],
-                        Boundary::Symmetric => d[0],
-                    }
-                };
-                s[i] += sign * (prev * left + here * d[i]);
+                s[i] += sign * (prev * d[boundary.left(i, n)] + here * d[i]);
             }
         }
     }
@@ -111,29 +115,13 @@ fn lift_transposed(step: Step, s: &mut [f64], d: &mut [f64], boundary: Boundary,
     match step {
         Step::Predict { here, next } => {
             for i in 0..n {
-                let right = if i + 1 < n {
-                    i + 1
-                } else {
-                    match boundary {
-                        Boundary::Periodic => 0,
-                        Boundary::Symmetric => n - 1,
-                    }
-                };
                 s[i] += sign * here * d[i];
-                s[right] += sign * next * d[i];
+                s[boundary.right(i, n)] += sign * next * d[i];
             }
         }
         Step::Update { prev, here } => {
             for i in 0..n {
-                let left = if i > 0 {
-                    i - 1
-                } else {
-                    match boundary {
-                        Boundary::Periodic => n - 1,
-                        Boundary::Symmetric => 0,
-                    }
-                };
-                d[left] += sign * prev * s[i];
+                d[boundary.left(i, n)] += sign * prev * s[i];
                 d[i] += sign * here * s[i];
             }
         }
