@@ -150,3 +150,16 @@ fn a_ptm_export_reads_back_as_its_fit_with_rows_bottom_to_top() {
     let got = fitted.evaluate(bottom_left, 0, up);
     assert!((got - expected).abs() < 0.15 * 255.0, "{got} vs {expected}");
 }
+
+#[test]
+fn an_export_to_a_bare_file_name_lands_in_the_working_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = imported(dir.path());
+    let o = Command::new(env!("CARGO_BIN_EXE_reflectrig"))
+        .args(["export", dataset.to_str().unwrap(), "--out", "bare.ptm"])
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(dir.path().join("bare.ptm").is_file());
+}
