@@ -10,10 +10,9 @@
 use std::path::Path;
 use std::time::Instant;
 
-use reflectrig::capture::engine::{Command, Outcome, Progress};
-use reflectrig::cli::capture::{run_with, CaptureArgs};
-use reflectrig::cli::check_config::human_duration;
-use reflectrig::rig::timing::hardware_time;
+use reflectrig::capture::engine::{Command, Outcome, Progress, SessionState};
+use reflectrig::jobs::capture::{run, CaptureSpec, Start};
+use reflectrig::rig::timing::{hardware_time, human_duration};
 use reflectrig::rig::RigConfig;
 use tokio::sync::watch;
 
@@ -28,7 +27,7 @@ fn main() {
     std::fs::write(&config_path, &text).expect("write config");
     let config = RigConfig::parse(&config_path, &text).expect("valid config");
     let hardware = hardware_time(&config);
-    let args = CaptureArgs { config: Some(config_path), out: Some(dir.path().join("dataset")), resume: None, dry_run: true, verify: false };
+    let spec = CaptureSpec { start: Start::New { config: config_path, out: dir.path().join("dataset") }, dry_run: true };
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().expect("runtime");
     let (_control, control_rx) = watch::channel(Command::Run);
     let (progress_tx, mut progress) = watch::channel(Progress::default());
@@ -39,29 +38,49 @@ fn main() {
     let session = runtime.spawn(async move {
         let mut started = None;
         while progress.changed().await.is_ok() {
-            let state = progress.borrow().state.clone();
-            match state.as_str() {
-                "complete" | "paused" | "aborted" => return started.map(|s| (s, Instant::now())),
-                // "starting", or what followed it if the watch skipped it.
+            let state = progress.borrow().state;
+            match state {
+                SessionState::Complete | SessionState::Paused | SessionState::Aborted | SessionState::LightsOn => return started.map(|s| (s, Instant::now())),
+                // Starting, or what followed it if the watch skipped it.
                 _ => started = started.or(Some(Instant::now())),
             }
         }
         None
     });
-    let (_, outcome) = runtime.block_on(run_with(args, control_rx, progress_tx)).expect("capture");
+    let (_, outcome) = runtime.block_on(run(&spec, control_rx, progress_tx)).expect("capture");
     let (session_start, end) = runtime.block_on(session).expect("progress watcher").expect("the session reported its start and end");
     let startup = session_start - t0;
     let took = end - session_start;
     assert_eq!(outcome, Outcome::Complete);
     let samples = config.rig.turntable_steps * config.rig.lights;
-    println!("capture of {samples} directions on the simulated rig at time scale 1 ({} × {} pixels)", config.simulator.as_ref().map_or(0, |s| s.width), config.simulator.as_ref().map_or(0, |s| s.height));
-    println!("  hardware's own time: {:>10} (moves {}, settling {}, exposures {}, readouts {})", human_duration(hardware.total()), human_duration(hardware.moves), human_duration(hardware.settles), human_duration(hardware.exposures), human_duration(hardware.readouts));
-    println!("  capture took:        {:>10} ({:.3} s; the simulator's start-up before it: {:.2} s)", human_duration(took), took.as_secs_f64(), startup.as_secs_f64());
+    println!(
+        "capture of {samples} directions on the simulated rig at time scale 1 ({} × {} pixels)",
+        config.simulator.as_ref().map_or(0, |s| s.width),
+        config.simulator.as_ref().map_or(0, |s| s.height)
+    );
+    println!(
+        "  hardware's own time: {:>10} (moves {}, settling {}, exposures {}, readouts {})",
+        human_duration(hardware.total()),
+        human_duration(hardware.moves),
+        human_duration(hardware.settles),
+        human_duration(hardware.exposures),
+        human_duration(hardware.readouts)
+    );
+    println!(
+        "  capture took:        {:>10} ({:.3} s; the simulator's start-up before it: {:.2} s)",
+        human_duration(took),
+        took.as_secs_f64(),
+        startup.as_secs_f64()
+    );
     let ratio = took.as_secs_f64() / hardware.total().as_secs_f64();
     println!("  ratio:               {ratio:>10.4} (target ≤ 1.03)");
     // How close the engine comes to the best its overlap allows.
     let floor = hardware.pipelined();
-    println!("  pipelined floor:     {:>10} (each bracket's last readout overlapping the next light); capture / floor {:.4}", human_duration(floor), took.as_secs_f64() / floor.as_secs_f64());
+    println!(
+        "  pipelined floor:     {:>10} (each bracket's last readout overlapping the next light); capture / floor {:.4}",
+        human_duration(floor),
+        took.as_secs_f64() / floor.as_secs_f64()
+    );
 }
 
 /// `text` without its `[name]` table.

@@ -52,12 +52,7 @@ fn main() {
             .expect("process");
         let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
         assert!(out.status.success(), "{stderr}");
-        let peak: f64 = stderr
-            .split("peak memory ")
-            .nth(1)
-            .and_then(|s| s.split(' ').next())
-            .and_then(|v| v.parse().ok())
-            .expect("a peak memory line");
+        let peak: f64 = stderr.split("peak memory ").nth(1).and_then(|s| s.split(' ').next()).and_then(|v| v.parse().ok()).expect("a peak memory line");
         // "FILE: N pixels, C coefficients per pixel on average, … , S s"
         let seconds: f64 = stdout.trim().rsplit(", ").next().and_then(|s| s.trim_end_matches(" s").parse().ok()).unwrap_or(f64::NAN);
         let coeffs: f64 = stdout.split("pixels, ").nth(1).and_then(|s| s.split(' ').next()).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN);

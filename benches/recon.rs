@@ -20,7 +20,7 @@ use reflectrig::eval::e_avg;
 use reflectrig::recon::tile::{apply_tiles, SampleStack};
 use reflectrig::recon::{self, Target};
 use reflectrig::rig::DirectionSet;
-use reflectrig::sphere::LatLong;
+use reflectrig_core::sphere::LatLong;
 use reflectrig_sim::config::SimConfig;
 use reflectrig_sim::optics::Optics;
 
@@ -35,10 +35,7 @@ fn stack() -> SampleStack {
     let step = (object.len() / (SIDE * SIDE)).max(1);
     let pixels: Vec<usize> = object.iter().step_by(step).take(SIDE * SIDE).copied().collect();
     let directions = DirectionSet::nominal(32, 40).directions().to_vec();
-    let per_sample: Vec<Vec<f32>> = directions
-        .par_iter()
-        .map(|&d| pixels.iter().flat_map(|&p| optics.reflectance(p, d).map(|v| v as f32)).collect())
-        .collect();
+    let per_sample: Vec<Vec<f32>> = directions.par_iter().map(|&d| pixels.iter().flat_map(|&p| optics.reflectance(p, d).map(|v| v as f32)).collect()).collect();
     let n = directions.len() * pixels.len();
     SampleStack { directions, pixels: pixels.len(), values: per_sample.concat(), valid: vec![true; n] }
 }
@@ -60,8 +57,7 @@ fn main() {
         let op = method.operator(&stack.directions, &grid).expect("operator");
         let build = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let (sums, _) =
-            apply_tiles(method.as_ref(), op.as_ref(), &stack, &grid, |_, out| out.iter().map(|&v| f64::from(v)).sum::<f64>()).expect("tiles");
+        let (sums, _) = apply_tiles(method.as_ref(), op.as_ref(), &stack, &grid, |_, out| out.iter().map(|&v| f64::from(v)).sum::<f64>()).expect("tiles");
         let tiled = t.elapsed().as_secs_f64().max(1e-9);
         let checksum: f64 = sums.iter().sum();
         // Per pixel: build and apply for each pixel, as many pixels as fit in ~2 s.

@@ -11,9 +11,9 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 use reflectrig::field::{Field, Values};
-use reflectrig::relight::{project, relight, Light};
-use reflectrig::sphere::LatLong;
+use reflectrig::relight::{project, relight, LightSpec};
 use reflectrig::wavelet::Kernel;
+use reflectrig_core::sphere::LatLong;
 
 const PER_PIXEL: usize = 500;
 
@@ -38,7 +38,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn main() {
     let pixels: usize = std::env::var("REFLECTRIG_BENCH_PIXELS").ok().and_then(|v| v.parse().ok()).unwrap_or(1 << 20);
     let grid = LatLong::RIG;
-    let light = project(Kernel::Cdf97, &grid, &Light::Sliver { azimuth_deg: 30.0, width_deg: 11.25 }.frames(&grid).expect("sliver")[0]);
+    let light = project(Kernel::Cdf97, &grid, &LightSpec::Sliver { azimuth_deg: 30.0, width_deg: 11.25 }.frames(&grid).expect("sliver")[0]);
 
     // Baseline: streaming read bandwidth, a parallel sum over 1 GiB.
     let big: Vec<f32> = (0..(1usize << 28)).into_par_iter().map(|i| (i % 7) as f32).collect();
@@ -65,15 +65,29 @@ fn main() {
         .collect();
     let frame = median(times);
     let check = pixels.min(100_000);
-    let image16 = relight(&Field { width: check, height: 1, offsets: f.offsets[..=check].to_vec(), indices: f.indices[..check * PER_PIXEL].to_vec(), values: match &f.values {
-        Values::F16(v) => Values::F16(v[..3 * check * PER_PIXEL].to_vec()),
-        Values::F32(v) => Values::F32(v[..3 * check * PER_PIXEL].to_vec()),
-    } }, &light);
+    let image16 = relight(
+        &Field {
+            width: check,
+            height: 1,
+            offsets: f.offsets[..=check].to_vec(),
+            indices: f.indices[..check * PER_PIXEL].to_vec(),
+            values: match &f.values {
+                Values::F16(v) => Values::F16(v[..3 * check * PER_PIXEL].to_vec()),
+                Values::F32(v) => Values::F32(v[..3 * check * PER_PIXEL].to_vec()),
+            },
+        },
+        &light,
+    );
     drop(f);
     let image32 = relight(&field(check, false), &light);
     let worst = image16.iter().zip(&image32).flat_map(|(a, b)| (0..3).map(move |c| ((a[c] - b[c]).abs() / b[c].abs().max(1e-6)) as f64)).fold(0.0, f64::max);
     println!("relight one frame: {pixels} pixels × {PER_PIXEL} coefficients (f16), median of 5");
     println!("  frame time       {:.3} s (target < 0.5 s for 1 megapixel)", frame);
-    println!("  bandwidth        {:.1} GB/s effective, streaming read {:.1} GB/s: {:.0} % of it", bytes / frame / 1e9, stream / 1e9, 100.0 * bytes / frame / stream);
+    println!(
+        "  bandwidth        {:.1} GB/s effective, streaming read {:.1} GB/s: {:.0} % of it",
+        bytes / frame / 1e9,
+        stream / 1e9,
+        100.0 * bytes / frame / stream
+    );
     println!("  f16 vs f32       largest relative difference {:.2e} over {check} pixels", worst);
 }

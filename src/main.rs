@@ -1,16 +1,17 @@
-//! The `reflectrig` binary: parses the command line and hands each subcommand to the
-//! library. Exit status: 0 done, 1 failed, 2 bad input or a subcommand not built yet.
+//! The `reflectrig` binary: parses the command line, hands each subcommand to its job in
+//! the library, and prints the job's report. Exit status: 0 done, 1 failed, 2 bad input or
+//! a subcommand not built yet, 3 a capture stopped but resumable, 4 a capture stopped with
+//! a light that may still be on.
 
-use std::path::{Path, PathBuf};
+mod cli;
+
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Parser;
-use reflectrig::cli::capture::CaptureArgs;
-use reflectrig::cli::{self, Cli, Command};
+use cli::{Bar, Cli, Command};
+use reflectrig::jobs;
 use reflectrig::rig::RigConfig;
-
-/// The small simulated rig, built in so that `demo` runs from any directory.
-const SIM_SMALL: &str = include_str!("../rig-configs/sim-small.toml");
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
@@ -18,10 +19,25 @@ fn main() -> ExitCode {
     match run(cli.command) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_chain(e.as_ref()));
             ExitCode::from(1)
         }
     }
+}
+
+/// An error and its causes, each said once: a cause whose text the error already
+/// includes (as `#[error("…: {0}")]` does) is not repeated.
+fn error_chain(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut text = e.to_string();
+    let mut source = e.source();
+    while let Some(cause) = source {
+        let said = cause.to_string();
+        if !text.contains(&said) {
+            text = format!("{text}: {said}");
+        }
+        source = cause.source();
+    }
+    text
 }
 
 async fn shutdown_signal() {
@@ -50,7 +66,20 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
 }
 
 /// The whole chain on the small simulated rig, as far as it is built.
+#[cfg(feature = "simulated-rig")]
 fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
+    use std::path::Path;
+
+    use reflectrig::dataset::read::Captured;
+    use reflectrig::jobs::capture::CaptureSpec;
+    use reflectrig::jobs::eval::{EvalSpec, InspectSpec, Methods, Subset};
+    use reflectrig::jobs::export::{ExportSpec, Format};
+    use reflectrig::jobs::relight::RelightSpec;
+    use reflectrig::relight::LightSpec;
+
+    /// The small simulated rig, built in so that `demo` runs from any directory.
+    const SIM_SMALL: &str = include_str!("../rig-configs/sim-small.toml");
+
     let out = match out {
         Some(d) => d,
         None => {
@@ -65,9 +94,9 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
     println!("reflectrig demo: a dry-run capture on the simulated rig\n");
     print!("{}", cli::check_config::summary(&config));
     println!();
-    let args = CaptureArgs { config: Some(config_path), out: Some(out.join("dataset")), resume: None, dry_run: true, verify: false };
+    let spec = CaptureSpec::from_options(Some(config_path), Some(out.join("dataset")), None, true, false)?;
     let started = std::time::Instant::now();
-    let (dataset, outcome) = runtime()?.block_on(cli::capture::run(args))?;
+    let (dataset, outcome) = runtime()?.block_on(cli::capture::run(&spec))?;
     let (message, code) = cli::capture::report(&dataset, &outcome, true);
     println!("{message} ({:.1} s)", started.elapsed().as_secs_f64());
     if code != 0 {
@@ -77,45 +106,42 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
     println!("  manifest.toml, journal.jsonl, samples/NNNN.exr (f32 RGB, radiance per unit irradiance), classes.png");
 
     println!("\nreflectrig eval: E_avg of every method, reconstructed from the 320 regular samples, against all 1280\n");
-    let chart = out.join("e_avg.png");
-    let eval = cli::eval::EvalArgs {
-        dataset: dataset.clone(),
-        methods: "all".into(),
-        subset: "320".into(),
-        format: cli::eval::Format::Table,
-        chart: Some(chart.clone()),
-    };
-    let (report, chart) = cli::eval::eval(&eval)?;
-    print!("{report}");
-    println!("the chart: {}", chart.display());
+    let eval = EvalSpec { dataset: dataset.clone(), methods: Methods::All, subset: Subset::Regular(320), chart: Some(out.join("e_avg.png")) };
+    let report = jobs::eval::eval(&eval, &Bar::new())?;
+    print!("{}", cli::report::eval(&report, cli::Format::Table)?);
+    println!("the chart: {}", report.chart.display());
 
     // A glossy pixel (the highlight's lobe) and a shadowed one, for the pictures.
-    let captured = reflectrig::capture::read::Captured::open(&dataset)?;
+    let captured = Captured::open(&dataset)?;
     let pixels = demo_pixels(&captured);
-    let inspect = cli::eval::InspectArgs {
+    let inspect = InspectSpec {
         dataset: dataset.clone(),
         pixels: pixels.clone(),
-        methods: "zoh,linear,ptm,sh5,sh15,wavelet97,mba".into(),
-        subset: "all".into(),
+        methods: "zoh,linear,ptm,sh5,sh15,wavelet97,mba".parse::<Methods>()?.methods(),
+        subset: Subset::All,
         false_colour: false,
         out: out.join("inspect"),
     };
-    let sheet = cli::eval::inspect(&inspect)?;
+    let sheet = jobs::eval::inspect(&inspect)?;
     let listed: Vec<String> = pixels.iter().map(|(x, y)| format!("{x},{y}")).collect();
     println!("\nreflectrig inspect: reconstructed functions of pixels {} on the paraboloid disk", listed.join(" and "));
     println!("the contact sheet: {}", sheet.display());
 
-    let field = cli::field::processed_field(&dataset);
+    let field = jobs::process::processed_field(&dataset);
     if let Some(p) = &config.processing {
         println!("\nthe capture's [processing] hand-off: {} reconstruction, {} coefficients, {}", p.method, p.basis, p.selection);
     }
     println!("the field: {}", field.display());
-    let relight = cli::field::RelightArgs { field, light: "sliver-anim:32:11.25".into(), out: out.join("relit") };
-    let (frames, seconds) = cli::field::relight_frames(&relight)?;
-    println!("\nreflectrig relight: a light sliver 11.25° wide turning around the object, {frames} frames, {:.2} ms each", seconds * 1e3);
+    let relight = RelightSpec { field, light: LightSpec::SliverAnimation { frames: 32, width_deg: 11.25 }, out: out.join("relit") };
+    let relit = jobs::relight::relight_frames(&relight, &Bar::new())?;
+    println!(
+        "\nreflectrig relight: a light sliver 11.25° wide turning around the object, {} frames, {:.2} ms each",
+        relit.frames,
+        relit.seconds_per_frame * 1e3
+    );
     println!("the frames: {} (frame_NNNN.exr linear, frame_NNNN.png tone-mapped)", relight.out.display());
-    let ptm = cli::export::ExportArgs { dataset: dataset.clone(), format: "ptm".into(), exposure: None, out: out.join("object.ptm") };
-    if let Some(done) = cli::export::export(&ptm)? {
+    let ptm = ExportSpec { dataset: dataset.clone(), format: Format::Ptm, exposure: None, out: out.join("object.ptm") };
+    if let Some(done) = jobs::export::export(&ptm)? {
         println!("\nreflectrig export: the biquadratic PTM of every pixel for RTIViewer, white at {:.4}", done.exposure);
         println!("the PTM: {}", ptm.out.display());
     }
@@ -123,8 +149,15 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+#[cfg(not(feature = "simulated-rig"))]
+fn demo(_: Option<PathBuf>) -> anyhow::Result<ExitCode> {
+    eprintln!("reflectrig demo runs on the simulated rig, which this build leaves out (the `simulated-rig` feature). Nothing was done.");
+    Ok(ExitCode::from(2))
+}
+
 /// The first specular and the first shadowed pixel of the class mask (or the centre).
-fn demo_pixels(captured: &reflectrig::capture::read::Captured) -> Vec<(usize, usize)> {
+#[cfg(feature = "simulated-rig")]
+fn demo_pixels(captured: &reflectrig::dataset::read::Captured) -> Vec<(usize, usize)> {
     let w = captured.width;
     let mut out = Vec::new();
     if let Some(classes) = &captured.classes {
@@ -142,6 +175,20 @@ fn demo_pixels(captured: &reflectrig::capture::read::Captured) -> Vec<(usize, us
     out
 }
 
+#[cfg(feature = "simulated-rig")]
+fn bracketing(config: PathBuf, every: usize) -> anyhow::Result<ExitCode> {
+    let spec = jobs::study::bracketing::BracketingSpec { config, every };
+    let report = runtime()?.block_on(jobs::study::bracketing::bracketing(&spec))?;
+    print!("{}", cli::report::bracketing(&report));
+    Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(not(feature = "simulated-rig"))]
+fn bracketing(_: PathBuf, _: usize) -> anyhow::Result<ExitCode> {
+    eprintln!("reflectrig study bracketing runs on the simulated rig, which this build leaves out (the `simulated-rig` feature). Nothing was done.");
+    Ok(ExitCode::from(2))
+}
+
 fn run(command: Command) -> anyhow::Result<ExitCode> {
     match command {
         Command::CheckConfig { file } => Ok(match RigConfig::load(&file) {
@@ -155,8 +202,14 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             }
         }),
         Command::Capture { config, out, resume, dry_run, verify } => {
-            let args = CaptureArgs { config, out, resume, dry_run, verify };
-            let (dir, outcome) = runtime()?.block_on(cli::capture::run(args))?;
+            let spec = match jobs::capture::CaptureSpec::from_options(config, out, resume, dry_run, verify) {
+                Ok(spec) => spec,
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return Ok(ExitCode::from(2));
+                }
+            };
+            let (dir, outcome) = runtime()?.block_on(cli::capture::run(&spec))?;
             let (message, code) = cli::capture::report(&dir, &outcome, dry_run);
             println!("{message}");
             Ok(ExitCode::from(code))
@@ -174,24 +227,23 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             })?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::Study { study: cli::Study::Bracketing { config, every } } => {
-            print!("{}", cli::study::bracketing(&config, every)?);
-            Ok(ExitCode::SUCCESS)
-        }
+        Command::Study { study: cli::Study::Bracketing { config, every } } => bracketing(config, every),
         Command::LightsOff { rig } => {
-            println!("{}", runtime()?.block_on(cli::capture::lights_off(&rig))?);
+            let port = runtime()?.block_on(jobs::capture::lights_off(&rig))?;
+            println!("every light of the brace on {port} is off");
             Ok(ExitCode::SUCCESS)
         }
         Command::Import { lp, out } => {
-            let n = reflectrig::capture::import::import(&lp, &out)?;
+            let n = reflectrig::dataset::import::import(&lp, &out)?;
             println!("imported {n} samples into {}; next: reflectrig eval {} --subset every:4", out.display(), out.display());
             Ok(ExitCode::SUCCESS)
         }
         Command::Process(args) => {
-            let p = cli::field::process(&args)?;
+            let spec = args.spec()?;
+            let p = jobs::process::process(&spec, &Bar::new())?;
             println!(
                 "{}: {} pixels, {:.1} coefficients per pixel on average, {} bytes ({:.1} per pixel), {:.1} s",
-                args.out.display(),
+                spec.out.display(),
                 p.pixels,
                 p.average_coefficients,
                 p.bytes,
@@ -201,47 +253,57 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Relight(args) => {
-            let (frames, seconds) = cli::field::relight_frames(&args)?;
-            println!("{frames} frames in {} (frame_NNNN.exr, frame_NNNN.png), {:.4} s per frame to relight", args.out.display(), seconds);
+            let spec = args.spec();
+            let relit = jobs::relight::relight_frames(&spec, &Bar::new())?;
+            println!(
+                "{} frames in {} (frame_NNNN.exr, frame_NNNN.png), {:.4} s per frame to relight",
+                relit.frames,
+                spec.out.display(),
+                relit.seconds_per_frame
+            );
             Ok(ExitCode::SUCCESS)
         }
         Command::Eval(args) => {
-            let (report, chart) = cli::eval::eval(&args)?;
-            print!("{report}");
-            eprintln!("chart: {}", chart.display());
+            let report = jobs::eval::eval(&args.spec(), &Bar::new())?;
+            print!("{}", cli::report::eval(&report, args.format)?);
+            eprintln!("chart: {}", report.chart.display());
             Ok(ExitCode::SUCCESS)
         }
         Command::Inspect(args) => {
-            let sheet = cli::eval::inspect(&args)?;
+            let sheet = jobs::eval::inspect(&args.spec())?;
             println!("contact sheet: {}", sheet.display());
             Ok(ExitCode::SUCCESS)
         }
         Command::Study { study: cli::Study::Compression(args) } => {
-            let (table, files) = cli::study::compression(&args)?;
-            print!("{table}");
-            println!("written to {}: {}", args.out.display(), files.join(", "));
+            let spec = args.spec();
+            let report = jobs::study::compression::compression(&spec)?;
+            print!("{}", cli::report::compression(&report));
+            println!("written to {}: {}", spec.out.display(), report.files.join(", "));
             Ok(ExitCode::SUCCESS)
         }
         Command::Status { socket } => client(socket, "GET", "/sessions/current"),
         Command::Pause { socket } => client(socket, "POST", "/sessions/current/pause"),
         Command::Resume { socket } => client(socket, "POST", "/sessions/current/resume"),
         Command::Abort { socket } => client(socket, "POST", "/sessions/current/abort"),
-        Command::Export(args) => match cli::export::export(&args)? {
-            Some(done) => {
-                println!(
-                    "{}: PTM_FORMAT_RGB, {} × {} pixels, white at {:.4} radiance per unit irradiance, {} bytes",
-                    args.out.display(),
-                    done.width,
-                    done.height,
-                    done.exposure,
-                    done.bytes
-                );
-                Ok(ExitCode::SUCCESS)
+        Command::Export(args) => {
+            let spec = args.spec();
+            match jobs::export::export(&spec)? {
+                Some(done) => {
+                    println!(
+                        "{}: PTM_FORMAT_RGB, {} × {} pixels, white at {:.4} radiance per unit irradiance, {} bytes",
+                        spec.out.display(),
+                        done.width,
+                        done.height,
+                        done.exposure,
+                        done.bytes
+                    );
+                    Ok(ExitCode::SUCCESS)
+                }
+                None => {
+                    eprintln!("reflectrig export --format {}: not built yet (only ptm is). Nothing was done.", spec.format);
+                    Ok(ExitCode::from(2))
+                }
             }
-            None => {
-                eprintln!("reflectrig export --format {}: not built yet (only ptm is). Nothing was done.", args.format);
-                Ok(ExitCode::from(2))
-            }
-        },
+        }
     }
 }

@@ -2,34 +2,25 @@
 //! the world's reflectance in physical units, that SIGKILL anywhere resumes to the very
 //! same bytes, and that every fault ends in a complete dataset or a resumable pause.
 
+mod common;
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::{Arc, OnceLock};
+
+use common::{reflectrig_with, sim_small};
 use std::time::Duration;
 
-use reflectrig::capture::dataset::{self, Manifest};
 use reflectrig::capture::dry_run::DryRun;
 use reflectrig::capture::engine::{self, Command as Control, Outcome, Prepared, Progress};
+use reflectrig::dataset::{self, Manifest};
 use reflectrig::rig::RigConfig;
 use tokio::sync::watch;
-
-fn sim_small() -> String {
-    std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim-small.toml")).unwrap()
-}
 
 /// sim-small with short reply timeouts, so that injected faults cost little time.
 fn quick(extra: &str) -> String {
     sim_small().replace("reply_timeout_s = 2.0", "reply_timeout_s = 0.3").replace("reply_timeout_s = 0.5", "reply_timeout_s = 0.3") + "\n" + extra
-}
-
-fn reflectrig(args: &[&str], env: &[(&str, &str)]) -> std::process::Output {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_reflectrig"));
-    cmd.args(args).env("RUST_LOG", "warn");
-    for (k, v) in env {
-        cmd.env(k, v);
-    }
-    cmd.output().unwrap()
 }
 
 fn files(dir: &Path) -> BTreeMap<String, Vec<u8>> {
@@ -46,8 +37,8 @@ fn reference() -> &'static (PathBuf, BTreeMap<String, Vec<u8>>) {
     static REFERENCE: OnceLock<(PathBuf, BTreeMap<String, Vec<u8>>)> = OnceLock::new();
     REFERENCE.get_or_init(|| {
         let dir = tempfile::tempdir().unwrap().keep().join("reference");
-        let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim-small.toml");
-        let out = reflectrig(&["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", dir.to_str().unwrap()], &[]);
+        let config = common::sim_small_path();
+        let out = reflectrig_with(&["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", dir.to_str().unwrap()], &[]);
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         let f = files(&dir);
         (dir, f)
@@ -110,27 +101,28 @@ fn capture_until_done(dir: &Path, config: &Path, kills: &[&str]) -> usize {
         };
         let out = if let Some(ms) = kill.strip_prefix("after-ms:") {
             // SIGKILL from outside, at whatever the capture is doing then.
-            let mut child = Command::new(env!("CARGO_BIN_EXE_reflectrig")).args(&args).env("RUST_LOG", "warn").spawn().unwrap();
+            let mut child = Command::new(common::reflectrig_bin()).args(&args).env("RUST_LOG", "warn").spawn().unwrap();
             std::thread::sleep(Duration::from_millis(ms.parse().unwrap()));
             let _ = child.kill();
             child.wait_with_output().unwrap()
         } else {
-            reflectrig(&args, &[("REFLECTRIG_KILL_AT", kill)])
+            reflectrig_with(&args, &[("REFLECTRIG_KILL_AT", kill)])
         };
         assert!(!out.status.success(), "run {n} ({kill}) was not killed: {}", String::from_utf8_lossy(&out.stdout));
         runs += 1;
     }
-    let out = reflectrig(&["capture", "--resume", dir.to_str().unwrap(), "--dry-run", "--verify"], &[]);
+    let out = reflectrig_with(&["capture", "--resume", dir.to_str().unwrap(), "--dry-run", "--verify"], &[]);
     assert!(out.status.success(), "final resume: {}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     runs + 1
 }
 
 #[test]
+#[cfg_attr(not(feature = "fault-injection"), ignore = "needs the fault-injection feature: run ./test.sh")]
 fn a_capture_killed_at_ten_points_resumes_to_the_same_bytes() {
     let (_, expected) = reference();
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("dataset");
-    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim-small.toml");
+    let config = common::sim_small_path();
     // Each kill counts from the start of its own run: a file write is the manifest or a
     // sample, a journal append a sample's line.
     // Counted kills add up to 492 samples and the timed ones to a few hundred at most,
@@ -263,37 +255,45 @@ async fn an_aborted_session_switches_the_lights_off_and_resumes() {
 }
 
 #[test]
+#[cfg_attr(not(feature = "fault-injection"), ignore = "needs the fault-injection feature: run ./test.sh")]
 fn a_full_disk_pauses_with_a_clear_message_and_no_partial_sample_is_taken() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("dataset");
-    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim-small.toml");
-    let out = reflectrig(&["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()], &[("REFLECTRIG_FAIL_WRITE_AT", "300")]);
+    let config = common::sim_small_path();
+    let out = reflectrig_with(
+        &["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()],
+        &[("REFLECTRIG_FAIL_WRITE_AT", "300")],
+    );
     assert_eq!(out.status.code(), Some(3), "{}", String::from_utf8_lossy(&out.stderr));
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("capture paused") && stdout.contains("No space left on device") && stdout.contains("--resume"), "{stdout}");
     // Sample files are either whole and journaled, or absent; no temporary is left.
     let journal = std::fs::read_to_string(data.join("journal.jsonl")).unwrap();
     assert_eq!(journal.lines().count(), files(&data).len());
-    let out = reflectrig(&["capture", "--resume", data.to_str().unwrap(), "--dry-run"], &[]);
+    let out = reflectrig_with(&["capture", "--resume", data.to_str().unwrap(), "--dry-run"], &[]);
     assert!(out.status.success());
     assert_same_as_reference(&data);
 }
 
 #[test]
+#[cfg_attr(not(feature = "fault-injection"), ignore = "needs the fault-injection feature: run ./test.sh")]
 fn a_resume_refuses_a_config_that_changes_the_data() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("dataset");
-    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim-small.toml");
-    let out = reflectrig(&["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()], &[("REFLECTRIG_KILL_AT", "journal-append:5")]);
+    let config = common::sim_small_path();
+    let out = reflectrig_with(
+        &["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()],
+        &[("REFLECTRIG_KILL_AT", "journal-append:5")],
+    );
     assert!(!out.status.success());
     let other = dir.path().join("other.toml");
     std::fs::write(&other, sim_small().replace("seed = 1", "seed = 2")).unwrap();
-    let out = reflectrig(&["capture", "--resume", data.to_str().unwrap(), "--config", other.to_str().unwrap(), "--dry-run"], &[]);
+    let out = reflectrig_with(&["capture", "--resume", data.to_str().unwrap(), "--config", other.to_str().unwrap(), "--dry-run"], &[]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{stderr}");
     assert!(stderr.contains("differs from the one") && stderr.contains("simulator"), "{stderr}");
     // A fresh capture into it is refused too.
-    let out = reflectrig(&["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()], &[]);
+    let out = reflectrig_with(&["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()], &[]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("already holds a dataset"));
 }
 
@@ -349,7 +349,7 @@ async fn in_real_time_the_rig_moves_on_during_readouts_but_never_during_an_expos
 
 /// The simulator's camera, but it panics at its `at`-th exposure, saying whether a light was on.
 struct PanickingCamera {
-    inner: reflectrig::devices::camera::SimulatedCamera,
+    inner: reflectrig::capture::dry_run::SimulatedCamera,
     world: Arc<reflectrig_sim::world::World>,
     exposures: usize,
     at: usize,
@@ -392,8 +392,8 @@ async fn a_panic_in_the_session_still_switches_every_light_off() {
 fn sigint_stops_a_foreground_capture_resumably() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("dataset");
-    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim-small.toml");
-    let child = Command::new(env!("CARGO_BIN_EXE_reflectrig"))
+    let config = common::sim_small_path();
+    let child = Command::new(common::reflectrig_bin())
         .args(["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()])
         .env("RUST_LOG", "warn")
         .stdout(std::process::Stdio::piped())
@@ -409,7 +409,7 @@ fn sigint_stops_a_foreground_capture_resumably() {
     assert_eq!(out.status.code(), Some(3));
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("capture stopped, lights off") && stdout.contains("--resume"), "{stdout}");
-    let out = reflectrig(&["capture", "--resume", data.to_str().unwrap(), "--dry-run"], &[]);
+    let out = reflectrig_with(&["capture", "--resume", data.to_str().unwrap(), "--dry-run"], &[]);
     assert!(out.status.success());
     assert_same_as_reference(&data);
 }
@@ -422,18 +422,134 @@ fn lights_off_switches_off_what_a_killed_controller_left_on() {
     let (turntable, brace) = served.links();
     served.world.brace_feed(b"L 3 255\n");
     assert!(served.world.any_light_on());
-    let rig = sim_small()
-        .replacen("port = \"simulated\"", &format!("port = \"{}\"", turntable.display()), 1)
-        .replacen("port = \"simulated\"", &format!("port = \"{}\"", brace.display()), 1);
+    let rig = sim_small().replacen("port = \"simulated\"", &format!("port = \"{}\"", turntable.display()), 1).replacen(
+        "port = \"simulated\"",
+        &format!("port = \"{}\"", brace.display()),
+        1,
+    );
     let config = dir.path().join("rig.toml");
     std::fs::write(&config, rig).unwrap();
-    let out = reflectrig(&["lights-off", config.to_str().unwrap()], &[]);
+    let out = reflectrig_with(&["lights-off", config.to_str().unwrap()], &[]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("is off"));
     assert!(!served.world.any_light_on());
 
     // A dry run's dataset names no real brace: said, and nothing is opened.
     let (dataset, _) = reference();
-    let out = reflectrig(&["lights-off", dataset.to_str().unwrap()], &[]);
+    let out = reflectrig_with(&["lights-off", dataset.to_str().unwrap()], &[]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("the brace is simulated"), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// The simulator's camera, but the frame that its `short`-th exposure reads out is cut
+/// short by a row, as a camera switched to another image size would deliver it.
+struct ShortFrameCamera {
+    inner: reflectrig::capture::dry_run::SimulatedCamera,
+    exposures: usize,
+    short: usize,
+}
+
+impl reflectrig::devices::camera::Camera for ShortFrameCamera {
+    async fn expose(&mut self, exposure_s: f64) -> Result<reflectrig::devices::camera::Readout, reflectrig::devices::camera::CameraError> {
+        self.exposures += 1;
+        let readout = self.inner.expose(exposure_s).await?;
+        if self.exposures != self.short {
+            return Ok(readout);
+        }
+        let mut frame = readout.frame().await?;
+        frame.height -= 1;
+        frame.data.truncate(frame.width * frame.height * 3);
+        Ok(reflectrig::devices::camera::Readout::done(frame))
+    }
+}
+
+/// A capture whose `short`-th exposure gives a frame a row short: it must end complete
+/// with every sample journaled and the same bytes as a fault-free capture.
+async fn a_short_frame_is_retaken(short: usize) {
+    let dir = tempfile::tempdir().unwrap();
+    let text = sim_small();
+    let config = RigConfig::parse(Path::new("test.toml"), &text).unwrap();
+    let dry = DryRun::start(&config).unwrap();
+    let prepared = Prepared::create(&config, &text, dir.path()).unwrap();
+    let camera = ShortFrameCamera { inner: dry.camera(), exposures: 0, short };
+    let (_control, control_rx) = watch::channel(Control::Run);
+    let (progress_tx, _progress) = watch::channel(Progress::default());
+    let outcome = engine::run_guarded(Arc::new(DryRun::scaled(&config)), prepared, camera, dry.paths(), control_rx, progress_tx).await.unwrap();
+    assert_eq!(outcome, Outcome::Complete);
+    let journal = std::fs::read_to_string(dir.path().join("journal.jsonl")).unwrap();
+    assert_eq!(journal.lines().count(), 1280, "complete, but not every sample is journaled");
+    assert!(!dry.served.world.any_light_on());
+    assert_same_as_reference(dir.path());
+}
+
+// 4 dark exposures, then 4 per sample, longest first.
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_short_frame_in_the_last_bracket_is_retaken_and_complete_means_every_sample_journaled() {
+    // The last bracket's first (longest) exposure: merged with full frames, it used to
+    // make the writer panic, and the session read complete with 1279 samples.
+    a_short_frame_is_retaken(4 + 1279 * 4 + 1).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_short_frame_read_out_after_the_rig_moved_on_is_retaken_not_written() {
+    // The last exposure of a bracket in the middle, read out while the next light settles:
+    // it used to be merged into a sample of the wrong size.
+    a_short_frame_is_retaken(4 + 640 * 4).await;
+}
+
+#[test]
+#[cfg_attr(not(feature = "fault-injection"), ignore = "needs the fault-injection feature: run ./test.sh")]
+fn a_dataset_writer_that_panics_pauses_the_session_instead_of_reporting_it_complete() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("dataset");
+    let config = common::sim_small_path();
+    let out = reflectrig_with(
+        &["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()],
+        &[("REFLECTRIG_PANIC_AT", "writer:1280")],
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(3), "{}", common::said(&out));
+    assert!(stdout.contains("capture paused: the dataset writer failed unexpectedly") && stdout.contains("--resume"), "{stdout}");
+    let journal = std::fs::read_to_string(data.join("journal.jsonl")).unwrap();
+    assert_eq!(journal.lines().count(), 1279);
+    let out = reflectrig_with(&["capture", "--resume", data.to_str().unwrap(), "--dry-run"], &[]);
+    assert!(out.status.success(), "{}", common::said(&out));
+    assert_same_as_reference(&data);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pause_whose_lights_cannot_be_switched_off_says_so_and_the_session_goes_on_after_it() {
+    use reflectrig::capture::engine::SessionState;
+    let dir = tempfile::tempdir().unwrap();
+    // The brace's first two commands start it (ID?, OFF); it refuses the next twelve: every
+    // try of the pause's lights-off (OFF, then a reopened brace's ID?) fails.
+    let text = quick("[simulator.faults]\nbrace_error_at_command = [3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14]\n");
+    let config = RigConfig::parse(Path::new("test.toml"), &text).unwrap();
+    let dry = DryRun::start(&config).unwrap();
+    let prepared = Prepared::create(&config, &text, dir.path()).unwrap();
+    // Paused from the start: the session stops before its first sample.
+    let (control_tx, control_rx) = watch::channel(Control::Pause);
+    let (progress_tx, mut progress_rx) = watch::channel(Progress::default());
+    let watcher = tokio::spawn(async move {
+        while progress_rx.changed().await.is_ok() {
+            let p = progress_rx.borrow().clone();
+            if p.state == SessionState::LightsOn {
+                let _ = control_tx.send(Control::Run);
+                return (p.state, p.lights_off_error);
+            }
+            if p.state == SessionState::Paused {
+                let _ = control_tx.send(Control::Run);
+                return (p.state, None);
+            }
+        }
+        (SessionState::Failed, None)
+    });
+    let outcome = engine::run(Arc::new(DryRun::scaled(&config)), prepared, dry.camera(), dry.paths(), control_rx, progress_tx).await.unwrap();
+    let (state, error) = watcher.await.unwrap();
+    assert_eq!(state, SessionState::LightsOn, "a pause whose lights-off failed read as an ordinary pause");
+    let error = error.expect("the reason the lights could not be switched off");
+    assert!(error.contains("LED driver fault"), "{error}");
+    assert_eq!(outcome, Outcome::Complete);
+    assert!(!dry.served.world.any_light_on());
+    assert_same_as_reference(dir.path());
 }

@@ -2,21 +2,21 @@
 //! samples reconstructed by MBA: the errors fall as K grows, and at 256 coefficients
 //! Haar's H1 error exceeds both 5/3's and 9/7's (paper §5.2).
 
+mod common;
+
 use reflectrig::eval::compression::{study, Input, COEFFS};
 use reflectrig::field::Rule;
 use reflectrig::recon::tile::{for_each_tile, pixel_channels, SampleStack};
 use reflectrig::recon::Target;
-use reflectrig::relight::Light;
+use reflectrig::relight::LightSpec;
 use reflectrig::rig::DirectionSet;
-use reflectrig::sphere::LatLong;
+use reflectrig_core::sphere::LatLong;
 use reflectrig_sim::config::SimConfig;
 use reflectrig_sim::optics::Optics;
 
-const SIM_SMALL: &str = include_str!("../rig-configs/sim-small.toml");
-
 #[test]
 fn errors_fall_with_k_and_haar_flickers_most_at_256_coefficients() {
-    let config = SimConfig::parse(SIM_SMALL).unwrap().unwrap();
+    let config = SimConfig::parse(&common::sim_small()).unwrap().unwrap();
     let optics = Optics::new(&config);
     let pixels: Vec<usize> = (0..optics.pixels()).filter(|&p| optics.view.classes[p].grey() != 0).collect();
     let directions = DirectionSet::nominal(32, 40).directions().to_vec();
@@ -32,7 +32,7 @@ fn errors_fall_with_k_and_haar_flickers_most_at_256_coefficients() {
     let mba = reflectrig::recon::parse("mba").unwrap();
     let (tiles, _) = for_each_tile(mba.as_ref(), &stack, &Target::Grid(grid), |range, out| pixel_channels(out, range.len(), grid.len())).unwrap();
     let grids: Vec<[Vec<f32>; 3]> = tiles.into_iter().flatten().collect();
-    let frames = Light::SliverAnimation { frames: 32, width_deg: 11.25 }.frames(&grid).unwrap();
+    let frames = LightSpec::SliverAnimation { frames: 32, width_deg: 11.25 }.frames(&grid).unwrap();
     let input = Input { width: config.width as usize, height: config.height as usize, pixels: &pixels, grids: &grids, grid, frames: &frames, truth: None };
     let (rows, shown, _) = study(&input, Rule::Coeffs(256));
     assert_eq!(rows.len(), 30);

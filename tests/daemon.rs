@@ -1,16 +1,15 @@
 //! The control daemon over its Unix socket: sessions started, steered and watched;
 //! malformed requests refused without harm; shutdown leaves a resumable dataset.
 
+mod common;
+
 use std::os::unix::fs::PermissionsExt;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::{Duration, Instant};
 
+use common::sim_small_path;
 use reflectrig::daemon::{self, client::request};
 use serde_json::json;
-
-fn sim_small() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim-small.toml")
-}
 
 async fn wait_for(socket: &Path, what: &str, pred: impl Fn(&serde_json::Value) -> bool) -> serde_json::Value {
     let t0 = Instant::now();
@@ -48,7 +47,7 @@ async fn the_daemon_runs_one_session_at_a_time_and_refuses_bad_requests_without_
     assert!(body["error"].as_str().unwrap().contains("cannot read"), "{body}");
 
     let data = dir.path().join("dataset");
-    let start = json!({"config": sim_small(), "out": data, "dry_run": true});
+    let start = json!({"config": sim_small_path(), "out": data, "dry_run": true});
     let (code, body) = request(&socket, "POST", "/sessions", Some(start.clone())).await.unwrap();
     assert_eq!(code, 201, "{body}");
     let (code, body) = request(&socket, "POST", "/sessions", Some(start)).await.unwrap();
@@ -102,7 +101,7 @@ async fn shutdown_stops_the_session_in_flight_and_leaves_it_resumable() {
         let _ = stop_rx.await;
     }));
     let data = dir.path().join("dataset");
-    let (code, _) = request(&socket, "POST", "/sessions", Some(json!({"config": sim_small(), "out": data, "dry_run": true}))).await.unwrap();
+    let (code, _) = request(&socket, "POST", "/sessions", Some(json!({"config": sim_small_path(), "out": data, "dry_run": true}))).await.unwrap();
     assert_eq!(code, 201);
     wait_for(&socket, "capturing", |s| s["done"].as_u64().unwrap() > 50).await;
     let _ = stop_tx.send(());
@@ -126,17 +125,17 @@ async fn shutdown_stops_the_session_in_flight_and_leaves_it_resumable() {
 fn the_daemon_binary_exits_0_on_sigterm_and_its_clients_talk_to_it() {
     let dir = tempfile::tempdir().unwrap();
     let socket = dir.path().join("d.sock");
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_reflectrig")).args(["daemon", "--socket"]).arg(&socket).spawn().unwrap();
+    let mut child = std::process::Command::new(common::reflectrig_bin()).args(["daemon", "--socket"]).arg(&socket).spawn().unwrap();
     let t0 = Instant::now();
     while !socket.exists() {
         assert!(t0.elapsed() < Duration::from_secs(10));
         std::thread::sleep(Duration::from_millis(20));
     }
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_reflectrig")).args(["status", "--socket"]).arg(&socket).output().unwrap();
+    let out = std::process::Command::new(common::reflectrig_bin()).args(["status", "--socket"]).arg(&socket).output().unwrap();
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stdout).contains("no session yet"));
     nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGTERM).unwrap();
     assert!(child.wait().unwrap().success());
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_reflectrig")).args(["status", "--socket"]).arg(&socket).output().unwrap();
+    let out = std::process::Command::new(common::reflectrig_bin()).args(["status", "--socket"]).arg(&socket).output().unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("is `reflectrig daemon` running?"));
 }

@@ -2,32 +2,18 @@
 //! world's ptys, with `reflectrig-sim gphoto2` as the camera program, writes the same
 //! samples as a dry run of the same rig.
 
+mod common;
+
 use std::io::{BufRead, BufReader};
-use std::path::Path;
 use std::process::{Command, Stdio};
-
-fn sim_bin() -> std::path::PathBuf {
-    // The simulator's binary sits beside ours in the target folder.
-    Path::new(env!("CARGO_BIN_EXE_reflectrig")).with_file_name("reflectrig-sim")
-}
-
-fn small_rig() -> String {
-    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs/sim-small.toml")).unwrap();
-    text.replace("turntable_steps = 32", "turntable_steps = 2").replace("lights = 40", "lights = 4")
-}
 
 /// A capture through `reflectrig-sim gphoto2` (`env` goes to it) of a world with
 /// `faults`, against a dry run of the same rig; returns the capture's log.
 fn gphoto2_capture_writes_what_a_dry_run_writes(faults: &str, env: &[(&str, &str)]) -> String {
-    let sim = sim_bin();
-    if !sim.exists() {
-        // `cargo test --workspace` builds it; a lone `cargo test -p reflectrig` may not.
-        let status = Command::new(env!("CARGO")).args(["build", "--release", "-p", "reflectrig-sim"]).status().unwrap();
-        assert!(status.success());
-    }
+    let sim = common::sim_bin();
     let dir = tempfile::tempdir().unwrap();
     let world_config = dir.path().join("world.toml");
-    std::fs::write(&world_config, small_rig() + faults).unwrap();
+    std::fs::write(&world_config, common::sim_small_reduced(2, 4) + faults).unwrap();
     let served = dir.path().join("served");
     let mut child = Command::new(&sim)
         .args(["serve", "--config", world_config.to_str().unwrap(), "--dir", served.to_str().unwrap()])
@@ -39,14 +25,14 @@ fn gphoto2_capture_writes_what_a_dry_run_writes(faults: &str, env: &[(&str, &str
     let announced: Vec<String> = (0..3).map(|_| lines.next().unwrap().unwrap()).collect();
     let socket = announced[2].strip_prefix("camera: ").unwrap().to_string();
 
-    let rig = (small_rig() + faults)
+    let rig = (common::sim_small_reduced(2, 4) + faults)
         .replace("backend = \"simulated\"", &format!("backend = \"gphoto2\"\ncommand = \"{} gphoto2 --socket {socket}\"", sim.display()))
         .replacen("port = \"simulated\"", &format!("port = \"{}\"", served.join("turntable").display()), 1)
         .replacen("port = \"simulated\"", &format!("port = \"{}\"", served.join("brace").display()), 1);
     let rig_config = dir.path().join("rig.toml");
     std::fs::write(&rig_config, &rig).unwrap();
     let real = dir.path().join("real");
-    let out = Command::new(env!("CARGO_BIN_EXE_reflectrig"))
+    let out = Command::new(common::reflectrig_bin())
         .args(["capture", "--config", rig_config.to_str().unwrap(), "--out", real.to_str().unwrap()])
         .env("RUST_LOG", "info")
         .envs(env.iter().copied())
@@ -58,7 +44,7 @@ fn gphoto2_capture_writes_what_a_dry_run_writes(faults: &str, env: &[(&str, &str
     assert!(out.status.success(), "{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
 
     let dry = dir.path().join("dry");
-    let out = Command::new(env!("CARGO_BIN_EXE_reflectrig"))
+    let out = Command::new(common::reflectrig_bin())
         .args(["capture", "--config", world_config.to_str().unwrap(), "--dry-run", "--out", dry.to_str().unwrap()])
         .output()
         .unwrap();

@@ -1,11 +1,11 @@
 //! Importing another rig's captures (`.lp` + 16-bit PNG) and evaluating them.
 
+mod common;
+
 use std::path::Path;
 use std::process::Command;
 
-fn reflectrig(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_reflectrig")).args(args).output().unwrap()
-}
+use common::reflectrig;
 
 /// 120 irregular directions (a spiral over the hemisphere) and Lambertian pixels of
 /// different normals, as 16-bit PNGs; one light clips pixel (0, 0).
@@ -45,7 +45,18 @@ fn an_lp_folder_imports_and_evaluates_with_the_methods_that_take_irregular_direc
     assert_eq!(std::fs::read_dir(out.join("samples")).unwrap().count(), 120);
 
     let chart = dir.path().join("e.png");
-    let o = reflectrig(&["eval", out.to_str().unwrap(), "--subset", "every:3", "--methods", "linear,mba,sh5", "--format", "csv", "--chart", chart.to_str().unwrap()]);
+    let o = reflectrig(&[
+        "eval",
+        out.to_str().unwrap(),
+        "--subset",
+        "every:3",
+        "--methods",
+        "linear,mba,sh5",
+        "--format",
+        "csv",
+        "--chart",
+        chart.to_str().unwrap(),
+    ]);
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     // No class mask: only `all`. Lambertian pixels: small errors.
@@ -101,7 +112,7 @@ fn imported(dir: &Path) -> std::path::PathBuf {
 fn a_tile_with_no_object_pixels_reads_as_an_empty_stack() {
     let dir = tempfile::tempdir().unwrap();
     let out = imported(dir.path());
-    let captured = reflectrig::capture::read::Captured::open(&out).unwrap();
+    let captured = reflectrig::dataset::read::Captured::open(&out).unwrap();
     // 24 pixels in tiles of 8; the middle tile is background (no object pixels).
     let object: Vec<usize> = (0..8).chain(16..24).collect();
     let store = captured.tile_store(&object, 8, dir.path()).unwrap();
@@ -126,7 +137,7 @@ fn a_ptm_export_reads_back_as_its_fit_with_rows_bottom_to_top() {
     let bytes = std::fs::read(&file).unwrap();
     assert!(bytes.starts_with(b"PTM_1.2\nPTM_FORMAT_RGB\n6 4\n"));
     let read = ptm::decode(&bytes).unwrap();
-    let captured = reflectrig::capture::read::Captured::open(&dataset).unwrap();
+    let captured = reflectrig::dataset::read::Captured::open(&dataset).unwrap();
     let fitted = ptm::fit(&captured, 0.8, dir.path()).unwrap();
     // Dequantised coefficients are the fit's to within half a step of each coefficient's scale.
     let header_lines: Vec<&[u8]> = bytes.splitn(6, |&b| b == b'\n').collect();
@@ -146,7 +157,7 @@ fn a_ptm_export_reads_back_as_its_fit_with_rows_bottom_to_top() {
     // above, in display units: the biquadratic, fitted over the whole hemisphere to a
     // clipped cosine, comes within its known limits (the paper's E_avg for PTM is 30 %).
     let nz = (1.0f32 - 0.375 * 0.375 - 0.225 * 0.225).sqrt();
-    let expected = 255.0 * f64::from(reflectrig::eval::inspect::srgb_encode(nz));
+    let expected = 255.0 * f64::from(reflectrig_core::image_io::srgb_encode(nz));
     let got = fitted.evaluate(bottom_left, 0, up);
     assert!((got - expected).abs() < 0.15 * 255.0, "{got} vs {expected}");
 }
@@ -155,11 +166,7 @@ fn a_ptm_export_reads_back_as_its_fit_with_rows_bottom_to_top() {
 fn an_export_to_a_bare_file_name_lands_in_the_working_folder() {
     let dir = tempfile::tempdir().unwrap();
     let dataset = imported(dir.path());
-    let o = Command::new(env!("CARGO_BIN_EXE_reflectrig"))
-        .args(["export", dataset.to_str().unwrap(), "--out", "bare.ptm"])
-        .current_dir(dir.path())
-        .output()
-        .unwrap();
+    let o = Command::new(common::reflectrig_bin()).args(["export", dataset.to_str().unwrap(), "--out", "bare.ptm"]).current_dir(dir.path()).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(dir.path().join("bare.ptm").is_file());
 }

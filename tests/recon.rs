@@ -1,18 +1,18 @@
 //! Reconstruction against the simulator's ground truth: the paper's ordering of the
 //! methods on the `spheres` scene, from exact reflectance samples.
 
+mod common;
+
 use reflectrig::eval::e_avg;
 use reflectrig::recon::tile::SampleStack;
 use reflectrig::rig::DirectionSet;
 use reflectrig_sim::config::SimConfig;
 use reflectrig_sim::optics::Optics;
 
-const SIM_SMALL: &str = include_str!("../rig-configs/sim-small.toml");
-
 /// Every object pixel of the small simulated rig, sampled exactly at the 1280 directions,
 /// with its class grey level.
 fn spheres() -> (SampleStack, Vec<u8>) {
-    let config = SimConfig::parse(SIM_SMALL).unwrap().unwrap();
+    let config = SimConfig::parse(&common::sim_small()).unwrap().unwrap();
     let optics = Optics::new(&config);
     let pixels: Vec<usize> = (0..optics.pixels()).filter(|&p| optics.view.classes[p].grey() != 0).collect();
     let directions = DirectionSet::nominal(32, 40).directions().to_vec();

@@ -1,18 +1,13 @@
 //! Rig configs: every shipped file validates, and each way a config can be wrong is caught
 //! with an error that names the line and the key, through the library and the CLI alike.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+mod common;
+
+use std::path::Path;
 
 use reflectrig::rig::{ConfigError, DirectionSet, RigConfig};
 
-fn configs_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs")
-}
-
-fn sim_small() -> String {
-    std::fs::read_to_string(configs_dir().join("sim-small.toml")).unwrap()
-}
+use common::{configs_dir, reflectrig, sim_small};
 
 fn lightstage() -> String {
     std::fs::read_to_string(configs_dir().join("lightstage.toml")).unwrap()
@@ -188,10 +183,6 @@ fn a_syntax_error_names_its_line() {
     assert_eq!(err.location().unwrap().line, text.lines().position(|l| l == "[rig").unwrap() + 1);
 }
 
-fn reflectrig(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_reflectrig")).args(args).output().unwrap()
-}
-
 #[test]
 fn check_config_summarises_the_small_simulated_rig() {
     let out = reflectrig(&["check-config", configs_dir().join("sim-small.toml").to_str().unwrap()]);
@@ -231,8 +222,9 @@ fn export_formats_not_built_yet_say_so_and_exit_2() {
     assert_eq!(out.status.code(), Some(2), "{stderr}");
     assert!(stderr.contains("not built yet") && stderr.contains("only ptm"), "{stderr}");
     assert!(!out_file.exists());
+    // An unknown format is bad input, refused before anything is read.
     let out = reflectrig(&["export", "no-such-dataset", "--format", "jpeg", "--out", out_file.to_str().unwrap()]);
-    assert_eq!(out.status.code(), Some(1));
+    assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("the formats are ptm"));
 }
 
@@ -278,7 +270,18 @@ fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
     assert!(!out.status.success() && stderr.contains("corrupted"), "{stderr}");
     // process by hand, with K coefficients in f32.
     let small = dir.path().join("k64.field");
-    let out = reflectrig(&["process", dir.path().join("dataset").to_str().unwrap(), "--basis", "haar", "--coeffs", "64", "--precision", "f32", "--out", small.to_str().unwrap()]);
+    let out = reflectrig(&[
+        "process",
+        dir.path().join("dataset").to_str().unwrap(),
+        "--basis",
+        "haar",
+        "--coeffs",
+        "64",
+        "--precision",
+        "f32",
+        "--out",
+        small.to_str().unwrap(),
+    ]);
     let stdout_p = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success() && stdout_p.contains("64.0 coefficients per pixel"), "{stdout_p}{}", String::from_utf8_lossy(&out.stderr));
     let out = reflectrig(&["process", dir.path().join("dataset").to_str().unwrap(), "--coeffs", "0", "--out", small.to_str().unwrap()]);
@@ -286,7 +289,8 @@ fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
 
     // The compression study writes its table, JSON rows with the documented keys, and plots.
     let study = dir.path().join("study");
-    let out = reflectrig(&["study", "compression", dir.path().join("dataset").to_str().unwrap(), "--frames", "8", "--width", "45", "--out", study.to_str().unwrap()]);
+    let out =
+        reflectrig(&["study", "compression", dir.path().join("dataset").to_str().unwrap(), "--frames", "8", "--width", "45", "--out", study.to_str().unwrap()]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let rows: serde_json::Value = serde_json::from_slice(&std::fs::read(study.join("compression.json")).unwrap()).unwrap();
     let rows = rows.as_array().unwrap();

@@ -288,22 +288,14 @@ impl SimConfig {
         if self.intensity_spread >= 0.5 {
             return Err(invalid(&format!("{s}.intensity_spread"), self.intensity_spread, "a relative spread below 0.5"));
         }
-        for (key, v) in [
-            ("drop_rate", self.faults.drop_rate),
-            ("garble_rate", self.faults.garble_rate),
-            ("delay_rate", self.faults.delay_rate),
-        ] {
+        for (key, v) in [("drop_rate", self.faults.drop_rate), ("garble_rate", self.faults.garble_rate), ("delay_rate", self.faults.delay_rate)] {
             if !(0.0..=1.0).contains(&v) {
                 return Err(invalid(&format!("{s}.faults.{key}"), v, "a probability from 0 to 1"));
             }
         }
         for (n, &light) in self.faults.dark_lights.iter().enumerate() {
             if light >= self.lights {
-                return Err(invalid(
-                    &format!("{s}.faults.dark_lights[{n}]"),
-                    light,
-                    &format!("a light index below {}", self.lights),
-                ));
+                return Err(invalid(&format!("{s}.faults.dark_lights[{n}]"), light, &format!("a light index below {}", self.lights)));
             }
         }
         Ok(())

@@ -7,12 +7,14 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
+use reflectrig_core::image_io::{write_exr, write_preview};
+use reflectrig_core::lighting::{EnvMap, Lighting};
 use reflectrig_sim::camera_socket::CameraClient;
 use reflectrig_sim::config::SimConfig;
 use reflectrig_sim::optics::Optics;
-use reflectrig_sim::output::{write_classes, write_exr, write_preview};
+use reflectrig_sim::output::write_classes;
 use reflectrig_sim::serve::Served;
-use reflectrig_sim::truth::{render, EnvMap, Lighting};
+use reflectrig_sim::truth::render;
 
 #[derive(Debug, Parser)]
 #[command(name = "reflectrig-sim", version, about = "The simulated reflectrig: world, firmware, ground truth")]
@@ -80,9 +82,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Serve { config, dir } => serve(&config, dir),
-        Command::Render { config, light, azimuths, azimuth, width, out, preview } => {
-            render_cmd(&config, &light, azimuths, azimuth, width, &out, preview)
-        }
+        Command::Render { config, light, azimuths, azimuth, width, out, preview } => render_cmd(&config, &light, azimuths, azimuth, width, &out, preview),
         Command::Gphoto2 { args } => return gphoto2(&args),
         Command::Bench { config } => bench(&config),
     };
@@ -140,7 +140,7 @@ fn parse_light(spec: &str, azimuth: f64, width: f64, azimuths: u32) -> Result<Ve
         return Ok(vec![Lighting::Directional { theta_deg: theta, phi_deg: phi }]);
     }
     if let Some(file) = spec.strip_prefix("env:") {
-        return Ok(vec![Lighting::Env(EnvMap::read(Path::new(file)).map_err(anyhow::Error::msg)?)]);
+        return Ok(vec![Lighting::Env { map: std::sync::Arc::new(EnvMap::read(Path::new(file))?), rotation_deg: 0.0 }]);
     }
     bail!("--light {spec}: expected sliver, dir:THETA,PHI or env:FILE.exr")
 }
@@ -151,14 +151,14 @@ fn render_cmd(config: &Path, light: &str, azimuths: u32, azimuth: f64, width: f6
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let optics = Optics::new(&config);
     let (w, h) = (optics.view.width, optics.view.height);
-    write_classes(&out.join("classes.png"), &optics.view).map_err(anyhow::Error::msg)?;
+    write_classes(&out.join("classes.png"), &optics.view)?;
     for (i, lighting) in lightings.iter().enumerate() {
         let image = render(&optics, lighting);
         let path = out.join(format!("frame_{i:04}.exr"));
-        write_exr(&path, w, h, &image).map_err(anyhow::Error::msg)?;
+        write_exr(&path, w, h, &image)?;
         if preview {
             std::fs::create_dir_all(out.join("preview"))?;
-            write_preview(&out.join(format!("preview/frame_{i:04}.png")), w, h, &image).map_err(anyhow::Error::msg)?;
+            write_preview(&out.join(format!("preview/frame_{i:04}.png")), w, h, &image)?;
         }
         eprintln!("reflectrig-sim: {}/{} {}", i + 1, lightings.len(), path.display());
     }

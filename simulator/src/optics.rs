@@ -30,8 +30,7 @@ impl Lights {
         let mut irradiance = Vec::new();
         for i in 0..n {
             let mut rng = Rng::new(key(&[config.seed, 0x0001_1947, u64::from(i)]));
-            let beta = ((f64::from(i) + 0.5) * 180.0 / f64::from(n) + config.light_jitter_deg * (2.0 * rng.uniform() - 1.0))
-                .to_radians();
+            let beta = ((f64::from(i) + 0.5) * 180.0 / f64::from(n) + config.light_jitter_deg * (2.0 * rng.uniform() - 1.0)).to_radians();
             let side = (config.light_jitter_deg * (2.0 * rng.uniform() - 1.0)).to_radians();
             world_direction.push([beta.cos() * side.cos(), side.sin(), beta.sin() * side.cos()]);
             let gain = 1.0 + config.intensity_spread * (2.0 * rng.uniform() - 1.0);

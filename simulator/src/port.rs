@@ -77,9 +77,7 @@ impl Port {
         relink(&link, &pty.path)?;
         let first_path = pty.path.clone();
         let thread_link = link.clone();
-        let thread = std::thread::Builder::new()
-            .name(format!("sim-{}", device.name()))
-            .spawn(move || Wire::new(world, device, thread_link, stop).run(pty))?;
+        let thread = std::thread::Builder::new().name(format!("sim-{}", device.name())).spawn(move || Wire::new(world, device, thread_link, stop).run(pty))?;
         Ok(Port { device, first_path, link, thread: Some(thread) })
     }
 

@@ -45,10 +45,7 @@ impl Shape {
                 }
                 let t = -o[2] / d[2];
                 let (x, y) = (o[0] + t * d[0], o[1] + t * d[1]);
-                (t > EPS && x * x + y * y <= radius * radius).then(|| Hit {
-                    t,
-                    normal: [0.0, 0.0, if d[2] < 0.0 { 1.0 } else { -1.0 }],
-                })
+                (t > EPS && x * x + y * y <= radius * radius).then(|| Hit { t, normal: [0.0, 0.0, if d[2] < 0.0 { 1.0 } else { -1.0 }] })
             }
             Shape::Ellipsoid { centre, radii } => {
                 // In coordinates scaled by 1/radii the ellipsoid is the unit sphere.
@@ -66,13 +63,15 @@ impl Shape {
                 let q = -b - b.signum() * sq;
                 let (t0, t1) = if q == 0.0 { (0.0, 0.0) } else { (q / a, c / q) };
                 let (near, far) = if t0 < t1 { (t0, t1) } else { (t1, t0) };
-                let t = if near > EPS { near } else if far > EPS { far } else { return None };
+                let t = if near > EPS {
+                    near
+                } else if far > EPS {
+                    far
+                } else {
+                    return None;
+                };
                 let p = [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]];
-                let g = [
-                    (p[0] - centre[0]) / (radii[0] * radii[0]),
-                    (p[1] - centre[1]) / (radii[1] * radii[1]),
-                    (p[2] - centre[2]) / (radii[2] * radii[2]),
-                ];
+                let g = [(p[0] - centre[0]) / (radii[0] * radii[0]), (p[1] - centre[1]) / (radii[1] * radii[1]), (p[2] - centre[2]) / (radii[2] * radii[2])];
                 Some(Hit { t, normal: normalize(g) })
             }
             Shape::Box { min, max } => {
@@ -157,10 +156,7 @@ impl Scene {
     /// A bed of stones, partly sunk into the table: a height field with deep crevices and
     /// strong self-shadowing. Placement comes from `seed`.
     pub fn stones(seed: u64) -> Scene {
-        let mut objects = vec![Object {
-            shape: Shape::Disk { radius: TABLE_RADIUS },
-            material: Material::Lambert { albedo: [0.35, 0.32, 0.3] },
-        }];
+        let mut objects = vec![Object { shape: Shape::Disk { radius: TABLE_RADIUS }, material: Material::Lambert { albedo: [0.35, 0.32, 0.3] } }];
         let mut rng = Rng::new(key(&[seed, 0x570_4E5]));
         let mut placed: Vec<([f64; 3], f64)> = Vec::new();
         let mut tries = 0;
@@ -260,11 +256,7 @@ impl View {
         // Looking straight down, any horizontal right vector will do.
         let horizontal = (camera[0] * camera[0] + camera[1] * camera[1]).sqrt();
         let right = if horizontal < 1e-9 { [0.0, 1.0, 0.0] } else { normalize([-camera[1], camera[0], 0.0]) };
-        let up = [
-            right[1] * -camera[2] - right[2] * -camera[1],
-            right[2] * -camera[0] - right[0] * -camera[2],
-            right[0] * -camera[1] - right[1] * -camera[0],
-        ];
+        let up = [right[1] * -camera[2] - right[2] * -camera[1], right[2] * -camera[0] - right[0] * -camera[2], right[0] * -camera[1] - right[1] * -camera[0]];
         let view_height = VIEW_WIDTH * height as f64 / width as f64;
         let dir = camera.map(|c| -c);
         let mut surfaces = Vec::with_capacity(width * height);
@@ -275,11 +267,7 @@ impl View {
                 let o: [f64; 3] = std::array::from_fn(|k| 10.0 * camera[k] + u * right[k] + v * up[k]);
                 surfaces.push(scene.intersect(o, dir).map(|(i, hit)| {
                     let p: [f64; 3] = std::array::from_fn(|k| o[k] + hit.t * dir[k]);
-                    Surface {
-                        point: std::array::from_fn(|k| p[k] + 1e-6 * hit.normal[k]),
-                        normal: hit.normal,
-                        material: scene.objects[i].material,
-                    }
+                    Surface { point: std::array::from_fn(|k| p[k] + 1e-6 * hit.normal[k]), normal: hit.normal, material: scene.objects[i].material }
                 }));
             }
         }

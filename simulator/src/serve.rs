@@ -33,12 +33,7 @@ impl Served {
 
     /// The three lines `serve` prints first.
     pub fn announcement(&self) -> String {
-        format!(
-            "turntable: {}\nbrace: {}\ncamera: {}\n",
-            self.turntable.first_path.display(),
-            self.brace.first_path.display(),
-            self.camera.path.display()
-        )
+        format!("turntable: {}\nbrace: {}\ncamera: {}\n", self.turntable.first_path.display(), self.brace.first_path.display(), self.camera.path.display())
     }
 
     pub fn links(&self) -> (PathBuf, PathBuf) {

@@ -92,7 +92,16 @@ fn the_gphoto2_stand_in_sets_the_shutter_reads_it_back_and_downloads_a_16_bit_fr
     let file = out_dir.path().join("frame.png");
     let out = gphoto2(
         &socket,
-        &["--set-config-value", "shutterspeed=1/250", "--get-config", "shutterspeed", "--capture-image-and-download", "--filename", file.to_str().unwrap(), "--force-overwrite"],
+        &[
+            "--set-config-value",
+            "shutterspeed=1/250",
+            "--get-config",
+            "shutterspeed",
+            "--capture-image-and-download",
+            "--filename",
+            file.to_str().unwrap(),
+            "--force-overwrite",
+        ],
     );
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));

@@ -2,11 +2,12 @@
 //! its in-process camera exactly as the real rig is reached over USB.
 
 use std::path::Path;
+use std::sync::Arc;
 
 use reflectrig_sim::serve::Served;
 
 use super::engine::PortPaths;
-use crate::devices::camera::SimulatedCamera;
+use crate::devices::camera::{check_exposure, Camera, CameraError, Frame, Readout};
 use crate::rig::RigConfig;
 
 /// The running world of a dry run; stopping it ends the simulated rig.
@@ -53,8 +54,47 @@ impl DryRun {
     }
 
     /// Stores the world's pixel classes in the dataset, for evaluation.
-    pub fn write_classes(&self, dataset: &Path) -> Result<(), String> {
-        let path = dataset.join(super::dataset::CLASSES);
+    pub fn write_classes(&self, dataset: &Path) -> Result<(), reflectrig_core::image_io::ImageError> {
+        let path = dataset.join(crate::dataset::CLASSES);
         reflectrig_sim::output::write_classes(&path, &self.served.world.optics.view)
+    }
+}
+
+/// The simulator's camera, in-process. It tells when each exposure ends, so the rig can
+/// switch lights and move on while the frame is read out.
+pub struct SimulatedCamera {
+    world: Arc<reflectrig_sim::world::World>,
+    /// Held by the frame being read out: the sensor takes one frame at a time.
+    sensor: Arc<tokio::sync::Semaphore>,
+}
+
+impl SimulatedCamera {
+    pub fn new(world: Arc<reflectrig_sim::world::World>) -> SimulatedCamera {
+        SimulatedCamera { world, sensor: Arc::new(tokio::sync::Semaphore::new(1)) }
+    }
+}
+
+impl Camera for SimulatedCamera {
+    async fn expose(&mut self, exposure_s: f64) -> Result<Readout, CameraError> {
+        let sensor = self.sensor.clone().acquire_owned().await.map_err(|e| CameraError::Failed(e.to_string()))?;
+        let from_sim = |e: reflectrig_sim::world::CameraError| match e {
+            reflectrig_sim::world::CameraError::Busy => CameraError::Busy,
+            other => CameraError::Failed(other.to_string()),
+        };
+        // Setting the shutter and opening it are quick: no frame is rendered yet.
+        let used = self.world.set_shutter(exposure_s).map_err(from_sim)?;
+        let exposure = self.world.begin_exposure().map_err(from_sim)?;
+        // The camera took what its dial said; that frame is of no use.
+        check_exposure(exposure_s, used)?;
+        tokio::time::sleep_until(tokio::time::Instant::from_std(exposure.ends)).await;
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        let world = self.world.clone();
+        tokio::task::spawn_blocking(move || {
+            let frame = world.read_out(exposure);
+            drop(sensor);
+            let frame = Frame { width: frame.width, height: frame.height, exposure_s: frame.exposure_s, data: frame.data };
+            let _ = tx.send(check_exposure(exposure_s, frame.exposure_s).map(|()| frame));
+        });
+        Ok(Readout::pending(rx))
     }
 }

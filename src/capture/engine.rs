@@ -10,25 +10,25 @@
 //! keeps failing pauses the session, with its reason. Whatever ends the session, every
 //! light is switched off, and the dataset is left resumable.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use tokio::sync::{mpsc, watch};
 
-use super::dataset::{self, DatasetError, Manifest, PlannedSample};
+use super::bracketing::next_exposure;
 use super::hdr::{self, DarkStats, Sensor};
-use super::journal::{Entry, Journal};
+use crate::dataset::journal::{Entry, Journal};
+use crate::dataset::{self, DatasetError, Manifest, PlannedSample};
 use crate::devices::brace::{Brace, DmxBrace, LineBrace};
-use crate::devices::camera::{Camera, CameraError, Frame, Readout};
+use crate::devices::camera::{check_size, Camera, CameraError, Frame, Readout};
 use crate::devices::grbl::Grbl;
 use crate::devices::serial::{self, BoxPort};
-use crate::devices::DeviceError;
-use super::bracketing::next_exposure;
+use crate::devices::{Device, DeviceError};
 use crate::rig::config::{BraceProtocol, Bracketing};
 use crate::rig::RigConfig;
-use crate::sphere::angle_between;
+use reflectrig_core::sphere::angle_between;
 
 /// Where the two serial devices are.
 #[derive(Debug, Clone)]
@@ -48,22 +48,93 @@ pub enum Command {
 /// How a session ended. Every one but `Complete` leaves a resumable dataset.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Outcome {
+    /// Every planned sample is on disk and journaled (checked in the journal itself).
     Complete,
     /// Stopped for a reason someone must look at (ambient light, a disk, a device).
     Paused(String),
     /// Stopped because it was told to.
     Aborted,
+    /// Stopped (for `reason`, or complete), but the lights could not be switched off: a
+    /// light may still be on. Someone must switch the brace off.
+    LightsOn { reason: String, error: String },
+}
+
+impl Outcome {
+    /// The session's state once it ended so.
+    pub fn state(&self) -> SessionState {
+        match self {
+            Outcome::Complete => SessionState::Complete,
+            Outcome::Paused(_) => SessionState::Paused,
+            Outcome::Aborted => SessionState::Aborted,
+            Outcome::LightsOn { .. } => SessionState::LightsOn,
+        }
+    }
+}
+
+/// Where a session is. Serialised in snake case (`dark_frame`) for the daemon's clients.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SessionState {
+    /// Setting up: the dataset, the devices.
+    #[default]
+    Starting,
+    /// Taking the dark bracket that calibrates the sensor.
+    DarkFrame,
+    Capturing,
+    /// Waiting, every light off, for a resume (or stopped for a reason to look at).
+    Paused,
+    /// Paused or ended, but switching the lights off failed: a light may still be on.
+    LightsOn,
+    /// Every planned sample is on disk and journaled.
+    Complete,
+    /// Stopped because it was told to; resumable.
+    Aborted,
+    /// Ended by an error; resumable.
+    Failed,
+}
+
+impl std::fmt::Display for SessionState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            SessionState::Starting => "starting",
+            SessionState::DarkFrame => "dark frame",
+            SessionState::Capturing => "capturing",
+            SessionState::Paused => "paused",
+            SessionState::LightsOn => "stopped, and a light may be on",
+            SessionState::Complete => "complete",
+            SessionState::Aborted => "aborted",
+            SessionState::Failed => "failed",
+        })
+    }
+}
+
+impl SessionState {
+    /// Whether a session in this state has ended and can be continued by a resume.
+    pub fn resumable(self) -> bool {
+        matches!(self, SessionState::Paused | SessionState::LightsOn | SessionState::Aborted | SessionState::Failed)
+    }
+}
+
+/// The sample a session is taking.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Current {
+    /// Sample index n = step · lights + light.
+    pub index: usize,
+    pub step: u32,
+    pub light: u32,
 }
 
 /// The session's state, as clients and progress bars see it.
 #[derive(Debug, Clone, Default)]
 pub struct Progress {
-    pub state: String,
+    pub state: SessionState,
     pub done: usize,
     pub total: usize,
-    pub current: Option<(usize, u32, u32)>,
+    pub current: Option<Current>,
     pub warnings: Vec<String>,
     pub paused_reason: Option<String>,
+    /// Why the lights could not be switched off, when they could not.
+    pub lights_off_error: Option<String>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -117,7 +188,7 @@ fn now_s() -> f64 {
 
 /// Opens a port, retrying with bounded exponential backoff (a USB device re-enumerating
 /// after a glitch takes a moment to come back).
-async fn open_with_backoff(device: &'static str, path: &str, baud: u32) -> Result<BoxPort, DeviceError> {
+async fn open_with_backoff(device: Device, path: &str, baud: u32) -> Result<BoxPort, DeviceError> {
     let mut delay = Duration::from_millis(50);
     let mut last = None;
     for _ in 0..9 {
@@ -143,7 +214,7 @@ impl Prepared {
     /// A new dataset in an empty (or new) folder: manifest first.
     pub fn create(config: &RigConfig, config_toml: &str, dir: &Path) -> Result<Prepared, DatasetError> {
         dataset::create(dir)?;
-        let (w, h) = config.simulator.as_ref().map(|s| (s.width as usize, s.height as usize)).unwrap_or((0, 0));
+        let (w, h) = config.simulated_image_size().unwrap_or((0, 0));
         let manifest = Manifest::plan(config, config_toml, w, h);
         manifest.write(dir)?;
         let (journal, done) = Journal::open(dir)?;
@@ -180,10 +251,13 @@ struct Taken {
 }
 
 impl Taken {
-    /// Every frame, shortest exposure first, once the last is read out.
-    async fn frames(mut self) -> Result<Vec<Frame>, CameraError> {
+    /// Every frame, shortest exposure first, once the last is read out and checked to be
+    /// of the dataset's `size`.
+    async fn frames(mut self, size: (usize, usize)) -> Result<Vec<Frame>, CameraError> {
         if let Some((j, readout)) = self.reading {
-            self.frames.push((j, readout.frame().await?));
+            let frame = readout.frame().await?;
+            check_size(&frame, size)?;
+            self.frames.push((j, frame));
         }
         self.frames.sort_by_key(|(j, _)| *j);
         Ok(self.frames.into_iter().map(|(_, f)| f).collect())
@@ -200,13 +274,23 @@ struct Pending {
     warnings: Vec<String>,
 }
 
+/// Why a sample could not be handed to the writer.
+enum NotSent {
+    /// Its last frame came out of readout unusable: take the sample again.
+    Retake(PlannedSample, String),
+    /// The writer has stopped: pause.
+    Stop(String),
+}
+
 impl Pending {
-    /// Hands the sample to the writer. `Err` is the reason to pause.
-    async fn send(self, queue: &mpsc::Sender<Bracket>) -> Result<(), String> {
-        let index = self.planned.index;
-        let frames = self.taken.frames().await.map_err(|e| format!("sample {index}: the camera lost its frame in readout ({e}); resume to take it again"))?;
+    /// Hands the sample to the writer once its last frame is read out.
+    async fn send(self, queue: &mpsc::Sender<Bracket>, size: (usize, usize)) -> Result<(), NotSent> {
+        let frames = match self.taken.frames(size).await {
+            Ok(frames) => frames,
+            Err(e) => return Err(NotSent::Retake(self.planned, format!("the frame read out was unusable ({e})"))),
+        };
         let bracket = Bracket { planned: self.planned, frames, started: self.started, retries: self.retries, warnings: self.warnings };
-        queue.send(bracket).await.map_err(|_| "the dataset writer stopped".to_string())
+        queue.send(bracket).await.map_err(|_| NotSent::Stop("the dataset writer stopped".to_string()))
     }
 }
 
@@ -227,69 +311,67 @@ fn spawn_writer(
     depth: usize,
     failed: Arc<Mutex<Option<String>>>,
     written: watch::Sender<usize>,
-) -> (mpsc::Sender<Bracket>, std::thread::JoinHandle<()>) {
+) -> std::io::Result<(mpsc::Sender<Bracket>, std::thread::JoinHandle<()>)> {
     let (tx, mut rx) = mpsc::channel::<Bracket>(depth);
-    let handle = std::thread::Builder::new()
-        .name("dataset-writer".into())
-        .spawn(move || {
-            // The writer only has to keep pace on average (the queue absorbs the rest);
-            // the rig's own loop must never wait for a core behind it.
-            // SAFETY: setpriority on this thread's own id; no memory is touched.
-            unsafe {
-                nix::libc::setpriority(nix::libc::PRIO_PROCESS, nix::libc::gettid() as nix::libc::id_t, 10);
-            }
-            while let Some(b) = rx.blocking_recv() {
-                let merged = hdr::merge(&b.frames, &sensor, b.planned.irradiance);
-                let used: Vec<f64> = b.frames.iter().map(|f| f.exposure_s).collect();
-                let result = dataset::encode_sample(&merged, &b.planned, &used)
-                    .map_err(|e| format!("cannot encode sample {}: {e}", b.planned.index))
-                    .and_then(|bytes| {
-                        let path = dir.join(&b.planned.file);
-                        dataset::write_atomic(&path, &bytes).map_err(|e| e.to_string())?;
-                        let mut warnings = b.warnings.clone();
-                        if merged.clipped_pixels() > 0 {
-                            warnings.push(format!("{} pixels clipped in every exposure", merged.clipped_pixels()));
-                        }
-                        let entry = Entry {
-                            index: b.planned.index,
-                            file: b.planned.file.clone(),
-                            size: bytes.len() as u64,
-                            sha256: dataset::sha256_hex(&bytes),
-                            exposures_s: used.clone(),
-                            clipped_pixels: merged.clipped_pixels(),
-                            started: b.started,
-                            finished: now_s(),
-                            retries: b.retries,
-                            warnings,
-                        };
-                        journal.append(&entry).map_err(|e| e.to_string())
-                    });
-                match result {
-                    Ok(()) => written.send_modify(|n| *n += 1),
-                    Err(e) => {
-                        *failed.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
-                        return;
+    let handle = std::thread::Builder::new().name("dataset-writer".into()).spawn(move || {
+        // The writer only has to keep pace on average (the queue absorbs the rest);
+        // the rig's own loop must never wait for a core behind it.
+        // SAFETY: setpriority on this thread's own id; no memory is touched.
+        unsafe {
+            nix::libc::setpriority(nix::libc::PRIO_PROCESS, nix::libc::gettid() as nix::libc::id_t, 10);
+        }
+        while let Some(b) = rx.blocking_recv() {
+            crate::dataset::fault_injection::writer_sample();
+            let merged = hdr::merge(&b.frames, &sensor, b.planned.irradiance);
+            let used: Vec<f64> = b.frames.iter().map(|f| f.exposure_s).collect();
+            let result =
+                dataset::encode_sample(&merged, &b.planned, &used).map_err(|e| format!("cannot encode sample {}: {e}", b.planned.index)).and_then(|bytes| {
+                    let path = dir.join(&b.planned.file);
+                    dataset::write_atomic(&path, &bytes).map_err(|e| e.to_string())?;
+                    let mut warnings = b.warnings.clone();
+                    if merged.clipped_pixels() > 0 {
+                        warnings.push(format!("{} pixels clipped in every exposure", merged.clipped_pixels()));
                     }
+                    let entry = Entry {
+                        index: b.planned.index,
+                        file: b.planned.file.clone(),
+                        size: bytes.len() as u64,
+                        sha256: dataset::sha256_hex(&bytes),
+                        exposures_s: used.clone(),
+                        clipped_pixels: merged.clipped_pixels(),
+                        started: b.started,
+                        finished: now_s(),
+                        retries: b.retries,
+                        warnings,
+                    };
+                    journal.append(&entry).map_err(|e| e.to_string())
+                });
+            match result {
+                Ok(()) => written.send_modify(|n| *n += 1),
+                Err(e) => {
+                    *failed.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
+                    return;
                 }
             }
-        })
-        .expect("spawn the dataset writer thread");
-    (tx, handle)
+        }
+    })?;
+    Ok((tx, handle))
 }
 
-/// The devices of one session.
-struct Rig<C> {
+/// The devices of one session (and of the bracketing study, which drives a dry run's
+/// rig as a session does).
+pub(crate) struct Rig<C> {
     config: Arc<RigConfig>,
     paths: PortPaths,
-    turntable: Grbl<BoxPort>,
-    brace: Brace<BoxPort>,
-    camera: C,
+    pub(crate) turntable: Grbl<BoxPort>,
+    pub(crate) brace: Brace<BoxPort>,
+    pub(crate) camera: C,
     /// Where the table stands, when that is known.
     at_deg: Option<f64>,
 }
 
 impl<C: Camera> Rig<C> {
-    async fn connect(config: Arc<RigConfig>, paths: PortPaths, camera: C) -> Result<Rig<C>, DeviceError> {
+    pub(crate) async fn connect(config: Arc<RigConfig>, paths: PortPaths, camera: C) -> Result<Rig<C>, DeviceError> {
         let turntable = Self::open_turntable(&config, &paths).await?;
         let brace = Self::open_brace(&config, &paths).await?;
         let mut rig = Rig { config, paths, turntable, brace, camera, at_deg: None };
@@ -301,17 +383,17 @@ impl<C: Camera> Rig<C> {
 
     async fn open_turntable(config: &RigConfig, paths: &PortPaths) -> Result<Grbl<BoxPort>, DeviceError> {
         let t = &config.turntable;
-        let port = open_with_backoff("turntable", &paths.turntable, t.baud).await?;
+        let port = open_with_backoff(Device::Turntable, &paths.turntable, t.baud).await?;
         Ok(Grbl::new(port, t.reply_timeout, t.move_timeout, t.startup))
     }
 
     async fn open_brace(config: &RigConfig, paths: &PortPaths) -> Result<Brace<BoxPort>, DeviceError> {
-        let port = open_with_backoff("brace", &paths.brace, config.brace.baud).await?;
+        let port = open_with_backoff(Device::Brace, &paths.brace, config.brace.baud).await?;
         Ok(brace_driver(config, port))
     }
 
     /// A bracket with every light off.
-    async fn dark_bracket(&mut self) -> Result<Vec<Frame>, CameraError> {
+    pub(crate) async fn dark_bracket(&mut self) -> Result<Vec<Frame>, CameraError> {
         let mut frames = Vec::new();
         for t in self.config.camera.exposures.clone() {
             frames.push(self.camera.capture(t.as_secs_f64()).await?);
@@ -330,6 +412,7 @@ impl<C: Camera> Rig<C> {
     async fn take(
         &mut self,
         s: &PlannedSample,
+        size: (usize, usize),
         dark: &[Frame],
         dark_stats: DarkStats,
         sensor: &Sensor,
@@ -362,7 +445,9 @@ impl<C: Camera> Rig<C> {
                 taken.reading = Some((j, self.camera.expose(exposures[j]).await?));
                 break;
             }
-            taken.frames.push((j, self.camera.capture(exposures[j]).await?));
+            let frame = self.camera.capture(exposures[j]).await?;
+            check_size(&frame, size)?;
+            taken.frames.push((j, frame));
         }
         self.brace.set(s.light, 0).await?;
         if let Some((j, longest)) = taken.frames.iter().max_by_key(|(j, _)| *j) {
@@ -377,16 +462,14 @@ impl<C: Camera> Rig<C> {
     async fn recover(&mut self, error: &SampleError) -> Result<(), DeviceError> {
         match error {
             SampleError::Device(e) if e.needs_reopen() => {
-                let device = match e {
-                    DeviceError::PortLost { device, .. } | DeviceError::Open { device, .. } => *device,
-                    _ => "turntable",
-                };
-                if device == "brace" {
-                    self.brace = Self::open_brace(&self.config, &self.paths).await?;
-                    self.brace.start().await?;
+                if e.device() == Device::Brace {
+                    self.reopen_brace().await?;
                 } else {
                     // A controller on a port that came back has rebooted: home it.
                     self.at_deg = None;
+                    let t = &self.config.turntable;
+                    // Let go of the old port first: a serial port opens exclusively.
+                    self.turntable = Grbl::new(serial::disconnected(), t.reply_timeout, t.move_timeout, t.startup);
                     self.turntable = Self::open_turntable(&self.config, &self.paths).await?;
                     self.turntable.rehome().await?;
                     self.at_deg = Some(0.0);
@@ -398,7 +481,7 @@ impl<C: Camera> Rig<C> {
                 self.at_deg = Some(0.0);
             }
             SampleError::Device(DeviceError::Timeout { device, .. } | DeviceError::Refused { device, .. }) => {
-                if *device == "turntable" {
+                if *device == Device::Turntable {
                     // It may or may not have moved: find out by moving again.
                     self.at_deg = None;
                     self.turntable.resync().await?;
@@ -413,20 +496,51 @@ impl<C: Camera> Rig<C> {
         self.brace.off().await
     }
 
+    /// Reopens the brace's port and starts the brace again (which switches it off).
+    async fn reopen_brace(&mut self) -> Result<(), DeviceError> {
+        // Let go of the old connection first: a serial port opens exclusively, so while
+        // it is held the new one would be refused.
+        self.brace = brace_driver(&self.config, serial::disconnected());
+        self.brace = Self::open_brace(&self.config, &self.paths).await?;
+        self.brace.start().await
+    }
+
     /// Switches every light off, reopening the brace's port once if it has to.
     async fn lights_off(&mut self) -> Result<(), DeviceError> {
         if self.brace.off().await.is_ok() {
             return Ok(());
         }
-        self.brace = Self::open_brace(&self.config, &self.paths).await?;
-        self.brace.start().await
+        self.reopen_brace().await
+    }
+
+    /// [`Rig::lights_off`], tried again with growing pauses (as the emergency path's
+    /// reopening does) until it works or the tries run out; every failure is logged.
+    async fn lights_off_retrying(&mut self) -> Result<(), DeviceError> {
+        let mut delay = Duration::from_millis(100);
+        let mut tries = 0;
+        loop {
+            match self.lights_off().await {
+                Ok(()) => return Ok(()),
+                Err(e) if tries >= LIGHTS_OFF_RETRIES => {
+                    tracing::error!("could not switch the lights off ({e}); gave up after {} tries", tries + 1);
+                    return Err(e);
+                }
+                Err(e) => tracing::warn!("could not switch the lights off ({e}); trying again in {delay:?}"),
+            }
+            tokio::time::sleep(delay).await;
+            delay = (delay * 2).min(Duration::from_secs(4));
+            tries += 1;
+        }
     }
 }
+
+/// Further tries to switch the lights off after the first fails.
+const LIGHTS_OFF_RETRIES: u32 = 5;
 
 /// Switches every light off with a fresh connection: for when a session died without
 /// doing it (a panic, or a controller killed outright: `reflectrig lights-off`).
 pub async fn emergency_lights_off(config: &RigConfig, brace_path: &str) -> Result<(), DeviceError> {
-    let port = open_with_backoff("brace", brace_path, config.brace.baud).await?;
+    let port = open_with_backoff(Device::Brace, brace_path, config.brace.baud).await?;
     brace_driver(config, port).off().await
 }
 
@@ -454,11 +568,7 @@ pub async fn run_guarded<C: Camera + 'static>(
         Ok(result) => result,
         Err(e) => {
             let message = match e.try_into_panic() {
-                Ok(panic) => panic
-                    .downcast_ref::<&str>()
-                    .map(|s| s.to_string())
-                    .or_else(|| panic.downcast_ref::<String>().cloned())
-                    .unwrap_or_else(|| "a panic".into()),
+                Ok(panic) => panic_message(panic.as_ref()),
                 Err(e) => e.to_string(),
             };
             let off = emergency_lights_off(&config, &brace_path).await;
@@ -482,27 +592,32 @@ pub async fn run<C: Camera>(
     let total = prepared.manifest.sample.len();
     let todo = prepared.todo();
     progress.send_modify(|p| {
-        p.state = "starting".into();
+        p.state = SessionState::Starting;
         p.total = total;
         p.done = total - todo.len();
     });
     let mut rig = Rig::connect(config.clone(), paths, camera).await?;
     let outcome = session(&config, &mut prepared, &mut rig, todo, &mut control, &progress).await;
-    let off = rig.lights_off().await;
-    let outcome = outcome?;
+    let off = rig.lights_off_retrying().await;
+    let mut outcome = outcome?;
     if let Err(e) = off {
-        tracing::error!("could not switch the lights off at the end of the session: {e}");
+        let reason = match outcome {
+            Outcome::Complete => "the capture is complete".to_string(),
+            Outcome::Paused(r) | Outcome::LightsOn { reason: r, .. } => r,
+            Outcome::Aborted => "aborted".to_string(),
+        };
+        outcome = Outcome::LightsOn { reason, error: e.to_string() };
     }
-    let state = match &outcome {
-        Outcome::Complete => "complete".to_string(),
-        Outcome::Paused(_) => "paused".to_string(),
-        Outcome::Aborted => "aborted".to_string(),
-    };
     progress.send_modify(|p| {
-        p.state = state;
+        p.state = outcome.state();
         p.current = None;
-        if let Outcome::Paused(r) = &outcome {
-            p.paused_reason = Some(r.clone());
+        match &outcome {
+            Outcome::Paused(r) => p.paused_reason = Some(r.clone()),
+            Outcome::LightsOn { reason, error } => {
+                p.paused_reason = Some(reason.clone());
+                p.lights_off_error = Some(error.clone());
+            }
+            Outcome::Complete | Outcome::Aborted => {}
         }
     });
     Ok(outcome)
@@ -518,9 +633,14 @@ async fn session<C: Camera>(
 ) -> Result<Outcome, CaptureError> {
     let cam = &config.camera;
     let black = f64::from(cam.black_level);
-    progress.send_modify(|p| p.state = "dark frame".into());
+    progress.send_modify(|p| p.state = SessionState::DarkFrame);
     let dark = rig.dark_bracket().await?;
-    let longest = dark.len() - 1;
+    let Some(longest) = dark.len().checked_sub(1) else {
+        return Ok(Outcome::Paused("the bracket has no exposure; check [camera] exposures_s".into()));
+    };
+    if let Some(bad) = dark.iter().find_map(|f| check_size(f, (dark[0].width, dark[0].height)).err()) {
+        return Ok(Outcome::Paused(format!("the dark bracket's frames differ in size ({bad}); check the camera's image size setting")));
+    }
     let stats = hdr::dark_stats(&dark[longest], black);
     let range = f64::from(cam.saturation_level) - black;
     if stats.mean_dn / range > config.capture.ambient_limit {
@@ -536,7 +656,8 @@ async fn session<C: Camera>(
         prepared.manifest.height = dark[0].height;
         prepared.manifest.write(&prepared.dir)?;
     }
-    if (dark[0].width, dark[0].height) != (prepared.manifest.width, prepared.manifest.height) {
+    let size = (prepared.manifest.width, prepared.manifest.height);
+    if (dark[0].width, dark[0].height) != size {
         return Ok(Outcome::Paused(format!(
             "the camera gives {} × {} frames but the dataset is {} × {}; check the camera's image size setting",
             dark[0].width, dark[0].height, prepared.manifest.width, prepared.manifest.height
@@ -549,22 +670,20 @@ async fn session<C: Camera>(
     let Some(journal) = prepared.journal.take() else {
         return Ok(Outcome::Paused("the dataset's journal is already in use by another session".into()));
     };
-    let (queue, writer) = spawn_writer(
-        journal,
-        prepared.dir.clone(),
-        sensor,
-        config.capture.queue_depth,
-        failed.clone(),
-        written_tx,
-    );
+    let (queue, writer) = match spawn_writer(journal, prepared.dir.clone(), sensor, config.capture.queue_depth, failed.clone(), written_tx) {
+        Ok(w) => w,
+        Err(e) => return Ok(Outcome::Paused(format!("cannot start the dataset writer ({e}); free some memory or processes, then resume"))),
+    };
     let writer_failed = || failed.lock().unwrap_or_else(|p| p.into_inner()).clone();
-    // A failed hand-over to the writer: the writer's own reason, when it has one.
-    let not_sent = |e: String| Outcome::Paused(writer_failed().map_or(e, |w| format!("{w}; free the space or fix the disk, then resume")));
+    let disk_advice = |e: String| format!("{e}; free the space or fix the disk, then resume");
     let mut outcome = Outcome::Complete;
+    let mut work = Work { todo: todo.into(), retakes: BTreeMap::new(), retries: config.capture.retries };
     let mut pending: Option<Pending> = None;
-    'samples: for s in todo {
+    // The outcome to stop with when a hand-over to the writer fails.
+    let not_sent = |e: String| Outcome::Paused(writer_failed().map_or(e, disk_advice));
+    'samples: while let Some(s) = work.todo.pop_front() {
         if let Some(e) = writer_failed() {
-            outcome = Outcome::Paused(format!("{e}; free the space or fix the disk, then resume"));
+            outcome = Outcome::Paused(disk_advice(e));
             break;
         }
         loop {
@@ -576,30 +695,40 @@ async fn session<C: Camera>(
                 }
                 Command::Pause => {}
             }
-            let _ = rig.lights_off().await;
+            let off = rig.lights_off_retrying().await;
             // What was taken is written while the session waits.
             if let Some(p) = pending.take() {
-                if let Err(e) = p.send(&queue).await {
+                if let Err(e) = work.hand_over(p, &queue, size).await {
                     outcome = not_sent(e);
                     break 'samples;
                 }
             }
-            progress.send_modify(|p| p.state = "paused".into());
+            progress.send_modify(|p| match &off {
+                Ok(()) => {
+                    p.state = SessionState::Paused;
+                    p.lights_off_error = None;
+                }
+                Err(e) => {
+                    p.state = SessionState::LightsOn;
+                    p.lights_off_error = Some(e.to_string());
+                }
+            });
             if control.changed().await.is_err() {
                 outcome = Outcome::Aborted;
                 break 'samples;
             }
         }
         progress.send_modify(|p| {
-            p.state = "capturing".into();
-            p.current = Some((s.index, s.step, s.light));
+            p.state = SessionState::Capturing;
+            p.lights_off_error = None;
+            p.current = Some(Current { index: s.index, step: s.step, light: s.light });
             p.done = done_before + *written_rx.borrow();
         });
         let started = now_s();
         let mut warnings = Vec::new();
         let mut taken = None;
         for attempt in 0..=config.capture.retries {
-            match rig.take(&s, &dark, stats, &sensor, control).await {
+            match rig.take(&s, size, &dark, stats, &sensor, control).await {
                 Ok(Some(t)) => {
                     taken = Some((t, attempt));
                     break;
@@ -635,26 +764,102 @@ async fn session<C: Camera>(
         // The sample before this one has long been read out: it goes to the writer now.
         let before = pending.replace(Pending { planned: s, taken, started, retries, warnings });
         if let Some(p) = before {
-            if let Err(e) = p.send(&queue).await {
+            if let Err(e) = work.hand_over(p, &queue, size).await {
                 outcome = not_sent(e);
                 break;
             }
         }
+        // The last sample's readout is waited for here, so that a bad one is retaken.
+        if work.todo.is_empty() {
+            if let Some(p) = pending.take() {
+                if let Err(e) = work.hand_over(p, &queue, size).await {
+                    outcome = not_sent(e);
+                    break;
+                }
+            }
+        }
     }
+    // Stopped early: what was taken is still written; a bad readout is left to a resume.
     if let Some(p) = pending.take() {
-        if let Err(e) = p.send(&queue).await {
-            if outcome == Outcome::Complete || outcome == Outcome::Aborted {
-                outcome = not_sent(e);
+        match p.send(&queue, size).await {
+            Ok(()) => {}
+            Err(NotSent::Retake(planned, why)) => tracing::warn!("sample {}: {why}; a resume takes it again", planned.index),
+            Err(NotSent::Stop(e)) => {
+                if outcome == Outcome::Complete || outcome == Outcome::Aborted {
+                    outcome = not_sent(e);
+                }
             }
         }
     }
     drop(queue);
-    let _ = tokio::task::spawn_blocking(move || writer.join()).await;
+    // A writer that panicked says so here: its samples after the panic were never written.
+    let joined = tokio::task::spawn_blocking(move || writer.join()).await;
+    let panicked = match joined {
+        Ok(Ok(())) => None,
+        Ok(Err(panic)) => Some(panic_message(panic.as_ref())),
+        Err(e) => Some(e.to_string()),
+    };
+    if let Some(message) = panicked {
+        tracing::error!("the dataset writer failed: {message}");
+        *failed.lock().unwrap_or_else(|p| p.into_inner()) = Some(format!("the dataset writer failed unexpectedly ({message})"));
+    }
     if let Some(e) = writer_failed() {
         if outcome == Outcome::Complete || outcome == Outcome::Aborted {
-            outcome = Outcome::Paused(format!("{e}; free the space or fix the disk, then resume"));
+            outcome = Outcome::Paused(disk_advice(e));
         }
     }
     progress.send_modify(|p| p.done = done_before + *written_rx.borrow());
+    if outcome == Outcome::Complete {
+        // Complete means journaled: count it in the journal, not in what was sent.
+        let missing = journaled_missing(&prepared.dir, &prepared.manifest)?;
+        if let Some(first) = missing.first() {
+            outcome = Outcome::Paused(format!(
+                "{} of {} planned samples are not journaled (first: {first}); resume to take them",
+                missing.len(),
+                prepared.manifest.sample.len()
+            ));
+        }
+    }
     Ok(outcome)
+}
+
+/// The samples still to take, in order, and the retakes of unusable readouts.
+struct Work {
+    todo: VecDeque<PlannedSample>,
+    /// How often each sample's readout was unusable.
+    retakes: BTreeMap<usize, u32>,
+    retries: u32,
+}
+
+impl Work {
+    /// Hands a sample to the writer. One whose last frame came out of readout unusable
+    /// goes back to the front of the queue, to be taken again, up to `retries` times.
+    /// `Err` is the reason to stop.
+    async fn hand_over(&mut self, pending: Pending, queue: &mpsc::Sender<Bracket>, size: (usize, usize)) -> Result<(), String> {
+        match pending.send(queue, size).await {
+            Ok(()) => Ok(()),
+            Err(NotSent::Stop(e)) => Err(e),
+            Err(NotSent::Retake(planned, why)) => {
+                let n = self.retakes.entry(planned.index).or_insert(0);
+                *n += 1;
+                if *n > self.retries {
+                    return Err(format!("sample {} (step {}, light {}): {why}, {n} times", planned.index, planned.step, planned.light));
+                }
+                tracing::warn!("sample {} (step {}, light {}): {why}; taking it again", planned.index, planned.step, planned.light);
+                self.todo.push_front(planned);
+                Ok(())
+            }
+        }
+    }
+}
+
+/// The planned samples that the dataset's journal does not hold, by index.
+fn journaled_missing(dir: &Path, manifest: &Manifest) -> Result<Vec<usize>, DatasetError> {
+    let (_, done) = Journal::open(dir)?;
+    Ok(manifest.sample.iter().map(|s| s.index).filter(|n| !done.contains_key(n)).collect())
+}
+
+/// The text of a panic's payload.
+fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
+    panic.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| panic.downcast_ref::<String>().cloned()).unwrap_or_else(|| "a panic".into())
 }

@@ -8,6 +8,7 @@
 //! value is kept (a lower bound) and the pixel is flagged. The rate becomes a sample by
 //! dividing by the camera's gain and the light's irradiance: radiance per unit irradiance.
 
+use crate::dataset::Merged;
 use crate::devices::camera::Frame;
 
 /// Sensor facts the merge needs, from the config and the dark frame.
@@ -32,22 +33,6 @@ impl Sensor {
             noise_floor_dn: (3.0 * dark.sigma_dn).max(1.0),
             gain: cam.gain,
         }
-    }
-}
-
-/// A merged sample: RGB interleaved f32, and a per-pixel mask of channels clipped in every
-/// exposure (bit 0 red, bit 1 green, bit 2 blue).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Merged {
-    pub width: usize,
-    pub height: usize,
-    pub rgb: Vec<f32>,
-    pub clipped: Vec<u8>,
-}
-
-impl Merged {
-    pub fn clipped_pixels(&self) -> usize {
-        self.clipped.iter().filter(|&&m| m != 0).count()
     }
 }
 

@@ -1,14 +1,9 @@
-//! A capture session and the dataset it writes (DESIGN.md, dataset): the plan, the HDR
-//! merge, crash-safe files and journal, the engine that drives the rig, and the dry run
-//! on the simulated rig.
+//! A capture session (DESIGN.md): the HDR merge, adaptive bracketing, the engine that
+//! drives the rig through the dataset's plan, and the dry run on the simulated rig. What
+//! the session writes is the `dataset` module's.
 
 pub mod bracketing;
-pub mod dataset;
+#[cfg(feature = "simulated-rig")]
 pub mod dry_run;
 pub mod engine;
 pub mod hdr;
-pub mod import;
-pub mod journal;
-pub mod kill_point;
-pub mod plan;
-pub mod read;

@@ -4,23 +4,9 @@
 use std::fmt::Write as _;
 use std::time::Duration;
 
-use crate::rig::config::{BraceProtocol, CameraBackend, TurntableProtocol};
-use crate::rig::timing::hardware_time;
-use crate::rig::{DirectionSet, RigConfig};
-
-/// `1 h 02 min`, `3 min 05 s`, `12.5 s`.
-pub fn human_duration(d: Duration) -> String {
-    let s = d.as_secs_f64();
-    if s >= 3600.0 {
-        let m = (s / 60.0).round() as u64;
-        format!("{} h {:02} min", m / 60, m % 60)
-    } else if s >= 60.0 {
-        let r = s.round() as u64;
-        format!("{} min {:02} s", r / 60, r % 60)
-    } else {
-        format!("{s:.1} s")
-    }
-}
+use reflectrig::rig::config::{BraceProtocol, CameraBackend, TurntableProtocol};
+use reflectrig::rig::timing::{hardware_time, human_duration};
+use reflectrig::rig::{DirectionSet, RigConfig};
 
 fn exposure(d: Duration) -> String {
     let s = d.as_secs_f64();
@@ -56,8 +42,8 @@ pub fn summary(config: &RigConfig) -> String {
         exposure(cam.exposures[0]),
         exposure(*cam.exposures.last().unwrap_or(&cam.exposures[0])),
         match config.capture.bracketing {
-            crate::rig::config::Bracketing::Full => "full",
-            crate::rig::config::Bracketing::Adaptive => "adaptive (the estimate is for the full bracket)",
+            reflectrig::rig::config::Bracketing::Full => "full",
+            reflectrig::rig::config::Bracketing::Adaptive => "adaptive (the estimate is for the full bracket)",
         }
     );
     let _ = writeln!(
@@ -92,19 +78,11 @@ pub fn summary(config: &RigConfig) -> String {
         },
         port(&config.brace.port)
     );
-    match (cam.backend, &config.simulator) {
-        (CameraBackend::Simulated, Some(sim)) => {
-            let _ = writeln!(
-                out,
-                "  camera:         simulated, {} × {} pixels, scene {}, time scale {}{}",
-                sim.width,
-                sim.height,
-                sim.scene.name(),
-                sim.time_scale,
-                if sim.time_scale == 0.0 { " (moves and exposures take no real time)" } else { "" }
-            );
+    match cam.backend {
+        CameraBackend::Simulated => {
+            let _ = writeln!(out, "  camera:         {}", simulated_camera(config));
         }
-        _ => {
+        CameraBackend::Gphoto2 => {
             let _ = writeln!(out, "  camera:         gphoto2 (`{}`)", cam.command);
         }
     }
@@ -112,4 +90,24 @@ pub fn summary(config: &RigConfig) -> String {
         let _ = writeln!(out, "  processing:     {} reconstruction, {} basis, {}", p.method, p.basis, p.selection);
     }
     out
+}
+
+#[cfg(feature = "simulated-rig")]
+fn simulated_camera(config: &RigConfig) -> String {
+    match &config.simulator {
+        Some(sim) => format!(
+            "simulated, {} × {} pixels, scene {}, time scale {}{}",
+            sim.width,
+            sim.height,
+            sim.scene.name(),
+            sim.time_scale,
+            if sim.time_scale == 0.0 { " (moves and exposures take no real time)" } else { "" }
+        ),
+        None => "simulated".into(),
+    }
+}
+
+#[cfg(not(feature = "simulated-rig"))]
+fn simulated_camera(_: &RigConfig) -> String {
+    "simulated (not in this build)".into()
 }

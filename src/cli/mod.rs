@@ -1,18 +1,24 @@
-//! The `reflectrig` command line: argument definitions and the dispatch to each
-//! subcommand. Subcommands whose capability has not been built yet say so and exit with
-//! status 2; none of them pretends to work.
+//! The `reflectrig` command line (the binary's side; the library has no clap): argument
+//! definitions, their translation into the jobs' typed specs, progress bars, and the
+//! formatting of the jobs' reports. Subcommands whose capability has not been built yet
+//! say so and exit with status 2; none of them pretends to work.
 
 use std::path::PathBuf;
 
-use clap::{Parser, Subcommand, ValueEnum};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use reflectrig::field::file::Precision;
+use reflectrig::field::Rule;
+use reflectrig::jobs::eval::{Methods, Subset};
+use reflectrig::jobs::ProgressSink;
+use reflectrig::recon::Method;
+use reflectrig::relight::LightSpec;
+use reflectrig::wavelet::Kernel;
+use reflectrig_core::sphere::LatLong;
 
 pub mod capture;
 pub mod check_config;
-pub mod eval;
-pub mod export;
-pub mod field;
 pub mod logging;
-pub mod study;
+pub mod report;
 
 #[derive(Debug, Parser)]
 #[command(name = "reflectrig", version, about = "Image-based-relighting rig: capture, reconstruct, compress, relight")]
@@ -30,29 +36,50 @@ pub enum LogFormat {
     Json,
 }
 
-/// A progress bar of `len` steps on a terminal's stderr (`{pos}/{len} what, ETA`), hidden
-/// elsewhere, for the long processing commands.
-pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
-    use std::io::IsTerminal;
-    let bar = indicatif::ProgressBar::new(len);
-    if std::io::stderr().is_terminal() {
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(&format!("{{spinner}} {{msg:12}} [{{bar:30}}] {{pos}}/{{len}} {what}, ETA {{eta}}"))
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-                .progress_chars("=> "),
-        );
-        bar.enable_steady_tick(std::time::Duration::from_millis(200));
-    } else {
-        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+/// A progress bar on a terminal's stderr (`{pos}/{len} unit, ETA`), hidden elsewhere,
+/// for the long processing jobs.
+pub struct Bar(indicatif::ProgressBar);
+
+impl Bar {
+    pub fn new() -> Bar {
+        Bar(indicatif::ProgressBar::hidden())
     }
-    bar
+}
+
+impl ProgressSink for Bar {
+    fn start(&self, total: u64, unit: &'static str) {
+        use std::io::IsTerminal;
+        self.0.set_length(total);
+        self.0.set_position(0);
+        if std::io::stderr().is_terminal() {
+            self.0.set_style(
+                indicatif::ProgressStyle::with_template(&format!("{{spinner}} {{msg:12}} [{{bar:30}}] {{pos}}/{{len}} {unit}, ETA {{eta}}"))
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+                    .progress_chars("=> "),
+            );
+            self.0.set_draw_target(indicatif::ProgressDrawTarget::stderr());
+            self.0.enable_steady_tick(std::time::Duration::from_millis(200));
+        }
+    }
+
+    fn message(&self, message: &str) {
+        self.0.set_message(message.to_string());
+    }
+
+    fn step(&self) {
+        self.0.inc(1);
+    }
+
+    fn finish(&self) {
+        self.0.finish_and_clear();
+    }
 }
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Run the whole chain on the simulated rig and print where the results are.
     Demo {
-        /// Where to put the results (default: a fresh folder under the system's temp dir).
+        /// Where to put the results (default: a fresh folder under ./reflectrig-demo).
         #[arg(long)]
         out: Option<PathBuf>,
     },
@@ -122,15 +149,15 @@ pub enum Command {
         out: PathBuf,
     },
     /// Reconstruct and compress a dataset into a field file.
-    Process(field::ProcessArgs),
+    Process(ProcessArgs),
     /// Relight a field under new lighting.
-    Relight(field::RelightArgs),
+    Relight(RelightArgs),
     /// Measure reconstruction error (E_avg) per method and pixel class.
-    Eval(eval::EvalArgs),
+    Eval(EvalArgs),
     /// Draw reconstructed reflectance functions of chosen pixels.
-    Inspect(eval::InspectArgs),
+    Inspect(InspectArgs),
     /// Export a dataset to .ptm for RTIViewer (.rti and relight's info.json: not yet).
-    Export(export::ExportArgs),
+    Export(ExportArgs),
     /// Run a study and print (or write) what it measured.
     Study {
         #[command(subcommand)]
@@ -150,6 +177,180 @@ pub enum Study {
         every: usize,
     },
     /// Compression: errors, sizes and relighting time per basis and selection rule.
-    Compression(study::CompressionArgs),
+    Compression(CompressionArgs),
 }
 
+#[derive(Debug, Args)]
+pub struct ProcessArgs {
+    pub dataset: PathBuf,
+    /// The reconstruction method (as for eval).
+    #[arg(long, default_value = "mba")]
+    pub method: Method,
+    /// The wavelet basis: haar, legall53 or cdf97.
+    #[arg(long, default_value = "cdf97")]
+    pub basis: Kernel,
+    /// Keep the K largest coefficients per pixel.
+    #[arg(long, conflicts_with = "threshold", required_unless_present = "threshold")]
+    pub coeffs: Option<usize>,
+    /// Keep per pixel the fewest that hold the relative L2 error under T (a fraction: 0.002 is 0.2 %).
+    #[arg(long)]
+    pub threshold: Option<f64>,
+    /// Value precision in the file: f16 or f32.
+    #[arg(long, default_value = "f16")]
+    pub precision: Precision,
+    /// The field file to write.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+impl ProcessArgs {
+    pub fn spec(&self) -> anyhow::Result<reflectrig::jobs::process::ProcessSpec> {
+        Ok(reflectrig::jobs::process::ProcessSpec {
+            dataset: self.dataset.clone(),
+            method: self.method,
+            basis: self.basis,
+            rule: Rule::from_options(self.coeffs, self.threshold, LatLong::RIG.len())?,
+            precision: self.precision,
+            out: self.out.clone(),
+        })
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct RelightArgs {
+    /// A field file written by `process`.
+    pub field: PathBuf,
+    /// dir:THETA:PHI, sliver:AZIMUTH:WIDTH, sliver-anim:FRAMES:WIDTH or env:FILE.exr[:ROTATION] (degrees).
+    #[arg(long)]
+    pub light: LightSpec,
+    /// Where the frames go: frame_NNNN.exr (linear) and frame_NNNN.png (tone-mapped).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+impl RelightArgs {
+    pub fn spec(&self) -> reflectrig::jobs::relight::RelightSpec {
+        reflectrig::jobs::relight::RelightSpec { field: self.field.clone(), light: self.light.clone(), out: self.out.clone() }
+    }
+}
+
+/// How `eval` prints its report.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Format {
+    Table,
+    Json,
+    Csv,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// The dataset (a capture's folder, or one made by `import`).
+    pub dataset: PathBuf,
+    /// Methods, comma-separated, or `all`: zoh, linear, idw (32 nearest), idw<K>, idw-all,
+    /// ptm, sh<BANDS> (1–25), wavelet53, wavelet97, mba.
+    #[arg(long, default_value = "all")]
+    pub methods: Methods,
+    /// The samples to reconstruct from: `320` (the rig's regular subset: every other
+    /// azimuth and elevation), `all`, or `every:K` (every K-th sample, for irregular sets).
+    #[arg(long, default_value = "320")]
+    pub subset: Subset,
+    #[arg(long, value_enum, default_value_t = Format::Table)]
+    pub format: Format,
+    /// Where to write the bar chart (default: `<DATASET>-e_avg.png` beside the dataset).
+    #[arg(long)]
+    pub chart: Option<PathBuf>,
+}
+
+impl EvalArgs {
+    pub fn spec(&self) -> reflectrig::jobs::eval::EvalSpec {
+        reflectrig::jobs::eval::EvalSpec { dataset: self.dataset.clone(), methods: self.methods.clone(), subset: self.subset, chart: self.chart.clone() }
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    pub dataset: PathBuf,
+    /// A pixel to draw, as X,Y (repeat for more).
+    #[arg(long = "pixel", required = true, value_parser = parse_pixel)]
+    pub pixels: Vec<(usize, usize)>,
+    /// Methods, comma-separated, or `all`.
+    #[arg(long, default_value = "all")]
+    pub methods: Methods,
+    /// The samples to reconstruct from (as for eval).
+    #[arg(long, default_value = "all")]
+    pub subset: Subset,
+    /// Draw luminance in false colour instead of the pixel's own colour.
+    #[arg(long)]
+    pub false_colour: bool,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+impl InspectArgs {
+    pub fn spec(&self) -> reflectrig::jobs::eval::InspectSpec {
+        reflectrig::jobs::eval::InspectSpec {
+            dataset: self.dataset.clone(),
+            pixels: self.pixels.clone(),
+            methods: self.methods.methods(),
+            subset: self.subset,
+            false_colour: self.false_colour,
+            out: self.out.clone(),
+        }
+    }
+}
+
+fn parse_pixel(s: &str) -> Result<(usize, usize), String> {
+    let (x, y) = s.split_once(',').ok_or_else(|| format!("a pixel is X,Y, got `{s}`"))?;
+    let p = |v: &str| v.trim().parse::<usize>().map_err(|_| format!("a pixel is X,Y with whole numbers, got `{s}`"));
+    Ok((p(x)?, p(y)?))
+}
+
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    /// A dataset (a capture, or one made by `import`).
+    pub dataset: PathBuf,
+    /// ptm: PTM 1.2 RGB for RTIViewer. (rti and relight are not built yet.)
+    #[arg(long, default_value = "ptm")]
+    pub format: reflectrig::jobs::export::Format,
+    /// The radiance per unit irradiance shown as white (default: the 99.5th percentile
+    /// of the object's samples).
+    #[arg(long)]
+    pub exposure: Option<f64>,
+    /// The file to write.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+impl ExportArgs {
+    pub fn spec(&self) -> reflectrig::jobs::export::ExportSpec {
+        reflectrig::jobs::export::ExportSpec { dataset: self.dataset.clone(), format: self.format, exposure: self.exposure, out: self.out.clone() }
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct CompressionArgs {
+    pub dataset: PathBuf,
+    /// The reconstruction to compress (as for eval).
+    #[arg(long, default_value = "mba")]
+    pub method: Method,
+    /// Frames of the rotating sliver.
+    #[arg(long, default_value_t = 32)]
+    pub frames: usize,
+    /// The sliver's width in degrees.
+    #[arg(long, default_value_t = 11.25)]
+    pub width: f64,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+impl CompressionArgs {
+    pub fn spec(&self) -> reflectrig::jobs::study::compression::CompressionSpec {
+        reflectrig::jobs::study::compression::CompressionSpec {
+            dataset: self.dataset.clone(),
+            method: self.method,
+            frames: self.frames,
+            width_deg: self.width,
+            out: self.out.clone(),
+        }
+    }
+}

@@ -19,9 +19,7 @@ pub enum ClientError {
 
 /// Sends one request; returns the HTTP status and the body as JSON.
 pub async fn request(socket: &Path, method: &str, uri: &str, body: Option<serde_json::Value>) -> Result<(u16, serde_json::Value), ClientError> {
-    let stream = tokio::net::UnixStream::connect(socket)
-        .await
-        .map_err(|source| ClientError::Connect { path: socket.display().to_string(), source })?;
+    let stream = tokio::net::UnixStream::connect(socket).await.map_err(|source| ClientError::Connect { path: socket.display().to_string(), source })?;
     let (mut sender, conn) = hyper::client::conn::http1::handshake(TokioIo::new(stream)).await.map_err(|e| ClientError::Http(e.to_string()))?;
     tokio::spawn(conn);
     let bytes = body.map(|b| b.to_string()).unwrap_or_default();

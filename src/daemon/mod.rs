@@ -27,8 +27,8 @@ use tokio::net::UnixListener;
 use tokio::sync::watch;
 use tokio_stream::StreamExt;
 
-use crate::capture::engine::{Command, Outcome, Progress};
-use crate::cli::capture::{run_with, CaptureArgs};
+use crate::capture::engine::{Command, Current, Outcome, Progress, SessionState};
+use crate::jobs::capture::{run, CaptureSpec, Start};
 
 /// What `POST /sessions` takes.
 #[derive(Debug, Deserialize)]
@@ -48,14 +48,16 @@ pub struct StartRequest {
 pub struct Status {
     pub id: u64,
     pub dataset: PathBuf,
-    /// starting, dark frame, capturing, paused, complete, aborted, failed.
-    pub state: String,
+    pub state: SessionState,
     pub done: usize,
     pub total: usize,
     pub eta_seconds: Option<f64>,
-    pub current: Option<(usize, u32, u32)>,
+    /// The sample being taken.
+    pub current: Option<Current>,
     pub warnings: Vec<String>,
     pub paused_reason: Option<String>,
+    /// Why the lights could not be switched off (state `lights_on`): a light may be on.
+    pub lights_off_error: Option<String>,
     pub error: Option<String>,
 }
 
@@ -78,12 +80,12 @@ impl Session {
     fn status(&self) -> Status {
         let p = self.progress.borrow().clone();
         let end = self.end.lock().unwrap_or_else(|e| e.into_inner()).clone();
-        let (state, error, reason) = match &end {
-            None => (p.state.clone(), None, p.paused_reason.clone()),
-            Some(Ok(Outcome::Complete)) => ("complete".into(), None, None),
-            Some(Ok(Outcome::Paused(r))) => ("paused".into(), None, Some(r.clone())),
-            Some(Ok(Outcome::Aborted)) => ("aborted".into(), None, None),
-            Some(Err(e)) => ("failed".into(), Some(e.clone()), None),
+        let (state, error, reason, lights_off_error) = match &end {
+            None => (p.state, None, p.paused_reason.clone(), p.lights_off_error.clone()),
+            Some(Ok(o @ (Outcome::Complete | Outcome::Aborted))) => (o.state(), None, None, None),
+            Some(Ok(o @ Outcome::Paused(r))) => (o.state(), None, Some(r.clone()), None),
+            Some(Ok(o @ Outcome::LightsOn { reason, error })) => (o.state(), None, Some(reason.clone()), Some(error.clone())),
+            Some(Err(e)) => (SessionState::Failed, Some(e.clone()), None, p.lights_off_error.clone()),
         };
         let eta = self.done_at_start.and_then(|d0| {
             let taken = p.done.saturating_sub(d0);
@@ -99,6 +101,7 @@ impl Session {
             current: p.current,
             warnings: p.warnings.clone(),
             paused_reason: reason,
+            lights_off_error,
             error,
         }
     }
@@ -138,30 +141,31 @@ fn start(app: &App, request: StartRequest) -> Result<Status, Response> {
         if let Err(e) = crate::rig::RigConfig::load(config) {
             return Err(error(StatusCode::BAD_REQUEST, e.to_string()));
         }
-        if dataset.join(crate::capture::dataset::MANIFEST).exists() {
+        if dataset.join(crate::dataset::MANIFEST).exists() {
             return Err(error(StatusCode::BAD_REQUEST, format!("{} already holds a dataset; send {{\"resume\": …}} to continue it", dataset.display())));
         }
-    } else if !dataset.join(crate::capture::dataset::MANIFEST).exists() {
+    } else if !dataset.join(crate::dataset::MANIFEST).exists() {
         return Err(error(StatusCode::BAD_REQUEST, format!("{} holds no dataset to resume", dataset.display())));
     }
-    let args = CaptureArgs { config: request.config, out: request.out, resume: request.resume, dry_run: request.dry_run, verify: request.verify };
-    Ok(spawn_session(app, &mut slot, dataset, args))
+    let spec = CaptureSpec::from_options(request.config, request.out, request.resume, request.dry_run, request.verify)
+        .map_err(|e| error(StatusCode::BAD_REQUEST, e.to_string()))?;
+    Ok(spawn_session(app, &mut slot, dataset, spec))
 }
 
-fn spawn_session(app: &App, slot: &mut Option<Session>, dataset: PathBuf, args: CaptureArgs) -> Status {
+fn spawn_session(app: &App, slot: &mut Option<Session>, dataset: PathBuf, spec: CaptureSpec) -> Status {
     let id = {
         let mut n = app.next_id.lock().unwrap_or_else(|p| p.into_inner());
         *n += 1;
         *n
     };
-    let dry_run = args.dry_run;
+    let dry_run = spec.dry_run;
     let (control, control_rx) = watch::channel(Command::Run);
-    let (progress_tx, progress) = watch::channel(Progress { state: "starting".into(), ..Progress::default() });
+    let (progress_tx, progress) = watch::channel(Progress::default());
     let end = Arc::new(Mutex::new(None));
     let session_end = end.clone();
     let session_app = app.clone();
     tokio::spawn(async move {
-        let result = run_with(args, control_rx, progress_tx).await.map(|(_, o)| o).map_err(|e| format!("{e:#}"));
+        let result = run(&spec, control_rx, progress_tx).await.map(|(_, o)| o).map_err(|e| e.to_string());
         *session_end.lock().unwrap_or_else(|p| p.into_inner()) = Some(result);
         publish(&session_app);
     });
@@ -182,7 +186,7 @@ fn publish(app: &App) {
     let mut slot = app.session.lock().unwrap_or_else(|p| p.into_inner());
     if let Some(s) = slot.as_mut() {
         // The ETA counts from the first sample this session takes, not from the dark frame.
-        if s.done_at_start.is_none() && s.progress.borrow().state == "capturing" {
+        if s.done_at_start.is_none() && s.progress.borrow().state == SessionState::Capturing {
             s.done_at_start = Some(s.progress.borrow().done);
             s.started = Instant::now();
         }
@@ -216,12 +220,11 @@ async fn steer(app: App, command: Command) -> Response {
     let Some(s) = slot.as_ref() else { return error(StatusCode::NOT_FOUND, "no session to steer") };
     if s.finished() {
         let status = s.status();
-        let resumable = matches!(status.state.as_str(), "paused" | "aborted" | "failed");
-        if command == Command::Run && resumable {
+        if command == Command::Run && status.state.resumable() {
             // A session that stopped on its own is continued as a resume of its dataset.
             let dataset = s.dataset.clone();
-            let args = CaptureArgs { config: None, out: None, resume: Some(dataset.clone()), dry_run: s.dry_run, verify: false };
-            let status = spawn_session(&app, &mut slot, dataset, args);
+            let spec = CaptureSpec { start: Start::Resume { dataset: dataset.clone(), config: None, verify: false }, dry_run: s.dry_run };
+            let status = spawn_session(&app, &mut slot, dataset, spec);
             return Json(status).into_response();
         }
         return error(StatusCode::CONFLICT, format!("the session has ended ({})", status.state));
@@ -249,9 +252,8 @@ pub async fn serve(listener: UnixListener, shutdown: impl Future<Output = ()> + 
                 // Shutdown must end every stream at once, not at its next event: graceful
                 // shutdown waits for open connections.
                 let stop = tokio_stream::wrappers::WatchStream::from_changes(stop_rx.clone()).map(|_| None);
-                let statuses = tokio_stream::wrappers::WatchStream::new(tx.subscribe())
-                    .filter_map(|s| s)
-                    .map(|s| Some(Event::default().event("status").json_data(s)));
+                let statuses =
+                    tokio_stream::wrappers::WatchStream::new(tx.subscribe()).filter_map(|s| s).map(|s| Some(Event::default().event("status").json_data(s)));
                 let stream = statuses.merge(stop).take_while(Option::is_some).filter_map(|e| e);
                 Sse::new(stream).keep_alive(KeepAlive::default()).into_response()
             }),

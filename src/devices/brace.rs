@@ -10,9 +10,9 @@ use std::time::Duration;
 use tokio::io::{AsyncRead, AsyncWrite};
 
 use super::serial::Link;
-use super::DeviceError;
+use super::{Device, DeviceError};
 
-const DEVICE: &str = "brace";
+const DEVICE: Device = Device::Brace;
 
 pub struct LineBrace<T> {
     link: Link<T>,
@@ -48,6 +48,9 @@ impl<T: AsyncRead + AsyncWrite + Unpin> LineBrace<T> {
         loop {
             let left = deadline.saturating_duration_since(tokio::time::Instant::now());
             let reply = self.link.read_line(left, "ID?").await?;
+            if reply.starts_with("ERR") {
+                return Err(DeviceError::Refused { device: DEVICE, command: "ID?".into(), reply });
+            }
             if let Some(rest) = reply.strip_prefix("BRACE ") {
                 let n: Option<u32> = rest.split_whitespace().next().and_then(|n| n.parse().ok());
                 if n != Some(self.lights) {

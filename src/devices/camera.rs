@@ -1,11 +1,11 @@
-//! The camera: one trait, two backends. `simulated` asks the simulator's world in-process;
-//! `gphoto2` (in `gphoto2.rs`) drives a real camera through the gphoto2 command line.
+//! The camera: one trait, two backends. `gphoto2` (in `gphoto2.rs`) drives a real camera
+//! through the gphoto2 command line; a dry run's camera (`capture::dry_run`) asks the
+//! simulator's world in-process.
 //!
 //! A frame is two events: its exposure ends (the lights may change), then it is read
 //! out. Keeping them apart lets the rig switch lights and move while the sensor reads.
 
 use std::future::Future;
-use std::sync::Arc;
 use std::time::Duration;
 
 /// One raw frame: linear 16-bit sensor values, RGB interleaved, row-major.
@@ -26,6 +26,9 @@ pub enum CameraError {
     /// The camera took another exposure than the one asked for.
     #[error("camera took {got} s when {requested} s was asked for (check its mode dial: it must be in M)")]
     WrongExposure { requested: f64, got: f64 },
+    /// The frame is not of the size the dataset's frames are (or its data does not fill it).
+    #[error("camera gave a {width} × {height} frame of {values} values where {expected_width} × {expected_height} RGB was expected")]
+    WrongSize { width: usize, height: usize, values: usize, expected_width: usize, expected_height: usize },
     /// No frame within the capture timeout.
     #[error("no frame within {0:?}")]
     Timeout(Duration),
@@ -53,6 +56,11 @@ impl Readout {
         Readout(Reading::Done(frame))
     }
 
+    /// A frame that a readout under way will send.
+    pub fn pending(rx: tokio::sync::oneshot::Receiver<Result<Frame, CameraError>>) -> Readout {
+        Readout(Reading::Pending(rx))
+    }
+
     /// Waits for the readout.
     pub async fn frame(self) -> Result<Frame, CameraError> {
         match self.0 {
@@ -75,50 +83,25 @@ pub trait Camera: Send {
     }
 }
 
+/// Checks that a frame is `width` × `height` RGB, data and all.
+pub fn check_size(frame: &Frame, (width, height): (usize, usize)) -> Result<(), CameraError> {
+    if (frame.width, frame.height) != (width, height) || frame.data.len() != width * height * 3 {
+        return Err(CameraError::WrongSize {
+            width: frame.width,
+            height: frame.height,
+            values: frame.data.len(),
+            expected_width: width,
+            expected_height: height,
+        });
+    }
+    Ok(())
+}
+
 pub(crate) fn check_exposure(requested: f64, got: f64) -> Result<(), CameraError> {
     if (got - requested).abs() > EXPOSURE_TOLERANCE * requested {
         return Err(CameraError::WrongExposure { requested, got });
     }
     Ok(())
-}
-
-/// The simulator's camera, in-process. It tells when each exposure ends, so the rig can
-/// switch lights and move on while the frame is read out.
-pub struct SimulatedCamera {
-    world: Arc<reflectrig_sim::world::World>,
-    /// Held by the frame being read out: the sensor takes one frame at a time.
-    sensor: Arc<tokio::sync::Semaphore>,
-}
-
-impl SimulatedCamera {
-    pub fn new(world: Arc<reflectrig_sim::world::World>) -> SimulatedCamera {
-        SimulatedCamera { world, sensor: Arc::new(tokio::sync::Semaphore::new(1)) }
-    }
-}
-
-impl Camera for SimulatedCamera {
-    async fn expose(&mut self, exposure_s: f64) -> Result<Readout, CameraError> {
-        let sensor = self.sensor.clone().acquire_owned().await.map_err(|e| CameraError::Failed(e.to_string()))?;
-        let from_sim = |e: reflectrig_sim::world::CameraError| match e {
-            reflectrig_sim::world::CameraError::Busy => CameraError::Busy,
-            other => CameraError::Failed(other.to_string()),
-        };
-        // Setting the shutter and opening it are quick: no frame is rendered yet.
-        let used = self.world.set_shutter(exposure_s).map_err(from_sim)?;
-        let exposure = self.world.begin_exposure().map_err(from_sim)?;
-        // The camera took what its dial said; that frame is of no use.
-        check_exposure(exposure_s, used)?;
-        tokio::time::sleep_until(tokio::time::Instant::from_std(exposure.ends)).await;
-        let (tx, rx) = tokio::sync::oneshot::channel();
-        let world = self.world.clone();
-        tokio::task::spawn_blocking(move || {
-            let frame = world.read_out(exposure);
-            drop(sensor);
-            let frame = Frame { width: frame.width, height: frame.height, exposure_s: frame.exposure_s, data: frame.data };
-            let _ = tx.send(check_exposure(exposure_s, frame.exposure_s).map(|()| frame));
-        });
-        Ok(Readout(Reading::Pending(rx)))
-    }
 }
 
 #[cfg(test)]

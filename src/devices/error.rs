@@ -3,12 +3,31 @@
 
 use std::time::Duration;
 
+/// The devices of the rig.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Device {
+    /// The GRBL controller that turns the table.
+    Turntable,
+    /// The light brace's controller.
+    Brace,
+}
+
+impl std::fmt::Display for Device {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Device::Turntable => "turntable",
+            Device::Brace => "brace",
+        })
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum DeviceError {
     /// The port could not be opened (wrong path, unplugged, in use).
     #[error("{device}: cannot open {path}: {source}")]
     Open {
-        device: &'static str,
+        device: Device,
         path: String,
         #[source]
         source: std::io::Error,
@@ -16,16 +35,16 @@ pub enum DeviceError {
     /// The port failed or closed under us: the device was probably unplugged.
     #[error("{device}: port lost: {source}")]
     PortLost {
-        device: &'static str,
+        device: Device,
         #[source]
         source: std::io::Error,
     },
     /// No recognisable reply within the timeout (lost, garbled or late bytes).
     #[error("{device}: no reply to {command} within {timeout:?}")]
-    Timeout { device: &'static str, command: String, timeout: Duration },
+    Timeout { device: Device, command: String, timeout: Duration },
     /// The device answered with an error.
     #[error("{device}: {command} was refused: {reply}")]
-    Refused { device: &'static str, command: String, reply: String },
+    Refused { device: Device, command: String, reply: String },
     /// The turntable's controller reset (banner seen): its position is lost.
     #[error("turntable: the controller reset; its position is lost")]
     Reset,
@@ -37,7 +56,7 @@ pub enum DeviceError {
     Position { target: f64, found: f64 },
     /// The device is not the one the config describes.
     #[error("{device}: {message}")]
-    Mismatch { device: &'static str, message: String },
+    Mismatch { device: Device, message: String },
 }
 
 impl DeviceError {
@@ -49,5 +68,17 @@ impl DeviceError {
     /// Whether the port itself must be reopened.
     pub fn needs_reopen(&self) -> bool {
         matches!(self, DeviceError::PortLost { .. } | DeviceError::Open { .. })
+    }
+
+    /// The device the error is of.
+    pub fn device(&self) -> Device {
+        match self {
+            DeviceError::Open { device, .. }
+            | DeviceError::PortLost { device, .. }
+            | DeviceError::Timeout { device, .. }
+            | DeviceError::Refused { device, .. }
+            | DeviceError::Mismatch { device, .. } => *device,
+            DeviceError::Reset | DeviceError::Alarm(_) | DeviceError::Position { .. } => Device::Turntable,
+        }
     }
 }

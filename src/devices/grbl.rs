@@ -11,17 +11,51 @@ use std::time::Duration;
 use tokio::io::{AsyncRead, AsyncWrite};
 
 use super::serial::Link;
-use super::DeviceError;
+use super::{Device, DeviceError};
 use crate::rig::config::TurntableStartup;
 
-const DEVICE: &str = "turntable";
+const DEVICE: Device = Device::Turntable;
 /// How close the reported position must come to the target, in degrees.
 pub const POSITION_TOLERANCE_DEG: f64 = 0.01;
+
+/// GRBL 1.1's machine states, as its status reports name them (a substate such as
+/// `Hold:0` reports as its state).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MachineState {
+    Idle,
+    Run,
+    Hold,
+    Jog,
+    Alarm,
+    Door,
+    Check,
+    Home,
+    Sleep,
+}
+
+impl std::str::FromStr for MachineState {
+    type Err = ();
+
+    fn from_str(s: &str) -> Result<MachineState, ()> {
+        Ok(match s {
+            "Idle" => MachineState::Idle,
+            "Run" => MachineState::Run,
+            "Hold" => MachineState::Hold,
+            "Jog" => MachineState::Jog,
+            "Alarm" => MachineState::Alarm,
+            "Door" => MachineState::Door,
+            "Check" => MachineState::Check,
+            "Home" => MachineState::Home,
+            "Sleep" => MachineState::Sleep,
+            _ => return Err(()),
+        })
+    }
+}
 
 /// A parsed status report: `<Idle|MPos:90.000,0.000,0.000|FS:0,0>`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Status {
-    pub state: String,
+    pub state: MachineState,
     pub x: f64,
 }
 
@@ -29,10 +63,7 @@ pub struct Status {
 pub fn parse_status(line: &str) -> Option<Status> {
     let inner = line.strip_prefix('<')?.strip_suffix('>')?;
     let mut fields = inner.split('|');
-    let state = fields.next()?.split(':').next()?.to_string();
-    if !["Idle", "Run", "Hold", "Jog", "Alarm", "Door", "Check", "Home", "Sleep"].contains(&state.as_str()) {
-        return None;
-    }
+    let state: MachineState = fields.next()?.split(':').next()?.parse().ok()?;
     let x = fields.find_map(|f| f.strip_prefix("MPos:"))?.split(',').next()?.parse().ok()?;
     Some(Status { state, x })
 }
@@ -124,10 +155,10 @@ impl<T: AsyncRead + AsyncWrite + Unpin> Grbl<T> {
         let deadline = tokio::time::Instant::now() + self.move_timeout;
         loop {
             let status = self.status().await?;
-            if status.state == "Alarm" {
+            if status.state == MachineState::Alarm {
                 return Err(DeviceError::Alarm(0));
             }
-            if status.state == "Idle" {
+            if status.state == MachineState::Idle {
                 if (status.x - deg).abs() <= POSITION_TOLERANCE_DEG {
                     return Ok(());
                 }
@@ -166,9 +197,9 @@ mod tests {
     #[test]
     fn status_reports_parse_whatever_optional_fields_they_carry() {
         let s = parse_status("<Idle|MPos:90.000,0.000,0.000|FS:0,0|WCO:0.000,0.000,0.000>").unwrap();
-        assert_eq!((s.state.as_str(), s.x), ("Idle", 90.0));
+        assert_eq!((s.state, s.x), (MachineState::Idle, 90.0));
         let s = parse_status("<Hold:0|MPos:-1.500,0.000,0.000|Bf:15,128|FS:0,0|Pn:X|Ov:100,100,100>").unwrap();
-        assert_eq!((s.state.as_str(), s.x), ("Hold", -1.5));
+        assert_eq!((s.state, s.x), (MachineState::Hold, -1.5));
         assert!(parse_status("<Idle|MPos:9x.000,0,0>").is_none());
         assert!(parse_status("<Idl|MPos:1,0,0>").is_none());
         assert!(parse_status("ok").is_none());

@@ -10,4 +10,4 @@ pub mod gphoto2;
 pub mod grbl;
 pub mod serial;
 
-pub use error::DeviceError;
+pub use error::{Device, DeviceError};

@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 
-use super::DeviceError;
+use super::{Device, DeviceError};
 
 /// Any byte stream a device can sit behind: a serial port, a pty, an in-memory duplex.
 pub trait Port: AsyncRead + AsyncWrite + Unpin + Send {}
@@ -14,23 +14,57 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send> Port for T {}
 pub type BoxPort = Box<dyn Port>;
 
 /// Opens a serial port (or a pty) for a device.
-pub fn open(device: &'static str, path: &str, baud: u32) -> Result<BoxPort, DeviceError> {
+pub fn open(device: Device, path: &str, baud: u32) -> Result<BoxPort, DeviceError> {
     use tokio_serial::SerialPortBuilderExt;
-    let stream = tokio_serial::new(path, baud)
-        .timeout(Duration::from_millis(100))
-        .open_native_async()
-        .map_err(|e| DeviceError::Open { device, path: path.to_string(), source: std::io::Error::other(e) })?;
+    let stream = tokio_serial::new(path, baud).timeout(Duration::from_millis(100)).open_native_async().map_err(|e| DeviceError::Open {
+        device,
+        path: path.to_string(),
+        source: std::io::Error::other(e),
+    })?;
     Ok(Box::new(stream))
+}
+
+/// A port that is not connected: every read and write fails. It stands in for a device's
+/// connection while the device is reopened, because a serial port opens exclusively and
+/// the old connection must be let go of before the new one can be had.
+pub fn disconnected() -> BoxPort {
+    Box::new(Disconnected)
+}
+
+struct Disconnected;
+
+fn not_connected() -> std::io::Error {
+    std::io::Error::new(std::io::ErrorKind::NotConnected, "the port is being reopened")
+}
+
+impl AsyncRead for Disconnected {
+    fn poll_read(self: std::pin::Pin<&mut Self>, _: &mut std::task::Context<'_>, _: &mut tokio::io::ReadBuf<'_>) -> std::task::Poll<std::io::Result<()>> {
+        std::task::Poll::Ready(Err(not_connected()))
+    }
+}
+
+impl AsyncWrite for Disconnected {
+    fn poll_write(self: std::pin::Pin<&mut Self>, _: &mut std::task::Context<'_>, _: &[u8]) -> std::task::Poll<std::io::Result<usize>> {
+        std::task::Poll::Ready(Err(not_connected()))
+    }
+
+    fn poll_flush(self: std::pin::Pin<&mut Self>, _: &mut std::task::Context<'_>) -> std::task::Poll<std::io::Result<()>> {
+        std::task::Poll::Ready(Err(not_connected()))
+    }
+
+    fn poll_shutdown(self: std::pin::Pin<&mut Self>, _: &mut std::task::Context<'_>) -> std::task::Poll<std::io::Result<()>> {
+        std::task::Poll::Ready(Ok(()))
+    }
 }
 
 pub struct Link<T> {
     io: T,
     buf: Vec<u8>,
-    pub device: &'static str,
+    pub device: Device,
 }
 
 impl<T: AsyncRead + AsyncWrite + Unpin> Link<T> {
-    pub fn new(io: T, device: &'static str) -> Link<T> {
+    pub fn new(io: T, device: Device) -> Link<T> {
         Link { io, buf: Vec::new(), device }
     }
 
@@ -57,9 +91,7 @@ impl<T: AsyncRead + AsyncWrite + Unpin> Link<T> {
             }
             let mut chunk = [0u8; 256];
             match tokio::time::timeout_at(deadline, self.io.read(&mut chunk)).await {
-                Err(_) => {
-                    return Err(DeviceError::Timeout { device: self.device, command: command.to_string(), timeout })
-                }
+                Err(_) => return Err(DeviceError::Timeout { device: self.device, command: command.to_string(), timeout }),
                 Ok(Ok(0)) => return Err(self.lost(std::io::Error::new(std::io::ErrorKind::UnexpectedEof, "port closed"))),
                 Ok(Ok(n)) => self.buf.extend_from_slice(&chunk[..n]),
                 Ok(Err(e)) => return Err(self.lost(e)),

@@ -15,8 +15,8 @@ use serde::Serialize;
 
 use crate::field::{Compressor, Field, Rule};
 use crate::relight::{project, relight};
-use crate::sphere::LatLong;
 use crate::wavelet::Kernel;
+use reflectrig_core::sphere::LatLong;
 
 /// A relit video: frames × (width · height) RGB.
 pub type Video = Vec<Vec<[f32; 3]>>;
@@ -76,7 +76,15 @@ pub fn errors(video: &Video, reference: &Video, width: usize, height: usize) -> 
             }
         }
     }
-    let ratio = |n: f64, d: f64| if d > 0.0 { (n / d).sqrt() } else if n == 0.0 { 0.0 } else { f64::INFINITY };
+    let ratio = |n: f64, d: f64| {
+        if d > 0.0 {
+            (n / d).sqrt()
+        } else if n == 0.0 {
+            0.0
+        } else {
+            f64::INFINITY
+        }
+    };
     (ratio(e0, r0), ratio(e0 + e1, r0 + r1))
 }
 
@@ -134,12 +142,7 @@ pub fn uncompressed(input: &Input) -> Video {
     let lit: Vec<Vec<(usize, [f64; 3])>> = input
         .frames
         .iter()
-        .map(|l| {
-            (0..g.len())
-                .filter(|&i| l.iter().any(|c| c[i] != 0.0))
-                .map(|i| (i, std::array::from_fn(|c| l[c][i] * g.solid_angle(i / g.cols))))
-                .collect()
-        })
+        .map(|l| (0..g.len()).filter(|&i| l.iter().any(|c| c[i] != 0.0)).map(|i| (i, std::array::from_fn(|c| l[c][i] * g.solid_angle(i / g.cols)))).collect())
         .collect();
     video_of(input, |f, k| {
         let mut acc = [0f64; 3];

@@ -10,7 +10,7 @@ use image::{Rgb, RgbImage};
 use super::chart::{fill, text, text_width};
 use crate::recon::tile::{for_each_tile, SampleStack};
 use crate::recon::{ReconError, Reconstruction, Target};
-use crate::sphere::paraboloid;
+use reflectrig_core::sphere::paraboloid;
 
 /// Side of each disk picture, in pixels.
 pub const SIDE: usize = 160;
@@ -41,18 +41,8 @@ fn disk() -> (Vec<[f64; 3]>, Vec<usize>) {
     (dirs, at)
 }
 
-/// The sRGB transfer function of a linear value, clamped to [0, 1].
-pub fn srgb_encode(v: f32) -> f32 {
-    let v = v.clamp(0.0, 1.0);
-    if v <= 0.003_130_8 {
-        12.92 * v
-    } else {
-        1.055 * v.powf(1.0 / 2.4) - 0.055
-    }
-}
-
 fn srgb(v: f32) -> u8 {
-    (srgb_encode(v) * 255.0).round() as u8
+    (reflectrig_core::image_io::srgb_encode(v) * 255.0).round() as u8
 }
 
 fn ramp(t: f32) -> [u8; 3] {
@@ -65,11 +55,7 @@ fn ramp(t: f32) -> [u8; 3] {
 }
 
 /// Renders pixel `p` of `stack` reconstructed by each method: one disk per method.
-pub fn disks(
-    methods: &[Box<dyn Reconstruction>],
-    stack: &SampleStack,
-    palette: Palette,
-) -> Result<Vec<Vec<RgbImage>>, ReconError> {
+pub fn disks(methods: &[Box<dyn Reconstruction>], stack: &SampleStack, palette: Palette) -> Result<Vec<Vec<RgbImage>>, ReconError> {
     let (dirs, at) = disk();
     let target = Target::Points(dirs);
     // Scale: the brightest valid sample of each pixel is white (or red).

@@ -8,7 +8,7 @@ pub mod ptm;
 pub enum ExportError {
     /// The dataset could not be read.
     #[error(transparent)]
-    Read(#[from] crate::capture::read::ReadError),
+    Read(#[from] crate::dataset::read::ReadError),
     /// A pixel's least-squares fit failed (its valid samples span too little).
     #[error("pixel {pixel}: {what}")]
     Fit { pixel: usize, what: String },

@@ -10,7 +10,7 @@ use std::path::Path;
 use rayon::prelude::*;
 
 use super::ExportError;
-use crate::capture::read::Captured;
+use crate::dataset::read::Captured;
 use crate::recon::linalg::pseudo_inverse;
 use crate::recon::ptm::{basis, TERMS};
 
@@ -40,7 +40,7 @@ pub fn auto_exposure(captured: &Captured, pixels: &[usize]) -> Result<f64, Expor
     for s in every {
         let planned = &captured.manifest.sample[s];
         let path = captured.dir.join(&planned.file);
-        let img = crate::capture::read::read_sample(&path).map_err(|message| crate::capture::read::ReadError::Sample { path, message })?;
+        let img = crate::dataset::read::read_sample(&path).map_err(|message| crate::dataset::read::ReadError::Sample { path, message })?;
         values.extend(pixels.iter().flat_map(|&p| img.rgb[3 * p..3 * p + 3].iter().copied()).filter(|v| v.is_finite()));
     }
     values.sort_by(f32::total_cmp);
@@ -57,9 +57,9 @@ pub fn fit(captured: &Captured, exposure: f64, scratch: &Path) -> Result<Ptm, Ex
     let n = directions.len();
     let a: Vec<f64> = directions.iter().flat_map(|&d| basis(d)).collect();
     let shared = pseudo_inverse(&a, n, TERMS, 0.0).map_err(|what| ExportError::Fit { pixel: 0, what })?;
-    let display = |v: f32| f64::from(crate::eval::inspect::srgb_encode((f64::from(v) / exposure) as f32)) * 255.0;
+    let display = |v: f32| f64::from(reflectrig_core::image_io::srgb_encode((f64::from(v) / exposure) as f32)) * 255.0;
     let mut coefficients = vec![0f32; 3 * width * height * TERMS];
-    let store = captured.tile_store(&pixels, crate::cli::field::TILE_PIXELS, scratch)?;
+    let store = captured.tile_store(&pixels, crate::dataset::read::TILE_PIXELS, scratch)?;
     for t in 0..store.tiles() {
         let stack = store.stack(t)?;
         let fitted: Vec<(usize, [[f64; TERMS]; 3])> = store
@@ -138,7 +138,7 @@ pub fn encode(ptm: &Ptm) -> Vec<u8> {
 
 /// Writes `ptm` to `path` atomically (a reader never sees half a file).
 pub fn write(ptm: &Ptm, path: &Path) -> Result<(), ExportError> {
-    crate::capture::dataset::write_atomic(path, &encode(ptm)).map_err(|e| ExportError::Write { path: path.to_path_buf(), message: e.to_string() })
+    crate::dataset::write_atomic(path, &encode(ptm)).map_err(|e| ExportError::Write { path: path.to_path_buf(), message: e.to_string() })
 }
 
 /// Reads a `PTM_FORMAT_RGB` file back (dequantised).

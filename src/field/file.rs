@@ -32,11 +32,32 @@ const TABLE_ENTRY: usize = 24;
 pub const F16_MAX: f32 = 65504.0;
 
 /// Value precision in the file.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
     F16,
     F32,
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Precision, String> {
+        match s {
+            "f16" => Ok(Precision::F16),
+            "f32" => Ok(Precision::F32),
+            _ => Err(format!("`{s}`: the precisions are f16 and f32")),
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Precision::F16 => "f16",
+            Precision::F32 => "f32",
+        })
+    }
 }
 
 impl Precision {
@@ -114,7 +135,7 @@ pub struct Writer {
 impl Writer {
     pub fn create(path: &Path, header: Header) -> Result<Writer, FieldError> {
         let io = |source| FieldError::Io { path: path.to_path_buf(), source };
-        let dir = crate::capture::dataset::folder_of(path);
+        let dir = crate::dataset::folder_of(path);
         let temp = tempfile::NamedTempFile::new_in(dir).map_err(io)?;
         let mut out = BufWriter::new(temp.reopen().map_err(io)?);
         let json = serde_json::to_vec(&header).map_err(|e| io(std::io::Error::other(e)))?;

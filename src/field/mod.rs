@@ -13,7 +13,7 @@
 pub mod file;
 
 use crate::wavelet::{grid, Kernel};
-use crate::sphere::LatLong;
+use reflectrig_core::sphere::LatLong;
 
 /// Which coefficients a pixel keeps.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -153,10 +153,7 @@ impl Compressor {
         };
         let mut kept: Vec<usize> = order[..keep].to_vec();
         kept.sort_unstable();
-        Sparse {
-            indices: kept.iter().map(|&i| i as u16).collect(),
-            values: kept.iter().flat_map(|&i| [coeffs[0][i], coeffs[1][i], coeffs[2][i]]).collect(),
-        }
+        Sparse { indices: kept.iter().map(|&i| i as u16).collect(), values: kept.iter().flat_map(|&i| [coeffs[0][i], coeffs[1][i], coeffs[2][i]]).collect() }
     }
 
     /// Transform and select.
@@ -232,11 +229,11 @@ mod tests {
     use super::*;
 
     fn lobe(grid: &LatLong) -> [Vec<f32>; 3] {
-        let n = crate::sphere::direction_from_az_el(0.7, 0.9);
+        let n = reflectrig_core::sphere::direction_from_az_el(0.7, 0.9);
         let v: Vec<f32> = (0..grid.len())
             .map(|i| {
                 let d = grid.direction(i / grid.cols, i % grid.cols);
-                (crate::sphere::dot(d, n).max(0.0).powi(20) + 0.1 * d[2]) as f32
+                (reflectrig_core::sphere::dot(d, n).max(0.0).powi(20) + 0.1 * d[2]) as f32
             })
             .collect();
         [v.clone(), v.iter().map(|x| 0.5 * x).collect(), v.iter().map(|x| 0.25 * x).collect()]

@@ -8,7 +8,7 @@ use kiddo::SquaredEuclidean;
 
 use super::operator::{Operator, Sparse};
 use super::{ReconError, Reconstruction, Target};
-use crate::sphere::angle_between;
+use reflectrig_core::sphere::angle_between;
 
 pub const DEFAULT_NEAREST: usize = 32;
 

@@ -12,7 +12,7 @@ use spade::{DelaunayTriangulation, Point2, PositionInTriangulation, Triangulatio
 
 use super::operator::{Operator, Sparse};
 use super::{ReconError, Reconstruction, Target};
-use crate::sphere::{dot, paraboloid};
+use reflectrig_core::sphere::{dot, paraboloid};
 
 pub struct Linear;
 
@@ -73,9 +73,7 @@ impl Reconstruction for Linear {
                         None => vec![(sample_of[e.from().fix().index()], 0.5), (sample_of[e.to().fix().index()], 0.5)],
                     }
                 }
-                PositionInTriangulation::OutsideOfConvexHull(_) | PositionInTriangulation::NoTriangulation => {
-                    nearest_on_hull(&tri, &hull, p, &sample_of)
-                }
+                PositionInTriangulation::OutsideOfConvexHull(_) | PositionInTriangulation::NoTriangulation => nearest_on_hull(&tri, &hull, p, &sample_of),
             }
         });
         let rows: Vec<_> = rows.collect();
@@ -84,12 +82,7 @@ impl Reconstruction for Linear {
 }
 
 /// Weights of the point of the hull nearest to `p`, linear along its edge.
-fn nearest_on_hull(
-    tri: &DelaunayTriangulation<Point2<f64>>,
-    hull: &[[FixedVertexHandle; 2]],
-    p: Point2<f64>,
-    sample_of: &[usize],
-) -> Vec<(usize, f64)> {
+fn nearest_on_hull(tri: &DelaunayTriangulation<Point2<f64>>, hull: &[[FixedVertexHandle; 2]], p: Point2<f64>, sample_of: &[usize]) -> Vec<(usize, f64)> {
     let pos = |h: FixedVertexHandle| tri.vertex(h).position();
     let mut best: Option<(f64, Vec<(usize, f64)>)> = None;
     for &[a, b] in hull {

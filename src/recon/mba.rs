@@ -17,7 +17,7 @@
 
 use super::operator::{axpy, Operator, Sparse};
 use super::{ReconError, Reconstruction, Target};
-use crate::sphere::paraboloid;
+use reflectrig_core::sphere::paraboloid;
 
 #[derive(Debug, Clone, Copy)]
 pub struct Multilevel {
@@ -100,13 +100,7 @@ fn approximation(lattice: Lattice, points: &[[f64; 2]]) -> Sparse {
             denom[k] += x * x;
         }
     }
-    let rows = numer.into_iter().zip(denom).map(|(row, d)| {
-        if d > 0.0 {
-            row.into_iter().map(|(c, x)| (c, x / d)).collect()
-        } else {
-            Vec::new()
-        }
-    });
+    let rows = numer.into_iter().zip(denom).map(|(row, d)| if d > 0.0 { row.into_iter().map(|(c, x)| (c, x / d)).collect() } else { Vec::new() });
     Sparse::from_rows(points.len(), rows.collect::<Vec<_>>())
 }
 
@@ -172,10 +166,8 @@ impl Reconstruction for Multilevel {
             levels.push(Level { lattice, approximate, at_samples });
         }
         let finest = levels[levels.len() - 1].lattice;
-        let evaluate = Sparse::from_rows(
-            finest.len(),
-            target.directions().into_iter().map(|d| finest.weights(paraboloid::to_disk(d)).to_vec()).collect::<Vec<_>>(),
-        );
+        let evaluate =
+            Sparse::from_rows(finest.len(), target.directions().into_iter().map(|d| finest.weights(paraboloid::to_disk(d)).to_vec()).collect::<Vec<_>>());
         Ok(Box::new(MbaOperator { inputs: samples.len(), levels, evaluate }))
     }
 }

@@ -20,7 +20,7 @@ pub mod zoh;
 
 pub use operator::Operator;
 
-use crate::sphere::LatLong;
+use reflectrig_core::sphere::LatLong;
 
 /// Where R is evaluated.
 #[derive(Debug, Clone)]
@@ -70,8 +70,7 @@ pub enum ReconError {
 }
 
 /// The method names `parse` accepts, for help and errors.
-pub const METHOD_NAMES: &[&str] =
-    &["zoh", "linear", "idw", "idw<K>", "idw-all", "ptm", "sh<BANDS>", "sh<BANDS>:<TIKHONOV>", "wavelet53", "wavelet97", "mba"];
+pub const METHOD_NAMES: &[&str] = &["zoh", "linear", "idw", "idw<K>", "idw-all", "ptm", "sh<BANDS>", "sh<BANDS>:<TIKHONOV>", "wavelet53", "wavelet97", "mba"];
 
 /// The methods `--methods all` runs, in the paper's order.
 pub const ALL: &[&str] = &["zoh", "linear", "idw", "ptm", "sh5", "sh15", "sh25", "wavelet53", "wavelet97", "mba"];
@@ -84,48 +83,105 @@ pub trait Reconstruction: Send + Sync {
     fn operator(&self, samples: &[[f64; 3]], target: &Target) -> Result<Box<dyn Operator>, ReconError>;
 }
 
-/// The method named `name` (see [`METHOD_NAMES`]).
-pub fn parse(name: &str) -> Result<Box<dyn Reconstruction>, ReconError> {
-    let unknown = || ReconError::UnknownMethod { name: name.to_string() };
-    Ok(match name {
-        "zoh" => Box::new(zoh::ZeroOrderHold),
-        "linear" => Box::new(linear::Linear),
-        "idw" => Box::new(idw::Idw { nearest: Some(idw::DEFAULT_NEAREST) }),
-        "idw-all" => Box::new(idw::Idw { nearest: None }),
-        "ptm" => Box::new(ptm::Ptm),
-        "wavelet53" => Box::new(wavelet::WaveletInterpolation { kernel: crate::wavelet::Kernel::LeGall53 }),
-        "wavelet97" => Box::new(wavelet::WaveletInterpolation { kernel: crate::wavelet::Kernel::Cdf97 }),
-        "mba" => Box::new(mba::Multilevel::PAPER),
-        _ => {
-            if let Some(k) = name.strip_prefix("idw") {
-                let k: usize = k.parse().map_err(|_| unknown())?;
-                if k == 0 {
-                    return Err(unknown());
-                }
-                Box::new(idw::Idw { nearest: Some(k) })
-            } else if let Some(spec) = name.strip_prefix("sh") {
-                let (bands, tikhonov) = match spec.split_once(':') {
-                    Some((b, t)) => (b, t.parse::<f64>().ok().filter(|t| t.is_finite() && *t >= 0.0).ok_or_else(unknown)?),
-                    None => (spec, sh::DEFAULT_TIKHONOV),
-                };
-                let bands: usize = bands.parse().map_err(|_| unknown())?;
-                if !(1..=sh::MAX_BANDS).contains(&bands) {
-                    return Err(unknown());
-                }
-                Box::new(sh::SphericalHarmonics { bands, tikhonov })
-            } else {
-                return Err(unknown());
-            }
-        }
-    })
+/// A reconstruction method as named on the command line, in `[processing]` and in files
+/// (see [`METHOD_NAMES`]): parsed and validated once, then built with
+/// [`Method::reconstruction`] wherever it is used.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Method {
+    Zoh,
+    Linear,
+    /// Inverse distance weighting over the `nearest` samples, or all of them.
+    Idw {
+        nearest: Option<usize>,
+    },
+    Ptm,
+    /// Spherical harmonics of `bands` bands, Tikhonov-regularised.
+    Sh {
+        bands: usize,
+        tikhonov: f64,
+    },
+    /// Wavelet interpolation on the rig's lattice with this kernel.
+    Wavelet(crate::wavelet::Kernel),
+    Mba,
 }
 
-/// The methods of a `--methods` list: names separated by commas, or `all`.
-pub fn parse_list(list: &str) -> Result<Vec<Box<dyn Reconstruction>>, ReconError> {
-    if list.trim() == "all" {
-        return ALL.iter().map(|n| parse(n)).collect();
+impl std::str::FromStr for Method {
+    type Err = ReconError;
+
+    fn from_str(name: &str) -> Result<Method, ReconError> {
+        let unknown = || ReconError::UnknownMethod { name: name.to_string() };
+        Ok(match name {
+            "zoh" => Method::Zoh,
+            "linear" => Method::Linear,
+            "idw" => Method::Idw { nearest: Some(idw::DEFAULT_NEAREST) },
+            "idw-all" => Method::Idw { nearest: None },
+            "ptm" => Method::Ptm,
+            "wavelet53" => Method::Wavelet(crate::wavelet::Kernel::LeGall53),
+            "wavelet97" => Method::Wavelet(crate::wavelet::Kernel::Cdf97),
+            "mba" => Method::Mba,
+            _ => {
+                if let Some(k) = name.strip_prefix("idw") {
+                    let k: usize = k.parse().map_err(|_| unknown())?;
+                    if k == 0 {
+                        return Err(unknown());
+                    }
+                    Method::Idw { nearest: Some(k) }
+                } else if let Some(spec) = name.strip_prefix("sh") {
+                    let (bands, tikhonov) = match spec.split_once(':') {
+                        Some((b, t)) => (b, t.parse::<f64>().ok().filter(|t| t.is_finite() && *t >= 0.0).ok_or_else(unknown)?),
+                        None => (spec, sh::DEFAULT_TIKHONOV),
+                    };
+                    let bands: usize = bands.parse().map_err(|_| unknown())?;
+                    if !(1..=sh::MAX_BANDS).contains(&bands) {
+                        return Err(unknown());
+                    }
+                    Method::Sh { bands, tikhonov }
+                } else {
+                    return Err(unknown());
+                }
+            }
+        })
     }
-    list.split(',').map(|n| parse(n.trim())).collect()
+}
+
+impl std::fmt::Display for Method {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.reconstruction().name())
+    }
+}
+
+impl Method {
+    /// The method's reconstruction, ready to build operators.
+    pub fn reconstruction(&self) -> Box<dyn Reconstruction> {
+        match *self {
+            Method::Zoh => Box::new(zoh::ZeroOrderHold),
+            Method::Linear => Box::new(linear::Linear),
+            Method::Idw { nearest } => Box::new(idw::Idw { nearest }),
+            Method::Ptm => Box::new(ptm::Ptm),
+            Method::Sh { bands, tikhonov } => Box::new(sh::SphericalHarmonics { bands, tikhonov }),
+            Method::Wavelet(kernel) => Box::new(wavelet::WaveletInterpolation { kernel }),
+            Method::Mba => Box::new(mba::Multilevel::PAPER),
+        }
+    }
+
+    /// The methods of a `--methods` list: names separated by commas, or `all` (the
+    /// paper's order, [`ALL`]).
+    pub fn parse_list(list: &str) -> Result<Vec<Method>, ReconError> {
+        if list.trim() == "all" {
+            return ALL.iter().map(|n| n.parse()).collect();
+        }
+        list.split(',').map(|n| n.trim().parse()).collect()
+    }
+}
+
+/// The method named `name` (see [`METHOD_NAMES`]), built.
+pub fn parse(name: &str) -> Result<Box<dyn Reconstruction>, ReconError> {
+    Ok(name.parse::<Method>()?.reconstruction())
+}
+
+/// The methods of a `--methods` list, built.
+pub fn parse_list(list: &str) -> Result<Vec<Box<dyn Reconstruction>>, ReconError> {
+    Ok(Method::parse_list(list)?.iter().map(Method::reconstruction).collect())
 }
 
 #[cfg(test)]

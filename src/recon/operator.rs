@@ -263,9 +263,7 @@ mod tests {
     fn kronecker_equals_the_dense_product_it_factors() {
         let left = Dense::from_fn(3, 2, |r, c| (r * 2 + c) as f64 * 0.5 - 1.0);
         let right = Dense::from_fn(4, 3, |r, c| ((r + 1) * (c + 2)) as f64 * 0.1);
-        let full = Dense::from_fn(12, 6, |r, c| {
-            f64::from(left.get(r / 4, c / 3)) * f64::from(right.get(r % 4, c % 3))
-        });
+        let full = Dense::from_fn(12, 6, |r, c| f64::from(left.get(r / 4, c / 3)) * f64::from(right.get(r % 4, c % 3)));
         let lanes = 5;
         let x: Vec<f32> = (0..6 * lanes).map(|i| (i as f32 * 0.37).sin()).collect();
         let mut out = vec![0f32; 12 * lanes];

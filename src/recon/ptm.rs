@@ -26,8 +26,7 @@ impl Reconstruction for Ptm {
             return Err(ReconError::TooFewSamples { method: self.name(), needed: TERMS, got: samples.len() });
         }
         let a: Vec<f64> = samples.iter().flat_map(|&d| basis(d)).collect();
-        let p = pseudo_inverse(&a, samples.len(), TERMS, 0.0)
-            .map_err(|what| ReconError::Factorisation { method: self.name(), what })?;
+        let p = pseudo_inverse(&a, samples.len(), TERMS, 0.0).map_err(|what| ReconError::Factorisation { method: self.name(), what })?;
         let project = Dense::from_fn(TERMS, samples.len(), |r, c| p[r * samples.len() + c]);
         let queries = target.directions();
         let synthesise = Dense::from_fn(queries.len(), TERMS, |r, c| basis(queries[r])[c]);

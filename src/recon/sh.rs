@@ -20,7 +20,7 @@ use std::f64::consts::PI;
 use super::linalg::pseudo_inverse;
 use super::operator::{BlockDiagonal, Chain, Dense, Operator, Sparse};
 use super::{ReconError, Reconstruction, Target};
-use crate::sphere::theta_phi;
+use reflectrig_core::sphere::theta_phi;
 
 pub const MAX_BANDS: usize = 25;
 
@@ -111,12 +111,9 @@ impl Reconstruction for SphericalHarmonics {
         // Columns scaled by 1 / (1 + l(l+1)): the solver's minimum norm is then the
         // smoothness norm.
         let roughness: Vec<f64> = harmonics.iter().map(|&(l, _)| 1.0 + (l * (l + 1)) as f64).collect();
-        let a: Vec<f64> = samples
-            .iter()
-            .flat_map(|&d| evaluate(self.bands, &harmonics, [d[0], d[1], d[2].abs()]).into_iter().zip(&roughness).map(|(y, w)| y / w))
-            .collect();
-        let p = pseudo_inverse(&a, samples.len(), r, self.tikhonov)
-            .map_err(|what| ReconError::Factorisation { method: self.name(), what })?;
+        let a: Vec<f64> =
+            samples.iter().flat_map(|&d| evaluate(self.bands, &harmonics, [d[0], d[1], d[2].abs()]).into_iter().zip(&roughness).map(|(y, w)| y / w)).collect();
+        let p = pseudo_inverse(&a, samples.len(), r, self.tikhonov).map_err(|what| ReconError::Factorisation { method: self.name(), what })?;
         let project = Dense::from_fn(r, samples.len(), |i, j| p[i * samples.len() + j] / roughness[i]);
         let synthesise: Box<dyn Operator> = match target {
             Target::Grid(grid) => Box::new(grid_synthesis(self.bands, &harmonics, grid)),
@@ -132,7 +129,7 @@ impl Reconstruction for SphericalHarmonics {
 /// Synthesis on a lat-long grid in two steps: per row, the coefficients of each azimuthal
 /// frequency (a Legendre sum), then per row the same Fourier synthesis over the columns.
 /// About 50 × fewer multiply-adds than the dense 16384 × 325 synthesis at 25 bands.
-fn grid_synthesis(bands: usize, harmonics: &[(usize, i64)], grid: &crate::sphere::LatLong) -> Chain {
+fn grid_synthesis(bands: usize, harmonics: &[(usize, i64)], grid: &reflectrig_core::sphere::LatLong) -> Chain {
     // Azimuthal channels: m = 0, then cos and sin of each m ≥ 1.
     let channels: Vec<i64> = std::iter::once(0).chain((1..bands as i64).flat_map(|m| [m, -m])).collect();
     let channel_of = |m: i64| channels.iter().position(|&c| c == m).unwrap_or(0);

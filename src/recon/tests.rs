@@ -45,7 +45,7 @@ fn every_method_reproduces_a_constant_on_the_grid_and_at_the_samples() {
     let sub: Vec<[f64; 3]> = set.regular_subset().iter().map(|&n| set.directions()[n]).collect();
     let s = stack(&sub, &[&|_| 0.75]);
     for method in every_method() {
-        for target in [Target::Grid(crate::sphere::LatLong::RIG), Target::Points(set.directions().to_vec())] {
+        for target in [Target::Grid(reflectrig_core::sphere::LatLong::RIG), Target::Points(set.directions().to_vec())] {
             let out = reconstruct(method.as_ref(), &s, &target);
             let tolerance = 1e-4;
             for (m, v) in out[0].iter().enumerate() {
@@ -92,9 +92,9 @@ fn mba_fits_its_samples_within_what_its_finest_level_resolves() {
 fn the_wavelet_methods_refuse_an_irregular_direction_set() {
     let set = rig();
     let mut dirs = set.directions().to_vec();
-    dirs[17] = crate::sphere::direction_from_az_el(0.123, 0.456);
+    dirs[17] = reflectrig_core::sphere::direction_from_az_el(0.123, 0.456);
     for name in ["wavelet53", "wavelet97"] {
-        let err = parse(name).unwrap().operator(&dirs, &Target::Grid(crate::sphere::LatLong::RIG)).err().unwrap();
+        let err = parse(name).unwrap().operator(&dirs, &Target::Grid(reflectrig_core::sphere::LatLong::RIG)).err().unwrap();
         let text = err.to_string();
         assert!(text.contains("regular lattice") && text.contains("linear or mba"), "{text}");
     }
@@ -144,8 +144,8 @@ fn spherical_harmonics_of_a_cosine_lobe_improve_with_bands_and_stay_bounded_at_2
     let set = rig();
     let dirs = set.directions().to_vec();
     let sub: Vec<[f64; 3]> = set.regular_subset().iter().map(|&n| dirs[n]).collect();
-    let normal = crate::sphere::direction_from_az_el(0.4, 1.1);
-    let lobe = move |d: [f64; 3]| crate::sphere::dot(d, normal).max(0.0);
+    let normal = reflectrig_core::sphere::direction_from_az_el(0.4, 1.1);
+    let lobe = move |d: [f64; 3]| reflectrig_core::sphere::dot(d, normal).max(0.0);
     let errors: Vec<f64> = ["sh3", "sh5", "sh8", "sh15"].iter().map(|b| e_avg_of(parse(b).unwrap().as_ref(), &sub, &dirs, &lobe)).collect();
     for w in errors.windows(2) {
         assert!(w[1] < w[0], "E_avg by bands 3, 5, 8, 15: {errors:?}");
@@ -154,7 +154,7 @@ fn spherical_harmonics_of_a_cosine_lobe_improve_with_bands_and_stay_bounded_at_2
     let e25 = e_avg_of(sh25.as_ref(), &sub, &dirs, &lobe);
     assert!(e25.is_finite() && e25 < 1.0, "sh25: {e25} ({errors:?})");
     let s = stack(&sub, &[&lobe]);
-    let grid = reconstruct(sh25.as_ref(), &s, &Target::Grid(crate::sphere::LatLong::RIG));
+    let grid = reconstruct(sh25.as_ref(), &s, &Target::Grid(reflectrig_core::sphere::LatLong::RIG));
     let peak = grid[0].iter().map(|v| v[0].abs()).fold(0.0, f32::max);
     assert!(peak.is_finite() && peak < 10.0, "sh25 on the grid peaks at {peak}");
 }
@@ -171,7 +171,7 @@ fn the_normalised_legendre_recurrence_is_orthonormal_up_to_band_25() {
         let theta = (r as f64 + 0.5) * std::f64::consts::PI / rows as f64;
         for c in 0..cols {
             let phi = (c as f64 + 0.5) * std::f64::consts::TAU / cols as f64;
-            let d = crate::sphere::direction_from_theta_phi(theta, phi);
+            let d = reflectrig_core::sphere::direction_from_theta_phi(theta, phi);
             let y = sh::evaluate(bands, &harmonics, d);
             let w = theta.sin() * (std::f64::consts::PI / rows as f64) * (std::f64::consts::TAU / cols as f64);
             for (k, &(l, m)) in picks.iter().enumerate() {
@@ -221,11 +221,10 @@ fn an_all_zero_pixel_reconstructs_to_zero_and_bad_samples_never_reach_the_output
     s.values[(77 * p + 2) * 3] = 1e30;
     s.validate();
     for method in every_method() {
-        let out = reconstruct(method.as_ref(), &s, &Target::Grid(crate::sphere::LatLong::RIG));
+        let out = reconstruct(method.as_ref(), &s, &Target::Grid(reflectrig_core::sphere::LatLong::RIG));
         assert!(out[0].iter().all(|v| v == &[0.0; 3]), "{}: zero pixel", method.name());
         for px in [1, 2] {
             assert!(out[px].iter().flatten().all(|v| v.is_finite() && v.abs() < 10.0), "{}: pixel {px}", method.name());
         }
     }
 }
-

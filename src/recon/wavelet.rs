@@ -15,8 +15,8 @@ use std::f64::consts::{FRAC_PI_2, TAU};
 use super::linalg::pseudo_inverse;
 use super::operator::{Chain, Dense, Gather, Kronecker, Operator, Sparse};
 use super::{ReconError, Reconstruction, Target};
-use crate::sphere::theta_phi;
 use crate::wavelet::{inverse, Boundary, Kernel};
+use reflectrig_core::sphere::theta_phi;
 
 pub struct WaveletInterpolation {
     pub kernel: Kernel,
@@ -65,10 +65,7 @@ fn lattice(method: &str, samples: &[[f64; 3]]) -> Result<Lattice, ReconError> {
     let phis = distinct(angles.iter().map(|a| a.1).collect(), Some(TAU));
     let (n_theta, n_phi) = (thetas.len(), phis.len());
     if n_theta < 2 || n_phi < 2 || n_theta * n_phi != samples.len() {
-        return Err(irregular(format!(
-            "{} samples on {n_phi} distinct azimuths × {n_theta} distinct zenith angles",
-            samples.len()
-        )));
+        return Err(irregular(format!("{} samples on {n_phi} distinct azimuths × {n_theta} distinct zenith angles", samples.len())));
     }
     let d_phi = TAU / n_phi as f64;
     if phis.iter().enumerate().any(|(i, &p)| (p - phis[0] - i as f64 * d_phi).abs() > 1e-5) {
@@ -211,12 +208,11 @@ impl Reconstruction for WaveletInterpolation {
             }
             Target::Points(points) => {
                 // The finest spacing of the rig grid, whatever the points.
-                let lp = levels_for(phi_axis.step, crate::sphere::LatLong::RIG.delta_phi());
-                let lt = levels_for(theta_axis.step, crate::sphere::LatLong::RIG.delta_theta());
+                let lp = levels_for(phi_axis.step, reflectrig_core::sphere::LatLong::RIG.delta_phi());
+                let lt = levels_for(theta_axis.step, reflectrig_core::sphere::LatLong::RIG.delta_theta());
                 let angles: Vec<(f64, f64)> = points.iter().map(|&d| theta_phi(d)).collect();
                 let a_phi = phi_axis.upsampling(self.kernel, lp, &angles.iter().map(|a| a.1).collect::<Vec<_>>()).map_err(fail)?;
-                let a_theta =
-                    theta_axis.upsampling(self.kernel, lt, &angles.iter().map(|a| a.0).collect::<Vec<_>>()).map_err(fail)?;
+                let a_theta = theta_axis.upsampling(self.kernel, lt, &angles.iter().map(|a| a.0).collect::<Vec<_>>()).map_err(fail)?;
                 let rows = (0..points.len()).map(|q| {
                     let mut row = Vec::new();
                     for (j, &wt) in a_theta[q].iter().enumerate() {

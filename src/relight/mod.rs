@@ -4,15 +4,15 @@
 //! grid's inner product ∫ R L dω exactly; with only the kept rᵢ it is a short sparse dot
 //! product. The lighting is projected once per frame and shared by every pixel.
 
-use std::f64::consts::{FRAC_PI_2, TAU};
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use rayon::prelude::*;
-use reflectrig_sim::truth::{in_sliver, EnvMap};
+use reflectrig_core::lighting::{EnvMap, EnvMapError, Lighting};
 
 use crate::field::{Field, Values};
-use crate::sphere::LatLong;
 use crate::wavelet::{grid, Kernel};
+use reflectrig_core::sphere::LatLong;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RelightError {
@@ -20,17 +20,17 @@ pub enum RelightError {
     #[error("`{spec}`: {why}; the forms are dir:THETA:PHI, sliver:AZIMUTH:WIDTH, sliver-anim:FRAMES:WIDTH and env:FILE.exr[:ROTATION] (degrees)")]
     Spec { spec: String, why: String },
     /// The environment map cannot be read.
-    #[error("{0}")]
-    Env(String),
+    #[error(transparent)]
+    Env(#[from] EnvMapError),
 }
 
-/// Incident lighting, in the object frame, angles in degrees.
+/// What to relight under, as asked for (`--light`), angles in degrees: one lighting or an
+/// animation of them. [`LightSpec::frames`] turns it into the core's [`Lighting`]s.
 #[derive(Debug, Clone, PartialEq)]
-pub enum Light {
+pub enum LightSpec {
     /// A distant light of unit irradiance from zenith angle θ, azimuth φ.
     Directional { theta_deg: f64, phi_deg: f64 },
-    /// Radiance 1 from every direction of the hemisphere with |φ − azimuth| < width/2 (the
-    /// simulator's definition).
+    /// Radiance 1 from every direction of the hemisphere with |φ − azimuth| < width/2.
     Sliver { azimuth_deg: f64, width_deg: f64 },
     /// `frames` slivers, frame f at azimuth f · 360° / frames (the simulator's
     /// `render --azimuths N`).
@@ -39,8 +39,10 @@ pub enum Light {
     Env { path: PathBuf, rotation_deg: f64 },
 }
 
-impl Light {
-    pub fn parse(spec: &str) -> Result<Light, RelightError> {
+impl std::str::FromStr for LightSpec {
+    type Err = RelightError;
+
+    fn from_str(spec: &str) -> Result<LightSpec, RelightError> {
         let bad = |why: &str| RelightError::Spec { spec: spec.to_string(), why: why.to_string() };
         let number = |s: &str| s.trim().parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| bad(&format!("`{s}` is not a number")));
         let (kind, rest) = spec.split_once(':').ok_or_else(|| bad("no `:`"))?;
@@ -51,36 +53,36 @@ impl Light {
                 if !(0.0..=90.0).contains(&theta_deg) {
                     return Err(bad("THETA is a zenith angle from 0 to 90"));
                 }
-                Light::Directional { theta_deg, phi_deg: number(p)? }
+                LightSpec::Directional { theta_deg, phi_deg: number(p)? }
             }
-            ("sliver", [a, w]) => Light::Sliver { azimuth_deg: number(a)?, width_deg: positive(number(w)?, &bad)? },
+            ("sliver", [a, w]) => LightSpec::Sliver { azimuth_deg: number(a)?, width_deg: positive(number(w)?, &bad)? },
             ("sliver-anim", [n, w]) => {
                 let frames = n.trim().parse::<usize>().ok().filter(|&n| n > 0).ok_or_else(|| bad("FRAMES is a whole number ≥ 1"))?;
-                Light::SliverAnimation { frames, width_deg: positive(number(w)?, &bad)? }
+                LightSpec::SliverAnimation { frames, width_deg: positive(number(w)?, &bad)? }
             }
-            ("env", [file]) => Light::Env { path: PathBuf::from(file), rotation_deg: 0.0 },
-            ("env", [file, r]) => Light::Env { path: PathBuf::from(file), rotation_deg: number(r)? },
+            ("env", [file]) => LightSpec::Env { path: PathBuf::from(file), rotation_deg: 0.0 },
+            ("env", [file, r]) => LightSpec::Env { path: PathBuf::from(file), rotation_deg: number(r)? },
             _ => return Err(bad("unknown form")),
+        })
+    }
+}
+
+impl LightSpec {
+    /// The lighting of each frame (an environment map is read once).
+    pub fn lightings(&self) -> Result<Vec<Lighting>, RelightError> {
+        Ok(match self {
+            LightSpec::Directional { theta_deg, phi_deg } => vec![Lighting::Directional { theta_deg: *theta_deg, phi_deg: *phi_deg }],
+            LightSpec::Sliver { azimuth_deg, width_deg } => vec![Lighting::Sliver { azimuth_deg: *azimuth_deg, width_deg: *width_deg }],
+            LightSpec::SliverAnimation { frames, width_deg } => {
+                (0..*frames).map(|f| Lighting::Sliver { azimuth_deg: f as f64 * 360.0 / *frames as f64, width_deg: *width_deg }).collect()
+            }
+            LightSpec::Env { path, rotation_deg } => vec![Lighting::Env { map: Arc::new(EnvMap::read(path)?), rotation_deg: *rotation_deg }],
         })
     }
 
     /// The radiance of each frame on `grid`, per channel.
     pub fn frames(&self, grid: &LatLong) -> Result<Vec<[Vec<f64>; 3]>, RelightError> {
-        Ok(match self {
-            Light::Directional { theta_deg, phi_deg } => {
-                let d = crate::sphere::direction_from_theta_phi(theta_deg.to_radians(), phi_deg.to_radians());
-                let (row, col) = grid.cell_of(d);
-                let mut l = vec![0f64; grid.len()];
-                // Unit irradiance: the cell's radiance times its solid angle is 1.
-                l[row * grid.cols + col] = 1.0 / grid.solid_angle(row);
-                vec![[l.clone(), l.clone(), l]]
-            }
-            Light::Sliver { azimuth_deg, width_deg } => vec![sliver(grid, *azimuth_deg, *width_deg)],
-            Light::SliverAnimation { frames, width_deg } => {
-                (0..*frames).map(|f| sliver(grid, f as f64 * 360.0 / *frames as f64, *width_deg)).collect()
-            }
-            Light::Env { path, rotation_deg } => vec![environment(&EnvMap::read(path).map_err(RelightError::Env)?, grid, *rotation_deg)],
-        })
+        Ok(self.lightings()?.iter().map(|l| l.on_grid(grid)).collect())
     }
 }
 
@@ -90,42 +92,6 @@ fn positive(v: f64, bad: &dyn Fn(&str) -> RelightError) -> Result<f64, RelightEr
     } else {
         Err(bad("WIDTH must be positive"))
     }
-}
-
-fn sliver(grid: &LatLong, azimuth_deg: f64, width_deg: f64) -> [Vec<f64>; 3] {
-    let l: Vec<f64> = (0..grid.len()).map(|i| if in_sliver(grid.phi(i % grid.cols), azimuth_deg, width_deg) { 1.0 } else { 0.0 }).collect();
-    [l.clone(), l.clone(), l]
-}
-
-/// Sub-samples per cell side when resampling an environment map.
-const SUPERSAMPLE: usize = 4;
-
-/// The map's mean radiance over each cell, weighted by solid angle (sin θ), from
-/// SUPERSAMPLE² bilinear samples; any map resolution.
-fn environment(map: &EnvMap, grid: &LatLong, rotation_deg: f64) -> [Vec<f64>; 3] {
-    let mut out = [vec![0f64; grid.len()], vec![0f64; grid.len()], vec![0f64; grid.len()]];
-    let rot = rotation_deg.to_radians();
-    for r in 0..grid.rows {
-        for c in 0..grid.cols {
-            let (mut sum, mut wsum) = ([0f64; 3], 0f64);
-            for i in 0..SUPERSAMPLE {
-                for j in 0..SUPERSAMPLE {
-                    let theta = (r as f64 + (i as f64 + 0.5) / SUPERSAMPLE as f64) * FRAC_PI_2 / grid.rows as f64;
-                    let phi = (c as f64 + (j as f64 + 0.5) / SUPERSAMPLE as f64) * TAU / grid.cols as f64;
-                    let w = theta.sin();
-                    let v = map.sample(theta, phi - rot);
-                    for k in 0..3 {
-                        sum[k] += w * v[k];
-                    }
-                    wsum += w;
-                }
-            }
-            for k in 0..3 {
-                out[k][r * grid.cols + c] = sum[k] / wsum;
-            }
-        }
-    }
-    out
 }
 
 /// The lighting's coefficients lᵢ per channel: Sᵀ (L · dω).
@@ -177,8 +143,11 @@ pub fn relight(field: &Field, light: &[Vec<f32>; 3]) -> Vec<[f32; 3]> {
 
 #[cfg(test)]
 mod tests {
+    use std::str::FromStr;
+
     use super::*;
     use crate::field::{Compressor, Rule};
+    use reflectrig_core::lighting::in_sliver;
 
     fn field_of(pixels: &[[Vec<f32>; 3]], kernel: Kernel, rule: Rule) -> Field {
         let c = Compressor::new(kernel, LatLong::RIG, rule);
@@ -197,7 +166,7 @@ mod tests {
     fn with_every_coefficient_kept_relighting_is_the_grids_inner_product() {
         let grid = LatLong::RIG;
         let r = function(&grid, |d| (3.0 * d[0]).sin().abs() * d[2] + 0.2 * d[1].max(0.0));
-        let light = Light::Sliver { azimuth_deg: 33.0, width_deg: 20.0 }.frames(&grid).unwrap().remove(0);
+        let light = LightSpec::Sliver { azimuth_deg: 33.0, width_deg: 20.0 }.frames(&grid).unwrap().remove(0);
         let want: f64 = (0..grid.len()).map(|i| f64::from(r[i]) * light[0][i] * grid.solid_angle(i / grid.cols)).sum();
         for kernel in Kernel::ALL {
             let field = field_of(&[[r.clone(), r.clone(), r.clone()]], kernel, Rule::Coeffs(grid.len()));
@@ -211,7 +180,7 @@ mod tests {
         let grid = LatLong::RIG;
         let r = function(&grid, |d| 0.3 * d[2] + (8.0 * (d[0] - 0.4)).exp().recip().min(2.0));
         let c = Compressor::new(Kernel::Cdf97, grid, Rule::Coeffs(512));
-        let light = project(Kernel::Cdf97, &grid, &Light::Sliver { azimuth_deg: 10.0, width_deg: 40.0 }.frames(&grid).unwrap()[0]);
+        let light = project(Kernel::Cdf97, &grid, &LightSpec::Sliver { azimuth_deg: 10.0, width_deg: 40.0 }.frames(&grid).unwrap()[0]);
         let mut images = Vec::new();
         for precision in [crate::field::file::Precision::F32, crate::field::file::Precision::F16] {
             // More pixels than one relighting chunk, so that chunk boundaries are crossed.
@@ -248,7 +217,7 @@ mod tests {
         let grid = LatLong::RIG;
         let highlight = function(&grid, |d| if d[0] > 0.95 { 1e6 } else { 1e-3 });
         let zeros = vec![0f32; grid.len()];
-        let light = Light::SliverAnimation { frames: 8, width_deg: 30.0 }.frames(&grid).unwrap();
+        let light = LightSpec::SliverAnimation { frames: 8, width_deg: 30.0 }.frames(&grid).unwrap();
         // The relative L2 error of the compressed pixel over all frames (its space-time
         // column), against every coefficient kept.
         let error = |field: &Field, full: &Field, kernel: Kernel, scale: f64| -> f64 {
@@ -265,7 +234,11 @@ mod tests {
             (num / den).sqrt()
         };
         for kernel in Kernel::ALL {
-            let field = field_of(&[[highlight.clone(), highlight.clone(), highlight.clone()], [zeros.clone(), zeros.clone(), zeros.clone()]], kernel, Rule::Coeffs(256));
+            let field = field_of(
+                &[[highlight.clone(), highlight.clone(), highlight.clone()], [zeros.clone(), zeros.clone(), zeros.clone()]],
+                kernel,
+                Rule::Coeffs(256),
+            );
             let full = field_of(&[[highlight.clone(), highlight.clone(), highlight.clone()]], kernel, Rule::Coeffs(grid.len()));
             let e = error(&field, &full, kernel, 1.0);
             for scale in [1e-8, 1e8] {
@@ -283,27 +256,27 @@ mod tests {
         let (w, h) = (40usize, 20usize);
         let map: Vec<[f32; 3]> = (0..w * h).map(|i| if i % w < w / 2 && i / w < h / 2 { [2.0; 3] } else { [0.0; 3] }).collect();
         let path = dir.path().join("sky.exr");
-        reflectrig_sim::output::write_exr(&path, w, h, &map).unwrap();
+        reflectrig_core::image_io::write_exr(&path, w, h, &map).unwrap();
         let grid = LatLong::RIG;
         for (rotation, lit_col) in [(0.0, 64), (180.0, 192)] {
-            let l = Light::parse(&format!("env:{}:{rotation}", path.display())).unwrap().frames(&grid).unwrap().remove(0);
+            let l = LightSpec::from_str(&format!("env:{}:{rotation}", path.display())).unwrap().frames(&grid).unwrap().remove(0);
             assert!((l[0][10 * grid.cols + lit_col] - 2.0).abs() < 1e-9, "rotation {rotation}");
             assert!(l[0][10 * grid.cols + (lit_col + 128) % 256].abs() < 1e-9, "rotation {rotation}");
             // The hemisphere's irradiance on a horizontal surface: half the sky at 2 → 2π/2·… = π.
             let e: f64 = (0..grid.len()).map(|i| l[1][i] * grid.solid_angle(i / grid.cols) * grid.direction(i / grid.cols, i % grid.cols)[2]).sum();
             assert!((e - std::f64::consts::PI).abs() < 0.05, "rotation {rotation}: {e}");
         }
-        let missing = Light::parse("env:/no/such.exr").unwrap().frames(&grid).unwrap_err().to_string();
+        let missing = LightSpec::from_str("env:/no/such.exr").unwrap().frames(&grid).unwrap_err().to_string();
         assert!(missing.contains("/no/such.exr"), "{missing}");
     }
 
     #[test]
     fn light_specs_parse_and_bad_ones_say_the_forms() {
-        assert_eq!(Light::parse("dir:30:45").unwrap(), Light::Directional { theta_deg: 30.0, phi_deg: 45.0 });
-        assert_eq!(Light::parse("sliver-anim:32:11.25").unwrap(), Light::SliverAnimation { frames: 32, width_deg: 11.25 });
-        assert_eq!(Light::parse("env:sky.exr:90").unwrap(), Light::Env { path: "sky.exr".into(), rotation_deg: 90.0 });
+        assert_eq!(LightSpec::from_str("dir:30:45").unwrap(), LightSpec::Directional { theta_deg: 30.0, phi_deg: 45.0 });
+        assert_eq!(LightSpec::from_str("sliver-anim:32:11.25").unwrap(), LightSpec::SliverAnimation { frames: 32, width_deg: 11.25 });
+        assert_eq!(LightSpec::from_str("env:sky.exr:90").unwrap(), LightSpec::Env { path: "sky.exr".into(), rotation_deg: 90.0 });
         for bad in ["sliver", "dir:100:0", "sliver:0:-1", "sliver-anim:0:10", "point:1:2", "dir:x:1"] {
-            let e = Light::parse(bad).unwrap_err().to_string();
+            let e = LightSpec::from_str(bad).unwrap_err().to_string();
             assert!(e.contains("sliver-anim:FRAMES:WIDTH"), "{bad}: {e}");
         }
     }
@@ -311,7 +284,7 @@ mod tests {
     #[test]
     fn sliver_frames_match_the_simulators_azimuths() {
         let grid = LatLong::RIG;
-        let frames = Light::SliverAnimation { frames: 32, width_deg: 11.25 }.frames(&grid).unwrap();
+        let frames = LightSpec::SliverAnimation { frames: 32, width_deg: 11.25 }.frames(&grid).unwrap();
         assert_eq!(frames.len(), 32);
         for (f, l) in frames.iter().enumerate() {
             // 11.25° is 8 columns of 1.40625°, centred on f · 11.25°.

@@ -11,7 +11,7 @@ use std::time::Duration;
 use serde::Deserialize;
 
 use super::config_error::{ConfigError, Invalid, SourceMap};
-use crate::sphere::direction_from_az_el;
+use reflectrig_core::sphere::direction_from_az_el;
 
 /// The protocol the turntable's controller speaks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -158,13 +158,7 @@ mod raw {
 
     impl Default for Capture {
         fn default() -> Self {
-            Capture {
-                bracketing: Bracketing::Full,
-                keep_raw: false,
-                retries: 3,
-                queue_depth: 4,
-                ambient_limit: 0.01,
-            }
+            Capture { bracketing: Bracketing::Full, keep_raw: false, retries: 3, queue_depth: 4, ambient_limit: 0.01 }
         }
     }
 
@@ -203,6 +197,7 @@ pub struct RigConfig {
     pub capture: Capture,
     pub processing: Option<Processing>,
     /// The simulated world, for rigs that have one (and dry runs of those that do not).
+    #[cfg(feature = "simulated-rig")]
     pub simulator: Option<reflectrig_sim::config::SimConfig>,
 }
 
@@ -280,8 +275,8 @@ pub struct Capture {
 
 #[derive(Debug, Clone)]
 pub struct Processing {
-    pub method: String,
-    pub basis: String,
+    pub method: crate::recon::Method,
+    pub basis: crate::wavelet::Kernel,
     pub selection: crate::field::Rule,
 }
 
@@ -291,8 +286,7 @@ const DUPLICATE_DEG: f64 = 0.01;
 impl RigConfig {
     /// Reads and validates a rig config file.
     pub fn load(path: &Path) -> Result<RigConfig, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ConfigError::Read { file: path.to_path_buf(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { file: path.to_path_buf(), source })?;
         RigConfig::parse(path, &text)
     }
 
@@ -302,18 +296,28 @@ impl RigConfig {
         let raw: raw::File = toml::from_str(text).map_err(|e| map.from_serde(&e))?;
         // The controller's sections first, so that their errors speak the controller's terms;
         // then the world's, in its own types.
+        #[allow(unused_mut)]
         let mut config = validate(path, raw).map_err(|e| map.locate(e))?;
-        config.simulator = reflectrig_sim::config::SimConfig::parse(text).map_err(|e| match e {
-            reflectrig_sim::config::SimConfigError::Toml(e) => map.from_serde(&e),
-            reflectrig_sim::config::SimConfigError::Invalid { key, found, expected } => {
-                map.locate(Invalid::new(&key, found, expected))
+        #[cfg(feature = "simulated-rig")]
+        {
+            config.simulator = reflectrig_sim::config::SimConfig::parse(text).map_err(|e| match e {
+                reflectrig_sim::config::SimConfigError::Toml(e) => map.from_serde(&e),
+                reflectrig_sim::config::SimConfigError::Invalid { key, found, expected } => map.locate(Invalid::new(&key, found, expected)),
+            })?;
+            if config.camera.backend == CameraBackend::Simulated && config.simulator.is_none() {
+                return Err(map.locate(Invalid::new(
+                    "camera.backend",
+                    "\"simulated\"",
+                    "a [simulator] section to go with the simulated camera (see rig-configs/sim.toml)",
+                )));
             }
-        })?;
-        if config.camera.backend == CameraBackend::Simulated && config.simulator.is_none() {
+        }
+        #[cfg(not(feature = "simulated-rig"))]
+        if config.camera.backend == CameraBackend::Simulated {
             return Err(map.locate(Invalid::new(
                 "camera.backend",
                 "\"simulated\"",
-                "a [simulator] section to go with the simulated camera (see rig-configs/sim.toml)",
+                "a real camera: this reflectrig was built without the simulated rig (the `simulated-rig` feature)",
             )));
         }
         Ok(config)
@@ -322,6 +326,19 @@ impl RigConfig {
     /// Whether the camera is the simulator's.
     pub fn is_simulated(&self) -> bool {
         self.camera.backend == CameraBackend::Simulated
+    }
+
+    /// The image size the simulated world renders, when the rig has one; a real camera's
+    /// is known only from its first frame.
+    pub fn simulated_image_size(&self) -> Option<(usize, usize)> {
+        #[cfg(feature = "simulated-rig")]
+        {
+            self.simulator.as_ref().map(|s| (s.width as usize, s.height as usize))
+        }
+        #[cfg(not(feature = "simulated-rig"))]
+        {
+            None
+        }
     }
 }
 
@@ -377,6 +394,7 @@ fn validate(path: &Path, raw: raw::File) -> Result<RigConfig, Invalid> {
         camera,
         capture,
         processing,
+        #[cfg(feature = "simulated-rig")]
         simulator: None,
     };
     check_distinct_directions(&config)?;
@@ -391,36 +409,19 @@ fn validate_rig(raw: raw::Rig) -> Result<Rig, Invalid> {
         return Err(Invalid::new("rig.turntable_steps", raw.turntable_steps, "from 1 to 720 steps"));
     }
     if raw.lights < 2 || raw.lights % 2 != 0 || raw.lights > 512 {
-        return Err(Invalid::new(
-            "rig.lights",
-            raw.lights,
-            "an even number of lights from 2 to 512 (the brace is a semicircle, half on each side)",
-        ));
+        return Err(Invalid::new("rig.lights", raw.lights, "an even number of lights from 2 to 512 (the brace is a semicircle, half on each side)"));
     }
     if raw.sweep_deg != 180.0 {
-        return Err(Invalid::new(
-            "rig.sweep_deg",
-            raw.sweep_deg,
-            "180: a two-sided brace covers every azimuth once when the table turns 180°",
-        ));
+        return Err(Invalid::new("rig.sweep_deg", raw.sweep_deg, "180: a two-sided brace covers every azimuth once when the table turns 180°"));
     }
-    Ok(Rig {
-        name: raw.name,
-        turntable_steps: raw.turntable_steps,
-        sweep_deg: raw.sweep_deg,
-        lights: raw.lights,
-    })
+    Ok(Rig { name: raw.name, turntable_steps: raw.turntable_steps, sweep_deg: raw.sweep_deg, lights: raw.lights })
 }
 
 fn validate_turntable(raw: raw::Turntable, rig: &Rig) -> Result<Turntable, Invalid> {
     let step = rig.sweep_deg / f64::from(rig.turntable_steps);
     if let Some(check) = raw.degrees_per_step {
         if check.is_nan() || (check - step).abs() > 1e-9 {
-            return Err(Invalid::new(
-                "turntable.degrees_per_step",
-                check,
-                format!("{step} (rig.sweep_deg / rig.turntable_steps), or leave it out"),
-            ));
+            return Err(Invalid::new("turntable.degrees_per_step", check, format!("{step} (rig.sweep_deg / rig.turntable_steps), or leave it out")));
         }
     }
     Ok(Turntable {
@@ -430,16 +431,8 @@ fn validate_turntable(raw: raw::Turntable, rig: &Rig) -> Result<Turntable, Inval
         startup: raw.startup,
         reply_timeout: seconds("turntable.reply_timeout_s", raw.reply_timeout_s, "a timeout in seconds")?,
         move_timeout: seconds("turntable.move_timeout_s", raw.move_timeout_s, "a timeout in seconds")?,
-        max_rate_deg_per_s: finite_positive(
-            "turntable.max_rate_deg_per_min",
-            raw.max_rate_deg_per_min,
-            "a rate in degrees per minute",
-        )? / 60.0,
-        acceleration_deg_per_s2: finite_positive(
-            "turntable.acceleration_deg_per_s2",
-            raw.acceleration_deg_per_s2,
-            "an acceleration in degrees per second²",
-        )?,
+        max_rate_deg_per_s: finite_positive("turntable.max_rate_deg_per_min", raw.max_rate_deg_per_min, "a rate in degrees per minute")? / 60.0,
+        acceleration_deg_per_s2: finite_positive("turntable.acceleration_deg_per_s2", raw.acceleration_deg_per_s2, "an acceleration in degrees per second²")?,
     })
 }
 
@@ -455,13 +448,8 @@ fn validate_brace(raw: raw::Brace, rig: &Rig) -> Result<Brace, Invalid> {
     if !(1..=255).contains(&raw.level) {
         return Err(Invalid::new("brace.level", raw.level, "a light level from 1 to 255"));
     }
-    let mut lights: Vec<Light> = (0..rig.lights)
-        .map(|i| Light {
-            world_direction: nominal_light_direction(i, rig.lights),
-            irradiance,
-            calibration_entry: None,
-        })
-        .collect();
+    let mut lights: Vec<Light> =
+        (0..rig.lights).map(|i| Light { world_direction: nominal_light_direction(i, rig.lights), irradiance, calibration_entry: None }).collect();
     let mut seen = vec![false; lights.len()];
     for (n, cal) in raw.light.iter().enumerate() {
         let key = |k: &str| format!("brace.light[{n}].{k}");
@@ -485,11 +473,7 @@ fn validate_brace(raw: raw::Brace, rig: &Rig) -> Result<Brace, Invalid> {
                 return Err(Invalid::new(&key("azimuth_deg"), az, "a finite azimuth in degrees"));
             }
             if !(el.is_finite() && el > 0.0 && el <= 90.0) {
-                return Err(Invalid::new(
-                    &key("elevation_deg"),
-                    el,
-                    "an elevation above the horizon, in (0, 90] degrees",
-                ));
+                return Err(Invalid::new(&key("elevation_deg"), el, "an elevation above the horizon, in (0, 90] degrees"));
             }
             light.world_direction = direction_from_az_el(az.to_radians(), el.to_radians());
             light.calibration_entry = Some(n);
@@ -530,28 +514,16 @@ fn validate_camera(raw: raw::Camera) -> Result<Camera, Invalid> {
         return Err(Invalid::new("camera.saturation_level", raw.saturation_level, "a 16-bit level, at most 65535"));
     }
     if raw.saturation_level <= raw.black_level {
-        return Err(Invalid::new(
-            "camera.saturation_level",
-            raw.saturation_level,
-            format!("a level above camera.black_level ({})", raw.black_level),
-        ));
+        return Err(Invalid::new("camera.saturation_level", raw.saturation_level, format!("a level above camera.black_level ({})", raw.black_level)));
     }
     if !(raw.elevation_deg.is_finite() && raw.elevation_deg > 0.0 && raw.elevation_deg <= 90.0) {
-        return Err(Invalid::new(
-            "camera.elevation_deg",
-            raw.elevation_deg,
-            "an elevation above the horizon, in (0, 90] degrees",
-        ));
+        return Err(Invalid::new("camera.elevation_deg", raw.elevation_deg, "an elevation above the horizon, in (0, 90] degrees"));
     }
     if !raw.azimuth_deg.is_finite() {
         return Err(Invalid::new("camera.azimuth_deg", raw.azimuth_deg, "a finite azimuth in degrees"));
     }
     if !(raw.blocked_radius_deg.is_finite() && (0.0..45.0).contains(&raw.blocked_radius_deg)) {
-        return Err(Invalid::new(
-            "camera.blocked_radius_deg",
-            raw.blocked_radius_deg,
-            "an angular radius in [0, 45) degrees",
-        ));
+        return Err(Invalid::new("camera.blocked_radius_deg", raw.blocked_radius_deg, "an angular radius in [0, 45) degrees"));
     }
     if raw.command.trim().is_empty() {
         return Err(Invalid::new("camera.command", "an empty string", "the gphoto2 program to run"));
@@ -578,11 +550,7 @@ fn validate_capture(raw: raw::Capture) -> Result<Capture, Invalid> {
         return Err(Invalid::new("capture.queue_depth", raw.queue_depth, "a queue of 1 to 256 brackets"));
     }
     if !(raw.ambient_limit.is_finite() && raw.ambient_limit > 0.0 && raw.ambient_limit < 1.0) {
-        return Err(Invalid::new(
-            "capture.ambient_limit",
-            raw.ambient_limit,
-            "a fraction of the sensor's range, in (0, 1)",
-        ));
+        return Err(Invalid::new("capture.ambient_limit", raw.ambient_limit, "a fraction of the sensor's range, in (0, 1)"));
     }
     Ok(Capture {
         bracketing: raw.bracketing,
@@ -594,15 +562,15 @@ fn validate_capture(raw: raw::Capture) -> Result<Capture, Invalid> {
 }
 
 fn validate_processing(raw: raw::Processing) -> Result<Processing, Invalid> {
-    if crate::recon::parse(&raw.method).is_err() {
+    let Ok(method) = raw.method.parse::<crate::recon::Method>() else {
         let names = crate::recon::METHOD_NAMES.join(", ");
         return Err(Invalid::new("processing.method", format!("{:?}", raw.method), format!("one of {names}")));
-    }
-    if !crate::wavelet::Kernel::ALL.iter().any(|k| k.name() == raw.basis) {
+    };
+    let Ok(basis) = raw.basis.parse::<crate::wavelet::Kernel>() else {
         let names: Vec<&str> = crate::wavelet::Kernel::ALL.iter().map(|k| k.name()).collect();
         return Err(Invalid::new("processing.basis", format!("{:?}", raw.basis), format!("one of {}", names.join(", "))));
-    }
-    let cells = crate::sphere::LatLong::RIG.len();
+    };
+    let cells = reflectrig_core::sphere::LatLong::RIG.len();
     let selection = crate::field::Rule::from_options(raw.coeffs.map(|k| k as usize), raw.threshold, cells).map_err(|e| {
         use crate::field::RuleError;
         match e {
@@ -612,7 +580,7 @@ fn validate_processing(raw: raw::Processing) -> Result<Processing, Invalid> {
             RuleError::Neither => Invalid::new("processing", "neither coeffs nor threshold", "coeffs = K or threshold = T"),
         }
     })?;
-    Ok(Processing { method: raw.method, basis: raw.basis, selection })
+    Ok(Processing { method, basis, selection })
 }
 
 /// Rejects a rig whose calibration puts two samples in the same direction: the

@@ -92,34 +92,16 @@ pub enum ConfigError {
     Syntax { at: Location, message: String },
     /// A key that a rig config does not have (usually a misspelling).
     #[error("{at}: {key}: unknown key{}", closest.as_ref().map(|c| format!("; did you mean `{c}`?")).unwrap_or_else(|| format!("; expected one of {}", expected.join(", "))))]
-    UnknownKey {
-        at: Location,
-        key: KeyPath,
-        closest: Option<String>,
-        expected: Vec<String>,
-    },
+    UnknownKey { at: Location, key: KeyPath, closest: Option<String>, expected: Vec<String> },
     /// A key that must be there is not.
     #[error("{at}: {key}: missing; add it ({expected})")]
-    MissingKey {
-        at: Location,
-        key: KeyPath,
-        expected: String,
-    },
+    MissingKey { at: Location, key: KeyPath, expected: String },
     /// A value of the wrong kind (a string where a number belongs, an unknown protocol name).
     #[error("{at}: {key}: {message}")]
-    WrongType {
-        at: Location,
-        key: KeyPath,
-        message: String,
-    },
+    WrongType { at: Location, key: KeyPath, message: String },
     /// A value that parses but would break the rig or the maths.
     #[error("{at}: {key}: found {found}, expected {expected}")]
-    Invalid {
-        at: Location,
-        key: KeyPath,
-        found: String,
-        expected: String,
-    },
+    Invalid { at: Location, key: KeyPath, found: String, expected: String },
 }
 
 impl ConfigError {
@@ -146,11 +128,7 @@ pub struct Invalid {
 
 impl Invalid {
     pub fn new(key: &str, found: impl fmt::Display, expected: impl Into<String>) -> Invalid {
-        Invalid {
-            key: KeyPath::parse(key),
-            found: found.to_string(),
-            expected: expected.into(),
-        }
+        Invalid { key: KeyPath::parse(key), found: found.to_string(), expected: expected.into() }
     }
 }
 
@@ -172,10 +150,7 @@ impl<'a> SourceMap<'a> {
             Err(e) => {
                 let offset = e.span().map(|s| s.start).unwrap_or(0);
                 let map = SourceMap { file, text, root: None };
-                Err(ConfigError::Syntax {
-                    at: map.location_of_offset(offset),
-                    message: e.message().trim().to_string(),
-                })
+                Err(ConfigError::Syntax { at: map.location_of_offset(offset), message: e.message().trim().to_string() })
             }
         }
     }
@@ -232,12 +207,7 @@ impl<'a> SourceMap<'a> {
 
     /// Calls `visit(path, key span, value span, is table)` for every value in the file.
     fn walk(&self, visit: Visit<'_>) {
-        fn value(
-            v: &toml::Spanned<DeValue>,
-            key_span: Range<usize>,
-            path: &mut KeyPath,
-            visit: Visit<'_>,
-        ) {
+        fn value(v: &toml::Spanned<DeValue>, key_span: Range<usize>, path: &mut KeyPath, visit: Visit<'_>) {
             visit(path, key_span, v.span(), matches!(v.get_ref(), DeValue::Table(_)));
             match v.get_ref() {
                 DeValue::Table(t) => table(t, path, visit),
@@ -251,11 +221,7 @@ impl<'a> SourceMap<'a> {
                 _ => {}
             }
         }
-        fn table(
-            t: &DeTable,
-            path: &mut KeyPath,
-            visit: Visit<'_>,
-        ) {
+        fn table(t: &DeTable, path: &mut KeyPath, visit: Visit<'_>) {
             for (k, v) in t.iter() {
                 path.0.push(KeySegment::Key(k.get_ref().to_string()));
                 value(v, k.span(), path, visit);
@@ -271,12 +237,7 @@ impl<'a> SourceMap<'a> {
     pub fn locate(&self, invalid: Invalid) -> ConfigError {
         let span = self.span_of(&invalid.key);
         let found = self.text_of(&invalid.key).map(str::to_string).unwrap_or(invalid.found);
-        ConfigError::Invalid {
-            at: self.location_of_offset(span.start),
-            key: invalid.key,
-            found,
-            expected: invalid.expected,
-        }
+        ConfigError::Invalid { at: self.location_of_offset(span.start), key: invalid.key, found, expected: invalid.expected }
     }
 
     /// Turns a serde error from `toml` into the matching variant, with its place and key.
@@ -287,30 +248,16 @@ impl<'a> SourceMap<'a> {
         let path = self.path_at(&span);
         if let Some(rest) = message.strip_prefix("unknown field `") {
             let (key, tail) = rest.split_once('`').unwrap_or((rest, ""));
-            let expected: Vec<String> = tail
-                .split('`')
-                .skip(1)
-                .step_by(2)
-                .map(str::to_string)
-                .collect();
+            let expected: Vec<String> = tail.split('`').skip(1).step_by(2).map(str::to_string).collect();
             let mut key_path = path;
             if key_path.0.last() != Some(&KeySegment::Key(key.to_string())) {
                 key_path.0.push(KeySegment::Key(key.to_string()));
             }
-            return ConfigError::UnknownKey {
-                at,
-                key: key_path,
-                closest: closest_key(key, &expected),
-                expected,
-            };
+            return ConfigError::UnknownKey { at, key: key_path, closest: closest_key(key, &expected), expected };
         }
         if let Some(rest) = message.strip_prefix("missing field `") {
             let key = rest.split('`').next().unwrap_or(rest);
-            return ConfigError::MissingKey {
-                at,
-                key: path.child(key),
-                expected: "see rig-configs/lightstage.toml for every key with its meaning".into(),
-            };
+            return ConfigError::MissingKey { at, key: path.child(key), expected: "see rig-configs/lightstage.toml for every key with its meaning".into() };
         }
         ConfigError::WrongType { at, key: path, message }
     }

@@ -8,7 +8,7 @@
 use sha2::{Digest, Sha256};
 
 use super::config::{nominal_light_direction, RigConfig};
-use crate::sphere::rotate_z;
+use reflectrig_core::sphere::rotate_z;
 
 /// One planned sample: a turntable step and a brace light.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -77,12 +77,7 @@ impl DirectionSet {
     }
 
     pub fn sample(&self, index: usize) -> Sample {
-        Sample {
-            index,
-            step: (index / self.lights as usize) as u32,
-            light: (index % self.lights as usize) as u32,
-            direction: self.directions[index],
-        }
+        Sample { index, step: (index / self.lights as usize) as u32, light: (index % self.lights as usize) as u32, direction: self.directions[index] }
     }
 
     pub fn samples(&self) -> impl Iterator<Item = Sample> + '_ {
@@ -129,9 +124,7 @@ impl DirectionSet {
     /// The regular subset: every other azimuth and every other elevation, in sample order
     /// (320 of the standard rig's 1280).
     pub fn regular_subset(&self) -> Vec<usize> {
-        (0..self.len())
-            .filter(|&n| self.azimuth_index(n) % 2 == 0 && self.elevation_index(n) % 2 == 0)
-            .collect()
+        (0..self.len()).filter(|&n| self.azimuth_index(n) % 2 == 0 && self.elevation_index(n) % 2 == 0).collect()
     }
 
     /// Whether every direction sits exactly on the nominal grid (no light calibrated),
@@ -171,7 +164,7 @@ pub fn hash_directions(directions: &[[f64; 3]]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sphere::{angle_between, theta_phi};
+    use reflectrig_core::sphere::{angle_between, theta_phi};
     use std::collections::BTreeSet;
 
     fn rig() -> DirectionSet {
@@ -184,7 +177,7 @@ mod tests {
         assert_eq!(set.len(), 1280);
         for (a, d) in set.directions().iter().enumerate() {
             assert!(d[2] > 0.0, "sample {a} below the horizon");
-            assert!((crate::sphere::dot(*d, *d) - 1.0).abs() < 1e-12);
+            assert!((reflectrig_core::sphere::dot(*d, *d) - 1.0).abs() < 1e-12);
             for b in a + 1..set.len() {
                 assert!(angle_between(*d, set.directions()[b]) > 1e-3, "{a} and {b} coincide");
             }

@@ -17,11 +17,7 @@ pub fn move_time(distance_deg: f64, rate_deg_per_s: f64, accel_deg_per_s2: f64) 
     }
     // Distance to reach full rate and stop again.
     let ramp = rate_deg_per_s * rate_deg_per_s / accel_deg_per_s2;
-    let seconds = if d >= ramp {
-        d / rate_deg_per_s + rate_deg_per_s / accel_deg_per_s2
-    } else {
-        2.0 * (d / accel_deg_per_s2).sqrt()
-    };
+    let seconds = if d >= ramp { d / rate_deg_per_s + rate_deg_per_s / accel_deg_per_s2 } else { 2.0 * (d / accel_deg_per_s2).sqrt() };
     Duration::from_secs_f64(seconds)
 }
 
@@ -72,6 +68,20 @@ pub fn hardware_time(config: &RigConfig) -> HardwareTime {
         Duration::ZERO
     };
     HardwareTime { moves, settles: settle * samples, exposures: bracket * brackets, readouts: readout * frames, overlapped }
+}
+
+/// `1 h 02 min`, `3 min 05 s`, `12.5 s`.
+pub fn human_duration(d: Duration) -> String {
+    let s = d.as_secs_f64();
+    if s >= 3600.0 {
+        let m = (s / 60.0).round() as u64;
+        format!("{} h {:02} min", m / 60, m % 60)
+    } else if s >= 60.0 {
+        let r = s.round() as u64;
+        format!("{} min {:02} s", r / 60, r % 60)
+    } else {
+        format!("{s:.1} s")
+    }
 }
 
 #[cfg(test)]

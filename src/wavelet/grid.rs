@@ -8,7 +8,7 @@
 //! projects the lighting with it, so that Σ rᵢ lᵢ is the grid's inner product exactly.
 
 use super::{forward_bands, inverse_bands, inverse_transposed_bands, Boundary, Kernel};
-use crate::sphere::LatLong;
+use reflectrig_core::sphere::LatLong;
 
 /// The band sizes (rows, cols) before each level, finest first.
 fn levels(grid: &LatLong) -> Vec<(usize, usize)> {

@@ -38,6 +38,24 @@ const GAMMA: f64 = 0.882_911_075_530_934;
 const DELTA: f64 = 0.443_506_852_043_971;
 const K97: f64 = 1.230_174_104_914_001;
 
+impl std::str::FromStr for Kernel {
+    type Err = String;
+
+    /// A kernel by its name (`haar`, `legall53`, `cdf97`).
+    fn from_str(s: &str) -> Result<Kernel, String> {
+        Kernel::ALL.into_iter().find(|k| k.name() == s).ok_or_else(|| {
+            let names: Vec<&str> = Kernel::ALL.iter().map(|k| k.name()).collect();
+            format!("`{s}`: the bases are {}", names.join(", "))
+        })
+    }
+}
+
+impl std::fmt::Display for Kernel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 impl Kernel {
     pub const ALL: [Kernel; 3] = [Kernel::Haar, Kernel::LeGall53, Kernel::Cdf97];
 

@@ -4,13 +4,12 @@
 
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use super::dataset::DatasetError;
-use super::kill_point;
+use super::fault_injection;
+use super::DatasetError;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Entry {
@@ -38,7 +37,7 @@ impl Journal {
     /// Opens (or creates) the journal and returns what it holds, by sample index; the last
     /// entry for an index wins.
     pub fn open(dir: &Path) -> Result<(Journal, BTreeMap<usize, Entry>), DatasetError> {
-        let path = dir.join(super::dataset::JOURNAL);
+        let path = dir.join(super::JOURNAL);
         let read_err = |source| DatasetError::Read { path: path.clone(), source };
         let write_err = |source| DatasetError::Write { path: path.clone(), source };
         let text = match std::fs::read(&path) {
@@ -71,11 +70,8 @@ impl Journal {
     pub fn append(&mut self, entry: &Entry) -> Result<(), DatasetError> {
         let mut line = serde_json::to_vec(entry).map_err(|e| DatasetError::Write { path: self.path.clone(), source: std::io::Error::other(e) })?;
         line.push(b'\n');
-        let half = line.len() / 2;
         let result = (|| {
-            self.file.write_all(&line[..half])?;
-            kill_point::reached(kill_point::Kind::JournalAppend);
-            self.file.write_all(&line[half..])?;
+            fault_injection::write_all(&mut self.file, &line, fault_injection::Kind::JournalAppend)?;
             self.file.sync_data()
         })();
         result.map_err(|source| DatasetError::Write { path: self.path.clone(), source })

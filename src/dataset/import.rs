@@ -10,9 +10,8 @@ use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
-use super::dataset::{self, sample_file, Manifest, PlannedSample};
-use super::hdr::Merged;
 use super::read::read_sample;
+use super::{self as dataset, sample_file, Manifest, Merged, PlannedSample};
 
 /// What the imported dataset's manifest records as its source, in `data`.
 pub const IMPORTED_FROM: &str = "imported_from";
@@ -97,10 +96,8 @@ pub fn import(lp: &Path, out: &Path) -> Result<usize, ImportError> {
     let text = std::fs::read_to_string(lp).map_err(|source| ImportError::Read { path: lp.to_path_buf(), source })?;
     let lights = parse_lp(lp, &text)?;
     // Read (and check) every image before writing anything.
-    let images: Vec<Merged> = lights
-        .par_iter()
-        .map(|l| read_image(&l.file).map_err(|message| ImportError::Image { path: l.file.clone(), message }))
-        .collect::<Result<_, _>>()?;
+    let images: Vec<Merged> =
+        lights.par_iter().map(|l| read_image(&l.file).map_err(|message| ImportError::Image { path: l.file.clone(), message })).collect::<Result<_, _>>()?;
     let (width, height) = (images[0].width, images[0].height);
     if let Some((l, m)) = lights.iter().zip(&images).find(|(_, m)| (m.width, m.height) != (width, height)) {
         return Err(ImportError::Image { path: l.file.clone(), message: format!("{}×{}, the first image is {width}×{height}", m.width, m.height) });
@@ -112,15 +109,7 @@ pub fn import(lp: &Path, out: &Path) -> Result<usize, ImportError> {
     let sample: Vec<PlannedSample> = lights
         .iter()
         .enumerate()
-        .map(|(i, l)| PlannedSample {
-            index: i,
-            step: 0,
-            light: i as u32,
-            table_deg: 0.0,
-            direction: l.direction,
-            irradiance: 1.0,
-            file: sample_file(i),
-        })
+        .map(|(i, l)| PlannedSample { index: i, step: 0, light: i as u32, table_deg: 0.0, direction: l.direction, irradiance: 1.0, file: sample_file(i) })
         .collect();
     let manifest = Manifest::imported(data, width, height, sample);
     dataset::create(out)?;

@@ -26,9 +26,7 @@ mod tests {
 
     fn hemisphere() -> impl Iterator<Item = [f64; 3]> {
         // Pole and horizon included: theta from 0 to π/2 inclusive.
-        (0..=90).flat_map(|t| {
-            (0..73).map(move |p| direction_from_theta_phi(t as f64 / 90.0 * FRAC_PI_2, p as f64 / 73.0 * TAU))
-        })
+        (0..=90).flat_map(|t| (0..73).map(move |p| direction_from_theta_phi(t as f64 / 90.0 * FRAC_PI_2, p as f64 / 73.0 * TAU)))
     }
 
     #[test]

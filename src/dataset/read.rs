@@ -5,14 +5,18 @@ use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
-use super::dataset::{Manifest, CLASSES};
+use super::{Manifest, CLASSES};
 use crate::recon::tile::SampleStack;
+
+/// Image pixels per tile: the unit in which processing reads the samples and a field
+/// file stores its pixels.
+pub const TILE_PIXELS: usize = 1024;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReadError {
     /// The folder is not a dataset, or its manifest is unreadable.
     #[error(transparent)]
-    Dataset(#[from] super::dataset::DatasetError),
+    Dataset(#[from] super::DatasetError),
     /// Samples of the plan are not on disk: the capture did not finish.
     #[error("{}: {missing} of {planned} samples are missing (first: {first}); finish the capture with `reflectrig capture --resume {}`", dir.display(), dir.display())]
     Incomplete { dir: PathBuf, missing: usize, planned: usize, first: String },
@@ -101,10 +105,7 @@ impl Captured {
         let classes = if path.is_file() {
             let img = image::open(&path).map_err(|e| ReadError::Classes { path: path.clone(), message: e.to_string() })?.to_luma8();
             if (img.width() as usize, img.height() as usize) != (width, height) {
-                return Err(ReadError::Classes {
-                    path,
-                    message: format!("{}×{} does not match the samples' {width}×{height}", img.width(), img.height()),
-                });
+                return Err(ReadError::Classes { path, message: format!("{}×{} does not match the samples' {width}×{height}", img.width(), img.height()) });
             }
             Some(img.into_raw())
         } else {
@@ -195,7 +196,10 @@ impl TileStore {
             return Ok(SampleStack { directions: self.directions.clone(), pixels: 0, values: Vec::new(), valid: Vec::new() });
         }
         let mut bytes = vec![0u8; n * len * STORED];
-        self.file.as_file().read_exact_at(&mut bytes, self.offset(t)).map_err(|e| ReadError::Sample { path: self.file.path().to_path_buf(), message: e.to_string() })?;
+        self.file
+            .as_file()
+            .read_exact_at(&mut bytes, self.offset(t))
+            .map_err(|e| ReadError::Sample { path: self.file.path().to_path_buf(), message: e.to_string() })?;
         let mut values = Vec::with_capacity(n * len * 3);
         let mut valid = Vec::with_capacity(n * len);
         for block in bytes.chunks_exact(len * STORED) {
@@ -225,7 +229,10 @@ impl Captured {
             let path = self.dir.join(&planned.file);
             let img = read_sample(&path).map_err(|message| ReadError::Sample { path: path.clone(), message })?;
             if (img.width, img.height) != (self.width, self.height) {
-                return Err(ReadError::Sample { path, message: format!("{}×{}, the dataset's samples are {}×{}", img.width, img.height, self.width, self.height) });
+                return Err(ReadError::Sample {
+                    path,
+                    message: format!("{}×{}, the dataset's samples are {}×{}", img.width, img.height, self.width, self.height),
+                });
             }
             for t in 0..tiles {
                 let px = store.pixels(t);

@@ -1,5 +1,8 @@
-//! The dataset on disk (DESIGN.md, dataset): `manifest.toml` written first, sample EXRs
-//! written crash-safe, and what resume needs to trust them.
+//! The dataset on disk (DESIGN.md, dataset): `manifest.toml` written first (the config
+//! snapshot and the `plan`), sample EXRs written crash-safe, the `journal` of what is
+//! safely written, and what resume needs to trust them; `read` gives the samples back to
+//! processing, `import` makes a dataset of another rig's images. Capture writes it,
+//! processing reads it; nothing here knows of either.
 //!
 //! A file is written to a temporary name, fsync'd, renamed and its directory fsync'd, so
 //! a crash leaves either the old file or the new one, never half of one. A sample file
@@ -8,15 +11,18 @@
 
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::hdr::Merged;
-use super::kill_point;
 use crate::rig::{DirectionSet, RigConfig};
+
+pub mod fault_injection;
+pub mod import;
+pub mod journal;
+pub mod plan;
+pub mod read;
 
 pub const MANIFEST: &str = "manifest.toml";
 pub const JOURNAL: &str = "journal.jsonl";
@@ -24,6 +30,22 @@ pub const SAMPLES: &str = "samples";
 pub const CLASSES: &str = "classes.png";
 const FORMAT: &str = "reflectrig-dataset";
 const VERSION: u32 = 1;
+
+/// A merged sample: RGB interleaved f32, and a per-pixel mask of channels clipped in every
+/// exposure (bit 0 red, bit 1 green, bit 2 blue).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Merged {
+    pub width: usize,
+    pub height: usize,
+    pub rgb: Vec<f32>,
+    pub clipped: Vec<u8>,
+}
+
+impl Merged {
+    pub fn clipped_pixels(&self) -> usize {
+        self.clipped.iter().filter(|&&m| m != 0).count()
+    }
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
@@ -101,6 +123,7 @@ pub fn fingerprint(config: &RigConfig) -> BTreeMap<String, String> {
     f.insert("camera.saturation_level".into(), cam.saturation_level.to_string());
     f.insert("camera.gain".into(), format!("{}", cam.gain));
     f.insert("capture.bracketing".into(), format!("{:?}", config.capture.bracketing));
+    #[cfg(feature = "simulated-rig")]
     if let Some(sim) = &config.simulator {
         // Everything of the world but how fast it runs and what goes wrong on the way.
         let mut world = sim.clone();
@@ -120,7 +143,7 @@ impl Manifest {
     pub fn plan(config: &RigConfig, config_toml: &str, width: usize, height: usize) -> Manifest {
         let set = DirectionSet::from_config(config);
         let level = f64::from(config.brace.level) / 255.0;
-        let sample = super::plan::order(&set)
+        let sample = plan::order(&set)
             .into_iter()
             .map(|n| {
                 let s = set.sample(n);
@@ -226,13 +249,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
     let tmp = dir.join(format!(".{name}.tmp"));
     let result = (|| {
         let mut f = OpenOptions::new().write(true).create(true).truncate(true).open(&tmp)?;
-        let half = bytes.len() / 2;
-        f.write_all(&bytes[..half])?;
-        kill_point::reached(kill_point::Kind::FileWrite);
-        if let Some(e) = kill_point::disk_full() {
-            return Err(e);
-        }
-        f.write_all(&bytes[half..])?;
+        fault_injection::write_all(&mut f, bytes, fault_injection::Kind::FileWrite)?;
         f.sync_all()?;
         std::fs::rename(&tmp, path)
     })();
@@ -256,15 +273,10 @@ pub fn encode_sample(merged: &Merged, planned: &PlannedSample, exposures_s: &[f6
     use exr::meta::attribute::{AttributeValue, Text};
     use exr::prelude::*;
     let (w, h) = (merged.width, merged.height);
-    let channels = SpecificChannels::build()
-        .with_channel("R")
-        .with_channel("G")
-        .with_channel("B")
-        .with_channel("clipped")
-        .with_pixel_fn(|pos: Vec2<usize>| {
-            let p = pos.y() * w + pos.x();
-            (merged.rgb[3 * p], merged.rgb[3 * p + 1], merged.rgb[3 * p + 2], u32::from(merged.clipped[p]))
-        });
+    let channels = SpecificChannels::build().with_channel("R").with_channel("G").with_channel("B").with_channel("clipped").with_pixel_fn(|pos: Vec2<usize>| {
+        let p = pos.y() * w + pos.x();
+        (merged.rgb[3 * p], merged.rgb[3 * p + 1], merged.rgb[3 * p + 2], u32::from(merged.clipped[p]))
+    });
     // One attribute, not several: exr keeps custom attributes in a HashMap, whose order
     // (and so the file's bytes) would change from run to run.
     let mut attributes = LayerAttributes::named("sample");

@@ -1,0 +1,123 @@
+//! Linear image files: f32 RGB EXRs (read and written), 8-bit sRGB previews and 8-bit
+//! grey masks as PNG. EXR half would clip radiance at 65504, so every EXR here is f32.
+
+use std::path::{Path, PathBuf};
+
+/// Why an image could not be read or written.
+#[derive(Debug, thiserror::Error)]
+pub enum ImageError {
+    /// The pixels given do not fill the stated size.
+    #[error("{}: an image of {pixels} pixels is not {width} × {height}", path.display())]
+    Size { path: PathBuf, pixels: usize, width: usize, height: usize },
+    /// The file could not be read or decoded.
+    #[error("{}: {why}", path.display())]
+    Read { path: PathBuf, why: String },
+    /// The file could not be encoded or written.
+    #[error("cannot write {}: {why}", path.display())]
+    Write { path: PathBuf, why: String },
+}
+
+fn check_size(path: &Path, pixels: usize, width: usize, height: usize) -> Result<(), ImageError> {
+    if pixels != width * height {
+        return Err(ImageError::Size { path: path.to_path_buf(), pixels, width, height });
+    }
+    Ok(())
+}
+
+/// Writes a linear RGB image as a 32-bit float EXR.
+pub fn write_exr(path: &Path, width: usize, height: usize, image: &[[f32; 3]]) -> Result<(), ImageError> {
+    check_size(path, image.len(), width, height)?;
+    exr::prelude::write_rgb_file(path, width, height, |x, y| {
+        let p = image[y * width + x];
+        (p[0], p[1], p[2])
+    })
+    .map_err(|e| ImageError::Write { path: path.to_path_buf(), why: e.to_string() })
+}
+
+/// Reads the first RGB(A) layer of an EXR: width, height and the pixels, row-major.
+pub fn read_exr_rgb(path: &Path) -> Result<(usize, usize, Vec<[f32; 3]>), ImageError> {
+    use exr::prelude::*;
+    let image = read_first_rgba_layer_from_file(
+        path,
+        |resolution, _| {
+            let (w, h) = (resolution.width(), resolution.height());
+            (w, h, vec![[0f32; 3]; w * h])
+        },
+        |(w, _, data), pos, (r, g, b, _a): (f32, f32, f32, f32)| {
+            data[pos.y() * *w + pos.x()] = [r, g, b];
+        },
+    )
+    .map_err(|e| ImageError::Read { path: path.to_path_buf(), why: e.to_string() })?;
+    Ok(image.layer_data.channel_data.pixels)
+}
+
+/// Writes one 8-bit grey value per pixel as a PNG.
+pub fn write_grey_png(path: &Path, width: usize, height: usize, grey: Vec<u8>) -> Result<(), ImageError> {
+    check_size(path, grey.len(), width, height)?;
+    image::GrayImage::from_raw(width as u32, height as u32, grey)
+        .ok_or_else(|| ImageError::Write { path: path.to_path_buf(), why: "size mismatch".into() })?
+        .save_with_format(path, image::ImageFormat::Png)
+        .map_err(|e| ImageError::Write { path: path.to_path_buf(), why: e.to_string() })
+}
+
+/// The sRGB transfer function of a linear value, clamped to [0, 1].
+pub fn srgb_encode(v: f32) -> f32 {
+    let v = v.clamp(0.0, 1.0);
+    if v <= 0.003_130_8 {
+        12.92 * v
+    } else {
+        1.055 * v.powf(1.0 / 2.4) - 0.055
+    }
+}
+
+/// Writes an 8-bit sRGB preview of a linear image, exposed so that the 99th percentile of
+/// the lit pixels is white.
+pub fn write_preview(path: &Path, width: usize, height: usize, image: &[[f32; 3]]) -> Result<(), ImageError> {
+    check_size(path, image.len(), width, height)?;
+    let mut lum: Vec<f32> = image.iter().map(|p| p.iter().copied().fold(0.0, f32::max)).filter(|&v| v > 0.0).collect();
+    lum.sort_by(f32::total_cmp);
+    let white = lum.get(lum.len() * 99 / 100).copied().unwrap_or(1.0).max(1e-12);
+    let srgb = |v: f32| (srgb_encode(v / white) * 255.0).round() as u8;
+    let data: Vec<u8> = image.iter().flat_map(|p| p.map(srgb)).collect();
+    image::RgbImage::from_raw(width as u32, height as u32, data)
+        .ok_or_else(|| ImageError::Write { path: path.to_path_buf(), why: "size mismatch".into() })?
+        .save_with_format(path, image::ImageFormat::Png)
+        .map_err(|e| ImageError::Write { path: path.to_path_buf(), why: e.to_string() })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_exr_round_trips_odd_sizes_and_values_beyond_half_float() {
+        let dir = tempfile::tempdir().unwrap();
+        for (w, h) in [(1, 1), (7, 3), (33, 17)] {
+            let image: Vec<[f32; 3]> = (0..w * h).map(|i| [i as f32 * 1e5, -0.5 / (i + 1) as f32, 1e-30]).collect();
+            let path = dir.path().join(format!("{w}x{h}.exr"));
+            write_exr(&path, w, h, &image).unwrap();
+            let (rw, rh, back) = read_exr_rgb(&path).unwrap();
+            assert_eq!((rw, rh), (w, h));
+            assert_eq!(back, image);
+        }
+    }
+
+    #[test]
+    fn a_wrong_size_is_refused_before_anything_is_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bad.exr");
+        let e = write_exr(&path, 3, 3, &[[0.0; 3]; 8]).unwrap_err();
+        assert!(e.to_string().contains("8 pixels is not 3 × 3"), "{e}");
+        assert!(!path.exists());
+        assert!(write_grey_png(&dir.path().join("bad.png"), 2, 2, vec![0; 3]).is_err());
+    }
+
+    #[test]
+    fn a_file_that_is_not_an_exr_is_a_read_error_naming_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("text.exr");
+        std::fs::write(&path, b"not an image").unwrap();
+        let e = read_exr_rgb(&path).unwrap_err().to_string();
+        assert!(e.contains("text.exr"), "{e}");
+    }
+}

@@ -1,0 +1,207 @@
+//! Incident lighting in the object frame, and the two rules that integrate it: onto the
+//! cells of a lat-long grid (what relighting projects), and into the list of directions
+//! that carry light with their radiance × solid angle (what the simulator's ground truth
+//! sums). Both sides use these, so a relit frame and its ground truth light the same
+//! directions by the same definition.
+
+use std::f64::consts::{FRAC_PI_2, TAU};
+use std::path::Path;
+use std::sync::Arc;
+
+use crate::image_io::{self, ImageError};
+use crate::sphere::{direction_from_theta_phi, LatLong};
+
+/// A lat-long environment map over the whole sphere: column x at azimuth (x + 0.5)/W · 2π,
+/// row y at zenith angle (y + 0.5)/H · π, linear RGB radiance.
+#[derive(Debug, Clone)]
+pub struct EnvMap {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<[f32; 3]>,
+}
+
+/// Why an environment map cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum EnvMapError {
+    /// The file cannot be read as an EXR image.
+    #[error("cannot read as an EXR environment map: {0}")]
+    Read(#[from] ImageError),
+    /// The map holds a value that is not a finite number.
+    #[error("{}: the environment map holds NaN or infinite values", .0.display())]
+    NotFinite(std::path::PathBuf),
+    /// The map has no pixels.
+    #[error("{}: the environment map is empty", .0.display())]
+    Empty(std::path::PathBuf),
+}
+
+impl EnvMap {
+    pub fn read(path: &Path) -> Result<EnvMap, EnvMapError> {
+        let (width, height, data) = image_io::read_exr_rgb(path)?;
+        if width == 0 || height == 0 {
+            return Err(EnvMapError::Empty(path.to_path_buf()));
+        }
+        if data.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(EnvMapError::NotFinite(path.to_path_buf()));
+        }
+        Ok(EnvMap { width, height, data })
+    }
+
+    /// Bilinear lookup, periodic in azimuth, clamped at the poles.
+    pub fn sample(&self, theta: f64, phi: f64) -> [f64; 3] {
+        let x = phi.rem_euclid(TAU) / TAU * self.width as f64 - 0.5;
+        let y = (theta / std::f64::consts::PI * self.height as f64 - 0.5).clamp(0.0, (self.height - 1) as f64);
+        let (x0, y0) = (x.floor(), y.floor());
+        let (fx, fy) = (x - x0, y - y0);
+        let xi = |k: f64| (k as i64).rem_euclid(self.width as i64) as usize;
+        let yi = |k: f64| (k as usize).min(self.height - 1);
+        let at = |xx: usize, yy: usize| self.data[yy * self.width + xx];
+        let (a, b, c, d) = (at(xi(x0), yi(y0)), at(xi(x0 + 1.0), yi(y0)), at(xi(x0), yi(y0 + 1.0)), at(xi(x0 + 1.0), yi(y0 + 1.0)));
+        std::array::from_fn(|k| {
+            let top = f64::from(a[k]) * (1.0 - fx) + f64::from(b[k]) * fx;
+            let bottom = f64::from(c[k]) * (1.0 - fx) + f64::from(d[k]) * fx;
+            top * (1.0 - fy) + bottom * fy
+        })
+    }
+}
+
+/// Whether azimuth `phi` (radians) is inside a sliver of `width_deg` centred on
+/// `azimuth_deg`: |φ − azimuth| < width / 2, azimuths wrapping at 360°.
+pub fn in_sliver(phi: f64, azimuth_deg: f64, width_deg: f64) -> bool {
+    let diff = (phi.to_degrees() - azimuth_deg + 180.0).rem_euclid(360.0) - 180.0;
+    diff.abs() < width_deg / 2.0
+}
+
+/// One lighting of the upper hemisphere, angles in degrees.
+#[derive(Debug, Clone)]
+pub enum Lighting {
+    /// A distant light of unit irradiance from zenith angle θ, azimuth φ.
+    Directional { theta_deg: f64, phi_deg: f64 },
+    /// Radiance 1 from every direction of the hemisphere with |φ − azimuth| < width / 2.
+    Sliver { azimuth_deg: f64, width_deg: f64 },
+    /// The upper hemisphere of a full-sphere environment map, turned about +z.
+    Env { map: Arc<EnvMap>, rotation_deg: f64 },
+}
+
+/// Sub-samples per cell side when an environment map is resampled onto a grid.
+const SUPERSAMPLE: usize = 4;
+
+impl Lighting {
+    /// The radiance of each cell of `grid`, per channel. A directional light lands in the
+    /// cell that holds its direction, with the radiance that gives unit irradiance; an
+    /// environment map is averaged over each cell with solid-angle weights.
+    pub fn on_grid(&self, grid: &LatLong) -> [Vec<f64>; 3] {
+        match self {
+            Lighting::Directional { theta_deg, phi_deg } => {
+                let d = direction_from_theta_phi(theta_deg.to_radians(), phi_deg.to_radians());
+                let (row, col) = grid.cell_of(d);
+                let mut l = vec![0f64; grid.len()];
+                // Unit irradiance: the cell's radiance times its solid angle is 1.
+                l[row * grid.cols + col] = 1.0 / grid.solid_angle(row);
+                [l.clone(), l.clone(), l]
+            }
+            Lighting::Sliver { azimuth_deg, width_deg } => {
+                let l: Vec<f64> = (0..grid.len()).map(|i| if in_sliver(grid.phi(i % grid.cols), *azimuth_deg, *width_deg) { 1.0 } else { 0.0 }).collect();
+                [l.clone(), l.clone(), l]
+            }
+            Lighting::Env { map, rotation_deg } => environment_on_grid(map, grid, *rotation_deg),
+        }
+    }
+
+    /// The directions that carry light, each with its radiance × solid angle per channel:
+    /// the exact direction for a directional light, else the lit cells of `grid`.
+    pub fn weighted_directions(&self, grid: &LatLong) -> Vec<([f64; 3], [f64; 3])> {
+        match self {
+            Lighting::Directional { theta_deg, phi_deg } => {
+                vec![(direction_from_theta_phi(theta_deg.to_radians(), phi_deg.to_radians()), [1.0; 3])]
+            }
+            Lighting::Sliver { azimuth_deg, width_deg } => (0..grid.cols)
+                .filter(|&c| in_sliver(grid.phi(c), *azimuth_deg, *width_deg))
+                .flat_map(|c| (0..grid.rows).map(move |r| (grid.direction(r, c), [grid.solid_angle(r); 3])))
+                .collect(),
+            Lighting::Env { map, rotation_deg } => {
+                let rot = rotation_deg.to_radians();
+                (0..grid.rows)
+                    .flat_map(|r| (0..grid.cols).map(move |c| (r, c)))
+                    .map(|(r, c)| (grid.direction(r, c), map.sample(grid.theta(r), grid.phi(c) - rot).map(|l| l * grid.solid_angle(r))))
+                    .filter(|(_, w)| w.iter().any(|&v| v != 0.0))
+                    .collect()
+            }
+        }
+    }
+}
+
+/// The map's mean radiance over each cell, weighted by solid angle (sin θ), from
+/// SUPERSAMPLE² bilinear samples; any map resolution.
+fn environment_on_grid(map: &EnvMap, grid: &LatLong, rotation_deg: f64) -> [Vec<f64>; 3] {
+    let mut out = [vec![0f64; grid.len()], vec![0f64; grid.len()], vec![0f64; grid.len()]];
+    let rot = rotation_deg.to_radians();
+    for r in 0..grid.rows {
+        for c in 0..grid.cols {
+            let (mut sum, mut wsum) = ([0f64; 3], 0f64);
+            for i in 0..SUPERSAMPLE {
+                for j in 0..SUPERSAMPLE {
+                    let theta = (r as f64 + (i as f64 + 0.5) / SUPERSAMPLE as f64) * FRAC_PI_2 / grid.rows as f64;
+                    let phi = (c as f64 + (j as f64 + 0.5) / SUPERSAMPLE as f64) * TAU / grid.cols as f64;
+                    let w = theta.sin();
+                    let v = map.sample(theta, phi - rot);
+                    for k in 0..3 {
+                        sum[k] += w * v[k];
+                    }
+                    wsum += w;
+                }
+            }
+            for k in 0..3 {
+                out[k][r * grid.cols + c] = sum[k] / wsum;
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_sliver_test_matches_the_definition() {
+        assert!(in_sliver(0.0, 0.0, 11.25));
+        assert!(in_sliver(359.0f64.to_radians(), 0.0, 11.25));
+        assert!(!in_sliver(6.0f64.to_radians(), 0.0, 11.25));
+        assert!(in_sliver(185.0f64.to_radians(), 180.0, 11.25));
+    }
+
+    #[test]
+    fn a_sliver_on_a_grid_and_as_weighted_directions_lights_the_same_cells() {
+        let grid = LatLong { cols: 64, rows: 16 };
+        let sliver = Lighting::Sliver { azimuth_deg: 33.0, width_deg: 45.0 };
+        let cells = sliver.on_grid(&grid);
+        let weighted = sliver.weighted_directions(&grid);
+        let lit = cells[0].iter().filter(|&&v| v > 0.0).count();
+        assert_eq!(lit, weighted.len());
+        // Radiance 1 over the sliver: the weights sum to its solid angle, w/360 of 2π.
+        let omega: f64 = weighted.iter().map(|(_, w)| w[0]).sum();
+        let cols = lit / grid.rows;
+        assert!((omega - TAU * cols as f64 / grid.cols as f64).abs() < 1e-9, "{omega}");
+    }
+
+    #[test]
+    fn a_directional_light_has_unit_irradiance_on_any_grid() {
+        for grid in [LatLong::RIG, LatLong { cols: 7, rows: 3 }] {
+            let l = Lighting::Directional { theta_deg: 40.0, phi_deg: 100.0 }.on_grid(&grid);
+            let e: f64 = (0..grid.len()).map(|i| l[0][i] * grid.solid_angle(i / grid.cols)).sum();
+            assert!((e - 1.0).abs() < 1e-12, "{grid:?}: {e}");
+        }
+    }
+
+    #[test]
+    fn an_environment_map_turned_by_a_whole_turn_is_unchanged() {
+        let data: Vec<[f32; 3]> = (0..32).map(|i| [i as f32, 0.0, 1.0]).collect();
+        let map = Arc::new(EnvMap { width: 8, height: 4, data });
+        let grid = LatLong { cols: 16, rows: 4 };
+        let a = Lighting::Env { map: map.clone(), rotation_deg: 0.0 }.on_grid(&grid);
+        let b = Lighting::Env { map, rotation_deg: 360.0 }.on_grid(&grid);
+        for (x, y) in a[0].iter().zip(&b[0]) {
+            assert!((x - y).abs() < 1e-9);
+        }
+    }
+}

@@ -1,0 +1,109 @@
+//! The jobs' reports as a terminal shows them: tables, one-line summaries, and the
+//! bracketing study's text.
+
+use reflectrig::eval::e_avg::Row;
+use reflectrig::jobs::eval::{methods_and_classes, EvalReport};
+use reflectrig::jobs::study::compression::CompressionReport;
+
+use super::Format;
+
+/// An `eval` report in the chosen format.
+pub fn eval(report: &EvalReport, format: Format) -> anyhow::Result<String> {
+    Ok(match format {
+        Format::Table => eval_table(&report.rows),
+        Format::Json => serde_json::to_string_pretty(&report.rows)? + "\n",
+        Format::Csv => {
+            let mut s = String::from("method,class,e_avg,pixels,seconds\n");
+            for r in &report.rows {
+                s += &format!("{},{},{},{},{}\n", r.method, r.class, r.e_avg, r.pixels, r.seconds);
+            }
+            s
+        }
+    })
+}
+
+/// A row per method, a column per class, E_avg in percent.
+fn eval_table(rows: &[Row]) -> String {
+    let (methods, classes) = methods_and_classes(rows);
+    let mut s = format!("{:<10}", "method");
+    for c in &classes {
+        s += &format!(" {c:>10}");
+    }
+    s += &format!(" {:>9}\n", "seconds");
+    for m in &methods {
+        s += &format!("{m:<10}");
+        for c in &classes {
+            match rows.iter().find(|r| &r.method == m && &r.class == c) {
+                Some(r) => s += &format!(" {:>9.3}%", r.e_avg * 100.0),
+                None => s += &format!(" {:>10}", "-"),
+            }
+        }
+        let secs = rows.iter().find(|r| &r.method == m).map(|r| r.seconds).unwrap_or(0.0);
+        s += &format!(" {secs:>9.2}\n");
+    }
+    let pixels: Vec<String> = classes.iter().filter_map(|c| rows.iter().find(|r| &r.class == c).map(|r| format!("{c} {}", r.pixels))).collect();
+    s += &format!("E_avg per pixel set (pixels: {})\n", pixels.join(", "));
+    s
+}
+
+/// The compression study's table, and the error by class against the ground truth.
+pub fn compression(report: &CompressionReport) -> String {
+    let mut s = format!(
+        "{:<9} {:<9} {:>7} {:>8} {:>8} {:>9} {:>9} {:>8} {:>7} {:>7} {:>9}\n",
+        "basis", "rule", "value", "l2", "h1", "l2 truth", "h1 truth", "coeffs", "B/px", "ratio", "relight s"
+    );
+    for r in &report.rows {
+        let value = if r.rule == "threshold" { format!("{}%", r.value * 100.0) } else { format!("{}", r.value) };
+        s += &format!(
+            "{:<9} {:<9} {:>7} {:>7.3}% {:>7.3}% {:>8.3}% {:>8.3}% {:>8.1} {:>7.0} {:>7.1} {:>9.5}\n",
+            r.basis,
+            r.rule,
+            value,
+            r.l2 * 100.0,
+            r.h1 * 100.0,
+            r.l2_truth * 100.0,
+            r.h1_truth * 100.0,
+            r.avg_coeffs,
+            r.bytes_per_pixel,
+            r.ratio,
+            r.relight_seconds
+        );
+    }
+    if !report.by_class.is_empty() {
+        s += &format!("\nL2 against the ground truth by class, before compression ({}):\n", report.method);
+        s += &format!("{:<9} {:>13} {:>18}\n", "class", "reconstructed", "exact R on grid");
+        for c in &report.by_class {
+            s += &format!("{:<9} {:>12.3}% {:>17.3}%\n", c.class, c.reconstructed * 100.0, c.exact_on_grid * 100.0);
+        }
+    }
+    s
+}
+
+/// The bracketing study's figures.
+#[cfg(feature = "simulated-rig")]
+pub fn bracketing(r: &reflectrig::jobs::study::bracketing::BracketingReport) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::new();
+    let _ = writeln!(out, "adaptive bracketing on {} ({} of {} directions, every {}th)", r.rig, r.studied, r.planned, r.every);
+    let taken: Vec<String> = (1..r.taken.len()).filter(|&k| r.taken[k] > 0).map(|k| format!("{k}: {}", r.taken[k])).collect();
+    let _ = writeln!(out, "  exposures taken per direction: {}", taken.join(", "));
+    let _ = writeln!(
+        out,
+        "  camera time per direction:  full {:.4} s, adaptive {:.4} s ({:.1} % less)",
+        r.camera_full_s,
+        r.camera_adaptive_s,
+        100.0 * (1.0 - r.camera_adaptive_s / r.camera_full_s)
+    );
+    let _ = writeln!(
+        out,
+        "  whole capture (hardware):   full {}, adaptive {} (saves {})",
+        reflectrig::rig::timing::human_duration(r.hardware_full),
+        reflectrig::rig::timing::human_duration(r.hardware_adaptive),
+        reflectrig::rig::timing::human_duration(r.hardware_full.saturating_sub(r.hardware_adaptive))
+    );
+    let _ = writeln!(out, "  HDR error against the world's exact reflectance (relative L2):");
+    let _ = writeln!(out, "    full bracket      {:.4} %", 100.0 * r.hdr_full);
+    let _ = writeln!(out, "    adaptive          {:.4} %", 100.0 * r.hdr_adaptive);
+    let _ = writeln!(out, "    adaptive vs full  {:.4} %", 100.0 * r.adaptive_vs_full);
+    out
+}

@@ -1,0 +1,164 @@
+//! `capture`: a session, fresh or resumed, on the rig or (a dry run) on the simulated rig,
+//! steered through a control channel and reporting through a progress channel, so that
+//! the foreground command and the daemon run it alike. A session that completes is handed
+//! to the config's `[processing]`, off the runtime's threads.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use tokio::sync::watch;
+
+use super::JobError;
+use crate::capture::engine::{self, Command, Outcome, PortPaths, Prepared, Progress};
+use crate::dataset::Manifest;
+use crate::devices::gphoto2::Gphoto2Camera;
+use crate::jobs::process::{process, ProcessSpec};
+use crate::rig::RigConfig;
+
+/// Which dataset a session writes.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Start {
+    /// A new dataset in `out` (which must not hold one), captured as `config` says.
+    New { config: PathBuf, out: PathBuf },
+    /// The interrupted capture in `dataset`, under its manifest's own config unless
+    /// `config` is given (which must not change the data). `verify` checks every written
+    /// sample's sha256, not only its size.
+    Resume { dataset: PathBuf, config: Option<PathBuf>, verify: bool },
+}
+
+/// A session to run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CaptureSpec {
+    pub start: Start,
+    /// On the simulated rig, started in-process on pseudo-terminals.
+    pub dry_run: bool,
+}
+
+impl CaptureSpec {
+    /// The spec of the options the command line and the daemon's requests take.
+    pub fn from_options(config: Option<PathBuf>, out: Option<PathBuf>, resume: Option<PathBuf>, dry_run: bool, verify: bool) -> Result<CaptureSpec, JobError> {
+        let start = match (config, out, resume) {
+            (_, Some(_), Some(_)) => return Err(JobError::Invalid("give either --out DIR (a new capture) or --resume DIR, not both".into())),
+            (Some(config), Some(out), None) => Start::New { config, out },
+            (None, Some(_), None) => return Err(JobError::Invalid("a new capture needs --config FILE: the rig config".into())),
+            (config, None, Some(dataset)) => Start::Resume { dataset, config, verify },
+            (Some(_), None, None) => return Err(JobError::Invalid("give --out DIR for a new capture".into())),
+            (None, None, None) => return Err(JobError::Invalid("give --config FILE (with --out DIR), or --resume DIR".into())),
+        };
+        Ok(CaptureSpec { start, dry_run })
+    }
+
+    /// The dataset's folder.
+    pub fn dataset(&self) -> &Path {
+        match &self.start {
+            Start::New { out, .. } => out,
+            Start::Resume { dataset, .. } => dataset,
+        }
+    }
+}
+
+/// The rig config a dataset's manifest holds, and its text.
+pub fn dataset_config(dir: &Path) -> Result<(RigConfig, String), JobError> {
+    let manifest = Manifest::read(dir)?;
+    let source = dir.join("manifest.toml#config_toml");
+    Ok((RigConfig::parse(&source, &manifest.config_toml)?, manifest.config_toml))
+}
+
+/// The config of a session and its text, from a file or (resuming) the dataset's manifest.
+fn load_config(start: &Start) -> Result<(RigConfig, String), JobError> {
+    let path = match start {
+        Start::New { config, .. } | Start::Resume { config: Some(config), .. } => config,
+        Start::Resume { dataset, config: None, .. } => return dataset_config(dataset),
+    };
+    let text = std::fs::read_to_string(path).map_err(|source| crate::rig::ConfigError::Read { file: path.clone(), source })?;
+    Ok((RigConfig::parse(path, &text)?, text))
+}
+
+/// Runs a session under the given control, reporting to `progress`, until it completes,
+/// pauses or is aborted. Returns the dataset folder and the outcome.
+pub async fn run(spec: &CaptureSpec, control_rx: watch::Receiver<Command>, progress_tx: watch::Sender<Progress>) -> Result<(PathBuf, Outcome), JobError> {
+    let (config, text) = load_config(&spec.start)?;
+    let config = Arc::new(config);
+    let dir = spec.dataset().to_path_buf();
+    if config.is_simulated() && !spec.dry_run {
+        return Err(JobError::Invalid(format!("{}: the camera is simulated; add --dry-run to capture on the simulated rig", config.source.display())));
+    }
+    let prepared = match &spec.start {
+        // Resuming a capture killed before its manifest was written is starting it.
+        Start::Resume { config: Some(_), .. } if !dir.join(crate::dataset::MANIFEST).exists() => Prepared::create(&config, &text, &dir)?,
+        Start::Resume { verify, .. } => Prepared::resume(&config, &dir, *verify)?,
+        Start::New { .. } => Prepared::create(&config, &text, &dir)?,
+    };
+    tracing::info!("{}: {} of {} samples to take", dir.display(), prepared.todo().len(), prepared.manifest.sample.len());
+    let outcome = if spec.dry_run {
+        dry_run(&config, &dir, prepared, control_rx, progress_tx).await?
+    } else {
+        on_the_rig(&config, prepared, control_rx, progress_tx).await?
+    };
+    if let (Outcome::Complete, Some(p)) = (&outcome, &config.processing) {
+        hand_off(ProcessSpec::hand_off(&dir, p)).await;
+    }
+    Ok((dir, outcome))
+}
+
+#[cfg(feature = "simulated-rig")]
+async fn dry_run(
+    config: &Arc<RigConfig>,
+    dir: &Path,
+    prepared: Prepared,
+    control_rx: watch::Receiver<Command>,
+    progress_tx: watch::Sender<Progress>,
+) -> Result<Outcome, JobError> {
+    use crate::capture::dry_run::DryRun;
+    let dry_run = DryRun::start(config)?;
+    dry_run.write_classes(dir)?;
+    let scaled = Arc::new(DryRun::scaled(config));
+    Ok(engine::run_guarded(scaled, prepared, dry_run.camera(), dry_run.paths(), control_rx, progress_tx).await?)
+}
+
+#[cfg(not(feature = "simulated-rig"))]
+async fn dry_run(_: &Arc<RigConfig>, _: &Path, _: Prepared, _: watch::Receiver<Command>, _: watch::Sender<Progress>) -> Result<Outcome, JobError> {
+    Err(JobError::Invalid("this reflectrig was built without the simulated rig (the `simulated-rig` feature), so it cannot make a dry run".into()))
+}
+
+async fn on_the_rig(
+    config: &Arc<RigConfig>,
+    prepared: Prepared,
+    control_rx: watch::Receiver<Command>,
+    progress_tx: watch::Sender<Progress>,
+) -> Result<Outcome, JobError> {
+    // A simulated camera was refused above, so the camera is gphoto2.
+    let paths = PortPaths { turntable: config.turntable.port.clone(), brace: config.brace.port.clone() };
+    let camera = Gphoto2Camera::new(&config.camera.command, std::env::temp_dir(), config.camera.capture_timeout);
+    Ok(engine::run_guarded(config.clone(), prepared, camera, paths, control_rx, progress_tx).await?)
+}
+
+/// The built-in hand-off of a completed capture: `process` as the config's `[processing]`
+/// says, off the runtime's threads. A failure leaves the dataset complete and says how to
+/// run it again.
+async fn hand_off(spec: ProcessSpec) {
+    let dir = spec.dataset.clone();
+    tracing::info!("[processing]: {} reconstruction, {} compression ({}) into {}", spec.method, spec.basis, spec.rule, spec.out.display());
+    let out = spec.out.clone();
+    match tokio::task::spawn_blocking(move || process(&spec, &super::Silent)).await {
+        Ok(Ok(done)) => tracing::info!("{}: {:.1} coefficients per pixel, {:.1} s", out.display(), done.average_coefficients, done.seconds),
+        Ok(Err(e)) => tracing::error!("[processing] failed: {e}; the dataset is complete, run `reflectrig process {} …` again", dir.display()),
+        Err(e) => tracing::error!("[processing] stopped: {e}; the dataset is complete, run `reflectrig process {} …` again", dir.display()),
+    }
+}
+
+/// `lights-off`: switches every light of the brace of `rig` (a config, or a dataset whose
+/// manifest holds one) off over a fresh connection; returns the brace's port.
+pub async fn lights_off(rig: &Path) -> Result<String, JobError> {
+    let config = if rig.is_dir() { dataset_config(rig)?.0 } else { RigConfig::load(rig)? };
+    if config.brace.port == "simulated" {
+        return Err(JobError::Invalid(format!(
+            "{}: the brace is simulated; a dry run's lights end with its simulator, so there is nothing to switch off",
+            config.source.display()
+        )));
+    }
+    engine::emergency_lights_off(&config, &config.brace.port)
+        .await
+        .map_err(|e| JobError::Invalid(format!("{e}; switch the lights off at the brace's power")))?;
+    Ok(config.brace.port.clone())
+}

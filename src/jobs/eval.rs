@@ -1,0 +1,209 @@
+//! `eval`: E_avg of each reconstruction method per pixel class, with a bar chart; and
+//! `inspect`: the reconstructed functions of chosen pixels, drawn on the paraboloid disk.
+
+use std::path::PathBuf;
+
+use super::{JobError, ProgressSink};
+use crate::dataset::read::Captured;
+use crate::eval::e_avg::{self, Row};
+use crate::eval::{chart, inspect};
+use crate::recon::{self, Method};
+use crate::rig::DirectionSet;
+
+/// The samples a reconstruction is built from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Subset {
+    /// The rig's regular subset of this many samples (every other azimuth and elevation:
+    /// 320 of 1280).
+    Regular(usize),
+    /// Every sample.
+    All,
+    /// Every K-th sample, for irregular direction sets.
+    Every(usize),
+}
+
+impl std::str::FromStr for Subset {
+    type Err = String;
+
+    fn from_str(spec: &str) -> Result<Subset, String> {
+        if spec == "all" {
+            return Ok(Subset::All);
+        }
+        if let Some(k) = spec.strip_prefix("every:") {
+            let k: usize = k.parse().ok().filter(|&k| k > 0).ok_or_else(|| format!("every:K needs a whole K ≥ 1, got `{k}`"))?;
+            return Ok(Subset::Every(k));
+        }
+        spec.parse().map(Subset::Regular).map_err(|_| format!("the subsets are `320`, `all` and `every:K`, got `{spec}`"))
+    }
+}
+
+impl Subset {
+    /// The sample indices of this subset of a dataset.
+    pub fn indices(self, captured: &Captured) -> Result<Vec<usize>, JobError> {
+        let n = captured.manifest.sample.len();
+        let want = match self {
+            Subset::All => return Ok((0..n).collect()),
+            Subset::Every(k) => return Ok((0..n).step_by(k).collect()),
+            Subset::Regular(want) => want,
+        };
+        let steps = captured.manifest.sample.iter().map(|s| s.step).max().unwrap_or(0) + 1;
+        let lights = captured.manifest.sample.iter().map(|s| s.light).max().unwrap_or(0) + 1;
+        let regular = !captured.manifest.data.contains_key(crate::dataset::import::IMPORTED_FROM)
+            && steps as usize * lights as usize == n
+            && captured.manifest.sample.iter().enumerate().all(|(i, s)| (s.step * lights + s.light) as usize == i)
+            && lights % 2 == 0;
+        if !regular {
+            return Err(JobError::Invalid(format!(
+                "--subset {want} needs the rig's plan of turntable steps × lights, which this dataset does not have; use --subset every:4 or --subset all"
+            )));
+        }
+        let sub = DirectionSet::nominal(steps, lights).regular_subset();
+        if sub.len() != want {
+            return Err(JobError::Invalid(format!("this dataset's regular subset has {} samples, not {want}; use --subset {}", sub.len(), sub.len())));
+        }
+        Ok(sub)
+    }
+}
+
+/// Which methods `eval` runs: a list, or `all` (which skips, with a warning, the lattice
+/// methods that an irregular direction set cannot take).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Methods {
+    All,
+    List(Vec<Method>),
+}
+
+impl std::str::FromStr for Methods {
+    type Err = recon::ReconError;
+
+    fn from_str(list: &str) -> Result<Methods, recon::ReconError> {
+        if list.trim() == "all" {
+            Ok(Methods::All)
+        } else {
+            Method::parse_list(list).map(Methods::List)
+        }
+    }
+}
+
+impl Methods {
+    pub fn methods(&self) -> Vec<Method> {
+        match self {
+            Methods::All => recon::ALL.iter().filter_map(|n| n.parse().ok()).collect(),
+            Methods::List(list) => list.clone(),
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct EvalSpec {
+    /// The dataset (a capture's folder, or one made by `import`).
+    pub dataset: PathBuf,
+    pub methods: Methods,
+    pub subset: Subset,
+    /// Where to write the bar chart (default: `<DATASET>-e_avg.png` beside the dataset).
+    pub chart: Option<PathBuf>,
+}
+
+/// What `eval` measured.
+#[derive(Debug, Clone)]
+pub struct EvalReport {
+    /// A row per method and pixel class, methods in the order asked.
+    pub rows: Vec<Row>,
+    /// Samples reconstructed from, of how many.
+    pub from: usize,
+    pub of: usize,
+    pub chart: PathBuf,
+}
+
+pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, JobError> {
+    let methods = spec.methods.methods();
+    let captured = Captured::open(&spec.dataset)?;
+    let sub = spec.subset.indices(&captured)?;
+    let pixels = captured.object_pixels();
+    if pixels.is_empty() {
+        return Err(JobError::Invalid(format!("{}: the class mask marks no pixel as object", spec.dataset.display())));
+    }
+    tracing::info!("reading {} samples of {} pixels", captured.manifest.sample.len(), pixels.len());
+    let stack = captured.stack(&pixels)?;
+    let classes: Option<Vec<u8>> = captured.classes.as_ref().map(|c| pixels.iter().map(|&p| c[p]).collect());
+    progress.start(methods.len() as u64, "methods");
+    let mut rows: Vec<Row> = Vec::new();
+    for method in &methods {
+        let method = method.reconstruction();
+        progress.message(&method.name());
+        let (errors, fallbacks, seconds) = match e_avg::pixel_errors(method.as_ref(), &stack, &sub) {
+            // `all` on a calibrated or imported direction set: the lattice methods cannot
+            // run, the others can; say so and go on. Asked for by name, it is an error.
+            Err(e @ recon::ReconError::Irregular { .. }) if spec.methods == Methods::All => {
+                tracing::warn!("skipping {}: {e}", method.name());
+                progress.step();
+                continue;
+            }
+            other => other?,
+        };
+        if fallbacks > 0 {
+            tracing::debug!("{}: {fallbacks} pixels with invalid samples reconstructed on their own", method.name());
+        }
+        rows.extend(e_avg::rows(&method.name(), &errors, classes.as_deref(), seconds));
+        progress.step();
+    }
+    progress.finish();
+    let chart = spec.chart.clone().unwrap_or_else(|| super::beside(&spec.dataset, "-e_avg.png"));
+    let report = EvalReport { rows, from: sub.len(), of: captured.manifest.sample.len(), chart };
+    write_chart(&report)?;
+    Ok(report)
+}
+
+/// The methods and the classes of a report, each in order of first appearance.
+pub fn methods_and_classes(rows: &[Row]) -> (Vec<String>, Vec<String>) {
+    let mut methods: Vec<String> = Vec::new();
+    let mut classes: Vec<String> = Vec::new();
+    for r in rows {
+        if !methods.contains(&r.method) {
+            methods.push(r.method.clone());
+        }
+        if !classes.contains(&r.class) {
+            classes.push(r.class.clone());
+        }
+    }
+    (methods, classes)
+}
+
+fn write_chart(report: &EvalReport) -> Result<(), JobError> {
+    let (methods, classes) = methods_and_classes(&report.rows);
+    let values: Vec<Vec<f64>> = methods
+        .iter()
+        .map(|m| classes.iter().map(|c| report.rows.iter().find(|r| &r.method == m && &r.class == c).map_or(f64::NAN, |r| r.e_avg)).collect())
+        .collect();
+    chart::grouped_bars(&report.chart, &format!("E_avg, {} of {} samples", report.from, report.of), &methods, &classes, &values).map_err(JobError::Draw)
+}
+
+#[derive(Debug, Clone)]
+pub struct InspectSpec {
+    pub dataset: PathBuf,
+    /// The pixels to draw, as (x, y).
+    pub pixels: Vec<(usize, usize)>,
+    pub methods: Vec<Method>,
+    pub subset: Subset,
+    /// Luminance in false colour instead of the pixel's own colour.
+    pub false_colour: bool,
+    pub out: PathBuf,
+}
+
+/// Runs `inspect`; returns the contact sheet's path.
+pub fn inspect(spec: &InspectSpec) -> Result<PathBuf, JobError> {
+    let methods: Vec<_> = spec.methods.iter().map(Method::reconstruction).collect();
+    let captured = Captured::open(&spec.dataset)?;
+    for &(x, y) in &spec.pixels {
+        if x >= captured.width || y >= captured.height {
+            return Err(JobError::Invalid(format!("--pixel {x},{y} is outside the {}×{} image", captured.width, captured.height)));
+        }
+    }
+    let sub = spec.subset.indices(&captured)?;
+    let pixels: Vec<usize> = spec.pixels.iter().map(|&(x, y)| y * captured.width + x).collect();
+    let stack = captured.stack(&pixels)?.select(&sub);
+    let palette = if spec.false_colour { inspect::Palette::FalseColour } else { inspect::Palette::Colour };
+    let disks = inspect::disks(&methods, &stack, palette)?;
+    let names: Vec<String> = methods.iter().map(|m| m.name()).collect();
+    inspect::write(&spec.out, &spec.pixels, &names, &disks).map_err(JobError::Draw)
+}

@@ -1,0 +1,108 @@
+//! The jobs: what a user asks the program to do, as functions of typed specs that return
+//! typed reports. The command line, the daemon, a capture's `[processing]` hand-off and
+//! the benchmarks all call these same functions; none of them builds another's
+//! arguments, and nothing here parses a command line or formats a report for a terminal.
+//!
+//! - `capture`: a capture session, fresh or resumed, on the rig or the simulated rig.
+//! - `process`: reconstruct → transform → select → write a field, tile by tile.
+//! - `relight`: a field under new lighting, frame by frame.
+//! - `eval`: E_avg per method and pixel class; `inspect`: pictures of single pixels.
+//! - `export`: a dataset to another tool's format.
+//! - `study`: the bracketing and compression studies.
+
+use std::path::{Path, PathBuf};
+
+pub mod capture;
+pub mod eval;
+pub mod export;
+pub mod process;
+pub mod relight;
+pub mod study;
+
+/// Where a long job reports how far it is. The command line draws a progress bar; the
+/// daemon and the hand-off log instead ([`Silent`] reports nothing).
+pub trait ProgressSink: Sync {
+    /// The job has `total` steps of `unit` (`tiles`, `frames`, `methods`) ahead.
+    fn start(&self, _total: u64, _unit: &'static str) {}
+    /// What the job is working on now.
+    fn message(&self, _message: &str) {}
+    /// One more step is done.
+    fn step(&self) {}
+    /// The job is over.
+    fn finish(&self) {}
+}
+
+/// Reports nothing.
+pub struct Silent;
+
+impl ProgressSink for Silent {}
+
+/// Why a job failed. Each variant is one layer's own error, said once.
+#[derive(Debug, thiserror::Error)]
+pub enum JobError {
+    /// The rig config is invalid or unreadable.
+    #[error(transparent)]
+    Config(#[from] crate::rig::ConfigError),
+    /// The dataset could not be set up, written or read.
+    #[error(transparent)]
+    Dataset(#[from] crate::dataset::DatasetError),
+    /// The dataset's samples could not be read back.
+    #[error(transparent)]
+    Read(#[from] crate::dataset::read::ReadError),
+    /// Another rig's images could not be imported.
+    #[error(transparent)]
+    Import(#[from] crate::dataset::import::ImportError),
+    /// A reconstruction cannot be built on these samples.
+    #[error(transparent)]
+    Recon(#[from] crate::recon::ReconError),
+    /// A field file could not be written or read.
+    #[error(transparent)]
+    Field(#[from] crate::field::file::FieldError),
+    /// The lighting cannot be made.
+    #[error(transparent)]
+    Relight(#[from] crate::relight::RelightError),
+    /// An export failed.
+    #[error(transparent)]
+    Export(#[from] crate::export::ExportError),
+    /// An image could not be read or written.
+    #[error(transparent)]
+    Image(#[from] reflectrig_core::image_io::ImageError),
+    /// The capture session could not run.
+    #[error(transparent)]
+    Capture(#[from] crate::capture::engine::CaptureError),
+    /// The simulated rig of a dry run could not start.
+    #[cfg(feature = "simulated-rig")]
+    #[error(transparent)]
+    DryRun(#[from] crate::capture::dry_run::DryRunError),
+    /// The request asks for something that cannot be done; the text says what to ask instead.
+    #[error("{0}")]
+    Invalid(String),
+    /// A file or folder the job writes could not be written.
+    #[error("cannot write {}: {source}", path.display())]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A chart or picture could not be drawn.
+    #[error("{0}")]
+    Draw(String),
+}
+
+impl JobError {
+    /// The error for a file that could not be written.
+    pub fn write(path: &Path) -> impl FnOnce(std::io::Error) -> JobError + '_ {
+        move |source| JobError::Write { path: path.to_path_buf(), source }
+    }
+}
+
+/// `<dir><suffix>` beside `dir`: where a dataset's field (`.field`) and chart go.
+pub fn beside(dir: &Path, suffix: &str) -> PathBuf {
+    let name = dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "dataset".into());
+    dir.with_file_name(format!("{name}{suffix}"))
+}
+
+/// This process's peak resident memory so far, in MB.
+pub fn peak_memory_mb() -> f64 {
+    nix::sys::resource::getrusage(nix::sys::resource::UsageWho::RUSAGE_SELF).map_or(f64::NAN, |u| u.max_rss() as f64 / 1024.0)
+}

@@ -1,0 +1,221 @@
+//! `study compression`: the compression study on a dataset, written to a folder
+//! (`compression.csv`, `compression.json`, the plots, the space-time figure and, with
+//! ground truth, `truth_by_class.csv`). Ground truth comes from the simulated world the
+//! dataset's manifest describes, in a build with the simulated rig.
+
+use std::path::{Path, PathBuf};
+
+use reflectrig_core::lighting::Lighting;
+use reflectrig_core::sphere::LatLong;
+
+use crate::dataset::read::Captured;
+use crate::eval::compression::{self, Input, Row, Video, COEFFS, THRESHOLDS};
+use crate::field::Rule;
+use crate::jobs::JobError;
+use crate::recon::tile::for_each_tile;
+use crate::recon::{Method, Target};
+use crate::relight::LightSpec;
+
+#[derive(Debug, Clone)]
+pub struct CompressionSpec {
+    pub dataset: PathBuf,
+    /// The reconstruction to compress.
+    pub method: Method,
+    /// Frames of the rotating sliver.
+    pub frames: usize,
+    /// The sliver's width in degrees.
+    pub width_deg: f64,
+    pub out: PathBuf,
+}
+
+/// L2 against the ground truth of one pixel class, before compression: the
+/// reconstruction's, and that of the world's exact reflectance on the same grid (what the
+/// grid alone costs).
+#[derive(Debug, Clone)]
+pub struct ClassError {
+    pub class: &'static str,
+    pub reconstructed: f64,
+    pub exact_on_grid: f64,
+}
+
+/// What the study measured, and the files it wrote into `out`.
+#[derive(Debug, Clone)]
+pub struct CompressionReport {
+    pub method: String,
+    pub rows: Vec<Row>,
+    /// Empty without ground truth.
+    pub by_class: Vec<ClassError>,
+    pub files: Vec<String>,
+}
+
+/// The ground truth of a dataset's slivers, and the world's exact reflectance of its
+/// pixels on a grid, when the dataset comes from the simulated rig.
+struct Truth {
+    video: Video,
+    /// The world's exact R of the given pixels on a grid (made only when asked: it is the
+    /// size of the uncompressed field).
+    exact: Box<ExactOnGrid>,
+}
+
+/// R per pixel, per channel, on a grid.
+type ExactOnGrid = dyn Fn(&[usize], LatLong) -> Vec<[Vec<f32>; 3]>;
+
+#[cfg(feature = "simulated-rig")]
+fn truth(captured: &Captured, lightings: &[Lighting]) -> Option<Truth> {
+    use rayon::prelude::*;
+    let sim = reflectrig_sim::config::SimConfig::parse(&captured.manifest.config_toml).ok().flatten()?;
+    let optics = reflectrig_sim::optics::Optics::new(&sim);
+    tracing::info!("rendering the ground truth of {} frames", lightings.len());
+    let video = lightings.iter().map(|l| reflectrig_sim::truth::render(&optics, l)).collect();
+    let exact = move |pixels: &[usize], grid: LatLong| {
+        pixels
+            .par_iter()
+            .map(|&p| {
+                let r: Vec<[f64; 3]> = (0..grid.len()).map(|i| optics.reflectance(p, grid.direction(i / grid.cols, i % grid.cols))).collect();
+                std::array::from_fn(|c| r.iter().map(|v| v[c] as f32).collect())
+            })
+            .collect()
+    };
+    Some(Truth { video, exact: Box::new(exact) })
+}
+
+#[cfg(not(feature = "simulated-rig"))]
+fn truth(_: &Captured, _: &[Lighting]) -> Option<Truth> {
+    None
+}
+
+pub fn compression(spec: &CompressionSpec) -> Result<CompressionReport, JobError> {
+    let captured = Captured::open(&spec.dataset)?;
+    let method = spec.method.reconstruction();
+    let grid = LatLong::RIG;
+    let pixels = captured.object_pixels();
+    let stack = captured.stack(&pixels)?;
+    tracing::info!("reconstructing {} pixels by {}", pixels.len(), method.name());
+    let (tiles, _) =
+        for_each_tile(method.as_ref(), &stack, &Target::Grid(grid), |range, out| crate::recon::tile::pixel_channels(out, range.len(), grid.len()))?;
+    let grids: Vec<[Vec<f32>; 3]> = tiles.into_iter().flatten().collect();
+    let sliver = LightSpec::SliverAnimation { frames: spec.frames, width_deg: spec.width_deg };
+    let lightings = sliver.lightings()?;
+    let frames: Vec<[Vec<f64>; 3]> = lightings.iter().map(|l| l.on_grid(&grid)).collect();
+    let truth = truth(&captured, &lightings);
+    if truth.is_none() {
+        tracing::warn!("{}: not a simulated capture, so no ground truth; only the compression's own errors", spec.dataset.display());
+    }
+    let input = Input {
+        width: captured.width,
+        height: captured.height,
+        pixels: &pixels,
+        grids: &grids,
+        grid,
+        frames: &frames,
+        truth: truth.as_ref().map(|t| &t.video),
+    };
+    tracing::info!("compressing and relighting: 3 bases × {} rules", COEFFS.len() + THRESHOLDS.len());
+    let (rows, shown, reference) = compression::study(&input, Rule::Coeffs(256));
+
+    let out = &spec.out;
+    std::fs::create_dir_all(out).map_err(JobError::write(out))?;
+    let write = |name: &str, text: String| std::fs::write(out.join(name), text).map_err(JobError::write(&out.join(name)));
+    let mut csv = String::from("basis,rule,value,l2,h1,l2_truth,h1_truth,avg_coeffs,bytes_per_pixel,ratio,relight_seconds\n");
+    for r in &rows {
+        csv += &format!(
+            "{},{},{},{},{},{},{},{},{},{},{}\n",
+            r.basis, r.rule, r.value, r.l2, r.h1, r.l2_truth, r.h1_truth, r.avg_coeffs, r.bytes_per_pixel, r.ratio, r.relight_seconds
+        );
+    }
+    write("compression.csv", csv)?;
+    let json = serde_json::to_string_pretty(&rows).map_err(|e| JobError::Draw(e.to_string()))?;
+    write("compression.json", json + "\n")?;
+    plots(out, &rows)?;
+    // Where the error against the truth comes from: the uncompressed reconstruction, per
+    // class, beside the world's exact reflectance on the same grid (the grid's own share).
+    let by_class = match (&truth, &captured.classes) {
+        (Some(truth), Some(classes)) => {
+            let exact = compression::uncompressed(&Input { grids: &(truth.exact)(&pixels, grid), ..input });
+            let rows: Vec<ClassError> = compression::l2_by_class(&reference, &truth.video, classes)
+                .into_iter()
+                .zip(compression::l2_by_class(&exact, &truth.video, classes))
+                .map(|((class, reconstructed), (_, exact_on_grid))| ClassError { class, reconstructed, exact_on_grid })
+                .collect();
+            let mut csv = String::from("class,l2_uncompressed,l2_exact_on_grid\n");
+            for r in &rows {
+                csv += &format!("{},{},{}\n", r.class, r.reconstructed, r.exact_on_grid);
+            }
+            write("truth_by_class.csv", csv)?;
+            rows
+        }
+        _ => Vec::new(),
+    };
+
+    let mut columns = Vec::new();
+    if let Some(t) = &truth {
+        columns.push(("truth".to_string(), t.video.clone()));
+    }
+    columns.push(("uncompressed".to_string(), reference));
+    columns.extend(shown.into_iter().map(|(k, v)| (format!("{} k=256", k.name()), v)));
+    spacetime(&out.join("spacetime.png"), captured.width, captured.height, &columns)?;
+
+    let mut files: Vec<String> =
+        ["compression.csv", "compression.json", "h1_vs_coeffs.png", "l2_vs_coeffs.png", "h1_by_threshold.png", "spacetime.png"].map(String::from).to_vec();
+    if !by_class.is_empty() {
+        files.push("truth_by_class.csv".into());
+    }
+    Ok(CompressionReport { method: method.name(), rows, by_class, files })
+}
+
+/// The error against K per basis (H1 and L2), and H1 by threshold.
+fn plots(out: &Path, rows: &[Row]) -> Result<(), JobError> {
+    let series = |rule: &str, pick: &dyn Fn(&Row) -> f64| -> Vec<(String, Vec<f64>)> {
+        crate::wavelet::Kernel::ALL
+            .iter()
+            .map(|k| (k.name().to_string(), rows.iter().filter(|r| r.basis == k.name() && r.rule == rule).map(pick).collect()))
+            .collect()
+    };
+    let xs: Vec<f64> = COEFFS.iter().map(|&k| k as f64).collect();
+    use crate::eval::chart;
+    chart::lines(&out.join("h1_vs_coeffs.png"), "H1 error of the relit sliver, vs K", "coefficients per pixel", &xs, &series("coeffs", &|r| r.h1))
+        .map_err(JobError::Draw)?;
+    chart::lines(&out.join("l2_vs_coeffs.png"), "L2 error of the relit sliver, vs K", "coefficients per pixel", &xs, &series("coeffs", &|r| r.l2))
+        .map_err(JobError::Draw)?;
+    let groups: Vec<String> = THRESHOLDS.iter().map(|t| format!("{}%", t * 100.0)).collect();
+    let names: Vec<String> = crate::wavelet::Kernel::ALL.iter().map(|k| k.name().to_string()).collect();
+    let values: Vec<Vec<f64>> = THRESHOLDS
+        .iter()
+        .map(|&t| names.iter().map(|b| rows.iter().find(|r| &r.basis == b && r.rule == "threshold" && r.value == t).map_or(f64::NAN, |r| r.h1)).collect())
+        .collect();
+    chart::grouped_bars(&out.join("h1_by_threshold.png"), "H1 error by threshold", &groups, &names, &values).map_err(JobError::Draw)
+}
+
+/// The space-time images of the middle column (figure 12): for each video, the column over
+/// the frames (time to the right), side by side, each scaled to its own 99th percentile.
+fn spacetime(path: &Path, width: usize, height: usize, columns: &[(String, Video)]) -> Result<(), JobError> {
+    use crate::eval::chart::{text, text_width};
+    let x = width / 2;
+    let frames = columns.first().map_or(0, |c| c.1.len());
+    let (sx, sy) = (6usize, 4usize);
+    let (cell_w, cell_h, pad, head) = (frames * sx, height * sy, 12usize, 20usize);
+    let total_w = columns.len() * (cell_w.max(110) + pad) + pad;
+    let mut img = image::RgbImage::from_pixel(total_w as u32, (cell_h + head + pad) as u32, image::Rgb([255, 255, 255]));
+    // One exposure for all: the reference's 99th percentile.
+    let mut lum: Vec<f32> = columns[0].1.iter().flat_map(|f| (0..height).map(move |y| f[y * width + x].iter().sum::<f32>() / 3.0)).collect();
+    lum.sort_by(f32::total_cmp);
+    let white = lum.get(lum.len() * 99 / 100).copied().filter(|v| *v > 0.0).unwrap_or(1.0);
+    for (k, (name, video)) in columns.iter().enumerate() {
+        let x0 = pad + k * (cell_w.max(110) + pad);
+        text(&mut img, x0 as i64 + (cell_w as i64 - text_width(name, 1)) / 2, 6, name, 1, image::Rgb([0, 0, 0]));
+        for (f, frame) in video.iter().enumerate() {
+            for y in 0..height {
+                let v = frame[y * width + x].map(|c| {
+                    let t = (c / white).clamp(0.0, 1.0);
+                    (t.powf(1.0 / 2.2) * 255.0) as u8
+                });
+                for dy in 0..sy {
+                    for dx in 0..sx {
+                        img.put_pixel((x0 + f * sx + dx) as u32, (head + y * sy + dy) as u32, image::Rgb(v));
+                    }
+                }
+            }
+        }
+    }
+    img.save_with_format(path, image::ImageFormat::Png).map_err(|e| JobError::Draw(format!("cannot write {}: {e}", path.display())))
+}

@@ -1,0 +1,9 @@
+//! The studies: measurements that compare the project's choices against each other and
+//! against ground truth, each returning its figures as a typed report.
+//!
+//! - `bracketing`: adaptive against full bracketing on the simulated rig.
+//! - `compression`: errors, sizes and relighting time per basis and selection rule.
+
+#[cfg(feature = "simulated-rig")]
+pub mod bracketing;
+pub mod compression;
