@@ -553,3 +553,72 @@ async fn a_pause_whose_lights_cannot_be_switched_off_says_so_and_the_session_goe
     assert!(!dry.served.world.any_light_on());
     assert_same_as_reference(dir.path());
 }
+
+#[test]
+fn a_capture_whose_lights_cannot_be_switched_off_after_brace_faults_says_so_and_exits_4() {
+    let dir = tempfile::tempdir().unwrap();
+    // From its 20th command on, the brace refuses everything: the sample in flight fails,
+    // and so does every try to switch the lights off at the end.
+    let refused: Vec<String> = (20..=200).map(|n| n.to_string()).collect();
+    let config = dir.path().join("rig.toml");
+    std::fs::write(&config, quick(&format!("[simulator.faults]\nbrace_error_at_command = [{}]\n", refused.join(", ")))).unwrap();
+    let data = dir.path().join("dataset");
+    let out = reflectrig_with(&["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()], &[]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(4), "{}", common::said(&out));
+    assert!(stdout.contains("could NOT be switched off") && stdout.contains("reflectrig lights-off"), "{stdout}");
+    assert!(!stdout.contains("lights off;"), "{stdout}");
+}
+
+/// A small seeded generator for the soak's kill points (xorshift64*).
+struct Seeded(u64);
+
+impl Seeded {
+    fn below(&mut self, n: u64) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545_f491_4f6c_dd1d) % n
+    }
+}
+
+#[test]
+#[cfg_attr(not(feature = "fault-injection"), ignore = "needs the fault-injection feature: run ./test.sh")]
+fn a_capture_killed_at_random_moments_resumes_each_time_to_the_same_bytes() {
+    // 10 kills here; REFLECTRIG_SOAK_KILLS=100 for the long soak. The seed is printed, and
+    // REFLECTRIG_SOAK_SEED repeats a run.
+    let kills: u64 = std::env::var("REFLECTRIG_SOAK_KILLS").ok().and_then(|v| v.parse().ok()).unwrap_or(10);
+    let seed: u64 = std::env::var("REFLECTRIG_SOAK_SEED").ok().and_then(|v| v.parse().ok()).unwrap_or(20261215);
+    println!("soak: {kills} kills, seed {seed}");
+    let mut rng = Seeded(seed.max(1));
+    let config = common::sim_small_path();
+    for k in 0..kills {
+        let kill = match rng.below(3) {
+            0 => format!("file-write:{}", 1 + rng.below(1281)),
+            1 => format!("journal-append:{}", 1 + rng.below(1280)),
+            _ => format!("after-ms:{}", 20 + rng.below(2000)),
+        };
+        println!("soak kill {k}: {kill}");
+        let dir = tempfile::tempdir().unwrap();
+        let data = dir.path().join("dataset");
+        let args = ["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()];
+        let out = if let Some(ms) = kill.strip_prefix("after-ms:") {
+            let mut child = Command::new(common::reflectrig_bin()).args(args).env("RUST_LOG", "warn").stdout(std::process::Stdio::null()).spawn().unwrap();
+            std::thread::sleep(Duration::from_millis(ms.parse().unwrap()));
+            let _ = child.kill();
+            child.wait_with_output().unwrap()
+        } else {
+            reflectrig_with(&args, &[("REFLECTRIG_KILL_AT", &kill)])
+        };
+        // A late timed kill may find the capture already complete: then there is nothing to resume.
+        if !out.status.success() {
+            let resumed = if data.join("manifest.toml").exists() {
+                reflectrig_with(&["capture", "--resume", data.to_str().unwrap(), "--dry-run", "--verify"], &[])
+            } else {
+                reflectrig_with(&["capture", "--resume", data.to_str().unwrap(), "--config", config.to_str().unwrap(), "--dry-run"], &[])
+            };
+            assert!(resumed.status.success(), "kill {k} ({kill}, seed {seed}): the resume failed: {}", common::said(&resumed));
+        }
+        assert_same_as_reference(&data);
+    }
+}

@@ -45,6 +45,19 @@ async fn the_daemon_runs_one_session_at_a_time_and_refuses_bad_requests_without_
     let (code, body) = request(&socket, "POST", "/sessions", Some(json!({"config": "/nonexistent.toml", "out": dir.path().join("x")}))).await.unwrap();
     assert_eq!(code, 400);
     assert!(body["error"].as_str().unwrap().contains("cannot read"), "{body}");
+    // Paths are the client's: a relative one is refused, not resolved in the daemon's folder.
+    let (code, body) =
+        request(&socket, "POST", "/sessions", Some(json!({"config": sim_small_path(), "out": "relative/dataset", "dry_run": true}))).await.unwrap();
+    assert_eq!(code, 400, "{body}");
+    assert!(body["error"].as_str().unwrap().contains("relative path"), "{body}");
+    assert!(!Path::new("relative").exists());
+    // A folder that holds other files is not a new dataset's.
+    let busy = dir.path().join("busy");
+    std::fs::create_dir_all(&busy).unwrap();
+    std::fs::write(busy.join("notes.txt"), "mine").unwrap();
+    let (code, body) = request(&socket, "POST", "/sessions", Some(json!({"config": sim_small_path(), "out": busy, "dry_run": true}))).await.unwrap();
+    assert_eq!(code, 400, "{body}");
+    assert!(body["error"].as_str().unwrap().contains("not empty"), "{body}");
 
     let data = dir.path().join("dataset");
     let start = json!({"config": sim_small_path(), "out": data, "dry_run": true});
@@ -138,4 +151,27 @@ fn the_daemon_binary_exits_0_on_sigterm_and_its_clients_talk_to_it() {
     assert!(child.wait().unwrap().success());
     let out = std::process::Command::new(common::reflectrig_bin()).args(["status", "--socket"]).arg(&socket).output().unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("is `reflectrig daemon` running?"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_abort_while_the_session_starts_ends_it_aborted_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let socket = dir.path().join("d.sock");
+    let listener = daemon::bind(&socket).unwrap();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(daemon::serve(listener, async move {
+        let _ = stop_rx.await;
+    }));
+    let data = dir.path().join("dataset");
+    let (code, body) = request(&socket, "POST", "/sessions", Some(json!({"config": sim_small_path(), "out": data, "dry_run": true}))).await.unwrap();
+    assert_eq!(code, 201, "{body}");
+    let (code, _) = request(&socket, "POST", "/sessions/current/abort", None).await.unwrap();
+    assert_eq!(code, 200);
+    let t0 = Instant::now();
+    let status = wait_for(&socket, "the end", |s| !matches!(s["state"].as_str(), Some("starting" | "dark_frame" | "capturing"))).await;
+    assert_eq!(status["state"], "aborted", "{status}");
+    assert!(t0.elapsed() < Duration::from_secs(10), "the abort took {:?}", t0.elapsed());
+    assert!(status["done"].as_u64().unwrap() < 40, "{status}");
+    let _ = stop_tx.send(());
+    server.await.unwrap().unwrap();
 }

@@ -76,7 +76,7 @@ fn shipped_configs_describe_what_their_names_promise() {
 /// Each broken config: (line to replace, its replacement, key path named, words the message has).
 const BROKEN: &[(&str, &str, &str, &str)] = &[
     ("exposures_s", "exposures_s = [0.0005, -1, 0.008]", "camera.exposures_s[1]", "found -1"),
-    ("exposures_s", "exposures_s = [0.0, 0.002]", "camera.exposures_s[0]", "> 0"),
+    ("exposures_s", "exposures_s = [0.0, 0.002]", "camera.exposures_s[0]", "from 1e-6"),
     ("exposures_s", "exposures_s = [0.008, 0.002]", "camera.exposures_s[1]", "short to long"),
     ("exposures_s", "exposures_s = [0.002, 0.002]", "camera.exposures_s[1]", "longer than the one before"),
     ("exposures_s", "exposures_s = []", "camera.exposures_s", "at least one exposure"),
@@ -93,7 +93,7 @@ const BROKEN: &[(&str, &str, &str, &str)] = &[
     ("reply_timeout_s", "reply_timeout_s = -2.0", "turntable.reply_timeout_s", "timeout"),
     ("baud", "baud = 7", "turntable.baud", "baud rate"),
     ("port", "port = \"\"", "turntable.port", "serial port path"),
-    ("settle_s", "settle_s = -0.1", "brace.settle_s", "≥ 0"),
+    ("settle_s", "settle_s = -0.1", "brace.settle_s", "from 0 to 86400"),
     ("protocol = \"line\"", "protocol = \"dmx\"", "brace.protocol", "enttec-dmx"),
     ("backend", "backend = \"webcam\"", "camera.backend", "gphoto2"),
     ("method", "method = \"spline\"", "processing.method", "mba"),

@@ -34,9 +34,28 @@ pub fn write_exr(path: &Path, width: usize, height: usize, image: &[[f32; 3]]) -
     .map_err(|e| ImageError::Write { path: path.to_path_buf(), why: e.to_string() })
 }
 
-/// Reads the first RGB(A) layer of an EXR: width, height and the pixels, row-major.
-pub fn read_exr_rgb(path: &Path) -> Result<(usize, usize, Vec<[f32; 3]>), ImageError> {
+/// The size an EXR's header declares for its first layer, read without decoding a pixel:
+/// what a reader checks before it allocates for them.
+pub fn exr_size(path: &Path) -> Result<(usize, usize), ImageError> {
+    let meta = exr::meta::MetaData::read_from_file(path, false).map_err(|e| ImageError::Read { path: path.to_path_buf(), why: e.to_string() })?;
+    let header = meta.headers.first().ok_or_else(|| ImageError::Read { path: path.to_path_buf(), why: "no layer".into() })?;
+    Ok((header.layer_size.width(), header.layer_size.height()))
+}
+
+/// Refuses an EXR whose header declares more than `max_pixels`, before decoding it.
+pub fn check_exr_size(path: &Path, max_pixels: usize) -> Result<(usize, usize), ImageError> {
+    let (w, h) = exr_size(path)?;
+    match w.checked_mul(h) {
+        Some(n) if n <= max_pixels => Ok((w, h)),
+        _ => Err(ImageError::Read { path: path.to_path_buf(), why: format!("declares {w} × {h} pixels, more than the {max_pixels} this reads") }),
+    }
+}
+
+/// Reads the first RGB(A) layer of an EXR of at most `max_pixels`: width, height and the
+/// pixels, row-major.
+pub fn read_exr_rgb(path: &Path, max_pixels: usize) -> Result<(usize, usize, Vec<[f32; 3]>), ImageError> {
     use exr::prelude::*;
+    check_exr_size(path, max_pixels)?;
     let image = read_first_rgba_layer_from_file(
         path,
         |resolution, _| {
@@ -96,7 +115,7 @@ mod tests {
             let image: Vec<[f32; 3]> = (0..w * h).map(|i| [i as f32 * 1e5, -0.5 / (i + 1) as f32, 1e-30]).collect();
             let path = dir.path().join(format!("{w}x{h}.exr"));
             write_exr(&path, w, h, &image).unwrap();
-            let (rw, rh, back) = read_exr_rgb(&path).unwrap();
+            let (rw, rh, back) = read_exr_rgb(&path, 1 << 20).unwrap();
             assert_eq!((rw, rh), (w, h));
             assert_eq!(back, image);
         }
@@ -117,7 +136,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("text.exr");
         std::fs::write(&path, b"not an image").unwrap();
-        let e = read_exr_rgb(&path).unwrap_err().to_string();
+        let e = read_exr_rgb(&path, 1 << 20).unwrap_err().to_string();
         assert!(e.contains("text.exr"), "{e}");
     }
 }

@@ -35,8 +35,11 @@ pub enum EnvMapError {
 }
 
 impl EnvMap {
+    /// The most pixels an environment map may have (16384 × 8192).
+    pub const MAX_PIXELS: usize = 16384 * 8192;
+
     pub fn read(path: &Path) -> Result<EnvMap, EnvMapError> {
-        let (width, height, data) = image_io::read_exr_rgb(path)?;
+        let (width, height, data) = image_io::read_exr_rgb(path, Self::MAX_PIXELS)?;
         if width == 0 || height == 0 {
             return Err(EnvMapError::Empty(path.to_path_buf()));
         }

@@ -279,6 +279,14 @@ impl SimConfig {
                 return Err(invalid(&format!("{s}.{key}"), v, "a finite number ≥ 0"));
             }
         }
+        // Far beyond these, waits overflow a Duration; well before, a dry run never ends.
+        for (key, v, max) in
+            [("time_scale", self.time_scale, 1000.0), ("faults.delay_s", self.faults.delay_s, 3600.0), ("faults.vanish_s", self.faults.vanish_s, 3600.0)]
+        {
+            if v > max {
+                return Err(invalid(&format!("{s}.{key}"), v, &format!("at most {max}")));
+            }
+        }
         if !(self.gain.is_finite() && self.gain > 0.0) {
             return Err(invalid(&format!("{s}.gain"), self.gain, "a sensor gain > 0"));
         }

@@ -213,28 +213,38 @@ pub struct Prepared {
 impl Prepared {
     /// A new dataset in an empty (or new) folder: manifest first.
     pub fn create(config: &RigConfig, config_toml: &str, dir: &Path) -> Result<Prepared, DatasetError> {
-        dataset::create(dir)?;
+        let lock = dataset::create(dir)?;
         let (w, h) = config.simulated_image_size().unwrap_or((0, 0));
         let manifest = Manifest::plan(config, config_toml, w, h);
         manifest.write(dir)?;
-        let (journal, done) = Journal::open(dir)?;
+        let (journal, done) = Journal::open(dir, &manifest, lock)?;
         Ok(Prepared { dir: dir.to_path_buf(), manifest, done, journal: Some(journal) })
     }
 
     /// An interrupted dataset: its manifest must match `config`; journaled files are
-    /// checked (size always, sha256 when `verify`) and what is missing or bad is taken
-    /// again.
+    /// checked (size and header always, sha256 when `verify`) and what is missing or bad is
+    /// taken again.
     pub fn resume(config: &RigConfig, dir: &Path, verify: bool) -> Result<Prepared, DatasetError> {
+        let lock = dataset::lock(dir)?;
         let manifest = Manifest::read(dir)?;
         manifest.check_config(dir, config)?;
         dataset::remove_leftovers(dir);
-        let (journal, mut done) = Journal::open(dir)?;
+        // A samples folder deleted by hand is made again; its samples are retaken.
+        std::fs::create_dir_all(dir.join(dataset::SAMPLES)).map_err(|source| DatasetError::Write { path: dir.join(dataset::SAMPLES), source })?;
+        let (journal, mut done) = Journal::open(dir, &manifest, lock)?;
         done.retain(|_, e| {
             let path = dir.join(&e.file);
-            match std::fs::metadata(&path) {
-                Ok(m) if m.len() == e.size => !verify || std::fs::read(&path).map(|b| dataset::sha256_hex(&b) == e.sha256).unwrap_or(false),
+            let sound = match std::fs::metadata(&path) {
+                Ok(m) if m.len() == e.size => {
+                    dataset::sample_header_ok(&path, manifest.width, manifest.height)
+                        && (!verify || std::fs::read(&path).map(|b| dataset::sha256_hex(&b) == e.sha256).unwrap_or(false))
+                }
                 _ => false,
+            };
+            if !sound && path.exists() {
+                tracing::warn!("{}: damaged; it is taken again", path.display());
             }
+            sound
         });
         Ok(Prepared { dir: dir.to_path_buf(), manifest, done, journal: Some(journal) })
     }
@@ -596,6 +606,10 @@ pub async fn run<C: Camera>(
         p.total = total;
         p.done = total - todo.len();
     });
+    if *control.borrow() == Command::Abort {
+        progress.send_modify(|p| p.state = SessionState::Aborted);
+        return Ok(Outcome::Aborted);
+    }
     let mut rig = Rig::connect(config.clone(), paths, camera).await?;
     let outcome = session(&config, &mut prepared, &mut rig, todo, &mut control, &progress).await;
     let off = rig.lights_off_retrying().await;
@@ -635,6 +649,10 @@ async fn session<C: Camera>(
     let black = f64::from(cam.black_level);
     progress.send_modify(|p| p.state = SessionState::DarkFrame);
     let dark = rig.dark_bracket().await?;
+    // An abort while starting ends the session here, before any light comes on.
+    if *control.borrow() == Command::Abort {
+        return Ok(Outcome::Aborted);
+    }
     let Some(longest) = dark.len().checked_sub(1) else {
         return Ok(Outcome::Paused("the bracket has no exposure; check [camera] exposures_s".into()));
     };
@@ -855,7 +873,7 @@ impl Work {
 
 /// The planned samples that the dataset's journal does not hold, by index.
 fn journaled_missing(dir: &Path, manifest: &Manifest) -> Result<Vec<usize>, DatasetError> {
-    let (_, done) = Journal::open(dir)?;
+    let done = Journal::entries(dir, manifest)?;
     Ok(manifest.sample.iter().map(|s| s.index).filter(|n| !done.contains_key(n)).collect())
 }
 

@@ -134,6 +134,12 @@ fn start(app: &App, request: StartRequest) -> Result<Status, Response> {
         (Some(d), None) | (None, Some(d)) => d.clone(),
         _ => return Err(error(StatusCode::BAD_REQUEST, "give \"out\" (with \"config\") for a new capture, or \"resume\"")),
     };
+    // The daemon's working folder is nobody's: a client sends whole paths.
+    for (name, path) in [("config", &request.config), ("out", &request.out), ("resume", &request.resume)] {
+        if let Some(p) = path.as_ref().filter(|p| !p.is_absolute()) {
+            return Err(error(StatusCode::BAD_REQUEST, format!("\"{name}\": {} is a relative path; send an absolute one", p.display())));
+        }
+    }
     if request.resume.is_none() {
         let Some(config) = &request.config else {
             return Err(error(StatusCode::BAD_REQUEST, "a new capture needs \"config\": the rig config's path"));
@@ -143,6 +149,9 @@ fn start(app: &App, request: StartRequest) -> Result<Status, Response> {
         }
         if dataset.join(crate::dataset::MANIFEST).exists() {
             return Err(error(StatusCode::BAD_REQUEST, format!("{} already holds a dataset; send {{\"resume\": …}} to continue it", dataset.display())));
+        }
+        if let Err(e) = crate::dataset::check_new_folder(&dataset) {
+            return Err(error(StatusCode::BAD_REQUEST, e.to_string()));
         }
     } else if !dataset.join(crate::dataset::MANIFEST).exists() {
         return Err(error(StatusCode::BAD_REQUEST, format!("{} holds no dataset to resume", dataset.display())));
@@ -289,12 +298,21 @@ async fn stop_session(app: &App) {
 
 /// Binds the daemon's socket, readable and writable by its owner only.
 pub fn bind(path: &Path) -> std::io::Result<UnixListener> {
-    use std::os::unix::fs::PermissionsExt;
-    if path.exists() {
-        if std::os::unix::net::UnixStream::connect(path).is_ok() {
-            return Err(std::io::Error::new(std::io::ErrorKind::AddrInUse, format!("{}: a daemon is already listening there", path.display())));
+    use std::os::unix::fs::{FileTypeExt, PermissionsExt};
+    let refuse = |why: &str| std::io::Error::new(std::io::ErrorKind::AlreadyExists, format!("{why}; remove it or choose another --socket"));
+    // What stands at the path, not what a link there points to.
+    match std::fs::symlink_metadata(path) {
+        Ok(m) if m.file_type().is_symlink() => return Err(refuse("a symbolic link, not a socket")),
+        Ok(m) if !m.file_type().is_socket() => return Err(refuse("not a socket")),
+        Ok(_) => {
+            if std::os::unix::net::UnixStream::connect(path).is_ok() {
+                return Err(std::io::Error::new(std::io::ErrorKind::AddrInUse, "a daemon is already listening there"));
+            }
+            // A socket a stopped daemon left behind.
+            std::fs::remove_file(path)?;
         }
-        std::fs::remove_file(path)?;
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => return Err(e),
     }
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir)?;

@@ -13,6 +13,9 @@ use rayon::prelude::*;
 use super::read::read_sample;
 use super::{self as dataset, sample_file, Manifest, Merged, PlannedSample};
 
+/// The most images an `.lp` file may list (relight's own reader takes 1000).
+pub const MAX_IMAGES: usize = 100_000;
+
 /// What the imported dataset's manifest records as its source, in `data`.
 pub const IMPORTED_FROM: &str = "imported_from";
 
@@ -46,6 +49,12 @@ pub fn parse_lp(path: &Path, text: &str) -> Result<Vec<Light>, ImportError> {
     let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty() && !l.starts_with('#'));
     let (first, count) = lines.next().ok_or_else(|| syntax(1, "empty file; an .lp file starts with the number of images".into()))?;
     let count: usize = count.parse().map_err(|_| syntax(first, format!("expected the number of images, found `{count}`")))?;
+    if count == 0 {
+        return Err(syntax(first, "0 images: an .lp file lists at least one image".into()));
+    }
+    if count > MAX_IMAGES {
+        return Err(syntax(first, format!("{count} images: more than the {MAX_IMAGES} an import takes")));
+    }
     let mut lights = Vec::with_capacity(count);
     for (line, l) in lines {
         let fields: Vec<&str> = l.split_whitespace().collect();
@@ -56,14 +65,13 @@ pub fn parse_lp(path: &Path, text: &str) -> Result<Vec<Light>, ImportError> {
         for (k, f) in fields[1..].iter().enumerate() {
             d[k] = f.parse().ok().filter(|v: &f64| v.is_finite()).ok_or_else(|| syntax(line, format!("`{f}` is not a number")))?;
         }
-        let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-        if norm < 1e-9 {
+        let Some(direction) = reflectrig_core::sphere::unit(d) else {
             return Err(syntax(line, "the direction is zero".into()));
+        };
+        if direction[2] < -1e-6 {
+            return Err(syntax(line, format!("the light is below the horizon (z = {})", direction[2])));
         }
-        if d[2] / norm < -1e-6 {
-            return Err(syntax(line, format!("the light is below the horizon (z = {})", d[2] / norm)));
-        }
-        lights.push(Light { file: base.join(fields[0]), direction: d.map(|v| v / norm) });
+        lights.push(Light { file: base.join(fields[0]), direction });
     }
     if lights.len() != count {
         return Err(syntax(first, format!("says {count} images but lists {}", lights.len())));
@@ -93,6 +101,8 @@ fn read_image(path: &Path) -> Result<Merged, String> {
 /// Builds the dataset in `out` (which must not hold one) from the `.lp` file at `lp`;
 /// returns the number of samples.
 pub fn import(lp: &Path, out: &Path) -> Result<usize, ImportError> {
+    // The output first: nothing is read for a folder that cannot take the dataset.
+    dataset::check_new_folder(out)?;
     let text = std::fs::read_to_string(lp).map_err(|source| ImportError::Read { path: lp.to_path_buf(), source })?;
     let lights = parse_lp(lp, &text)?;
     // Read (and check) every image before writing anything.
@@ -112,7 +122,7 @@ pub fn import(lp: &Path, out: &Path) -> Result<usize, ImportError> {
         .map(|(i, l)| PlannedSample { index: i, step: 0, light: i as u32, table_deg: 0.0, direction: l.direction, irradiance: 1.0, file: sample_file(i) })
         .collect();
     let manifest = Manifest::imported(data, width, height, sample);
-    dataset::create(out)?;
+    let _lock = dataset::create(out)?;
     manifest.write(out)?;
     for (planned, merged) in manifest.sample.iter().zip(&images) {
         let bytes = dataset::encode_sample(merged, planned, &[]).map_err(|message| ImportError::Image { path: out.join(&planned.file), message })?;

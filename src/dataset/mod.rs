@@ -67,11 +67,76 @@ pub enum DatasetError {
     #[error("{}: not a reflectrig dataset manifest: {message}", path.display())]
     Manifest { path: PathBuf, message: String },
     /// The rig config differs from the dataset's in something that changes the data.
-    #[error("the rig config differs from the one {} was captured with:\n{}\nresume with the dataset's own config (leave out --config) or capture into a new folder", dir.display(), differences.join("\n"))]
-    ConfigDiffers { dir: PathBuf, differences: Vec<String> },
-    /// The output folder already holds something.
+    #[error("the rig config differs from the one {} was captured with:\n{}\n{}", dir.display(), differences.join("\n"), if *own {
+        "the config is the manifest's own, so manifest.toml was edited since the capture: restore it, or capture into a new folder"
+    } else {
+        "resume with the dataset's own config (leave out --config) or capture into a new folder"
+    })]
+    ConfigDiffers { dir: PathBuf, differences: Vec<String>, own: bool },
+    /// The output folder already holds a dataset.
     #[error("{} already holds a dataset; continue it with `reflectrig capture --resume {}`, or choose an empty folder", dir.display(), dir.display())]
     NotEmpty { dir: PathBuf },
+    /// The output folder holds files that are not a dataset's.
+    #[error("{} is not empty (it holds {entry}); choose an empty or a new folder", dir.display())]
+    FolderNotEmpty { dir: PathBuf, entry: String },
+    /// The output folder is inside another dataset.
+    #[error("{} is inside the dataset {}; choose a folder outside it", dir.display(), dataset.display())]
+    InsideDataset { dir: PathBuf, dataset: PathBuf },
+    /// Another process writes the dataset.
+    #[error("{} is being written by process {pid}; wait for it to end (or stop it), then try again", dir.display())]
+    Locked { dir: PathBuf, pid: String },
+    /// The journal holds a line that is not a finished sample of the plan.
+    #[error("{}:{line}: {message}; the journal was damaged: restore it, or capture into a new folder", path.display())]
+    Journal { path: PathBuf, line: usize, message: String },
+}
+
+/// The lock file a dataset's one writer holds, with its process id in it.
+pub const LOCK: &str = "writer.lock";
+
+/// The largest manifest read (a rig of 720 steps × 512 lights plans 368,640 samples, some
+/// 70 MB); beyond it a file is not a manifest.
+const MAX_MANIFEST_BYTES: u64 = 256 << 20;
+
+/// The write lock of a dataset: held by its one writer while it lives, released by the
+/// kernel when the process ends however it ends, so a SIGKILL leaves no stale lock.
+#[derive(Debug)]
+pub struct Lock {
+    _file: nix::fcntl::Flock<File>,
+}
+
+/// Takes the write lock of the dataset in `dir` (which must exist), or names the process
+/// that holds it.
+pub fn lock(dir: &Path) -> Result<Lock, DatasetError> {
+    use nix::fcntl::{Flock, FlockArg};
+    use std::io::Write as _;
+    let path = dir.join(LOCK);
+    let file = OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path).map_err(write_error(&path))?;
+    match Flock::lock(file, FlockArg::LockExclusiveNonblock) {
+        Ok(mut held) => {
+            held.set_len(0).map_err(write_error(&path))?;
+            writeln!(held, "{}", std::process::id()).map_err(write_error(&path))?;
+            Ok(Lock { _file: held })
+        }
+        Err((_, nix::errno::Errno::EWOULDBLOCK)) => {
+            let pid = std::fs::read_to_string(&path).map(|t| t.trim().to_string()).unwrap_or_default();
+            Err(DatasetError::Locked { dir: dir.to_path_buf(), pid: if pid.is_empty() { "?".into() } else { pid } })
+        }
+        Err((_, e)) => Err(DatasetError::Write { path, source: e.into() }),
+    }
+}
+
+/// Reads at most `limit` bytes of a dataset's file; a larger one is refused as not this
+/// dataset's.
+fn read_limited(path: &Path, limit: u64) -> Result<String, DatasetError> {
+    use std::io::Read;
+    let read = |source| DatasetError::Read { path: path.to_path_buf(), source };
+    let meta = std::fs::metadata(path).map_err(read)?;
+    if !meta.is_file() || meta.len() > limit {
+        return Err(DatasetError::Manifest { path: path.to_path_buf(), message: format!("not a manifest: a regular file of at most {limit} bytes") });
+    }
+    let mut text = String::new();
+    File::open(path).map_err(read)?.take(limit).read_to_string(&mut text).map_err(read)?;
+    Ok(text)
 }
 
 /// One planned sample, as the manifest records it.
@@ -193,12 +258,56 @@ impl Manifest {
 
     pub fn read(dir: &Path) -> Result<Manifest, DatasetError> {
         let path = dir.join(MANIFEST);
-        let text = std::fs::read_to_string(&path).map_err(|source| DatasetError::Read { path: path.clone(), source })?;
+        let text = read_limited(&path, MAX_MANIFEST_BYTES)?;
         let manifest: Manifest = toml::from_str(&text).map_err(|e| DatasetError::Manifest { path: path.clone(), message: e.to_string() })?;
         if manifest.format != FORMAT || manifest.version != VERSION {
             return Err(DatasetError::Manifest { path, message: format!("format {} version {}", manifest.format, manifest.version) });
         }
+        manifest.check().map_err(|message| DatasetError::Manifest { path, message })?;
         Ok(manifest)
+    }
+
+    /// What every later stage relies on: plain sample names inside `samples/`, each index
+    /// once, unit directions that hash to the recorded direction set, a sane image size.
+    fn check(&self) -> Result<(), String> {
+        if self.sample.is_empty() {
+            return Err("the plan has no sample".into());
+        }
+        let (w, h) = (self.width, self.height);
+        if (w == 0) != (h == 0) || w > 1 << 16 || h > 1 << 16 {
+            return Err(format!("an image of {w} × {h} pixels"));
+        }
+        let mut seen = std::collections::BTreeSet::new();
+        for s in &self.sample {
+            if s.file != sample_file(s.index) {
+                return Err(format!("sample {} is in `{}`; sample files are {}", s.index, s.file, sample_file(s.index)));
+            }
+            if !seen.insert(s.index) {
+                return Err(format!("sample {} is planned twice", s.index));
+            }
+            let d = s.direction;
+            let norm = reflectrig_core::sphere::dot(d, d).sqrt();
+            if norm.is_nan() || (norm - 1.0).abs() >= 1e-6 {
+                return Err(format!("sample {}: the direction {d:?} is not a unit vector", s.index));
+            }
+            if !(s.irradiance.is_finite() && s.irradiance > 0.0) {
+                return Err(format!("sample {}: irradiance {}", s.index, s.irradiance));
+            }
+        }
+        let mut by_index: Vec<&PlannedSample> = self.sample.iter().collect();
+        by_index.sort_by_key(|s| s.index);
+        let directions: Vec<[f64; 3]> = by_index.iter().map(|s| s.direction).collect();
+        let hash = if self.data.contains_key(import::IMPORTED_FROM) {
+            crate::rig::geometry::hash_directions(&directions)
+        } else {
+            let steps = self.sample.iter().map(|s| s.step).max().unwrap_or(0) + 1;
+            let lights = self.sample.iter().map(|s| s.light).max().unwrap_or(0) + 1;
+            crate::rig::geometry::hash_lattice(steps, lights, &directions)
+        };
+        if hash != self.direction_set {
+            return Err(format!("the sample directions do not hash to the recorded direction set {}", self.direction_set));
+        }
+        Ok(())
     }
 
     pub fn write(&self, dir: &Path) -> Result<(), DatasetError> {
@@ -213,19 +322,35 @@ impl Manifest {
         for key in self.data.keys().chain(now.keys().filter(|k| !self.data.contains_key(*k))) {
             let (was, is) = (self.data.get(key), now.get(key));
             if was != is {
-                differences.push(format!(
-                    "  {key}: dataset {}, config {}",
-                    was.map(String::as_str).unwrap_or("(none)"),
-                    is.map(String::as_str).unwrap_or("(none)")
-                ));
+                let (was, is) = (was.map(String::as_str).unwrap_or("(none)"), is.map(String::as_str).unwrap_or("(none)"));
+                differences.push(format!("  {key}: {}", difference(was, is)));
             }
         }
         if differences.is_empty() {
             Ok(())
         } else {
-            Err(DatasetError::ConfigDiffers { dir: dir.to_path_buf(), differences })
+            let own = config.source.to_string_lossy().ends_with(MANIFEST_CONFIG);
+            Err(DatasetError::ConfigDiffers { dir: dir.to_path_buf(), differences, own })
         }
     }
+}
+
+/// What a config read from a manifest is named in errors: `<DATASET>/manifest.toml#config_toml`.
+pub const MANIFEST_CONFIG: &str = "manifest.toml#config_toml";
+
+/// How a recorded value differs from the config's: whole when short, else only the
+/// `field: value` parts that differ (a world's description is long).
+fn difference(was: &str, is: &str) -> String {
+    if was.len() + is.len() < 120 {
+        return format!("dataset {was}, config {is}");
+    }
+    let parts = |s: &str| s.split(", ").map(String::from).collect::<Vec<_>>();
+    let (a, b) = (parts(was), parts(is));
+    let changed: Vec<String> = a.iter().zip(&b).filter(|(x, y)| x != y).map(|(x, y)| format!("dataset {x}, config {y}")).collect();
+    if changed.is_empty() || a.len() != b.len() {
+        return format!("dataset {was}, config {is}");
+    }
+    changed.join("; ")
 }
 
 fn write_error(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
@@ -300,6 +425,17 @@ pub fn encode_sample(merged: &Merged, planned: &PlannedSample, exposures_s: &[f6
     Ok(bytes.into_inner())
 }
 
+/// Whether the file at `path` starts as a sample EXR of `width` × `height` (either 0: any
+/// size) should: a readable header with the sample attribute. Reads the header only, so
+/// a resume can check every sample cheaply; `--verify` checks the bytes.
+pub fn sample_header_ok(path: &Path, width: usize, height: usize) -> bool {
+    let Ok(meta) = exr::meta::MetaData::read_from_file(path, false) else { return false };
+    let Some(header) = meta.headers.first() else { return false };
+    let size = (header.layer_size.width(), header.layer_size.height());
+    let attributed = header.own_attributes.other.contains_key(&exr::meta::attribute::Text::from(SAMPLE_ATTRIBUTE));
+    attributed && (width == 0 || height == 0 || size == (width, height))
+}
+
 /// Reads the RGB of a sample EXR (row-major, interleaved).
 pub fn read_sample_rgb(path: &Path) -> Result<(usize, usize, Vec<f32>), String> {
     use exr::prelude::*;
@@ -319,12 +455,40 @@ pub fn read_sample_rgb(path: &Path) -> Result<(usize, usize, Vec<f32>), String> 
 }
 
 /// Makes the dataset's folders; refuses a folder that already holds a dataset.
-pub fn create(dir: &Path) -> Result<(), DatasetError> {
+/// Makes `dir` a new dataset's folder and takes its write lock. The folder must be new or
+/// empty (a capture killed before its manifest was written leaves one that counts as
+/// empty), and not inside another dataset.
+pub fn create(dir: &Path) -> Result<Lock, DatasetError> {
+    check_new_folder(dir)?;
+    std::fs::create_dir_all(dir).map_err(write_error(dir))?;
+    let lock = lock(dir)?;
+    // Again under the lock: another writer may have made it a dataset meanwhile.
+    check_new_folder(dir)?;
+    std::fs::create_dir_all(dir.join(SAMPLES)).map_err(write_error(dir))?;
+    sync_dir(dir)?;
+    Ok(lock)
+}
+
+/// Refuses a folder that cannot become a new dataset: one holding a dataset or other
+/// files, or one inside another dataset.
+pub fn check_new_folder(dir: &Path) -> Result<(), DatasetError> {
     if dir.join(MANIFEST).exists() || dir.join(JOURNAL).exists() {
         return Err(DatasetError::NotEmpty { dir: dir.to_path_buf() });
     }
-    std::fs::create_dir_all(dir.join(SAMPLES)).map_err(write_error(dir))?;
-    sync_dir(dir)
+    let absolute = std::path::absolute(dir).unwrap_or_else(|_| dir.to_path_buf());
+    if let Some(dataset) = absolute.ancestors().skip(1).find(|a| a.join(MANIFEST).is_file()) {
+        return Err(DatasetError::InsideDataset { dir: dir.to_path_buf(), dataset: dataset.to_path_buf() });
+    }
+    let Ok(entries) = std::fs::read_dir(dir) else { return Ok(()) };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().to_string();
+        let empty_samples = name == SAMPLES && std::fs::read_dir(e.path()).map(|mut d| d.next().is_none()).unwrap_or(false);
+        let leftover = name == LOCK || (name.starts_with('.') && name.ends_with(".tmp"));
+        if !(empty_samples || leftover) {
+            return Err(DatasetError::FolderNotEmpty { dir: dir.to_path_buf(), entry: name });
+        }
+    }
+    Ok(())
 }
 
 /// Removes temporary files a crash left behind.

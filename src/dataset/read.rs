@@ -8,6 +8,10 @@ use rayon::prelude::*;
 use super::{Manifest, CLASSES};
 use crate::recon::tile::SampleStack;
 
+/// The most pixels a sample may have (a 64-megapixel camera); a header that declares more
+/// is refused before anything is allocated for it.
+pub const MAX_SAMPLE_PIXELS: usize = 1 << 26;
+
 /// Image pixels per tile: the unit in which processing reads the samples and a field
 /// file stores its pixels.
 pub const TILE_PIXELS: usize = 1024;
@@ -21,7 +25,7 @@ pub enum ReadError {
     #[error("{}: {missing} of {planned} samples are missing (first: {first}); finish the capture with `reflectrig capture --resume {}`", dir.display(), dir.display())]
     Incomplete { dir: PathBuf, missing: usize, planned: usize, first: String },
     /// A sample file is not a readable sample EXR of the dataset's size.
-    #[error("{}: {message}", path.display())]
+    #[error("{}: {message}; a capture's damaged sample is taken again by `reflectrig capture --resume DATASET --verify`", path.display())]
     Sample { path: PathBuf, message: String },
     /// The class mask is unreadable or of the wrong size.
     #[error("{}: {message}", path.display())]
@@ -39,6 +43,7 @@ pub struct SampleImage {
 /// Reads a sample EXR: channels R, G, B (f32 or f16) and, if present, `clipped`.
 pub fn read_sample(path: &Path) -> Result<SampleImage, String> {
     use exr::prelude::*;
+    reflectrig_core::image_io::check_exr_size(path, MAX_SAMPLE_PIXELS).map_err(|e| e.to_string())?;
     let image = read_first_flat_layer_from_file(path).map_err(|e| e.to_string())?;
     let layer = image.layer_data;
     let (width, height) = (layer.size.width(), layer.size.height());

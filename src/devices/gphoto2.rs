@@ -27,13 +27,15 @@ pub fn shutter_text(seconds: f64) -> String {
     }
 }
 
-/// `1/250`, `0.5`, `2`, `30s` → seconds.
+/// `1/250`, `0.5`, `2`, `30s` → seconds; `None` for anything that is not a positive,
+/// finite time (`0/0` would otherwise pass every exposure check as NaN).
 pub fn parse_shutter(text: &str) -> Option<f64> {
     let text = text.trim().trim_end_matches('s');
-    match text.split_once('/') {
-        Some((a, b)) => Some(a.trim().parse::<f64>().ok()? / b.trim().parse::<f64>().ok()?),
-        None => text.parse().ok(),
-    }
+    let seconds = match text.split_once('/') {
+        Some((a, b)) => a.trim().parse::<f64>().ok()? / b.trim().parse::<f64>().ok()?,
+        None => text.parse().ok()?,
+    };
+    (seconds.is_finite() && seconds > 0.0).then_some(seconds)
 }
 
 /// The shutter speed in gphoto2's `--get-config shutterspeed` output.

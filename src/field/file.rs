@@ -28,6 +28,9 @@ use super::{Field, Sparse};
 const MAGIC: &[u8; 8] = b"RRFIELD\0";
 const VERSION: u32 = 1;
 const TABLE_ENTRY: usize = 24;
+/// The most pixels a field may have (a 400-megapixel image), and per tile.
+const MAX_PIXELS: usize = 400 << 20;
+const MAX_TILE_PIXELS: usize = 1 << 20;
 /// The largest finite f16.
 pub const F16_MAX: f32 = 65504.0;
 
@@ -107,6 +110,9 @@ pub enum FieldError {
     /// A checksum does not match: the bytes changed since they were written.
     #[error("{}: corrupted ({what}: checksum mismatch); write it again with `reflectrig process`", path.display())]
     Corrupted { path: PathBuf, what: String },
+    /// The path is a folder, a device or a pipe.
+    #[error("{}: not a regular file; give the path of a field file written by `reflectrig process`", path.display())]
+    NotAFile { path: PathBuf },
     /// The content contradicts the header (an index outside the grid, a wrong count).
     #[error("{}: invalid ({what})", path.display())]
     Invalid { path: PathBuf, what: String },
@@ -221,6 +227,10 @@ impl Reader {
     pub fn open(path: &Path) -> Result<Reader, FieldError> {
         let io = |source| FieldError::Io { path: path.to_path_buf(), source };
         let truncated = |what: &str| FieldError::Truncated { path: path.to_path_buf(), what: what.to_string() };
+        let meta = std::fs::metadata(path).map_err(io)?;
+        if !meta.is_file() {
+            return Err(FieldError::NotAFile { path: path.to_path_buf() });
+        }
         let mut file = File::open(path).map_err(io)?;
         let len = file.metadata().map_err(io)?.len();
         let mut read = |n: usize, what: &str| -> Result<Vec<u8>, FieldError> {
@@ -248,6 +258,7 @@ impl Reader {
         }
         let table = read(tiles_count as usize * TABLE_ENTRY, "tile table")?;
         let check = read(32, "table checksum")?;
+        let table_end = 8 + 4 + 4 + n + 4 + tiles_count * TABLE_ENTRY as u64 + 32;
         let mut h = Sha256::new();
         h.update(MAGIC);
         h.update(VERSION.to_le_bytes());
@@ -267,12 +278,35 @@ impl Reader {
                 (u64::from_le_bytes(e[0..8].try_into().unwrap_or_default()), u64::from_le_bytes(e[8..16].try_into().unwrap_or_default()), hash)
             })
             .collect();
-        let expected = (header.width * header.height).div_ceil(header.tile_pixels.max(1));
-        if tiles.len() != expected || header.grid_cols * header.grid_rows > usize::from(u16::MAX) + 1 {
-            return Err(FieldError::Invalid { path: path.to_path_buf(), what: format!("{} tiles for {expected}", tiles.len()) });
+        let invalid = |what: String| FieldError::Invalid { path: path.to_path_buf(), what };
+        // Sizes first, with checked arithmetic: nothing is allocated for what the file
+        // cannot hold.
+        let pixels = header.width.checked_mul(header.height).filter(|&p| p <= MAX_PIXELS);
+        let cells = header.grid_cols.checked_mul(header.grid_rows).filter(|&c| (1..=usize::from(u16::MAX) + 1).contains(&c));
+        let (Some(pixels), Some(_)) = (pixels, cells) else {
+            return Err(invalid(format!("{} × {} pixels on a {} × {} grid", header.width, header.height, header.grid_cols, header.grid_rows)));
+        };
+        if !(1..=MAX_TILE_PIXELS).contains(&header.tile_pixels) {
+            return Err(invalid(format!("{} pixels per tile", header.tile_pixels)));
         }
-        if let Some((o, l, _)) = tiles.iter().find(|(o, l, _)| o + l > len) {
-            return Err(truncated(&format!("a tile at byte {o} of {l} bytes, the file has {len}")));
+        let expected = pixels.div_ceil(header.tile_pixels);
+        if tiles.len() != expected {
+            return Err(invalid(format!("{} tiles for {expected}", tiles.len())));
+        }
+        let mut end = table_end;
+        for (t, (o, l, _)) in tiles.iter().enumerate() {
+            match o.checked_add(*l) {
+                Some(e) if e <= len && *o >= table_end => end = end.max(e),
+                _ => return Err(truncated(&format!("tile {t} at byte {o} of {l} bytes, the file has {len}"))),
+            }
+            // Every pixel takes at least its 2-byte count.
+            let in_tile = header.tile_pixels.min(pixels - t * header.tile_pixels) as u64;
+            if *l < 2 * in_tile {
+                return Err(invalid(format!("tile {t} of {l} bytes for {in_tile} pixels")));
+            }
+        }
+        if end != len {
+            return Err(invalid(format!("{} bytes after its last tile", len - end)));
         }
         Ok(Reader { path: path.to_path_buf(), file, header, tiles })
     }

@@ -60,7 +60,7 @@ impl CaptureSpec {
 /// The rig config a dataset's manifest holds, and its text.
 pub fn dataset_config(dir: &Path) -> Result<(RigConfig, String), JobError> {
     let manifest = Manifest::read(dir)?;
-    let source = dir.join("manifest.toml#config_toml");
+    let source = dir.join(crate::dataset::MANIFEST_CONFIG);
     Ok((RigConfig::parse(&source, &manifest.config_toml)?, manifest.config_toml))
 }
 
@@ -70,7 +70,7 @@ fn load_config(start: &Start) -> Result<(RigConfig, String), JobError> {
         Start::New { config, .. } | Start::Resume { config: Some(config), .. } => config,
         Start::Resume { dataset, config: None, .. } => return dataset_config(dataset),
     };
-    let text = std::fs::read_to_string(path).map_err(|source| crate::rig::ConfigError::Read { file: path.clone(), source })?;
+    let text = crate::rig::config::read_text(path)?;
     Ok((RigConfig::parse(path, &text)?, text))
 }
 

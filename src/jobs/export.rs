@@ -72,7 +72,17 @@ pub fn export(spec: &ExportSpec) -> Result<Option<Exported>, JobError> {
             return Err(JobError::Invalid(format!("--exposure {e}: give the positive radiance per unit irradiance that is to show as white")));
         }
     }
+    super::refuse_output_inside(&spec.dataset, &spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
+    if captured.manifest.sample.len() < crate::recon::ptm::TERMS {
+        return Err(JobError::Invalid(format!(
+            "{}: a PTM has {} coefficients per channel, so it needs at least {} samples; the dataset has {}",
+            spec.dataset.display(),
+            crate::recon::ptm::TERMS,
+            crate::recon::ptm::TERMS,
+            captured.manifest.sample.len()
+        )));
+    }
     let object = captured.object_pixels();
     let exposure = match spec.exposure {
         Some(e) => e,

@@ -96,6 +96,31 @@ impl JobError {
     }
 }
 
+/// `path` made absolute with every link resolved, as far as it exists (an output that is
+/// yet to be written resolves through its nearest existing folder).
+fn resolved(path: &Path) -> PathBuf {
+    let absolute = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
+    for base in absolute.ancestors() {
+        if let Ok(real) = base.canonicalize() {
+            return real.join(absolute.strip_prefix(base).unwrap_or(Path::new("")));
+        }
+    }
+    absolute
+}
+
+/// Refuses to write `out` inside (or over) the dataset or file `input`: no job writes
+/// over its own inputs.
+pub fn refuse_output_inside(input: &Path, out: &Path) -> Result<(), JobError> {
+    if resolved(out).starts_with(resolved(input)) {
+        return Err(JobError::Invalid(format!(
+            "--out {} is inside the dataset {} it reads; write it elsewhere (no command writes over its own inputs)",
+            out.display(),
+            input.display()
+        )));
+    }
+    Ok(())
+}
+
 /// `<dir><suffix>` beside `dir`: where a dataset's field (`.field`) and chart go.
 pub fn beside(dir: &Path, suffix: &str) -> PathBuf {
     let name = dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "dataset".into());

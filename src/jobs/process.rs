@@ -58,6 +58,7 @@ pub struct Processed {
 }
 
 pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Processed, JobError> {
+    super::refuse_output_inside(&spec.dataset, &spec.out)?;
     let started = std::time::Instant::now();
     let grid = LatLong::RIG;
     let method = spec.method.reconstruction();

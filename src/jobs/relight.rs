@@ -31,6 +31,7 @@ pub struct Relit {
 }
 
 pub fn relight_frames(spec: &RelightSpec, progress: &dyn ProgressSink) -> Result<Relit, JobError> {
+    super::refuse_output_inside(&spec.field, &spec.out)?;
     let lightings = spec.light.lightings()?;
     let mut reader = Reader::open(&spec.field)?;
     let h = reader.header.clone();

@@ -39,6 +39,9 @@ pub enum LightSpec {
     Env { path: PathBuf, rotation_deg: f64 },
 }
 
+/// The most frames an animation may have.
+pub const MAX_FRAMES: usize = 1_000_000;
+
 impl std::str::FromStr for LightSpec {
     type Err = RelightError;
 
@@ -57,7 +60,8 @@ impl std::str::FromStr for LightSpec {
             }
             ("sliver", [a, w]) => LightSpec::Sliver { azimuth_deg: number(a)?, width_deg: positive(number(w)?, &bad)? },
             ("sliver-anim", [n, w]) => {
-                let frames = n.trim().parse::<usize>().ok().filter(|&n| n > 0).ok_or_else(|| bad("FRAMES is a whole number ≥ 1"))?;
+                let frames =
+                    n.trim().parse::<usize>().ok().filter(|n| (1..=MAX_FRAMES).contains(n)).ok_or_else(|| bad("FRAMES is a whole number from 1 to 1000000"))?;
                 LightSpec::SliverAnimation { frames, width_deg: positive(number(w)?, &bad)? }
             }
             ("env", [file]) => LightSpec::Env { path: PathBuf::from(file), rotation_deg: 0.0 },

@@ -286,8 +286,7 @@ const DUPLICATE_DEG: f64 = 0.01;
 impl RigConfig {
     /// Reads and validates a rig config file.
     pub fn load(path: &Path) -> Result<RigConfig, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { file: path.to_path_buf(), source })?;
-        RigConfig::parse(path, &text)
+        RigConfig::parse(path, &read_text(path)?)
     }
 
     /// Validates a rig config given as text; `path` only names it in errors.
@@ -350,15 +349,53 @@ fn finite_positive(key: &str, v: f64, what: &str) -> Result<f64, Invalid> {
     }
 }
 
+/// The largest rig config read: a config is a few kB, and a device file (`/dev/zero`) or a
+/// runaway file must not be read without end.
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// The text of a rig config file: a regular file of at most [`MAX_CONFIG_BYTES`].
+pub fn read_text(path: &Path) -> Result<String, ConfigError> {
+    use std::io::Read;
+    let read = |source| ConfigError::Read { file: path.to_path_buf(), source };
+    // stat, not open: opening a FIFO would wait for a writer.
+    let meta = std::fs::metadata(path).map_err(read)?;
+    if !meta.is_file() {
+        return Err(ConfigError::NotAFile { file: path.to_path_buf() });
+    }
+    let mut text = String::new();
+    std::fs::File::open(path).map_err(read)?.take(MAX_CONFIG_BYTES + 1).read_to_string(&mut text).map_err(read)?;
+    if text.len() as u64 > MAX_CONFIG_BYTES {
+        return Err(ConfigError::TooLarge { file: path.to_path_buf(), limit: MAX_CONFIG_BYTES });
+    }
+    Ok(text)
+}
+
+/// The longest timeout, settle or readout time a config may set: a day. Beyond it a value
+/// is a mistake, and far beyond it no `Duration` holds it.
+const MAX_SECONDS: f64 = 86_400.0;
+
 fn seconds(key: &str, v: f64, what: &str) -> Result<Duration, Invalid> {
-    finite_positive(key, v, what).map(Duration::from_secs_f64)
+    if v.is_finite() && v > 0.0 && v <= MAX_SECONDS {
+        Ok(Duration::from_secs_f64(v))
+    } else {
+        Err(Invalid::new(key, v, format!("{what}, > 0 and at most {MAX_SECONDS}")))
+    }
 }
 
 fn seconds_or_zero(key: &str, v: f64, what: &str) -> Result<Duration, Invalid> {
-    if v.is_finite() && v >= 0.0 {
+    if v.is_finite() && (0.0..=MAX_SECONDS).contains(&v) {
         Ok(Duration::from_secs_f64(v))
     } else {
-        Err(Invalid::new(key, v, format!("{what} ≥ 0")))
+        Err(Invalid::new(key, v, format!("{what}, from 0 to {MAX_SECONDS}")))
+    }
+}
+
+/// A finite value in `[low, high]`.
+fn within(key: &str, v: f64, low: f64, high: f64, what: &str) -> Result<f64, Invalid> {
+    if v.is_finite() && (low..=high).contains(&v) {
+        Ok(v)
+    } else {
+        Err(Invalid::new(key, v, format!("{what}, from {low} to {high}")))
     }
 }
 
@@ -431,8 +468,8 @@ fn validate_turntable(raw: raw::Turntable, rig: &Rig) -> Result<Turntable, Inval
         startup: raw.startup,
         reply_timeout: seconds("turntable.reply_timeout_s", raw.reply_timeout_s, "a timeout in seconds")?,
         move_timeout: seconds("turntable.move_timeout_s", raw.move_timeout_s, "a timeout in seconds")?,
-        max_rate_deg_per_s: finite_positive("turntable.max_rate_deg_per_min", raw.max_rate_deg_per_min, "a rate in degrees per minute")? / 60.0,
-        acceleration_deg_per_s2: finite_positive("turntable.acceleration_deg_per_s2", raw.acceleration_deg_per_s2, "an acceleration in degrees per second²")?,
+        max_rate_deg_per_s: within("turntable.max_rate_deg_per_min", raw.max_rate_deg_per_min, 0.1, 1e6, "a rate in degrees per minute")? / 60.0,
+        acceleration_deg_per_s2: within("turntable.acceleration_deg_per_s2", raw.acceleration_deg_per_s2, 0.01, 1e6, "an acceleration in degrees per second²")?,
     })
 }
 
@@ -499,8 +536,8 @@ fn validate_camera(raw: raw::Camera) -> Result<Camera, Invalid> {
     }
     for (n, &t) in raw.exposures_s.iter().enumerate() {
         let key = format!("camera.exposures_s[{n}]");
-        if !(t.is_finite() && t > 0.0 && t <= 3600.0) {
-            return Err(Invalid::new(&key, t, "an exposure time in seconds, > 0 and at most 3600"));
+        if !(t.is_finite() && (1e-6..=3600.0).contains(&t)) {
+            return Err(Invalid::new(&key, t, "an exposure time in seconds, from 1e-6 (1 µs) to 3600"));
         }
         if n > 0 && t <= raw.exposures_s[n - 1] {
             return Err(Invalid::new(

@@ -77,7 +77,8 @@ impl fmt::Display for Location {
     }
 }
 
-/// Everything that can be wrong with a rig config. Every variant but `Read` says where.
+/// Everything that can be wrong with a rig config. Every variant but those about the file
+/// itself (`Read`, `NotAFile`, `TooLarge`) says where in it.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     /// The file could not be read at all.
@@ -87,6 +88,12 @@ pub enum ConfigError {
         #[source]
         source: std::io::Error,
     },
+    /// The path is a folder, a device or a pipe, not a config file.
+    #[error("{}: not a regular file; give the path of a rig config (.toml)", file.display())]
+    NotAFile { file: PathBuf },
+    /// The file is larger than any rig config.
+    #[error("{}: larger than {limit} bytes, which no rig config is; is it the right file?", file.display())]
+    TooLarge { file: PathBuf, limit: u64 },
     /// The file is not TOML.
     #[error("{at}: not valid TOML: {message}")]
     Syntax { at: Location, message: String },
@@ -108,7 +115,7 @@ impl ConfigError {
     /// Where the error is, when it is in the file.
     pub fn location(&self) -> Option<&Location> {
         match self {
-            ConfigError::Read { .. } => None,
+            ConfigError::Read { .. } | ConfigError::NotAFile { .. } | ConfigError::TooLarge { .. } => None,
             ConfigError::Syntax { at, .. }
             | ConfigError::UnknownKey { at, .. }
             | ConfigError::MissingKey { at, .. }

@@ -137,11 +137,7 @@ impl DirectionSet {
     /// Directions are rounded to 1e-9 first, so that the last bits of `sin`/`cos` do not
     /// change the identity of a rig.
     pub fn hash(&self) -> String {
-        let mut h = Sha256::new();
-        h.update(b"reflectrig direction set v1\n");
-        h.update(self.steps.to_le_bytes());
-        h.update(self.lights.to_le_bytes());
-        hash_into(h, &self.directions)
+        hash_lattice(self.steps, self.lights, &self.directions)
     }
 }
 
@@ -155,6 +151,15 @@ fn hash_into(mut h: Sha256, directions: &[[f64; 3]]) -> String {
 }
 
 /// The identifier of a list of directions that is not a rig's (an imported `.lp` set).
+/// The hash of a rig's direction set: `steps` × `lights` directions, by sample index.
+pub fn hash_lattice(steps: u32, lights: u32, directions: &[[f64; 3]]) -> String {
+    let mut h = Sha256::new();
+    h.update(b"reflectrig direction set v1\n");
+    h.update(steps.to_le_bytes());
+    h.update(lights.to_le_bytes());
+    hash_into(h, directions)
+}
+
 pub fn hash_directions(directions: &[[f64; 3]]) -> String {
     let mut h = Sha256::new();
     h.update(b"reflectrig direction list v1\n");

@@ -26,6 +26,21 @@ pub fn theta_phi(d: [f64; 3]) -> (f64, f64) {
     (theta, phi)
 }
 
+/// The unit vector along `d`, or `None` when `d` has no direction (zero, or not finite).
+/// Scaled first by its largest component, so that huge and tiny finite vectors normalise
+/// without overflow or underflow.
+pub fn unit(d: [f64; 3]) -> Option<[f64; 3]> {
+    let scale = d.iter().fold(0f64, |m, c| m.max(c.abs()));
+    if !scale.is_finite() || scale == 0.0 || d.iter().any(|c| !c.is_finite()) {
+        return None;
+    }
+    // Scaled only where squaring would overflow or underflow, so that ordinary vectors
+    // normalise exactly as d / |d|.
+    let s = if (1e-150..1e150).contains(&scale) { d } else { d.map(|c| c / scale) };
+    let norm = dot(s, s).sqrt();
+    Some(s.map(|c| c / norm))
+}
+
 pub fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
@@ -54,6 +69,18 @@ mod tests {
         assert!((phi - 0.3).abs() < 1e-12);
         let e = direction_from_theta_phi(theta, phi);
         assert!(angle_between(d, e) < 1e-12);
+    }
+
+    #[test]
+    fn unit_normalises_huge_and_tiny_vectors_and_refuses_none() {
+        for d in [[1e308, 1e308, 1e308], [1e-320, 1e-320, 1e-320], [3.0, 0.0, 4.0]] {
+            let u = unit(d).unwrap();
+            assert!((dot(u, u) - 1.0).abs() < 1e-12, "{d:?}: {u:?}");
+            assert!(u.iter().all(|c| *c > 0.0 || d.contains(&0.0)), "{d:?}: {u:?}");
+        }
+        for d in [[0.0; 3], [f64::NAN, 0.0, 1.0], [f64::INFINITY, 0.0, 0.0]] {
+            assert_eq!(unit(d), None, "{d:?}");
+        }
     }
 
     #[test]

@@ -85,6 +85,13 @@ fn truth(_: &Captured, _: &[Lighting]) -> Option<Truth> {
 }
 
 pub fn compression(spec: &CompressionSpec) -> Result<CompressionReport, JobError> {
+    if spec.frames == 0 || spec.frames > 100_000 {
+        return Err(JobError::Invalid(format!("--frames {}: give the rotating sliver's frames, from 1 to 100000", spec.frames)));
+    }
+    if !(spec.width_deg.is_finite() && spec.width_deg > 0.0 && spec.width_deg <= 360.0) {
+        return Err(JobError::Invalid(format!("--width {}: give the sliver's width in degrees, > 0 and at most 360", spec.width_deg)));
+    }
+    super::super::refuse_output_inside(&spec.dataset, &spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     let method = spec.method.reconstruction();
     let grid = LatLong::RIG;

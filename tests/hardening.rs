@@ -1,0 +1,374 @@
+//! Inputs a hostile or careless user (or a failing device) can send: each is refused with
+//! a clear error and changes nothing, or handled; none makes the program panic, hang or
+//! write where it should not. One test per defect found, named after it.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Output;
+use std::sync::OnceLock;
+
+use common::{reflectrig, said, sim_small};
+use reflectrig::rig::RigConfig;
+
+/// A config error's text, or a panic if the config was accepted.
+fn refused(text: &str) -> String {
+    match RigConfig::parse(Path::new("test.toml"), text) {
+        Ok(_) => panic!("accepted:\n{text}"),
+        Err(e) => e.to_string(),
+    }
+}
+
+/// The program ran to an ordinary end: an exit status, not a signal or a panic.
+fn no_panic(out: &Output) {
+    let text = said(out);
+    assert!(out.status.code().is_some(), "killed by a signal: {text}");
+    assert!(!text.contains("panicked"), "{text}");
+}
+
+/// A finished dry run of a 2 × 4 rig, made once and copied by the tests that edit it.
+fn small_dataset() -> &'static Path {
+    static DATASET: OnceLock<PathBuf> = OnceLock::new();
+    DATASET.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap().keep();
+        let config = dir.join("rig.toml");
+        std::fs::write(&config, common::sim_small_reduced(2, 4)).unwrap();
+        let data = dir.join("dataset");
+        let out = reflectrig(&["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()]);
+        assert!(out.status.success(), "{}", said(&out));
+        data
+    })
+}
+
+/// A copy of the small dataset in a fresh folder.
+fn copy_of_small_dataset() -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().unwrap();
+    let to = dir.path().join("dataset");
+    std::fs::create_dir_all(to.join("samples")).unwrap();
+    let from = small_dataset();
+    for name in ["manifest.toml", "journal.jsonl", "classes.png"] {
+        std::fs::copy(from.join(name), to.join(name)).unwrap();
+    }
+    for e in std::fs::read_dir(from.join("samples")).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), to.join("samples").join(e.file_name())).unwrap();
+    }
+    (dir, to)
+}
+
+#[test]
+fn timings_too_large_or_too_small_for_a_duration_are_refused_not_panicked_on() {
+    for (from, to) in [
+        ("reply_timeout_s = 2.0", "reply_timeout_s = 1e308"),
+        ("move_timeout_s = 30.0", "move_timeout_s = 1e308"),
+        ("settle_s = 0.05", "settle_s = 1e308"),
+        ("readout_s = 0.05", "readout_s = 1e308"),
+        ("reply_timeout_s = 0.5", "reply_timeout_s = 1e20"),
+        ("max_rate_deg_per_min = 1800.0", "max_rate_deg_per_min = 1e-300"),
+        ("exposures_s = [0.0005, 0.002, 0.008, 0.032]", "exposures_s = [1e-300, 0.002, 0.008, 0.032]"),
+        ("time_scale = 0.0", "time_scale = 1e308"),
+    ] {
+        let text = sim_small();
+        assert!(text.contains(from), "sim-small has no `{from}`");
+        let e = refused(&text.replacen(from, to, 1));
+        assert!(e.contains("expected"), "{to}: {e}");
+    }
+}
+
+#[test]
+fn a_config_that_is_not_a_regular_file_or_too_large_is_refused_without_reading_it_all() {
+    let out = reflectrig(&["check-config", "/dev/zero"]);
+    no_panic(&out);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(said(&out).contains("not a regular file"), "{}", said(&out));
+    let dir = tempfile::tempdir().unwrap();
+    let big = dir.path().join("big.toml");
+    std::fs::write(&big, format!("{}\n# {}\n", sim_small(), "x".repeat(2 << 20))).unwrap();
+    let out = reflectrig(&["check-config", big.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(said(&out).contains("larger than"), "{}", said(&out));
+}
+
+#[test]
+fn an_lp_file_that_lists_no_image_or_absurd_counts_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    for (text, want) in [("0\n", "at least one image"), ("18446744073709551615\n", "images"), ("1\na.png 1e308 1e308 1e308\n", "a.png")] {
+        let lp = dir.path().join("l.lp");
+        std::fs::write(&lp, text).unwrap();
+        let out_dir = dir.path().join("out");
+        let out = reflectrig(&["import", "--lp", lp.to_str().unwrap(), "--out", out_dir.to_str().unwrap()]);
+        no_panic(&out);
+        assert_eq!(out.status.code(), Some(1), "{text}: {}", said(&out));
+        assert!(said(&out).contains(want), "{text}: {}", said(&out));
+    }
+    // A direction of huge but finite components is a direction, normalised without overflow.
+    let lights = reflectrig::dataset::import::parse_lp(Path::new("l.lp"), "1\na.png 1e308 1e308 1e308\n").unwrap();
+    let d = lights[0].direction;
+    assert!((d[2] - 3f64.sqrt().recip()).abs() < 1e-12, "{d:?}");
+}
+
+/// A field file of `small_dataset`, written once.
+fn small_field() -> &'static Path {
+    static FIELD: OnceLock<PathBuf> = OnceLock::new();
+    FIELD.get_or_init(|| {
+        let field = small_dataset().with_file_name("small.field");
+        let out = reflectrig(&["process", small_dataset().to_str().unwrap(), "--coeffs", "64", "--out", field.to_str().unwrap()]);
+        assert!(out.status.success(), "{}", said(&out));
+        field
+    })
+}
+
+#[test]
+fn a_field_file_whose_table_lies_about_sizes_is_refused_before_any_allocation() {
+    use reflectrig::field::file::Reader;
+    let bytes = std::fs::read(small_field()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    // Trailing bytes after the last tile.
+    let trailing = dir.path().join("trailing.field");
+    std::fs::write(&trailing, [bytes.as_slice(), b"junk"].concat()).unwrap();
+    let e = Reader::open(&trailing).err().expect("trailing bytes accepted").to_string();
+    assert!(e.contains("after its last tile"), "{e}");
+    // A directory given as a field file.
+    let e = Reader::open(dir.path()).err().expect("a directory read as a field").to_string();
+    assert!(e.contains("not a regular file"), "{e}");
+}
+
+#[test]
+fn a_daemon_socket_path_that_holds_a_file_or_a_dangling_link_is_refused_and_left_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("keep.txt");
+    std::fs::write(&file, "precious").unwrap();
+    let e = reflectrig::daemon::bind(&file).expect_err("bound over a regular file").to_string();
+    assert!(e.contains("not a socket"), "{e}");
+    assert_eq!(std::fs::read_to_string(&file).unwrap(), "precious");
+    let link = dir.path().join("dangling.sock");
+    std::os::unix::fs::symlink(dir.path().join("nowhere"), &link).unwrap();
+    let e = reflectrig::daemon::bind(&link).expect_err("bound over a dangling link").to_string();
+    assert!(e.contains("symbolic link"), "{e}");
+}
+
+#[test]
+fn a_manifest_whose_sample_names_leave_samples_is_refused() {
+    let (_dir, data) = copy_of_small_dataset();
+    let manifest = data.join("manifest.toml");
+    let text = std::fs::read_to_string(&manifest).unwrap();
+    std::fs::write(&manifest, text.replacen("file = \"samples/0000.exr\"", "file = \"../victim/keep.txt\"", 1)).unwrap();
+    for args in
+        [vec!["eval", data.to_str().unwrap(), "--subset", "all", "--methods", "linear"], vec!["capture", "--resume", data.to_str().unwrap(), "--dry-run"]]
+    {
+        let out = reflectrig(&args);
+        no_panic(&out);
+        assert_ne!(out.status.code(), Some(0), "{args:?}");
+        assert!(said(&out).contains("../victim/keep.txt"), "{args:?}: {}", said(&out));
+    }
+}
+
+#[test]
+fn a_manifest_with_directions_that_are_not_unit_vectors_is_refused() {
+    for bad in ["[nan, 0.0, 0.0]", "[0.0, 0.0, 0.0]", "[2.0, 0.0, 0.0]"] {
+        let (_dir, data) = copy_of_small_dataset();
+        let manifest = data.join("manifest.toml");
+        let text = std::fs::read_to_string(&manifest).unwrap();
+        let at = text.find("direction = [").unwrap();
+        let end = at + text[at..].find(']').unwrap() + 1;
+        std::fs::write(&manifest, format!("{}direction = {bad}{}", &text[..at], &text[end..])).unwrap();
+        let out = reflectrig(&["eval", data.to_str().unwrap(), "--subset", "all", "--methods", "linear"]);
+        no_panic(&out);
+        assert_eq!(out.status.code(), Some(1), "{bad}: {}", said(&out));
+        assert!(said(&out).contains("direction"), "{bad}: {}", said(&out));
+    }
+}
+
+#[test]
+fn no_command_writes_over_its_own_inputs() {
+    let (_dir, data) = copy_of_small_dataset();
+    let manifest = std::fs::read(data.join("manifest.toml")).unwrap();
+    for args in [vec!["process", data.to_str().unwrap(), "--coeffs", "8"], vec!["export", data.to_str().unwrap()]] {
+        let target = data.join("manifest.toml");
+        let mut args = args.clone();
+        args.extend(["--out", target.to_str().unwrap()]);
+        let out = reflectrig(&args);
+        no_panic(&out);
+        assert_ne!(out.status.code(), Some(0), "{args:?}");
+        assert!(said(&out).contains("inside the dataset"), "{args:?}: {}", said(&out));
+        assert_eq!(std::fs::read(data.join("manifest.toml")).unwrap(), manifest);
+    }
+}
+
+#[test]
+fn import_refuses_the_root_non_empty_folders_and_folders_inside_a_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let lp = dir.path().join("l.lp");
+    std::fs::write(&lp, "1\na.png 0 0 1\n").unwrap();
+    let busy = dir.path().join("busy");
+    std::fs::create_dir_all(&busy).unwrap();
+    std::fs::write(busy.join("notes.txt"), "mine").unwrap();
+    let inside = small_dataset().join("samples").join("sub");
+    for out in [PathBuf::from("/"), busy.clone(), inside.clone()] {
+        let o = reflectrig(&["import", "--lp", lp.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        no_panic(&o);
+        assert_ne!(o.status.code(), Some(0), "{}", out.display());
+        let text = said(&o);
+        assert!(text.contains("not empty") || text.contains("inside the dataset"), "{}: {text}", out.display());
+    }
+    assert!(!inside.exists());
+    assert_eq!(std::fs::read_dir(&busy).unwrap().count(), 1);
+}
+
+#[test]
+fn a_second_writer_of_one_dataset_is_refused_naming_the_first() {
+    let (_dir, data) = copy_of_small_dataset();
+    let lock = reflectrig::dataset::lock(&data).unwrap();
+    let out = reflectrig(&["capture", "--resume", data.to_str().unwrap(), "--dry-run"]);
+    no_panic(&out);
+    assert_ne!(out.status.code(), Some(0));
+    assert!(said(&out).contains(&format!("process {}", std::process::id())), "{}", said(&out));
+    drop(lock);
+    let out = reflectrig(&["capture", "--resume", data.to_str().unwrap(), "--dry-run"]);
+    assert!(out.status.success(), "{}", said(&out));
+}
+
+#[test]
+fn a_journal_with_garbage_or_a_sample_outside_the_plan_is_refused() {
+    for (line, want) in [("{not json}\n", "line"), ("{\"index\":99999,\"file\":\"samples/99999.exr\",\"size\":1,\"sha256\":\"\",\"exposures_s\":[],\"clipped_pixels\":0,\"started\":0,\"finished\":0,\"retries\":0,\"warnings\":[]}\n", "99999")] {
+        let (_dir, data) = copy_of_small_dataset();
+        let journal = data.join("journal.jsonl");
+        let text = std::fs::read_to_string(&journal).unwrap();
+        let mut lines: Vec<&str> = text.lines().collect();
+        lines.insert(2, line.trim_end());
+        std::fs::write(&journal, lines.join("\n") + "\n").unwrap();
+        let out = reflectrig(&["capture", "--resume", data.to_str().unwrap(), "--dry-run"]);
+        no_panic(&out);
+        assert_ne!(out.status.code(), Some(0), "{line}");
+        assert!(said(&out).contains(want), "{line}: {}", said(&out));
+    }
+}
+
+#[test]
+fn a_resume_checks_every_samples_header_and_retakes_a_damaged_one() {
+    let (_dir, data) = copy_of_small_dataset();
+    let sample = data.join("samples/0003.exr");
+    let mut bytes = std::fs::read(&sample).unwrap();
+    let good = bytes.clone();
+    // Same size, damaged header.
+    bytes[..16].fill(0);
+    std::fs::write(&sample, &bytes).unwrap();
+    let out = reflectrig(&["capture", "--resume", data.to_str().unwrap(), "--dry-run"]);
+    assert!(out.status.success(), "{}", said(&out));
+    assert_eq!(std::fs::read(&sample).unwrap(), good, "the damaged sample was not taken again");
+}
+
+#[test]
+fn a_deleted_samples_folder_is_made_again_on_resume() {
+    let (_dir, data) = copy_of_small_dataset();
+    std::fs::remove_dir_all(data.join("samples")).unwrap();
+    let out = reflectrig(&["capture", "--resume", data.to_str().unwrap(), "--dry-run"]);
+    assert!(out.status.success(), "{}", said(&out));
+    assert_eq!(std::fs::read_dir(data.join("samples")).unwrap().count(), 8);
+}
+
+#[test]
+fn exports_and_studies_refuse_what_they_cannot_measure() {
+    let (_dir, data) = copy_of_small_dataset();
+    let study = data.with_file_name("study");
+    for (args, want) in [
+        (vec!["study", "compression", data.to_str().unwrap(), "--frames", "0", "--out", study.to_str().unwrap()], "--frames"),
+        (vec!["study", "compression", data.to_str().unwrap(), "--width", "0", "--out", study.to_str().unwrap()], "--width"),
+        (vec!["study", "compression", data.to_str().unwrap(), "--width", "nan", "--out", study.to_str().unwrap()], "--width"),
+    ] {
+        let out = reflectrig(&args);
+        no_panic(&out);
+        assert_ne!(out.status.code(), Some(0), "{args:?}");
+        assert!(said(&out).contains(want), "{args:?}: {}", said(&out));
+    }
+    assert!(!study.exists());
+    // A dataset of one sample cannot hold a six-term PTM.
+    let dir = tempfile::tempdir().unwrap();
+    let img = dir.path().join("a.png");
+    image::ImageBuffer::<image::Rgb<u16>, Vec<u16>>::from_pixel(4, 3, image::Rgb([1000, 2000, 3000])).save(&img).unwrap();
+    std::fs::write(dir.path().join("l.lp"), "1\na.png 0 0 1\n").unwrap();
+    let one = dir.path().join("one");
+    let out = reflectrig(&["import", "--lp", dir.path().join("l.lp").to_str().unwrap(), "--out", one.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", said(&out));
+    let ptm = dir.path().join("one.ptm");
+    let out = reflectrig(&["export", one.to_str().unwrap(), "--out", ptm.to_str().unwrap()]);
+    assert_ne!(out.status.code(), Some(0));
+    assert!(said(&out).contains("at least 6 samples"), "{}", said(&out));
+    assert!(!ptm.exists());
+}
+
+#[test]
+fn an_error_and_its_cause_are_each_said_once() {
+    let out = reflectrig(&["relight", "/no/such.field", "--light", "dir:0:0", "--out", "/tmp/unused-frames"]);
+    let text = said(&out);
+    assert_eq!(out.status.code(), Some(1));
+    assert_eq!(text.matches("No such file or directory").count(), 1, "{text}");
+}
+
+#[test]
+fn a_relit_animation_writes_each_frame_as_it_is_made() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = dir.path().join("frames");
+    let mut child = std::process::Command::new(common::reflectrig_bin())
+        .args(["relight", small_field().to_str().unwrap(), "--light", "sliver-anim:100000:1", "--out", frames.to_str().unwrap()])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while !frames.join("frame_0001.png").exists() {
+        assert!(child.try_wait().unwrap().is_none(), "relight ended before writing a frame");
+        assert!(t0.elapsed() < std::time::Duration::from_secs(60), "no frame written within a minute");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    let _ = child.wait();
+}
+
+#[test]
+fn a_field_whose_header_claims_a_huge_image_with_valid_hashes_is_refused_before_allocating() {
+    use sha2::{Digest, Sha256};
+    let bytes = std::fs::read(small_field()).unwrap();
+    let n = u32::from_le_bytes(bytes[12..16].try_into().unwrap()) as usize;
+    let json = String::from_utf8(bytes[16..16 + n].to_vec()).unwrap();
+    let (w, h) = (json.split("\"width\":").nth(1).unwrap(), json.split("\"height\":").nth(1).unwrap());
+    let (w, h) = (w.split(',').next().unwrap(), h.split(',').next().unwrap());
+    let tile_pixels = json.split("\"tile_pixels\":").nth(1).unwrap().trim_end_matches('}');
+    // 2^20 × 2^20 pixels in one tile: the table still has its one entry per tile.
+    let huge = json.replacen(&format!("\"width\":{w}"), "\"width\":1048576", 1).replacen(&format!("\"height\":{h}"), "\"height\":1048576", 1).replacen(
+        &format!("\"tile_pixels\":{tile_pixels}"),
+        "\"tile_pixels\":1099511627776",
+        1,
+    );
+    let mut edited = bytes[..12].to_vec();
+    edited.extend((huge.len() as u32).to_le_bytes());
+    edited.extend(huge.as_bytes());
+    let tiles_at = 16 + n;
+    let tiles = u32::from_le_bytes(bytes[tiles_at..tiles_at + 4].try_into().unwrap()) as usize;
+    let table_end = tiles_at + 4 + tiles * 24;
+    edited.extend(&bytes[tiles_at..table_end]);
+    let hash = Sha256::digest(&edited);
+    edited.extend(hash);
+    edited.extend(&bytes[table_end + 32..]);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("huge.field");
+    std::fs::write(&path, edited).unwrap();
+    let e = reflectrig::field::file::Reader::open(&path).err().expect("a 2^40-pixel field was opened").to_string();
+    assert!(e.contains("invalid"), "{e}");
+}
+
+#[test]
+fn a_manifest_edited_after_the_capture_says_so_without_a_debug_dump_or_advice_about_config() {
+    let (_dir, data) = copy_of_small_dataset();
+    let manifest = data.join("manifest.toml");
+    let text = std::fs::read_to_string(&manifest).unwrap();
+    // The config the manifest holds (after its own `width`), with its world's width changed.
+    let own = text.find("width = 48").unwrap() + 1;
+    let at = own + text[own..].find("width = 48").expect("the manifest's config holds the simulator's width");
+    std::fs::write(&manifest, format!("{}width = 50{}", &text[..at], &text[at + "width = 48".len()..])).unwrap();
+    let out = reflectrig(&["capture", "--resume", data.to_str().unwrap(), "--dry-run"]);
+    let text = said(&out);
+    assert_ne!(out.status.code(), Some(0), "{text}");
+    assert!(text.contains("width: 48") && text.contains("width: 50"), "{text}");
+    assert!(!text.contains("SimConfig {"), "{text}");
+    assert!(text.contains("manifest.toml was edited") && !text.contains("leave out --config"), "{text}");
+}
