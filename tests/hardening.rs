@@ -333,10 +333,10 @@ fn a_field_whose_header_claims_a_huge_image_with_valid_hashes_is_refused_before_
     let (w, h) = (json.split("\"width\":").nth(1).unwrap(), json.split("\"height\":").nth(1).unwrap());
     let (w, h) = (w.split(',').next().unwrap(), h.split(',').next().unwrap());
     let tile_pixels = json.split("\"tile_pixels\":").nth(1).unwrap().trim_end_matches('}');
-    // 2^20 × 2^20 pixels in one tile: the table still has its one entry per tile.
+    // 2^20 × 2^20 pixels in tiles of 2^39: as many tiles as the table has entries.
     let huge = json.replacen(&format!("\"width\":{w}"), "\"width\":1048576", 1).replacen(&format!("\"height\":{h}"), "\"height\":1048576", 1).replacen(
         &format!("\"tile_pixels\":{tile_pixels}"),
-        "\"tile_pixels\":1099511627776",
+        "\"tile_pixels\":549755813888",
         1,
     );
     let mut edited = bytes[..12].to_vec();
@@ -352,8 +352,22 @@ fn a_field_whose_header_claims_a_huge_image_with_valid_hashes_is_refused_before_
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("huge.field");
     std::fs::write(&path, edited).unwrap();
-    let e = reflectrig::field::file::Reader::open(&path).err().expect("a 2^40-pixel field was opened").to_string();
-    assert!(e.contains("invalid"), "{e}");
+    match reflectrig::field::file::Reader::open(&path) {
+        Ok(mut reader) => panic!("a 2^40-pixel field was opened (reading it: {:?})", reader.read_all().err()),
+        Err(e) => assert!(e.to_string().contains("invalid"), "{e}"),
+    }
+    // A tile whose offset and length wrap past the end of the file, hashes valid.
+    let mut wrapped = bytes.clone();
+    let entry = tiles_at + 4;
+    wrapped[entry + 8..entry + 16].copy_from_slice(&(u64::MAX - 100).to_le_bytes());
+    let hash = Sha256::digest(&wrapped[..table_end]);
+    wrapped[table_end..table_end + 32].copy_from_slice(&hash);
+    let path = dir.path().join("wrapped.field");
+    std::fs::write(&path, wrapped).unwrap();
+    match reflectrig::field::file::Reader::open(&path) {
+        Ok(mut reader) => panic!("a tile past the end was accepted (reading it: {:?})", reader.read_all().err()),
+        Err(e) => assert!(e.to_string().contains("truncated"), "{e}"),
+    }
 }
 
 #[test]
