@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Every test of the project, as a newcomer and CI run them. It installs what a fresh
-# machine lacks (today: nothing beyond Rust), checks that the controller builds without
+# Every test of the project, as a newcomer and CI run them. It checks for what the tests
+# need (today Rust alone; installs of system packages go here), checks that the controller builds without
 # the simulated rig, then runs the whole test suite with the fault-injection hooks that
 # the crash and full-disk tests need. Extra arguments go to `cargo test`.
 set -euo pipefail
