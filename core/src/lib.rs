@@ -1,6 +1,7 @@
 //! reflectrig-core: what the controller and the simulated rig both need, and nothing of
 //! either. Directions and their parameterisations (`sphere`), incident lighting and the
-//! rules that integrate it over a grid (`lighting`), and linear image files (`image_io`).
+//! rules that integrate it over a grid (`lighting`), linear image files (`image_io`), and
+//! bounded reading of the text files users name (`text`).
 //!
 //! The controller depends on this crate and, for dry runs only, on the simulator; the
 //! simulator depends on this crate alone. So a rule that both sides must apply alike (a
@@ -9,3 +10,4 @@
 pub mod image_io;
 pub mod lighting;
 pub mod sphere;
+pub mod text;

@@ -70,7 +70,8 @@ enum Command {
 }
 
 fn load(path: &Path) -> Result<SimConfig> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    // A rig config is a few kB: the controller's own limit.
+    let text = reflectrig_core::text::read_bounded(path, 1 << 20).with_context(|| format!("cannot read {}", path.display()))?;
     match SimConfig::parse(&text) {
         Ok(Some(c)) => Ok(c),
         Ok(None) => bail!("{}: no [simulator] section: this rig has no simulated world", path.display()),

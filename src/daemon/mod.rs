@@ -158,10 +158,11 @@ fn start(app: &App, request: StartRequest) -> Result<Status, Response> {
     }
     let spec = CaptureSpec::from_options(request.config, request.out, request.resume, request.dry_run, request.verify)
         .map_err(|e| error(StatusCode::BAD_REQUEST, e.to_string()))?;
-    Ok(spawn_session(app, &mut slot, dataset, spec))
+    Ok(spawn_session(app, &mut slot, spec))
 }
 
-fn spawn_session(app: &App, slot: &mut Option<Session>, dataset: PathBuf, spec: CaptureSpec) -> Status {
+fn spawn_session(app: &App, slot: &mut Option<Session>, spec: CaptureSpec) -> Status {
+    let dataset = spec.dataset().to_path_buf();
     let id = {
         let mut n = app.next_id.lock().unwrap_or_else(|p| p.into_inner());
         *n += 1;
@@ -231,9 +232,8 @@ async fn steer(app: App, command: Command) -> Response {
         let status = s.status();
         if command == Command::Run && status.state.resumable() {
             // A session that stopped on its own is continued as a resume of its dataset.
-            let dataset = s.dataset.clone();
-            let spec = CaptureSpec { start: Start::Resume { dataset: dataset.clone(), config: None, verify: false }, dry_run: s.dry_run };
-            let status = spawn_session(&app, &mut slot, dataset, spec);
+            let spec = CaptureSpec { start: Start::Resume { dataset: s.dataset.clone(), config: None, verify: false }, dry_run: s.dry_run };
+            let status = spawn_session(&app, &mut slot, spec);
             return Json(status).into_response();
         }
         return error(StatusCode::CONFLICT, format!("the session has ended ({})", status.state));

@@ -16,6 +16,9 @@ use super::{self as dataset, sample_file, Manifest, Merged, PlannedSample};
 /// The most images an `.lp` file may list (relight's own reader takes 1000).
 pub const MAX_IMAGES: usize = 100_000;
 
+/// The largest `.lp` file read: [`MAX_IMAGES`] lines of a path and three numbers.
+const MAX_LP_BYTES: u64 = 64 << 20;
+
 /// What the imported dataset's manifest records as its source, in `data`.
 pub const IMPORTED_FROM: &str = "imported_from";
 
@@ -103,7 +106,13 @@ fn read_image(path: &Path) -> Result<Merged, String> {
 pub fn import(lp: &Path, out: &Path) -> Result<usize, ImportError> {
     // The output first: nothing is read for a folder that cannot take the dataset.
     dataset::check_new_folder(out)?;
-    let text = std::fs::read_to_string(lp).map_err(|source| ImportError::Read { path: lp.to_path_buf(), source })?;
+    let text = reflectrig_core::text::read_bounded(lp, MAX_LP_BYTES).map_err(|e| ImportError::Read {
+        path: lp.to_path_buf(),
+        source: match e {
+            reflectrig_core::text::BoundedReadError::Io(source) => source,
+            other => std::io::Error::other(other),
+        },
+    })?;
     let lights = parse_lp(lp, &text)?;
     // Read (and check) every image before writing anything.
     let images: Vec<Merged> =

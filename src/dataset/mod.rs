@@ -125,18 +125,13 @@ pub fn lock(dir: &Path) -> Result<Lock, DatasetError> {
     }
 }
 
-/// Reads at most `limit` bytes of a dataset's file; a larger one is refused as not this
-/// dataset's.
-fn read_limited(path: &Path, limit: u64) -> Result<String, DatasetError> {
-    use std::io::Read;
-    let read = |source| DatasetError::Read { path: path.to_path_buf(), source };
-    let meta = std::fs::metadata(path).map_err(read)?;
-    if !meta.is_file() || meta.len() > limit {
-        return Err(DatasetError::Manifest { path: path.to_path_buf(), message: format!("not a manifest: a regular file of at most {limit} bytes") });
-    }
-    let mut text = String::new();
-    File::open(path).map_err(read)?.take(limit).read_to_string(&mut text).map_err(read)?;
-    Ok(text)
+/// The text of a manifest: a regular file of at most [`MAX_MANIFEST_BYTES`].
+fn read_manifest_text(path: &Path) -> Result<String, DatasetError> {
+    use reflectrig_core::text::{read_bounded, BoundedReadError};
+    read_bounded(path, MAX_MANIFEST_BYTES).map_err(|e| match e {
+        BoundedReadError::Io(source) => DatasetError::Read { path: path.to_path_buf(), source },
+        other => DatasetError::Manifest { path: path.to_path_buf(), message: format!("not a manifest: {other}") },
+    })
 }
 
 /// One planned sample, as the manifest records it.
@@ -258,7 +253,7 @@ impl Manifest {
 
     pub fn read(dir: &Path) -> Result<Manifest, DatasetError> {
         let path = dir.join(MANIFEST);
-        let text = read_limited(&path, MAX_MANIFEST_BYTES)?;
+        let text = read_manifest_text(&path)?;
         let manifest: Manifest = toml::from_str(&text).map_err(|e| DatasetError::Manifest { path: path.clone(), message: e.to_string() })?;
         if manifest.format != FORMAT || manifest.version != VERSION {
             return Err(DatasetError::Manifest { path, message: format!("format {} version {}", manifest.format, manifest.version) });

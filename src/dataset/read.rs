@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
-use super::{Manifest, CLASSES};
+use super::{Manifest, PlannedSample, CLASSES};
 use crate::recon::tile::SampleStack;
 
 /// The most pixels a sample may have (a 64-megapixel camera); a header that declares more
@@ -131,6 +131,18 @@ impl Captured {
         }
     }
 
+    /// One planned sample's image, checked to be of the dataset's size.
+    pub fn sample(&self, planned: &PlannedSample) -> Result<SampleImage, ReadError> {
+        let path = self.dir.join(&planned.file);
+        let img = read_sample(&path).map_err(|message| ReadError::Sample { path: path.clone(), message })?;
+        if (img.width, img.height) != (self.width, self.height) {
+            return Err(ReadError::Sample {
+                path, message: format!("{}×{}, the dataset's samples are {}×{}", img.width, img.height, self.width, self.height)
+            });
+        }
+        Ok(img)
+    }
+
     /// Every sample of `pixels` (image indices y·width + x), validated.
     pub fn stack(&self, pixels: &[usize]) -> Result<SampleStack, ReadError> {
         let per_sample: Vec<(Vec<f32>, Vec<bool>)> = self
@@ -138,17 +150,10 @@ impl Captured {
             .sample
             .par_iter()
             .map(|s| {
-                let path = self.dir.join(&s.file);
-                let img = read_sample(&path).map_err(|message| ReadError::Sample { path: path.clone(), message })?;
-                if (img.width, img.height) != (self.width, self.height) {
-                    return Err(ReadError::Sample {
-                        path,
-                        message: format!("{}×{}, the dataset's samples are {}×{}", img.width, img.height, self.width, self.height),
-                    });
-                }
+                let img = self.sample(s)?;
                 let rgb = pixels.iter().flat_map(|&p| [img.rgb[3 * p], img.rgb[3 * p + 1], img.rgb[3 * p + 2]]).collect();
                 let valid = pixels.iter().map(|&p| !img.clipped[p]).collect();
-                Ok((rgb, valid))
+                Ok::<_, ReadError>((rgb, valid))
             })
             .collect::<Result<_, _>>()?;
         let mut values = Vec::with_capacity(per_sample.len() * pixels.len() * 3);
@@ -231,14 +236,7 @@ impl Captured {
         let store = TileStore { file, directions: self.directions(), bounds, pixels: pixels.to_vec() };
         store.file.as_file().set_len((pixels.len() * n * STORED) as u64).map_err(io)?;
         self.manifest.sample.par_iter().enumerate().try_for_each(|(s, planned)| {
-            let path = self.dir.join(&planned.file);
-            let img = read_sample(&path).map_err(|message| ReadError::Sample { path: path.clone(), message })?;
-            if (img.width, img.height) != (self.width, self.height) {
-                return Err(ReadError::Sample {
-                    path,
-                    message: format!("{}×{}, the dataset's samples are {}×{}", img.width, img.height, self.width, self.height),
-                });
-            }
+            let img = self.sample(planned)?;
             for t in 0..tiles {
                 let px = store.pixels(t);
                 let mut block = Vec::with_capacity(px.len() * STORED);
@@ -251,7 +249,7 @@ impl Captured {
                 let at = store.offset(t) + (s * px.len() * STORED) as u64;
                 store.file.as_file().write_all_at(&block, at).map_err(io)?;
             }
-            Ok(())
+            Ok::<_, ReadError>(())
         })?;
         Ok(store)
     }

@@ -38,9 +38,7 @@ pub fn auto_exposure(captured: &Captured, pixels: &[usize]) -> Result<f64, Expor
     let every: Vec<usize> = (0..captured.manifest.sample.len()).step_by(8).collect();
     let mut values: Vec<f32> = Vec::new();
     for s in every {
-        let planned = &captured.manifest.sample[s];
-        let path = captured.dir.join(&planned.file);
-        let img = crate::dataset::read::read_sample(&path).map_err(|message| crate::dataset::read::ReadError::Sample { path, message })?;
+        let img = captured.sample(&captured.manifest.sample[s])?;
         values.extend(pixels.iter().flat_map(|&p| img.rgb[3 * p..3 * p + 3].iter().copied()).filter(|v| v.is_finite()));
     }
     values.sort_by(f32::total_cmp);

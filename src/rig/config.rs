@@ -355,19 +355,13 @@ pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
 
 /// The text of a rig config file: a regular file of at most [`MAX_CONFIG_BYTES`].
 pub fn read_text(path: &Path) -> Result<String, ConfigError> {
-    use std::io::Read;
-    let read = |source| ConfigError::Read { file: path.to_path_buf(), source };
-    // stat, not open: opening a FIFO would wait for a writer.
-    let meta = std::fs::metadata(path).map_err(read)?;
-    if !meta.is_file() {
-        return Err(ConfigError::NotAFile { file: path.to_path_buf() });
-    }
-    let mut text = String::new();
-    std::fs::File::open(path).map_err(read)?.take(MAX_CONFIG_BYTES + 1).read_to_string(&mut text).map_err(read)?;
-    if text.len() as u64 > MAX_CONFIG_BYTES {
-        return Err(ConfigError::TooLarge { file: path.to_path_buf(), limit: MAX_CONFIG_BYTES });
-    }
-    Ok(text)
+    use reflectrig_core::text::{read_bounded, BoundedReadError};
+    let file = path.to_path_buf();
+    read_bounded(path, MAX_CONFIG_BYTES).map_err(|e| match e {
+        BoundedReadError::Io(source) => ConfigError::Read { file, source },
+        BoundedReadError::NotAFile => ConfigError::NotAFile { file },
+        BoundedReadError::TooLarge { limit } => ConfigError::TooLarge { file, limit },
+    })
 }
 
 /// The longest timeout, settle or readout time a config may set: a day. Beyond it a value
