@@ -250,6 +250,9 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
                 p.bytes as f64 / p.pixels.max(1) as f64,
                 p.seconds
             );
+            let busy: f64 = p.stage_seconds.iter().sum::<f64>().max(1e-9);
+            let shares: Vec<String> = jobs::process::STAGES.iter().zip(p.stage_seconds).map(|(s, t)| format!("{s} {:.0} %", 100.0 * t / busy)).collect();
+            println!("{:.0} object pixels per second; time by stage: {}; peak memory {:.0} MB", p.pixels_per_second(), shares.join(", "), p.peak_memory_mb);
             Ok(ExitCode::SUCCESS)
         }
         Command::Relight(args) => {

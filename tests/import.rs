@@ -109,19 +109,29 @@ fn imported(dir: &Path) -> std::path::PathBuf {
 }
 
 #[test]
-fn a_tile_with_no_object_pixels_reads_as_an_empty_stack() {
+fn bands_split_tiles_by_the_memory_budget_and_read_the_same_samples_as_the_whole() {
+    use reflectrig::dataset::read::{Bands, BAND_BYTES_PER_SAMPLE};
     let dir = tempfile::tempdir().unwrap();
     let out = imported(dir.path());
     let captured = reflectrig::dataset::read::Captured::open(&out).unwrap();
+    let samples = captured.manifest.sample.len();
     // 24 pixels in tiles of 8; the middle tile is background (no object pixels).
     let object: Vec<usize> = (0..8).chain(16..24).collect();
-    let store = captured.tile_store(&object, 8, dir.path()).unwrap();
-    assert_eq!(store.tiles(), 3);
-    let empty = store.stack(1).unwrap();
+    let whole = captured.stack(&object).unwrap();
+    // A budget of one tile's samples: one band per tile, the empty one included.
+    let bands = Bands::new(&object, 24, 8, 0..3, samples, 8 * samples * BAND_BYTES_PER_SAMPLE);
+    assert_eq!(bands.bands, vec![0..1, 1..2, 2..3]);
+    assert!(bands.band_pixels(1).is_empty());
+    let empty = captured.stack(bands.band_pixels(1)).unwrap();
     assert_eq!((empty.pixels, empty.values.len(), empty.valid.len()), (0, 0, 0));
-    let last = store.stack(2).unwrap();
+    let last = captured.stack(bands.band_pixels(2)).unwrap();
     assert_eq!(last.pixels, 8);
-    assert_eq!(last.values, captured.stack(&object[8..]).unwrap().values);
+    for s in 0..samples {
+        assert_eq!(last.values[s * 24..(s + 1) * 24], whole.values[(s * 16 + 8) * 3..(s * 16 + 16) * 3], "sample {s}");
+    }
+    // A budget of everything: one band.
+    assert_eq!(Bands::new(&object, 24, 8, 0..3, samples, usize::MAX).bands, vec![0..3]);
+    assert_eq!(Bands::new(&object, 24, 8, 1..3, samples, usize::MAX).in_band(0, 2), 0..8);
 }
 
 #[test]

@@ -9,6 +9,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use reflectrig::field::file::Precision;
 use reflectrig::field::Rule;
 use reflectrig::jobs::eval::{Methods, Subset};
+use reflectrig::jobs::process::Shard;
 use reflectrig::jobs::ProgressSink;
 use reflectrig::recon::Method;
 use reflectrig::relight::LightSpec;
@@ -68,6 +69,10 @@ impl ProgressSink for Bar {
 
     fn step(&self) {
         self.0.inc(1);
+    }
+
+    fn advance(&self, n: u64) {
+        self.0.inc(n);
     }
 
     fn finish(&self) {
@@ -198,6 +203,10 @@ pub struct ProcessArgs {
     /// Value precision in the file: f16 or f32.
     #[arg(long, default_value = "f16")]
     pub precision: Precision,
+    /// Process only the I-th of N contiguous parts of the image (I/N, 1-based) into a partial
+    /// field, or `slurm` for this Slurm array task's part; `reflectrig field merge` joins the parts.
+    #[arg(long)]
+    pub shard: Option<String>,
     /// The field file to write.
     #[arg(long)]
     pub out: PathBuf,
@@ -211,6 +220,11 @@ impl ProcessArgs {
             basis: self.basis,
             rule: Rule::from_options(self.coeffs, self.threshold, LatLong::RIG.len())?,
             precision: self.precision,
+            shard: match self.shard.as_deref() {
+                None => None,
+                Some("slurm") => Some(Shard::from_slurm(|k| std::env::var(k).ok())?),
+                Some(s) => Some(s.parse::<Shard>()?),
+            },
             out: self.out.clone(),
         })
     }

@@ -143,114 +143,167 @@ impl Captured {
         Ok(img)
     }
 
-    /// Every sample of `pixels` (image indices y·width + x), validated.
+    /// Every sample of `pixels` (image indices y·width + x, ascending), validated: only
+    /// the rows they lie in are read from each sample file, in parallel over the files.
     pub fn stack(&self, pixels: &[usize]) -> Result<SampleStack, ReadError> {
-        let per_sample: Vec<(Vec<f32>, Vec<bool>)> = self
-            .manifest
-            .sample
-            .par_iter()
-            .map(|s| {
-                let img = self.sample(s)?;
-                let rgb = pixels.iter().flat_map(|&p| [img.rgb[3 * p], img.rgb[3 * p + 1], img.rgb[3 * p + 2]]).collect();
-                let valid = pixels.iter().map(|&p| !img.clipped[p]).collect();
-                Ok::<_, ReadError>((rgb, valid))
-            })
-            .collect::<Result<_, _>>()?;
-        let mut values = Vec::with_capacity(per_sample.len() * pixels.len() * 3);
-        let mut valid = Vec::with_capacity(per_sample.len() * pixels.len());
-        for (v, m) in per_sample {
-            values.extend(v);
-            valid.extend(m);
+        let (n, p) = (self.manifest.sample.len(), pixels.len());
+        let mut values = vec![0f32; n * p * 3];
+        let mut valid = vec![true; n * p];
+        if p > 0 {
+            values.par_chunks_mut(p * 3).zip(valid.par_chunks_mut(p)).zip(self.manifest.sample.par_iter()).try_for_each(|((rgb, ok), planned)| {
+                let path = self.dir.join(&planned.file);
+                read_sample_pixels(&path, self.width, self.height, pixels, rgb, ok).map_err(|message| ReadError::Sample { path, message })
+            })?;
         }
-        let mut stack = SampleStack { directions: self.directions(), pixels: pixels.len(), values, valid };
+        let mut stack = SampleStack { directions: self.directions(), pixels: p, values, valid };
         stack.validate();
         Ok(stack)
     }
 }
 
-/// A dataset's samples rearranged on disk tile by tile (a tile: the object pixels of a run
-/// of image pixels), so that processing reads each tile's samples in one piece and holds
-/// one tile at a time, whatever the image size. Built in one pass over the sample files;
-/// the temporary file goes away with the store.
-pub struct TileStore {
-    file: tempfile::NamedTempFile,
-    directions: Vec<[f64; 3]>,
-    /// `bounds[t]..bounds[t+1]`: tile t's pixels, as indices into `pixels`.
-    bounds: Vec<usize>,
-    pixels: Vec<usize>,
-}
-
-/// Bytes per pixel and sample in the store: f32 RGB and a validity byte.
-const STORED: usize = 13;
-
-impl TileStore {
-    pub fn tiles(&self) -> usize {
-        self.bounds.len() - 1
+/// The rows of one sample file that `pixels` (image indices, ascending) lie in, read
+/// straight from its line blocks (an EXR's blocks can be read alone): each pixel's RGB into
+/// `rgb` (three per pixel) and, from the `clipped` channel, whether it is valid.
+fn read_sample_pixels(path: &Path, width: usize, height: usize, pixels: &[usize], rgb: &mut [f32], valid: &mut [bool]) -> Result<(), String> {
+    use exr::block::reader::ChunksReader;
+    use exr::meta::attribute::SampleType;
+    let (Some(&first), Some(&last)) = (pixels.first(), pixels.last()) else { return Ok(()) };
+    let (y0, y1) = (first / width, last / width);
+    let file = std::fs::File::open(path).map_err(|e| e.to_string())?;
+    let reader = exr::block::read(std::io::BufReader::new(file), false).map_err(|e| e.to_string())?;
+    let header = reader.meta_data().headers.first().ok_or("no layer")?.clone();
+    let size = (header.layer_size.width(), header.layer_size.height());
+    if size != (width, height) {
+        return Err(format!("{}×{}, the dataset's samples are {width}×{height}", size.0, size.1));
     }
-
-    /// Image indices of tile `t`'s pixels.
-    pub fn pixels(&self, t: usize) -> &[usize] {
-        &self.pixels[self.bounds[t]..self.bounds[t + 1]]
-    }
-
-    fn offset(&self, t: usize) -> u64 {
-        (self.bounds[t] * self.directions.len() * STORED) as u64
-    }
-
-    /// The samples of tile `t`, validated.
-    pub fn stack(&self, t: usize) -> Result<SampleStack, ReadError> {
-        use std::os::unix::fs::FileExt;
-        let (n, len) = (self.directions.len(), self.bounds[t + 1] - self.bounds[t]);
-        if len == 0 {
-            // A tile of background only (the rows above an object) stores nothing.
-            return Ok(SampleStack { directions: self.directions.clone(), pixels: 0, values: Vec::new(), valid: Vec::new() });
+    // Which of R, G, B (0..3) or the clipped mask (3) each channel is, and its type.
+    let roles: Vec<(Option<usize>, SampleType)> = header
+        .channels
+        .list
+        .iter()
+        .map(|c| {
+            let role = match c.name.to_string().as_str() {
+                "R" => Some(0),
+                "G" => Some(1),
+                "B" => Some(2),
+                "clipped" => Some(3),
+                _ => None,
+            };
+            (role, c.sample_type)
+        })
+        .collect();
+    for (role, name) in [(0, "R"), (1, "G"), (2, "B")] {
+        if !roles.iter().any(|r| r.0 == Some(role)) {
+            return Err(format!("not an RGB image (no channel {name})"));
         }
-        let mut bytes = vec![0u8; n * len * STORED];
-        self.file
-            .as_file()
-            .read_exact_at(&mut bytes, self.offset(t))
-            .map_err(|e| ReadError::Sample { path: self.file.path().to_path_buf(), message: e.to_string() })?;
-        let mut values = Vec::with_capacity(n * len * 3);
-        let mut valid = Vec::with_capacity(n * len);
-        for block in bytes.chunks_exact(len * STORED) {
-            let (v, m) = block.split_at(len * 12);
-            values.extend(v.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])));
-            valid.extend(m.iter().map(|&b| b != 0));
-        }
-        let mut stack = SampleStack { directions: self.directions.clone(), pixels: len, values, valid };
-        stack.validate();
-        Ok(stack)
     }
-}
-
-impl Captured {
-    /// Rearranges the samples of `pixels` (image indices, ascending) into a [`TileStore`]
-    /// in `dir`, one tile per `tile_pixels` image pixels.
-    pub fn tile_store(&self, pixels: &[usize], tile_pixels: usize, dir: &Path) -> Result<TileStore, ReadError> {
-        use std::os::unix::fs::FileExt;
-        let io = |e: std::io::Error| ReadError::Sample { path: dir.to_path_buf(), message: format!("temporary tile store: {e}") };
-        let file = tempfile::NamedTempFile::new_in(dir).map_err(io)?;
-        let tiles = (self.width * self.height).div_ceil(tile_pixels.max(1));
-        let bounds: Vec<usize> = (0..=tiles).map(|t| pixels.partition_point(|&p| p < t * tile_pixels)).collect();
-        let n = self.manifest.sample.len();
-        let store = TileStore { file, directions: self.directions(), bounds, pixels: pixels.to_vec() };
-        store.file.as_file().set_len((pixels.len() * n * STORED) as u64).map_err(io)?;
-        self.manifest.sample.par_iter().enumerate().try_for_each(|(s, planned)| {
-            let img = self.sample(planned)?;
-            for t in 0..tiles {
-                let px = store.pixels(t);
-                let mut block = Vec::with_capacity(px.len() * STORED);
-                for &p in px {
-                    for c in 0..3 {
-                        block.extend_from_slice(&img.rgb[3 * p + c].to_le_bytes());
+    // Where each row's pixels start in `pixels`.
+    let starts: Vec<usize> = (y0..=y1 + 1).map(|y| pixels.partition_point(|&p| p < y * width)).collect();
+    let mut line = vec![0f32; width];
+    let mut lines_read = 0usize;
+    let chunks = reader
+        .filter_chunks(false, |_, _, block| block.layer == 0 && block.pixel_position.y() <= y1 && block.pixel_position.y() + block.pixel_size.height() > y0)
+        .map_err(|e| e.to_string())?;
+    chunks
+        .decompress_sequential(false, |_, block| {
+            for l in block.lines(&header.channels) {
+                let y = l.location.position.y();
+                let (Some(role), sample_type) = roles[l.location.channel] else { continue };
+                if !(y0..=y1).contains(&y) {
+                    continue;
+                }
+                if l.location.sample_count != width {
+                    return Err(exr::error::Error::NotSupported("subsampled channels".into()));
+                }
+                match sample_type {
+                    SampleType::F32 => l.read_samples_into_slice(&mut line)?,
+                    SampleType::F16 => {
+                        for (o, v) in line.iter_mut().zip(l.read_samples::<half::f16>()) {
+                            *o = v?.to_f32();
+                        }
+                    }
+                    SampleType::U32 => {
+                        for (o, v) in line.iter_mut().zip(l.read_samples::<u32>()) {
+                            *o = v? as f32;
+                        }
                     }
                 }
-                block.extend(px.iter().map(|&p| u8::from(!img.clipped[p])));
-                let at = store.offset(t) + (s * px.len() * STORED) as u64;
-                store.file.as_file().write_all_at(&block, at).map_err(io)?;
+                let row = starts[y - y0]..starts[y - y0 + 1];
+                if role < 3 {
+                    lines_read += 1;
+                    for k in row {
+                        rgb[3 * k + role] = line[pixels[k] - y * width];
+                    }
+                } else {
+                    for k in row {
+                        valid[k] = line[pixels[k] - y * width] == 0.0;
+                    }
+                }
             }
-            Ok::<_, ReadError>(())
-        })?;
-        Ok(store)
+            Ok(())
+        })
+        .map_err(|e| e.to_string())?;
+    let rows = y1 + 1 - y0;
+    if lines_read != 3 * rows {
+        return Err(format!("{} of the {} colour lines of rows {y0}..={y1} are in the file", lines_read, 3 * rows));
+    }
+    Ok(())
+}
+
+/// A run of tiles (a tile: the object pixels of `tile_pixels` consecutive image pixels)
+/// split into bands that are read together: each band's samples fit the memory budget,
+/// so that memory stays flat whatever the image size, and no copy of the samples is made.
+pub struct Bands {
+    /// `bounds[t]..bounds[t + 1]`: tile `first + t`'s pixels, as indices into `pixels`.
+    bounds: Vec<usize>,
+    pixels: Vec<usize>,
+    first: usize,
+    /// Tile ranges (absolute tile numbers), in order.
+    pub bands: Vec<std::ops::Range<usize>>,
+}
+
+/// The samples of one band may take this much memory; with a band's working buffers and
+/// the writer, a run stays well under 1 GB whatever the image size.
+pub const BAND_BUDGET: usize = 384 << 20;
+
+/// Bytes a band's samples take in memory per pixel and sample (f32 RGB and a validity).
+pub const BAND_BYTES_PER_SAMPLE: usize = 13;
+
+impl Bands {
+    /// The bands of tiles `tiles` of `pixels` (image indices, ascending) in an image of
+    /// `image_pixels`, for `samples` samples, each band's samples at most `budget` bytes
+    /// (but at least one tile).
+    pub fn new(pixels: &[usize], image_pixels: usize, tile_pixels: usize, tiles: std::ops::Range<usize>, samples: usize, budget: usize) -> Bands {
+        let tile_pixels = tile_pixels.max(1);
+        let bounds: Vec<usize> = (tiles.start..=tiles.end).map(|t| pixels.partition_point(|&p| p < (t * tile_pixels).min(image_pixels))).collect();
+        let per_pixel = samples.max(1) * BAND_BYTES_PER_SAMPLE;
+        let mut bands = Vec::new();
+        let mut start = tiles.start;
+        while start < tiles.end {
+            let mut end = start + 1;
+            while end < tiles.end && (bounds[end + 1 - tiles.start] - bounds[start - tiles.start]) * per_pixel <= budget {
+                end += 1;
+            }
+            bands.push(start..end);
+            start = end;
+        }
+        Bands { bounds, pixels: pixels.to_vec(), first: tiles.start, bands }
+    }
+
+    /// The object pixels of tile `t` (image indices).
+    pub fn tile_pixels(&self, t: usize) -> &[usize] {
+        &self.pixels[self.bounds[t - self.first]..self.bounds[t + 1 - self.first]]
+    }
+
+    /// The object pixels of band `b` (image indices), tile after tile.
+    pub fn band_pixels(&self, b: usize) -> &[usize] {
+        let r = &self.bands[b];
+        &self.pixels[self.bounds[r.start - self.first]..self.bounds[r.end - self.first]]
+    }
+
+    /// Tile `t`'s pixels as a range of its band's stack.
+    pub fn in_band(&self, b: usize, t: usize) -> std::ops::Range<usize> {
+        let base = self.bounds[self.bands[b].start - self.first];
+        self.bounds[t - self.first] - base..self.bounds[t + 1 - self.first] - base
     }
 }

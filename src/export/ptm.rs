@@ -10,7 +10,7 @@ use std::path::Path;
 use rayon::prelude::*;
 
 use super::ExportError;
-use crate::dataset::read::Captured;
+use crate::dataset::read::{Bands, Captured, BAND_BUDGET, TILE_PIXELS};
 use crate::recon::linalg::pseudo_inverse;
 use crate::recon::ptm::{basis, TERMS};
 
@@ -46,9 +46,8 @@ pub fn auto_exposure(captured: &Captured, pixels: &[usize]) -> Result<f64, Expor
     Ok(if white > 0.0 { f64::from(white) } else { 1.0 })
 }
 
-/// Fits every object pixel of `captured` (the rest stay 0), tile by tile through a
-/// temporary store in `scratch`.
-pub fn fit(captured: &Captured, exposure: f64, scratch: &Path) -> Result<Ptm, ExportError> {
+/// Fits every object pixel of `captured` (the rest stay 0), band by band of the samples.
+pub fn fit(captured: &Captured, exposure: f64) -> Result<Ptm, ExportError> {
     let (width, height) = (captured.width, captured.height);
     let pixels = captured.object_pixels();
     let directions = captured.directions();
@@ -57,11 +56,12 @@ pub fn fit(captured: &Captured, exposure: f64, scratch: &Path) -> Result<Ptm, Ex
     let shared = pseudo_inverse(&a, n, TERMS, 0.0).map_err(|what| ExportError::Fit { pixel: 0, what })?;
     let display = |v: f32| f64::from(reflectrig_core::image_io::srgb_encode((f64::from(v) / exposure) as f32)) * 255.0;
     let mut coefficients = vec![0f32; 3 * width * height * TERMS];
-    let store = captured.tile_store(&pixels, crate::dataset::read::TILE_PIXELS, scratch)?;
-    for t in 0..store.tiles() {
-        let stack = store.stack(t)?;
-        let fitted: Vec<(usize, [[f64; TERMS]; 3])> = store
-            .pixels(t)
+    let image = width * height;
+    let bands = Bands::new(&pixels, image, TILE_PIXELS, 0..image.div_ceil(TILE_PIXELS), n, BAND_BUDGET);
+    for b in 0..bands.bands.len() {
+        let stack = captured.stack(bands.band_pixels(b))?;
+        let fitted: Vec<(usize, [[f64; TERMS]; 3])> = bands
+            .band_pixels(b)
             .par_iter()
             .enumerate()
             .map(|(i, &p)| {

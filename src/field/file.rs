@@ -94,6 +94,36 @@ pub struct Header {
     /// The dataset it was made from.
     pub source: String,
     pub tile_pixels: usize,
+    /// Set in a partial field: the part of a sharded run it holds (`process --shard`).
+    /// A whole field has none, and its header then reads as it always has.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub part: Option<Part>,
+}
+
+/// The tiles a partial field holds: part `index` of `count` (1-based), tiles
+/// `first_tile..first_tile + tiles` of the whole field's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Part {
+    pub index: usize,
+    pub count: usize,
+    pub first_tile: usize,
+    pub tiles: usize,
+}
+
+impl Header {
+    /// Tiles of the whole field.
+    pub fn all_tiles(&self) -> usize {
+        (self.width * self.height).div_ceil(self.tile_pixels.max(1))
+    }
+
+    /// The tiles this file holds (absolute numbers).
+    pub fn tiles_held(&self) -> std::ops::Range<usize> {
+        match self.part {
+            Some(p) => p.first_tile..p.first_tile + p.tiles,
+            None => 0..self.all_tiles(),
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -116,6 +146,9 @@ pub enum FieldError {
     /// The content contradicts the header (an index outside the grid, a wrong count).
     #[error("{}: invalid ({what})", path.display())]
     Invalid { path: PathBuf, what: String },
+    /// A partial field (one shard of `process --shard`) where a whole one is needed.
+    #[error("{}: part {index} of {count} of a sharded run, not a whole field; join the parts with `reflectrig field merge PART… --out FIELD`", path.display())]
+    Partial { path: PathBuf, index: usize, count: usize },
 }
 
 fn sha8(bytes: &[u8]) -> [u8; 8] {
@@ -145,8 +178,7 @@ impl Writer {
         let temp = tempfile::NamedTempFile::new_in(dir).map_err(io)?;
         let mut out = BufWriter::new(temp.reopen().map_err(io)?);
         let json = serde_json::to_vec(&header).map_err(|e| io(std::io::Error::other(e)))?;
-        let pixels = header.width * header.height;
-        let expected_tiles = pixels.div_ceil(header.tile_pixels.max(1));
+        let expected_tiles = header.tiles_held().len();
         out.write_all(MAGIC).map_err(io)?;
         out.write_all(&VERSION.to_le_bytes()).map_err(io)?;
         out.write_all(&(json.len() as u32).to_le_bytes()).map_err(io)?;
@@ -160,6 +192,12 @@ impl Writer {
 
     /// Appends the next tile: its pixels' kept coefficients, in image order.
     pub fn tile(&mut self, pixels: &[Sparse]) -> Result<(), FieldError> {
+        let bytes = self.encode(pixels)?;
+        self.append(bytes)
+    }
+
+    /// A tile's bytes as the file stores them.
+    pub fn encode(&self, pixels: &[Sparse]) -> Result<Vec<u8>, FieldError> {
         let mut bytes = Vec::new();
         for p in pixels {
             bytes.extend_from_slice(&(p.indices.len() as u16).to_le_bytes());
@@ -180,6 +218,11 @@ impl Writer {
                 }
             }
         }
+        Ok(bytes)
+    }
+
+    /// Appends the next tile's bytes, as [`Writer::encode`] made them or a part holds them.
+    pub fn append(&mut self, bytes: Vec<u8>) -> Result<(), FieldError> {
         self.out.write_all(&bytes).map_err(|source| FieldError::Io { path: self.path.clone(), source })?;
         self.tiles.push((self.position, bytes.len() as u64, sha8(&bytes)));
         self.position += bytes.len() as u64;
@@ -289,15 +332,23 @@ impl Reader {
         if !(1..=MAX_TILE_PIXELS).contains(&header.tile_pixels) {
             return Err(invalid(format!("{} pixels per tile", header.tile_pixels)));
         }
-        let expected = pixels.div_ceil(header.tile_pixels);
+        let all = pixels.div_ceil(header.tile_pixels);
+        if let Some(p) = header.part {
+            if !(1..=p.count).contains(&p.index) || p.first_tile.checked_add(p.tiles).is_none_or(|end| end > all) {
+                return Err(invalid(format!("part {} of {} holding tiles {}+{} of {all}", p.index, p.count, p.first_tile, p.tiles)));
+            }
+        }
+        let expected = header.tiles_held().len();
         if tiles.len() != expected {
             return Err(invalid(format!("{} tiles for {expected}", tiles.len())));
         }
+        let first = header.tiles_held().start;
         let mut end = table_end;
         for (t, (o, l, _)) in tiles.iter().enumerate() {
+            let t = first + t;
             match o.checked_add(*l) {
                 Some(e) if e <= len && *o >= table_end => end = end.max(e),
-                _ => return Err(truncated(&format!("tile {t} at byte {o} of {l} bytes, the file has {len}"))),
+                _ => return Err(truncated(&format!("tile {t} at byte {o} of {l} bytes, the file has {len} bytes"))),
             }
             // Every pixel takes at least its 2-byte count.
             let in_tile = header.tile_pixels.min(pixels - t * header.tile_pixels) as u64;
@@ -315,16 +366,30 @@ impl Reader {
         self.tiles.len()
     }
 
-    /// The pixels of tile `t`, checked against the tile's hash and the grid.
-    pub fn tile(&mut self, t: usize) -> Result<Vec<Sparse>, FieldError> {
-        let (offset, len, hash) = self.tiles[t];
-        let invalid = |what: String| FieldError::Invalid { path: self.path.clone(), what };
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The bytes of the `k`-th tile this file holds, checked against its hash.
+    pub fn tile_bytes(&mut self, k: usize) -> Result<Vec<u8>, FieldError> {
+        let (offset, len, hash) = self.tiles[k];
+        let t = self.header.tiles_held().start + k;
         let mut bytes = vec![0u8; len as usize];
         self.file.seek(SeekFrom::Start(offset)).map_err(|source| FieldError::Io { path: self.path.clone(), source })?;
         self.file.read_exact(&mut bytes).map_err(|_| FieldError::Truncated { path: self.path.clone(), what: format!("tile {t}") })?;
         if sha8(&bytes) != hash {
             return Err(FieldError::Corrupted { path: self.path.clone(), what: format!("tile {t}") });
         }
+        Ok(bytes)
+    }
+
+    /// The pixels of tile `t`, checked against the tile's hash and the grid.
+    pub fn tile(&mut self, t: usize) -> Result<Vec<Sparse>, FieldError> {
+        if let Some(p) = self.header.part {
+            return Err(FieldError::Partial { path: self.path.clone(), index: p.index, count: p.count });
+        }
+        let bytes = self.tile_bytes(t)?;
+        let invalid = |what: String| FieldError::Invalid { path: self.path.clone(), what };
         let pixels = self.header.tile_pixels.min(self.header.width * self.header.height - t * self.header.tile_pixels);
         let size = self.header.precision.bytes();
         let cells = self.header.grid_cols * self.header.grid_rows;
@@ -383,6 +448,7 @@ mod tests {
             directions: "574801cc053cfe29".into(),
             source: "somewhere".into(),
             tile_pixels: 4,
+            part: None,
         }
     }
 

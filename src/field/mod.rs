@@ -86,6 +86,34 @@ pub struct Ranking {
     pub energy: Vec<f64>,
 }
 
+/// Contribution bins of the threshold rule: a positive f32's bits without the last 19 (its
+/// exponent and 4 bits of mantissa), which order the bins as the values are ordered.
+const BIN_SHIFT: u32 = 19;
+const BINS: usize = 1 << (31 - BIN_SHIFT);
+
+/// Coefficient i's squared L2 contribution, `norm` being ‖ψᵢ‖²: the same arithmetic as
+/// [`Compressor::rank`]'s, and 0 for what is not finite.
+#[inline]
+fn contribution(r: f32, g: f32, b: f32, norm: f64) -> f64 {
+    let (r, g, b) = (f64::from(r), f64::from(g), f64::from(b));
+    let e = (r * r + g * g + b * b) * norm;
+    if e.is_finite() {
+        e
+    } else {
+        0.0
+    }
+}
+
+/// Buffers reused from pixel to pixel by [`Compressor::select_lanes`].
+#[derive(Default)]
+pub struct Selection {
+    block: Vec<f64>,
+    weight: Vec<f64>,
+    key: Vec<u16>,
+    bins: Vec<f64>,
+    boundary: Vec<usize>,
+}
+
 /// Turns R on the grid into kept wavelet coefficients.
 pub struct Compressor {
     pub kernel: Kernel,
@@ -105,6 +133,14 @@ impl Compressor {
             grid::forward_2d(self.kernel, &self.grid, ch);
         }
         rgb
+    }
+
+    /// [`Compressor::transform`] of a whole tile in place: `data` holds `lanes` functions
+    /// side by side (cell i of lane l at `i · lanes + l`, three lanes per pixel), as the
+    /// reconstruction writes them. Lanes go through in groups that keep the group's grid in
+    /// cache.
+    pub fn transform_lanes(&self, data: &mut [f32], lanes: usize) {
+        grid::forward_2d_lanes(self.kernel, &self.grid, data, grid::Lanes { stride: lanes, first: 0, lanes });
     }
 
     /// The coefficients that carry anything, largest contribution first, with the squared
@@ -130,7 +166,103 @@ impl Compressor {
 
     /// Selects from full coefficients by this compressor's rule.
     pub fn select(&self, coeffs: &[Vec<f32>; 3]) -> Sparse {
-        self.select_ranked(coeffs, &self.rank(coeffs), self.rule)
+        self.select_with(|i, c| coeffs[c][i], &mut Selection::default())
+    }
+
+    /// Selects the coefficients of every pixel of a transformed tile (`lanes` lanes, three
+    /// per pixel, as [`Compressor::transform_lanes`] has them). The contributions are
+    /// computed in one pass over the tile, cell by cell, which keeps its reads sequential.
+    pub fn select_lanes(&self, data: &[f32], lanes: usize, scratch: &mut Selection) -> Vec<Sparse> {
+        let (n, pixels) = (self.grid.len(), lanes / 3);
+        let mut weights = std::mem::take(&mut scratch.block);
+        weights.resize(n * pixels, 0.0);
+        for (i, row) in data.chunks_exact(lanes).enumerate() {
+            let norm = f64::from(self.norms[i]).powi(2);
+            for (j, rgb) in row.chunks_exact(3).enumerate() {
+                weights[j * n + i] = contribution(rgb[0], rgb[1], rgb[2], norm);
+            }
+        }
+        let out = (0..pixels).map(|j| self.choose(&weights[j * n..(j + 1) * n], |i, c| data[i * lanes + 3 * j + c], scratch)).collect();
+        scratch.block = weights;
+        out
+    }
+
+    /// The rule applied without sorting every coefficient: the same choice as
+    /// [`Compressor::select_ranked`] on [`Compressor::rank`] (which the studies use, to try
+    /// several rules on one ranking), in time linear in the grid. For a threshold, the
+    /// contributions are binned by magnitude (monotone bins: the top bits of their f32
+    /// form), whole bins are dropped from the smallest up while they fit the allowance,
+    /// and only the bin that straddles it is sorted. Sums run in index order rather than
+    /// in rank order, so a pixel whose cut falls within rounding of the allowance (about
+    /// 1e-15 of its energy) may keep one coefficient more or less than the sorted rule.
+    fn select_with(&self, value: impl Fn(usize, usize) -> f32, scratch: &mut Selection) -> Sparse {
+        let mut weight = std::mem::take(&mut scratch.weight);
+        weight.clear();
+        weight.extend((0..self.grid.len()).map(|i| contribution(value(i, 0), value(i, 1), value(i, 2), f64::from(self.norms[i]).powi(2))));
+        let out = self.choose(&weight, value, scratch);
+        scratch.weight = weight;
+        out
+    }
+
+    /// The rule applied to one pixel's contributions `weight` (coefficient values from
+    /// `value(index, channel)`).
+    fn choose(&self, weight: &[f64], value: impl Fn(usize, usize) -> f32, scratch: &mut Selection) -> Sparse {
+        let n = self.grid.len();
+        let Selection { key, bins, boundary, .. } = scratch;
+        let mut keep = vec![false; n];
+        match self.rule {
+            Rule::Coeffs(k) => {
+                let mut order: Vec<usize> = (0..n).filter(|&i| weight[i] > 0.0).collect();
+                if k < order.len() {
+                    order.select_nth_unstable_by(k, |&a, &b| weight[b].total_cmp(&weight[a]).then(a.cmp(&b)));
+                    order.truncate(k);
+                }
+                order.iter().for_each(|&i| keep[i] = true);
+            }
+            Rule::Threshold(t) => {
+                key.clear();
+                key.extend(weight.iter().map(|&w| ((w as f32).to_bits() >> BIN_SHIFT) as u16));
+                bins.clear();
+                bins.resize(BINS, 0.0);
+                let mut total = 0.0;
+                for (&w, &k) in weight.iter().zip(key.iter()) {
+                    if w > 0.0 {
+                        bins[k as usize] += w;
+                        total += w;
+                    }
+                }
+                let allowed = t * t * total;
+                let mut dropped = 0.0;
+                let mut cut = BINS;
+                for (b, &sum) in bins.iter().enumerate() {
+                    if sum == 0.0 {
+                        continue;
+                    }
+                    if dropped + sum > allowed {
+                        cut = b;
+                        break;
+                    }
+                    dropped += sum;
+                }
+                // The straddling bin, smallest first (ties: the larger index goes first, as
+                // the ranking drops them), dropped one by one while the allowance holds.
+                boundary.clear();
+                boundary.extend((0..n).filter(|&i| weight[i] > 0.0 && key[i] as usize == cut));
+                boundary.sort_unstable_by(|&a, &b| weight[a].total_cmp(&weight[b]).then(b.cmp(&a)));
+                let mut first_kept = boundary.len();
+                for (j, &i) in boundary.iter().enumerate() {
+                    if dropped + weight[i] > allowed {
+                        first_kept = j;
+                        break;
+                    }
+                    dropped += weight[i];
+                }
+                boundary[first_kept..].iter().for_each(|&i| keep[i] = true);
+                (0..n).filter(|&i| weight[i] > 0.0 && (key[i] as usize) > cut).for_each(|i| keep[i] = true);
+            }
+        }
+        let kept: Vec<usize> = (0..n).filter(|&i| keep[i]).collect();
+        Sparse { indices: kept.iter().map(|&i| i as u16).collect(), values: kept.iter().flat_map(|&i| [value(i, 0), value(i, 1), value(i, 2)]).collect() }
     }
 
     /// Selects by `rule` from coefficients already ranked.

@@ -88,9 +88,8 @@ pub fn export(spec: &ExportSpec) -> Result<Option<Exported>, JobError> {
         Some(e) => e,
         None => ptm::auto_exposure(&captured, &object)?,
     };
-    let scratch = crate::dataset::folder_of(&spec.out);
     tracing::info!("fitting the PTM of {} pixels, white at {exposure:.4}", object.len());
-    let fitted = ptm::fit(&captured, exposure, scratch)?;
+    let fitted = ptm::fit(&captured, exposure)?;
     ptm::write(&fitted, &spec.out)?;
     let bytes = std::fs::metadata(&spec.out).map(|m| m.len()).unwrap_or(0);
     Ok(Some(Exported { width: fitted.width, height: fitted.height, exposure, bytes }))

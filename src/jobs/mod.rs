@@ -28,6 +28,10 @@ pub trait ProgressSink: Sync {
     fn message(&self, _message: &str) {}
     /// One more step is done.
     fn step(&self) {}
+    /// `n` more steps are done.
+    fn advance(&self, n: u64) {
+        (0..n).for_each(|_| self.step());
+    }
     /// The job is over.
     fn finish(&self) {}
 }

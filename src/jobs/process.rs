@@ -1,19 +1,89 @@
 //! `process`: reconstruct each object pixel on the lat-long grid, transform it, keep its
-//! largest coefficients, and write the field file tile by tile. Memory holds one batch of
-//! tiles; the samples are first rearranged on disk into tiles of pixels.
+//! largest coefficients, and write the field file tile by tile.
+//!
+//! The samples are read in bands of tiles straight from the sample files (each file's
+//! line blocks for the band's rows), so memory holds one band whatever the image size and
+//! nothing is copied to disk. Within a band, tiles go through in parallel in blocks of
+//! pixels whose three channels lie side by side (lanes), so that the reconstruction, the
+//! wavelet transform and the selection each run over many pixels at once.
+//!
+//! `--shard I/N` processes the I-th of N contiguous runs of tiles into a partial field;
+//! `field merge` joins the parts into the very bytes an unsharded run writes.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
 
 use rayon::prelude::*;
 use reflectrig_core::sphere::LatLong;
 
 use super::{JobError, ProgressSink};
-use crate::dataset::read::{Captured, TILE_PIXELS};
-use crate::field::file::{Header, Precision, Writer};
-use crate::field::{Compressor, Rule, Sparse};
+use crate::dataset::read::{Bands, Captured, BAND_BUDGET, TILE_PIXELS};
+use crate::field::file::{Header, Part, Precision, Writer};
+use crate::field::{Compressor, Rule, Selection, Sparse};
 use crate::recon::tile::reconstruct_tile;
 use crate::recon::{Method, Target};
 use crate::wavelet::Kernel;
+
+/// Which part of a sharded run: the `index`-th (1-based) of `count` runs of tiles.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+/// Why a `--shard` names no shard.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ShardError {
+    /// Not `I/N` with 1 ≤ I ≤ N.
+    #[error("--shard {0}: give I/N with 1 ≤ I ≤ N (the I-th of N parts), or `slurm` inside a Slurm job array")]
+    Syntax(String),
+    /// `slurm`, outside a job array.
+    #[error("--shard slurm: SLURM_ARRAY_TASK_ID and SLURM_ARRAY_TASK_COUNT are not set; run it as a task of `sbatch --array` (or give --shard I/N)")]
+    NotInArray,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = ShardError;
+
+    fn from_str(s: &str) -> Result<Shard, ShardError> {
+        let bad = || ShardError::Syntax(s.to_string());
+        let (i, n) = s.split_once('/').ok_or_else(bad)?;
+        let (index, count): (usize, usize) = (i.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+        if index == 0 || index > count {
+            return Err(bad());
+        }
+        Ok(Shard { index, count })
+    }
+}
+
+impl std::fmt::Display for Shard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.index, self.count)
+    }
+}
+
+impl Shard {
+    /// The shard of this Slurm array task: its position in the array (from
+    /// `SLURM_ARRAY_TASK_ID` and `SLURM_ARRAY_TASK_MIN`, so that `--array=0-3` and
+    /// `--array=1-4` both work) of `SLURM_ARRAY_TASK_COUNT`.
+    pub fn from_slurm(var: impl Fn(&str) -> Option<String>) -> Result<Shard, ShardError> {
+        let num = |name: &str| var(name).and_then(|v| v.trim().parse::<usize>().ok());
+        let (Some(id), Some(count)) = (num("SLURM_ARRAY_TASK_ID"), num("SLURM_ARRAY_TASK_COUNT")) else { return Err(ShardError::NotInArray) };
+        let min = num("SLURM_ARRAY_TASK_MIN").unwrap_or(0).min(id);
+        let index = id - min + 1;
+        if index > count {
+            return Err(ShardError::Syntax(format!("slurm (task {id} of an array of {count} from {min})")));
+        }
+        Ok(Shard { index, count })
+    }
+
+    /// The tiles of this shard out of `tiles`: a contiguous run, so that each part reads
+    /// its rows of the sample files in one sweep.
+    pub fn tiles(&self, tiles: usize) -> std::ops::Range<usize> {
+        (self.index - 1) * tiles / self.count..self.index * tiles / self.count
+    }
+}
 
 /// What to process, and into what.
 #[derive(Debug, Clone)]
@@ -23,6 +93,8 @@ pub struct ProcessSpec {
     pub basis: Kernel,
     pub rule: Rule,
     pub precision: Precision,
+    /// Only this part of the tiles, into a partial field.
+    pub shard: Option<Shard>,
     /// The field file to write (atomically: nothing is at this name until it is whole).
     pub out: PathBuf,
 }
@@ -37,6 +109,7 @@ impl ProcessSpec {
             basis: processing.basis,
             rule: processing.selection,
             precision: Precision::F16,
+            shard: None,
             out: processed_field(dataset),
         }
     }
@@ -47,32 +120,60 @@ pub fn processed_field(dataset: &Path) -> PathBuf {
     super::beside(dataset, ".field")
 }
 
+/// The stages of `process`, in order, as its report names them.
+pub const STAGES: [&str; 5] = ["read", "reconstruct", "transform", "select", "write"];
+
 /// What `process` did.
 #[derive(Debug, Clone)]
 pub struct Processed {
+    /// Object pixels processed (of this shard, when sharded).
     pub pixels: usize,
     pub average_coefficients: f64,
     pub bytes: u64,
     pub seconds: f64,
     pub peak_memory_mb: f64,
+    /// Thread-seconds in each of [`STAGES`].
+    pub stage_seconds: [f64; 5],
+    /// Bands the samples were read in.
+    pub bands: usize,
+}
+
+impl Processed {
+    /// Object pixels per second of wall time.
+    pub fn pixels_per_second(&self) -> f64 {
+        self.pixels as f64 / self.seconds.max(1e-9)
+    }
+}
+
+/// Thread-nanoseconds per stage, added to from every worker.
+#[derive(Default)]
+struct Clock([AtomicU64; 5]);
+
+impl Clock {
+    fn time<T>(&self, stage: usize, f: impl FnOnce() -> T) -> T {
+        let t = Instant::now();
+        let out = f();
+        self.0[stage].fetch_add(t.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        out
+    }
+
+    fn seconds(&self) -> [f64; 5] {
+        std::array::from_fn(|s| self.0[s].load(Ordering::Relaxed) as f64 / 1e9)
+    }
 }
 
 pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Processed, JobError> {
     super::refuse_output_inside(&spec.dataset, &spec.out)?;
-    let started = std::time::Instant::now();
+    let started = Instant::now();
     let grid = LatLong::RIG;
     let method = spec.method.reconstruction();
     let captured = Captured::open(&spec.dataset)?;
     let object = captured.object_pixels();
-    let scratch = crate::dataset::folder_of(&spec.out);
-    tracing::info!(
-        "rearranging {} samples of {} pixels into tiles ({:.1} MB of temporary file in {})",
-        captured.manifest.sample.len(),
-        object.len(),
-        (object.len() * captured.manifest.sample.len() * 13) as f64 / 1e6,
-        scratch.display()
-    );
-    let store = captured.tile_store(&object, TILE_PIXELS, scratch)?;
+    let pixels = captured.width * captured.height;
+    let all_tiles = pixels.div_ceil(TILE_PIXELS);
+    let tiles = spec.shard.map_or(0..all_tiles, |s| s.tiles(all_tiles));
+    let samples = captured.manifest.sample.len();
+    let bands = Bands::new(&object, pixels, TILE_PIXELS, tiles.clone(), samples, BAND_BUDGET);
     let target = Target::Grid(grid);
     let shared = method.operator(&captured.directions(), &target)?;
     let compressor = Compressor::new(spec.basis, grid, spec.rule);
@@ -90,48 +191,70 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         directions: captured.manifest.direction_set.clone(),
         source: spec.dataset.display().to_string(),
         tile_pixels: TILE_PIXELS,
+        part: spec.shard.map(|s| Part { index: s.index, count: s.count, first_tile: tiles.start, tiles: tiles.len() }),
     };
+    let in_run: usize = bands.bands.iter().enumerate().map(|(b, _)| bands.band_pixels(b).len()).sum();
+    tracing::info!(
+        "{in_run} object pixels in {} tiles{}, read in {} band(s) of at most {} MB of samples",
+        tiles.len(),
+        spec.shard.map(|s| format!(" (shard {s})")).unwrap_or_default(),
+        bands.bands.len(),
+        BAND_BUDGET >> 20
+    );
     let mut writer = Writer::create(&spec.out, header)?;
-    let pixels = captured.width * captured.height;
-    let tiles = pixels.div_ceil(TILE_PIXELS);
-    progress.start(tiles as u64, "tiles");
+    progress.start(in_run as u64, "pixels");
+    let clock = Clock::default();
+    let step = crate::recon::tile::tile_pixels(grid.len());
     let mut kept = 0usize;
-    // A batch of field tiles in parallel, written in order; memory holds one batch.
+    // A batch of tiles in parallel, written in order: memory holds one band of samples and
+    // one batch of encoded tiles.
     let batch = 2 * rayon::current_num_threads();
-    for first in (0..tiles).step_by(batch) {
-        let out: Vec<Vec<Sparse>> = (first..(first + batch).min(tiles))
-            .into_par_iter()
-            .map(|t| -> Result<Vec<Sparse>, JobError> {
-                let start = t * TILE_PIXELS;
-                let stack = store.stack(t)?;
-                let mut cells: Vec<Sparse> = vec![Sparse::default(); ((t + 1) * TILE_PIXELS).min(pixels) - start];
-                let step = crate::recon::tile::tile_pixels(grid.len());
-                for s in (0..stack.pixels).step_by(step) {
-                    let sub = s..(s + step).min(stack.pixels);
-                    let (values, _) = reconstruct_tile(method.as_ref(), shared.as_ref(), &stack, &target, sub.clone())?;
-                    for (rgb, k) in crate::recon::tile::pixel_channels(&values, sub.len(), grid.len()).into_iter().zip(sub) {
-                        cells[store.pixels(t)[k] - start] = compressor.compress(rgb);
+    for (b, range) in bands.bands.iter().enumerate() {
+        let stack = clock.time(0, || captured.stack(bands.band_pixels(b)))?;
+        for first in range.clone().step_by(batch) {
+            let out: Vec<(Vec<u8>, usize)> = (first..(first + batch).min(range.end))
+                .into_par_iter()
+                .map(|t| -> Result<(Vec<u8>, usize), JobError> {
+                    let start = t * TILE_PIXELS;
+                    let mut cells: Vec<Sparse> = vec![Sparse::default(); ((t + 1) * TILE_PIXELS).min(pixels) - start];
+                    let image = bands.tile_pixels(t);
+                    let within = bands.in_band(b, t);
+                    let mut selection = Selection::default();
+                    for s in within.clone().step_by(step) {
+                        let sub = s..(s + step).min(within.end);
+                        let (mut values, _) = clock.time(1, || reconstruct_tile(method.as_ref(), shared.as_ref(), &stack, &target, sub.clone()))?;
+                        let lanes = 3 * sub.len();
+                        clock.time(2, || compressor.transform_lanes(&mut values, lanes));
+                        clock.time(3, || {
+                            for (k, pixel) in sub.clone().zip(compressor.select_lanes(&values, lanes, &mut selection)) {
+                                cells[image[k - within.start] - start] = pixel;
+                            }
+                        });
+                        progress.advance(sub.len() as u64);
                     }
-                }
-                Ok(cells)
-            })
-            .collect::<Result<_, _>>()?;
-        for tile in out {
-            kept += tile.iter().map(|p| p.indices.len()).sum::<usize>();
-            writer.tile(&tile)?;
-            progress.step();
+                    let coefficients = cells.iter().map(|p| p.indices.len()).sum();
+                    Ok((clock.time(4, || writer.encode(&cells))?, coefficients))
+                })
+                .collect::<Result<_, _>>()?;
+            for (bytes, coefficients) in out {
+                kept += coefficients;
+                clock.time(4, || writer.append(bytes))?;
+            }
         }
     }
-    writer.finish()?;
+    clock.time(4, || writer.finish())?;
     progress.finish();
     let bytes = std::fs::metadata(&spec.out).map(|m| m.len()).unwrap_or(0);
     let peak_memory_mb = super::peak_memory_mb();
+    let seconds = started.elapsed().as_secs_f64();
     tracing::info!("peak memory {peak_memory_mb:.0} MB");
     Ok(Processed {
-        pixels: object.len(),
-        average_coefficients: kept as f64 / object.len().max(1) as f64,
+        pixels: in_run,
+        average_coefficients: kept as f64 / in_run.max(1) as f64,
         bytes,
-        seconds: started.elapsed().as_secs_f64(),
+        seconds,
         peak_memory_mb,
+        stage_seconds: clock.seconds(),
+        bands: bands.bands.len(),
     })
 }

@@ -81,10 +81,19 @@ impl Operator for Sparse {
     /// Each output row is summed in registers, 16 lanes at a time, and written once: the
     /// B-spline evaluation's 16 taps would otherwise read and write the row 16 times.
     fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
+        sparse_apply(&self.offsets, &self.columns, &self.weights, input, lanes, out);
+    }
+}
+
+/// [`Sparse`]'s product, compiled for the SIMD widths the CPU may have (chosen at run
+/// time; the same bits from each: no fused multiply-adds, the same order per lane).
+#[multiversion::multiversion(targets = "simd")]
+fn sparse_apply(offsets: &[u32], columns: &[u32], weights: &[f32], input: &[f32], lanes: usize, out: &mut [f32]) {
+    {
         const CHUNK: usize = 16;
         for (row, o) in out.chunks_exact_mut(lanes).enumerate() {
-            let (a, b) = (self.offsets[row] as usize, self.offsets[row + 1] as usize);
-            let (cols, ws) = (&self.columns[a..b], &self.weights[a..b]);
+            let (a, b) = (offsets[row] as usize, offsets[row + 1] as usize);
+            let (cols, ws) = (&columns[a..b], &weights[a..b]);
             let mut start = 0;
             while start + CHUNK <= lanes {
                 let mut acc = [0f32; CHUNK];

@@ -28,93 +28,174 @@ pub fn supports(grid: &LatLong) -> bool {
 }
 
 /// Which 1-D level a pass applies.
-#[derive(Clone, Copy)]
+#[derive(Debug, Clone, Copy)]
 enum Op {
     Forward,
     Inverse,
     Transposed,
 }
 
-/// One 1-D level over `len` values of `data` at `index(0..len)`, through the reused line
-/// buffer `buf`: samples are split into even and odd halves, or bands merged back.
-fn pass(data: &mut [f32], len: usize, index: impl Fn(usize) -> usize, kernel: Kernel, boundary: Boundary, op: Op, buf: &mut Vec<f64>) {
-    buf.resize(len, 0.0);
+/// Where `lanes` functions on the grid sit in one buffer: cell i of lane l at
+/// `i · stride + first + l`. One function alone is `Lanes::ONE`; the tile of a processing
+/// run holds every pixel's three channels side by side, so that each lifting step runs
+/// over lanes and vectorises, while every lane sees exactly a lone function's arithmetic.
+#[derive(Debug, Clone, Copy)]
+pub struct Lanes {
+    pub stride: usize,
+    pub first: usize,
+    pub lanes: usize,
+}
+
+impl Lanes {
+    pub const ONE: Lanes = Lanes { stride: 1, first: 0, lanes: 1 };
+}
+
+/// One 1-D level over `len` cells of `data` at `index(0..len)`, `L` lanes from lane
+/// `first` of each cell (`stride` apart), through the reused line buffer `buf`: samples
+/// are split into even and odd halves, or bands merged back.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn pass<const L: usize>(
+    data: &mut [f32],
+    (stride, first): (usize, usize),
+    len: usize,
+    index: impl Fn(usize) -> usize,
+    kernel: Kernel,
+    boundary: Boundary,
+    op: Op,
+    buf: &mut Vec<[f64; L]>,
+) {
+    buf.resize(len, [0.0; L]);
     let half = len / 2;
+    let band = |i: usize| if i % 2 == 0 { i / 2 } else { half + i / 2 };
+    let at = |i: usize| index(i) * stride + first;
+    let widen = |src: &[f32]| -> [f64; L] {
+        let src: &[f32; L] = src[..L].try_into().expect("L lanes");
+        std::array::from_fn(|k| f64::from(src[k]))
+    };
+    let narrow = |dst: &mut [f32], src: &[f64; L]| {
+        let dst: &mut [f32; L] = (&mut dst[..L]).try_into().expect("L lanes");
+        for k in 0..L {
+            dst[k] = src[k] as f32;
+        }
+    };
     match op {
         Op::Forward | Op::Transposed => {
             for i in 0..len {
-                let at = if i % 2 == 0 { i / 2 } else { half + i / 2 };
-                buf[at] = f64::from(data[index(i)]);
+                buf[band(i)] = widen(&data[at(i)..at(i) + L]);
             }
             let (s, d) = buf.split_at_mut(half);
             match op {
                 Op::Forward => forward_bands(kernel, boundary, s, d),
                 _ => inverse_transposed_bands(kernel, boundary, s, d),
             }
-            for (i, v) in buf.iter().enumerate() {
-                data[index(i)] = *v as f32;
+            for i in 0..len {
+                narrow(&mut data[at(i)..at(i) + L], &buf[i]);
             }
         }
         Op::Inverse => {
-            for (i, v) in buf.iter_mut().enumerate() {
-                *v = f64::from(data[index(i)]);
+            for i in 0..len {
+                buf[i] = widen(&data[at(i)..at(i) + L]);
             }
             let (s, d) = buf.split_at_mut(half);
             inverse_bands(kernel, boundary, s, d);
             for i in 0..len {
-                let at = if i % 2 == 0 { i / 2 } else { half + i / 2 };
-                data[index(i)] = buf[at] as f32;
+                narrow(&mut data[at(i)..at(i) + L], &buf[band(i)]);
             }
         }
     }
 }
 
-/// Fine-to-coarse traversal shared by the forward transform and the transposed synthesis.
-fn analyse(kernel: Kernel, grid: &LatLong, data: &mut [f32], transposed: bool) {
+/// One direction of the 2-D transform (fine-to-coarse for the forward transform and the
+/// transposed synthesis, coarse-to-fine for the synthesis) over `L` lanes.
+#[inline(always)]
+fn levels_of<const L: usize>(kernel: Kernel, grid: &LatLong, data: &mut [f32], at: (usize, usize), op: Op) {
     let cols = grid.cols;
-    let op = if transposed { Op::Transposed } else { Op::Forward };
-    let mut buf = Vec::with_capacity(cols.max(grid.rows));
-    for (h, w) in levels(grid) {
-        if w > 1 {
-            for r in 0..h {
-                pass(data, w, |i| r * cols + i, kernel, Boundary::Periodic, op, &mut buf);
+    let mut buf: Vec<[f64; L]> = Vec::with_capacity(cols.max(grid.rows));
+    let rows_pass = |data: &mut [f32], buf: &mut Vec<[f64; L]>, h: usize, w: usize| {
+        for r in 0..h {
+            pass(data, at, w, |i| r * cols + i, kernel, Boundary::Periodic, op, buf);
+        }
+    };
+    let cols_pass = |data: &mut [f32], buf: &mut Vec<[f64; L]>, h: usize, w: usize| {
+        for c in 0..w {
+            pass(data, at, h, |i| i * cols + c, kernel, Boundary::Symmetric, op, buf);
+        }
+    };
+    match op {
+        Op::Forward | Op::Transposed => {
+            for (h, w) in levels(grid) {
+                if w > 1 {
+                    rows_pass(data, &mut buf, h, w);
+                }
+                if h > 1 {
+                    cols_pass(data, &mut buf, h, w);
+                }
             }
         }
-        if h > 1 {
-            for c in 0..w {
-                pass(data, h, |i| i * cols + c, kernel, Boundary::Symmetric, op, &mut buf);
+        Op::Inverse => {
+            for (h, w) in levels(grid).into_iter().rev() {
+                if h > 1 {
+                    cols_pass(data, &mut buf, h, w);
+                }
+                if w > 1 {
+                    rows_pass(data, &mut buf, h, w);
+                }
             }
         }
+    }
+}
+
+/// Every lane of `layout`, in groups of 16, then 4, then 1 lanes (fixed widths, so that
+/// each group's loops unroll). Compiled for the SIMD widths the CPU may have, chosen at
+/// run time; every width gives the same bits (no fused multiply-adds, the same
+/// operations per lane).
+#[multiversion::multiversion(targets = "simd")]
+fn transform(kernel: Kernel, grid: &LatLong, data: &mut [f32], layout: Lanes, op: Op) {
+    let (mut lane, end) = (layout.first, layout.first + layout.lanes);
+    while lane < end {
+        let at = (layout.stride, lane);
+        lane += match end - lane {
+            16.. => {
+                levels_of::<16>(kernel, grid, data, at, op);
+                16
+            }
+            4.. => {
+                levels_of::<4>(kernel, grid, data, at, op);
+                4
+            }
+            _ => {
+                levels_of::<1>(kernel, grid, data, at, op);
+                1
+            }
+        };
     }
 }
 
 /// Forward transform in place: grid values → coefficients.
 pub fn forward_2d(kernel: Kernel, grid: &LatLong, data: &mut [f32]) {
-    analyse(kernel, grid, data, false);
+    transform(kernel, grid, data, Lanes::ONE, Op::Forward);
+}
+
+/// [`forward_2d`] of every lane of `layout` at once.
+pub fn forward_2d_lanes(kernel: Kernel, grid: &LatLong, data: &mut [f32], layout: Lanes) {
+    transform(kernel, grid, data, layout, Op::Forward);
 }
 
 /// The transpose of the synthesis in place: lighting (already multiplied by each cell's
 /// solid angle) → its coefficients lᵢ, with Σ rᵢ lᵢ = Σ R(cell) L(cell) dω(cell).
 pub fn synthesis_transposed_2d(kernel: Kernel, grid: &LatLong, data: &mut [f32]) {
-    analyse(kernel, grid, data, true);
+    transform(kernel, grid, data, Lanes::ONE, Op::Transposed);
 }
 
 /// Synthesis in place: coefficients → grid values.
 pub fn inverse_2d(kernel: Kernel, grid: &LatLong, data: &mut [f32]) {
-    let cols = grid.cols;
-    let mut buf = Vec::with_capacity(cols.max(grid.rows));
-    for (h, w) in levels(grid).into_iter().rev() {
-        if h > 1 {
-            for c in 0..w {
-                pass(data, h, |i| i * cols + c, kernel, Boundary::Symmetric, Op::Inverse, &mut buf);
-            }
-        }
-        if w > 1 {
-            for r in 0..h {
-                pass(data, w, |i| r * cols + i, kernel, Boundary::Periodic, Op::Inverse, &mut buf);
-            }
-        }
-    }
+    transform(kernel, grid, data, Lanes::ONE, Op::Inverse);
+}
+
+/// [`inverse_2d`] of every lane of `layout` at once.
+pub fn inverse_2d_lanes(kernel: Kernel, grid: &LatLong, data: &mut [f32], layout: Lanes) {
+    transform(kernel, grid, data, layout, Op::Inverse);
 }
 
 /// ‖ψᵢ‖ of every coefficient's synthesis function in the solid-angle-weighted L2 norm of

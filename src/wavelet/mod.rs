@@ -110,59 +110,97 @@ impl Boundary {
     }
 }
 
-fn lift(step: Step, s: &mut [f64], d: &mut [f64], boundary: Boundary, sign: f64) {
+/// `L` signals at once: sample i of every lane is `x[i]`, so that the inner loop runs over
+/// lanes (pixels and channels) with the same weights and each lane sees exactly the
+/// arithmetic of a lone signal.
+#[inline(always)]
+fn lift<const L: usize>(step: Step, s: &mut [[f64; L]], d: &mut [[f64; L]], boundary: Boundary, sign: f64) {
     let n = s.len();
     match step {
         Step::Predict { here, next } => {
             for i in 0..n {
-                d[i] += sign * (here * s[i] + next * s[boundary.right(i, n)]);
+                let (a, b) = (s[i], s[boundary.right(i, n)]);
+                let o = &mut d[i];
+                for k in 0..L {
+                    o[k] += sign * (here * a[k] + next * b[k]);
+                }
             }
         }
         Step::Update { prev, here } => {
-            for i in (0..n).rev() {
-                s[i] += sign * (prev * d[boundary.left(i, n)] + here * d[i]);
+            for i in 0..n {
+                let (a, b) = (d[boundary.left(i, n)], d[i]);
+                let o = &mut s[i];
+                for k in 0..L {
+                    o[k] += sign * (prev * a[k] + here * b[k]);
+                }
             }
         }
     }
 }
 
+/// `out += w · x` over lanes.
+#[inline(always)]
+fn add_scaled<const L: usize>(out: &mut [f64; L], w: f64, x: &[f64; L]) {
+    for k in 0..L {
+        out[k] += w * x[k];
+    }
+}
+
 /// The transpose of [`lift`]: for a predict (d += σ P s) it adds σ Pᵀ d to s, for an
 /// update (s += σ U d) σ Uᵀ s to d. The transposed synthesis projects lighting.
-fn lift_transposed(step: Step, s: &mut [f64], d: &mut [f64], boundary: Boundary, sign: f64) {
+#[inline(always)]
+fn lift_transposed<const L: usize>(step: Step, s: &mut [[f64; L]], d: &mut [[f64; L]], boundary: Boundary, sign: f64) {
     let n = s.len();
     match step {
         Step::Predict { here, next } => {
             for i in 0..n {
-                s[i] += sign * here * d[i];
-                s[boundary.right(i, n)] += sign * next * d[i];
+                let x = d[i];
+                add_scaled(&mut s[i], sign * here, &x);
+                add_scaled(&mut s[boundary.right(i, n)], sign * next, &x);
             }
         }
         Step::Update { prev, here } => {
             for i in 0..n {
-                d[boundary.left(i, n)] += sign * prev * s[i];
-                d[i] += sign * here * s[i];
+                let x = s[i];
+                add_scaled(&mut d[boundary.left(i, n)], sign * prev, &x);
+                add_scaled(&mut d[i], sign * here, &x);
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn scale<const L: usize>(x: &mut [[f64; L]], by: f64, divide: bool) {
+    for v in x.iter_mut() {
+        for k in 0..L {
+            if divide {
+                v[k] /= by;
+            } else {
+                v[k] *= by;
             }
         }
     }
 }
 
 /// Lifting in place on the bands of one level: `s` (even samples) and `d` (odd samples)
-/// become the low and high bands.
-pub fn forward_bands(kernel: Kernel, boundary: Boundary, s: &mut [f64], d: &mut [f64]) {
+/// become the low and high bands, for `L` signals at once.
+#[inline(always)]
+pub fn forward_bands<const L: usize>(kernel: Kernel, boundary: Boundary, s: &mut [[f64; L]], d: &mut [[f64; L]]) {
     for &step in kernel.steps() {
         lift(step, s, d, boundary, 1.0);
     }
     let (ks, kd) = kernel.scale();
-    s.iter_mut().for_each(|v| *v *= ks);
-    d.iter_mut().for_each(|v| *v *= kd);
+    scale(s, ks, false);
+    scale(d, kd, false);
 }
 
 /// The inverse of [`forward_bands`] in place: the low and high bands become the even and
 /// odd samples.
-pub fn inverse_bands(kernel: Kernel, boundary: Boundary, s: &mut [f64], d: &mut [f64]) {
+#[inline(always)]
+pub fn inverse_bands<const L: usize>(kernel: Kernel, boundary: Boundary, s: &mut [[f64; L]], d: &mut [[f64; L]]) {
     let (ks, kd) = kernel.scale();
-    s.iter_mut().for_each(|v| *v /= ks);
-    d.iter_mut().for_each(|v| *v /= kd);
+    scale(s, ks, true);
+    scale(d, kd, true);
     for &step in kernel.steps().iter().rev() {
         lift(step, s, d, boundary, -1.0);
     }
@@ -170,40 +208,45 @@ pub fn inverse_bands(kernel: Kernel, boundary: Boundary, s: &mut [f64], d: &mut 
 
 /// The transpose of [`inverse_bands`] in place: even and odd samples of x become the
 /// coefficients (l, h) with ⟨inverse(l, h), x⟩ = ⟨(l, h), inverse_transposed(x)⟩.
-pub fn inverse_transposed_bands(kernel: Kernel, boundary: Boundary, s: &mut [f64], d: &mut [f64]) {
+#[inline(always)]
+pub fn inverse_transposed_bands<const L: usize>(kernel: Kernel, boundary: Boundary, s: &mut [[f64; L]], d: &mut [[f64; L]]) {
     for &step in kernel.steps() {
         lift_transposed(step, s, d, boundary, -1.0);
     }
     let (ks, kd) = kernel.scale();
-    s.iter_mut().for_each(|v| *v /= ks);
-    d.iter_mut().for_each(|v| *v /= kd);
+    scale(s, ks, true);
+    scale(d, kd, true);
 }
 
-fn split(x: &[f64]) -> (Vec<f64>, Vec<f64>) {
+fn split(x: &[f64]) -> (Vec<[f64; 1]>, Vec<[f64; 1]>) {
     assert!(x.len() % 2 == 0 && !x.is_empty(), "lifting needs an even, non-empty length");
-    (x.iter().step_by(2).copied().collect(), x.iter().skip(1).step_by(2).copied().collect())
+    (x.iter().step_by(2).map(|&v| [v]).collect(), x.iter().skip(1).step_by(2).map(|&v| [v]).collect())
+}
+
+fn flat(x: Vec<[f64; 1]>) -> Vec<f64> {
+    x.into_iter().map(|[v]| v).collect()
 }
 
 /// The transpose of [`inverse`]: `x` (even length) → (low, high).
 pub fn inverse_transposed(kernel: Kernel, boundary: Boundary, x: &[f64]) -> (Vec<f64>, Vec<f64>) {
     let (mut s, mut d) = split(x);
     inverse_transposed_bands(kernel, boundary, &mut s, &mut d);
-    (s, d)
+    (flat(s), flat(d))
 }
 
 /// One level forward: `x` (even length) → (low band, high band), each half as long.
 pub fn forward(kernel: Kernel, boundary: Boundary, x: &[f64]) -> (Vec<f64>, Vec<f64>) {
     let (mut s, mut d) = split(x);
     forward_bands(kernel, boundary, &mut s, &mut d);
-    (s, d)
+    (flat(s), flat(d))
 }
 
 /// One level inverse: (low band, high band) → the signal, twice as long.
 pub fn inverse(kernel: Kernel, boundary: Boundary, low: &[f64], high: &[f64]) -> Vec<f64> {
     assert_eq!(low.len(), high.len());
-    let (mut s, mut d) = (low.to_vec(), high.to_vec());
+    let (mut s, mut d): (Vec<[f64; 1]>, Vec<[f64; 1]>) = (low.iter().map(|&v| [v]).collect(), high.iter().map(|&v| [v]).collect());
     inverse_bands(kernel, boundary, &mut s, &mut d);
-    s.iter().zip(&d).flat_map(|(&a, &b)| [a, b]).collect()
+    s.iter().zip(&d).flat_map(|(&[a], &[b])| [a, b]).collect()
 }
 
 #[cfg(test)]
