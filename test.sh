@@ -1,14 +1,33 @@
 #!/usr/bin/env bash
 # Every test of the project, as a newcomer and CI run them. It checks for what the tests
-# need (today Rust alone; installs of system packages go here), checks that the controller builds without
-# the simulated rig, then runs the whole test suite with the fault-injection hooks that
-# the crash and full-disk tests need. Extra arguments go to `cargo test`.
+# need and installs what is missing (Slurm and munge, from Debian's packages, for the
+# Slurm runner's test against a real one-machine cluster), checks that the controller
+# builds without the simulated rig, then runs the whole test suite with the
+# fault-injection hooks that the crash and full-disk tests need. Extra arguments go to
+# `cargo test`.
 set -euo pipefail
 cd "$(dirname "$0")"
 
 if ! command -v cargo >/dev/null 2>&1; then
   echo "cargo is missing: install Rust (rustup, 1.85 or newer) first" >&2
   exit 1
+fi
+
+# System packages: Slurm's daemons and client (slurm-wlm brings munge).
+missing=()
+{ command -v sbatch && [ -x /usr/sbin/slurmctld ] && [ -x /usr/sbin/slurmd ] && [ -x /usr/sbin/munged ]; } >/dev/null 2>&1 || missing+=(slurm-wlm)
+if [ ${#missing[@]} -gt 0 ]; then
+  if [ "$(id -u)" -eq 0 ]; then
+    sudo=()
+  elif command -v sudo >/dev/null 2>&1; then
+    sudo=(sudo)
+  else
+    echo "the tests need ${missing[*]} (Debian packages); install them as root: apt-get install -y ${missing[*]}" >&2
+    exit 1
+  fi
+  echo "installing ${missing[*]} (for the Slurm runner's test)" >&2
+  "${sudo[@]}" apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive "${sudo[@]}" apt-get install -y -qq "${missing[@]}" >/dev/null
 fi
 
 # The controller alone: no scene renderer linked (tests/architecture.rs checks the

@@ -238,6 +238,34 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             println!("imported {n} samples into {}; next: reflectrig eval {} --subset every:4", out.display(), out.display());
             Ok(ExitCode::SUCCESS)
         }
+        Command::Process(args) if args.slurm.is_some() => {
+            let spec = jobs::slurm::SlurmSpec {
+                process: args.spec()?,
+                shards: args.slurm.unwrap_or(1),
+                partition: args.partition.clone(),
+                time: args.time.clone(),
+                program: std::env::current_exe()?,
+            };
+            let submitted = jobs::slurm::submit(&spec)?;
+            println!(
+                "submitted {} shard(s) as Slurm job array {} and the merge into {} as job {} (parts and logs in {})",
+                spec.shards,
+                submitted.array_job,
+                submitted.out.display(),
+                submitted.merge_job,
+                submitted.parts.display()
+            );
+            if args.wait {
+                jobs::slurm::wait(&submitted, std::time::Duration::from_secs(1))?;
+                println!("{}: merged from {} shard(s)", submitted.out.display(), spec.shards);
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Field { command: cli::FieldCommand::Merge { parts, out } } => {
+            let merged = reflectrig::field::merge::merge(&parts, &out)?;
+            println!("{}: {} parts, {} tiles, {} bytes", out.display(), merged.parts, merged.tiles, merged.bytes);
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Process(args) => {
             let spec = args.spec()?;
             let p = jobs::process::process(&spec, &Bar::new())?;

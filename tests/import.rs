@@ -148,7 +148,7 @@ fn a_ptm_export_reads_back_as_its_fit_with_rows_bottom_to_top() {
     assert!(bytes.starts_with(b"PTM_1.2\nPTM_FORMAT_RGB\n6 4\n"));
     let read = ptm::decode(&bytes).unwrap();
     let captured = reflectrig::dataset::read::Captured::open(&dataset).unwrap();
-    let fitted = ptm::fit(&captured, 0.8, dir.path()).unwrap();
+    let fitted = ptm::fit(&captured, 0.8).unwrap();
     // Dequantised coefficients are the fit's to within half a step of each coefficient's scale.
     let header_lines: Vec<&[u8]> = bytes.splitn(6, |&b| b == b'\n').collect();
     let scales: Vec<f32> = String::from_utf8_lossy(header_lines[3]).split_whitespace().map(|s| s.parse().unwrap()).collect();

@@ -153,8 +153,13 @@ pub enum Command {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Reconstruct and compress a dataset into a field file.
+    /// Reconstruct and compress a dataset into a field file (in place, one part of it, or on a Slurm cluster).
     Process(ProcessArgs),
+    /// Work on field files: `merge` joins the parts of a sharded run.
+    Field {
+        #[command(subcommand)]
+        command: FieldCommand,
+    },
     /// Relight a field under new lighting.
     Relight(RelightArgs),
     /// Measure reconstruction error (E_avg) per method and pixel class.
@@ -185,6 +190,19 @@ pub enum Study {
     Compression(CompressionArgs),
 }
 
+#[derive(Debug, Subcommand)]
+pub enum FieldCommand {
+    /// Join the partial fields of a `process --shard` run into the field an unsharded run writes.
+    Merge {
+        /// The parts, in any order.
+        #[arg(required = true)]
+        parts: Vec<PathBuf>,
+        /// The whole field to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
 #[derive(Debug, Args)]
 pub struct ProcessArgs {
     pub dataset: PathBuf,
@@ -205,8 +223,23 @@ pub struct ProcessArgs {
     pub precision: Precision,
     /// Process only the I-th of N contiguous parts of the image (I/N, 1-based) into a partial
     /// field, or `slurm` for this Slurm array task's part; `reflectrig field merge` joins the parts.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "slurm")]
     pub shard: Option<String>,
+    /// Submit the run to Slurm as N shards (a job array) and a merge that depends on them; parts and logs go to OUT.parts/.
+    #[arg(long, value_name = "N")]
+    pub slurm: Option<usize>,
+    /// With --slurm: the partition (default: the cluster's).
+    #[arg(long, requires = "slurm")]
+    pub partition: Option<String>,
+    /// With --slurm: each job's time limit, in Slurm's syntax (e.g. 2:00:00).
+    #[arg(long, requires = "slurm")]
+    pub time: Option<String>,
+    /// With --slurm: wait for the jobs and report how they ended.
+    #[arg(long, requires = "slurm")]
+    pub wait: bool,
+    /// Memory for one band of samples, in MB (the samples are read band by band; the rest of a run takes a few hundred MB more at most).
+    #[arg(long, default_value_t = (reflectrig::dataset::read::BAND_BUDGET >> 20) as u64, value_parser = clap::value_parser!(u64).range(1..=1 << 20))]
+    pub band_mb: u64,
     /// The field file to write.
     #[arg(long)]
     pub out: PathBuf,
@@ -225,6 +258,7 @@ impl ProcessArgs {
                 Some("slurm") => Some(Shard::from_slurm(|k| std::env::var(k).ok())?),
                 Some(s) => Some(s.parse::<Shard>()?),
             },
+            band_budget: (self.band_mb as usize) << 20,
             out: self.out.clone(),
         })
     }

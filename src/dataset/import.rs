@@ -115,29 +115,67 @@ pub fn import(lp: &Path, out: &Path) -> Result<usize, ImportError> {
     })?;
     let lights = parse_lp(lp, &text)?;
     // Read (and check) every image before writing anything.
-    let images: Vec<Merged> =
-        lights.par_iter().map(|l| read_image(&l.file).map_err(|message| ImportError::Image { path: l.file.clone(), message })).collect::<Result<_, _>>()?;
-    let (width, height) = (images[0].width, images[0].height);
-    if let Some((l, m)) = lights.iter().zip(&images).find(|(_, m)| (m.width, m.height) != (width, height)) {
-        return Err(ImportError::Image { path: l.file.clone(), message: format!("{}×{}, the first image is {width}×{height}", m.width, m.height) });
-    }
+    let first = read_image(&lights[0].file).map_err(|message| ImportError::Image { path: lights[0].file.clone(), message })?;
     let directions: Vec<[f64; 3]> = lights.iter().map(|l| l.direction).collect();
+    build(out, first.width, first.height, &directions, &lp.display().to_string(), |i| {
+        let path = &lights[i].file;
+        read_image(path).map_err(|message| ImportError::Image { path: path.clone(), message })
+    })
+}
+
+/// Builds a dataset in `out` (which must not hold one) of `width` × `height` samples taken
+/// in `directions`, the i-th made by `image(i)`, recorded as imported from `source`.
+/// Images are made, checked and written a few at a time (in parallel), so memory holds a
+/// few images whatever their number; the benchmarks' synthetic datasets come this way too.
+/// The dataset is built in a hidden folder beside `out` and renamed into place when
+/// whole, so a bad image leaves nothing behind.
+pub fn build(
+    out: &Path,
+    width: usize,
+    height: usize,
+    directions: &[[f64; 3]],
+    source: &str,
+    image: impl Fn(usize) -> Result<Merged, ImportError> + Sync,
+) -> Result<usize, ImportError> {
     let mut data = BTreeMap::new();
-    data.insert("directions".to_string(), crate::rig::geometry::hash_directions(&directions));
-    data.insert(IMPORTED_FROM.to_string(), lp.display().to_string());
-    let sample: Vec<PlannedSample> = lights
+    data.insert("directions".to_string(), crate::rig::geometry::hash_directions(directions));
+    data.insert(IMPORTED_FROM.to_string(), source.to_string());
+    let sample: Vec<PlannedSample> = directions
         .iter()
         .enumerate()
-        .map(|(i, l)| PlannedSample { index: i, step: 0, light: i as u32, table_deg: 0.0, direction: l.direction, irradiance: 1.0, file: sample_file(i) })
+        .map(|(i, &direction)| PlannedSample { index: i, step: 0, light: i as u32, table_deg: 0.0, direction, irradiance: 1.0, file: sample_file(i) })
         .collect();
     let manifest = Manifest::imported(data, width, height, sample);
+    dataset::check_new_folder(out)?;
+    let name = out.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "dataset".into());
+    let staging = out.with_file_name(format!(".{name}.importing"));
+    if staging.exists() {
+        // What an import killed before its rename left.
+        std::fs::remove_dir_all(&staging).map_err(|source| ImportError::Read { path: staging.clone(), source })?;
+    }
+    let built = write_all(&staging, &manifest, image);
+    let placed = built.and_then(|()| std::fs::rename(&staging, out).map_err(|source| ImportError::Read { path: out.to_path_buf(), source }));
+    if placed.is_err() {
+        let _ = std::fs::remove_dir_all(&staging);
+    }
+    placed?;
+    Ok(manifest.sample.len())
+}
+
+fn write_all(out: &Path, manifest: &Manifest, image: impl Fn(usize) -> Result<Merged, ImportError> + Sync) -> Result<(), ImportError> {
+    let (width, height) = (manifest.width, manifest.height);
     let _lock = dataset::create(out)?;
     manifest.write(out)?;
-    for (planned, merged) in manifest.sample.iter().zip(&images) {
-        let bytes = dataset::encode_sample(merged, planned, &[]).map_err(|message| ImportError::Image { path: out.join(&planned.file), message })?;
-        dataset::write_atomic(&out.join(&planned.file), &bytes)?;
-    }
-    Ok(manifest.sample.len())
+    manifest.sample.par_iter().try_for_each(|planned| {
+        let path = out.join(&planned.file);
+        let merged = image(planned.index)?;
+        if (merged.width, merged.height) != (width, height) {
+            return Err(ImportError::Image { path, message: format!("{}×{}, the first image is {width}×{height}", merged.width, merged.height) });
+        }
+        let bytes = dataset::encode_sample(&merged, planned, &[]).map_err(|message| ImportError::Image { path: path.clone(), message })?;
+        dataset::write_atomic(&path, &bytes)?;
+        Ok(())
+    })
 }
 
 #[cfg(test)]

@@ -23,6 +23,7 @@ pub mod import;
 pub mod journal;
 pub mod plan;
 pub mod read;
+pub mod synthetic;
 
 pub const MANIFEST: &str = "manifest.toml";
 pub const JOURNAL: &str = "journal.jsonl";

@@ -205,7 +205,7 @@ fn read_sample_pixels(path: &Path, width: usize, height: usize, pixels: &[usize]
         .filter_chunks(false, |_, _, block| block.layer == 0 && block.pixel_position.y() <= y1 && block.pixel_position.y() + block.pixel_size.height() > y0)
         .map_err(|e| e.to_string())?;
     chunks
-        .decompress_sequential(false, |_, block| {
+        .decompress_sequential(true, |_, block| {
             for l in block.lines(&header.channels) {
                 let y = l.location.position.y();
                 let (Some(role), sample_type) = roles[l.location.channel] else { continue };

@@ -420,6 +420,9 @@ impl Reader {
 
     /// The whole field in memory.
     pub fn read_all(&mut self) -> Result<Field, FieldError> {
+        if let Some(p) = self.header.part {
+            return Err(FieldError::Partial { path: self.path.clone(), index: p.index, count: p.count });
+        }
         let mut field = Field::new(self.header.width, self.header.height, self.header.precision);
         for t in 0..self.tiles() {
             for p in self.tile(t)? {

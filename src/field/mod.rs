@@ -11,6 +11,7 @@
 //! for the biorthogonal ones; `study compression` measures the true one).
 
 pub mod file;
+pub mod merge;
 
 use crate::wavelet::{grid, Kernel};
 use reflectrig_core::sphere::LatLong;

@@ -17,6 +17,7 @@ pub mod eval;
 pub mod export;
 pub mod process;
 pub mod relight;
+pub mod slurm;
 pub mod study;
 
 /// Where a long job reports how far it is. The command line draws a progress bar; the
@@ -62,6 +63,12 @@ pub enum JobError {
     /// A field file could not be written or read.
     #[error(transparent)]
     Field(#[from] crate::field::file::FieldError),
+    /// Partial fields could not be merged.
+    #[error(transparent)]
+    Merge(#[from] crate::field::merge::MergeError),
+    /// A Slurm submission failed, or one of its jobs.
+    #[error(transparent)]
+    Slurm(#[from] slurm::SlurmError),
     /// The lighting cannot be made.
     #[error(transparent)]
     Relight(#[from] crate::relight::RelightError),

@@ -95,6 +95,8 @@ pub struct ProcessSpec {
     pub precision: Precision,
     /// Only this part of the tiles, into a partial field.
     pub shard: Option<Shard>,
+    /// Bytes one band of samples may take in memory ([`BAND_BUDGET`] by default).
+    pub band_budget: usize,
     /// The field file to write (atomically: nothing is at this name until it is whole).
     pub out: PathBuf,
 }
@@ -110,6 +112,7 @@ impl ProcessSpec {
             rule: processing.selection,
             precision: Precision::F16,
             shard: None,
+            band_budget: BAND_BUDGET,
             out: processed_field(dataset),
         }
     }
@@ -173,7 +176,7 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
     let all_tiles = pixels.div_ceil(TILE_PIXELS);
     let tiles = spec.shard.map_or(0..all_tiles, |s| s.tiles(all_tiles));
     let samples = captured.manifest.sample.len();
-    let bands = Bands::new(&object, pixels, TILE_PIXELS, tiles.clone(), samples, BAND_BUDGET);
+    let bands = Bands::new(&object, pixels, TILE_PIXELS, tiles.clone(), samples, spec.band_budget);
     let target = Target::Grid(grid);
     let shared = method.operator(&captured.directions(), &target)?;
     let compressor = Compressor::new(spec.basis, grid, spec.rule);
@@ -199,7 +202,7 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         tiles.len(),
         spec.shard.map(|s| format!(" (shard {s})")).unwrap_or_default(),
         bands.bands.len(),
-        BAND_BUDGET >> 20
+        spec.band_budget >> 20
     );
     let mut writer = Writer::create(&spec.out, header)?;
     progress.start(in_run as u64, "pixels");

@@ -62,3 +62,11 @@ pub fn reflectrig(args: &[&str]) -> Output {
 pub fn said(out: &Output) -> String {
     format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
 }
+
+/// A dry-run capture of the whole small simulated rig (1280 samples) into `dir/dataset`.
+pub fn capture_sim_small(dir: &Path) -> PathBuf {
+    let data = dir.join("dataset");
+    let out = reflectrig(&["capture", "--config", sim_small_path().to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", said(&out));
+    data
+}
