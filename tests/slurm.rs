@@ -88,3 +88,58 @@ fn a_slurm_job_array_of_four_shards_and_its_merge_write_the_unsharded_field_and_
     let text = std::fs::read_to_string(&log).unwrap();
     assert!(text.contains("samples/0003.exr"), "{}: {text}", log.display());
 }
+
+#[test]
+fn a_daemon_capture_with_the_slurm_runner_reports_its_job_ids_and_the_cluster_writes_the_field() {
+    use reflectrig::daemon::client::request;
+    use serde_json::json;
+    use std::time::{Duration, Instant};
+    let cluster = Cluster::start();
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("rig.toml");
+    std::fs::write(&config, common::sim_small().replace("[processing]\n", "[processing]\nrunner = \"slurm\"\nshards = 2\n")).unwrap();
+    let o = common::reflectrig(&["check-config", config.to_str().unwrap()]);
+    assert!(o.status.success() && said(&o).contains("on Slurm as 2 shard(s)"), "{}", said(&o));
+    let socket = dir.path().join("d.sock");
+    let mut daemon = Command::new(common::reflectrig_bin())
+        .args(["daemon", "--socket"])
+        .arg(&socket)
+        .env("SLURM_CONF", &cluster.conf)
+        .env("RUST_LOG", "warn")
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while !socket.exists() {
+        assert!(t0.elapsed() < Duration::from_secs(10), "the daemon did not start");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let data = dir.path().join("dataset");
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    let status = runtime.block_on(async {
+        let (code, body) = request(&socket, "POST", "/sessions", Some(json!({"config": config, "out": data, "dry_run": true}))).await.unwrap();
+        assert_eq!(code, 201, "{body}");
+        loop {
+            let (_, status) = request(&socket, "GET", "/sessions/current", None).await.unwrap();
+            if status["processing"]["state"] == "submitted" || status["processing"]["state"] == "failed" {
+                return status;
+            }
+            assert!(t0.elapsed() < Duration::from_secs(120), "no hand-off: {status}");
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    });
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(daemon.id() as i32), nix::sys::signal::Signal::SIGTERM).unwrap();
+    daemon.wait().unwrap();
+    let processing = &status["processing"];
+    assert_eq!(processing["state"], "submitted", "{status}");
+    assert!(processing["array_job"].as_str().is_some_and(|j| !j.is_empty()) && processing["merge_job"].as_str().is_some_and(|j| !j.is_empty()), "{status}");
+    let field = PathBuf::from(processing["field"].as_str().unwrap());
+    assert_eq!(field, dir.path().join("dataset.field"));
+    while !field.exists() {
+        assert!(t0.elapsed() < Duration::from_secs(300), "the cluster wrote no field");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let whole = dir.path().join("whole.field");
+    let o = process(&cluster, &data, &[], &whole);
+    assert!(o.status.success(), "{}", said(&o));
+    assert!(std::fs::read(&field).unwrap() == std::fs::read(&whole).unwrap(), "the hand-off's field differs from an unsharded run's");
+}

@@ -135,6 +135,22 @@ pub struct Progress {
     pub paused_reason: Option<String>,
     /// Why the lights could not be switched off, when they could not.
     pub lights_off_error: Option<String>,
+    /// What the `[processing]` hand-off of a completed capture is doing or did.
+    pub processing: Option<HandOff>,
+}
+
+/// The `[processing]` hand-off of a completed capture, as the daemon reports it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "state", rename_all = "snake_case")]
+pub enum HandOff {
+    /// Processing here, into `field`.
+    Processing { field: std::path::PathBuf },
+    /// Processed here.
+    Processed { field: std::path::PathBuf, seconds: f64 },
+    /// Submitted to Slurm: the shards' job array and the merge's job.
+    Submitted { array_job: String, merge_job: String, field: std::path::PathBuf, parts: std::path::PathBuf },
+    /// It failed; the dataset is complete and can be processed again.
+    Failed { error: String },
 }
 
 #[derive(Debug, thiserror::Error)]

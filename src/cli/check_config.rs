@@ -87,7 +87,7 @@ pub fn summary(config: &RigConfig) -> String {
         }
     }
     if let Some(p) = &config.processing {
-        let _ = writeln!(out, "  processing:     {} reconstruction, {} basis, {}", p.method, p.basis, p.selection);
+        let _ = writeln!(out, "  processing:     {} reconstruction, {} basis, {}; {}", p.method, p.basis, p.selection, p.runner);
     }
     out
 }

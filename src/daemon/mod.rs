@@ -59,6 +59,10 @@ pub struct Status {
     /// Why the lights could not be switched off (state `lights_on`): a light may be on.
     pub lights_off_error: Option<String>,
     pub error: Option<String>,
+    /// What the `[processing]` hand-off of a completed capture is doing or did: with
+    /// `runner = "slurm"`, the submitted job ids.
+    #[serde(default)]
+    pub processing: Option<crate::capture::engine::HandOff>,
 }
 
 struct Session {
@@ -103,6 +107,7 @@ impl Session {
             paused_reason: reason,
             lights_off_error,
             error,
+            processing: p.processing.clone(),
         }
     }
 }

@@ -9,10 +9,11 @@ use std::sync::Arc;
 use tokio::sync::watch;
 
 use super::JobError;
-use crate::capture::engine::{self, Command, Outcome, PortPaths, Prepared, Progress};
+use crate::capture::engine::{self, Command, HandOff, Outcome, PortPaths, Prepared, Progress};
 use crate::dataset::Manifest;
 use crate::devices::gphoto2::Gphoto2Camera;
 use crate::jobs::process::{process, ProcessSpec};
+use crate::rig::config::Runner;
 use crate::rig::RigConfig;
 
 /// Which dataset a session writes.
@@ -91,12 +92,13 @@ pub async fn run(spec: &CaptureSpec, control_rx: watch::Receiver<Command>, progr
     };
     tracing::info!("{}: {} of {} samples to take", dir.display(), prepared.todo().len(), prepared.manifest.sample.len());
     let outcome = if spec.dry_run {
-        dry_run(&config, &dir, prepared, control_rx, progress_tx).await?
+        dry_run(&config, &dir, prepared, control_rx, progress_tx.clone()).await?
     } else {
-        on_the_rig(&config, prepared, control_rx, progress_tx).await?
+        on_the_rig(&config, prepared, control_rx, progress_tx.clone()).await?
     };
     if let (Outcome::Complete, Some(p)) = (&outcome, &config.processing) {
-        hand_off(ProcessSpec::hand_off(&dir, p)).await;
+        let report = |h: HandOff| progress_tx.send_modify(|p| p.processing = Some(h));
+        hand_off(ProcessSpec::hand_off(&dir, p), &p.runner, report).await;
     }
     Ok((dir, outcome))
 }
@@ -134,16 +136,43 @@ async fn on_the_rig(
 }
 
 /// The built-in hand-off of a completed capture: `process` as the config's `[processing]`
-/// says, off the runtime's threads. A failure leaves the dataset complete and says how to
-/// run it again.
-async fn hand_off(spec: ProcessSpec) {
+/// says, here (off the runtime's threads) or submitted to Slurm; each step goes to
+/// `report`. A failure leaves the dataset complete and says how to run it again.
+async fn hand_off(spec: ProcessSpec, runner: &Runner, report: impl Fn(HandOff)) {
     let dir = spec.dataset.clone();
-    tracing::info!("[processing]: {} reconstruction, {} compression ({}) into {}", spec.method, spec.basis, spec.rule, spec.out.display());
+    tracing::info!("[processing]: {} reconstruction, {} compression ({}) into {}, {runner}", spec.method, spec.basis, spec.rule, spec.out.display());
     let out = spec.out.clone();
-    match tokio::task::spawn_blocking(move || process(&spec, &super::Silent)).await {
-        Ok(Ok(done)) => tracing::info!("{}: {:.1} coefficients per pixel, {:.1} s", out.display(), done.average_coefficients, done.seconds),
-        Ok(Err(e)) => tracing::error!("[processing] failed: {e}; the dataset is complete, run `reflectrig process {} …` again", dir.display()),
-        Err(e) => tracing::error!("[processing] stopped: {e}; the dataset is complete, run `reflectrig process {} …` again", dir.display()),
+    let again = |e: String| {
+        tracing::error!("[processing] failed: {e}; the dataset is complete, run `reflectrig process {} …` again", dir.display());
+        report(HandOff::Failed { error: e });
+    };
+    match runner.clone() {
+        Runner::Local => {
+            report(HandOff::Processing { field: out.clone() });
+            match tokio::task::spawn_blocking(move || process(&spec, &super::Silent)).await {
+                Ok(Ok(done)) => {
+                    tracing::info!("{}: {:.1} coefficients per pixel, {:.1} s", out.display(), done.average_coefficients, done.seconds);
+                    report(HandOff::Processed { field: out, seconds: done.seconds });
+                }
+                Ok(Err(e)) => again(e.to_string()),
+                Err(e) => again(e.to_string()),
+            }
+        }
+        Runner::Slurm { shards, partition, time } => {
+            let program = match std::env::current_exe() {
+                Ok(p) => p,
+                Err(e) => return again(format!("cannot name this program for the jobs: {e}")),
+            };
+            let spec = super::slurm::SlurmSpec { process: spec, shards, partition, time, program };
+            match tokio::task::spawn_blocking(move || super::slurm::submit(&spec)).await {
+                Ok(Ok(s)) => {
+                    tracing::info!("[processing] submitted to Slurm: job array {} and merge job {} into {}", s.array_job, s.merge_job, s.out.display());
+                    report(HandOff::Submitted { array_job: s.array_job, merge_job: s.merge_job, field: s.out, parts: s.parts });
+                }
+                Ok(Err(e)) => again(e.to_string()),
+                Err(e) => again(e.to_string()),
+            }
+        }
     }
 }
 

@@ -169,6 +169,10 @@ mod raw {
         pub basis: String,
         pub coeffs: Option<u32>,
         pub threshold: Option<f64>,
+        pub runner: Option<String>,
+        pub shards: Option<u32>,
+        pub partition: Option<String>,
+        pub time: Option<String>,
     }
 
     fn full_level() -> u32 {
@@ -278,6 +282,34 @@ pub struct Processing {
     pub method: crate::recon::Method,
     pub basis: crate::wavelet::Kernel,
     pub selection: crate::field::Rule,
+    pub runner: Runner,
+}
+
+/// Where a finished capture is processed.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Runner {
+    /// Here, in the capture's own process.
+    Local,
+    /// Submitted to Slurm as `shards` array tasks and a merge (`process --slurm`).
+    Slurm { shards: usize, partition: Option<String>, time: Option<String> },
+}
+
+impl std::fmt::Display for Runner {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Runner::Local => f.write_str("here, when the capture is complete"),
+            Runner::Slurm { shards, partition, time } => {
+                write!(f, "on Slurm as {shards} shard(s) and a merge")?;
+                if let Some(p) = partition {
+                    write!(f, ", partition {p}")?;
+                }
+                if let Some(t) = time {
+                    write!(f, ", time limit {t}")?;
+                }
+                Ok(())
+            }
+        }
+    }
 }
 
 /// Angular separation under which two sample directions count as the same one.
@@ -611,7 +643,29 @@ fn validate_processing(raw: raw::Processing) -> Result<Processing, Invalid> {
             RuleError::Neither => Invalid::new("processing", "neither coeffs nor threshold", "coeffs = K or threshold = T"),
         }
     })?;
-    Ok(Processing { method, basis, selection })
+    let slurm_only = |key: &str, given: bool| if given { Err(Invalid::new(key, "set", "only with runner = \"slurm\"")) } else { Ok(()) };
+    let runner = match raw.runner.as_deref() {
+        None | Some("local") => {
+            slurm_only("processing.shards", raw.shards.is_some())?;
+            slurm_only("processing.partition", raw.partition.is_some())?;
+            slurm_only("processing.time", raw.time.is_some())?;
+            Runner::Local
+        }
+        Some("slurm") => {
+            let shards = raw.shards.unwrap_or(4) as usize;
+            if !(1..=1000).contains(&shards) {
+                return Err(Invalid::new("processing.shards", shards, "from 1 to 1000 array tasks"));
+            }
+            for (key, value) in [("processing.partition", &raw.partition), ("processing.time", &raw.time)] {
+                if let Some(v) = value.as_ref().filter(|v| v.is_empty() || !v.chars().all(|c| c.is_ascii_alphanumeric() || "-_:.".contains(c))) {
+                    return Err(Invalid::new(key, format!("{v:?}"), "a Slurm name or time (letters, digits, - _ : .)"));
+                }
+            }
+            Runner::Slurm { shards, partition: raw.partition, time: raw.time }
+        }
+        Some(other) => return Err(Invalid::new("processing.runner", format!("{other:?}"), "\"local\" or \"slurm\"")),
+    };
+    Ok(Processing { method, basis, selection, runner })
 }
 
 /// Rejects a rig whose calibration puts two samples in the same direction: the
