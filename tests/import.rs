@@ -118,13 +118,15 @@ fn bands_split_tiles_by_the_memory_budget_and_read_the_same_samples_as_the_whole
     // 24 pixels in tiles of 8; the middle tile is background (no object pixels).
     let object: Vec<usize> = (0..8).chain(16..24).collect();
     let whole = captured.stack(&object).unwrap();
-    // A budget of one tile's samples: one band per tile, the empty one included.
+    // A budget of one full tile's samples: the empty tile joins the first band.
     let bands = Bands::new(&object, 24, 8, 0..3, samples, 8 * samples * BAND_BYTES_PER_SAMPLE);
-    assert_eq!(bands.bands, vec![0..1, 1..2, 2..3]);
-    assert!(bands.band_pixels(1).is_empty());
-    let empty = captured.stack(bands.band_pixels(1)).unwrap();
+    assert_eq!(bands.bands, vec![0..2, 2..3]);
+    assert_eq!(bands.band_pixels(0), &object[..8]);
+    assert!(bands.tile_pixels(1).is_empty());
+    assert_eq!(bands.in_band(0, 1), 8..8);
+    let empty = captured.stack(bands.tile_pixels(1)).unwrap();
     assert_eq!((empty.pixels, empty.values.len(), empty.valid.len()), (0, 0, 0));
-    let last = captured.stack(bands.band_pixels(2)).unwrap();
+    let last = captured.stack(bands.band_pixels(1)).unwrap();
     assert_eq!(last.pixels, 8);
     for s in 0..samples {
         assert_eq!(last.values[s * 24..(s + 1) * 24], whole.values[(s * 16 + 8) * 3..(s * 16 + 16) * 3], "sample {s}");

@@ -74,6 +74,24 @@ fn a_slurm_job_array_of_four_shards_and_its_merge_write_the_unsharded_field_and_
     let parts = dir.path().join("sharded.field.parts");
     assert!((1..=4).all(|i| parts.join(format!("part-{i}.field")).is_file()));
 
+    // The template, by hand: three array tasks, then the merge.
+    let by_hand = dir.path().join("by-hand.field");
+    let o = Command::new("sbatch")
+        .args(["--wait", "--array=1-3", "--output", dir.path().join("hand-%a.out").to_str().unwrap()])
+        .arg(format!("--export=ALL,DATASET={},FIELD={},REFLECTRIG={}", data.display(), by_hand.display(), common::reflectrig_bin().display()))
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("contrib/slurm/process.sbatch"))
+        .env("SLURM_CONF", &cluster.conf)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", said(&o));
+    let hand_parts: Vec<String> = (1..=3).map(|i| dir.path().join(format!("by-hand.field.parts/part-{i}.field")).display().to_string()).collect();
+    let mut args = vec!["field", "merge"];
+    args.extend(hand_parts.iter().map(String::as_str));
+    args.extend(["--out", by_hand.to_str().unwrap()]);
+    let o = common::reflectrig(&args);
+    assert!(o.status.success(), "{}", said(&o));
+    assert!(std::fs::read(&by_hand).unwrap() == std::fs::read(&whole).unwrap(), "the template's merged field differs from the unsharded one");
+
     // A sample cut to a third: the shards that read its rows fail; the merge never runs,
     // and the failure names a failed shard and its log, which names the file.
     let victim = data.join("samples/0003.exr");

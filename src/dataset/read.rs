@@ -143,9 +143,34 @@ impl Captured {
         Ok(img)
     }
 
-    /// Every sample of `pixels` (image indices y·width + x, ascending), validated: only
+    /// Every sample of `pixels` (image indices y·width + x, in any order), validated: only
     /// the rows they lie in are read from each sample file, in parallel over the files.
     pub fn stack(&self, pixels: &[usize]) -> Result<SampleStack, ReadError> {
+        if let Some(&p) = pixels.iter().find(|&&p| p >= self.width * self.height) {
+            return Err(ReadError::Sample { path: self.dir.clone(), message: format!("pixel {p} is outside the {}×{} image", self.width, self.height) });
+        }
+        if pixels.windows(2).all(|w| w[0] < w[1]) {
+            return self.stack_ascending(pixels);
+        }
+        // Read in image order, then put each pixel where it was asked for.
+        let mut sorted = pixels.to_vec();
+        sorted.sort_unstable();
+        sorted.dedup();
+        let read = self.stack_ascending(&sorted)?;
+        let at: Vec<usize> = pixels.iter().map(|p| sorted.partition_point(|q| q < p)).collect();
+        let mut values = Vec::with_capacity(read.samples() * pixels.len() * 3);
+        let mut valid = Vec::with_capacity(read.samples() * pixels.len());
+        for s in 0..read.samples() {
+            for &k in &at {
+                values.extend(read.rgb(s, k));
+                valid.push(read.valid[s * read.pixels + k]);
+            }
+        }
+        Ok(SampleStack { directions: read.directions, pixels: pixels.len(), values, valid })
+    }
+
+    /// [`Captured::stack`] of pixels in ascending order.
+    fn stack_ascending(&self, pixels: &[usize]) -> Result<SampleStack, ReadError> {
         let (n, p) = (self.manifest.sample.len(), pixels.len());
         let mut values = vec![0f32; n * p * 3];
         let mut valid = vec![true; n * p];

@@ -62,20 +62,42 @@ pub fn pixel_errors(method: &dyn Reconstruction, stack: &SampleStack, subset: &[
 /// The report's rows for one method: `all`, then each class the mask has pixels of.
 /// `classes[p]` is the grey level of stack pixel p.
 pub fn rows(method: &str, errors: &[Option<f64>], classes: Option<&[u8]>, seconds: f64) -> Vec<Row> {
-    let mean = |keep: &dyn Fn(usize) -> bool| -> (f64, usize) {
-        let v: Vec<f64> = errors.iter().enumerate().filter(|(p, _)| keep(*p)).filter_map(|(_, e)| *e).collect();
-        (if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }, v.len())
-    };
-    let mut out = Vec::new();
-    let (e, n) = mean(&|_| true);
-    out.push(Row { method: method.into(), class: "all".into(), e_avg: e, pixels: n, seconds });
-    if let Some(classes) = classes {
-        for (name, grey) in CLASSES {
-            let (e, n) = mean(&|p| classes[p] == grey);
-            if n > 0 {
-                out.push(Row { method: method.into(), class: name.into(), e_avg: e, pixels: n, seconds });
+    let mut sums = Sums::default();
+    sums.add(errors, classes);
+    sums.rows(method, classes.is_some(), seconds)
+}
+
+/// Per-pixel errors summed as they come, band after band, in pixel order (so the means
+/// are those of one pass over every pixel), for `all` and each class.
+#[derive(Debug, Clone, Default)]
+pub struct Sums {
+    all: (f64, usize),
+    by_class: [(f64, usize); CLASSES.len()],
+}
+
+impl Sums {
+    /// Adds a band's errors; `classes[p]` is the grey level of its pixel p.
+    pub fn add(&mut self, errors: &[Option<f64>], classes: Option<&[u8]>) {
+        for (p, e) in errors.iter().enumerate() {
+            let Some(e) = *e else { continue };
+            self.all = (self.all.0 + e, self.all.1 + 1);
+            if let Some(k) = classes.and_then(|c| CLASSES.iter().position(|&(_, grey)| grey == c[p])) {
+                self.by_class[k] = (self.by_class[k].0 + e, self.by_class[k].1 + 1);
             }
         }
     }
-    out
+
+    /// The rows of one method: `all`, then each class with pixels, if there is a mask.
+    pub fn rows(&self, method: &str, with_classes: bool, seconds: f64) -> Vec<Row> {
+        let mean = |(sum, n): (f64, usize)| if n == 0 { f64::NAN } else { sum / n as f64 };
+        let mut out = vec![Row { method: method.into(), class: "all".into(), e_avg: mean(self.all), pixels: self.all.1, seconds }];
+        if with_classes {
+            for ((name, _), &s) in CLASSES.iter().zip(&self.by_class) {
+                if s.1 > 0 {
+                    out.push(Row { method: method.into(), class: (*name).into(), e_avg: mean(s), pixels: s.1, seconds });
+                }
+            }
+        }
+        out
+    }
 }

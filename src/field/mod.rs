@@ -138,8 +138,7 @@ impl Compressor {
 
     /// [`Compressor::transform`] of a whole tile in place: `data` holds `lanes` functions
     /// side by side (cell i of lane l at `i · lanes + l`, three lanes per pixel), as the
-    /// reconstruction writes them. Lanes go through in groups that keep the group's grid in
-    /// cache.
+    /// reconstruction writes them.
     pub fn transform_lanes(&self, data: &mut [f32], lanes: usize) {
         grid::forward_2d_lanes(self.kernel, &self.grid, data, grid::Lanes { stride: lanes, first: 0, lanes });
     }

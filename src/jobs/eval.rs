@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use super::{JobError, ProgressSink};
-use crate::dataset::read::Captured;
+use crate::dataset::read::{Bands, Captured, BAND_BUDGET, TILE_PIXELS};
 use crate::eval::e_avg::{self, Row};
 use crate::eval::{chart, inspect};
 use crate::recon::{self, Method};
@@ -123,31 +123,50 @@ pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, 
     if pixels.is_empty() {
         return Err(JobError::Invalid(format!("{}: the class mask marks no pixel as object", spec.dataset.display())));
     }
-    tracing::info!("reading {} samples of {} pixels", captured.manifest.sample.len(), pixels.len());
-    let stack = captured.stack(&pixels)?;
-    let classes: Option<Vec<u8>> = captured.classes.as_ref().map(|c| pixels.iter().map(|&p| c[p]).collect());
-    progress.start(methods.len() as u64, "methods");
-    let mut rows: Vec<Row> = Vec::new();
-    for method in &methods {
-        let method = method.reconstruction();
-        progress.message(&method.name());
-        let (errors, fallbacks, seconds) = match e_avg::pixel_errors(method.as_ref(), &stack, &sub) {
-            // `all` on a calibrated or imported direction set: the lattice methods cannot
-            // run, the others can; say so and go on. Asked for by name, it is an error.
-            Err(e @ recon::ReconError::Irregular { .. }) if spec.methods == Methods::All => {
-                tracing::warn!("skipping {}: {e}", method.name());
+    // Band by band of the samples, so that memory holds one band whatever the image size;
+    // each method's errors are summed as they come.
+    let image = captured.width * captured.height;
+    let samples = captured.manifest.sample.len();
+    let bands = Bands::new(&pixels, image, TILE_PIXELS, 0..image.div_ceil(TILE_PIXELS), samples, BAND_BUDGET);
+    tracing::info!("reading {samples} samples of {} pixels in {} band(s)", pixels.len(), bands.bands.len());
+    let methods: Vec<_> = methods.iter().map(Method::reconstruction).collect();
+    // Per method: its sums and seconds, or None once skipped.
+    let mut sums: Vec<Option<(e_avg::Sums, f64)>> = vec![Some(Default::default()); methods.len()];
+    progress.start((bands.bands.len() * methods.len()) as u64, "method × band");
+    for b in 0..bands.bands.len() {
+        let band = bands.band_pixels(b);
+        let stack = captured.stack(band)?;
+        let classes: Option<Vec<u8>> = captured.classes.as_ref().map(|c| band.iter().map(|&p| c[p]).collect());
+        for (method, slot) in methods.iter().zip(&mut sums) {
+            progress.message(&method.name());
+            let Some((sum, seconds)) = slot else {
                 progress.step();
                 continue;
+            };
+            match e_avg::pixel_errors(method.as_ref(), &stack, &sub) {
+                Ok((errors, fallbacks, s)) => {
+                    if fallbacks > 0 {
+                        tracing::debug!("{}: {fallbacks} pixels with invalid samples reconstructed on their own", method.name());
+                    }
+                    sum.add(&errors, classes.as_deref());
+                    *seconds += s;
+                }
+                // `all` on a calibrated or imported direction set: the lattice methods
+                // cannot run, the others can; say so and go on. Asked for by name, it is an
+                // error.
+                Err(e @ recon::ReconError::Irregular { .. }) if spec.methods == Methods::All => {
+                    tracing::warn!("skipping {}: {e}", method.name());
+                    *slot = None;
+                }
+                Err(e) => return Err(e.into()),
             }
-            other => other?,
-        };
-        if fallbacks > 0 {
-            tracing::debug!("{}: {fallbacks} pixels with invalid samples reconstructed on their own", method.name());
+            progress.step();
         }
-        rows.extend(e_avg::rows(&method.name(), &errors, classes.as_deref(), seconds));
-        progress.step();
     }
     progress.finish();
+    let with_classes = captured.classes.is_some();
+    let rows: Vec<Row> =
+        methods.iter().zip(&sums).filter_map(|(m, s)| s.as_ref().map(|(sum, seconds)| sum.rows(&m.name(), with_classes, *seconds))).flatten().collect();
     let chart = spec.chart.clone().unwrap_or_else(|| super::beside(&spec.dataset, "-e_avg.png"));
     let report = EvalReport { rows, from: sub.len(), of: captured.manifest.sample.len(), chart };
     write_chart(&report)?;

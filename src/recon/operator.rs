@@ -87,7 +87,7 @@ impl Operator for Sparse {
 
 /// [`Sparse`]'s product, compiled for the SIMD widths the CPU may have (chosen at run
 /// time; the same bits from each: no fused multiply-adds, the same order per lane).
-#[multiversion::multiversion(targets = "simd")]
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 fn sparse_apply(offsets: &[u32], columns: &[u32], weights: &[f32], input: &[f32], lanes: usize, out: &mut [f32]) {
     {
         const CHUNK: usize = 16;

@@ -150,7 +150,7 @@ fn levels_of<const L: usize>(kernel: Kernel, grid: &LatLong, data: &mut [f32], a
 /// each group's loops unroll). Compiled for the SIMD widths the CPU may have, chosen at
 /// run time; every width gives the same bits (no fused multiply-adds, the same
 /// operations per lane).
-#[multiversion::multiversion(targets = "simd")]
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 fn transform(kernel: Kernel, grid: &LatLong, data: &mut [f32], layout: Lanes, op: Op) {
     let (mut lane, end) = (layout.first, layout.first + layout.lanes);
     while lane < end {

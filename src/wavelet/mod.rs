@@ -115,24 +115,28 @@ impl Boundary {
 /// arithmetic of a lone signal.
 #[inline(always)]
 fn lift<const L: usize>(step: Step, s: &mut [[f64; L]], d: &mut [[f64; L]], boundary: Boundary, sign: f64) {
-    let n = s.len();
+    let n = s.len().min(d.len());
+    if n == 0 {
+        return;
+    }
+    // `out += σ (w0 · x0 + w1 · x1)` over lanes, with the same rounding as one lane alone.
+    let step_lanes = |o: &mut [f64; L], w0: f64, x0: &[f64; L], w1: f64, x1: &[f64; L]| {
+        for k in 0..L {
+            o[k] += sign * (w0 * x0[k] + w1 * x1[k]);
+        }
+    };
     match step {
         Step::Predict { here, next } => {
-            for i in 0..n {
-                let (a, b) = (s[i], s[boundary.right(i, n)]);
-                let o = &mut d[i];
-                for k in 0..L {
-                    o[k] += sign * (here * a[k] + next * b[k]);
-                }
+            // The neighbour after i is i + 1 but for the last, where the boundary says.
+            for (i, o) in d[..n - 1].iter_mut().enumerate() {
+                step_lanes(o, here, &s[i], next, &s[i + 1]);
             }
+            step_lanes(&mut d[n - 1], here, &s[n - 1], next, &s[boundary.right(n - 1, n)]);
         }
         Step::Update { prev, here } => {
-            for i in 0..n {
-                let (a, b) = (d[boundary.left(i, n)], d[i]);
-                let o = &mut s[i];
-                for k in 0..L {
-                    o[k] += sign * (prev * a[k] + here * b[k]);
-                }
+            step_lanes(&mut s[0], prev, &d[boundary.left(0, n)], here, &d[0]);
+            for (i, o) in s[1..n].iter_mut().enumerate() {
+                step_lanes(o, prev, &d[i], here, &d[i + 1]);
             }
         }
     }
@@ -172,11 +176,11 @@ fn lift_transposed<const L: usize>(step: Step, s: &mut [[f64; L]], d: &mut [[f64
 #[inline(always)]
 fn scale<const L: usize>(x: &mut [[f64; L]], by: f64, divide: bool) {
     for v in x.iter_mut() {
-        for k in 0..L {
+        for e in v.iter_mut() {
             if divide {
-                v[k] /= by;
+                *e /= by;
             } else {
-                v[k] *= by;
+                *e *= by;
             }
         }
     }

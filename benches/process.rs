@@ -1,0 +1,108 @@
+//! `reflectrig process` at three image sizes, on synthetic datasets (a matte sphere with a
+//! glossy lobe at the rig's 1280 directions, every pixel an object pixel): about 0.05 and
+//! 0.25 megapixels, and 1 megapixel with `REFLECTRIG_BENCH_1MP=1` (about 20 GB of samples).
+//! For each it prints object pixels per second, peak memory, the temporary disk the run
+//! took beside its field (none: the samples are read in place), and the share of thread
+//! time in each stage, beside the MBA operator alone on the same directions in the same
+//! run. Time should grow with the pixels and memory should not.
+//!
+//! `cargo bench --bench process` (about 6 minutes on 2 cores without the 1 MP size).
+//! The datasets go to a temporary folder (`TMPDIR`), one at a time.
+
+use std::path::Path;
+use std::process::Command;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::Instant;
+
+use rayon::prelude::*;
+use reflectrig::recon::{Method, Target};
+use reflectrig::rig::DirectionSet;
+use reflectrig_core::sphere::LatLong;
+
+/// Bytes under `dir`.
+fn size_of(dir: &Path) -> u64 {
+    std::fs::read_dir(dir)
+        .map(|entries| entries.flatten().map(|e| if e.path().is_dir() { size_of(&e.path()) } else { e.metadata().map_or(0, |m| m.len()) }).sum())
+        .unwrap_or(0)
+}
+
+/// MBA alone: its shared operator applied to `pixels` pixels of made-up samples, tile by
+/// tile on every thread, as `process` applies it; pixels per second.
+fn mba_alone(pixels: usize) -> f64 {
+    let directions = DirectionSet::nominal(32, 40).directions().to_vec();
+    let target = Target::Grid(LatLong::RIG);
+    let op = Method::Mba.reconstruction().operator(&directions, &target).expect("operator");
+    let tile = reflectrig::recon::tile::tile_pixels(target.len());
+    let lanes = 3 * tile;
+    let input: Vec<f32> = (0..directions.len() * lanes).map(|i| ((i * 7919) % 1000) as f32 / 1000.0).collect();
+    let t = Instant::now();
+    let sum: f64 = (0..pixels.div_ceil(tile))
+        .into_par_iter()
+        .map(|_| {
+            let mut out = vec![0f32; target.len() * lanes];
+            op.apply(&input, lanes, &mut out);
+            f64::from(out[lanes + 1])
+        })
+        .sum();
+    assert!(sum.is_finite());
+    pixels as f64 / t.elapsed().as_secs_f64()
+}
+
+fn main() {
+    let root = tempfile::tempdir().expect("temp dir");
+    let mut sizes = vec![(256, 192), (576, 432)];
+    if std::env::var("REFLECTRIG_BENCH_1MP").is_ok_and(|v| v == "1") {
+        sizes.push((1152, 864));
+    }
+    println!("MBA operator alone: {:.0} px/s", mba_alone(16_384));
+    println!(
+        "{:>9} {:>8} {:>9} {:>9} {:>9} {:>10}  thread time by stage (read, reconstruct, transform, select, write)",
+        "image", "pixels", "seconds", "px/s", "peak MB", "temp disk"
+    );
+    let mut rows = Vec::new();
+    for (w, h) in sizes {
+        let data = root.path().join(format!("synthetic-{w}x{h}"));
+        let t = Instant::now();
+        reflectrig::dataset::synthetic::write(&data, w, h).expect("synthetic dataset");
+        eprintln!("{w}×{h}: {:.1} GB of samples written in {:.0} s", size_of(&data) as f64 / 1e9, t.elapsed().as_secs_f64());
+        let out_dir = root.path().join(format!("out-{w}x{h}"));
+        std::fs::create_dir_all(&out_dir).expect("out folder");
+        let field = out_dir.join("field");
+        // The output folder's largest size while the run lasts, less the field at the end.
+        let (done, peak) = (AtomicBool::new(false), AtomicU64::new(0));
+        let stdout = std::thread::scope(|s| {
+            s.spawn(|| {
+                while !done.load(Ordering::Relaxed) {
+                    peak.fetch_max(size_of(&out_dir), Ordering::Relaxed);
+                    std::thread::sleep(std::time::Duration::from_millis(100));
+                }
+            });
+            let out = Command::new(env!("CARGO_BIN_EXE_reflectrig"))
+                .args(["process", data.to_str().unwrap_or_default(), "--method", "mba", "--basis", "cdf97", "--threshold", "0.002"])
+                .args(["--out", field.to_str().unwrap_or_default()])
+                .env("RUST_LOG", "warn")
+                .output()
+                .expect("process");
+            done.store(true, Ordering::Relaxed);
+            assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+            String::from_utf8_lossy(&out.stdout).to_string()
+        });
+        let temp = peak.load(Ordering::Relaxed).saturating_sub(std::fs::metadata(&field).map_or(0, |m| m.len()));
+        // "…, S s" then "N object pixels per second; time by stage: …; peak memory M MB"
+        let seconds: f64 = stdout.lines().next().and_then(|l| l.rsplit(", ").next()).and_then(|s| s.trim_end_matches(" s").parse().ok()).unwrap_or(f64::NAN);
+        let rate: f64 = stdout.lines().nth(1).and_then(|l| l.split(' ').next()).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN);
+        let stages = stdout.split("time by stage: ").nth(1).and_then(|s| s.split(';').next()).unwrap_or("?").to_string();
+        let peak_mb: f64 = stdout.split("peak memory ").nth(1).and_then(|s| s.split(' ').next()).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN);
+        println!("{:>9} {:>8} {:>9.1} {:>9.0} {:>9.0} {:>8} B  {stages}", format!("{w}×{h}"), w * h, seconds, rate, peak_mb, temp);
+        rows.push((w * h, seconds, peak_mb));
+        std::fs::remove_dir_all(&data).ok();
+        std::fs::remove_dir_all(&out_dir).ok();
+    }
+    let (first, last) = (rows[0], rows[rows.len() - 1]);
+    println!(
+        "{:.1} × the pixels: {:.2} × the time per pixel, {:.2} × the peak memory",
+        last.0 as f64 / first.0 as f64,
+        (last.1 / last.0 as f64) / (first.1 / first.0 as f64),
+        last.2 / first.2
+    );
+}
