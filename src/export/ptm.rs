@@ -32,22 +32,28 @@ impl Ptm {
     }
 }
 
-/// The exposure that maps the 99.5th percentile of the object's sample values to white.
+/// At most this many object pixels are read for the exposure's percentile.
+const EXPOSURE_PIXELS: usize = 8192;
+
+/// The exposure that maps the 99.5th percentile of the object's sample values to white:
+/// of every 8th sample, over at most [`EXPOSURE_PIXELS`] object pixels evenly spread (all
+/// of them in a small image), so that memory does not grow with the image.
 pub fn auto_exposure(captured: &Captured, pixels: &[usize]) -> Result<f64, ExportError> {
-    // Every 8th sample is plenty for a percentile.
     let every: Vec<usize> = (0..captured.manifest.sample.len()).step_by(8).collect();
-    let mut values: Vec<f32> = Vec::new();
-    for s in every {
-        let img = captured.sample(&captured.manifest.sample[s])?;
-        values.extend(pixels.iter().flat_map(|&p| img.rgb[3 * p..3 * p + 3].iter().copied()).filter(|v| v.is_finite()));
-    }
+    let spread: Vec<usize> = pixels.iter().step_by(pixels.len().div_ceil(EXPOSURE_PIXELS).max(1)).copied().collect();
+    let stack = captured.stack(&spread)?.select(&every);
+    let mut values: Vec<f32> = stack.values.iter().copied().filter(|v| v.is_finite()).collect();
     values.sort_by(f32::total_cmp);
     let white = values.get(values.len() * 995 / 1000).copied().unwrap_or(0.0);
     Ok(if white > 0.0 { f64::from(white) } else { 1.0 })
 }
 
-/// Fits every object pixel of `captured` (the rest stay 0), band by band of the samples.
-pub fn fit(captured: &Captured, exposure: f64) -> Result<Ptm, ExportError> {
+/// One pixel's fit: six coefficients per channel, in display units.
+pub type PixelFit = [[f64; TERMS]; 3];
+
+/// Fits every object pixel of `captured`, band by band of the samples, handing each
+/// pixel's fit to `sink` (image index, fit), band after band.
+pub fn fit_each(captured: &Captured, exposure: f64, mut sink: impl FnMut(usize, &PixelFit) -> Result<(), ExportError>) -> Result<(), ExportError> {
     let (width, height) = (captured.width, captured.height);
     let pixels = captured.object_pixels();
     let directions = captured.directions();
@@ -55,12 +61,11 @@ pub fn fit(captured: &Captured, exposure: f64) -> Result<Ptm, ExportError> {
     let a: Vec<f64> = directions.iter().flat_map(|&d| basis(d)).collect();
     let shared = pseudo_inverse(&a, n, TERMS, 0.0).map_err(|what| ExportError::Fit { pixel: 0, what })?;
     let display = |v: f32| f64::from(reflectrig_core::image_io::srgb_encode((f64::from(v) / exposure) as f32)) * 255.0;
-    let mut coefficients = vec![0f32; 3 * width * height * TERMS];
     let image = width * height;
     let bands = Bands::new(&pixels, image, TILE_PIXELS, 0..image.div_ceil(TILE_PIXELS), n, BAND_BUDGET);
     for b in 0..bands.bands.len() {
         let stack = captured.stack(bands.band_pixels(b))?;
-        let fitted: Vec<(usize, [[f64; TERMS]; 3])> = bands
+        let fitted: Vec<(usize, PixelFit)> = bands
             .band_pixels(b)
             .par_iter()
             .enumerate()
@@ -85,53 +90,160 @@ pub fn fit(captured: &Captured, exposure: f64) -> Result<Ptm, ExportError> {
                 Ok((p, out))
             })
             .collect::<Result<_, ExportError>>()?;
-        for (p, out) in fitted {
-            for (c, channel) in out.iter().enumerate() {
-                for (k, &v) in channel.iter().enumerate() {
-                    coefficients[(c * width * height + p) * TERMS + k] = v as f32;
-                }
-            }
+        for (p, fit) in &fitted {
+            sink(*p, fit)?;
         }
     }
-    Ok(Ptm { width, height, coefficients })
+    Ok(())
 }
 
-/// One scale and bias per coefficient over the whole image, so that its range fills a byte.
-fn quantiser(ptm: &Ptm) -> ([f32; TERMS], [i32; TERMS]) {
-    let mut scale = [0f32; TERMS];
-    let mut bias = [0i32; TERMS];
-    for k in 0..TERMS {
-        let (lo, hi) = ptm.coefficients.iter().skip(k).step_by(TERMS).fold((f32::MAX, f32::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)));
-        // 254 steps, so that the bias's rounding up keeps both ends inside 0–255.
-        let range = hi - lo;
-        scale[k] = if range > 0.0 { range / 254.0 } else { lo.abs().max(1e-6) / 254.0 };
-        bias[k] = (-lo / scale[k]).ceil() as i32;
+/// Fits every object pixel of `captured` into memory (the rest stay 0): for tests and
+/// small images; [`export`] streams instead.
+pub fn fit(captured: &Captured, exposure: f64) -> Result<Ptm, ExportError> {
+    let pixels = captured.width * captured.height;
+    let mut coefficients = vec![0f32; 3 * pixels * TERMS];
+    fit_each(captured, exposure, |p, fit| {
+        for (c, channel) in fit.iter().enumerate() {
+            for (k, &v) in channel.iter().enumerate() {
+                coefficients[(c * pixels + p) * TERMS + k] = v as f32;
+            }
+        }
+        Ok(())
+    })?;
+    Ok(Ptm { width: captured.width, height: captured.height, coefficients })
+}
+
+/// Each coefficient's range over the image, for its scale and bias.
+#[derive(Debug, Clone, Copy)]
+struct Ranges([(f32, f32); TERMS]);
+
+impl Ranges {
+    fn new() -> Ranges {
+        Ranges([(f32::MAX, f32::MIN); TERMS])
     }
-    (scale, bias)
+
+    fn add(&mut self, k: usize, v: f32) {
+        let (lo, hi) = &mut self.0[k];
+        *lo = lo.min(v);
+        *hi = hi.max(v);
+    }
+
+    /// One scale and bias per coefficient over the whole image, so that its range fills a byte.
+    fn quantiser(&self) -> ([f32; TERMS], [i32; TERMS]) {
+        let mut scale = [0f32; TERMS];
+        let mut bias = [0i32; TERMS];
+        for (k, &(lo, hi)) in self.0.iter().enumerate() {
+            // 254 steps, so that the bias's rounding up keeps both ends inside 0–255.
+            let range = hi - lo;
+            scale[k] = if range > 0.0 { range / 254.0 } else { lo.abs().max(1e-6) / 254.0 };
+            bias[k] = (-lo / scale[k]).ceil() as i32;
+        }
+        (scale, bias)
+    }
 }
 
-/// The file's bytes: header, then the R, G and B blocks, rows bottom to top.
-pub fn encode(ptm: &Ptm) -> Vec<u8> {
-    let (scale, bias) = quantiser(ptm);
+/// Writes the file: header, then the R, G and B blocks, rows bottom to top, each row's
+/// coefficients (`width × 6` per channel) from `row(channel, y, out)`.
+fn write_rows(
+    out: &mut impl std::io::Write,
+    width: usize,
+    height: usize,
+    ranges: &Ranges,
+    mut row: impl FnMut(usize, usize, &mut [f32]) -> std::io::Result<()>,
+) -> std::io::Result<()> {
+    let (scale, bias) = ranges.quantiser();
     let words = |v: &[String]| v.join(" ");
-    let mut out = format!(
-        "PTM_1.2\nPTM_FORMAT_RGB\n{} {}\n{}\n{}\n",
-        ptm.width,
-        ptm.height,
+    write!(
+        out,
+        "PTM_1.2\nPTM_FORMAT_RGB\n{width} {height}\n{}\n{}\n",
         words(&scale.iter().map(|s| format!("{s:e}")).collect::<Vec<_>>()),
         words(&bias.iter().map(|b| b.to_string()).collect::<Vec<_>>())
-    )
-    .into_bytes();
-    let pixels = ptm.width * ptm.height;
+    )?;
+    let mut values = vec![0f32; width * TERMS];
+    let mut bytes = vec![0u8; width * TERMS];
     for c in 0..3 {
-        for y in (0..ptm.height).rev() {
-            for x in 0..ptm.width {
-                let at = (c * pixels + y * ptm.width + x) * TERMS;
-                out.extend((0..TERMS).map(|k| (ptm.coefficients[at + k] / scale[k] + bias[k] as f32).round().clamp(0.0, 255.0) as u8));
+        for y in (0..height).rev() {
+            row(c, y, &mut values)?;
+            for (i, (b, &v)) in bytes.iter_mut().zip(&values).enumerate() {
+                let k = i % TERMS;
+                *b = (v / scale[k] + bias[k] as f32).round().clamp(0.0, 255.0) as u8;
             }
+            out.write_all(&bytes)?;
         }
     }
+    Ok(())
+}
+
+/// The file's bytes of an in-memory PTM.
+pub fn encode(ptm: &Ptm) -> Vec<u8> {
+    let mut ranges = Ranges::new();
+    for (i, &v) in ptm.coefficients.iter().enumerate() {
+        ranges.add(i % TERMS, v);
+    }
+    let pixels = ptm.width * ptm.height;
+    let mut out = Vec::new();
+    let row = |c: usize, y: usize, values: &mut [f32]| {
+        let at = (c * pixels + y * ptm.width) * TERMS;
+        values.copy_from_slice(&ptm.coefficients[at..at + ptm.width * TERMS]);
+        Ok(())
+    };
+    write_rows(&mut out, ptm.width, ptm.height, &ranges, row).expect("writing to memory");
     out
+}
+
+/// Fits `captured` and writes its PTM to `path`, streaming: the fits go band by band to a
+/// scratch file beside `path` (18 f32 per pixel, far less than the samples), then the
+/// file is written row by row from it and put in place atomically. Memory holds a band of
+/// samples and a row, whatever the image size.
+pub fn export(captured: &Captured, exposure: f64, path: &Path) -> Result<(), ExportError> {
+    use std::io::{BufWriter, Write};
+    use std::os::unix::fs::FileExt;
+    let write_error = |e: std::io::Error| ExportError::Write { path: path.to_path_buf(), message: e.to_string() };
+    let (width, height) = (captured.width, captured.height);
+    let pixels = width * height;
+    let folder = crate::dataset::folder_of(path);
+    let scratch = tempfile::tempfile_in(folder).map_err(write_error)?;
+    // Pixel-major: pixel p's three channels × six terms at p · 72; background stays 0.
+    const PIXEL: usize = 3 * TERMS * 4;
+    scratch.set_len((pixels * PIXEL) as u64).map_err(write_error)?;
+    let mut ranges = Ranges::new();
+    let mut fitted = 0usize;
+    fit_each(captured, exposure, |p, fit| {
+        let mut bytes = [0u8; PIXEL];
+        for (c, channel) in fit.iter().enumerate() {
+            for (k, &v) in channel.iter().enumerate() {
+                let v = v as f32;
+                ranges.add(k, v);
+                bytes[(c * TERMS + k) * 4..][..4].copy_from_slice(&v.to_le_bytes());
+            }
+        }
+        fitted += 1;
+        scratch.write_all_at(&bytes, (p * PIXEL) as u64).map_err(write_error)
+    })?;
+    if fitted < pixels {
+        // The background's zeros are coefficients of the image too.
+        (0..TERMS).for_each(|k| ranges.add(k, 0.0));
+    }
+    let file = tempfile::NamedTempFile::new_in(folder).map_err(write_error)?;
+    let mut out = BufWriter::new(file.as_file());
+    let mut line = vec![0u8; width * PIXEL];
+    let row = |c: usize, y: usize, values: &mut [f32]| {
+        scratch.read_exact_at(&mut line, (y * width * PIXEL) as u64)?;
+        for (x, v) in values.chunks_exact_mut(TERMS).enumerate() {
+            for (k, o) in v.iter_mut().enumerate() {
+                let at = x * PIXEL + (c * TERMS + k) * 4;
+                *o = f32::from_le_bytes([line[at], line[at + 1], line[at + 2], line[at + 3]]);
+            }
+        }
+        Ok(())
+    };
+    write_rows(&mut out, width, height, &ranges, row).map_err(write_error)?;
+    out.flush().map_err(write_error)?;
+    drop(out);
+    file.as_file().sync_all().map_err(write_error)?;
+    file.persist(path).map_err(|e| write_error(e.error))?;
+    crate::dataset::sync_dir(folder).map_err(|e| ExportError::Write { path: path.to_path_buf(), message: e.to_string() })?;
+    Ok(())
 }
 
 /// Writes `ptm` to `path` atomically (a reader never sees half a file).

@@ -209,32 +209,34 @@ impl Compressor {
     fn choose(&self, weight: &[f64], value: impl Fn(usize, usize) -> f32, scratch: &mut Selection) -> Sparse {
         let n = self.grid.len();
         let Selection { key, bins, boundary, .. } = scratch;
-        let mut keep = vec![false; n];
-        match self.rule {
+        let kept: Vec<usize> = match self.rule {
             Rule::Coeffs(k) => {
                 let mut order: Vec<usize> = (0..n).filter(|&i| weight[i] > 0.0).collect();
                 if k < order.len() {
                     order.select_nth_unstable_by(k, |&a, &b| weight[b].total_cmp(&weight[a]).then(a.cmp(&b)));
                     order.truncate(k);
                 }
-                order.iter().for_each(|&i| keep[i] = true);
+                order.sort_unstable();
+                order
             }
             Rule::Threshold(t) => {
+                // `bins` is all zeros between pixels: only the bins used are cleared after.
+                bins.resize(BINS, 0.0);
                 key.clear();
                 key.extend(weight.iter().map(|&w| ((w as f32).to_bits() >> BIN_SHIFT) as u16));
-                bins.clear();
-                bins.resize(BINS, 0.0);
-                let mut total = 0.0;
+                let (mut total, mut lo, mut hi) = (0.0, BINS, 0);
                 for (&w, &k) in weight.iter().zip(key.iter()) {
                     if w > 0.0 {
-                        bins[k as usize] += w;
+                        let k = usize::from(k);
+                        bins[k] += w;
                         total += w;
+                        (lo, hi) = (lo.min(k), hi.max(k));
                     }
                 }
                 let allowed = t * t * total;
                 let mut dropped = 0.0;
                 let mut cut = BINS;
-                for (b, &sum) in bins.iter().enumerate() {
+                for (b, &sum) in bins.iter().enumerate().take(hi + 1).skip(lo) {
                     if sum == 0.0 {
                         continue;
                     }
@@ -244,10 +246,46 @@ impl Compressor {
                     }
                     dropped += sum;
                 }
+                if lo <= hi {
+                    bins[lo..=hi].fill(0.0);
+                }
+                let mut kept = Vec::new();
+                boundary.clear();
+                for (i, (&w, &k)) in weight.iter().zip(key.iter()).enumerate() {
+                    if w > 0.0 {
+                        match usize::from(k).cmp(&cut) {
+                            std::cmp::Ordering::Greater => kept.push(i),
+                            std::cmp::Ordering::Equal => boundary.push(i),
+                            std::cmp::Ordering::Less => {}
+                        }
+                    }
+                }
+                // A crowded straddling bin (the noise floor often is) is binned again by
+                // the next bits, so that only the sub-bin that straddles is sorted.
+                if boundary.len() > 64 {
+                    bins[..BINS].fill(0.0);
+                    let sub = |i: usize| (((weight[i] as f32).to_bits() >> (BIN_SHIFT - 12)) & 0xFFF) as usize;
+                    for &i in boundary.iter() {
+                        bins[sub(i)] += weight[i];
+                    }
+                    let mut sub_cut = BINS;
+                    for (b, &sum) in bins.iter().enumerate() {
+                        if sum == 0.0 {
+                            continue;
+                        }
+                        if dropped + sum > allowed {
+                            sub_cut = b;
+                            break;
+                        }
+                        dropped += sum;
+                    }
+                    bins[..BINS].fill(0.0);
+                    kept.extend(boundary.iter().copied().filter(|&i| sub(i) > sub_cut));
+                    boundary.retain(|&i| sub(i) == sub_cut);
+                    kept.sort_unstable();
+                }
                 // The straddling bin, smallest first (ties: the larger index goes first, as
                 // the ranking drops them), dropped one by one while the allowance holds.
-                boundary.clear();
-                boundary.extend((0..n).filter(|&i| weight[i] > 0.0 && key[i] as usize == cut));
                 boundary.sort_unstable_by(|&a, &b| weight[a].total_cmp(&weight[b]).then(b.cmp(&a)));
                 let mut first_kept = boundary.len();
                 for (j, &i) in boundary.iter().enumerate() {
@@ -257,11 +295,13 @@ impl Compressor {
                     }
                     dropped += weight[i];
                 }
-                boundary[first_kept..].iter().for_each(|&i| keep[i] = true);
-                (0..n).filter(|&i| weight[i] > 0.0 && (key[i] as usize) > cut).for_each(|i| keep[i] = true);
+                if first_kept < boundary.len() {
+                    kept.extend_from_slice(&boundary[first_kept..]);
+                    kept.sort_unstable();
+                }
+                kept
             }
-        }
-        let kept: Vec<usize> = (0..n).filter(|&i| keep[i]).collect();
+        };
         Sparse { indices: kept.iter().map(|&i| i as u16).collect(), values: kept.iter().flat_map(|&i| [value(i, 0), value(i, 1), value(i, 2)]).collect() }
     }
 

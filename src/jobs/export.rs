@@ -89,8 +89,7 @@ pub fn export(spec: &ExportSpec) -> Result<Option<Exported>, JobError> {
         None => ptm::auto_exposure(&captured, &object)?,
     };
     tracing::info!("fitting the PTM of {} pixels, white at {exposure:.4}", object.len());
-    let fitted = ptm::fit(&captured, exposure)?;
-    ptm::write(&fitted, &spec.out)?;
+    ptm::export(&captured, exposure, &spec.out)?;
     let bytes = std::fs::metadata(&spec.out).map(|m| m.len()).unwrap_or(0);
-    Ok(Some(Exported { width: fitted.width, height: fitted.height, exposure, bytes }))
+    Ok(Some(Exported { width: captured.width, height: captured.height, exposure, bytes }))
 }

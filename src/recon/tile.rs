@@ -82,8 +82,11 @@ impl SampleStack {
         for s in 0..self.samples() {
             let src = &self.values[(s * p + range.start) * 3..(s * p + range.end) * 3];
             let dst = &mut out[s * len * 3..(s + 1) * len * 3];
-            for (i, (d, v)) in dst.iter_mut().zip(src).enumerate() {
-                *d = if self.valid[s * p + range.start + i / 3] { *v } else { 0.0 };
+            let valid = &self.valid[s * p + range.start..s * p + range.end];
+            for ((d, v), &ok) in dst.chunks_exact_mut(3).zip(src.chunks_exact(3)).zip(valid) {
+                if ok {
+                    d.copy_from_slice(v);
+                }
             }
         }
         out
@@ -154,11 +157,18 @@ pub fn reconstruct_tile(
     let n = stack.samples();
     let mut cache: HashMap<Vec<bool>, Option<Box<dyn Operator>>> = HashMap::new();
     let mut fallbacks = 0;
+    // Which pixels of the tile have a sample to leave out, in one pass over the samples.
+    let mut whole = vec![true; range.len()];
+    for s in 0..n {
+        for (w, &v) in whole.iter_mut().zip(&stack.valid[s * stack.pixels + range.start..s * stack.pixels + range.end]) {
+            *w &= v;
+        }
+    }
     for (i, px) in range.clone().enumerate() {
-        let mask: Vec<bool> = (0..n).map(|s| stack.valid[s * stack.pixels + px]).collect();
-        if mask.iter().all(|&v| v) {
+        if whole[i] {
             continue;
         }
+        let mask: Vec<bool> = (0..n).map(|s| stack.valid[s * stack.pixels + px]).collect();
         fallbacks += 1;
         let kept: Vec<usize> = (0..n).filter(|&s| mask[s]).collect();
         let values: Vec<f32> = kept.iter().flat_map(|&s| stack.rgb(s, px)).collect();

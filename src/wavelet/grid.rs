@@ -209,13 +209,19 @@ pub fn synthesis_norms(kernel: Kernel, grid: &LatLong) -> Vec<f32> {
     let segments = segment(grid.cols - 1) + 1;
     let weights: Vec<f64> = (0..grid.rows).map(|r| grid.solid_angle(r)).collect();
     let mut norm = vec![vec![0f32; segments]; grid.rows];
-    for (r, row) in norm.iter_mut().enumerate() {
-        for (s, out) in row.iter_mut().enumerate() {
-            let mut unit = vec![0f32; grid.len()];
-            unit[r * grid.cols + first(s)] = 1.0;
-            inverse_2d(kernel, grid, &mut unit);
-            let e: f64 = unit.iter().enumerate().map(|(i, &v)| f64::from(v).powi(2) * weights[i / grid.cols]).sum();
-            *out = e.sqrt() as f32;
+    // One impulse per (row, segment), synthesised 16 at a time side by side.
+    let impulses: Vec<(usize, usize)> = (0..grid.rows).flat_map(|r| (0..segments).map(move |s| (r, s))).collect();
+    const BATCH: usize = 16;
+    for batch in impulses.chunks(BATCH) {
+        let lanes = batch.len();
+        let mut units = vec![0f32; grid.len() * lanes];
+        for (l, &(r, s)) in batch.iter().enumerate() {
+            units[(r * grid.cols + first(s)) * lanes + l] = 1.0;
+        }
+        inverse_2d_lanes(kernel, grid, &mut units, Lanes { stride: lanes, first: 0, lanes });
+        for (l, &(r, s)) in batch.iter().enumerate() {
+            let e: f64 = (0..grid.len()).map(|i| f64::from(units[i * lanes + l]).powi(2) * weights[i / grid.cols]).sum();
+            norm[r][s] = e.sqrt() as f32;
         }
     }
     (0..grid.len()).map(|i| norm[i / grid.cols][segment(i % grid.cols)]).collect()
