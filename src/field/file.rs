@@ -192,20 +192,35 @@ impl Writer {
 
     /// Appends the next tile: its pixels' kept coefficients, in image order.
     pub fn tile(&mut self, pixels: &[Sparse]) -> Result<(), FieldError> {
-        let bytes = self.encode(pixels)?;
+        let bytes = self.encoder().encode(pixels)?;
         self.append(bytes)
     }
 
-    /// A tile's bytes as the file stores them.
+    /// What encodes tiles for this file, on any thread.
+    pub fn encoder(&self) -> Encoder {
+        Encoder { path: self.path.clone(), precision: self.header.precision }
+    }
+}
+
+/// Makes a tile's bytes as a field file stores them (its precision; errors name its path).
+#[derive(Debug, Clone)]
+pub struct Encoder {
+    path: PathBuf,
+    precision: Precision,
+}
+
+impl Encoder {
+    /// A tile's bytes: per pixel its count, indices and values.
     pub fn encode(&self, pixels: &[Sparse]) -> Result<Vec<u8>, FieldError> {
-        let mut bytes = Vec::new();
+        let values: usize = pixels.iter().map(|p| p.values.len()).sum();
+        let mut bytes = Vec::with_capacity(2 * pixels.len() + values / 3 * 2 + values * self.precision.bytes());
         for p in pixels {
             bytes.extend_from_slice(&(p.indices.len() as u16).to_le_bytes());
             for i in &p.indices {
                 bytes.extend_from_slice(&i.to_le_bytes());
             }
             for &v in &p.values {
-                match self.header.precision {
+                match self.precision {
                     // NaN fails this too: neither is storable.
                     Precision::F16 if v.is_nan() || v.abs() > F16_MAX => {
                         return Err(FieldError::Invalid {
@@ -220,8 +235,10 @@ impl Writer {
         }
         Ok(bytes)
     }
+}
 
-    /// Appends the next tile's bytes, as [`Writer::encode`] made them or a part holds them.
+impl Writer {
+    /// Appends the next tile's bytes, as an [`Encoder`] made them or a part holds them.
     pub fn append(&mut self, bytes: Vec<u8>) -> Result<(), FieldError> {
         self.out.write_all(&bytes).map_err(|source| FieldError::Io { path: self.path.clone(), source })?;
         self.tiles.push((self.position, bytes.len() as u64, sha8(&bytes)));

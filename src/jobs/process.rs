@@ -21,7 +21,7 @@ use super::{JobError, ProgressSink};
 use crate::dataset::read::{Bands, Captured, BAND_BUDGET, TILE_PIXELS};
 use crate::field::file::{Header, Part, Precision, Writer};
 use crate::field::{Compressor, Rule, Selection, Sparse};
-use crate::recon::tile::reconstruct_tile;
+use crate::recon::tile::reconstruct_tile_into;
 use crate::recon::{Method, Target};
 use crate::wavelet::Kernel;
 
@@ -148,6 +148,28 @@ impl Processed {
     }
 }
 
+/// The batches of a band's tiles made before they are written: tiles until about
+/// [`BATCH_PIXELS`] object pixels (at least one), so that memory holds a bounded number of
+/// pixels' kept coefficients whatever the tiles hold.
+fn batches(bands: &Bands, tiles: std::ops::Range<usize>) -> Vec<std::ops::Range<usize>> {
+    let mut out = Vec::new();
+    let mut start = tiles.start;
+    while start < tiles.end {
+        let mut end = start + 1;
+        let mut pixels = bands.tile_pixels(start).len();
+        while end < tiles.end && pixels + bands.tile_pixels(end).len() <= BATCH_PIXELS {
+            pixels += bands.tile_pixels(end).len();
+            end += 1;
+        }
+        out.push(start..end);
+        start = end;
+    }
+    out
+}
+
+/// Object pixels per batch: about 60 MB of kept coefficients at the 0.2 % rule.
+const BATCH_PIXELS: usize = 2048;
+
 /// Thread-nanoseconds per stage, added to from every worker.
 #[derive(Default)]
 struct Clock([AtomicU64; 5]);
@@ -204,48 +226,75 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         bands.bands.len(),
         spec.band_budget >> 20
     );
-    let mut writer = Writer::create(&spec.out, header)?;
+    let writer = Writer::create(&spec.out, header)?;
     progress.start(in_run as u64, "pixels");
     let clock = Clock::default();
     let step = crate::recon::tile::tile_pixels(grid.len());
     let mut kept = 0usize;
-    // A batch of tiles in parallel, written in order: memory holds one band of samples and
-    // one batch of encoded tiles.
-    let batch = 2 * rayon::current_num_threads();
-    for (b, range) in bands.bands.iter().enumerate() {
-        let stack = clock.time(0, || captured.stack(bands.band_pixels(b)))?;
-        for first in range.clone().step_by(batch) {
-            let out: Vec<(Vec<u8>, usize)> = (first..(first + batch).min(range.end))
-                .into_par_iter()
-                .map(|t| -> Result<(Vec<u8>, usize), JobError> {
-                    let start = t * TILE_PIXELS;
-                    let mut cells: Vec<Sparse> = vec![Sparse::default(); ((t + 1) * TILE_PIXELS).min(pixels) - start];
-                    let image = bands.tile_pixels(t);
-                    let within = bands.in_band(b, t);
-                    let mut selection = Selection::default();
-                    for s in within.clone().step_by(step) {
-                        let sub = s..(s + step).min(within.end);
-                        let (mut values, _) = clock.time(1, || reconstruct_tile(method.as_ref(), shared.as_ref(), &stack, &target, sub.clone()))?;
-                        let lanes = 3 * sub.len();
-                        clock.time(2, || compressor.transform_lanes(&mut values, lanes));
-                        clock.time(3, || {
-                            for (k, pixel) in sub.clone().zip(compressor.select_lanes(&values, lanes, &mut selection)) {
-                                cells[image[k - within.start] - start] = pixel;
-                            }
-                        });
-                        progress.advance(sub.len() as u64);
-                    }
-                    let coefficients = cells.iter().map(|p| p.indices.len()).sum();
-                    Ok((clock.time(4, || writer.encode(&cells))?, coefficients))
-                })
-                .collect::<Result<_, _>>()?;
-            for (bytes, coefficients) in out {
-                kept += coefficients;
+    // The field is written on a thread of its own while the next tiles are made; the
+    // channel's bound keeps a few encoded tiles in flight.
+    let (to_writer, from_makers) = std::sync::mpsc::sync_channel::<Vec<u8>>(4);
+    let encoder = writer.encoder();
+    std::thread::scope(|scope| -> Result<(), JobError> {
+        let written = scope.spawn(|| -> Result<(), JobError> {
+            let mut writer = writer;
+            for bytes in from_makers {
                 clock.time(4, || writer.append(bytes))?;
             }
-        }
-    }
-    clock.time(4, || writer.finish())?;
+            Ok(clock.time(4, || writer.finish())?)
+        });
+        let made = (|| -> Result<(), JobError> {
+            for (b, range) in bands.bands.iter().enumerate() {
+                let stack = clock.time(0, || captured.stack(bands.band_pixels(b)))?;
+                for batch in batches(&bands, range.clone()) {
+                    // Every block of `step` pixels of the batch's tiles is one task, so
+                    // that tiles of few object pixels do not leave a thread idle.
+                    let blocks: Vec<(usize, std::ops::Range<usize>)> = batch
+                        .clone()
+                        .flat_map(|t| {
+                            let within = bands.in_band(b, t);
+                            within.clone().step_by(step).map(move |s| (t, s..(s + step).min(within.end)))
+                        })
+                        .collect();
+                    let done: Vec<Vec<Sparse>> = blocks
+                        .par_iter()
+                        .map_init(
+                            || (Vec::new(), Selection::default()),
+                            |(values, selection), (_, sub)| -> Result<Vec<Sparse>, JobError> {
+                                clock.time(1, || reconstruct_tile_into(method.as_ref(), shared.as_ref(), &stack, &target, sub.clone(), values))?;
+                                let lanes = 3 * sub.len();
+                                clock.time(2, || compressor.transform_lanes(values, lanes));
+                                let pixels = clock.time(3, || compressor.select_lanes(values, lanes, selection));
+                                progress.advance(sub.len() as u64);
+                                Ok(pixels)
+                            },
+                        )
+                        .collect::<Result<_, _>>()?;
+                    // Into tiles of image pixels (background pixels keep nothing).
+                    let mut cells: Vec<Vec<Sparse>> =
+                        batch.clone().map(|t| vec![Sparse::default(); ((t + 1) * TILE_PIXELS).min(pixels) - t * TILE_PIXELS]).collect();
+                    for ((t, sub), block) in blocks.iter().zip(done) {
+                        let (image, within) = (bands.tile_pixels(*t), bands.in_band(b, *t));
+                        for (k, pixel) in sub.clone().zip(block) {
+                            kept += pixel.indices.len();
+                            cells[t - batch.start][image[k - within.start] - t * TILE_PIXELS] = pixel;
+                        }
+                    }
+                    let encoded: Vec<Vec<u8>> = cells.par_iter().map(|tile| clock.time(4, || encoder.encode(tile))).collect::<Result<_, _>>()?;
+                    for bytes in encoded {
+                        // A closed channel: the writer failed, and says why below.
+                        if to_writer.send(bytes).is_err() {
+                            return Ok(());
+                        }
+                    }
+                }
+            }
+            Ok(())
+        })();
+        drop(to_writer);
+        let wrote = written.join().unwrap_or_else(|_| Err(JobError::Invalid("the field writer stopped unexpectedly".into())));
+        made.and(wrote)
+    })?;
     progress.finish();
     let bytes = std::fs::metadata(&spec.out).map(|m| m.len()).unwrap_or(0);
     let peak_memory_mb = super::peak_memory_mb();

@@ -106,7 +106,15 @@ fn approximation(lattice: Lattice, points: &[[f64; 2]]) -> Sparse {
 
 /// Refines a control lattice of `patches` per side (as `side² × lanes`) to twice the
 /// patches, representing the same spline (cubic B-spline subdivision).
+#[cfg(test)]
 fn refine(coarse: &[f32], patches: usize, lanes: usize) -> Vec<f32> {
+    let (mut half, mut fine) = (Vec::new(), Vec::new());
+    refine_into(coarse, patches, lanes, &mut half, &mut fine);
+    fine
+}
+
+/// [`refine`] into `fine`, through `half`: buffers a caller reuses.
+fn refine_into(coarse: &[f32], patches: usize, lanes: usize, half: &mut Vec<f32>, fine: &mut Vec<f32>) {
     let (cs, fs) = (patches + 3, 2 * patches + 3);
     // Fine node K from coarse nodes: odd K = 2k−1 → (c[k−1] + 6c[k] + c[k+1]) / 8;
     // even K = 2k → (c[k] + c[k+1]) / 2.
@@ -120,7 +128,8 @@ fn refine(coarse: &[f32], patches: usize, lanes: usize) -> Vec<f32> {
         }
     };
     // Along the first index: rows of cs·lanes values.
-    let mut half = vec![0f32; fs * cs * lanes];
+    half.clear();
+    half.resize(fs * cs * lanes, 0.0);
     let row = cs * lanes;
     for kf in 0..fs {
         let out = &mut half[kf * row..(kf + 1) * row];
@@ -129,7 +138,8 @@ fn refine(coarse: &[f32], patches: usize, lanes: usize) -> Vec<f32> {
         }
     }
     // Along the second index, within each row.
-    let mut fine = vec![0f32; fs * fs * lanes];
+    fine.clear();
+    fine.resize(fs * fs * lanes, 0.0);
     for r in 0..fs {
         for kf in 0..fs {
             let out = &mut fine[(r * fs + kf) * lanes..(r * fs + kf + 1) * lanes];
@@ -138,7 +148,6 @@ fn refine(coarse: &[f32], patches: usize, lanes: usize) -> Vec<f32> {
             }
         }
     }
-    fine
 }
 
 impl Reconstruction for Multilevel {
@@ -182,6 +191,10 @@ impl Operator for MbaOperator {
     }
 
     fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
+        // The working lattices of this thread, reused from tile to tile.
+        thread_local! {
+            static BUFFERS: std::cell::RefCell<[Vec<f32>; 5]> = const { std::cell::RefCell::new([Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new()]) };
+        }
         let mut mean = vec![0f32; lanes];
         for row in input.chunks_exact(lanes) {
             axpy(&mut mean, 1.0 / self.inputs as f32, row);
@@ -190,21 +203,26 @@ impl Operator for MbaOperator {
         for row in residual.chunks_exact_mut(lanes) {
             row.iter_mut().zip(&mean).for_each(|(r, m)| *r -= m);
         }
-        let mut control: Vec<f32> = Vec::new();
-        let mut scratch = vec![0f32; self.inputs * lanes];
-        for (l, level) in self.levels.iter().enumerate() {
-            let mut phi = vec![0f32; level.lattice.len() * lanes];
-            level.approximate.apply(&residual, lanes, &mut phi);
-            control = if l == 0 { phi.clone() } else { refine(&control, self.levels[l - 1].lattice.patches, lanes) };
-            if l > 0 {
-                control.iter_mut().zip(&phi).for_each(|(c, p)| *c += p);
+        BUFFERS.with_borrow_mut(|[control, next, half, phi, scratch]| {
+            scratch.resize(self.inputs * lanes, 0.0);
+            for (l, level) in self.levels.iter().enumerate() {
+                phi.resize(level.lattice.len() * lanes, 0.0);
+                level.approximate.apply(&residual, lanes, phi);
+                if l == 0 {
+                    control.clear();
+                    control.extend_from_slice(phi);
+                } else {
+                    refine_into(control, self.levels[l - 1].lattice.patches, lanes, half, next);
+                    std::mem::swap(control, next);
+                    control.iter_mut().zip(phi.iter()).for_each(|(c, p)| *c += p);
+                }
+                if let Some(at) = &level.at_samples {
+                    at.apply(phi, lanes, scratch);
+                    residual.iter_mut().zip(scratch.iter()).for_each(|(r, s)| *r -= s);
+                }
             }
-            if let Some(at) = &level.at_samples {
-                at.apply(&phi, lanes, &mut scratch);
-                residual.iter_mut().zip(&scratch).for_each(|(r, s)| *r -= s);
-            }
-        }
-        self.evaluate.apply(&control, lanes, out);
+            self.evaluate.apply(control, lanes, out);
+        });
         for row in out.chunks_exact_mut(lanes) {
             row.iter_mut().zip(&mean).for_each(|(o, m)| *o += m);
         }

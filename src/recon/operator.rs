@@ -89,26 +89,35 @@ impl Operator for Sparse {
 /// time; the same bits from each: no fused multiply-adds, the same order per lane).
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 fn sparse_apply(offsets: &[u32], columns: &[u32], weights: &[f32], input: &[f32], lanes: usize, out: &mut [f32]) {
-    {
-        const CHUNK: usize = 16;
-        for (row, o) in out.chunks_exact_mut(lanes).enumerate() {
-            let (a, b) = (offsets[row] as usize, offsets[row + 1] as usize);
-            let (cols, ws) = (&columns[a..b], &weights[a..b]);
-            let mut start = 0;
-            while start + CHUNK <= lanes {
-                let mut acc = [0f32; CHUNK];
-                for (&c, &w) in cols.iter().zip(ws) {
-                    let x = &input[c as usize * lanes + start..c as usize * lanes + start + CHUNK];
-                    for i in 0..CHUNK {
-                        acc[i] += w * x[i];
-                    }
-                }
-                o[start..start + CHUNK].copy_from_slice(&acc);
-                start += CHUNK;
+    // Lanes `start..start + N` of one output row, summed tap by tap in registers.
+    #[inline(always)]
+    fn chunk<const N: usize>(cols: &[u32], ws: &[f32], input: &[f32], lanes: usize, start: usize, o: &mut [f32]) {
+        let mut acc = [0f32; N];
+        for (&c, &w) in cols.iter().zip(ws) {
+            let at = c as usize * lanes + start;
+            let x: &[f32; N] = input[at..at + N].try_into().expect("N lanes");
+            for i in 0..N {
+                acc[i] += w * x[i];
             }
-            for (l, v) in o.iter_mut().enumerate().skip(start) {
-                *v = cols.iter().zip(ws).map(|(&c, &w)| w * input[c as usize * lanes + l]).sum();
-            }
+        }
+        o[start..start + N].copy_from_slice(&acc);
+    }
+    for (row, o) in out.chunks_exact_mut(lanes).enumerate() {
+        let (a, b) = (offsets[row] as usize, offsets[row + 1] as usize);
+        let (cols, ws) = (&columns[a..b], &weights[a..b]);
+        let mut start = 0;
+        // A whole tile of 16 pixels (48 lanes) at once, then 16 lanes, then one by one;
+        // each lane's sum runs over the taps in the same order whichever way.
+        while start + 48 <= lanes {
+            chunk::<48>(cols, ws, input, lanes, start, o);
+            start += 48;
+        }
+        while start + 16 <= lanes {
+            chunk::<16>(cols, ws, input, lanes, start, o);
+            start += 16;
+        }
+        for (l, v) in o.iter_mut().enumerate().skip(start) {
+            *v = cols.iter().zip(ws).map(|(&c, &w)| w * input[c as usize * lanes + l]).sum();
         }
     }
 }

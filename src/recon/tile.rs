@@ -150,10 +150,26 @@ pub fn reconstruct_tile(
     target: &Target,
     range: Range<usize>,
 ) -> Result<(Vec<f32>, usize), ReconError> {
+    let mut out = Vec::new();
+    let fallbacks = reconstruct_tile_into(method, shared, stack, target, range, &mut out)?;
+    Ok((out, fallbacks))
+}
+
+/// [`reconstruct_tile`] into `out` (resized to `target.len() × 3·tile`), so that a caller
+/// going through many tiles reuses one buffer; returns the pixels that fell back.
+pub fn reconstruct_tile_into(
+    method: &dyn Reconstruction,
+    shared: &dyn Operator,
+    stack: &SampleStack,
+    target: &Target,
+    range: Range<usize>,
+    out: &mut Vec<f32>,
+) -> Result<usize, ReconError> {
     let lanes = range.len() * 3;
     let input = stack.tile(range.clone());
-    let mut out = vec![0f32; target.len() * lanes];
-    shared.apply(&input, lanes, &mut out);
+    // Every operator writes all of its output, so what a reused buffer held is overwritten.
+    out.resize(target.len() * lanes, 0.0);
+    shared.apply(&input, lanes, out);
     let n = stack.samples();
     let mut cache: HashMap<Vec<bool>, Option<Box<dyn Operator>>> = HashMap::new();
     let mut fallbacks = 0;
@@ -199,5 +215,5 @@ pub fn reconstruct_tile(
             out[m * lanes + i * 3..m * lanes + i * 3 + 3].copy_from_slice(v);
         }
     }
-    Ok((out, fallbacks))
+    Ok(fallbacks)
 }

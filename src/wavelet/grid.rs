@@ -146,7 +146,7 @@ fn levels_of<const L: usize>(kernel: Kernel, grid: &LatLong, data: &mut [f32], a
     }
 }
 
-/// Every lane of `layout`, in groups of 16, then 4, then 1 lanes (fixed widths, so that
+/// Every lane of `layout`, in groups of 48 (a tile of 16 pixels), 16, 4, then 1 lanes (fixed widths, so that
 /// each group's loops unroll). Compiled for the SIMD widths the CPU may have, chosen at
 /// run time; every width gives the same bits (no fused multiply-adds, the same
 /// operations per lane).
@@ -156,6 +156,10 @@ fn transform(kernel: Kernel, grid: &LatLong, data: &mut [f32], layout: Lanes, op
     while lane < end {
         let at = (layout.stride, lane);
         lane += match end - lane {
+            48.. => {
+                levels_of::<48>(kernel, grid, data, at, op);
+                48
+            }
             16.. => {
                 levels_of::<16>(kernel, grid, data, at, op);
                 16
