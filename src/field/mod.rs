@@ -105,6 +105,19 @@ fn contribution(r: f32, g: f32, b: f32, norm: f64) -> f64 {
     }
 }
 
+/// The first of `bins` (sums of contributions, smallest first) that would take `dropped`
+/// past `allowed`, with every bin before it added to `dropped`; `bins.len()` if none would
+/// (then the caller's cut is past every bin).
+fn straddling(bins: &[f64], dropped: &mut f64, allowed: f64) -> usize {
+    for (b, &sum) in bins.iter().enumerate() {
+        if *dropped + sum > allowed {
+            return b;
+        }
+        *dropped += sum;
+    }
+    bins.len()
+}
+
 /// Buffers reused from pixel to pixel by [`Compressor::select_lanes`].
 #[derive(Default)]
 pub struct Selection {
@@ -235,17 +248,7 @@ impl Compressor {
                 }
                 let allowed = t * t * total;
                 let mut dropped = 0.0;
-                let mut cut = BINS;
-                for (b, &sum) in bins.iter().enumerate().take(hi + 1).skip(lo) {
-                    if sum == 0.0 {
-                        continue;
-                    }
-                    if dropped + sum > allowed {
-                        cut = b;
-                        break;
-                    }
-                    dropped += sum;
-                }
+                let cut = if lo <= hi { lo + straddling(&bins[lo..=hi], &mut dropped, allowed) } else { BINS };
                 if lo <= hi {
                     bins[lo..=hi].fill(0.0);
                 }
@@ -268,17 +271,7 @@ impl Compressor {
                     for &i in boundary.iter() {
                         bins[sub(i)] += weight[i];
                     }
-                    let mut sub_cut = BINS;
-                    for (b, &sum) in bins.iter().enumerate() {
-                        if sum == 0.0 {
-                            continue;
-                        }
-                        if dropped + sum > allowed {
-                            sub_cut = b;
-                            break;
-                        }
-                        dropped += sum;
-                    }
+                    let sub_cut = straddling(bins, &mut dropped, allowed);
                     bins[..BINS].fill(0.0);
                     kept.extend(boundary.iter().copied().filter(|&i| sub(i) > sub_cut));
                     boundary.retain(|&i| sub(i) == sub_cut);
@@ -453,6 +446,68 @@ mod tests {
             let loose = Compressor::new(kernel, grid, Rule::Threshold(0.05)).compress(r.clone()).indices.len();
             let tight = Compressor::new(kernel, grid, Rule::Threshold(0.002)).compress(r.clone()).indices.len();
             assert!(loose < tight, "{kernel:?}: {loose} at 5 %, {tight} at 0.2 %");
+        }
+    }
+
+    #[test]
+    fn the_binned_selection_keeps_what_the_sorted_ranking_keeps() {
+        let grid = LatLong::RIG;
+        let r = lobe(&grid);
+        // A lobe, a noise floor of many near-equal tiny values, exact ties, and NaN.
+        let mut noisy = r.clone();
+        for (i, v) in noisy.iter_mut().flat_map(|c| c.iter_mut()).enumerate() {
+            *v += 1e-4 * (((i * 7919) % 997) as f32 / 997.0 - 0.5);
+        }
+        let ties = [vec![1.0f32; grid.len()], vec![0.5; grid.len()], vec![0.25; grid.len()]];
+        let mut nan = r.clone();
+        nan[1][77] = f32::NAN;
+        for input in [r, noisy, ties, nan] {
+            for kernel in Kernel::ALL {
+                for rule in [Rule::Threshold(0.002), Rule::Threshold(0.05), Rule::Threshold(0.3), Rule::Coeffs(1), Rule::Coeffs(481), Rule::Coeffs(grid.len())]
+                {
+                    let c = Compressor::new(kernel, grid, rule);
+                    let coeffs = c.transform(input.clone());
+                    let sorted = c.select_ranked(&coeffs, &c.rank(&coeffs), rule);
+                    assert_eq!(c.select(&coeffs).indices, sorted.indices, "{kernel:?} {rule:?}");
+                    // The tile form, with the pixel among others, agrees too.
+                    let lanes = 6;
+                    let mut tile = vec![0f32; grid.len() * lanes];
+                    for i in 0..grid.len() {
+                        for ch in 0..3 {
+                            tile[i * lanes + 3 + ch] = coeffs[ch][i];
+                            tile[i * lanes + ch] = 0.5 * coeffs[ch][grid.len() - 1 - i];
+                        }
+                    }
+                    let both = c.select_lanes(&tile, lanes, &mut Selection::default());
+                    assert_eq!(both[1], c.select(&coeffs), "{kernel:?} {rule:?}: the tile's second pixel");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_lane_transform_gives_each_lane_the_bits_of_the_lone_transform() {
+        let grid = LatLong::RIG;
+        let r = lobe(&grid);
+        for kernel in Kernel::ALL {
+            let c = Compressor::new(kernel, grid, Rule::Coeffs(64));
+            let alone = c.transform(r.clone());
+            // 53 lanes: groups of 48, 4 and 1 all run.
+            let lanes = 53;
+            let mut tile = vec![0f32; grid.len() * lanes];
+            for i in 0..grid.len() {
+                for l in 0..lanes {
+                    tile[i * lanes + l] = r[l % 3][i] * (1.0 + l as f32 / 3.0).floor();
+                }
+            }
+            c.transform_lanes(&mut tile, lanes);
+            for l in [0, 1, 2, 47, 48, 51, 52] {
+                let scale = (1.0 + l as f32 / 3.0).floor();
+                let mut lone = r[l % 3].iter().map(|v| v * scale).collect::<Vec<f32>>();
+                grid::forward_2d(kernel, &grid, &mut lone);
+                assert!((0..grid.len()).all(|i| tile[i * lanes + l].to_bits() == lone[i].to_bits()), "{kernel:?} lane {l}");
+            }
+            assert!((0..grid.len()).all(|i| tile[i * lanes].to_bits() == alone[0][i].to_bits()));
         }
     }
 
