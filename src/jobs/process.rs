@@ -310,3 +310,38 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         bands: bands.bands.len(),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_parse_as_one_based_i_of_n_and_split_the_tiles_end_to_end() {
+        assert_eq!("2/7".parse::<Shard>(), Ok(Shard { index: 2, count: 7 }));
+        for bad in ["0/3", "4/3", "3", "a/b", "1/0", ""] {
+            assert!(bad.parse::<Shard>().is_err(), "{bad}");
+        }
+        for (tiles, count) in [(48, 1), (48, 7), (2, 3), (0, 2)] {
+            let ranges: Vec<_> = (1..=count).map(|index| Shard { index, count }.tiles(tiles)).collect();
+            assert_eq!(ranges[0].start, 0);
+            assert_eq!(ranges[count - 1].end, tiles);
+            assert!(ranges.windows(2).all(|w| w[0].end == w[1].start), "{ranges:?}");
+        }
+    }
+
+    #[test]
+    fn a_slurm_array_task_is_its_shard_whatever_the_array_starts_at() {
+        let env = |id: &'static str, min: &'static str, count: &'static str| {
+            move |k: &str| match k {
+                "SLURM_ARRAY_TASK_ID" => Some(id.to_string()),
+                "SLURM_ARRAY_TASK_MIN" => Some(min.to_string()),
+                "SLURM_ARRAY_TASK_COUNT" => Some(count.to_string()),
+                _ => None,
+            }
+        };
+        assert_eq!(Shard::from_slurm(env("0", "0", "4")), Ok(Shard { index: 1, count: 4 }));
+        assert_eq!(Shard::from_slurm(env("4", "1", "4")), Ok(Shard { index: 4, count: 4 }));
+        assert!(Shard::from_slurm(env("9", "1", "4")).is_err());
+        assert_eq!(Shard::from_slurm(|_| None), Err(ShardError::NotInArray));
+    }
+}
