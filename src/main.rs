@@ -141,7 +141,7 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
     );
     println!("the frames: {} (frame_NNNN.exr linear, frame_NNNN.png tone-mapped)", relight.out.display());
     let ptm = ExportSpec { dataset: dataset.clone(), format: Format::Ptm, exposure: None, out: out.join("object.ptm") };
-    if let Some(done) = jobs::export::export(&ptm)? {
+    if let Some(done) = jobs::export::export(&ptm, &jobs::Silent)? {
         println!("\nreflectrig export: the biquadratic PTM of every pixel for RTIViewer, white at {:.4}", done.exposure);
         println!("the PTM: {}", ptm.out.display());
     }
@@ -318,7 +318,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Abort { socket } => client(socket, "POST", "/sessions/current/abort"),
         Command::Export(args) => {
             let spec = args.spec();
-            match jobs::export::export(&spec)? {
+            match jobs::export::export(&spec, &Bar::new())? {
                 Some(done) => {
                     println!(
                         "{}: PTM_FORMAT_RGB, {} × {} pixels, white at {:.4} radiance per unit irradiance, {} bytes",

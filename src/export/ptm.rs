@@ -53,7 +53,12 @@ pub type PixelFit = [[f64; TERMS]; 3];
 
 /// Fits every object pixel of `captured`, band by band of the samples, handing each
 /// pixel's fit to `sink` (image index, fit), band after band.
-pub fn fit_each(captured: &Captured, exposure: f64, mut sink: impl FnMut(usize, &PixelFit) -> Result<(), ExportError>) -> Result<(), ExportError> {
+pub fn fit_each(
+    captured: &Captured,
+    exposure: f64,
+    progress: &dyn crate::jobs::ProgressSink,
+    mut sink: impl FnMut(usize, &PixelFit) -> Result<(), ExportError>,
+) -> Result<(), ExportError> {
     let (width, height) = (captured.width, captured.height);
     let pixels = captured.object_pixels();
     let directions = captured.directions();
@@ -63,6 +68,7 @@ pub fn fit_each(captured: &Captured, exposure: f64, mut sink: impl FnMut(usize, 
     let display = |v: f32| f64::from(reflectrig_core::image_io::srgb_encode((f64::from(v) / exposure) as f32)) * 255.0;
     let image = width * height;
     let bands = Bands::new(&pixels, image, TILE_PIXELS, 0..image.div_ceil(TILE_PIXELS), n, BAND_BUDGET);
+    progress.start(pixels.len() as u64, "pixels");
     for b in 0..bands.bands.len() {
         let stack = captured.stack(bands.band_pixels(b))?;
         let fitted: Vec<(usize, PixelFit)> = bands
@@ -93,7 +99,9 @@ pub fn fit_each(captured: &Captured, exposure: f64, mut sink: impl FnMut(usize, 
         for (p, fit) in &fitted {
             sink(*p, fit)?;
         }
+        progress.advance(fitted.len() as u64);
     }
+    progress.finish();
     Ok(())
 }
 
@@ -102,7 +110,7 @@ pub fn fit_each(captured: &Captured, exposure: f64, mut sink: impl FnMut(usize, 
 pub fn fit(captured: &Captured, exposure: f64) -> Result<Ptm, ExportError> {
     let pixels = captured.width * captured.height;
     let mut coefficients = vec![0f32; 3 * pixels * TERMS];
-    fit_each(captured, exposure, |p, fit| {
+    fit_each(captured, exposure, &crate::jobs::Silent, |p, fit| {
         for (c, channel) in fit.iter().enumerate() {
             for (k, &v) in channel.iter().enumerate() {
                 coefficients[(c * pixels + p) * TERMS + k] = v as f32;
@@ -195,7 +203,7 @@ pub fn encode(ptm: &Ptm) -> Vec<u8> {
 /// scratch file beside `path` (18 f32 per pixel, far less than the samples), then the
 /// file is written row by row from it and put in place atomically. Memory holds a band of
 /// samples and a row, whatever the image size.
-pub fn export(captured: &Captured, exposure: f64, path: &Path) -> Result<(), ExportError> {
+pub fn export(captured: &Captured, exposure: f64, path: &Path, progress: &dyn crate::jobs::ProgressSink) -> Result<(), ExportError> {
     use std::io::{BufWriter, Write};
     use std::os::unix::fs::FileExt;
     let write_error = |e: std::io::Error| ExportError::Write { path: path.to_path_buf(), message: e.to_string() };
@@ -208,7 +216,7 @@ pub fn export(captured: &Captured, exposure: f64, path: &Path) -> Result<(), Exp
     scratch.set_len((pixels * PIXEL) as u64).map_err(write_error)?;
     let mut ranges = Ranges::new();
     let mut fitted = 0usize;
-    fit_each(captured, exposure, |p, fit| {
+    fit_each(captured, exposure, progress, |p, fit| {
         let mut bytes = [0u8; PIXEL];
         for (c, channel) in fit.iter().enumerate() {
             for (k, &v) in channel.iter().enumerate() {

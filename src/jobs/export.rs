@@ -63,7 +63,7 @@ pub struct Exported {
 }
 
 /// Runs `export`. `Ok(None)`: the format is one that is not built yet, and nothing was done.
-pub fn export(spec: &ExportSpec) -> Result<Option<Exported>, JobError> {
+pub fn export(spec: &ExportSpec, progress: &dyn super::ProgressSink) -> Result<Option<Exported>, JobError> {
     if spec.format != Format::Ptm {
         return Ok(None);
     }
@@ -89,7 +89,7 @@ pub fn export(spec: &ExportSpec) -> Result<Option<Exported>, JobError> {
         None => ptm::auto_exposure(&captured, &object)?,
     };
     tracing::info!("fitting the PTM of {} pixels, white at {exposure:.4}", object.len());
-    ptm::export(&captured, exposure, &spec.out)?;
+    ptm::export(&captured, exposure, &spec.out, progress)?;
     let bytes = std::fs::metadata(&spec.out).map(|m| m.len()).unwrap_or(0);
     Ok(Some(Exported { width: captured.width, height: captured.height, exposure, bytes }))
 }
