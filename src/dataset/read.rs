@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
-use super::{Manifest, PlannedSample, CLASSES};
+use super::{Manifest, CLASSES};
 use crate::recon::tile::SampleStack;
 
 /// The most pixels a sample may have (a 64-megapixel camera); a header that declares more
@@ -102,9 +102,10 @@ impl Captured {
         }
         let (mut width, mut height) = (manifest.width, manifest.height);
         if width == 0 || height == 0 {
+            // The first sample's header says; its pixels are read with the rest.
             let first = dir.join(&manifest.sample[0].file);
-            let s = read_sample(&first).map_err(|message| ReadError::Sample { path: first, message })?;
-            (width, height) = (s.width, s.height);
+            (width, height) = reflectrig_core::image_io::check_exr_size(&first, MAX_SAMPLE_PIXELS)
+                .map_err(|e| ReadError::Sample { path: first.clone(), message: e.to_string() })?;
         }
         let path = dir.join(CLASSES);
         let classes = if path.is_file() {
@@ -129,18 +130,6 @@ impl Captured {
             Some(c) => (0..c.len()).filter(|&p| c[p] != 0).collect(),
             None => (0..self.width * self.height).collect(),
         }
-    }
-
-    /// One planned sample's image, checked to be of the dataset's size.
-    pub fn sample(&self, planned: &PlannedSample) -> Result<SampleImage, ReadError> {
-        let path = self.dir.join(&planned.file);
-        let img = read_sample(&path).map_err(|message| ReadError::Sample { path: path.clone(), message })?;
-        if (img.width, img.height) != (self.width, self.height) {
-            return Err(ReadError::Sample {
-                path, message: format!("{}×{}, the dataset's samples are {}×{}", img.width, img.height, self.width, self.height)
-            });
-        }
-        Ok(img)
     }
 
     /// Every sample of `pixels` (image indices y·width + x, in any order), validated: only

@@ -8,8 +8,8 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::recon::tile::{for_each_tile, SampleStack};
-use crate::recon::{ReconError, Reconstruction, Target};
+use crate::recon::tile::{apply_tiles, SampleStack};
+use crate::recon::{Operator, ReconError, Reconstruction, Target};
 
 /// The pixel classes of the simulator's mask, by grey level, besides `all`.
 pub const CLASSES: [(&str, u8); 3] = [("diffuse", 85), ("shadowed", 170), ("specular", 255)];
@@ -31,9 +31,30 @@ pub struct Row {
 /// and the time the reconstruction took.
 pub fn pixel_errors(method: &dyn Reconstruction, stack: &SampleStack, subset: &[usize]) -> Result<(Vec<Option<f64>>, usize, f64), ReconError> {
     let start = Instant::now();
+    let shared = operator(method, &stack.directions, subset)?;
+    let (errors, fallbacks, _) = pixel_errors_with(method, shared.as_ref(), stack, subset)?;
+    Ok((errors, fallbacks, start.elapsed().as_secs_f64()))
+}
+
+/// The shared operator of [`pixel_errors`]: from the `subset` of `directions` to all of
+/// them. The same for every band of a dataset, so `eval` builds it once per method.
+pub fn operator(method: &dyn Reconstruction, directions: &[[f64; 3]], subset: &[usize]) -> Result<Box<dyn Operator>, ReconError> {
+    let from: Vec<[f64; 3]> = subset.iter().map(|&s| directions[s]).collect();
+    method.operator(&from, &Target::Points(directions.to_vec()))
+}
+
+/// [`pixel_errors`] with its shared operator already built; the time is the
+/// reconstruction's alone.
+pub fn pixel_errors_with(
+    method: &dyn Reconstruction,
+    shared: &dyn Operator,
+    stack: &SampleStack,
+    subset: &[usize],
+) -> Result<(Vec<Option<f64>>, usize, f64), ReconError> {
+    let start = Instant::now();
     let from = stack.select(subset);
     let target = Target::Points(stack.directions.clone());
-    let (tiles, fallbacks) = for_each_tile(method, &from, &target, |range, out| {
+    let (tiles, fallbacks) = apply_tiles(method, shared, &from, &target, |range, out| {
         let lanes = range.len() * 3;
         range
             .clone()

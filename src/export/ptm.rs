@@ -182,23 +182,6 @@ fn write_rows(
     Ok(())
 }
 
-/// The file's bytes of an in-memory PTM.
-pub fn encode(ptm: &Ptm) -> Vec<u8> {
-    let mut ranges = Ranges::new();
-    for (i, &v) in ptm.coefficients.iter().enumerate() {
-        ranges.add(i % TERMS, v);
-    }
-    let pixels = ptm.width * ptm.height;
-    let mut out = Vec::new();
-    let row = |c: usize, y: usize, values: &mut [f32]| {
-        let at = (c * pixels + y * ptm.width) * TERMS;
-        values.copy_from_slice(&ptm.coefficients[at..at + ptm.width * TERMS]);
-        Ok(())
-    };
-    write_rows(&mut out, ptm.width, ptm.height, &ranges, row).expect("writing to memory");
-    out
-}
-
 /// Fits `captured` and writes its PTM to `path`, streaming: the fits go band by band to a
 /// scratch file beside `path` (18 f32 per pixel, far less than the samples), then the
 /// file is written row by row from it and put in place atomically. Memory holds a band of
@@ -252,11 +235,6 @@ pub fn export(captured: &Captured, exposure: f64, path: &Path, progress: &dyn cr
     file.persist(path).map_err(|e| write_error(e.error))?;
     crate::dataset::sync_dir(folder).map_err(|e| ExportError::Write { path: path.to_path_buf(), message: e.to_string() })?;
     Ok(())
-}
-
-/// Writes `ptm` to `path` atomically (a reader never sees half a file).
-pub fn write(ptm: &Ptm, path: &Path) -> Result<(), ExportError> {
-    crate::dataset::write_atomic(path, &encode(ptm)).map_err(|e| ExportError::Write { path: path.to_path_buf(), message: e.to_string() })
 }
 
 /// Reads a `PTM_FORMAT_RGB` file back (dequantised).

@@ -115,6 +115,9 @@ pub struct EvalReport {
     pub chart: PathBuf,
 }
 
+/// One method of an `eval` under way: its shared operator, its error sums, its seconds.
+type Run = (Box<dyn recon::Operator>, e_avg::Sums, f64);
+
 pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, JobError> {
     let methods = spec.methods.methods();
     let captured = Captured::open(&spec.dataset)?;
@@ -130,35 +133,37 @@ pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, 
     let bands = Bands::new(&pixels, image, TILE_PIXELS, 0..image.div_ceil(TILE_PIXELS), samples, BAND_BUDGET);
     tracing::info!("reading {samples} samples of {} pixels in {} band(s)", pixels.len(), bands.bands.len());
     let methods: Vec<_> = methods.iter().map(Method::reconstruction).collect();
-    // Per method: its sums and seconds, or None once skipped.
-    let mut sums: Vec<Option<(e_avg::Sums, f64)>> = vec![Some(Default::default()); methods.len()];
+    // Per method: its shared operator (the same for every band, so built once), its sums
+    // and its seconds; None if it cannot run here.
+    let directions = captured.directions();
+    let mut runs: Vec<Option<Run>> = Vec::with_capacity(methods.len());
+    for method in &methods {
+        let t = std::time::Instant::now();
+        match e_avg::operator(method.as_ref(), &directions, &sub) {
+            Ok(op) => runs.push(Some((op, e_avg::Sums::default(), t.elapsed().as_secs_f64()))),
+            // `all` on a calibrated or imported direction set: the lattice methods cannot
+            // run, the others can; say so and go on. Asked for by name, it is an error.
+            Err(e @ recon::ReconError::Irregular { .. }) if spec.methods == Methods::All => {
+                tracing::warn!("skipping {}: {e}", method.name());
+                runs.push(None);
+            }
+            Err(e) => return Err(e.into()),
+        }
+    }
     progress.start((bands.bands.len() * methods.len()) as u64, "method × band");
     for b in 0..bands.bands.len() {
         let band = bands.band_pixels(b);
         let stack = captured.stack(band)?;
         let classes: Option<Vec<u8>> = captured.classes.as_ref().map(|c| band.iter().map(|&p| c[p]).collect());
-        for (method, slot) in methods.iter().zip(&mut sums) {
+        for (method, run) in methods.iter().zip(&mut runs) {
             progress.message(&method.name());
-            let Some((sum, seconds)) = slot else {
-                progress.step();
-                continue;
-            };
-            match e_avg::pixel_errors(method.as_ref(), &stack, &sub) {
-                Ok((errors, fallbacks, s)) => {
-                    if fallbacks > 0 {
-                        tracing::debug!("{}: {fallbacks} pixels with invalid samples reconstructed on their own", method.name());
-                    }
-                    sum.add(&errors, classes.as_deref());
-                    *seconds += s;
+            if let Some((op, sum, seconds)) = run {
+                let (errors, fallbacks, s) = e_avg::pixel_errors_with(method.as_ref(), op.as_ref(), &stack, &sub)?;
+                if fallbacks > 0 {
+                    tracing::debug!("{}: {fallbacks} pixels with invalid samples reconstructed on their own", method.name());
                 }
-                // `all` on a calibrated or imported direction set: the lattice methods
-                // cannot run, the others can; say so and go on. Asked for by name, it is an
-                // error.
-                Err(e @ recon::ReconError::Irregular { .. }) if spec.methods == Methods::All => {
-                    tracing::warn!("skipping {}: {e}", method.name());
-                    *slot = None;
-                }
-                Err(e) => return Err(e.into()),
+                sum.add(&errors, classes.as_deref());
+                *seconds += s;
             }
             progress.step();
         }
@@ -166,7 +171,7 @@ pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, 
     progress.finish();
     let with_classes = captured.classes.is_some();
     let rows: Vec<Row> =
-        methods.iter().zip(&sums).filter_map(|(m, s)| s.as_ref().map(|(sum, seconds)| sum.rows(&m.name(), with_classes, *seconds))).flatten().collect();
+        methods.iter().zip(&runs).filter_map(|(m, r)| r.as_ref().map(|(_, sum, seconds)| sum.rows(&m.name(), with_classes, *seconds))).flatten().collect();
     let chart = spec.chart.clone().unwrap_or_else(|| super::beside(&spec.dataset, "-e_avg.png"));
     let report = EvalReport { rows, from: sub.len(), of: captured.manifest.sample.len(), chart };
     write_chart(&report)?;

@@ -137,8 +137,6 @@ pub struct Processed {
     pub peak_memory_mb: f64,
     /// Thread-seconds in each of [`STAGES`].
     pub stage_seconds: [f64; 5],
-    /// Bands the samples were read in.
-    pub bands: usize,
 }
 
 impl Processed {
@@ -300,15 +298,7 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
     let peak_memory_mb = super::peak_memory_mb();
     let seconds = started.elapsed().as_secs_f64();
     tracing::info!("peak memory {peak_memory_mb:.0} MB");
-    Ok(Processed {
-        pixels: in_run,
-        average_coefficients: kept as f64 / in_run.max(1) as f64,
-        bytes,
-        seconds,
-        peak_memory_mb,
-        stage_seconds: clock.seconds(),
-        bands: bands.bands.len(),
-    })
+    Ok(Processed { pixels: in_run, average_coefficients: kept as f64 / in_run.max(1) as f64, bytes, seconds, peak_memory_mb, stage_seconds: clock.seconds() })
 }
 
 #[cfg(test)]
