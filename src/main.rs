@@ -316,6 +316,22 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Pause { socket } => client(socket, "POST", "/sessions/current/pause"),
         Command::Resume { socket } => client(socket, "POST", "/sessions/current/resume"),
         Command::Abort { socket } => client(socket, "POST", "/sessions/current/abort"),
+        Command::Remerge { dataset } => {
+            let report = jobs::remerge::remerge(&jobs::remerge::RemergeSpec { dataset: dataset.clone() }, &Bar::new())?;
+            println!("{}: {} samples rebuilt from their RAW files byte for byte", dataset.display(), report.identical + report.restored.len());
+            if !report.restored.is_empty() {
+                println!("  written again (missing or damaged on disk): {:?}", report.restored);
+            }
+            for (index, why) in &report.differing {
+                eprintln!("  sample {index}: {why}; left as it was");
+            }
+            if report.differing.is_empty() {
+                Ok(ExitCode::SUCCESS)
+            } else {
+                eprintln!("{} samples could not be rebuilt as the capture wrote them", report.differing.len());
+                Ok(ExitCode::FAILURE)
+            }
+        }
         Command::Export(args) => {
             let spec = args.spec();
             match jobs::export::export(&spec, &Bar::new())? {

@@ -1,34 +1,19 @@
 //! The gphoto2 backend end to end: a capture that is not a dry run, over the served
-//! world's ptys, with `reflectrig-sim gphoto2` as the camera program, writes the same
-//! samples as a dry run of the same rig.
+//! world's ptys, with `reflectrig-sim gphoto2` as the camera program downloading 16-bit
+//! PNGs, writes the same samples as a dry run of the same rig. (RAW downloads: `raw.rs`.)
 
 mod common;
 
-use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
+use std::process::Command;
 
 /// A capture through `reflectrig-sim gphoto2` (`env` goes to it) of a world with
 /// `faults`, against a dry run of the same rig; returns the capture's log.
 fn gphoto2_capture_writes_what_a_dry_run_writes(faults: &str, env: &[(&str, &str)]) -> String {
-    let sim = common::sim_bin();
     let dir = tempfile::tempdir().unwrap();
+    let world = common::sim_small_reduced(2, 4) + faults;
+    let served = common::ServedWorld::start(dir.path(), &world);
     let world_config = dir.path().join("world.toml");
-    std::fs::write(&world_config, common::sim_small_reduced(2, 4) + faults).unwrap();
-    let served = dir.path().join("served");
-    let mut child = Command::new(&sim)
-        .args(["serve", "--config", world_config.to_str().unwrap(), "--dir", served.to_str().unwrap()])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-    let announced: Vec<String> = (0..3).map(|_| lines.next().unwrap().unwrap()).collect();
-    let socket = announced[2].strip_prefix("camera: ").unwrap().to_string();
-
-    let rig = (common::sim_small_reduced(2, 4) + faults)
-        .replace("backend = \"simulated\"", &format!("backend = \"gphoto2\"\ncommand = \"{} gphoto2 --socket {socket}\"", sim.display()))
-        .replacen("port = \"simulated\"", &format!("port = \"{}\"", served.join("turntable").display()), 1)
-        .replacen("port = \"simulated\"", &format!("port = \"{}\"", served.join("brace").display()), 1);
+    let rig = served.rig_config(&world, "format = \"png\"");
     let rig_config = dir.path().join("rig.toml");
     std::fs::write(&rig_config, &rig).unwrap();
     let real = dir.path().join("real");
@@ -39,8 +24,7 @@ fn gphoto2_capture_writes_what_a_dry_run_writes(faults: &str, env: &[(&str, &str
         .output()
         .unwrap();
     let log = String::from_utf8_lossy(&out.stderr).to_string();
-    nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGTERM).unwrap();
-    child.wait().unwrap();
+    drop(served);
     assert!(out.status.success(), "{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
 
     let dry = dir.path().join("dry");

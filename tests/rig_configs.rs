@@ -113,6 +113,36 @@ const BROKEN: &[(&str, &str, &str, &str)] = &[
     ("baud", "baud = \"fast\"", "turntable.baud", "invalid type"),
 ];
 
+/// Broken RAW settings, edited into the gphoto2 template (`lightstage.toml`), and those
+/// that a simulated camera refuses.
+const BROKEN_RAW: &[(&str, &str, &str, &str)] = &[
+    ("demosaic", "demosaic = \"ahd\"", "camera.demosaic", "\"hamilton-adams\""),
+    ("format", "format = \"jpeg\"", "camera.format", "\"raw\", \"tiff\" or \"png\""),
+    ("# color_matrix", "color_matrix = [1.0, 2.0]", "camera.color_matrix", "9 finite numbers"),
+    ("# color_matrix", "color_matrix = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 1.0]", "camera.color_matrix", "singular"),
+    ("# color_matrix", "color_matrix = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]", "camera.color_matrix", "no response to white"),
+    ("# white_balance", "white_balance = [2.0, 0.0, 1.5]", "camera.white_balance", "(0, 100]"),
+    ("format", "format = \"png\"\nkeep_raw_here", "capture.keep_raw", "only a gphoto2 camera with format = \"raw\""),
+];
+
+#[test]
+fn each_broken_raw_setting_is_refused_naming_its_line_and_key() {
+    for &(from, to, key, words) in BROKEN_RAW {
+        let mut text = edit(&lightstage(), from, to);
+        if to.contains("keep_raw_here") {
+            text = edit(&text.replace("keep_raw_here\n", ""), "keep_raw", "keep_raw = true");
+        }
+        let message = error_of(&text).to_string();
+        assert!(message.contains(&format!(": {key}: ")), "{to:?}: {message}");
+        assert!(message.contains(words), "{to:?}: {message}");
+    }
+    // The simulated camera's frames come in-process: no format, no RAW files to keep.
+    let message = error_of(&edit(&sim_small(), "backend", "backend = \"simulated\"\nformat = \"raw\"")).to_string();
+    assert!(message.contains("camera.format") && message.contains("no format with the simulated camera"), "{message}");
+    let message = error_of(&edit(&sim_small(), "bracketing", "bracketing = \"full\"\nkeep_raw = true")).to_string();
+    assert!(message.contains("capture.keep_raw") && message.contains("only a gphoto2 camera"), "{message}");
+}
+
 #[test]
 fn each_broken_config_is_refused_naming_its_line_and_key() {
     for &(from, to, key, words) in BROKEN {

@@ -4,8 +4,9 @@
 //! One request a line, one reply a line:
 //! `SET shutterspeed <seconds>` → `OK <seconds in force>`; `GET shutterspeed` →
 //! `OK <seconds>`; `CAPTURE <png|tiff> <path>` → `OK <seconds used>` once the 16-bit
-//! frame (what a RAW decode gives: black level in, linear, RGB) is written to `path`;
-//! any failure → `ERR <reason>`.
+//! frame (black level in, linear, RGB: what a camera that converts its RAW files gives)
+//! is written to `path`; `CAPTURE dng <path>` writes the RAW file instead, a Bayer mosaic
+//! with its levels, colour matrix and EXIF; any failure → `ERR <reason>`.
 
 use std::io::{BufRead, BufReader, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
@@ -30,6 +31,25 @@ pub fn write_frame(frame: &Frame, format: &str, path: &Path) -> Result<(), Strin
     image.save_with_format(path, format).map_err(|e| format!("cannot write {}: {e}", path.display()))
 }
 
+/// Takes a mosaic frame and writes it as a DNG whose EXIF says what the camera took (or,
+/// at a fault's captures, something else); the shutter used.
+fn capture_dng(world: &World, path: &Path) -> Result<f64, String> {
+    let (frame, number) = world.capture_mosaic_at_shutter().map_err(|e| e.to_string())?;
+    let config = &world.config;
+    let faults = &config.faults;
+    let exif_s = if faults.exif_exposure_wrong_at_capture.contains(&number) { 2.0 * frame.exposure_s } else { frame.exposure_s };
+    let meta = crate::dng::RawMeta {
+        black_level: config.black_level,
+        white_level: config.saturation_level,
+        exposure_s: exif_s,
+        iso: if faults.iso_changed_at_capture.contains(&number) { 200 } else { 100 },
+        f_number: 8.0,
+    };
+    let bytes = crate::dng::encode(&frame, &meta)?;
+    std::fs::write(path, bytes).map_err(|e| format!("cannot write {}: {e}", path.display()))?;
+    Ok(frame.exposure_s)
+}
+
 fn handle(world: &World, line: &str) -> String {
     let words: Vec<&str> = line.split_whitespace().collect();
     match words.as_slice() {
@@ -41,6 +61,10 @@ fn handle(world: &World, line: &str) -> String {
             Err(_) => format!("ERR not a number of seconds: {v}"),
         },
         ["GET", "shutterspeed"] => format!("OK {}", world.shutter()),
+        ["CAPTURE", "dng", path] => match capture_dng(world, Path::new(path)) {
+            Ok(used) => format!("OK {used}"),
+            Err(e) => format!("ERR {e}"),
+        },
         ["CAPTURE", format, path] => match world.capture_at_shutter() {
             Ok(frame) => match write_frame(&frame, format, Path::new(path)) {
                 Ok(()) => format!("OK {}", frame.exposure_s),

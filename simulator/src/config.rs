@@ -77,6 +77,11 @@ pub struct Faults {
     pub camera_busy_at_capture: Vec<u64>,
     /// The camera ignores the requested exposure at these captures (1-based).
     pub ignore_exposure_at_capture: Vec<u64>,
+    /// A RAW file's EXIF exposure time says twice the shutter at these captures (1-based),
+    /// as a camera whose dial slipped between the read-back and the shot.
+    pub exif_exposure_wrong_at_capture: Vec<u64>,
+    /// A RAW file's ISO is 200 instead of 100 at these captures (1-based).
+    pub iso_changed_at_capture: Vec<u64>,
     /// These lights do not come on the first `dark_light_tries` times they are switched on.
     pub dark_lights: Vec<u32>,
     pub dark_light_tries: u32,
@@ -98,6 +103,8 @@ impl Default for Faults {
             brace_error_at_command: Vec::new(),
             camera_busy_at_capture: Vec::new(),
             ignore_exposure_at_capture: Vec::new(),
+            exif_exposure_wrong_at_capture: Vec::new(),
+            iso_changed_at_capture: Vec::new(),
             dark_lights: Vec::new(),
             dark_light_tries: 1,
         }

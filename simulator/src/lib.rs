@@ -9,6 +9,7 @@
 pub mod brdf;
 pub mod camera_socket;
 pub mod config;
+pub mod dng;
 pub mod firmware;
 pub mod optics;
 pub mod output;

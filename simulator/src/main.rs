@@ -211,9 +211,17 @@ fn gphoto2_action(camera: &mut CameraClient, action: &str, arg: &str, filename: 
             println!("Label: Shutter Speed\nReadonly: 0\nType: RADIO\nCurrent: {}\nEND", shutter_text(seconds));
         }
         _ => {
-            let name = filename.unwrap_or("capt0000.png");
-            let format = if name.ends_with(".tif") || name.ends_with(".tiff") { "tiff" } else { "png" };
-            let path = std::path::absolute(name).unwrap_or_else(|_| PathBuf::from(name));
+            // `%C` is gphoto2's placeholder for the camera's own file suffix: this
+            // camera's RAW files are DNG.
+            let name = filename.unwrap_or("capt0000.png").replace("%C", "dng");
+            let format = if name.ends_with(".tif") || name.ends_with(".tiff") {
+                "tiff"
+            } else if name.ends_with(".dng") {
+                "dng"
+            } else {
+                "png"
+            };
+            let path = std::path::absolute(&name).unwrap_or_else(|_| PathBuf::from(&name));
             match camera.request(&format!("CAPTURE {format} {}", path.display())) {
                 Ok(_) => {
                     println!("New file is in location /capt0000.cr2 on the camera");

@@ -5,7 +5,16 @@
 use crate::config::SimConfig;
 use crate::rng::{key, Rng};
 
-/// One frame: 16-bit sensor values, RGB interleaved, row-major.
+/// The simulated camera's colour filters: its red, green and blue photosites' response to
+/// the scene's linear RGB, row by row. Their sums (0.55, 1, 0.7) are its response to white,
+/// unequal as a real camera's are, so that the white balance has something to do.
+pub const CAMERA_FROM_RGB: [f64; 9] = [0.45, 0.08, 0.02, 0.10, 0.80, 0.10, 0.02, 0.13, 0.55];
+
+/// The mosaic's colours: `CFA[2 * (row % 2) + col % 2]`, 0 red, 1 green, 2 blue (RGGB).
+pub const CFA: [u8; 4] = [0, 1, 1, 2];
+
+/// One frame: 16-bit sensor values, row-major; RGB interleaved, or one value per
+/// photosite for a mosaic ([`expose_mosaic`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Frame {
     pub width: usize,
@@ -17,22 +26,41 @@ pub struct Frame {
 /// Exposes a radiance image (RGB, scene units) for `exposure_s` seconds. `noise_key`
 /// identifies the scene state; frames of the same state and exposure are identical.
 pub fn expose(config: &SimConfig, radiance: &[[f32; 3]], width: usize, height: usize, exposure_s: f64, noise_key: u64) -> Frame {
-    let black = f64::from(config.black_level);
-    let full = f64::from(config.saturation_level);
     let frame_key = key(&[noise_key, exposure_s.to_bits()]);
     let mut data = Vec::with_capacity(radiance.len() * 3);
     for (p, rgb) in radiance.iter().enumerate() {
         let mut rng = Rng::new(key(&[frame_key, p as u64]));
         for &l in rgb {
-            let signal_dn = (f64::from(l) + config.ambient).max(0.0) * exposure_s * config.gain;
-            let electrons = signal_dn * config.electrons_per_dn;
-            let shot_dn = electrons.sqrt() * rng.normal() / config.electrons_per_dn;
-            let read_dn = config.read_noise_dn * rng.normal();
-            let value = (black + signal_dn + shot_dn + read_dn).round().clamp(0.0, full);
-            data.push(value as u16);
+            data.push(photosite(config, f64::from(l) + config.ambient, exposure_s, &mut rng));
         }
     }
     Frame { width, height, exposure_s, data }
+}
+
+/// Exposes a radiance image as a Bayer mosaic ([`CFA`]) through the camera's filters
+/// ([`CAMERA_FROM_RGB`]): one value per pixel, with the same noise model as [`expose`].
+pub fn expose_mosaic(config: &SimConfig, radiance: &[[f32; 3]], width: usize, height: usize, exposure_s: f64, noise_key: u64) -> Frame {
+    let frame_key = key(&[noise_key, exposure_s.to_bits(), 1]);
+    let mut data = Vec::with_capacity(radiance.len());
+    for (p, rgb) in radiance.iter().enumerate() {
+        let (row, col) = (p / width.max(1), p % width.max(1));
+        let c = usize::from(CFA[2 * (row % 2) + col % 2]);
+        let filter = &CAMERA_FROM_RGB[3 * c..3 * c + 3];
+        let l: f64 = (0..3).map(|k| filter[k] * (f64::from(rgb[k]) + config.ambient)).sum();
+        let mut rng = Rng::new(key(&[frame_key, p as u64]));
+        data.push(photosite(config, l, exposure_s, &mut rng));
+    }
+    Frame { width, height, exposure_s, data }
+}
+
+/// One photosite's value for radiance `l` (in its filter's units): shot and read noise,
+/// black level, clipping at full well.
+fn photosite(config: &SimConfig, l: f64, exposure_s: f64, rng: &mut Rng) -> u16 {
+    let signal_dn = l.max(0.0) * exposure_s * config.gain;
+    let electrons = signal_dn * config.electrons_per_dn;
+    let shot_dn = electrons.sqrt() * rng.normal() / config.electrons_per_dn;
+    let read_dn = config.read_noise_dn * rng.normal();
+    (f64::from(config.black_level) + signal_dn + shot_dn + read_dn).round().clamp(0.0, f64::from(config.saturation_level)) as u16
 }
 
 #[cfg(test)]

@@ -217,6 +217,24 @@ impl World {
     /// renders, and returns the frame once the readout time is over (rendering included,
     /// as long as it fits).
     pub fn read_out(&self, exposure: Exposure) -> Frame {
+        self.read_out_as(exposure, false)
+    }
+
+    /// [`World::read_out`] as a RAW file holds the frame: a Bayer mosaic through the
+    /// camera's own filters ([`crate::sensor::expose_mosaic`]).
+    pub fn read_out_mosaic(&self, exposure: Exposure) -> Frame {
+        self.read_out_as(exposure, true)
+    }
+
+    /// Captures one mosaic frame at the current shutter setting; with the capture's number
+    /// (from 1), which the faults are keyed on.
+    pub fn capture_mosaic_at_shutter(&self) -> Result<(Frame, u64), CameraError> {
+        let exposure = self.begin_exposure()?;
+        let number = self.lock().captures;
+        Ok((self.read_out_mosaic(exposure), number))
+    }
+
+    fn read_out_as(&self, exposure: Exposure, mosaic: bool) -> Frame {
         if let Some(left) = exposure.ends.checked_duration_since(Instant::now()) {
             std::thread::sleep(left);
         }
@@ -269,6 +287,7 @@ impl World {
             (key(&parts), Arc::new(mixed))
         };
         let v = &self.optics.view;
+        let expose = if mosaic { crate::sensor::expose_mosaic } else { expose };
         let frame = expose(&self.config, &radiance.1, v.width, v.height, exposure.exposure_s, radiance.0);
         if let Some(left) = exposure.ready.checked_duration_since(Instant::now()) {
             std::thread::sleep(left);

@@ -6,7 +6,7 @@
 //! times it). Channels under the noise floor are unlit (background, shadow) and a longer
 //! exposure would not make them anything else, so they do not ask for one.
 
-use crate::capture::hdr::Sensor;
+use crate::capture::hdr::{Levels, Sensor};
 use crate::devices::camera::Frame;
 
 /// A channel is well exposed from this many noise floors up.
@@ -22,17 +22,20 @@ pub fn next_exposure(exposures: usize, taken: &[(usize, Frame)], sensor: &Sensor
     }
     let (lo, shortest) = taken.iter().min_by_key(|(i, _)| *i).map(|(i, f)| (*i, f))?;
     let (hi, longest) = taken.iter().max_by_key(|(i, _)| *i).map(|(i, f)| (*i, f))?;
-    if lo > 0 && shortest.data.iter().any(|&v| f64::from(v) >= sensor.saturation_level) {
+    let white = Levels::of(shortest, sensor).white();
+    if lo > 0 && shortest.data.iter().any(|&v| f64::from(v) >= white) {
         return Some(lo - 1);
     }
     if hi + 1 < exposures {
         let floor = sensor.noise_floor_dn;
+        let levels = Levels::of(longest, sensor);
         let dim = longest
             .data
             .iter()
-            .filter(|&&v| {
-                let s = f64::from(v) - sensor.black_level;
-                s >= floor && s < WELL_EXPOSED * floor && f64::from(v) < sensor.saturation_level
+            .enumerate()
+            .filter(|&(k, &v)| {
+                let s = f64::from(v) - levels.black(k);
+                s >= floor && s < WELL_EXPOSED * floor && f64::from(v) < levels.white()
             })
             .count();
         if dim as f64 > UNDEREXPOSED_FRACTION * longest.data.len() as f64 {
@@ -46,10 +49,16 @@ pub fn next_exposure(exposures: usize, taken: &[(usize, Frame)], sensor: &Sensor
 mod tests {
     use super::*;
 
-    const SENSOR: Sensor = Sensor { black_level: 100.0, saturation_level: 4000.0, noise_floor_dn: 6.0, gain: 1.0 };
+    const SENSOR: Sensor = Sensor {
+        black_level: 100.0,
+        saturation_level: 4000.0,
+        noise_floor_dn: 6.0,
+        gain: 1.0,
+        develop: crate::capture::develop::Develop { demosaic: crate::capture::demosaic::Demosaic::Malvar, color_matrix: None, white_balance: None },
+    };
 
     fn frame(values: Vec<u16>) -> Frame {
-        Frame { width: values.len() / 3, height: 1, exposure_s: 1.0, data: values }
+        Frame::rgb(values.len() / 3, 1, 1.0, values)
     }
 
     #[test]

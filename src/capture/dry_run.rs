@@ -92,7 +92,7 @@ impl Camera for SimulatedCamera {
         tokio::task::spawn_blocking(move || {
             let frame = world.read_out(exposure);
             drop(sensor);
-            let frame = Frame { width: frame.width, height: frame.height, exposure_s: frame.exposure_s, data: frame.data };
+            let frame = Frame::rgb(frame.width, frame.height, frame.exposure_s, frame.data);
             let _ = tx.send(check_exposure(exposure_s, frame.exposure_s).map(|()| frame));
         });
         Ok(Readout::pending(rx))

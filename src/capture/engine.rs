@@ -277,16 +277,16 @@ struct Taken {
 }
 
 impl Taken {
-    /// Every frame, shortest exposure first, once the last is read out and checked to be
-    /// of the dataset's `size`.
-    async fn frames(mut self, size: (usize, usize)) -> Result<Vec<Frame>, CameraError> {
+    /// Every frame with its index in the bracket, shortest exposure first, once the last
+    /// is read out and checked to be of the dataset's `size`.
+    async fn frames(mut self, size: (usize, usize)) -> Result<Vec<(usize, Frame)>, CameraError> {
         if let Some((j, readout)) = self.reading {
             let frame = readout.frame().await?;
             check_size(&frame, size)?;
             self.frames.push((j, frame));
         }
         self.frames.sort_by_key(|(j, _)| *j);
-        Ok(self.frames.into_iter().map(|(_, f)| f).collect())
+        Ok(self.frames)
     }
 }
 
@@ -315,7 +315,8 @@ impl Pending {
             Ok(frames) => frames,
             Err(e) => return Err(NotSent::Retake(self.planned, format!("the frame read out was unusable ({e})"))),
         };
-        let bracket = Bracket { planned: self.planned, frames, started: self.started, retries: self.retries, warnings: self.warnings };
+        let (exposures, frames) = frames.into_iter().unzip();
+        let bracket = Bracket { planned: self.planned, frames, exposures, started: self.started, retries: self.retries, warnings: self.warnings };
         queue.send(bracket).await.map_err(|_| NotSent::Stop("the dataset writer stopped".to_string()))
     }
 }
@@ -323,6 +324,8 @@ impl Pending {
 struct Bracket {
     planned: PlannedSample,
     frames: Vec<Frame>,
+    /// Each frame's index in the bracket.
+    exposures: Vec<usize>,
     started: f64,
     retries: u32,
     warnings: Vec<String>,
@@ -334,6 +337,7 @@ fn spawn_writer(
     mut journal: Journal,
     dir: PathBuf,
     sensor: Sensor,
+    keep_raw: bool,
     depth: usize,
     failed: Arc<Mutex<Option<String>>>,
     written: watch::Sender<usize>,
@@ -348,10 +352,18 @@ fn spawn_writer(
         }
         while let Some(b) = rx.blocking_recv() {
             crate::dataset::fault_injection::writer_sample();
-            let merged = hdr::merge(&b.frames, &sensor, b.planned.irradiance);
             let used: Vec<f64> = b.frames.iter().map(|f| f.exposure_s).collect();
-            let result =
-                dataset::encode_sample(&merged, &b.planned, &used).map_err(|e| format!("cannot encode sample {}: {e}", b.planned.index)).and_then(|bytes| {
+            let result = hdr::merge(&b.frames, &sensor, b.planned.irradiance)
+                .map_err(|e| format!("cannot develop sample {}: {e}", b.planned.index))
+                .and_then(|merged| {
+                    // The RAW files first: a sample on disk always has them beside it.
+                    if keep_raw {
+                        keep_raw_files(&dir, &b).map_err(|e| e.to_string())?;
+                    }
+                    let bytes = dataset::encode_sample(&merged, &b.planned, &used).map_err(|e| format!("cannot encode sample {}: {e}", b.planned.index))?;
+                    Ok((merged, bytes))
+                })
+                .and_then(|(merged, bytes)| {
                     let path = dir.join(&b.planned.file);
                     dataset::write_atomic(&path, &bytes).map_err(|e| e.to_string())?;
                     let mut warnings = b.warnings.clone();
@@ -369,6 +381,7 @@ fn spawn_writer(
                         finished: now_s(),
                         retries: b.retries,
                         warnings,
+                        noise_floor_dn: Some(sensor.noise_floor_dn),
                     };
                     journal.append(&entry).map_err(|e| e.to_string())
                 });
@@ -382,6 +395,20 @@ fn spawn_writer(
         }
     })?;
     Ok((tx, handle))
+}
+
+/// Writes a bracket's RAW files (those its frames came from; none for frames without one)
+/// under `raw/`, each atomically, named by sample and exposure.
+fn keep_raw_files(dir: &Path, b: &Bracket) -> Result<(), dataset::DatasetError> {
+    for (frame, &j) in b.frames.iter().zip(&b.exposures) {
+        let Some(file) = frame.mosaic().and_then(|m| m.file.as_ref()) else { continue };
+        let path = dir.join(dataset::raw_file(b.planned.index, j, &file.extension));
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| dataset::DatasetError::Write { path: parent.to_path_buf(), source: e })?;
+        }
+        dataset::write_atomic(&path, &file.bytes)?;
+    }
+    Ok(())
 }
 
 /// The devices of one session (and of the bracketing study, which drives a dry run's
@@ -676,7 +703,14 @@ async fn session<C: Camera>(
         return Ok(Outcome::Paused(format!("the dark bracket's frames differ in size ({bad}); check the camera's image size setting")));
     }
     let stats = hdr::dark_stats(&dark[longest], black);
-    let range = f64::from(cam.saturation_level) - black;
+    let mut range = f64::from(cam.saturation_level) - black;
+    if let Some(m) = dark[longest].mosaic() {
+        // RAW frames bring their own levels, and must be developable before any light comes on.
+        range = m.white - m.black.iter().sum::<f64>() / 4.0;
+        if let Err(e) = cam.develop.rgb_from_camera(m) {
+            return Ok(Outcome::Paused(e.to_string()));
+        }
+    }
     if stats.mean_dn / range > config.capture.ambient_limit {
         return Ok(Outcome::Paused(format!(
             "too much ambient light: the dark frame at {} s reads {:.2} % of the sensor's range (limit {:.2} %); darken the room, then resume",
@@ -704,10 +738,11 @@ async fn session<C: Camera>(
     let Some(journal) = prepared.journal.take() else {
         return Ok(Outcome::Paused("the dataset's journal is already in use by another session".into()));
     };
-    let (queue, writer) = match spawn_writer(journal, prepared.dir.clone(), sensor, config.capture.queue_depth, failed.clone(), written_tx) {
-        Ok(w) => w,
-        Err(e) => return Ok(Outcome::Paused(format!("cannot start the dataset writer ({e}); free some memory or processes, then resume"))),
-    };
+    let (queue, writer) =
+        match spawn_writer(journal, prepared.dir.clone(), sensor, config.capture.keep_raw, config.capture.queue_depth, failed.clone(), written_tx) {
+            Ok(w) => w,
+            Err(e) => return Ok(Outcome::Paused(format!("cannot start the dataset writer ({e}); free some memory or processes, then resume"))),
+        };
     let writer_failed = || failed.lock().unwrap_or_else(|p| p.into_inner()).clone();
     let disk_advice = |e: String| format!("{e}; free the space or fix the disk, then resume");
     let mut outcome = Outcome::Complete;

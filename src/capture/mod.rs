@@ -3,6 +3,8 @@
 //! the session writes is the `dataset` module's.
 
 pub mod bracketing;
+pub mod demosaic;
+pub mod develop;
 #[cfg(feature = "simulated-rig")]
 pub mod dry_run;
 pub mod engine;

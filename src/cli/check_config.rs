@@ -84,12 +84,43 @@ pub fn summary(config: &RigConfig) -> String {
         }
         CameraBackend::Gphoto2 => {
             let _ = writeln!(out, "  camera:         gphoto2 (`{}`)", cam.command);
+            let _ = writeln!(out, "  frames:         {}", frames(config));
         }
     }
     if let Some(p) = &config.processing {
         let _ = writeln!(out, "  processing:     {} reconstruction, {} basis, {}; {}", p.method, p.basis, p.selection, p.runner);
     }
     out
+}
+
+/// What a gphoto2 camera's downloads are and how they become samples.
+fn frames(config: &RigConfig) -> String {
+    use reflectrig::rig::ImageFormat;
+    let cam = &config.camera;
+    match cam.format {
+        ImageFormat::Tiff | ImageFormat::Png => format!(
+            "16-bit linear {} (demosaiced by the camera; black level {}, clipping at {} from the config)",
+            cam.format.name().to_uppercase(),
+            cam.black_level,
+            cam.saturation_level
+        ),
+        ImageFormat::Raw => {
+            let d = &cam.develop;
+            let matrix = match d.color_matrix {
+                Some(m) => format!("the config's colour matrix {m:?}"),
+                None => "each file's own colour matrix".into(),
+            };
+            let balance = match d.white_balance {
+                Some(w) => format!("white balance {w:?} fixed by the config"),
+                None => "white balance fixed to make the matrix's white equal (never the camera's per-shot auto)".into(),
+            };
+            let kept = if config.capture.keep_raw { "; RAW files kept under raw/ for `reflectrig remerge`" } else { "" };
+            format!(
+                "RAW (CR2, CR3, NEF, ARW, RAF, ORF, RW2, DNG; set the camera to RAW only), merged per photosite against each file's own black and white levels, {} demosaic, {matrix}, {balance}; EXIF exposure within 1/6 stop of the request, ISO and aperture held to the first frame's{kept}",
+                d.demosaic.name()
+            )
+        }
+    }
 }
 
 #[cfg(feature = "simulated-rig")]

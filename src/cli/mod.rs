@@ -168,6 +168,12 @@ pub enum Command {
     Inspect(InspectArgs),
     /// Export a dataset to .ptm for RTIViewer (.rti and relight's info.json: not yet).
     Export(ExportArgs),
+    /// Rebuild every sample from the RAW files a capture kept (`[capture] keep_raw`), check
+    /// each against the journal, and write back any that are missing or damaged.
+    Remerge {
+        /// The dataset.
+        dataset: PathBuf,
+    },
     /// Run a study and print (or write) what it measured.
     Study {
         #[command(subcommand)]

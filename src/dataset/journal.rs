@@ -26,6 +26,10 @@ pub struct Entry {
     pub retries: u32,
     #[serde(default)]
     pub warnings: Vec<String>,
+    /// The HDR merge's noise floor (from the session's dark frame), in DN: with the kept
+    /// RAW files, what `remerge` needs to rebuild the sample exactly.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise_floor_dn: Option<f64>,
 }
 
 /// The journal of a dataset, open for appending by its one writer (which holds the lock).
@@ -105,6 +109,7 @@ mod tests {
 
     fn entry(index: usize) -> Entry {
         Entry {
+            noise_floor_dn: None,
             index,
             file: format!("samples/{index:04}.exr"),
             size: 10,

@@ -28,6 +28,8 @@ pub mod synthetic;
 pub const MANIFEST: &str = "manifest.toml";
 pub const JOURNAL: &str = "journal.jsonl";
 pub const SAMPLES: &str = "samples";
+/// The kept RAW files (`[capture] keep_raw`): `raw/NNNN-E.<suffix>`, sample and exposure.
+pub const RAW: &str = "raw";
 pub const CLASSES: &str = "classes.png";
 const FORMAT: &str = "reflectrig-dataset";
 const VERSION: u32 = 1;
@@ -184,6 +186,14 @@ pub fn fingerprint(config: &RigConfig) -> BTreeMap<String, String> {
     f.insert("camera.saturation_level".into(), cam.saturation_level.to_string());
     f.insert("camera.gain".into(), format!("{}", cam.gain));
     f.insert("capture.bracketing".into(), format!("{:?}", config.capture.bracketing));
+    if cam.backend == crate::rig::CameraBackend::Gphoto2 && cam.format == crate::rig::ImageFormat::Raw {
+        // Only RAW captures have these, so datasets from before them still resume.
+        let d = &cam.develop;
+        f.insert("camera.format".into(), cam.format.name().into());
+        f.insert("camera.demosaic".into(), d.demosaic.name().into());
+        f.insert("camera.color_matrix".into(), format!("{:?}", d.color_matrix));
+        f.insert("camera.white_balance".into(), format!("{:?}", d.white_balance));
+    }
     #[cfg(feature = "simulated-rig")]
     if let Some(sim) = &config.simulator {
         // Everything of the world but how fast it runs and what goes wrong on the way.
@@ -193,6 +203,12 @@ pub fn fingerprint(config: &RigConfig) -> BTreeMap<String, String> {
         f.insert("simulator".into(), format!("{world:?}"));
     }
     f
+}
+
+/// File name of exposure `exposure` (its index in the bracket) of sample `index`, kept
+/// as the camera wrote it, with its suffix.
+pub fn raw_file(index: usize, exposure: usize, extension: &str) -> String {
+    format!("{RAW}/{index:04}-{exposure}.{extension}")
 }
 
 /// File name of sample `index`.
@@ -489,7 +505,7 @@ pub fn check_new_folder(dir: &Path) -> Result<(), DatasetError> {
 
 /// Removes temporary files a crash left behind.
 pub fn remove_leftovers(dir: &Path) {
-    for sub in [dir.to_path_buf(), dir.join(SAMPLES)] {
+    for sub in [dir.to_path_buf(), dir.join(SAMPLES), dir.join(RAW)] {
         if let Ok(entries) = std::fs::read_dir(&sub) {
             for e in entries.flatten() {
                 let name = e.file_name().to_string_lossy().to_string();

@@ -1,7 +1,9 @@
 //! The `gphoto2` camera backend: a real camera through the gphoto2 command line. Every
 //! frame sets the shutter, reads back the shutter speed the camera really took (cameras
 //! silently keep another one when a mode dial or a lens refuses the request), captures
-//! and downloads a 16-bit PNG or TIFF.
+//! and downloads the frame: the camera's RAW file (decoded by `raw`, its EXIF exposure
+//! time checked against the request, its ISO and aperture against the session's first
+//! frame), or a 16-bit PNG or TIFF.
 //!
 //! One `gphoto2 --shell` session stays open for the whole capture, because opening the
 //! camera's USB session costs about a second per run of the program. A gphoto2 without
@@ -15,7 +17,8 @@ use std::time::Duration;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::process::{Child, ChildStdin, ChildStdout};
 
-use super::camera::{check_exposure, Camera, CameraError, Frame, Readout};
+use super::camera::{check_exif_exposure, check_exposure, Camera, CameraError, Frame, Readout};
+use crate::rig::ImageFormat;
 
 /// gphoto2's way of writing a shutter speed: `1/250` below a second, else seconds.
 pub fn shutter_text(seconds: f64) -> String {
@@ -56,16 +59,64 @@ fn gphoto2_error(program: &str, text: &str) -> CameraError {
     }
 }
 
-/// Reads a downloaded frame and removes the file.
-async fn read_frame(file: &Path, exposure_s: f64) -> Result<Frame, CameraError> {
-    let path = file.to_path_buf();
-    let image = tokio::task::spawn_blocking(move || image::open(&path))
-        .await
-        .map_err(|e| CameraError::Failed(e.to_string()))?
-        .map_err(|e| CameraError::Failed(format!("cannot read {}: {e}", file.display())))?;
-    let _ = std::fs::remove_file(file);
-    let rgb = image.to_rgb16();
-    Ok(Frame { width: rgb.width() as usize, height: rgb.height() as usize, exposure_s, data: rgb.into_raw() })
+/// The suffix gphoto2 is told to give a download: `%C` is its placeholder for the
+/// camera's own (`cr3`, `nef`, …), which a RAW file keeps.
+fn suffix(format: ImageFormat) -> &'static str {
+    match format {
+        ImageFormat::Raw => "%C",
+        ImageFormat::Tiff => "tif",
+        ImageFormat::Png => "png",
+    }
+}
+
+/// The files a download to `pattern` (a name ending in `.%C` or a fixed suffix) may
+/// have become.
+fn downloads(pattern: &Path) -> Vec<PathBuf> {
+    let Some(name) = pattern.file_name().and_then(|n| n.to_str()) else { return Vec::new() };
+    let Some(stem) = name.strip_suffix("%C") else { return vec![pattern.to_path_buf()] };
+    let dir = pattern.parent().unwrap_or(Path::new("."));
+    let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
+    entries
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with(stem) && n.len() > stem.len()))
+        .collect()
+}
+
+/// Removes what an earlier download to `pattern` left.
+fn clear_downloads(pattern: &Path) {
+    for file in downloads(pattern) {
+        let _ = std::fs::remove_file(file);
+    }
+}
+
+/// Reads a downloaded frame (taken at `used` s, for `requested` s) and removes the file.
+async fn read_frame(pattern: &Path, format: ImageFormat, keep: bool, requested: f64, used: f64) -> Result<Frame, CameraError> {
+    let mut files = downloads(pattern);
+    files.sort();
+    let Some(file) = files.into_iter().find(|f| f.is_file()) else {
+        return Err(CameraError::Failed(format!("the camera downloaded no file to {}", pattern.display())));
+    };
+    let path = file.clone();
+    let frame = tokio::task::spawn_blocking(move || -> Result<Frame, CameraError> {
+        if format == ImageFormat::Raw {
+            let bytes = std::fs::read(&path).map_err(|e| CameraError::Failed(format!("cannot read {}: {e}", path.display())))?;
+            let mut frame = super::raw::decode(std::sync::Arc::new(bytes), &path)?;
+            check_exif_exposure(requested, frame.exposure_s)?;
+            if let (false, super::camera::Layout::Mosaic(m)) = (keep, &mut frame.layout) {
+                m.file = None;
+            }
+            Ok(frame)
+        } else {
+            let image = image::open(&path).map_err(|e| CameraError::Failed(format!("cannot read {}: {e}", path.display())))?;
+            let rgb = image.to_rgb16();
+            Ok(Frame::rgb(rgb.width() as usize, rgb.height() as usize, used, rgb.into_raw()))
+        }
+    })
+    .await
+    .map_err(|e| CameraError::Failed(e.to_string()));
+    let _ = std::fs::remove_file(&file);
+    frame?
 }
 
 /// An open `gphoto2 --shell`: commands in, replies up to the next prompt out.
@@ -148,6 +199,11 @@ enum Mode {
 pub struct Gphoto2Camera {
     program: String,
     args: Vec<String>,
+    format: ImageFormat,
+    /// Whether frames carry their RAW file's bytes on to the dataset (`keep_raw`).
+    keep_raw: bool,
+    /// The session's first RAW frame's ISO and aperture, which every later one must keep.
+    first_settings: Option<(Option<u32>, Option<f64>)>,
     dir: PathBuf,
     timeout: Duration,
     frames: u64,
@@ -160,15 +216,48 @@ pub struct Gphoto2Camera {
 impl Gphoto2Camera {
     /// `command` is the program and any fixed arguments, split on whitespace
     /// (`gphoto2 --port usb:001,004`). Frames are downloaded into `dir`.
-    pub fn new(command: &str, dir: PathBuf, timeout: Duration) -> Gphoto2Camera {
+    pub fn new(command: &str, format: ImageFormat, dir: PathBuf, timeout: Duration) -> Gphoto2Camera {
         let mut words = command.split_whitespace().map(str::to_string);
         let program = words.next().unwrap_or_else(|| "gphoto2".into());
-        Gphoto2Camera { program, args: words.collect(), dir, timeout, frames: 0, mode: Mode::Shell(None), shell_opened: false }
+        Gphoto2Camera {
+            program,
+            args: words.collect(),
+            format,
+            keep_raw: false,
+            first_settings: None,
+            dir,
+            timeout,
+            frames: 0,
+            mode: Mode::Shell(None),
+            shell_opened: false,
+        }
+    }
+
+    /// Hands each RAW frame's file on with it, for the dataset's `raw/`.
+    pub fn keep_raw(mut self, keep: bool) -> Gphoto2Camera {
+        self.keep_raw = keep;
+        self
     }
 
     /// Where the shell downloads its frames (one name for the session, overwritten).
     fn shell_file(&self) -> PathBuf {
-        self.dir.join(format!("reflectrig-gphoto2-{}.png", std::process::id()))
+        self.dir.join(format!("reflectrig-gphoto2-{}.{}", std::process::id(), suffix(self.format)))
+    }
+
+    /// Refuses a RAW frame whose ISO or aperture is not the session's first frame's.
+    fn check_settings(&mut self, frame: &Frame) -> Result<(), CameraError> {
+        let Some(m) = frame.mosaic() else { return Ok(()) };
+        let now = (m.iso, m.f_number);
+        let first = *self.first_settings.get_or_insert(now);
+        let text = |v: Option<String>| v.unwrap_or_else(|| "unknown".into());
+        if first.0 != now.0 {
+            return Err(CameraError::SettingChanged { setting: "ISO", first: text(first.0.map(|v| v.to_string())), now: text(now.0.map(|v| v.to_string())) });
+        }
+        if first.1.map(f64::to_bits) != now.1.map(f64::to_bits) {
+            let f = |v: Option<f64>| text(v.map(|v| format!("f/{v}")));
+            return Err(CameraError::SettingChanged { setting: "aperture", first: f(first.1), now: f(now.1) });
+        }
+        Ok(())
     }
 
     async fn through_shell(&mut self, exposure_s: f64) -> Result<Option<Frame>, CameraError> {
@@ -191,7 +280,7 @@ impl Gphoto2Camera {
         }
         let Some(shell) = slot.as_mut() else { return Ok(None) };
         let program = self.program.clone();
-        let _ = std::fs::remove_file(&file);
+        clear_downloads(&file);
         let result = async {
             shell.run(&program, &format!("set-config shutterspeed={}", shutter_text(exposure_s)), self.timeout).await?;
             let used = current_shutter(&program, &shell.run(&program, "get-config shutterspeed", self.timeout).await?)?;
@@ -210,13 +299,13 @@ impl Gphoto2Camera {
             }
         };
         check_exposure(exposure_s, used)?;
-        read_frame(&file, used).await.map(Some)
+        read_frame(&file, self.format, self.keep_raw, exposure_s, used).await.map(Some)
     }
 
     async fn per_frame(&mut self, exposure_s: f64) -> Result<Frame, CameraError> {
         self.frames += 1;
-        let file = self.dir.join(format!("gphoto2-frame-{}-{}.png", std::process::id(), self.frames % 2));
-        let _ = std::fs::remove_file(&file);
+        let file = self.dir.join(format!("gphoto2-frame-{}-{}.{}", std::process::id(), self.frames % 2, suffix(self.format)));
+        clear_downloads(&file);
         let run = tokio::process::Command::new(&self.program)
             .args(&self.args)
             .arg("--set-config-value")
@@ -235,17 +324,19 @@ impl Gphoto2Camera {
         }
         let used = current_shutter(&self.program, &String::from_utf8_lossy(&out.stdout))?;
         check_exposure(exposure_s, used)?;
-        read_frame(&file, used).await
+        read_frame(&file, self.format, self.keep_raw, exposure_s, used).await
     }
 }
 
 impl Camera for Gphoto2Camera {
     /// gphoto2 returns when the frame is downloaded; when its exposure ended is unknown.
     async fn expose(&mut self, exposure_s: f64) -> Result<Readout, CameraError> {
-        if let Some(frame) = self.through_shell(exposure_s).await? {
-            return Ok(Readout::done(frame));
-        }
-        Ok(Readout::done(self.per_frame(exposure_s).await?))
+        let frame = match self.through_shell(exposure_s).await? {
+            Some(frame) => frame,
+            None => self.per_frame(exposure_s).await?,
+        };
+        self.check_settings(&frame)?;
+        Ok(Readout::done(frame))
     }
 }
 

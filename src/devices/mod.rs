@@ -8,6 +8,7 @@ pub mod camera;
 pub mod error;
 pub mod gphoto2;
 pub mod grbl;
+pub mod raw;
 pub mod serial;
 
 pub use error::{Device, DeviceError};

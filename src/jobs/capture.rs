@@ -131,7 +131,8 @@ async fn on_the_rig(
 ) -> Result<Outcome, JobError> {
     // A simulated camera was refused above, so the camera is gphoto2.
     let paths = PortPaths { turntable: config.turntable.port.clone(), brace: config.brace.port.clone() };
-    let camera = Gphoto2Camera::new(&config.camera.command, std::env::temp_dir(), config.camera.capture_timeout);
+    let camera =
+        Gphoto2Camera::new(&config.camera.command, config.camera.format, std::env::temp_dir(), config.camera.capture_timeout).keep_raw(config.capture.keep_raw);
     Ok(engine::run_guarded(config.clone(), prepared, camera, paths, control_rx, progress_tx).await?)
 }
 

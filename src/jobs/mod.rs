@@ -8,6 +8,7 @@
 //! - `relight`: a field under new lighting, frame by frame.
 //! - `eval`: E_avg per method and pixel class; `inspect`: pictures of single pixels.
 //! - `export`: a dataset to another tool's format.
+//! - `remerge`: a dataset's samples rebuilt from its kept RAW files.
 //! - `study`: the bracketing and compression studies.
 
 use std::path::{Path, PathBuf};
@@ -17,6 +18,7 @@ pub mod eval;
 pub mod export;
 pub mod process;
 pub mod relight;
+pub mod remerge;
 pub mod slurm;
 pub mod study;
 

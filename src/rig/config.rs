@@ -144,6 +144,10 @@ mod raw {
         pub command: String,
         #[serde(default = "capture_timeout")]
         pub capture_timeout_s: f64,
+        pub format: Option<String>,
+        pub demosaic: Option<String>,
+        pub color_matrix: Option<Vec<f64>>,
+        pub white_balance: Option<Vec<f64>>,
     }
 
     #[derive(Debug, Deserialize)]
@@ -265,6 +269,31 @@ pub struct Camera {
     pub blocked_radius_deg: f64,
     pub command: String,
     pub capture_timeout: Duration,
+    /// What a gphoto2 camera downloads.
+    pub format: ImageFormat,
+    /// How RAW frames become RGB samples.
+    pub develop: crate::capture::develop::Develop,
+}
+
+/// The files a gphoto2 camera downloads: `[camera] format`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ImageFormat {
+    /// The camera's RAW files (CR2, CR3, NEF, ARW, DNG, …), merged before demosaicing.
+    Raw,
+    /// 16-bit linear TIFF, demosaiced by the camera.
+    Tiff,
+    /// 16-bit linear PNG, demosaiced by the camera.
+    Png,
+}
+
+impl ImageFormat {
+    pub fn name(self) -> &'static str {
+        match self {
+            ImageFormat::Raw => "raw",
+            ImageFormat::Tiff => "tiff",
+            ImageFormat::Png => "png",
+        }
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -448,6 +477,13 @@ fn validate(path: &Path, raw: raw::File) -> Result<RigConfig, Invalid> {
     let brace = validate_brace(raw.brace, &rig)?;
     let camera = validate_camera(raw.camera)?;
     let capture = validate_capture(raw.capture)?;
+    if capture.keep_raw && !(camera.backend == CameraBackend::Gphoto2 && camera.format == ImageFormat::Raw) {
+        return Err(Invalid::new(
+            "capture.keep_raw",
+            true,
+            "false: only a gphoto2 camera with format = \"raw\" has RAW files to keep (the samples are what the simulated camera and PNG or TIFF downloads give)",
+        ));
+    }
     let processing = raw.processing.map(validate_processing).transpose()?;
     let config = RigConfig {
         source: path.to_path_buf(),
@@ -591,6 +627,57 @@ fn validate_camera(raw: raw::Camera) -> Result<Camera, Invalid> {
     if raw.command.trim().is_empty() {
         return Err(Invalid::new("camera.command", "an empty string", "the gphoto2 program to run"));
     }
+    let format = match raw.format.as_deref() {
+        None | Some("raw") => ImageFormat::Raw,
+        Some("tiff") => ImageFormat::Tiff,
+        Some("png") => ImageFormat::Png,
+        Some(other) => return Err(Invalid::new("camera.format", format!("{other:?}"), "\"raw\", \"tiff\" or \"png\"")),
+    };
+    if raw.backend == CameraBackend::Simulated && raw.format.is_some() {
+        return Err(Invalid::new(
+            "camera.format",
+            format!("{:?}", format.name()),
+            "no format with the simulated camera, whose frames come in-process (serve the world and use backend = \"gphoto2\" for its RAW files)",
+        ));
+    }
+    use crate::capture::demosaic::Demosaic;
+    let demosaic = match raw.demosaic.as_deref() {
+        None => Demosaic::Malvar,
+        Some(name) => Demosaic::from_name(name).ok_or_else(|| {
+            let names: Vec<String> = Demosaic::ALL.iter().map(|d| format!("{:?}", d.name())).collect();
+            Invalid::new("camera.demosaic", format!("{name:?}"), format!("one of {}", names.join(", ")))
+        })?,
+    };
+    let color_matrix = match &raw.color_matrix {
+        None => None,
+        Some(m) => {
+            let values: [f64; 9] = m.as_slice().try_into().ok().filter(|v: &[f64; 9]| v.iter().all(|x| x.is_finite())).ok_or_else(|| {
+                Invalid::new("camera.color_matrix", format!("{m:?}"), "9 finite numbers: the XYZ-to-camera matrix, row by row, as a DNG's ColorMatrix")
+            })?;
+            let probe = crate::devices::camera::Mosaic {
+                cfa: [0, 1, 1, 2],
+                black: [0.0; 4],
+                white: 1.0,
+                camera_from_xyz: Some(values),
+                iso: None,
+                f_number: None,
+                file: None,
+            };
+            crate::capture::develop::Develop { demosaic, color_matrix: Some(values), white_balance: None }
+                .rgb_from_camera(&probe)
+                .map_err(|e| Invalid::new("camera.color_matrix", format!("{m:?}"), format!("an invertible matrix that sees white ({e})")))?;
+            Some(values)
+        }
+    };
+    let white_balance = match &raw.white_balance {
+        None => None,
+        Some(w) => Some(
+            <[f64; 3]>::try_from(w.as_slice())
+                .ok()
+                .filter(|v| v.iter().all(|x| x.is_finite() && *x > 0.0 && *x <= 100.0))
+                .ok_or_else(|| Invalid::new("camera.white_balance", format!("{w:?}"), "3 multipliers of the camera's red, green and blue, each in (0, 100]"))?,
+        ),
+    };
     Ok(Camera {
         backend: raw.backend,
         exposures: raw.exposures_s.iter().map(|&t| Duration::from_secs_f64(t)).collect(),
@@ -602,6 +689,8 @@ fn validate_camera(raw: raw::Camera) -> Result<Camera, Invalid> {
         blocked_radius_deg: raw.blocked_radius_deg,
         command: raw.command,
         capture_timeout: seconds("camera.capture_timeout_s", raw.capture_timeout_s, "a timeout in seconds")?,
+        format,
+        develop: crate::capture::develop::Develop { demosaic, color_matrix, white_balance },
     })
 }
 

@@ -6,6 +6,6 @@ pub mod config_error;
 pub mod geometry;
 pub mod timing;
 
-pub use config::RigConfig;
+pub use config::{CameraBackend, ImageFormat, RigConfig};
 pub use config_error::ConfigError;
 pub use geometry::DirectionSet;

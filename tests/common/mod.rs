@@ -70,3 +70,48 @@ pub fn capture_sim_small(dir: &Path) -> PathBuf {
     assert!(out.status.success(), "{}", said(&out));
     data
 }
+
+/// A world served by `reflectrig-sim serve` on ptys and a camera socket, stopped when
+/// dropped.
+pub struct ServedWorld {
+    child: std::process::Child,
+    pub dir: PathBuf,
+    pub socket: String,
+}
+
+impl ServedWorld {
+    /// Serves the world of `config` (a rig config's text) from files under `dir`.
+    pub fn start(dir: &Path, config: &str) -> ServedWorld {
+        use std::io::BufRead;
+        let world_config = dir.join("world.toml");
+        std::fs::write(&world_config, config).unwrap();
+        let served = dir.join("served");
+        let mut child = Command::new(sim_bin())
+            .args(["serve", "--config", world_config.to_str().unwrap(), "--dir", served.to_str().unwrap()])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+        let announced: Vec<String> = (0..3).map(|_| lines.next().unwrap().unwrap()).collect();
+        let socket = announced[2].strip_prefix("camera: ").unwrap().to_string();
+        ServedWorld { child, dir: served, socket }
+    }
+
+    /// `config` turned into the controller's config for this world: the gphoto2 backend
+    /// through `reflectrig-sim gphoto2`, the served ports, and `camera` added to `[camera]`.
+    pub fn rig_config(&self, config: &str, camera: &str) -> String {
+        let command = format!("backend = \"gphoto2\"\ncommand = \"{} gphoto2 --socket {}\"\n{camera}", sim_bin().display(), self.socket);
+        config
+            .replace("backend = \"simulated\"", command.trim_end())
+            .replacen("port = \"simulated\"", &format!("port = \"{}\"", self.dir.join("turntable").display()), 1)
+            .replacen("port = \"simulated\"", &format!("port = \"{}\"", self.dir.join("brace").display()), 1)
+    }
+}
+
+impl Drop for ServedWorld {
+    fn drop(&mut self) {
+        let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(self.child.id() as i32), nix::sys::signal::Signal::SIGTERM);
+        let _ = self.child.wait();
+    }
+}
