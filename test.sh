@@ -9,7 +9,7 @@ set -euo pipefail
 cd "$(dirname "$0")"
 
 if ! command -v cargo >/dev/null 2>&1; then
-  echo "cargo is missing: install Rust (rustup, 1.85 or newer) first" >&2
+  echo "cargo is missing: install Rust (rustup, 1.89 or newer) first" >&2
   exit 1
 fi
 

@@ -129,7 +129,7 @@ fn speed() {
     let scene = |x: usize, y: usize| -> f64 {
         let (u, v) = (x as f64 / w as f64, y as f64 / h as f64);
         let shade = 0.5 + 0.5 * (6.0 * u).sin() * (4.0 * v).cos();
-        if (x / 500 + y / 500) % 3 == 0 {
+        if (x / 500 + y / 500).is_multiple_of(3) {
             0.02 * shade
         } else {
             shade

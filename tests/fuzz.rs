@@ -1,7 +1,7 @@
 //! Fuzzing of every parser and protocol, structured with proptest (stable Rust has no
 //! cargo-fuzz here): rig configs, `.lp` files, manifests, journals, sample EXRs, field
 //! files, light specs, environment maps, the daemon's requests, GRBL and brace replies,
-//! gphoto2's shutter text. Each harness mutates valid input (values swapped for extremes,
+//! gphoto2's shutter text, RAW (DNG) camera files. Each harness mutates valid input (values swapped for extremes,
 //! bytes flipped, files cut short, and, for field files, checksums made to match) and
 //! asserts: no panic, no allocation beyond a stated bound on its own thread, and either a
 //! typed error or a valid result.
@@ -247,6 +247,36 @@ fn exr_input_size(bytes: &[u8]) -> usize {
     std::fs::write(&path, bytes).unwrap();
     let declared = reflectrig_core::image_io::exr_size(&path).map_or(0, |(w, h)| w.saturating_mul(h));
     bytes.len() + declared.min(reflectrig_core::lighting::EnvMap::MAX_PIXELS) / 2
+}
+
+/// A DNG of the simulated camera: 16 × 12 photosites.
+fn dng() -> Vec<u8> {
+    let frame = reflectrig_sim::sensor::Frame { width: 16, height: 12, exposure_s: 0.01, data: (0..192).map(|p| 1000 + 7 * p).collect() };
+    let meta = reflectrig_sim::dng::RawMeta { black_level: 1024, white_level: 65000, exposure_s: 0.01, iso: 100, f_number: 8.0 };
+    reflectrig_sim::dng::encode(&frame, &meta).unwrap()
+}
+
+fn raw_file(cases: u32) {
+    // rawler's camera table is read once per process, on first use: not per input.
+    rawler::force_initialization();
+    fuzz(cases, mutated_bytes(dng()), Vec::len, |bytes| {
+        if let Ok(frame) = reflectrig::devices::raw::decode(std::sync::Arc::new(bytes.clone()), Path::new("fuzz.dng")) {
+            assert_eq!(frame.data.len(), frame.width * frame.height);
+            let m = frame.mosaic().unwrap();
+            assert!(m.black.iter().all(|b| *b < m.white) && frame.exposure_s > 0.0);
+        }
+    });
+}
+
+#[test]
+fn fuzz_raw_file() {
+    raw_file(256);
+}
+
+#[test]
+#[ignore = "10,000 cases: run with --ignored"]
+fn fuzz_raw_file_long() {
+    raw_file(10_000);
 }
 
 fn sample_file(cases: u32) {

@@ -176,7 +176,9 @@ pub fn check_size(frame: &Frame, (width, height): (usize, usize)) -> Result<(), 
 
 /// Checks a RAW file's EXIF exposure time against the requested one.
 pub(crate) fn check_exif_exposure(requested: f64, exif: f64) -> Result<(), CameraError> {
-    if !((exif / requested).log2().abs() <= EXIF_TOLERANCE_EV) {
+    let stops = (exif / requested).log2().abs();
+    // NaN (a zero or missing time) is off too.
+    if stops.is_nan() || stops > EXIF_TOLERANCE_EV {
         return Err(CameraError::WrongExposure { requested, got: exif });
     }
     Ok(())

@@ -58,41 +58,51 @@ fn check_tiff_counts(bytes: &[u8]) -> Result<(), String> {
     let u32_at = |at: usize| {
         bytes.get(at..at + 4).map(|b| if little { u32::from_le_bytes([b[0], b[1], b[2], b[3]]) } else { u32::from_be_bytes([b[0], b[1], b[2], b[3]]) })
     };
+    // The first directory's offset; a chain's next pointer of 0 ends it, but rawler reads
+    // a sub-directory wherever its offset points, 0 included.
     let mut queue = vec![u32_at(4).ok_or("no first directory")? as usize];
     let mut seen = std::collections::BTreeSet::new();
     while let Some(at) = queue.pop() {
-        if at == 0 || !seen.insert(at) || seen.len() > 256 {
+        if !seen.insert(at) || seen.len() > 256 {
             continue;
         }
-        let Some(n) = u16_at(at) else { return Err(format!("a directory at byte {at}, past the end")) };
-        for e in 0..usize::from(n) {
+        // As rawler does: a directory or entry past the end stops that directory.
+        let Some(n) = u16_at(at) else { continue };
+        let mut next = None;
+        for e in 0..usize::from(n).min(4096) {
             let entry = at + 2 + 12 * e;
             let (Some(tag), Some(kind), Some(count), Some(value)) = (u16_at(entry), u16_at(entry + 2), u32_at(entry + 4), u32_at(entry + 8)) else {
-                return Err(format!("the directory at byte {at} runs past the end"));
+                break;
             };
+            if e + 1 == usize::from(n) {
+                next = u32_at(entry + 12);
+            }
+            // rawler reads types it does not know as bytes.
             let size = match kind {
-                1 | 2 | 6 | 7 => 1,
                 3 | 8 => 2,
-                4 | 9 | 11 | 13 => 4,
-                5 | 10 | 12 | 16..=18 => 8,
-                _ => continue,
+                4 | 9 | 11 => 4,
+                5 | 10 | 12 => 8,
+                _ => 1,
             };
             let total = u64::from(count) * size;
             if total > bytes.len() as u64 {
                 return Err(format!("tag {tag:#06x} declares {count} values, more than the file's {} bytes hold", bytes.len()));
             }
-            // Sub-directories: SubIFDs, the EXIF and GPS directories.
-            if matches!(tag, 0x014a | 0x8769 | 0x8825) && matches!(kind, 4 | 13) {
-                if count == 1 {
-                    queue.push(value as usize);
-                } else {
-                    for k in 0..count.min(64) as usize {
-                        queue.extend(u32_at(value as usize + 4 * k).map(|v| v as usize));
-                    }
+            // Sub-directories (SubIFDs, EXIF, GPS, ICC), where rawler looks for them: at
+            // a LONG's offsets; for other types at the value field itself when inline,
+            // and at the first byte's value for types it does not know.
+            if matches!(tag, 0x014a | 0x8769 | 0x8825 | 0x8773) {
+                let inline = total <= 4;
+                match kind {
+                    4 if count == 1 => queue.push(value as usize),
+                    4 => queue.extend((0..count.min(64) as usize).filter_map(|k| u32_at(value as usize + 4 * k)).map(|v| v as usize)),
+                    7 => queue.push(if inline { entry + 8 } else { value as usize }),
+                    0 | 13.. => queue.extend(bytes.get(if inline { entry + 8 } else { value as usize }).map(|&b| usize::from(b))),
+                    _ => {}
                 }
             }
         }
-        queue.extend(u32_at(at + 2 + 12 * usize::from(n)).map(|v| v as usize));
+        queue.extend(next.filter(|&v| v != 0).map(|v| v as usize));
     }
     Ok(())
 }

@@ -43,7 +43,7 @@ pub fn fitted(bands: usize) -> Vec<(usize, i64)> {
     let mut out = Vec::new();
     for l in 0..bands {
         for m in -(l as i64)..=(l as i64) {
-            if (l + m.unsigned_abs() as usize) % 2 == 0 {
+            if (l + m.unsigned_abs() as usize).is_multiple_of(2) {
                 out.push((l, m));
             }
         }

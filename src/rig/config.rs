@@ -507,7 +507,7 @@ fn validate_rig(raw: raw::Rig) -> Result<Rig, Invalid> {
     if !(1..=720).contains(&raw.turntable_steps) {
         return Err(Invalid::new("rig.turntable_steps", raw.turntable_steps, "from 1 to 720 steps"));
     }
-    if raw.lights < 2 || raw.lights % 2 != 0 || raw.lights > 512 {
+    if raw.lights < 2 || !raw.lights.is_multiple_of(2) || raw.lights > 512 {
         return Err(Invalid::new("rig.lights", raw.lights, "an even number of lights from 2 to 512 (the brace is a semicircle, half on each side)"));
     }
     if raw.sweep_deg != 180.0 {

@@ -124,7 +124,7 @@ impl DirectionSet {
     /// The regular subset: every other azimuth and every other elevation, in sample order
     /// (320 of the standard rig's 1280).
     pub fn regular_subset(&self) -> Vec<usize> {
-        (0..self.len()).filter(|&n| self.azimuth_index(n) % 2 == 0 && self.elevation_index(n) % 2 == 0).collect()
+        (0..self.len()).filter(|&n| self.azimuth_index(n).is_multiple_of(2) && self.elevation_index(n).is_multiple_of(2)).collect()
     }
 
     /// Whether every direction sits exactly on the nominal grid (no light calibrated),

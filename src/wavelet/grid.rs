@@ -67,7 +67,7 @@ fn pass<const L: usize>(
 ) {
     buf.resize(len, [0.0; L]);
     let half = len / 2;
-    let band = |i: usize| if i % 2 == 0 { i / 2 } else { half + i / 2 };
+    let band = |i: usize| if i.is_multiple_of(2) { i / 2 } else { half + i / 2 };
     let at = |i: usize| index(i) * stride + first;
     let widen = |src: &[f32]| -> [f64; L] {
         let src: &[f32; L] = src[..L].try_into().expect("L lanes");

@@ -223,7 +223,7 @@ pub fn inverse_transposed_bands<const L: usize>(kernel: Kernel, boundary: Bounda
 }
 
 fn split(x: &[f64]) -> (Vec<[f64; 1]>, Vec<[f64; 1]>) {
-    assert!(x.len() % 2 == 0 && !x.is_empty(), "lifting needs an even, non-empty length");
+    assert!(x.len().is_multiple_of(2) && !x.is_empty(), "lifting needs an even, non-empty length");
     (x.iter().step_by(2).map(|&v| [v]).collect(), x.iter().skip(1).step_by(2).map(|&v| [v]).collect())
 }
 
