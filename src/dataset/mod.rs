@@ -407,6 +407,11 @@ pub const SAMPLE_ATTRIBUTE: &str = "reflectrig/sample";
 /// The bytes of a sample EXR: f32 R, G, B and a u32 `clipped` mask channel; the header
 /// carries the sample's index, direction and exposures, and nothing that depends on time.
 pub fn encode_sample(merged: &Merged, planned: &PlannedSample, exposures_s: &[f64]) -> Result<Vec<u8>, String> {
+    encode_sample_on(merged, planned, exposures_s, merged.width * merged.height >= PARALLEL_ENCODE_PIXELS)
+}
+
+/// [`encode_sample`], its blocks compressed on every core or on this thread alone.
+fn encode_sample_on(merged: &Merged, planned: &PlannedSample, exposures_s: &[f64], parallel: bool) -> Result<Vec<u8>, String> {
     use exr::meta::attribute::{AttributeValue, Text};
     use exr::prelude::*;
     let (w, h) = (merged.width, merged.height);
@@ -433,9 +438,18 @@ pub fn encode_sample(merged: &Merged, planned: &PlannedSample, exposures_s: &[f6
     let layer = Layer::new((w, h), attributes, Encoding::SMALL_LOSSLESS, channels);
     let image = Image::from_layer(layer);
     let mut bytes = std::io::Cursor::new(Vec::new());
-    image.write().non_parallel().to_buffered(&mut bytes).map_err(|e| e.to_string())?;
+    if parallel {
+        image.write().to_buffered(&mut bytes).map_err(|e| e.to_string())?;
+    } else {
+        image.write().non_parallel().to_buffered(&mut bytes).map_err(|e| e.to_string())?;
+    }
     Ok(bytes.into_inner())
 }
+
+/// Samples of at least this many pixels are compressed on every core: a camera-sized one
+/// takes seconds on one, about a RAW bracket's readout. Smaller ones stay on the writer's
+/// own thread, which a thread pool per sample would only slow.
+pub const PARALLEL_ENCODE_PIXELS: usize = 1 << 20;
 
 /// Whether the file at `path` starts as a sample EXR of `width` × `height` (either 0: any
 /// size) should: a readable header with the sample attribute. Reads the header only, so
@@ -514,5 +528,21 @@ pub fn remove_leftovers(dir: &Path) {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_sample_compressed_on_every_core_has_the_bytes_of_one_compressed_on_one() {
+        let (w, h) = (1031, 1033);
+        let rgb = (0..w * h * 3).map(|i| ((i * 7919) % 4099) as f32 / 97.0).collect();
+        let merged = Merged { width: w, height: h, rgb, clipped: (0..w * h).map(|p| (p % 5 == 0) as u8).collect() };
+        let planned = PlannedSample { index: 3, step: 0, light: 3, table_deg: 0.0, direction: [0.0, 0.0, 1.0], irradiance: 1.0, file: sample_file(3) };
+        let parallel = encode_sample_on(&merged, &planned, &[0.01, 0.04], true).unwrap();
+        assert_eq!(parallel, encode_sample_on(&merged, &planned, &[0.01, 0.04], false).unwrap());
+        assert_eq!(parallel, encode_sample(&merged, &planned, &[0.01, 0.04]).unwrap());
     }
 }
