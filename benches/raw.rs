@@ -25,7 +25,7 @@ use reflectrig::rig::RigConfig;
 use reflectrig_core::colour;
 use reflectrig_sim::config::SimConfig;
 use reflectrig_sim::scene::PixelClass;
-use reflectrig_sim::sensor::{Frame, CAMERA_FROM_RGB, CFA};
+use reflectrig_sim::sensor::{filtered, Frame, CAMERA_FROM_RGB, CFA};
 
 fn configs() -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("rig-configs")
@@ -83,12 +83,7 @@ fn accuracy(supersample: u32) {
         let developed: Vec<Vec<[f64; 3]>> = truths
             .iter()
             .map(|truth| {
-                let mosaic: Vec<f32> = (0..w * h)
-                    .map(|p| {
-                        let c = usize::from(CFA[2 * (p / w % 2) + p % w % 2]);
-                        (0..3).map(|k| m[3 * c + k] * f64::from(truth[p][k])).sum::<f64>() as f32
-                    })
-                    .collect();
+                let mosaic: Vec<f32> = (0..w * h).map(|p| filtered(truth[p].map(f64::from), p / w, p % w) as f32).collect();
                 let camera = d.run(&mosaic, w, h, CFA);
                 (0..w * h).map(|p| [0, 1, 2].map(|c| (0..3).map(|k| inverse[(c, k)] * f64::from(camera[3 * p + k])).sum::<f64>())).collect()
             })

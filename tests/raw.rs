@@ -78,12 +78,7 @@ fn demosaic_error(dataset: &Captured, world: &str, demosaic: Demosaic, pixels: &
             let mut levels = vec![0u8; sim.lights as usize];
             levels[s.light as usize] = 255;
             let truth = optics.radiance(s.table_deg, &levels);
-            let mosaic: Vec<f32> = (0..w * h)
-                .map(|p| {
-                    let c = usize::from(cfa[2 * (p / w % 2) + p % w % 2]);
-                    (0..3).map(|k| m[3 * c + k] * f64::from(truth[p][k])).sum::<f64>() as f32
-                })
-                .collect();
+            let mosaic: Vec<f32> = (0..w * h).map(|p| reflectrig_sim::sensor::filtered(truth[p].map(f64::from), p / w, p % w) as f32).collect();
             let camera = demosaic.run(&mosaic, w, h, cfa);
             let mut rgb = vec![0f32; w * h * 3];
             for p in 0..w * h {

@@ -44,13 +44,17 @@ pub fn expose_mosaic(config: &SimConfig, radiance: &[[f32; 3]], width: usize, he
     let mut data = Vec::with_capacity(radiance.len());
     for (p, rgb) in radiance.iter().enumerate() {
         let (row, col) = (p / width.max(1), p % width.max(1));
-        let c = usize::from(CFA[2 * (row % 2) + col % 2]);
-        let filter = &CAMERA_FROM_RGB[3 * c..3 * c + 3];
-        let l: f64 = (0..3).map(|k| filter[k] * (f64::from(rgb[k]) + config.ambient)).sum();
+        let l = filtered(rgb.map(|v| f64::from(v) + config.ambient), row, col);
         let mut rng = Rng::new(key(&[frame_key, p as u64]));
         data.push(photosite(config, l, exposure_s, &mut rng));
     }
     Frame { width, height, exposure_s, data }
+}
+
+/// What the photosite at `(row, col)` sees of linear RGB `rgb`: its colour filter's share.
+pub fn filtered(rgb: [f64; 3], row: usize, col: usize) -> f64 {
+    let c = usize::from(CFA[2 * (row % 2) + col % 2]);
+    (0..3).map(|k| CAMERA_FROM_RGB[3 * c + k] * rgb[k]).sum()
 }
 
 /// One photosite's value for radiance `l` (in its filter's units): shot and read noise,

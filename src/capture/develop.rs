@@ -12,7 +12,6 @@ use nalgebra::{Matrix3, Vector3};
 use reflectrig_core::colour;
 
 use super::demosaic::Demosaic;
-use crate::devices::camera::Mosaic;
 
 /// How RAW frames become RGB: `[camera] demosaic`, `color_matrix`, `white_balance`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -45,9 +44,10 @@ pub enum DevelopError {
 }
 
 impl Develop {
-    /// The matrix from camera values to linear RGB for frames like `mosaic`.
-    pub fn rgb_from_camera(&self, mosaic: &Mosaic) -> Result<Matrix3<f64>, DevelopError> {
-        let values = self.color_matrix.or(mosaic.camera_from_xyz).ok_or(DevelopError::NoMatrix)?;
+    /// The matrix from camera values to linear RGB for RAW files whose own colour matrix
+    /// is `file_matrix` (the config's wins).
+    pub fn rgb_from_camera(&self, file_matrix: Option<[f64; 9]>) -> Result<Matrix3<f64>, DevelopError> {
+        let values = self.color_matrix.or(file_matrix).ok_or(DevelopError::NoMatrix)?;
         let camera_from_rgb = colour::from_rows(&values) * colour::xyz_from_linear_srgb();
         let white = camera_from_rgb * Vector3::new(1.0, 1.0, 1.0);
         if !white.iter().all(|&v| v.is_finite() && v > 0.0) {
@@ -64,34 +64,30 @@ impl Develop {
 mod tests {
     use super::*;
 
-    fn mosaic(matrix: Option<[f64; 9]>) -> Mosaic {
-        Mosaic { cfa: [0, 1, 1, 2], black: [0.0; 4], white: 1000.0, camera_from_xyz: matrix, iso: None, f_number: None, file: None }
-    }
-
     #[test]
     fn the_default_white_balance_inverts_the_cameras_response_exactly() {
         let camera_from_rgb = colour::from_rows(&[0.45, 0.08, 0.02, 0.10, 0.80, 0.10, 0.02, 0.13, 0.55]);
         let camera_from_xyz = camera_from_rgb * colour::inverse(&colour::xyz_from_linear_srgb()).unwrap();
-        let a = Develop::default().rgb_from_camera(&mosaic(Some(colour::rows(&camera_from_xyz)))).unwrap();
+        let a = Develop::default().rgb_from_camera(Some(colour::rows(&camera_from_xyz))).unwrap();
         let rgb = Vector3::new(0.3, 0.6, 0.2);
         assert!((a * (camera_from_rgb * rgb) - rgb).abs().max() < 1e-12);
     }
 
     #[test]
     fn a_configured_white_balance_scales_the_camera_channels_before_the_matrix() {
-        let m = mosaic(Some(colour::rows(&colour::inverse(&colour::xyz_from_linear_srgb()).unwrap())));
+        let m = Some(colour::rows(&colour::inverse(&colour::xyz_from_linear_srgb()).unwrap()));
         // An identity camera: white is equal already, so multipliers show through.
         let develop = Develop { white_balance: Some([2.0, 1.0, 0.5]), ..Develop::default() };
-        let a = develop.rgb_from_camera(&m).unwrap();
+        let a = develop.rgb_from_camera(m).unwrap();
         assert!((a * Vector3::new(1.0, 1.0, 1.0) - Vector3::new(2.0, 1.0, 0.5)).abs().max() < 1e-9);
     }
 
     #[test]
     fn no_matrix_a_singular_one_or_a_blind_channel_is_refused() {
-        assert_eq!(Develop::default().rgb_from_camera(&mosaic(None)), Err(DevelopError::NoMatrix));
+        assert_eq!(Develop::default().rgb_from_camera(None), Err(DevelopError::NoMatrix));
         let singular = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 1.0];
-        assert!(matches!(Develop::default().rgb_from_camera(&mosaic(Some(singular))), Err(DevelopError::Singular(_))));
+        assert!(matches!(Develop::default().rgb_from_camera(Some(singular)), Err(DevelopError::Singular(_))));
         let blind = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0];
-        assert!(matches!(Develop::default().rgb_from_camera(&mosaic(Some(blind))), Err(DevelopError::NoWhite(_))));
+        assert!(matches!(Develop::default().rgb_from_camera(Some(blind)), Err(DevelopError::NoWhite(_))));
     }
 }

@@ -707,7 +707,7 @@ async fn session<C: Camera>(
     if let Some(m) = dark[longest].mosaic() {
         // RAW frames bring their own levels, and must be developable before any light comes on.
         range = m.white - m.black.iter().sum::<f64>() / 4.0;
-        if let Err(e) = cam.develop.rgb_from_camera(m) {
+        if let Err(e) = cam.develop.rgb_from_camera(m.camera_from_xyz) {
             return Ok(Outcome::Paused(e.to_string()));
         }
     }

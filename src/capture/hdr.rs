@@ -134,7 +134,7 @@ fn shortest(frames: &[Frame]) -> usize {
 }
 
 fn merge_mosaic(frames: &[Frame], mosaic: &Mosaic, sensor: &Sensor, irradiance: f64) -> Result<Merged, DevelopError> {
-    let rgb_from_camera = sensor.develop.rgb_from_camera(mosaic)?;
+    let rgb_from_camera = sensor.develop.rgb_from_camera(mosaic.camera_from_xyz)?;
     let (width, height) = (frames[0].width, frames[0].height);
     let t_shortest = frames[shortest(frames)].exposure_s;
     let levels: Vec<Levels> = frames.iter().map(|f| Levels::of(f, sensor)).collect();

@@ -93,7 +93,8 @@ fn clear_downloads(pattern: &Path) {
 /// Reads a downloaded frame (taken at `used` s, for `requested` s) and removes the file.
 async fn read_frame(pattern: &Path, format: ImageFormat, keep: bool, requested: f64, used: f64) -> Result<Frame, CameraError> {
     let mut files = downloads(pattern);
-    files.sort();
+    // A camera set to RAW+JPEG downloads both: the RAW file first.
+    files.sort_by_key(|f| (f.extension().and_then(|e| e.to_str()).is_some_and(|e| e.eq_ignore_ascii_case("jpg") || e.eq_ignore_ascii_case("jpeg")), f.clone()));
     let Some(file) = files.into_iter().find(|f| f.is_file()) else {
         return Err(CameraError::Failed(format!("the camera downloaded no file to {}", pattern.display())));
     };

@@ -39,6 +39,26 @@ pub enum RawError {
     Missing { file: PathBuf, what: String },
 }
 
+thread_local! {
+    /// Whether this thread is inside rawler, whose panics are this file's fault.
+    static DECODING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Keeps the panic hook quiet for panics inside rawler (they become [`RawError`]s; printing
+/// them, with a backtrace where one is asked for, would only alarm and cost memory), and
+/// hands every other panic to the hook that was there before.
+fn quiet_decoder_panics() {
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    HOOK.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if !DECODING.with(std::cell::Cell::get) {
+                previous(info);
+            }
+        }));
+    });
+}
+
 /// The text of a panic's payload.
 fn panic_text(payload: &(dyn std::any::Any + Send)) -> String {
     payload.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| payload.downcast_ref::<String>().cloned()).unwrap_or_else(|| "the decoder failed".into())
@@ -71,9 +91,11 @@ fn check_tiff_counts(bytes: &[u8]) -> Result<(), String> {
         let mut next = None;
         for e in 0..usize::from(n).min(4096) {
             let entry = at + 2 + 12 * e;
-            let (Some(tag), Some(kind), Some(count), Some(value)) = (u16_at(entry), u16_at(entry + 2), u32_at(entry + 4), u32_at(entry + 8)) else {
+            let (Some(tag), Some(kind), Some(count)) = (u16_at(entry), u16_at(entry + 2), u32_at(entry + 4)) else {
                 break;
             };
+            // Cut short, an inline value is still read as far as it goes.
+            let value = u32_at(entry + 8);
             if e + 1 == usize::from(n) {
                 next = u32_at(entry + 12);
             }
@@ -93,11 +115,12 @@ fn check_tiff_counts(bytes: &[u8]) -> Result<(), String> {
             // and at the first byte's value for types it does not know.
             if matches!(tag, 0x014a | 0x8769 | 0x8825 | 0x8773) {
                 let inline = total <= 4;
-                match kind {
-                    4 if count == 1 => queue.push(value as usize),
-                    4 => queue.extend((0..count.min(64) as usize).filter_map(|k| u32_at(value as usize + 4 * k)).map(|v| v as usize)),
-                    7 => queue.push(if inline { entry + 8 } else { value as usize }),
-                    0 | 13.. => queue.extend(bytes.get(if inline { entry + 8 } else { value as usize }).map(|&b| usize::from(b))),
+                let data = if inline { Some(entry + 8) } else { value.map(|v| v as usize) };
+                match (kind, data) {
+                    (4, Some(at)) if count == 1 => queue.extend(u32_at(at).map(|v| v as usize)),
+                    (4, Some(at)) => queue.extend((0..count.min(64) as usize).filter_map(|k| u32_at(at + 4 * k)).map(|v| v as usize)),
+                    (7, Some(at)) => queue.push(at),
+                    (0 | 13.., Some(at)) => queue.extend(bytes.get(at).map(|&b| usize::from(b))),
                     _ => {}
                 }
             }
@@ -130,14 +153,17 @@ pub fn decode(bytes: Arc<Vec<u8>>, file: &Path) -> Result<Frame, RawError> {
     let params = RawDecodeParams::default();
     // rawler asserts on some malformed input: a panic there is this file's fault, not ours.
     check_tiff_counts(&bytes).map_err(named)?;
+    quiet_decoder_panics();
+    DECODING.with(|d| d.set(true));
     let decoded = std::panic::catch_unwind(AssertUnwindSafe(|| {
         let decoder = rawler::get_decoder(&source).map_err(|e| RawError::NotRaw { file: file.to_path_buf(), reason: e.to_string() })?;
         check_declared_size(decoder.as_ref(), bytes.len()).map_err(named)?;
         let image = decoder.raw_image(&source, &params, false).map_err(|e| named(e.to_string()))?;
         let meta = decoder.raw_metadata(&source, &params).map_err(|e| named(e.to_string()))?;
         Ok((image, meta))
-    }))
-    .map_err(|panic| named(panic_text(panic.as_ref())))??;
+    }));
+    DECODING.with(|d| d.set(false));
+    let decoded = decoded.map_err(|panic| named(panic_text(panic.as_ref())))??;
     let (image, meta) = decoded;
     let unsupported = |what: String| RawError::Unsupported { file: file.to_path_buf(), what };
 

@@ -654,17 +654,8 @@ fn validate_camera(raw: raw::Camera) -> Result<Camera, Invalid> {
             let values: [f64; 9] = m.as_slice().try_into().ok().filter(|v: &[f64; 9]| v.iter().all(|x| x.is_finite())).ok_or_else(|| {
                 Invalid::new("camera.color_matrix", format!("{m:?}"), "9 finite numbers: the XYZ-to-camera matrix, row by row, as a DNG's ColorMatrix")
             })?;
-            let probe = crate::devices::camera::Mosaic {
-                cfa: [0, 1, 1, 2],
-                black: [0.0; 4],
-                white: 1.0,
-                camera_from_xyz: Some(values),
-                iso: None,
-                f_number: None,
-                file: None,
-            };
             crate::capture::develop::Develop { demosaic, color_matrix: Some(values), white_balance: None }
-                .rgb_from_camera(&probe)
+                .rgb_from_camera(None)
                 .map_err(|e| Invalid::new("camera.color_matrix", format!("{m:?}"), format!("an invertible matrix that sees white ({e})")))?;
             Some(values)
         }
