@@ -37,11 +37,17 @@ impl Sensor {
     /// The sensor of `config`, with its noise floor (three sigmas of read noise) measured
     /// on a dark frame. The engine and the studies take it from here, so they agree.
     pub fn from_dark(config: &crate::rig::RigConfig, dark: &DarkStats) -> Sensor {
+        Sensor::with_noise_floor(config, (3.0 * dark.sigma_dn).max(1.0))
+    }
+
+    /// The sensor of `config` with a noise floor already known (a journaled one, for
+    /// `remerge`).
+    pub fn with_noise_floor(config: &crate::rig::RigConfig, noise_floor_dn: f64) -> Sensor {
         let cam = &config.camera;
         Sensor {
             black_level: f64::from(cam.black_level),
             saturation_level: f64::from(cam.saturation_level),
-            noise_floor_dn: (3.0 * dark.sigma_dn).max(1.0),
+            noise_floor_dn,
             gain: cam.gain,
             develop: cam.develop,
         }
@@ -171,7 +177,6 @@ fn merge_mosaic(frames: &[Frame], mosaic: &Mosaic, sensor: &Sensor, irradiance: 
     let camera = sensor.develop.demosaic.run(&rates, width, height, mosaic.cfa);
     let radius = super::demosaic::REACH;
     let scale = 1.0 / (sensor.gain * irradiance);
-    let a = rgb_from_camera;
     let mut rgb = vec![0f32; width * height * 3];
     let mut clipped = vec![0u8; width * height];
     rgb.par_chunks_mut(width * 3).zip(clipped.par_chunks_mut(width)).enumerate().for_each(|(row, (out, flags))| {
@@ -179,7 +184,7 @@ fn merge_mosaic(frames: &[Frame], mosaic: &Mosaic, sensor: &Sensor, irradiance: 
             let p = 3 * (row * width + col);
             let cam = [f64::from(camera[p]), f64::from(camera[p + 1]), f64::from(camera[p + 2])];
             for c in 0..3 {
-                out[3 * col + c] = ((a[(c, 0)] * cam[0] + a[(c, 1)] * cam[1] + a[(c, 2)] * cam[2]) * scale) as f32;
+                out[3 * col + c] = ((rgb_from_camera[(c, 0)] * cam[0] + rgb_from_camera[(c, 1)] * cam[1] + rgb_from_camera[(c, 2)] * cam[2]) * scale) as f32;
             }
             let rows = row.saturating_sub(radius)..(row + radius + 1).min(height);
             let near = rows.into_iter().any(|r| (col.saturating_sub(radius)..(col + radius + 1).min(width)).any(|c| clipped_sites[r * width + c]));

@@ -77,13 +77,7 @@ pub fn remerge(spec: &RemergeSpec, progress: &dyn ProgressSink) -> Result<Remerg
             let bytes = std::fs::read(path).map_err(|e| JobError::Invalid(format!("cannot read {}: {e}", path.display())))?;
             frames.push(raw::decode(Arc::new(bytes), path).map_err(|e| JobError::Invalid(e.to_string()))?);
         }
-        let sensor = Sensor {
-            black_level: f64::from(config.camera.black_level),
-            saturation_level: f64::from(config.camera.saturation_level),
-            noise_floor_dn,
-            gain: config.camera.gain,
-            develop: config.camera.develop,
-        };
+        let sensor = Sensor::with_noise_floor(&config, noise_floor_dn);
         let merged = hdr::merge(&frames, &sensor, planned.irradiance).map_err(|e| JobError::Invalid(format!("sample {index}: {e}")))?;
         let used: Vec<f64> = frames.iter().map(|f| f.exposure_s).collect();
         let bytes = dataset::encode_sample(&merged, planned, &used).map_err(|e| JobError::Invalid(format!("cannot encode sample {index}: {e}")))?;
