@@ -31,7 +31,7 @@ fn size_of(dir: &Path) -> u64 {
 fn mba_alone(pixels: usize) -> f64 {
     let directions = DirectionSet::nominal(32, 40).directions().to_vec();
     let target = Target::Grid(LatLong::RIG);
-    let op = Method::Mba.reconstruction().operator(&directions, &target).expect("operator");
+    let op = Method::Mba.reconstruction(&reflectrig_core::sphere::CameraFrame::IDENTITY).operator(&directions, &target).expect("operator");
     let tile = reflectrig::recon::tile::tile_pixels(target.len());
     let lanes = 3 * tile;
     let input: Vec<f32> = (0..directions.len() * lanes).map(|i| ((i * 7919) % 1000) as f32 / 1000.0).collect();

@@ -1,6 +1,6 @@
 //! The `reflectrig` binary: parses the command line, hands each subcommand to its job in
 //! the library, and prints the job's report. Exit status: 0 done, 1 failed, 2 bad input or
-//! a subcommand not built yet, 3 a capture stopped but resumable, 4 a capture stopped with
+//! a subcommand this build leaves out, 3 a capture stopped but resumable, 4 a capture stopped with
 //! a light that may still be on.
 
 mod cli;
@@ -140,12 +140,13 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
         relit.seconds_per_frame * 1e3
     );
     println!("the frames: {} (frame_NNNN.exr linear, frame_NNNN.png tone-mapped)", relight.out.display());
-    let ptm = ExportSpec { dataset: dataset.clone(), format: Format::Ptm, exposure: None, out: out.join("object.ptm") };
-    if let Some(done) = jobs::export::export(&ptm, &jobs::Silent)? {
-        println!("\nreflectrig export: the biquadratic PTM of every pixel for RTIViewer, white at {:.4}", done.exposure);
-        println!("the PTM: {}", ptm.out.display());
+    println!("\nreflectrig export: the object for the RTI viewers, fitted in the camera's frame on display values");
+    for (format, name) in [(Format::Ptm, "object.ptm"), (Format::Rti, "object.rti"), (Format::Web, "web")] {
+        let spec = ExportSpec::new(&dataset, format, &out.join(name));
+        let done = jobs::export::export(&spec, &jobs::Silent)?;
+        print!("{}", cli::report::export(&spec, &done));
     }
-    println!("\nNot built yet: export to .rti (HSH) and relight's info.json.");
+    println!("(RTIViewer opens object.ptm and object.rti; OpenLIME and relight's viewer open web/info.json)");
     Ok(ExitCode::SUCCESS)
 }
 
@@ -334,23 +335,13 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         }
         Command::Export(args) => {
             let spec = args.spec();
-            match jobs::export::export(&spec, &Bar::new())? {
-                Some(done) => {
-                    println!(
-                        "{}: PTM_FORMAT_RGB, {} × {} pixels, white at {:.4} radiance per unit irradiance, {} bytes",
-                        spec.out.display(),
-                        done.width,
-                        done.height,
-                        done.exposure,
-                        done.bytes
-                    );
-                    Ok(ExitCode::SUCCESS)
-                }
-                None => {
-                    eprintln!("reflectrig export --format {}: not built yet (only ptm is). Nothing was done.", spec.format);
-                    Ok(ExitCode::from(2))
-                }
+            if let Err(e) = spec.check() {
+                eprintln!("error: {e}");
+                return Ok(ExitCode::from(2));
             }
+            let done = jobs::export::export(&spec, &Bar::new())?;
+            print!("{}", cli::report::export(&spec, &done));
+            Ok(ExitCode::SUCCESS)
         }
     }
 }

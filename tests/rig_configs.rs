@@ -248,13 +248,14 @@ fn check_config_exits_2_with_line_and_key_for_a_misspelt_key_and_a_negative_expo
 }
 
 #[test]
-fn export_formats_not_built_yet_say_so_and_exit_2() {
+fn export_options_that_do_not_fit_the_format_are_bad_input_refused_before_reading() {
     let dir = tempfile::tempdir().unwrap();
     let out_file = dir.path().join("x.rti");
-    let out = reflectrig(&["export", "no-such-dataset", "--format", "rti", "--out", out_file.to_str().unwrap()]);
+    // The dataset does not exist: the options are refused before it is looked for.
+    let out = reflectrig(&["export", "no-such-dataset", "--format", "rti", "--terms", "16", "--out", out_file.to_str().unwrap()]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{stderr}");
-    assert!(stderr.contains("not built yet") && stderr.contains("only ptm"), "{stderr}");
+    assert!(stderr.contains("--terms 16") && stderr.contains("4 or 9"), "{stderr}");
     assert!(!out_file.exists());
     // An unknown format is bad input, refused before anything is read.
     let out = reflectrig(&["export", "no-such-dataset", "--format", "jpeg", "--out", out_file.to_str().unwrap()]);

@@ -10,6 +10,7 @@ use rayon::prelude::*;
 use crate::brdf::{dot, normalize, Material};
 use crate::config::ScenePreset;
 use crate::rng::{key, Rng};
+use reflectrig_core::sphere::CameraFrame;
 
 const EPS: f64 = 1e-9;
 
@@ -253,10 +254,8 @@ const VIEW_WIDTH: f64 = 2.2;
 impl View {
     pub fn new(scene: &Scene, width: usize, height: usize, camera: [f64; 3]) -> View {
         let camera = normalize(camera);
-        // Looking straight down, any horizontal right vector will do.
-        let horizontal = (camera[0] * camera[0] + camera[1] * camera[1]).sqrt();
-        let right = if horizontal < 1e-9 { [0.0, 1.0, 0.0] } else { normalize([-camera[1], camera[0], 0.0]) };
-        let up = [right[1] * -camera[2] - right[2] * -camera[1], right[2] * -camera[0] - right[0] * -camera[2], right[0] * -camera[1] - right[1] * -camera[0]];
+        // The frame the controller's exports assume: one definition for both.
+        let CameraFrame { right, up, .. } = CameraFrame::looking_from(camera);
         let view_height = VIEW_WIDTH * height as f64 / width as f64;
         let dir = camera.map(|c| -c);
         let mut surfaces = Vec::with_capacity(width * height);

@@ -166,7 +166,7 @@ pub enum Command {
     Eval(EvalArgs),
     /// Draw reconstructed reflectance functions of chosen pixels.
     Inspect(InspectArgs),
-    /// Export a dataset to .ptm for RTIViewer (.rti and relight's info.json: not yet).
+    /// Export a dataset to the RTI tools: .ptm, .rti (HSH), the web format, or an .lp folder.
     Export(ExportArgs),
     /// Rebuild every sample from the RAW files a capture kept (`[capture] keep_raw`), check
     /// each against the journal, and write back any that are missing or damaged.
@@ -363,21 +363,54 @@ fn parse_pixel(s: &str) -> Result<(usize, usize), String> {
 pub struct ExportArgs {
     /// A dataset (a capture, or one made by `import`).
     pub dataset: PathBuf,
-    /// ptm: PTM 1.2 RGB for RTIViewer. (rti and relight are not built yet.)
+    /// ptm: PTM 1.2 RGB (RTIViewer). rti: universal RTI, HSH (RTIViewer 1.1). web: relight's
+    /// and OpenLIME's info.json and JPEG planes (a folder). lp: an .lp file and the
+    /// samples' images, for other fitters (a folder).
     #[arg(long, default_value = "ptm")]
     pub format: reflectrig::jobs::export::Format,
+    /// HSH terms: 4 or 9 for rti (default 9); 9 for web with --basis hsh.
+    #[arg(long)]
+    pub terms: Option<usize>,
+    /// The web folder's basis: hsh (default) or ptm.
+    #[arg(long)]
+    pub basis: Option<reflectrig::jobs::export::WebBasis>,
+    /// Also tile each web plane as a deep-zoom pyramid (.dzi), for big images.
+    #[arg(long)]
+    pub tiles: bool,
+    /// Only these samples: `320` (the rig's regular subset), `every:K` or `all` (default).
+    /// relight's .lp reader takes at most 1000 lights.
+    #[arg(long)]
+    pub subset: Option<Subset>,
+    /// The lp folder's images: exr (linear f32, default), png16 (linear, white at the
+    /// exposure) or jpg (sRGB).
+    #[arg(long)]
+    pub images: Option<reflectrig::export::lp::Images>,
     /// The radiance per unit irradiance shown as white (default: the 99.5th percentile
     /// of the object's samples).
     #[arg(long)]
     pub exposure: Option<f64>,
-    /// The file to write.
+    /// Replace a non-empty output folder (web, lp).
+    #[arg(long)]
+    pub force: bool,
+    /// The file (ptm, rti) or folder (web, lp) to write.
     #[arg(long)]
     pub out: PathBuf,
 }
 
 impl ExportArgs {
     pub fn spec(&self) -> reflectrig::jobs::export::ExportSpec {
-        reflectrig::jobs::export::ExportSpec { dataset: self.dataset.clone(), format: self.format, exposure: self.exposure, out: self.out.clone() }
+        reflectrig::jobs::export::ExportSpec {
+            dataset: self.dataset.clone(),
+            format: self.format,
+            exposure: self.exposure,
+            terms: self.terms,
+            basis: self.basis,
+            tiles: self.tiles,
+            subset: self.subset,
+            images: self.images,
+            force: self.force,
+            out: self.out.clone(),
+        }
     }
 }
 

@@ -107,3 +107,35 @@ pub fn bracketing(r: &reflectrig::jobs::study::bracketing::BracketingReport) -> 
     let _ = writeln!(out, "    adaptive vs full  {:.4} %", 100.0 * r.adaptive_vs_full);
     out
 }
+
+/// What an export wrote, and how well its fit matches the samples it used.
+pub fn export(spec: &reflectrig::jobs::export::ExportSpec, done: &reflectrig::jobs::export::Exported) -> String {
+    use reflectrig::jobs::export::Format;
+    let what = match spec.format {
+        Format::Ptm => "PTM_FORMAT_RGB".to_string(),
+        Format::Rti => format!("universal RTI, HSH with {} terms", spec.terms.unwrap_or(9)),
+        Format::Web => format!(
+            "web folder ({}), info.json and JPEG planes{}",
+            if spec.basis == Some(reflectrig::jobs::export::WebBasis::Ptm) { "ptm" } else { "hsh" },
+            if spec.tiles { " tiled as deep zoom" } else { "" }
+        ),
+        Format::Lp => format!("lights.lp and {} {} images", done.lights, spec.images.unwrap_or(reflectrig::export::lp::Images::Exr)),
+    };
+    let mut text = format!(
+        "{}: {what}, {} × {} pixels, white at {:.4} radiance per unit irradiance, {} bytes\n",
+        spec.out.display(),
+        done.width,
+        done.height,
+        done.exposure,
+        done.bytes
+    );
+    let verb = if done.fit.is_some() { "fitted to" } else { "exported" };
+    text += &format!("  {verb} {} lights in front of the camera; {} behind the image plane left out\n", done.lights, done.behind);
+    if let Some(fit) = done.fit {
+        text += &format!("  fit error on those samples: RMS {:.4} of white ({:.2} %) over {} object pixels\n", fit.rms, 100.0 * fit.rms, fit.pixels);
+    }
+    if spec.format == Format::Lp && done.lights > reflectrig::export::lp::RELIGHT_MAX_LIGHTS {
+        text += &format!("  note: relight's .lp reader refuses more than {} lights; give --subset 320 for it\n", reflectrig::export::lp::RELIGHT_MAX_LIGHTS);
+    }
+    text
+}

@@ -4,6 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
+use reflectrig_core::sphere::{direction_from_az_el, CameraFrame};
 
 use super::{Manifest, CLASSES};
 use crate::recon::tile::SampleStack;
@@ -30,6 +31,9 @@ pub enum ReadError {
     /// The class mask is unreadable or of the wrong size.
     #[error("{}: {message}", path.display())]
     Classes { path: PathBuf, message: String },
+    /// The manifest's rig config does not say where the camera stands.
+    #[error("{}: the manifest's rig config gives no usable [camera] azimuth_deg and elevation_deg: {message}", path.display())]
+    Camera { path: PathBuf, message: String },
 }
 
 /// One sample file: RGB interleaved, and the mask of channels clipped in every exposure.
@@ -118,6 +122,34 @@ impl Captured {
             None
         };
         Ok(Captured { dir: dir.to_path_buf(), manifest, width, height, classes })
+    }
+
+    /// The frame of the camera that took the samples: from the rig config the capture
+    /// recorded, or the identity for an imported dataset (an `.lp` file's directions are
+    /// already in the camera's frame).
+    pub fn camera_frame(&self) -> Result<CameraFrame, ReadError> {
+        if self.manifest.config_toml.is_empty() {
+            return Ok(CameraFrame::IDENTITY);
+        }
+        // Only the two keys: the rest of the config is the capture's business, and a build
+        // without the simulator must still read a simulated capture's camera.
+        #[derive(serde::Deserialize)]
+        struct Config {
+            camera: Camera,
+        }
+        #[derive(serde::Deserialize)]
+        struct Camera {
+            azimuth_deg: f64,
+            elevation_deg: f64,
+        }
+        let path = self.dir.join(super::MANIFEST);
+        let camera = |message: String| ReadError::Camera { path: path.clone(), message };
+        let config: Config = toml::from_str(&self.manifest.config_toml).map_err(|e| camera(e.message().to_string()))?;
+        let (az, el) = (config.camera.azimuth_deg, config.camera.elevation_deg);
+        if !(az.is_finite() && el.is_finite() && el > 0.0 && el <= 90.0) {
+            return Err(camera(format!("azimuth {az}°, elevation {el}°")));
+        }
+        Ok(CameraFrame::looking_from(direction_from_az_el(az.to_radians(), el.to_radians())))
     }
 
     pub fn directions(&self) -> Vec<[f64; 3]> {

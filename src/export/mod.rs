@@ -1,7 +1,18 @@
-//! Export of a capture to other tools' formats. Built: `.ptm` (PTM_FORMAT_RGB, for
-//! RTIViewer and every PTM reader). Not yet: `.rti` (HSH) and relight's `info.json`.
+//! Export of a capture to the RTI tools' formats (`../shared/rti-formats.md`): `.ptm`
+//! (PTM 1.2 RGB), `.rti` (universal RTI, HSH) and relight's and OpenLIME's web folder,
+//! each fitted in the camera's frame ([`fit`]); and `.lp` folders of the samples
+//! themselves, for other fitters. Files are written beside their final name and put in
+//! place whole; folders are built beside theirs and renamed into place.
 
+pub mod coefficients;
+pub mod fit;
+pub mod lp;
 pub mod ptm;
+pub mod rti;
+pub mod web;
+
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
 
 /// Why an export failed.
 #[derive(Debug, thiserror::Error)]
@@ -12,10 +23,102 @@ pub enum ExportError {
     /// A pixel's least-squares fit failed (its valid samples span too little).
     #[error("pixel {pixel}: {what}")]
     Fit { pixel: usize, what: String },
+    /// Too few lights in front of the camera for the basis.
+    #[error("{terms} terms need at least {terms} lights in front of the camera; the dataset has {lights} ({behind} more are behind the image plane)")]
+    TooFewLights { terms: usize, lights: usize, behind: usize },
     /// The output could not be written.
     #[error("cannot write {}: {message}", .path.display())]
-    Write { path: std::path::PathBuf, message: String },
+    Write { path: PathBuf, message: String },
+    /// The image is too large for the format without tiles.
+    #[error("{0}")]
+    TooLarge(String),
     /// A `.ptm` file that is not one this module reads.
     #[error("{0}")]
     Malformed(String),
+}
+
+impl ExportError {
+    /// Wraps an I/O error while writing `path`.
+    pub fn write(path: &Path) -> impl Fn(std::io::Error) -> ExportError + '_ {
+        move |e| ExportError::Write { path: path.to_path_buf(), message: e.to_string() }
+    }
+}
+
+/// Writes `path` whole or not at all: `body` writes into a temporary file beside it, which
+/// is synced and renamed over `path`.
+pub fn write_atomically(path: &Path, body: impl FnOnce(&mut BufWriter<&std::fs::File>) -> std::io::Result<()>) -> Result<(), ExportError> {
+    let write_error = ExportError::write(path);
+    let folder = crate::dataset::folder_of(path);
+    let file = tempfile::NamedTempFile::new_in(folder).map_err(&write_error)?;
+    let mut out = BufWriter::new(file.as_file());
+    body(&mut out).map_err(&write_error)?;
+    out.flush().map_err(&write_error)?;
+    drop(out);
+    file.as_file().sync_all().map_err(&write_error)?;
+    file.persist(path).map_err(|e| write_error(e.error))?;
+    crate::dataset::sync_dir(folder).map_err(|e| ExportError::Write { path: path.to_path_buf(), message: e.to_string() })?;
+    Ok(())
+}
+
+/// A folder being built beside its final name, renamed into place by [`Staged::commit`];
+/// dropped uncommitted, it is removed, so a failed export leaves nothing under the name.
+pub struct Staged {
+    dir: tempfile::TempDir,
+    out: PathBuf,
+}
+
+impl Staged {
+    /// Starts `out`. An existing `out` that is not an empty folder is refused unless
+    /// `force`, in which case it is replaced at commit.
+    pub fn new(out: &Path, force: bool) -> Result<Staged, ExportError> {
+        if out.exists() {
+            let empty = out.is_dir() && std::fs::read_dir(out).map_err(ExportError::write(out))?.next().is_none();
+            if !out.is_dir() || (!empty && !force) {
+                return Err(ExportError::Write {
+                    path: out.to_path_buf(),
+                    message: if out.is_dir() {
+                        "the folder is not empty; give --force to replace it".into()
+                    } else {
+                        "something other than a folder is there".into()
+                    },
+                });
+            }
+        }
+        let name = out.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+        let dir = tempfile::Builder::new().prefix(&format!(".{name}.")).tempdir_in(crate::dataset::folder_of(out)).map_err(ExportError::write(out))?;
+        Ok(Staged { dir, out: out.to_path_buf() })
+    }
+
+    pub fn path(&self) -> &Path {
+        self.dir.path()
+    }
+
+    /// Puts the finished folder in place, replacing what was there.
+    pub fn commit(self) -> Result<(), ExportError> {
+        let write_error = ExportError::write(&self.out);
+        let built = self.dir.keep();
+        let old = if self.out.exists() {
+            let aside = crate::dataset::folder_of(&self.out).join(format!(
+                ".{}.old-{}",
+                self.out.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default(),
+                std::process::id()
+            ));
+            std::fs::rename(&self.out, &aside).map_err(&write_error)?;
+            Some(aside)
+        } else {
+            None
+        };
+        if let Err(e) = std::fs::rename(&built, &self.out) {
+            if let Some(aside) = &old {
+                let _ = std::fs::rename(aside, &self.out);
+            }
+            let _ = std::fs::remove_dir_all(&built);
+            return Err(write_error(e));
+        }
+        if let Some(aside) = old {
+            std::fs::remove_dir_all(&aside).map_err(&write_error)?;
+        }
+        crate::dataset::sync_dir(crate::dataset::folder_of(&self.out)).map_err(|e| ExportError::Write { path: self.out.clone(), message: e.to_string() })?;
+        Ok(())
+    }
 }

@@ -132,7 +132,8 @@ pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, 
     let samples = captured.manifest.sample.len();
     let bands = Bands::new(&pixels, image, TILE_PIXELS, 0..image.div_ceil(TILE_PIXELS), samples, BAND_BUDGET);
     tracing::info!("reading {samples} samples of {} pixels in {} band(s)", pixels.len(), bands.bands.len());
-    let methods: Vec<_> = methods.iter().map(Method::reconstruction).collect();
+    let camera = captured.camera_frame()?;
+    let methods: Vec<_> = methods.iter().map(|m| m.reconstruction(&camera)).collect();
     // Per method: its shared operator (the same for every band, so built once), its sums
     // and its seconds; None if it cannot run here.
     let directions = captured.directions();
@@ -216,8 +217,9 @@ pub struct InspectSpec {
 
 /// Runs `inspect`; returns the contact sheet's path.
 pub fn inspect(spec: &InspectSpec) -> Result<PathBuf, JobError> {
-    let methods: Vec<_> = spec.methods.iter().map(Method::reconstruction).collect();
     let captured = Captured::open(&spec.dataset)?;
+    let camera = captured.camera_frame()?;
+    let methods: Vec<_> = spec.methods.iter().map(|m| m.reconstruction(&camera)).collect();
     for &(x, y) in &spec.pixels {
         if x >= captured.width || y >= captured.height {
             return Err(JobError::Invalid(format!("--pixel {x},{y} is outside the {}×{} image", captured.width, captured.height)));

@@ -189,8 +189,8 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
     super::refuse_output_inside(&spec.dataset, &spec.out)?;
     let started = Instant::now();
     let grid = LatLong::RIG;
-    let method = spec.method.reconstruction();
     let captured = Captured::open(&spec.dataset)?;
+    let method = spec.method.reconstruction(&captured.camera_frame()?);
     let object = captured.object_pixels();
     let pixels = captured.width * captured.height;
     let all_tiles = pixels.div_ceil(TILE_PIXELS);

@@ -7,6 +7,7 @@
 //! many pixels at once and falls back to a per-pixel operator only for pixels that have
 //! samples of their own to leave out.
 
+pub mod hsh;
 pub mod idw;
 pub mod linalg;
 pub mod linear;
@@ -20,7 +21,7 @@ pub mod zoh;
 
 pub use operator::Operator;
 
-use reflectrig_core::sphere::LatLong;
+use reflectrig_core::sphere::{CameraFrame, LatLong};
 
 /// Where R is evaluated.
 #[derive(Debug, Clone)]
@@ -70,10 +71,12 @@ pub enum ReconError {
 }
 
 /// The method names `parse` accepts, for help and errors.
-pub const METHOD_NAMES: &[&str] = &["zoh", "linear", "idw", "idw<K>", "idw-all", "ptm", "sh<BANDS>", "sh<BANDS>:<TIKHONOV>", "wavelet53", "wavelet97", "mba"];
+pub const METHOD_NAMES: &[&str] =
+    &["zoh", "linear", "idw", "idw<K>", "idw-all", "ptm", "sh<BANDS>", "sh<BANDS>:<TIKHONOV>", "wavelet53", "wavelet97", "mba", "hsh4", "hsh9"];
 
-/// The methods `--methods all` runs, in the paper's order.
-pub const ALL: &[&str] = &["zoh", "linear", "idw", "ptm", "sh5", "sh15", "sh25", "wavelet53", "wavelet97", "mba"];
+/// The methods `--methods all` runs: the paper's, in its order, then the hemispherical
+/// harmonics of the RTI viewers.
+pub const ALL: &[&str] = &["zoh", "linear", "idw", "ptm", "sh5", "sh15", "sh25", "wavelet53", "wavelet97", "mba", "hsh4", "hsh9"];
 
 /// One reconstruction method.
 pub trait Reconstruction: Send + Sync {
@@ -103,6 +106,10 @@ pub enum Method {
     /// Wavelet interpolation on the rig's lattice with this kernel.
     Wavelet(crate::wavelet::Kernel),
     Mba,
+    /// The RTI viewers' hemispherical harmonics, 4 or 9 terms, in the camera's frame.
+    Hsh {
+        terms: usize,
+    },
 }
 
 impl std::str::FromStr for Method {
@@ -119,6 +126,8 @@ impl std::str::FromStr for Method {
             "wavelet53" => Method::Wavelet(crate::wavelet::Kernel::LeGall53),
             "wavelet97" => Method::Wavelet(crate::wavelet::Kernel::Cdf97),
             "mba" => Method::Mba,
+            "hsh4" => Method::Hsh { terms: 4 },
+            "hsh9" => Method::Hsh { terms: 9 },
             _ => {
                 if let Some(k) = name.strip_prefix("idw") {
                     let k: usize = k.parse().map_err(|_| unknown())?;
@@ -146,14 +155,17 @@ impl std::str::FromStr for Method {
 
 impl std::fmt::Display for Method {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.reconstruction().name())
+        f.write_str(&self.reconstruction(&CameraFrame::IDENTITY).name())
     }
 }
 
 impl Method {
-    /// The method's reconstruction, ready to build operators.
-    pub fn reconstruction(&self) -> Box<dyn Reconstruction> {
+    /// The method's reconstruction, ready to build operators, for samples taken by a
+    /// camera with this frame (only the camera-frame bases, `hsh4` and `hsh9`, use it;
+    /// `Captured::camera_frame` gives a dataset's).
+    pub fn reconstruction(&self, camera: &CameraFrame) -> Box<dyn Reconstruction> {
         match *self {
+            Method::Hsh { terms } => Box::new(hsh::Hsh { terms, camera: *camera }),
             Method::Zoh => Box::new(zoh::ZeroOrderHold),
             Method::Linear => Box::new(linear::Linear),
             Method::Idw { nearest } => Box::new(idw::Idw { nearest }),
@@ -174,14 +186,15 @@ impl Method {
     }
 }
 
-/// The method named `name` (see [`METHOD_NAMES`]), built.
+/// The method named `name` (see [`METHOD_NAMES`]), built for directions already in the
+/// camera's frame.
 pub fn parse(name: &str) -> Result<Box<dyn Reconstruction>, ReconError> {
-    Ok(name.parse::<Method>()?.reconstruction())
+    Ok(name.parse::<Method>()?.reconstruction(&CameraFrame::IDENTITY))
 }
 
-/// The methods of a `--methods` list, built.
+/// The methods of a `--methods` list, built as [`parse`] builds them.
 pub fn parse_list(list: &str) -> Result<Vec<Box<dyn Reconstruction>>, ReconError> {
-    Ok(Method::parse_list(list)?.iter().map(Method::reconstruction).collect())
+    Ok(Method::parse_list(list)?.iter().map(|m| m.reconstruction(&CameraFrame::IDENTITY)).collect())
 }
 
 #[cfg(test)]

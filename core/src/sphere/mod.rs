@@ -3,9 +3,11 @@
 //!
 //! Directions are unit `[f64; 3]` in the object frame, +z up (DESIGN.md, conventions).
 
+pub mod camera;
 pub mod latlong;
 pub mod paraboloid;
 
+pub use camera::CameraFrame;
 pub use latlong::LatLong;
 
 /// Unit vector at azimuth `az` (from +x toward +y) and elevation `el` above the xy-plane,

@@ -93,7 +93,7 @@ pub fn compression(spec: &CompressionSpec) -> Result<CompressionReport, JobError
     }
     super::super::refuse_output_inside(&spec.dataset, &spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
-    let method = spec.method.reconstruction();
+    let method = spec.method.reconstruction(&captured.camera_frame()?);
     let grid = LatLong::RIG;
     let pixels = captured.object_pixels();
     let stack = captured.stack(&pixels)?;
