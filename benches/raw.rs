@@ -152,12 +152,13 @@ fn speed() {
         table_deg: 0.0,
         direction: [0.0, 0.0, 1.0],
         irradiance: 1.0,
+        colour: None,
         file: "samples/0000.exr".into(),
     };
     for d in Demosaic::ALL {
         let sensor = Sensor { black_level: 0.0, saturation_level: 0.0, noise_floor_dn: 6.0, gain: 4e4, develop: Develop { demosaic: d, ..Develop::default() } };
         let t = Instant::now();
-        let merged = hdr::merge(&frames, &sensor, 1.0).expect("the bracket merges");
+        let merged = hdr::merge(&frames, &sensor, [1.0; 3]).expect("the bracket merges");
         let merge = t.elapsed().as_secs_f64();
         let t = Instant::now();
         let used: Vec<f64> = frames.iter().map(|f| f.exposure_s).collect();

@@ -333,6 +333,13 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
                 Ok(ExitCode::FAILURE)
             }
         }
+        Command::Calibrate { dataset, mirror_sphere, grey_target, out } => {
+            let spec = jobs::calibrate::CalibrateSpec { dataset, mirror_sphere, grey_target, out };
+            let report = jobs::calibrate::calibrate(&spec, &Bar::new())?;
+            print!("{}", cli::report::calibration(&report));
+            println!("written: {} (name it in a rig config as [rig] calibration = \"…\")", spec.out.display());
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Export(args) => {
             let spec = args.spec();
             if let Err(e) = spec.check() {

@@ -171,8 +171,8 @@ fn an_rti_file_relights_as_reflectrig_relight_does_within_the_fits_own_error() {
         let (w, _, frame) = reflectrig_core::image_io::read_exr_rgb(&relit.join("frame_0000.exr"), 1 << 20).unwrap();
         let mut squares = 0f64;
         for &p in &object {
-            for c in 0..3 {
-                let shown = f64::from(reflectrig_core::image_io::srgb_encode((f64::from(frame[p][c]) / 0.25) as f32));
+            for (c, &v) in frame[p].iter().enumerate() {
+                let shown = f64::from(reflectrig_core::image_io::srgb_encode((f64::from(v) / 0.25) as f32));
                 squares += (rti.relight(p % w, p / w, c, l) - shown).powi(2);
             }
         }

@@ -234,6 +234,7 @@ fn sample_exr() -> Vec<u8> {
         table_deg: 0.0,
         direction: [0.0, 0.0, 1.0],
         irradiance: 1.0,
+        colour: None,
         file: reflectrig::dataset::sample_file(0),
     };
     reflectrig::dataset::encode_sample(&merged, &planned, &[0.01]).unwrap()

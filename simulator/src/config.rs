@@ -30,6 +30,9 @@ pub enum ScenePreset {
     Spheres,
     /// A height field of stones with strong self-shadowing.
     Stones,
+    /// What a lab puts on the table to calibrate its lights: a chrome sphere and a matte
+    /// grey card on a dark floor ([`crate::scene::Scene::calibration`]).
+    Calibration,
 }
 
 impl ScenePreset {
@@ -38,6 +41,7 @@ impl ScenePreset {
         match self {
             ScenePreset::Spheres => "spheres",
             ScenePreset::Stones => "stones",
+            ScenePreset::Calibration => "calibration",
         }
     }
 }

@@ -127,6 +127,32 @@ impl Scene {
         match preset {
             ScenePreset::Spheres => Scene::spheres(),
             ScenePreset::Stones => Scene::stones(seed),
+            ScenePreset::Calibration => Scene::calibration(),
+        }
+    }
+
+    /// The chrome sphere of [`Scene::calibration`]: centre and radius.
+    pub const CHROME_SPHERE: ([f64; 3], f64) = ([0.0, 0.4, 0.36], 0.36);
+    /// The grey card of [`Scene::calibration`]: its corners, lowest and highest, and albedo.
+    pub const GREY_CARD: ([f64; 3], [f64; 3], f64) = ([-0.25, -0.8, 0.0], [0.25, -0.25, 0.01], 0.5);
+
+    /// A chrome sphere (a near-mirror, whose highlight spans a few pixels as a real light
+    /// of finite size makes it) and a flat matte grey card beside it, on a dark floor: a
+    /// light's highlight on the sphere gives its direction, the card its irradiance and
+    /// colour. From the camera on +x, the sphere is on the image's right, the card on its
+    /// left.
+    pub fn calibration() -> Scene {
+        let (centre, radius) = Scene::CHROME_SPHERE;
+        let (min, max, grey) = Scene::GREY_CARD;
+        Scene {
+            objects: vec![
+                Object { shape: Shape::Disk { radius: TABLE_RADIUS }, material: Material::Lambert { albedo: [0.03; 3] } },
+                Object {
+                    shape: Shape::Ellipsoid { centre, radii: [radius; 3] },
+                    material: Material::Microfacet { diffuse: [0.0; 3], f0: [0.9; 3], alpha: 0.08 },
+                },
+                Object { shape: Shape::Box { min, max }, material: Material::Lambert { albedo: [grey; 3] } },
+            ],
         }
     }
 

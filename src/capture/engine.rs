@@ -353,7 +353,7 @@ fn spawn_writer(
         while let Some(b) = rx.blocking_recv() {
             crate::dataset::fault_injection::writer_sample();
             let used: Vec<f64> = b.frames.iter().map(|f| f.exposure_s).collect();
-            let result = hdr::merge(&b.frames, &sensor, b.planned.irradiance)
+            let result = hdr::merge(&b.frames, &sensor, b.planned.channel_irradiance())
                 .map_err(|e| format!("cannot develop sample {}: {e}", b.planned.index))
                 .and_then(|merged| {
                     // The RAW files first: a sample on disk always has them beside it.

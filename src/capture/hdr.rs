@@ -84,20 +84,21 @@ impl<'a> Levels<'a> {
     }
 }
 
-/// Merges frames of one direction (any order) lit with `irradiance`. RGB frames always
-/// merge; RAW frames fail only where their colour cannot be developed.
-pub fn merge(frames: &[Frame], sensor: &Sensor, irradiance: f64) -> Result<Merged, DevelopError> {
+/// Merges frames of one direction (any order) lit with `irradiance` (per channel: R, G,
+/// B). RGB frames always merge; RAW frames fail only where their colour cannot be
+/// developed.
+pub fn merge(frames: &[Frame], sensor: &Sensor, irradiance: [f64; 3]) -> Result<Merged, DevelopError> {
     match frames[0].mosaic() {
         Some(mosaic) => merge_mosaic(frames, mosaic, sensor, irradiance),
         None => Ok(merge_rgb(frames, sensor, irradiance)),
     }
 }
 
-fn merge_rgb(frames: &[Frame], sensor: &Sensor, irradiance: f64) -> Merged {
+fn merge_rgb(frames: &[Frame], sensor: &Sensor, irradiance: [f64; 3]) -> Merged {
     let (width, height) = (frames[0].width, frames[0].height);
     let n = width * height * 3;
     let shortest = shortest(frames);
-    let scale = 1.0 / (sensor.gain * irradiance);
+    let scale = irradiance.map(|e| 1.0 / (sensor.gain * e));
     let mut rgb = vec![0f32; n];
     let mut clipped = vec![0u8; width * height];
     for k in 0..n {
@@ -123,7 +124,7 @@ fn merge_rgb(frames: &[Frame], sensor: &Sensor, irradiance: f64) -> Merged {
             clipped[k / 3] |= 1 << (k % 3);
             (sensor.saturation_level - sensor.black_level) / frames[shortest].exposure_s
         };
-        rgb[k] = (rate * scale) as f32;
+        rgb[k] = (rate * scale[k % 3]) as f32;
     }
     Merged { width, height, rgb, clipped }
 }
@@ -139,7 +140,7 @@ fn shortest(frames: &[Frame]) -> usize {
     shortest
 }
 
-fn merge_mosaic(frames: &[Frame], mosaic: &Mosaic, sensor: &Sensor, irradiance: f64) -> Result<Merged, DevelopError> {
+fn merge_mosaic(frames: &[Frame], mosaic: &Mosaic, sensor: &Sensor, irradiance: [f64; 3]) -> Result<Merged, DevelopError> {
     let rgb_from_camera = sensor.develop.rgb_from_camera(mosaic.camera_from_xyz)?;
     let (width, height) = (frames[0].width, frames[0].height);
     let t_shortest = frames[shortest(frames)].exposure_s;
@@ -176,7 +177,7 @@ fn merge_mosaic(frames: &[Frame], mosaic: &Mosaic, sensor: &Sensor, irradiance: 
     });
     let camera = sensor.develop.demosaic.run(&rates, width, height, mosaic.cfa);
     let radius = super::demosaic::REACH;
-    let scale = 1.0 / (sensor.gain * irradiance);
+    let scale = irradiance.map(|e| 1.0 / (sensor.gain * e));
     let mut rgb = vec![0f32; width * height * 3];
     let mut clipped = vec![0u8; width * height];
     rgb.par_chunks_mut(width * 3).zip(clipped.par_chunks_mut(width)).enumerate().for_each(|(row, (out, flags))| {
@@ -184,7 +185,7 @@ fn merge_mosaic(frames: &[Frame], mosaic: &Mosaic, sensor: &Sensor, irradiance: 
             let p = 3 * (row * width + col);
             let cam = [f64::from(camera[p]), f64::from(camera[p + 1]), f64::from(camera[p + 2])];
             for c in 0..3 {
-                out[3 * col + c] = ((rgb_from_camera[(c, 0)] * cam[0] + rgb_from_camera[(c, 1)] * cam[1] + rgb_from_camera[(c, 2)] * cam[2]) * scale) as f32;
+                out[3 * col + c] = ((rgb_from_camera[(c, 0)] * cam[0] + rgb_from_camera[(c, 1)] * cam[1] + rgb_from_camera[(c, 2)] * cam[2]) * scale[c]) as f32;
             }
             let rows = row.saturating_sub(radius)..(row + radius + 1).min(height);
             let near = rows.into_iter().any(|r| (col.saturating_sub(radius)..(col + radius + 1).min(width)).any(|c| clipped_sites[r * width + c]));
@@ -241,7 +242,7 @@ mod tests {
     fn a_linear_pixel_merges_to_its_rate_over_gain_and_irradiance() {
         // Rate 10000 DN/s: 100 + 10 at 1 ms, 100 + 40 at 4 ms, 100 + 160 at 16 ms.
         let frames = [frame(0.001, &[110; 3]), frame(0.004, &[140; 3]), frame(0.016, &[260; 3])];
-        let m = merge(&frames, &SENSOR, 2.0).unwrap();
+        let m = merge(&frames, &SENSOR, [2.0; 3]).unwrap();
         for v in m.rgb {
             assert!((f64::from(v) - 10000.0 / 1000.0 / 2.0).abs() < 1e-6, "{v}");
         }
@@ -252,7 +253,7 @@ mod tests {
     fn clipped_exposures_get_no_weight_and_all_clipped_keeps_the_shortest_flagged() {
         // Rate 500000 DN/s: 600 above black at 1.2 ms, clipped at 16 ms.
         let frames = [frame(0.0012, &[700, 4000, 4000]), frame(0.016, &[4000, 4000, 4000])];
-        let m = merge(&frames, &SENSOR, 1.0).unwrap();
+        let m = merge(&frames, &SENSOR, [1.0; 3]).unwrap();
         assert!((f64::from(m.rgb[0]) - 500.0).abs() < 1e-3);
         assert!((f64::from(m.rgb[1]) - 3900.0 / 0.0012 / 1000.0).abs() < 1e-2);
         assert_eq!(m.clipped, vec![0b110]);
@@ -262,7 +263,7 @@ mod tests {
     #[test]
     fn a_dark_pixel_is_measured_as_dark_and_never_nan() {
         let frames = [frame(0.001, &[100, 99, 101]), frame(0.004, &[101, 100, 100])];
-        let m = merge(&frames, &SENSOR, 1.0).unwrap();
+        let m = merge(&frames, &SENSOR, [1.0; 3]).unwrap();
         assert!(m.rgb.iter().all(|v| v.is_finite() && v.abs() < 1.0));
     }
 
@@ -279,7 +280,7 @@ mod tests {
     #[test]
     fn a_photosite_clipped_in_every_exposure_flags_its_3x3_neighbourhood_in_all_channels() {
         let frames = [mosaic_frame(0.001, 110, 4000), mosaic_frame(0.004, 140, 4000)];
-        let m = merge(&frames, &SENSOR, 2.0).unwrap();
+        let m = merge(&frames, &SENSOR, [2.0; 3]).unwrap();
         for y in 0..4usize {
             for x in 0..6usize {
                 let near = y.abs_diff(2) <= 1 && x.abs_diff(3) <= 1;
@@ -292,7 +293,7 @@ mod tests {
         }
         // Clipped in one exposure only, it is measured by the other and not flagged.
         let frames = [mosaic_frame(0.001, 110, 600), mosaic_frame(0.004, 140, 4000)];
-        assert_eq!(merge(&frames, &SENSOR, 2.0).unwrap().clipped_pixels(), 0);
+        assert_eq!(merge(&frames, &SENSOR, [2.0; 3]).unwrap().clipped_pixels(), 0);
     }
 
     #[test]

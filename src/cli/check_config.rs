@@ -35,6 +35,37 @@ pub fn summary(config: &RigConfig) -> String {
         set.hash()
     );
     let _ = writeln!(out, "  regular subset: {}", set.regular_subset().len());
+    if let Some(c) = &config.calibration {
+        let lights = config.rig.lights;
+        let moved: Vec<f64> = config
+            .brace
+            .lights
+            .iter()
+            .enumerate()
+            .map(|(i, l)| {
+                reflectrig_core::sphere::angle_between(l.world_direction, reflectrig::rig::config::nominal_light_direction(i as u32, lights)).to_degrees()
+            })
+            .collect();
+        let (most, at) = moved.iter().enumerate().fold((0.0, 0), |(m, a), (i, &v)| if v > m { (v, i) } else { (m, a) });
+        let relative: Vec<f64> = c.calibration.light.iter().filter_map(|l| l.irradiance).collect();
+        let _ = writeln!(out, "  calibration:    {} (turntable offset {:+.3}°)", c.path.display(), c.calibration.turntable_offset_deg);
+        let _ = writeln!(
+            out,
+            "    directions:   off nominal by {:.3}° on average, {most:.3}° at most (light {at})",
+            moved.iter().sum::<f64>() / moved.len().max(1) as f64
+        );
+        if !relative.is_empty() {
+            let (lo, hi) = relative.iter().fold((f64::MAX, f64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+            let coloured = config.brace.lights.iter().filter(|l| l.colour != [1.0; 3]).count();
+            let _ = writeln!(
+                out,
+                "    irradiance:   {} lights measured, {:+.2} % to {:+.2} % of the brace's mean; {coloured} with a colour",
+                relative.len(),
+                100.0 * (lo - 1.0),
+                100.0 * (hi - 1.0)
+            );
+        }
+    }
     let _ = writeln!(
         out,
         "  exposures:      {} per direction ({} … {}), {} bracketing",

@@ -174,6 +174,21 @@ pub enum Command {
         /// The dataset.
         dataset: PathBuf,
     },
+    /// Measure the lights from a capture of a mirror sphere (and a grey target): their
+    /// directions, irradiances and colours, for `[rig] calibration`.
+    Calibrate {
+        /// A capture of the calibration scene (see rig-configs/sim-calibration.toml).
+        dataset: PathBuf,
+        /// The mirror sphere: `auto` (found from the highlights), or X,Y,R in pixels.
+        #[arg(long, default_value = "auto")]
+        mirror_sphere: reflectrig::jobs::calibrate::SphereSpec,
+        /// A matte grey target, X,Y,W,H in pixels: each light's irradiance and colour.
+        #[arg(long)]
+        grey_target: Option<reflectrig::calibrate::grey_target::Target>,
+        /// The calibration file to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Run a study and print (or write) what it measured.
     Study {
         #[command(subcommand)]

@@ -139,3 +139,49 @@ pub fn export(spec: &reflectrig::jobs::export::ExportSpec, done: &reflectrig::jo
     }
     text
 }
+
+/// What `calibrate` measured, as a person checks it.
+pub fn calibration(r: &reflectrig::jobs::calibrate::CalibrateReport) -> String {
+    let mut text = format!("mirror sphere at {} (x, y, radius in pixels, as refined by the fit)\n", r.fit.sphere);
+    text += &format!("highlights found in {} of {} samples", r.found, r.of);
+    if !r.not_found.is_empty() {
+        let first: Vec<String> = r.not_found.iter().map(|n| n.to_string()).collect();
+        text += &format!(" (none in samples {}{})", first.join(", "), if r.of - r.found > first.len() { ", …" } else { "" });
+    }
+    text += &format!("; {} used\n", r.fit.used);
+    if !r.fit.outliers.is_empty() {
+        let named: Vec<String> = r.fit.outliers.iter().take(10).map(|(s, a)| format!("{s} ({a:.2}°)")).collect();
+        text += &format!("outliers left out ({}): {}{}\n", r.fit.outliers.len(), named.join(", "), if r.fit.outliers.len() > 10 { ", …" } else { "" });
+    }
+    text += &format!("turntable offset {:+.3}°\n", r.calibration.turntable_offset_deg);
+    let residuals: Vec<f64> = r.fit.lights.iter().map(|l| l.residual_deg).collect();
+    let worst = residuals.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map_or((0, 0.0), |(i, &v)| (i, v));
+    text += &format!(
+        "direction residuals (RMS per light): mean {:.3}°, worst {:.3}° (light {})\n",
+        residuals.iter().sum::<f64>() / residuals.len().max(1) as f64,
+        worst.1,
+        worst.0
+    );
+    let moved = r.moved_deg.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map_or((0, 0.0), |(i, &v)| (i, v));
+    text += &format!(
+        "lights off their nominal places: mean {:.3}°, most {:.3}° (light {})\n",
+        r.moved_deg.iter().sum::<f64>() / r.moved_deg.len().max(1) as f64,
+        moved.1,
+        moved.0
+    );
+    if let Some(m) = &r.irradiance {
+        let (lo, hi) = m.iter().flatten().fold((f64::MAX, f64::MIN), |(a, b), l| (a.min(l.irradiance), b.max(l.irradiance)));
+        let residual = m.iter().flatten().map(|l| l.residual).fold(0.0, f64::max);
+        let unmeasured: Vec<String> = m.iter().enumerate().filter(|(_, l)| l.is_none()).map(|(i, _)| i.to_string()).collect();
+        if !unmeasured.is_empty() {
+            text += &format!("lights {} light the grey target too obliquely to measure: their irradiance stays the config's\n", unmeasured.join(", "));
+        }
+        text += &format!(
+            "irradiance relative to the brace's mean: {:.2} % to {:+.2} %; the grey target's fit within {:.2} % RMS per light (worst)\n",
+            100.0 * (lo - 1.0),
+            100.0 * (hi - 1.0),
+            100.0 * residual
+        );
+    }
+    text
+}

@@ -143,7 +143,16 @@ pub fn build(
     let sample: Vec<PlannedSample> = directions
         .iter()
         .enumerate()
-        .map(|(i, &direction)| PlannedSample { index: i, step: 0, light: i as u32, table_deg: 0.0, direction, irradiance: 1.0, file: sample_file(i) })
+        .map(|(i, &direction)| PlannedSample {
+            index: i,
+            step: 0,
+            light: i as u32,
+            table_deg: 0.0,
+            direction,
+            irradiance: 1.0,
+            colour: None,
+            file: sample_file(i),
+        })
         .collect();
     let manifest = Manifest::imported(data, width, height, sample);
     dataset::check_new_folder(out)?;

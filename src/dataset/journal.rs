@@ -133,6 +133,7 @@ mod tests {
                 table_deg: 0.0,
                 direction: [0.0, 0.0, 1.0],
                 irradiance: 1.0,
+                colour: None,
                 file: super::super::sample_file(i),
             })
             .collect();

@@ -148,7 +148,18 @@ pub struct PlannedSample {
     pub direction: [f64; 3],
     /// The light's calibrated irradiance the sample was divided by.
     pub irradiance: f64,
+    /// Each channel's irradiance relative to `irradiance` (R, G, B), when a calibration
+    /// measured the light's colour; absent means 1, 1, 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub colour: Option<[f64; 3]>,
     pub file: String,
+}
+
+impl PlannedSample {
+    /// The irradiance of each channel (R, G, B) that the sample was divided by.
+    pub fn channel_irradiance(&self) -> [f64; 3] {
+        self.colour.map_or([self.irradiance; 3], |c| c.map(|c| self.irradiance * c))
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -178,6 +189,11 @@ pub fn fingerprint(config: &RigConfig) -> BTreeMap<String, String> {
     f.insert("rig.lights".into(), config.rig.lights.to_string());
     let irradiance: Vec<String> = config.brace.lights.iter().map(|l| format!("{}", l.irradiance)).collect();
     f.insert("brace.irradiance".into(), irradiance.join(","));
+    if config.brace.lights.iter().any(|l| l.colour != [1.0; 3]) {
+        // Only calibrated colours, so that datasets from before them still resume.
+        let colour: Vec<String> = config.brace.lights.iter().map(|l| format!("{:?}", l.colour)).collect();
+        f.insert("brace.colour".into(), colour.join(","));
+    }
     f.insert("brace.level".into(), config.brace.level.to_string());
     let cam = &config.camera;
     f.insert("camera.backend".into(), format!("{:?}", cam.backend));
@@ -231,6 +247,7 @@ impl Manifest {
                     table_deg: set.turntable_deg(s.step),
                     direction: s.direction,
                     irradiance: config.brace.lights[s.light as usize].irradiance * level,
+                    colour: Some(config.brace.lights[s.light as usize].colour).filter(|&c| c != [1.0; 3]),
                     file: sample_file(n),
                 }
             })
@@ -304,6 +321,9 @@ impl Manifest {
             }
             if !(s.irradiance.is_finite() && s.irradiance > 0.0) {
                 return Err(format!("sample {}: irradiance {}", s.index, s.irradiance));
+            }
+            if s.colour.is_some_and(|c| c.iter().any(|v| !(v.is_finite() && *v > 0.0))) {
+                return Err(format!("sample {}: colour {:?}", s.index, s.colour));
             }
         }
         let mut by_index: Vec<&PlannedSample> = self.sample.iter().collect();
@@ -540,7 +560,8 @@ mod tests {
         let (w, h) = (1031, 1033);
         let rgb = (0..w * h * 3).map(|i| ((i * 7919) % 4099) as f32 / 97.0).collect();
         let merged = Merged { width: w, height: h, rgb, clipped: (0..w * h).map(|p| (p % 5 == 0) as u8).collect() };
-        let planned = PlannedSample { index: 3, step: 0, light: 3, table_deg: 0.0, direction: [0.0, 0.0, 1.0], irradiance: 1.0, file: sample_file(3) };
+        let planned =
+            PlannedSample { index: 3, step: 0, light: 3, table_deg: 0.0, direction: [0.0, 0.0, 1.0], irradiance: 1.0, colour: None, file: sample_file(3) };
         let parallel = encode_sample_on(&merged, &planned, &[0.01, 0.04], true).unwrap();
         assert_eq!(parallel, encode_sample_on(&merged, &planned, &[0.01, 0.04], false).unwrap());
         assert_eq!(parallel, encode_sample(&merged, &planned, &[0.01, 0.04]).unwrap());

@@ -72,7 +72,9 @@ fn load_config(start: &Start) -> Result<(RigConfig, String), JobError> {
         Start::Resume { dataset, config: None, .. } => return dataset_config(dataset),
     };
     let text = crate::rig::config::read_text(path)?;
-    Ok((RigConfig::parse(path, &text)?, text))
+    let config = RigConfig::parse(path, &text)?;
+    let snapshot = config.snapshot(&text).to_string();
+    Ok((config, snapshot))
 }
 
 /// Runs a session under the given control, reporting to `progress`, until it completes,

@@ -13,6 +13,7 @@
 
 use std::path::{Path, PathBuf};
 
+pub mod calibrate;
 pub mod capture;
 pub mod eval;
 pub mod export;

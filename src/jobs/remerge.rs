@@ -78,7 +78,7 @@ pub fn remerge(spec: &RemergeSpec, progress: &dyn ProgressSink) -> Result<Remerg
             frames.push(raw::decode(Arc::new(bytes), path).map_err(|e| JobError::Invalid(e.to_string()))?);
         }
         let sensor = Sensor::with_noise_floor(&config, noise_floor_dn);
-        let merged = hdr::merge(&frames, &sensor, planned.irradiance).map_err(|e| JobError::Invalid(format!("sample {index}: {e}")))?;
+        let merged = hdr::merge(&frames, &sensor, planned.channel_irradiance()).map_err(|e| JobError::Invalid(format!("sample {index}: {e}")))?;
         let used: Vec<f64> = frames.iter().map(|f| f.exposure_s).collect();
         let bytes = dataset::encode_sample(&merged, planned, &used).map_err(|e| JobError::Invalid(format!("cannot encode sample {index}: {e}")))?;
         if dataset::sha256_hex(&bytes) != entry.sha256 {

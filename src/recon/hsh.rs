@@ -25,9 +25,14 @@ const HORIZON_MARGIN: f64 = 0.04;
 /// The nine basis functions H0…H8 at `l`, a unit direction in the camera's frame (x image
 /// right, y image up, z toward the camera), as the viewers evaluate them.
 pub fn basis(l: [f64; 3]) -> [f64; MAX_TERMS] {
-    use std::f64::consts::PI;
     let phi = l[1].atan2(l[0]).rem_euclid(std::f64::consts::TAU);
     let theta = l[2].clamp(-1.0, 1.0).acos().min(std::f64::consts::FRAC_PI_2 - HORIZON_MARGIN);
+    basis_at(theta, phi)
+}
+
+/// The nine basis functions at zenith angle `theta` and azimuth `phi`, unclamped.
+fn basis_at(theta: f64, phi: f64) -> [f64; MAX_TERMS] {
+    use std::f64::consts::PI;
     let c = theta.cos();
     let s = (c - c * c).sqrt();
     let (sin1, cos1) = phi.sin_cos();
@@ -83,30 +88,28 @@ impl Reconstruction for Hsh {
 mod tests {
     use super::*;
 
-    /// ∫ H_i H_j dω over the hemisphere by a fine midpoint rule, without the horizon clamp
-    /// (which touches only the last 0.04 rad).
+    /// ∫ H_i H_j dω over the hemisphere by a fine midpoint rule.
     #[test]
     fn the_nine_terms_are_orthonormal_over_the_hemisphere() {
         let (rows, cols) = (400, 400);
+        let half = std::f64::consts::FRAC_PI_2;
         let mut gram = [[0f64; MAX_TERMS]; MAX_TERMS];
         for r in 0..rows {
-            let theta = (r as f64 + 0.5) / rows as f64 * (std::f64::consts::FRAC_PI_2 - HORIZON_MARGIN);
-            let w = theta.sin() * (std::f64::consts::FRAC_PI_2 - HORIZON_MARGIN) / rows as f64 * std::f64::consts::TAU / cols as f64;
+            let theta = (r as f64 + 0.5) / rows as f64 * half;
+            let w = theta.sin() * half / rows as f64 * std::f64::consts::TAU / cols as f64;
             for c in 0..cols {
-                let phi = (c as f64 + 0.5) / cols as f64 * std::f64::consts::TAU;
-                let h = basis([theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos()]);
-                for i in 0..MAX_TERMS {
-                    for j in 0..MAX_TERMS {
-                        gram[i][j] += w * h[i] * h[j];
+                let h = basis_at(theta, (c as f64 + 0.5) / cols as f64 * std::f64::consts::TAU);
+                for (row, hi) in gram.iter_mut().zip(h) {
+                    for (g, hj) in row.iter_mut().zip(h) {
+                        *g += w * hi * hj;
                     }
                 }
             }
         }
-        for i in 0..MAX_TERMS {
-            for j in 0..MAX_TERMS {
+        for (i, row) in gram.iter().enumerate() {
+            for (j, g) in row.iter().enumerate() {
                 let want = if i == j { 1.0 } else { 0.0 };
-                // The clamp's missing sliver of the hemisphere costs up to a few percent.
-                assert!((gram[i][j] - want).abs() < 0.06, "⟨H{i}, H{j}⟩ = {}", gram[i][j]);
+                assert!((g - want).abs() < 1e-4, "⟨H{i}, H{j}⟩ = {g}");
             }
         }
     }

@@ -10,7 +10,8 @@ use std::time::Duration;
 
 use serde::Deserialize;
 
-use super::config_error::{ConfigError, Invalid, SourceMap};
+use super::calibration::Calibration;
+use super::config_error::{ConfigError, Invalid, KeyPath, SourceMap};
 use reflectrig_core::sphere::direction_from_az_el;
 
 /// The protocol the turntable's controller speaks.
@@ -87,6 +88,7 @@ mod raw {
         pub turntable_steps: u32,
         pub sweep_deg: f64,
         pub lights: u32,
+        pub calibration: Option<String>,
     }
 
     #[derive(Debug, Deserialize)]
@@ -126,6 +128,7 @@ mod raw {
         pub azimuth_deg: Option<f64>,
         pub elevation_deg: Option<f64>,
         pub irradiance: Option<f64>,
+        pub colour: Option<[f64; 3]>,
     }
 
     #[derive(Debug, Deserialize)]
@@ -204,9 +207,23 @@ pub struct RigConfig {
     pub camera: Camera,
     pub capture: Capture,
     pub processing: Option<Processing>,
+    /// The light calibration `[rig] calibration` named, if any.
+    pub calibration: Option<Calibrated>,
     /// The simulated world, for rigs that have one (and dry runs of those that do not).
     #[cfg(feature = "simulated-rig")]
     pub simulator: Option<reflectrig_sim::config::SimConfig>,
+}
+
+/// A calibration file applied to a config.
+#[derive(Debug, Clone)]
+pub struct Calibrated {
+    /// The file, resolved against the config's folder.
+    pub path: PathBuf,
+    pub calibration: Calibration,
+    /// The config's text with the calibration written into it as `[[brace.light]]`
+    /// entries, in place of the key: what a dataset's manifest keeps, so that it needs no
+    /// other file to be read again.
+    pub snapshot: String,
 }
 
 #[derive(Debug, Clone)]
@@ -249,6 +266,9 @@ pub struct Light {
     pub world_direction: [f64; 3],
     /// Irradiance at the object at full level, the unit that samples are divided by.
     pub irradiance: f64,
+    /// Each channel's irradiance relative to `irradiance` (R, G, B); 1, 1, 1 unless
+    /// calibrated.
+    pub colour: [f64; 3],
     /// Which `[[brace.light]]` entry (0-based, in file order) moved this light off its
     /// nominal place, if any.
     pub calibration_entry: Option<usize>,
@@ -350,14 +370,25 @@ impl RigConfig {
         RigConfig::parse(path, &read_text(path)?)
     }
 
+    /// What a dataset's manifest keeps of this config, read from `text`: the text itself,
+    /// or with a calibration written into it.
+    pub fn snapshot<'a>(&'a self, text: &'a str) -> &'a str {
+        self.calibration.as_ref().map_or(text, |c| c.snapshot.as_str())
+    }
+
     /// Validates a rig config given as text; `path` only names it in errors.
     pub fn parse(path: &Path, text: &str) -> Result<RigConfig, ConfigError> {
         let map = SourceMap::new(path.to_path_buf(), text)?;
-        let raw: raw::File = toml::from_str(text).map_err(|e| map.from_serde(&e))?;
+        let mut raw: raw::File = toml::from_str(text).map_err(|e| map.from_serde(&e))?;
+        let calibrated = match raw.rig.calibration.take() {
+            Some(name) => Some(apply_calibration(path, text, &map, &name, &mut raw)?),
+            None => None,
+        };
         // The controller's sections first, so that their errors speak the controller's terms;
         // then the world's, in its own types.
         #[allow(unused_mut)]
         let mut config = validate(path, raw).map_err(|e| map.locate(e))?;
+        config.calibration = calibrated;
         #[cfg(feature = "simulated-rig")]
         {
             config.simulator = reflectrig_sim::config::SimConfig::parse(text).map_err(|e| match e {
@@ -493,6 +524,7 @@ fn validate(path: &Path, raw: raw::File) -> Result<RigConfig, Invalid> {
         camera,
         capture,
         processing,
+        calibration: None,
         #[cfg(feature = "simulated-rig")]
         simulator: None,
     };
@@ -535,6 +567,56 @@ fn validate_turntable(raw: raw::Turntable, rig: &Rig) -> Result<Turntable, Inval
     })
 }
 
+/// Reads the calibration `[rig] calibration` names (relative to the config's folder), puts
+/// its lights into `raw` as `[[brace.light]]` entries, and writes the config's snapshot
+/// with them in place of the key.
+fn apply_calibration(path: &Path, text: &str, map: &SourceMap, name: &str, raw: &mut raw::File) -> Result<Calibrated, ConfigError> {
+    let key = KeyPath::parse("rig.calibration");
+    let refuse = |expected: String| map.locate(Invalid::new("rig.calibration", format!("\"{name}\""), expected));
+    if !raw.brace.light.is_empty() {
+        return Err(refuse("no [[brace.light]] entries beside it: a light's calibration comes from the file or from the config, not both".into()));
+    }
+    let file = crate::dataset::folder_of(path).join(name);
+    let calibration = Calibration::load(&file, raw.rig.lights).map_err(|e| refuse(format!("a calibration file that reflectrig calibrate wrote ({e})")))?;
+    let mut entries = String::new();
+    for l in &calibration.light {
+        let entry = raw::LightCalibration {
+            index: l.index,
+            azimuth_deg: Some(l.azimuth_deg + calibration.turntable_offset_deg),
+            elevation_deg: Some(l.elevation_deg),
+            irradiance: l.irradiance.map(|e| e * raw.brace.irradiance),
+            colour: l.colour,
+        };
+        // f64's Display is exact: the snapshot reads back to the same directions.
+        entries += &format!(
+            "\n[[brace.light]]\nindex = {}\nazimuth_deg = {}\nelevation_deg = {}\n",
+            entry.index,
+            entry.azimuth_deg.unwrap_or(0.0),
+            entry.elevation_deg.unwrap_or(0.0)
+        );
+        if let Some(e) = entry.irradiance {
+            entries += &format!("irradiance = {e}\n");
+        }
+        if let Some([r, g, b]) = entry.colour {
+            entries += &format!("colour = [{r}, {g}, {b}]\n");
+        }
+        raw.brace.light.push(entry);
+    }
+    // The key's line, commented out; the entries at the end, where they extend [brace].
+    let at = map.span_of(&key).start;
+    let line_start = text[..at].rfind('\n').map_or(0, |i| i + 1);
+    let snapshot = format!(
+        "{}# {} (written in below by reflectrig from {})\n{}{}\n# The calibration {}:{entries}",
+        &text[..line_start],
+        text[line_start..].lines().next().unwrap_or(""),
+        file.display(),
+        text[line_start..].split_once('\n').map_or("", |(_, rest)| rest),
+        if text.ends_with('\n') { "" } else { "\n" },
+        file.display()
+    );
+    Ok(Calibrated { path: file, calibration, snapshot })
+}
+
 /// Nominal world direction of brace light `i` (DESIGN.md, conventions).
 pub fn nominal_light_direction(i: u32, lights: u32) -> [f64; 3] {
     let beta = (f64::from(i) + 0.5) * 180.0 / f64::from(lights);
@@ -547,8 +629,9 @@ fn validate_brace(raw: raw::Brace, rig: &Rig) -> Result<Brace, Invalid> {
     if !(1..=255).contains(&raw.level) {
         return Err(Invalid::new("brace.level", raw.level, "a light level from 1 to 255"));
     }
-    let mut lights: Vec<Light> =
-        (0..rig.lights).map(|i| Light { world_direction: nominal_light_direction(i, rig.lights), irradiance, calibration_entry: None }).collect();
+    let mut lights: Vec<Light> = (0..rig.lights)
+        .map(|i| Light { world_direction: nominal_light_direction(i, rig.lights), irradiance, colour: [1.0; 3], calibration_entry: None })
+        .collect();
     let mut seen = vec![false; lights.len()];
     for (n, cal) in raw.light.iter().enumerate() {
         let key = |k: &str| format!("brace.light[{n}].{k}");
@@ -579,6 +662,12 @@ fn validate_brace(raw: raw::Brace, rig: &Rig) -> Result<Brace, Invalid> {
         }
         if let Some(e) = cal.irradiance {
             light.irradiance = finite_positive(&key("irradiance"), e, "an irradiance")?;
+        }
+        if let Some(colour) = cal.colour {
+            if colour.iter().any(|c| !(c.is_finite() && *c > 0.0 && *c < 100.0)) {
+                return Err(Invalid::new(&key("colour"), format!("{colour:?}"), "three positive factors for R, G and B"));
+            }
+            light.colour = colour;
         }
     }
     Ok(Brace {

@@ -94,8 +94,8 @@ pub async fn bracketing(spec: &BracketingSpec) -> Result<BracketingReport, JobEr
         time_full += exposures.iter().map(|t| t + readout).sum::<f64>();
         time_adaptive += taken.iter().map(|(j, _)| exposures[*j] + readout).sum::<f64>();
         let subset: Vec<Frame> = taken.into_iter().map(|(_, f)| f).collect();
-        let full = hdr::merge(&all, &sensor, planned.irradiance).map_err(|e| JobError::Invalid(e.to_string()))?;
-        let adaptive = hdr::merge(&subset, &sensor, planned.irradiance).map_err(|e| JobError::Invalid(e.to_string()))?;
+        let full = hdr::merge(&all, &sensor, planned.channel_irradiance()).map_err(|e| JobError::Invalid(e.to_string()))?;
+        let adaptive = hdr::merge(&subset, &sensor, planned.channel_irradiance()).map_err(|e| JobError::Invalid(e.to_string()))?;
         for p in 0..world.optics.pixels() {
             let truth = world.optics.reflectance(p, planned.direction);
             for (c, &t) in truth.iter().enumerate() {
