@@ -156,6 +156,17 @@ fn a_capture_that_names_the_calibration_uses_it_and_relights_closer_to_the_truth
     for class in ["diffuse", "shadowed"] {
         assert!(b[class] < a[class], "{class}: calibrated {} is not below nominal {}", b[class], a[class]);
     }
+    // The bracketing study's HDR error against the world's exact reflectance drops too.
+    let hdr_error = |dir: &Path| {
+        let o = reflectrig(&["study", "bracketing", "--config", dir.join("rig.toml").to_str().unwrap()]);
+        assert!(o.status.success(), "{}", said(&o));
+        let text = String::from_utf8_lossy(&o.stdout).to_string();
+        let line = text.lines().find(|l| l.trim_start().starts_with("full bracket")).unwrap_or_else(|| panic!("{text}")).to_string();
+        line.split_whitespace().nth(2).unwrap().parse::<f64>().unwrap()
+    };
+    let (nominal_hdr, calibrated_hdr) = (hdr_error(nominal_dir.path()), hdr_error(calibrated_dir.path()));
+    println!("bracketing study, HDR error against the exact reflectance: nominal {nominal_hdr} %, calibrated {calibrated_hdr} %");
+    assert!(calibrated_hdr < nominal_hdr, "calibrated {calibrated_hdr} % is not below nominal {nominal_hdr} %");
 }
 
 #[test]

@@ -177,6 +177,36 @@ fn fuzz_lp_file_long() {
     lp(10_000);
 }
 
+fn calibration(cases: u32) {
+    let light = (extreme(), extreme(), extreme(), extreme(), extreme()).prop_map(|(i, az, el, e, c)| {
+        format!("[[light]]\nindex = {i}\nazimuth_deg = {az}\nelevation_deg = {el}\nirradiance = {e}\ncolour = [{c}, 1.0, {c}]\n")
+    });
+    let strategy =
+        (extreme(), proptest::collection::vec(light, 0..4)).prop_map(|(offset, lights)| format!("turntable_offset_deg = {offset}\n{}", lights.join("\n")));
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("calibration.toml");
+    fuzz(cases, strategy, String::len, |text| {
+        std::fs::write(&path, text).unwrap();
+        if let Ok(c) = reflectrig::rig::calibration::Calibration::load(&path, 40) {
+            for l in &c.light {
+                assert!(l.index < 40 && l.elevation_deg > 0.0 && l.elevation_deg <= 90.0 && l.azimuth_deg.is_finite(), "{text}");
+                assert!(l.irradiance.is_none_or(|e| e.is_finite() && e > 0.0), "{text}");
+            }
+        }
+    });
+}
+
+#[test]
+fn fuzz_calibration_file() {
+    calibration(256);
+}
+
+#[test]
+#[ignore = "10,000 cases: run with --ignored"]
+fn fuzz_calibration_file_long() {
+    calibration(10_000);
+}
+
 /// A valid manifest of a 2 × 4 simulated rig, and its journal of two samples.
 fn small_manifest() -> (String, String) {
     let text = common::sim_small_reduced(2, 4);

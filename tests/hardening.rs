@@ -293,7 +293,7 @@ fn exports_and_studies_refuse_what_they_cannot_measure() {
     let ptm = dir.path().join("one.ptm");
     let out = reflectrig(&["export", one.to_str().unwrap(), "--out", ptm.to_str().unwrap()]);
     assert_ne!(out.status.code(), Some(0));
-    assert!(said(&out).contains("at least 6 samples"), "{}", said(&out));
+    assert!(said(&out).contains("at least 6 lights in front of the camera"), "{}", said(&out));
     assert!(!ptm.exists());
 }
 

@@ -283,8 +283,10 @@ fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
     }
     let relit = dir.path().join("relit");
     assert!(relit.join("frame_0031.exr").is_file() && relit.join("frame_0031.png").is_file());
-    // And exported the PTM: 48 × 36 pixels, three blocks of six bytes each.
-    assert!(stdout.contains("the PTM:"), "{stdout}");
+    // And exported the object for the RTI viewers: a PTM of 48 × 36 pixels, three blocks
+    // of six bytes each; an .rti; a web folder.
+    assert!(stdout.contains("object.ptm: PTM_FORMAT_RGB") && stdout.contains("object.rti: universal RTI") && stdout.contains("fit error"), "{stdout}");
+    assert!(dir.path().join("object.rti").is_file() && dir.path().join("web/info.json").is_file() && dir.path().join("web/plane_8.jpg").is_file());
     let ptm = std::fs::read(dir.path().join("object.ptm")).unwrap();
     let read = reflectrig::export::ptm::decode(&ptm).unwrap();
     assert_eq!((read.width, read.height), (48, 36));

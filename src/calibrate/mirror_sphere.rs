@@ -181,8 +181,9 @@ mod tests {
     #[test]
     fn a_light_reflects_back_to_its_own_highlight() {
         let sphere = Sphere { x: 40.3, y: 31.7, r: 25.0 };
-        let camera = CameraFrame::looking_from([0.819, 0.0, 0.574]);
+        let camera = CameraFrame::looking_from(reflectrig_core::sphere::direction_from_az_el(0.0, 35f64.to_radians()));
         for l in [[0.3, 0.2, 0.933], [-0.6, 0.1, 0.794], [0.0, -0.8, 0.6]] {
+            let l = reflectrig_core::sphere::unit(l).unwrap();
             let at = sphere.highlight_of(l).unwrap();
             let back = camera.camera_from_object(sphere.light_at(at, &camera).unwrap());
             assert!((0..3).all(|k| (back[k] - l[k]).abs() < 1e-9), "{l:?} → {back:?}");
