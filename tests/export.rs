@@ -402,9 +402,12 @@ fn bad_export_requests_are_refused_with_the_reason_and_write_nothing() {
     let o = reflectrig(&["export", data, "--format", "lp", "--subset", "every:64", "--out", &out]);
     assert!(!o.status.success() && said(&o).contains("--force"), "{}", said(&o));
     assert!(Path::new(&out).join("mine.txt").is_file());
-    let o = reflectrig(&["export", data, "--format", "lp", "--subset", "every:64", "--force", "--out", &out]);
+    let o = reflectrig(&["export", data, "--format", "lp", "--subset", "every:64", "--images", "jpg", "--force", "--out", &out]);
     assert!(o.status.success(), "{}", said(&o));
     assert!(!Path::new(&out).join("mine.txt").exists() && Path::new(&out).join("lights.lp").is_file());
+    let first = std::fs::read_to_string(Path::new(&out).join("lights.lp")).unwrap().lines().nth(1).unwrap().split_whitespace().next().unwrap().to_string();
+    let jpg = image::open(Path::new(&out).join(&first)).unwrap();
+    assert_eq!((first.ends_with(".jpg"), jpg.width(), jpg.height()), (true, 48, 36));
     // Nothing staged is left beside the outputs.
     let left: Vec<String> =
         std::fs::read_dir(dir.path()).unwrap().flatten().map(|e| e.file_name().to_string_lossy().to_string()).filter(|n| n.starts_with('.')).collect();

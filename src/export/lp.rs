@@ -3,7 +3,6 @@
 //! light's unit direction in the camera's frame) and one image per sample in front of the
 //! camera, named by its sample index.
 
-use std::io::Write;
 use std::path::Path;
 
 use super::fit::Lights;
@@ -100,12 +99,7 @@ pub fn export(
             }
             Images::Jpg => {
                 let data: Vec<u8> = sample.rgb.iter().map(|&v| (super::fit::display(v, exposure) * 255.0).round() as u8).collect();
-                let file = std::fs::File::create(&path).map_err(ExportError::write(&path))?;
-                let mut out = std::io::BufWriter::new(file);
-                image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, super::web::QUALITY)
-                    .encode(&data, width as u32, height as u32, image::ExtendedColorType::Rgb8)
-                    .map_err(|e| image_error(e.to_string()))?;
-                out.flush().map_err(ExportError::write(&path))?;
+                super::web::write_jpeg(&path, &data, width, height)?;
             }
         }
         lp += &format!("{name} {} {} {}\n", l[0], l[1], l[2]);

@@ -139,7 +139,8 @@ pub fn export(
     Ok(report)
 }
 
-fn write_jpeg(path: &Path, rgb: &[u8], width: usize, height: usize) -> Result<(), ExportError> {
+/// Writes an 8-bit RGB image as a JPEG of [`QUALITY`].
+pub(super) fn write_jpeg(path: &Path, rgb: &[u8], width: usize, height: usize) -> Result<(), ExportError> {
     let file = std::fs::File::create(path).map_err(ExportError::write(path))?;
     let mut out = std::io::BufWriter::new(file);
     image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, QUALITY)
