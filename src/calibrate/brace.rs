@@ -111,7 +111,7 @@ fn refine(mut sphere: Sphere, camera: &CameraFrame, lights: usize, obs: &[Observ
         let jac = nalgebra::DMatrix::from_fn(r0.len(), 3, |i, j| columns[j][i]);
         let rhs = nalgebra::DVector::from_fn(r0.len(), |i, _| -r0[i]);
         let Ok(step) = jac.svd(true, true).solve(&rhs, 1e-12) else { break };
-        let before = cost(&sphere);
+        let before: f64 = r0.iter().map(|v| v * v).sum();
         // Halve the step until it helps: the residuals are not linear far from the fit.
         let mut t = 1.0;
         let mut moved = false;

@@ -110,16 +110,17 @@ pub fn bracketing(r: &reflectrig::jobs::study::bracketing::BracketingReport) -> 
 
 /// What an export wrote, and how well its fit matches the samples it used.
 pub fn export(spec: &reflectrig::jobs::export::ExportSpec, done: &reflectrig::jobs::export::Exported) -> String {
+    use reflectrig::export::fit::Basis;
     use reflectrig::jobs::export::Format;
-    let what = match spec.format {
-        Format::Ptm => "PTM_FORMAT_RGB".to_string(),
-        Format::Rti => format!("universal RTI, HSH with {} terms", spec.terms.unwrap_or(9)),
-        Format::Web => format!(
+    let what = match (spec.format, done.basis) {
+        (Format::Ptm, _) => "PTM_FORMAT_RGB".to_string(),
+        (Format::Rti, basis) => format!("universal RTI, HSH with {} terms", basis.map_or(0, |b| b.terms())),
+        (Format::Web, basis) => format!(
             "web folder ({}), info.json and JPEG planes{}",
-            if spec.basis == Some(reflectrig::jobs::export::WebBasis::Ptm) { "ptm" } else { "hsh" },
+            if basis == Some(Basis::Ptm) { "ptm" } else { "hsh" },
             if spec.tiles { " tiled as deep zoom" } else { "" }
         ),
-        Format::Lp => format!("lights.lp and {} {} images", done.lights, spec.images.unwrap_or(reflectrig::export::lp::Images::Exr)),
+        (Format::Lp, _) => format!("lights.lp and {} {} images", done.lights, spec.images.unwrap_or(reflectrig::export::lp::Images::Exr)),
     };
     let mut text = format!(
         "{}: {what}, {} × {} pixels, white at {:.4} radiance per unit irradiance, {} bytes\n",

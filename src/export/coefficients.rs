@@ -8,7 +8,9 @@ use std::fs::File;
 use std::os::unix::fs::FileExt;
 use std::path::Path;
 
-use super::fit::{PixelFit, MAX_TERMS};
+use super::fit::{fit_each, Basis, FitReport, Lights, PixelFit, MAX_TERMS};
+use super::ExportError;
+use crate::dataset::read::Captured;
 
 pub struct Coefficients {
     file: File,
@@ -26,6 +28,22 @@ impl Coefficients {
         let file = tempfile::tempfile_in(folder)?;
         file.set_len((width * height * 3 * terms * 4) as u64)?;
         Ok(Coefficients { file, width, height, terms, ranges: vec![(f32::MAX, f32::MIN); 3 * terms], fitted: 0 })
+    }
+
+    /// Fits `captured` to `lights` in `basis` into a store in `folder`, each value times
+    /// `unit` (the file's units per display unit): what every fitted format starts with.
+    pub fn fitted(
+        folder: &Path,
+        captured: &Captured,
+        lights: &Lights,
+        basis: Basis,
+        exposure: f64,
+        unit: f64,
+        progress: &dyn crate::jobs::ProgressSink,
+    ) -> Result<(Coefficients, FitReport), ExportError> {
+        let mut store = Coefficients::new(folder, captured.width, captured.height, basis.terms()).map_err(ExportError::write(folder))?;
+        let report = fit_each(captured, lights, basis, exposure, progress, |p, fit| store.put(p, fit, unit).map_err(ExportError::write(folder)))?;
+        Ok((store, report))
     }
 
     fn record(&self) -> usize {

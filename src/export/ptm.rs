@@ -70,11 +70,9 @@ fn quantiser(store: &Coefficients) -> ([f32; TERMS], [i32; TERMS]) {
 /// Fits `captured` to `lights` and writes its PTM to `path`, streaming through a
 /// [`Coefficients`] store; the file is put in place atomically.
 pub fn export(captured: &Captured, lights: &Lights, exposure: f64, path: &Path, progress: &dyn crate::jobs::ProgressSink) -> Result<FitReport, ExportError> {
-    let write_error = ExportError::write(path);
     let (width, height) = (captured.width, captured.height);
-    let mut store = Coefficients::new(crate::dataset::folder_of(path), width, height, TERMS).map_err(write_error)?;
     // The file's coefficients are in 0–255 display units.
-    let report = fit_each(captured, lights, Basis::Ptm, exposure, progress, |p, fit| store.put(p, fit, 255.0).map_err(ExportError::write(path)))?;
+    let (store, report) = Coefficients::fitted(crate::dataset::folder_of(path), captured, lights, Basis::Ptm, exposure, 255.0, progress)?;
     let (scale, bias) = quantiser(&store);
     super::write_atomically(path, |out| {
         let words = |v: &[String]| v.join(" ");

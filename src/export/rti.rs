@@ -8,7 +8,7 @@ use std::io::Write;
 use std::path::Path;
 
 use super::coefficients::Coefficients;
-use super::fit::{fit_each, Basis, FitReport, Lights};
+use super::fit::{Basis, FitReport, Lights};
 use super::ExportError;
 use crate::dataset::read::Captured;
 
@@ -37,8 +37,7 @@ pub fn export(
     progress: &dyn crate::jobs::ProgressSink,
 ) -> Result<FitReport, ExportError> {
     let (width, height) = (captured.width, captured.height);
-    let mut store = Coefficients::new(crate::dataset::folder_of(path), width, height, terms).map_err(ExportError::write(path))?;
-    let report = fit_each(captured, lights, Basis::Hsh { terms }, exposure, progress, |p, fit| store.put(p, fit, 1.0).map_err(ExportError::write(path)))?;
+    let (store, report) = Coefficients::fitted(crate::dataset::folder_of(path), captured, lights, Basis::Hsh { terms }, exposure, 1.0, progress)?;
     let (scale, bias) = quantiser(&store);
     super::write_atomically(path, |out| {
         write!(out, "#HSH1.2\n{HSH_TYPE}\n{width} {height} 3\n{terms} {BASIS_TYPE} 1\n")?;

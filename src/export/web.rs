@@ -13,7 +13,7 @@ use std::path::Path;
 use serde::Serialize;
 
 use super::coefficients::Coefficients;
-use super::fit::{fit_each, Basis, FitReport, Lights};
+use super::fit::{Basis, FitReport, Lights};
 use super::ExportError;
 use crate::dataset::read::Captured;
 
@@ -78,8 +78,7 @@ pub fn export(
         return Err(ExportError::TooLarge(format!("{width} × {height} pixels: a JPEG plane is at most {MAX_JPEG_SIDE} pixels a side; give --tiles")));
     }
     let terms = basis.terms();
-    let mut store = Coefficients::new(dir, width, height, terms).map_err(ExportError::write(dir))?;
-    let report = fit_each(captured, lights, basis, exposure, progress, |p, fit| store.put(p, fit, 1.0).map_err(ExportError::write(dir)))?;
+    let (store, report) = Coefficients::fitted(dir, captured, lights, basis, exposure, 1.0, progress)?;
     // Plane 3j + c: its range over the image; a flat plane decodes to its one value.
     let (mut scale, mut bias) = (Vec::new(), Vec::new());
     for j in 0..terms {

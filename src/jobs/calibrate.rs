@@ -11,7 +11,8 @@ use crate::calibrate::grey_target::{self, LightIrradiance, Target};
 use crate::calibrate::mirror_sphere::{self, Sphere};
 use crate::dataset::read::{Bands, Captured, BAND_BUDGET, TILE_PIXELS};
 use crate::rig::calibration::{Calibration, LightCalibration};
-use reflectrig_core::sphere::rotate_z;
+use crate::rig::config::nominal_light_direction;
+use reflectrig_core::sphere::{angle_between, rotate_z, theta_phi};
 
 /// Where the mirror sphere is.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -155,17 +156,18 @@ pub fn calibrate(spec: &CalibrateSpec, progress: &dyn ProgressSink) -> Result<Ca
 
     // The turntable's offset: the lights' mean azimuth error, each weighted by cos² of
     // its elevation (an azimuth near the zenith says little).
-    let nominal_azimuth = |i: usize| if i < lights / 2 { 0.0 } else { 180.0 };
-    let (az, el): (Vec<f64>, Vec<f64>) = fit
-        .lights
-        .iter()
-        .map(|l| (l.world_direction[1].atan2(l.world_direction[0]).to_degrees(), l.world_direction[2].clamp(-1.0, 1.0).asin().to_degrees()))
-        .unzip();
     let wrap = |d: f64| (d + 180.0).rem_euclid(360.0) - 180.0;
+    // Azimuths within ±180°, so that a light a little off 0° reads as such.
+    let azimuth_elevation = |d: [f64; 3]| {
+        let (theta, phi) = theta_phi(d);
+        (wrap(phi.to_degrees()), 90.0 - theta.to_degrees())
+    };
+    let nominal: Vec<[f64; 3]> = (0..lights).map(|i| nominal_light_direction(i as u32, lights as u32)).collect();
+    let (az, el): (Vec<f64>, Vec<f64>) = fit.lights.iter().map(|l| azimuth_elevation(l.world_direction)).unzip();
     let (mut sum, mut weight) = (0.0, 0.0);
     for i in 0..lights {
         let w = el[i].to_radians().cos().powi(2);
-        sum += w * wrap(az[i] - nominal_azimuth(i));
+        sum += w * wrap(az[i] - azimuth_elevation(nominal[i]).0);
         weight += w;
     }
     let offset = if weight > 0.0 { sum / weight } else { 0.0 };
@@ -198,12 +200,7 @@ pub fn calibrate(spec: &CalibrateSpec, progress: &dyn ProgressSink) -> Result<Ca
         }
         None => None,
     };
-    let moved_deg: Vec<f64> = (0..lights)
-        .map(|i| {
-            reflectrig_core::sphere::angle_between(fit.lights[i].world_direction, crate::rig::config::nominal_light_direction(i as u32, lights as u32))
-                .to_degrees()
-        })
-        .collect();
+    let moved_deg: Vec<f64> = (0..lights).map(|i| angle_between(fit.lights[i].world_direction, nominal[i]).to_degrees()).collect();
     let calibration = Calibration {
         measured_from: spec.dataset.display().to_string(),
         turntable_offset_deg: offset,

@@ -161,6 +161,8 @@ pub struct Exported {
     pub width: usize,
     pub height: usize,
     pub exposure: f64,
+    /// The basis fitted, for the fitted formats.
+    pub basis: Option<Basis>,
     /// The fit's quality, for the fitted formats.
     pub fit: Option<FitReport>,
     /// Lights exported (lp) or fitted to, and lights left out behind the image plane.
@@ -235,6 +237,7 @@ pub fn export(spec: &ExportSpec, progress: &dyn super::ProgressSink) -> Result<E
         width: captured.width,
         height: captured.height,
         exposure,
+        basis,
         fit,
         lights: lights.samples.len(),
         behind: lights.behind,
