@@ -23,7 +23,8 @@ fn field(pixels: usize, f16: bool) -> Field {
     let indices: Vec<u16> = (0..pixels * PER_PIXEL).into_par_iter().map(|e| ((e % PER_PIXEL) * stride + (e / PER_PIXEL * 7) % stride) as u16).collect();
     let value = |e: usize| ((e * 2_654_435_761) % 1000) as f32 / 1000.0 - 0.3;
     let values = if f16 {
-        Values::F16((0..3 * pixels * PER_PIXEL).into_par_iter().map(|e| half::f16::from_f32(value(e))).collect())
+        // Values already in [−1, 1]: every pixel's scale is 1.
+        Values::F16 { values: (0..3 * pixels * PER_PIXEL).into_par_iter().map(|e| half::f16::from_f32(value(e))).collect(), scales: vec![1.0; pixels] }
     } else {
         Values::F32((0..3 * pixels * PER_PIXEL).into_par_iter().map(value).collect())
     };
@@ -55,7 +56,7 @@ fn main() {
     drop(big);
 
     let f = field(pixels, true);
-    let bytes = (f.indices.len() * 2 + f.indices.len() * 3 * 2 + f.offsets.len() * 8) as f64;
+    let bytes = (f.indices.len() * 2 + f.indices.len() * 3 * 2 + f.offsets.len() * 12) as f64;
     let times: Vec<f64> = (0..5)
         .map(|_| {
             let t = Instant::now();
@@ -72,7 +73,7 @@ fn main() {
             offsets: f.offsets[..=check].to_vec(),
             indices: f.indices[..check * PER_PIXEL].to_vec(),
             values: match &f.values {
-                Values::F16(v) => Values::F16(v[..3 * check * PER_PIXEL].to_vec()),
+                Values::F16 { values, scales } => Values::F16 { values: values[..3 * check * PER_PIXEL].to_vec(), scales: scales[..check].to_vec() },
                 Values::F32(v) => Values::F32(v[..3 * check * PER_PIXEL].to_vec()),
             },
         },

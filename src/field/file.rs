@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! "RRFIELD\0"            magic, 8 bytes
-//! u32                    format version (1)
+//! u32                    format version (2; version 1 is still read)
 //! u32 n, n bytes         header: JSON (image size, grid, basis, method, rule, value,
 //!                        precision, direction-set hash, source dataset, pixels per tile)
 //! u32 t                  number of tiles
@@ -10,8 +10,13 @@
 //!                        of its SHA-256
 //! [u8; 32]               SHA-256 of everything above
 //! tiles                  per pixel of the tile, in image order: u16 count, count × u16
-//!                        index, count × 3 values (f16 or f32, RGB)
+//!                        index, then for f16 (if count > 0) an f32 scale, then count × 3
+//!                        values (f16 or f32, RGB)
 //! ```
+//! An f16 value is stored divided by its pixel's scale, the pixel's largest |value|, and
+//! read back multiplied by it: f16's own range (6e-8 to 65504) would otherwise flush a
+//! dim pixel's coefficients to zero or refuse a bright one, and a field must scale with
+//! its samples from 1e-20 to 1e20. Version 1 had no scale (read as 1).
 //! All integers little-endian. A tile can be read alone (seek to its offset) and is
 //! checked against its hash; the header and table against theirs. A truncated, corrupted
 //! or foreign file is refused with an error saying which, never read as data.
@@ -26,13 +31,14 @@ use sha2::{Digest, Sha256};
 use super::{Field, Sparse};
 
 const MAGIC: &[u8; 8] = b"RRFIELD\0";
-const VERSION: u32 = 1;
+/// The version this build writes.
+pub const VERSION: u32 = 2;
+/// The versions this build reads: 1 (f16 without a scale) and 2.
+const READS: std::ops::RangeInclusive<u32> = 1..=VERSION;
 const TABLE_ENTRY: usize = 24;
 /// The most pixels a field may have (a 400-megapixel image), and per tile.
 const MAX_PIXELS: usize = 400 << 20;
 const MAX_TILE_PIXELS: usize = 1 << 20;
-/// The largest finite f16.
-pub const F16_MAX: f32 = 65504.0;
 
 /// Value precision in the file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -69,6 +75,24 @@ impl Precision {
             Precision::F16 => 2,
             Precision::F32 => 4,
         }
+    }
+
+    /// Bytes of one pixel with `count` coefficients in a current field file.
+    pub fn pixel_bytes(self, count: usize) -> usize {
+        let scale = if self == Precision::F16 && count > 0 { 4 } else { 0 };
+        2 + 2 * count + scale + 3 * count * self.bytes()
+    }
+}
+
+/// The scale an f16 pixel's values are stored against: its largest |value| (1 for a
+/// pixel of zeros), so that every stored value is in [−1, 1] and scaling the pixel by any
+/// factor scales only this.
+pub fn f16_scale(values: &[f32]) -> f32 {
+    let largest = values.iter().fold(0f32, |m, v| m.max(v.abs()));
+    if largest > 0.0 {
+        largest
+    } else {
+        1.0
     }
 }
 
@@ -210,26 +234,31 @@ pub struct Encoder {
 }
 
 impl Encoder {
-    /// A tile's bytes: per pixel its count, indices and values.
+    /// A tile's bytes: per pixel its count, indices, scale (f16) and values. A value that
+    /// is not finite is refused: no file holds one.
     pub fn encode(&self, pixels: &[Sparse]) -> Result<Vec<u8>, FieldError> {
-        let values: usize = pixels.iter().map(|p| p.values.len()).sum();
-        let mut bytes = Vec::with_capacity(2 * pixels.len() + values / 3 * 2 + values * self.precision.bytes());
+        let mut bytes = Vec::with_capacity(pixels.iter().map(|p| self.precision.pixel_bytes(p.indices.len())).sum());
         for p in pixels {
+            if let Some(v) = p.values.iter().find(|v| !v.is_finite()) {
+                return Err(FieldError::Invalid { path: self.path.clone(), what: format!("a coefficient of {v}, which no field stores") });
+            }
             bytes.extend_from_slice(&(p.indices.len() as u16).to_le_bytes());
             for i in &p.indices {
                 bytes.extend_from_slice(&i.to_le_bytes());
             }
-            for &v in &p.values {
-                match self.precision {
-                    // NaN fails this too: neither is storable.
-                    Precision::F16 if v.is_nan() || v.abs() > F16_MAX => {
-                        return Err(FieldError::Invalid {
-                            path: self.path.clone(),
-                            what: format!("a coefficient of {v} is beyond f16's range (±{F16_MAX}); write the field with --precision f32"),
-                        })
+            match self.precision {
+                Precision::F16 if p.indices.is_empty() => {}
+                Precision::F16 => {
+                    let scale = f16_scale(&p.values);
+                    bytes.extend_from_slice(&scale.to_le_bytes());
+                    for &v in &p.values {
+                        bytes.extend_from_slice(&half::f16::from_f32(v / scale).to_le_bytes());
                     }
-                    Precision::F16 => bytes.extend_from_slice(&half::f16::from_f32(v).to_le_bytes()),
-                    Precision::F32 => bytes.extend_from_slice(&v.to_le_bytes()),
+                }
+                Precision::F32 => {
+                    for &v in &p.values {
+                        bytes.extend_from_slice(&v.to_le_bytes());
+                    }
                 }
             }
         }
@@ -279,6 +308,8 @@ impl Writer {
 pub struct Reader {
     path: PathBuf,
     file: File,
+    /// The file's format version (one of [`READS`]).
+    pub version: u32,
     pub header: Header,
     tiles: Vec<(u64, u64, [u8; 8])>,
 }
@@ -304,8 +335,11 @@ impl Reader {
         }
         let u32_of = |b: &[u8]| u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
         let version = u32_of(&read(4, "version")?);
-        if version != VERSION {
-            return Err(FieldError::Foreign { path: path.to_path_buf(), what: format!("version {version}, this build reads {VERSION}") });
+        if !READS.contains(&version) {
+            return Err(FieldError::Foreign {
+                path: path.to_path_buf(),
+                what: format!("version {version}, this build reads versions {} to {}; a newer reflectrig wrote it", READS.start(), READS.end()),
+            });
         }
         let n = u32_of(&read(4, "header length")?) as u64;
         if n > len {
@@ -321,7 +355,7 @@ impl Reader {
         let table_end = 8 + 4 + 4 + n + 4 + tiles_count * TABLE_ENTRY as u64 + 32;
         let mut h = Sha256::new();
         h.update(MAGIC);
-        h.update(VERSION.to_le_bytes());
+        h.update(version.to_le_bytes());
         h.update((n as u32).to_le_bytes());
         h.update(&json);
         h.update((tiles_count as u32).to_le_bytes());
@@ -376,7 +410,7 @@ impl Reader {
         if end != len {
             return Err(invalid(format!("{} bytes after its last tile", len - end)));
         }
-        Ok(Reader { path: path.to_path_buf(), file, header, tiles })
+        Ok(Reader { path: path.to_path_buf(), file, version, header, tiles })
     }
 
     pub fn tiles(&self) -> usize {
@@ -417,16 +451,24 @@ impl Reader {
             Ok(s)
         };
         let mut out = Vec::with_capacity(pixels);
+        let scaled = self.header.precision == Precision::F16 && self.version >= 2;
         for _ in 0..pixels {
             let count = u16::from_le_bytes(take(2)?.try_into().unwrap_or_default()) as usize;
             let indices: Vec<u16> = take(2 * count)?.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect();
             if let Some(i) = indices.iter().find(|&&i| i as usize >= cells) {
                 return Err(invalid(format!("tile {t}: index {i} outside the {cells}-cell grid")));
             }
+            let scale = if scaled && count > 0 { f32::from_le_bytes(take(4)?.try_into().unwrap_or_default()) } else { 1.0 };
+            if !(scale.is_finite() && scale > 0.0) {
+                return Err(invalid(format!("tile {t}: a pixel's scale is {scale}")));
+            }
             let values: Vec<f32> = take(3 * count * size)?
                 .chunks_exact(size)
-                .map(|b| if size == 2 { half::f16::from_le_bytes([b[0], b[1]]).to_f32() } else { f32::from_le_bytes([b[0], b[1], b[2], b[3]]) })
+                .map(|b| if size == 2 { half::f16::from_le_bytes([b[0], b[1]]).to_f32() * scale } else { f32::from_le_bytes([b[0], b[1], b[2], b[3]]) })
                 .collect();
+            if values.iter().any(|v| !v.is_finite()) {
+                return Err(invalid(format!("tile {t}: a coefficient is not a finite number")));
+            }
             out.push(Sparse { indices, values });
         }
         if at != bytes.len() {
@@ -498,7 +540,13 @@ mod tests {
             let mut r = Reader::open(&path).unwrap();
             assert_eq!(r.header, header(precision));
             assert_eq!(r.tiles(), 4);
-            assert_eq!(r.tile(2).unwrap(), pixels()[8..12].to_vec());
+            let (tile, want) = (r.tile(2).unwrap(), pixels()[8..12].to_vec());
+            // f32 exactly; f16 to half an f16 ulp of each pixel's scale.
+            let tolerance = if precision == Precision::F32 { 0.0 } else { 14.0 * 4.9e-4 };
+            for (a, b) in tile.iter().zip(&want) {
+                assert_eq!(a.indices, b.indices);
+                assert!(a.values.iter().zip(&b.values).all(|(x, y)| (x - y).abs() <= tolerance), "{a:?} vs {b:?}");
+            }
             let field = r.read_all().unwrap();
             assert_eq!(field.pixels(), 15);
             assert_eq!(field.indices.len(), pixels().iter().map(|p| p.indices.len()).sum::<usize>());
@@ -506,14 +554,77 @@ mod tests {
     }
 
     #[test]
-    fn an_f16_file_refuses_a_value_beyond_f16_instead_of_storing_infinity() {
+    fn an_f16_file_keeps_values_far_beyond_f16s_range_to_f16_precision() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("f.field");
-        let mut w = Writer::create(&path, Header { width: 1, height: 1, tile_pixels: 1, ..header(Precision::F16) }).unwrap();
-        let e = w.tile(&[Sparse { indices: vec![0], values: vec![1.0, 7e4, 0.0] }]).unwrap_err().to_string();
-        assert!(e.contains("--precision f32"), "{e}");
-        drop(w);
-        assert!(!path.exists(), "nothing is left under the file's name");
+        let header = Header { width: 3, height: 1, tile_pixels: 3, ..header(Precision::F16) };
+        let mut w = Writer::create(&path, header).unwrap();
+        let bright = Sparse { indices: vec![0, 9], values: vec![1e20, -7e4, 3.5e19, 0.0, 1e18, -2e20] };
+        let dim = Sparse { indices: vec![4], values: vec![1e-20, -3e-21, 5e-25] };
+        w.tile(&[bright.clone(), Sparse::default(), dim.clone()]).unwrap();
+        w.finish().unwrap();
+        let back = Reader::open(&path).unwrap().tile(0).unwrap();
+        for (want, got) in [&bright, &Sparse::default(), &dim].into_iter().zip(&back) {
+            assert_eq!(want.indices, got.indices);
+            let scale = f16_scale(&want.values);
+            for (a, b) in want.values.iter().zip(&got.values) {
+                // f16's half ulp of the pixel's scale, or of the value where it is normal.
+                assert!((a - b).abs() <= (a.abs() * 4.9e-4).max(scale * 6e-8), "{a} read back as {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_value_that_is_not_finite_is_refused_and_nothing_is_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("f.field");
+        for (precision, v) in [(Precision::F16, f32::NAN), (Precision::F32, f32::INFINITY)] {
+            let mut w = Writer::create(&path, Header { width: 1, height: 1, tile_pixels: 1, ..header(precision) }).unwrap();
+            let e = w.tile(&[Sparse { indices: vec![0], values: vec![1.0, v, 0.0] }]).unwrap_err().to_string();
+            assert!(e.contains("no field stores"), "{e}");
+            drop(w);
+            assert!(!path.exists(), "nothing is left under the file's name");
+        }
+    }
+
+    /// A version-1 file (f16 without scales), as earlier builds wrote it.
+    fn version_1(pixels: &[Sparse]) -> Vec<u8> {
+        let json = serde_json::to_vec(&Header { width: pixels.len(), height: 1, tile_pixels: pixels.len(), ..header(Precision::F16) }).unwrap();
+        let mut tile = Vec::new();
+        for p in pixels {
+            tile.extend((p.indices.len() as u16).to_le_bytes());
+            p.indices.iter().for_each(|i| tile.extend(i.to_le_bytes()));
+            p.values.iter().for_each(|&v| tile.extend(half::f16::from_f32(v).to_le_bytes()));
+        }
+        let mut head = MAGIC.to_vec();
+        head.extend(1u32.to_le_bytes());
+        head.extend((json.len() as u32).to_le_bytes());
+        head.extend(&json);
+        head.extend(1u32.to_le_bytes());
+        let offset = (head.len() + TABLE_ENTRY + 32) as u64;
+        head.extend(offset.to_le_bytes());
+        head.extend((tile.len() as u64).to_le_bytes());
+        head.extend(sha8(&tile));
+        let check = Sha256::digest(&head);
+        head.extend(check);
+        head.extend(tile);
+        head
+    }
+
+    #[test]
+    fn a_version_1_file_is_still_read_and_an_unknown_version_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("old.field");
+        let pixels = vec![Sparse { indices: vec![3, 8], values: vec![0.5, -2.0, 100.0, 0.25, 0.0, -1.0] }, Sparse::default()];
+        std::fs::write(&path, version_1(&pixels)).unwrap();
+        let mut r = Reader::open(&path).unwrap();
+        assert_eq!(r.version, 1);
+        assert_eq!(r.tile(0).unwrap(), pixels, "these values are exact in f16");
+        let mut newer = version_1(&pixels);
+        newer[8] = 3;
+        std::fs::write(&path, newer).unwrap();
+        let e = Reader::open(&path).err().expect("version 3 opened").to_string();
+        assert!(e.contains("version 3") && e.contains("newer reflectrig"), "{e}");
     }
 
     #[test]

@@ -33,6 +33,10 @@ pub enum MergeError {
     /// A part holds other tiles than its shard's (the parts do not meet end to end).
     #[error("{}: holds tiles {start}..{end}, where its shard continues at tile {expected}", path.display())]
     Gap { path: PathBuf, start: usize, end: usize, expected: usize },
+    /// A part in an older format than the whole field would be written in (its tiles
+    /// cannot be copied under the current header).
+    #[error("{}: a part in field format version {version}, written by an older reflectrig; process the shard again", path.display())]
+    OldFormat { path: PathBuf, version: u32 },
     /// The output is one of the parts.
     #[error("{}: the output is one of the parts; write the field under another name", path.display())]
     OutputIsAPart { path: PathBuf },
@@ -75,6 +79,9 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Merged, MergeError> {
         let reader = Reader::open(path)?;
         if reader.header.part.is_none() {
             return Err(MergeError::NotAPart { path: path.clone() });
+        }
+        if reader.version != super::file::VERSION {
+            return Err(MergeError::OldFormat { path: path.clone(), version: reader.version });
         }
         readers.push(reader);
     }
@@ -123,4 +130,50 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Merged, MergeError> {
     writer.finish()?;
     let bytes = std::fs::metadata(out).map(|m| m.len()).unwrap_or(0);
     Ok(Merged { parts: readers.len(), tiles, bytes })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::field::file::{Part, Precision};
+    use crate::field::Sparse;
+    use sha2::{Digest, Sha256};
+
+    #[test]
+    fn a_part_in_the_older_format_is_refused_naming_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let header = |index| Header {
+            width: 4,
+            height: 1,
+            grid_cols: 256,
+            grid_rows: 64,
+            basis: "cdf97".into(),
+            method: "mba".into(),
+            rule: "coeffs".into(),
+            value: 1.0,
+            precision: Precision::F16,
+            directions: "d".into(),
+            source: "s".into(),
+            tile_pixels: 2,
+            part: Some(Part { index, count: 2, first_tile: index - 1, tiles: 1 }),
+        };
+        let paths: Vec<PathBuf> = (1..=2).map(|i| dir.path().join(format!("part{i}.field"))).collect();
+        for (i, path) in paths.iter().enumerate() {
+            let mut w = Writer::create(path, header(i + 1)).unwrap();
+            w.tile(&[Sparse { indices: vec![3], values: vec![1.0, 2.0, 3.0] }, Sparse::default()]).unwrap();
+            w.finish().unwrap();
+        }
+        // Part 2 made a version-1 file, its header checksum made to match again.
+        let mut bytes = std::fs::read(&paths[1]).unwrap();
+        bytes[8..12].copy_from_slice(&1u32.to_le_bytes());
+        let n = u32::from_le_bytes(bytes[12..16].try_into().unwrap()) as usize;
+        let end = 20 + n + 24;
+        let check = Sha256::digest(&bytes[..end]);
+        bytes[end..end + 32].copy_from_slice(&check);
+        std::fs::write(&paths[1], bytes).unwrap();
+        let out = dir.path().join("whole.field");
+        let e = merge(&paths, &out).unwrap_err().to_string();
+        assert!(e.contains("part2.field") && e.contains("version 1") && e.contains("process the shard again"), "{e}");
+        assert!(!out.exists());
+    }
 }

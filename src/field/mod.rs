@@ -342,10 +342,15 @@ impl Compressor {
 }
 
 /// Kept coefficient values in memory, RGB interleaved: f16 (as files store them by
-/// default; half the memory traffic of relighting) or f32.
+/// default; half the memory traffic of relighting), each pixel's against its scale as in
+/// the file ([`file::f16_scale`]), or f32.
 #[derive(Debug, Clone)]
 pub enum Values {
-    F16(Vec<half::f16>),
+    F16 {
+        values: Vec<half::f16>,
+        /// One per pixel: a stored value times its pixel's scale is the coefficient.
+        scales: Vec<f32>,
+    },
     F32(Vec<f32>),
 }
 
@@ -364,7 +369,7 @@ pub struct Field {
 impl Field {
     pub fn new(width: usize, height: usize, precision: file::Precision) -> Field {
         let values = match precision {
-            file::Precision::F16 => Values::F16(Vec::new()),
+            file::Precision::F16 => Values::F16 { values: Vec::new(), scales: Vec::new() },
             file::Precision::F32 => Values::F32(Vec::new()),
         };
         Field { width, height, offsets: vec![0], indices: Vec::new(), values }
@@ -373,7 +378,11 @@ impl Field {
     pub fn push(&mut self, pixel: &Sparse) {
         self.indices.extend_from_slice(&pixel.indices);
         match &mut self.values {
-            Values::F16(v) => v.extend(pixel.values.iter().map(|&x| half::f16::from_f32(x))),
+            Values::F16 { values, scales } => {
+                let scale = file::f16_scale(&pixel.values);
+                values.extend(pixel.values.iter().map(|&x| half::f16::from_f32(x / scale)));
+                scales.push(scale);
+            }
             Values::F32(v) => v.extend_from_slice(&pixel.values),
         }
         self.offsets.push(self.indices.len());

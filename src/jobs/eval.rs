@@ -143,8 +143,9 @@ pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, 
         match e_avg::operator(method.as_ref(), &directions, &sub) {
             Ok(op) => runs.push(Some((op, e_avg::Sums::default(), t.elapsed().as_secs_f64()))),
             // `all` on a calibrated or imported direction set: the lattice methods cannot
-            // run, the others can; say so and go on. Asked for by name, it is an error.
-            Err(e @ recon::ReconError::Irregular { .. }) if spec.methods == Methods::All => {
+            // run (nor global fits the directions do not determine), the others can; say
+            // so and go on. Asked for by name, it is an error.
+            Err(e @ (recon::ReconError::Irregular { .. } | recon::ReconError::Undetermined { .. })) if spec.methods == Methods::All => {
                 tracing::warn!("skipping {}: {e}", method.name());
                 runs.push(None);
             }

@@ -77,6 +77,8 @@ impl Reconstruction for Hsh {
         let pick = Sparse::from_rows(samples.len(), front.iter().map(|&s| vec![(s, 1.0)]));
         let a: Vec<f64> = front.iter().flat_map(|&s| basis(self.camera.camera_from_object(samples[s]))[..t].to_vec()).collect();
         let p = pseudo_inverse(&a, front.len(), t, 0.0).map_err(|what| ReconError::Factorisation { method: self.name(), what })?;
+        let n = front.len();
+        super::linalg::check_determined(self, t, n, |k, s| p[k * n + s], |d| basis(self.camera.camera_from_object(d))[..t].to_vec())?;
         let project = Dense::from_fn(t, front.len(), |r, c| p[r * front.len() + c]);
         let queries = target.directions();
         let synthesise = Dense::from_fn(queries.len(), t, |r, c| basis(self.camera.camera_from_object(queries[r]))[c]);

@@ -42,6 +42,39 @@ pub fn pseudo_inverse(a: &[f64], rows: usize, cols: usize, lambda: f64) -> Resul
     Ok(p)
 }
 
+/// The most a global fit may amplify a sample anywhere on the hemisphere: a fit that can
+/// turn a sample into 10,000 times its value elsewhere (its samples in one small cap, say)
+/// is not determined by them, and is refused rather than relit.
+pub const MAX_GAIN: f64 = 1e4;
+
+/// A global fit's gain in the max norm: over probe directions on the upper hemisphere (a
+/// 64 × 16 lat-long grid, 5.6° apart, fine for the low orders global bases have), the
+/// largest Σₛ |R(probe) per unit sample s|, from the product of the terms at the probes
+/// and the fit (`project(k, s)`: term k's weight of sample s; `basis(d)`: the terms at d).
+pub fn fit_gain(terms: usize, samples: usize, project: impl Fn(usize, usize) -> f64, basis: impl Fn([f64; 3]) -> Vec<f64>) -> f64 {
+    let probes = reflectrig_core::sphere::LatLong { cols: 64, rows: 16 };
+    let at: Vec<Vec<f64>> = (0..probes.len()).map(|i| basis(probes.direction(i / probes.cols, i % probes.cols))).collect();
+    let b = faer::Mat::<f64>::from_fn(probes.len(), terms, |i, k| at[i].get(k).copied().unwrap_or(0.0));
+    let p = faer::Mat::<f64>::from_fn(terms, samples, project);
+    let r = &b * &p;
+    (0..r.nrows()).map(|i| (0..r.ncols()).map(|s| r[(i, s)].abs()).sum::<f64>()).fold(0.0, f64::max)
+}
+
+/// Refuses a global fit that [`fit_gain`] finds undetermined by its samples.
+pub fn check_determined(
+    method: &dyn super::Reconstruction,
+    terms: usize,
+    samples: usize,
+    project: impl Fn(usize, usize) -> f64,
+    basis: impl Fn([f64; 3]) -> Vec<f64>,
+) -> Result<(), super::ReconError> {
+    let gain = fit_gain(terms, samples, project, basis);
+    if gain > MAX_GAIN {
+        return Err(super::ReconError::Undetermined { method: method.name(), samples, gain });
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -65,6 +65,10 @@ pub enum ReconError {
     /// Too few samples for the method.
     #[error("{method} needs at least {needed} samples, got {got}")]
     TooFewSamples { method: String, needed: usize, got: usize },
+    /// A global fit whose terms the sample directions do not determine: it would amplify
+    /// a sample more than [`linalg::MAX_GAIN`] times somewhere on the hemisphere.
+    #[error("{method}: these {samples} directions do not determine its terms (the fit would make up to {gain:.0} times a sample's value elsewhere on the hemisphere); use linear or mba, a method with fewer terms, or a regularised one (shN with its default Tikhonov)")]
+    Undetermined { method: String, samples: usize, gain: f64 },
     /// A factorisation failed to converge (should not happen on finite input).
     #[error("{method}: {what} did not converge")]
     Factorisation { method: String, what: String },

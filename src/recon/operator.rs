@@ -16,6 +16,29 @@ pub trait Operator: Send + Sync {
     fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]);
 }
 
+/// The operator's gain in the max norm, max over outputs of Σ |weight| (its ∞-norm): the
+/// most a sample of magnitude 1 (all of them at once, with the worst signs) can make any
+/// output. Found by applying it to the identity, 48 inputs at a time.
+pub fn gain(op: &dyn Operator) -> f64 {
+    const BATCH: usize = 48;
+    let (n, m) = (op.inputs(), op.outputs());
+    let mut sums = vec![0f64; m];
+    let mut out = vec![0f32; m * BATCH];
+    for first in (0..n).step_by(BATCH) {
+        let lanes = BATCH.min(n - first);
+        let mut unit = vec![0f32; n * lanes];
+        for l in 0..lanes {
+            unit[(first + l) * lanes + l] = 1.0;
+        }
+        out.resize(m * lanes, 0.0);
+        op.apply(&unit, lanes, &mut out);
+        for (sum, row) in sums.iter_mut().zip(out.chunks_exact(lanes)) {
+            *sum += row.iter().map(|w| f64::from(w.abs())).sum::<f64>();
+        }
+    }
+    sums.into_iter().fold(0.0, f64::max)
+}
+
 /// `out += w · x`, the one inner loop of every operator.
 #[inline]
 pub fn axpy(out: &mut [f32], w: f32, x: &[f32]) {

@@ -27,6 +27,8 @@ impl Reconstruction for Ptm {
         }
         let a: Vec<f64> = samples.iter().flat_map(|&d| basis(d)).collect();
         let p = pseudo_inverse(&a, samples.len(), TERMS, 0.0).map_err(|what| ReconError::Factorisation { method: self.name(), what })?;
+        let n = samples.len();
+        super::linalg::check_determined(self, TERMS, n, |k, s| p[k * n + s], |d| basis(d).to_vec())?;
         let project = Dense::from_fn(TERMS, samples.len(), |r, c| p[r * samples.len() + c]);
         let queries = target.directions();
         let synthesise = Dense::from_fn(queries.len(), TERMS, |r, c| basis(queries[r])[c]);

@@ -114,6 +114,8 @@ impl Reconstruction for SphericalHarmonics {
         let a: Vec<f64> =
             samples.iter().flat_map(|&d| evaluate(self.bands, &harmonics, [d[0], d[1], d[2].abs()]).into_iter().zip(&roughness).map(|(y, w)| y / w)).collect();
         let p = pseudo_inverse(&a, samples.len(), r, self.tikhonov).map_err(|what| ReconError::Factorisation { method: self.name(), what })?;
+        let n = samples.len();
+        super::linalg::check_determined(self, r, n, |k, s| p[k * n + s] / roughness[k], |d| evaluate(self.bands, &harmonics, d))?;
         let project = Dense::from_fn(r, samples.len(), |i, j| p[i * samples.len() + j] / roughness[i]);
         let synthesise: Box<dyn Operator> = match target {
             Target::Grid(grid) => Box::new(grid_synthesis(self.bands, &harmonics, grid)),

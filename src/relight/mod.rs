@@ -112,7 +112,8 @@ const CHUNK: usize = 4096;
 
 /// The relit image (RGB per pixel, row-major): Σ rᵢ lᵢ for every pixel of the field.
 /// f16 values are widened a pixel at a time into a buffer that stays in L1 (F16C where
-/// the CPU has it), so memory is read once, at half the bytes of f32.
+/// the CPU has it), so memory is read once, at half the bytes of f32, and the sum is
+/// multiplied by the pixel's scale.
 pub fn relight(field: &Field, light: &[Vec<f32>; 3]) -> Vec<[f32; 3]> {
     use half::slice::HalfFloatSliceExt;
     let dot = |indices: &[u16], values: &[f32]| -> [f32; 3] {
@@ -134,10 +135,12 @@ pub fn relight(field: &Field, light: &[Vec<f32>; 3]) -> Vec<[f32; 3]> {
             let indices = &field.indices[a..b];
             *px = match &field.values {
                 Values::F32(v) => dot(indices, &v[3 * a..3 * b]),
-                Values::F16(v) => {
+                Values::F16 { values, scales } => {
                     widened.resize(3 * (b - a), 0.0);
-                    v[3 * a..3 * b].convert_to_f32_slice(&mut widened);
-                    dot(indices, &widened)
+                    values[3 * a..3 * b].convert_to_f32_slice(&mut widened);
+                    // The scale after the sum: the light's coefficients times values in
+                    // [−1, 1] cannot overflow where the pixel's own would not.
+                    dot(indices, &widened).map(|v| v * scales[p])
                 }
             };
         }
