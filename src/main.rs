@@ -313,6 +313,19 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             println!("written to {}: {}", spec.out.display(), report.files.join(", "));
             Ok(ExitCode::SUCCESS)
         }
+        Command::Study { study: cli::Study::Tradeoff(args) } => {
+            let spec = match args.spec() {
+                Ok(spec) => spec,
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return Ok(ExitCode::from(2));
+                }
+            };
+            let report = jobs::study::tradeoff::tradeoff(&spec, &Bar::new())?;
+            print!("{}", cli::report::tradeoff(&report));
+            println!("written to {}: {}", spec.out.display(), report.files.join(", "));
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Status { socket } => client(socket, "GET", "/sessions/current"),
         Command::Pause { socket } => client(socket, "POST", "/sessions/current/pause"),
         Command::Resume { socket } => client(socket, "POST", "/sessions/current/resume"),

@@ -209,6 +209,9 @@ pub enum Study {
     },
     /// Compression: errors, sizes and relighting time per basis and selection rule.
     Compression(CompressionArgs),
+    /// The whole chain, capture subset × method × basis × rule: speed, bytes, capture
+    /// time and accuracy side by side, with the Pareto fronts.
+    Tradeoff(TradeoffArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -426,6 +429,53 @@ impl ExportArgs {
             force: self.force,
             out: self.out.clone(),
         }
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct TradeoffArgs {
+    pub dataset: PathBuf,
+    /// The captures to compare, as subsets of the dataset's samples: all, steps:K (every
+    /// light at every K-th step), regular (every other step and light) and every:K.
+    #[arg(long, value_delimiter = ',', default_value = "all,steps:2,regular,every:4")]
+    pub captures: Vec<reflectrig::jobs::study::tradeoff::Capture>,
+    /// The methods (as for eval; `all` for every one).
+    #[arg(long, default_value = "all")]
+    pub methods: String,
+    /// The wavelet bases.
+    #[arg(long, value_delimiter = ',', default_value = "haar,legall53,cdf97")]
+    pub bases: Vec<Kernel>,
+    /// The selection rules: threshold:T and coeffs:K.
+    #[arg(long, value_delimiter = ',', default_value = "threshold:0.002,threshold:0.01,coeffs:256")]
+    pub rules: Vec<String>,
+    /// Frames of the rotating sliver.
+    #[arg(long, default_value_t = 32)]
+    pub frames: usize,
+    /// The sliver's width in degrees.
+    #[arg(long, default_value_t = 11.25)]
+    pub width: f64,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+impl TradeoffArgs {
+    pub fn spec(&self) -> Result<reflectrig::jobs::study::tradeoff::TradeoffSpec, String> {
+        let cells = reflectrig_core::sphere::LatLong::RIG.len();
+        Ok(reflectrig::jobs::study::tradeoff::TradeoffSpec {
+            dataset: self.dataset.clone(),
+            captures: self.captures.clone(),
+            methods: Method::parse_list(&self.methods).map_err(|e| format!("--methods: {e}"))?,
+            bases: self.bases.clone(),
+            rules: self
+                .rules
+                .iter()
+                .map(|r| reflectrig::jobs::study::tradeoff::parse_rule(r, cells))
+                .collect::<Result<_, _>>()
+                .map_err(|e| format!("--rules: {e}"))?,
+            frames: self.frames,
+            width_deg: self.width,
+            out: self.out.clone(),
+        })
     }
 }
 

@@ -1,4 +1,5 @@
-//! Bar charts as PNG (the paper's figure 7: E_avg per method and pixel class).
+//! Charts as PNG: bars (the paper's figure 7: E_avg per method and pixel class), lines
+//! (its figures 9 and 10) and the trade-off study's Pareto scatter plots.
 //!
 //! Drawn with `image` and a built-in 5 × 7 pixel font: plotters needs a system font
 //! library for any text (font-kit and fontconfig), which a fresh machine here lacks.
@@ -197,9 +198,72 @@ pub fn lines(path: &Path, title: &str, x_label: &str, xs: &[f64], series: &[(Str
     img.save_with_format(path, image::ImageFormat::Png).map_err(|e| format!("cannot write {}: {e}", path.display()))
 }
 
+/// A scatter plot of error (percent, linear) against a cost on a log₁₀ axis, each point a
+/// small grey dot, the points on the front (`front[i]`) larger, red, and joined in order
+/// of cost: the trade-off study's Pareto plots.
+pub fn scatter(path: &Path, title: &str, x_label: &str, points: &[(f64, f64)], front: &[bool]) -> Result<(), String> {
+    let (left, top, right, bottom, width, height) = (70i64, 50i64, 30i64, 50i64, 640i64, 400i64);
+    let (plot_w, plot_h) = (width - left - right, height - top - bottom);
+    let mut img = RgbImage::from_pixel(width as u32, height as u32, Rgb([255, 255, 255]));
+    let (black, grey, red) = (Rgb([0, 0, 0]), Rgb([200, 200, 200]), Rgb([214, 39, 40]));
+    let shown: Vec<(f64, f64, bool)> =
+        points.iter().zip(front).filter(|((x, y), _)| x.is_finite() && *x > 0.0 && y.is_finite()).map(|(&(x, y), &f)| (x, y, f)).collect();
+    text(&mut img, left, 14, title, 2, black);
+    if shown.is_empty() {
+        text(&mut img, left, top + plot_h / 2, "nothing measured on this axis", 1, black);
+        return img.save_with_format(path, image::ImageFormat::Png).map_err(|e| format!("cannot write {}: {e}", path.display()));
+    }
+    let top_pct = nice_ceiling(shown.iter().map(|p| p.1).fold(0.0, f64::max) * 100.0);
+    let lx0 = shown.iter().map(|p| p.0.log10()).fold(f64::INFINITY, f64::min).floor();
+    let lx1 = shown.iter().map(|p| p.0.log10()).fold(f64::NEG_INFINITY, f64::max).ceil().max(lx0 + 1.0);
+    let x_at = |x: f64| left + ((x.log10() - lx0) / (lx1 - lx0) * plot_w as f64) as i64;
+    let y_at = |v: f64| top + plot_h - ((v * 100.0 / top_pct).clamp(0.0, 1.0) * plot_h as f64) as i64;
+    for tick in 0..=4 {
+        let v = top_pct * tick as f64 / 4.0;
+        let y = top + plot_h - (plot_h as f64 * tick as f64 / 4.0) as i64;
+        fill(&mut img, left, y, plot_w, 1, grey);
+        let label = format!("{}%", trim(v));
+        text(&mut img, left - 6 - text_width(&label, 1), y - 3, &label, 1, black);
+    }
+    for decade in lx0 as i64..=lx1 as i64 {
+        let x = x_at(10f64.powi(decade as i32));
+        fill(&mut img, x, top, 1, plot_h, grey);
+        let label = format!("1e{decade}");
+        text(&mut img, x - text_width(&label, 1) / 2, top + plot_h + 8, &label, 1, black);
+    }
+    text(&mut img, left + plot_w / 2 - text_width(x_label, 1) / 2, top + plot_h + 24, x_label, 1, black);
+    for &(x, y, _) in shown.iter().filter(|p| !p.2) {
+        fill(&mut img, x_at(x) - 2, y_at(y) - 2, 4, 4, Rgb([120, 120, 120]));
+    }
+    let mut on_front: Vec<(i64, i64)> = shown.iter().filter(|p| p.2).map(|&(x, y, _)| (x_at(x), y_at(y))).collect();
+    on_front.sort();
+    for w in on_front.windows(2) {
+        let steps = (w[1].0 - w[0].0).abs().max((w[1].1 - w[0].1).abs()).max(1);
+        for k in 0..=steps {
+            fill(&mut img, w[0].0 + (w[1].0 - w[0].0) * k / steps, w[0].1 + (w[1].1 - w[0].1) * k / steps, 2, 2, red);
+        }
+    }
+    for &(x, y) in &on_front {
+        fill(&mut img, x - 4, y - 4, 8, 8, red);
+    }
+    fill(&mut img, left, top + plot_h, plot_w, 1, black);
+    img.save_with_format(path, image::ImageFormat::Png).map_err(|e| format!("cannot write {}: {e}", path.display()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_scatter_plot_draws_what_it_can_and_skips_nan_and_non_positive_costs() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s.png");
+        let points = [(1e-3, 0.2), (f64::NAN, 0.1), (0.0, 0.1), (3e-2, f64::NAN), (1.0, 0.05)];
+        scatter(&path, "t", "x", &points, &[true, true, false, false, true]).unwrap();
+        assert!(image::open(&path).unwrap().width() > 0);
+        // Nothing finite: an image that says so, not a panic.
+        scatter(&path, "t", "x", &[(f64::NAN, 1.0)], &[false]).unwrap();
+    }
 
     #[test]
     fn axis_tops_are_round() {

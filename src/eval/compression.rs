@@ -123,7 +123,8 @@ pub struct Input<'a> {
     pub truth: Option<&'a Video>,
 }
 
-fn video_of(input: &Input, per_pixel: impl Fn(usize, usize) -> [f32; 3]) -> Video {
+/// A video of the object pixels (`per_pixel(frame, k)` for object pixel k), black elsewhere.
+pub fn video_of(input: &Input, per_pixel: impl Fn(usize, usize) -> [f32; 3]) -> Video {
     (0..input.frames.len())
         .map(|f| {
             let mut img = vec![[0f32; 3]; input.width * input.height];
@@ -174,12 +175,10 @@ pub fn study(input: &Input, keep: Rule) -> (Vec<Row>, Vec<(Kernel, Video)>, Vide
                 (c, rank)
             })
             .collect();
-        let largest = ranked.iter().flat_map(|(c, _)| c.iter().flatten()).fold(0f32, |m, v| m.max(v.abs()));
-        let precision = if largest <= crate::field::file::F16_MAX { crate::field::file::Precision::F16 } else { crate::field::file::Precision::F32 };
         let lights: Vec<[Vec<f32>; 3]> = input.frames.iter().map(|l| project(kernel, &input.grid, l)).collect();
         for &rule in &rules {
-            // f16 values, as the field file stores them by default, unless they do not fit.
-            let mut field = Field::new(input.pixels.len(), 1, precision);
+            // f16 values against each pixel's scale, as the field file stores them by default.
+            let mut field = Field::new(input.pixels.len(), 1, crate::field::file::Precision::F16);
             for kept in ranked.par_iter().map(|(coeffs, rank)| compressor.select_ranked(coeffs, rank, rule)).collect::<Vec<_>>() {
                 field.push(&kept);
             }
@@ -190,8 +189,9 @@ pub fn study(input: &Input, keep: Rule) -> (Vec<Row>, Vec<(Kernel, Video)>, Vide
             let (l2, h1) = errors(&video, &reference, input.width, input.height);
             let (l2_truth, h1_truth) = input.truth.map_or((f64::NAN, f64::NAN), |t| errors(&video, t, input.width, input.height));
             let avg = field.average_coefficients();
-            // f16 file: a u16 count, then per coefficient a u16 index and three f16 values.
-            let bytes = 2.0 + avg * 8.0;
+            // As the f16 file stores each pixel: count, indices, scale and values.
+            let counts = field.offsets.windows(2).map(|w| w[1] - w[0]);
+            let bytes = counts.map(|n| crate::field::file::Precision::F16.pixel_bytes(n)).sum::<usize>() as f64 / field.pixels().max(1) as f64;
             let (name, value) = rule.describe();
             rows.push(Row {
                 basis: kernel.name().into(),

@@ -50,8 +50,8 @@ pub struct CompressionReport {
 
 /// The ground truth of a dataset's slivers, and the world's exact reflectance of its
 /// pixels on a grid, when the dataset comes from the simulated rig.
-struct Truth {
-    video: Video,
+pub(super) struct Truth {
+    pub(super) video: Video,
     /// The world's exact R of the given pixels on a grid (made only when asked: it is the
     /// size of the uncompressed field).
     exact: Box<ExactOnGrid>,
@@ -61,7 +61,7 @@ struct Truth {
 type ExactOnGrid = dyn Fn(&[usize], LatLong) -> Vec<[Vec<f32>; 3]>;
 
 #[cfg(feature = "simulated-rig")]
-fn truth(captured: &Captured, lightings: &[Lighting]) -> Option<Truth> {
+pub(super) fn truth(captured: &Captured, lightings: &[Lighting]) -> Option<Truth> {
     use rayon::prelude::*;
     let sim = reflectrig_sim::config::SimConfig::parse(&captured.manifest.config_toml).ok().flatten()?;
     let optics = reflectrig_sim::optics::Optics::new(&sim);
@@ -80,7 +80,7 @@ fn truth(captured: &Captured, lightings: &[Lighting]) -> Option<Truth> {
 }
 
 #[cfg(not(feature = "simulated-rig"))]
-fn truth(_: &Captured, _: &[Lighting]) -> Option<Truth> {
+pub(super) fn truth(_: &Captured, _: &[Lighting]) -> Option<Truth> {
     None
 }
 

@@ -3,7 +3,9 @@
 //!
 //! - `bracketing`: adaptive against full bracketing on the simulated rig.
 //! - `compression`: errors, sizes and relighting time per basis and selection rule.
+//! - `tradeoff`: the whole chain, capture subset × method × basis × rule, with its fronts.
 
 #[cfg(feature = "simulated-rig")]
 pub mod bracketing;
 pub mod compression;
+pub mod tradeoff;

@@ -1,0 +1,375 @@
+//! `study tradeoff`: the chain measured end to end, every choice side by side. For each
+//! capture subset (fewer directions: less capture time), each method, basis and rule, it
+//! reconstructs, compresses and relights the object, and measures processing speed, bytes,
+//! relighting time, E_avg over the captured directions and, for a simulated capture, the
+//! relit rotating sliver against the ground truth per pixel class. It writes
+//! `tradeoff.csv`/`.json` and three Pareto plots (error against processing time, bytes
+//! and capture time) with the front marked; for a simulated capture, also full against
+//! adaptive bracketing (`bracketing.csv`).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use rayon::prelude::*;
+use reflectrig_core::sphere::LatLong;
+
+use super::compression::truth;
+use crate::dataset::read::Captured;
+use crate::eval::compression::{errors, l2_by_class, video_of, Input};
+use crate::eval::e_avg;
+use crate::eval::tradeoff::{mark_fronts, Row};
+use crate::field::file::Precision;
+use crate::field::{Compressor, Field, Rule, Sparse};
+use crate::jobs::{JobError, ProgressSink};
+use crate::recon::tile::{for_each_tile, pixel_channels};
+use crate::recon::{Method, ReconError, Target};
+use crate::relight::{project, relight, LightSpec};
+use crate::rig::timing::hardware_time;
+use crate::wavelet::Kernel;
+
+/// Which of the captured samples a capture would have taken.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Capture {
+    /// Every sample.
+    All,
+    /// Every light at every K-th turntable step (`steps:2`: 640 of 1280).
+    Steps(u32),
+    /// The rig's regular subset: every other step and light (320 of 1280).
+    Regular,
+    /// Every K-th sample in plan order.
+    Every(usize),
+}
+
+impl std::str::FromStr for Capture {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Capture, String> {
+        let whole = |k: &str| k.parse::<usize>().ok().filter(|&k| k >= 1).ok_or_else(|| format!("`{s}`: K is a whole number ≥ 1"));
+        match s {
+            "all" => Ok(Capture::All),
+            "regular" => Ok(Capture::Regular),
+            _ => match s.split_once(':') {
+                Some(("steps", k)) => Ok(Capture::Steps(u32::try_from(whole(k)?).map_err(|e| e.to_string())?)),
+                Some(("every", k)) => Ok(Capture::Every(whole(k)?)),
+                _ => Err(format!("`{s}`: the captures are all, steps:K, regular and every:K")),
+            },
+        }
+    }
+}
+
+impl std::fmt::Display for Capture {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Capture::All => f.write_str("all"),
+            Capture::Steps(k) => write!(f, "steps:{k}"),
+            Capture::Regular => f.write_str("regular"),
+            Capture::Every(k) => write!(f, "every:{k}"),
+        }
+    }
+}
+
+impl Capture {
+    /// The sample indices of this capture of `captured`.
+    fn indices(self, captured: &Captured) -> Result<Vec<usize>, JobError> {
+        let samples = &captured.manifest.sample;
+        Ok(match self {
+            Capture::All => (0..samples.len()).collect(),
+            Capture::Steps(k) => (0..samples.len()).filter(|&i| samples[i].step % k == 0).collect(),
+            Capture::Regular => crate::jobs::eval::Subset::Regular(samples.len() / 4).indices(captured)?,
+            Capture::Every(k) => (0..samples.len()).step_by(k).collect(),
+        })
+    }
+}
+
+/// A selection rule as the study's `--rules` names it: `threshold:T` or `coeffs:K`.
+pub fn parse_rule(s: &str, cells: usize) -> Result<Rule, String> {
+    let bad = || format!("`{s}`: a rule is threshold:T (a fraction, 0.002 is 0.2 %) or coeffs:K");
+    match s.split_once(':') {
+        Some(("threshold", t)) => Rule::from_options(None, Some(t.parse().map_err(|_| bad())?), cells).map_err(|e| e.to_string()),
+        Some(("coeffs", k)) => Rule::from_options(Some(k.parse().map_err(|_| bad())?), None, cells).map_err(|e| e.to_string()),
+        _ => Err(bad()),
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct TradeoffSpec {
+    pub dataset: PathBuf,
+    pub captures: Vec<Capture>,
+    pub methods: Vec<Method>,
+    pub bases: Vec<Kernel>,
+    pub rules: Vec<Rule>,
+    /// Frames of the rotating sliver.
+    pub frames: usize,
+    /// The sliver's width in degrees.
+    pub width_deg: f64,
+    pub out: PathBuf,
+}
+
+/// Full against adaptive bracketing on the dataset's simulated rig (`study bracketing`
+/// over every 10th direction): the capture's hardware time and the merged samples' error.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct Bracketing {
+    pub directions_studied: usize,
+    pub full_seconds: f64,
+    pub adaptive_seconds: f64,
+    /// Relative L2 of the merged samples against the world's exact reflectance.
+    pub hdr_full: f64,
+    pub hdr_adaptive: f64,
+}
+
+/// What the study measured and wrote.
+#[derive(Debug, Clone)]
+pub struct TradeoffReport {
+    pub pixels: usize,
+    pub rows: Vec<Row>,
+    /// For a simulated capture.
+    pub bracketing: Option<Bracketing>,
+    /// Settings that could not run, and why (a lattice method on an irregular subset).
+    pub skipped: Vec<String>,
+    /// Whether the errors are against the simulator's ground truth.
+    pub truth: bool,
+    pub files: Vec<String>,
+}
+
+/// Pixels per chunk of the transform and selection: bounds the coefficients held at once.
+const CHUNK: usize = 256;
+
+pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<TradeoffReport, JobError> {
+    if spec.captures.is_empty() || spec.methods.is_empty() || spec.bases.is_empty() || spec.rules.is_empty() {
+        return Err(JobError::Invalid("give at least one capture, method, basis and rule".into()));
+    }
+    if spec.frames == 0 || spec.frames > 100_000 {
+        return Err(JobError::Invalid(format!("--frames {}: give the rotating sliver's frames, from 1 to 100000", spec.frames)));
+    }
+    if !(spec.width_deg.is_finite() && spec.width_deg > 0.0 && spec.width_deg <= 360.0) {
+        return Err(JobError::Invalid(format!("--width {}: give the sliver's width in degrees, > 0 and at most 360", spec.width_deg)));
+    }
+    super::super::refuse_output_inside(&spec.dataset, &spec.out)?;
+    let captured = Captured::open(&spec.dataset)?;
+    let camera = captured.camera_frame()?;
+    let subsets: Vec<(Capture, Vec<usize>)> = spec.captures.iter().map(|&c| Ok((c, c.indices(&captured)?))).collect::<Result<_, JobError>>()?;
+    let grid = LatLong::RIG;
+    let pixels = captured.object_pixels();
+    let stack = captured.stack(&pixels)?;
+    let lightings = LightSpec::SliverAnimation { frames: spec.frames, width_deg: spec.width_deg }.lightings()?;
+    let frames: Vec<[Vec<f64>; 3]> = lightings.iter().map(|l| l.on_grid(&grid)).collect();
+    let truth = truth(&captured, &lightings);
+    if truth.is_none() {
+        tracing::warn!("{}: not a simulated capture, so no ground truth; the fronts use E_avg", spec.dataset.display());
+    }
+    let config = crate::rig::RigConfig::parse(&spec.dataset.join("manifest.toml"), &captured.manifest.config_toml)
+        .map_err(|e| tracing::warn!("no capture times: the manifest's config does not load ({e})"))
+        .ok();
+    let mut rows = Vec::new();
+    let mut skipped = Vec::new();
+    progress.start((subsets.len() * spec.methods.len()) as u64, "capture × method");
+    for (capture, subset) in &subsets {
+        let capture_seconds = config.as_ref().map_or(f64::NAN, |c| capture_time(c, &captured, subset));
+        let sub = stack.select(subset);
+        for method in &spec.methods {
+            let reconstruction = method.reconstruction(&camera);
+            progress.message(&format!("{capture} {}", reconstruction.name()));
+            let t = Instant::now();
+            let tiles = match for_each_tile(reconstruction.as_ref(), &sub, &Target::Grid(grid), |range, out| pixel_channels(out, range.len(), grid.len())) {
+                Ok((tiles, _)) => tiles,
+                Err(e @ (ReconError::Irregular { .. } | ReconError::Undetermined { .. } | ReconError::TooFewSamples { .. })) => {
+                    skipped.push(format!("{capture} {}: {e}", reconstruction.name()));
+                    progress.step();
+                    continue;
+                }
+                Err(e) => return Err(e.into()),
+            };
+            let reconstruct_seconds = t.elapsed().as_secs_f64();
+            let grids: Vec<[Vec<f32>; 3]> = tiles.into_iter().flatten().collect();
+            let (pixel_errors, _, _) = e_avg::pixel_errors(reconstruction.as_ref(), &stack, subset)?;
+            let e_avg = e_avg::rows("", &pixel_errors, None, 0.0)[0].e_avg;
+            let input = Input { width: captured.width, height: captured.height, pixels: &pixels, grids: &grids, grid, frames: &frames, truth: None };
+            for &kernel in &spec.bases {
+                let (kept, compress_seconds) = compress(&grids, kernel, grid, &spec.rules);
+                let lights: Vec<[Vec<f32>; 3]> = frames.iter().map(|l| project(kernel, &grid, l)).collect();
+                for (&rule, (kept, select_seconds)) in spec.rules.iter().zip(kept) {
+                    let mut field = Field::new(pixels.len(), 1, Precision::F16);
+                    kept.iter().for_each(|p| field.push(p));
+                    let t = Instant::now();
+                    let relit: Vec<Vec<[f32; 3]>> = lights.iter().map(|l| relight(&field, l)).collect();
+                    let relight_seconds = t.elapsed().as_secs_f64() / lights.len() as f64;
+                    let (l2_truth, h1_truth, by_class) = match &truth {
+                        Some(t) => {
+                            let video = video_of(&input, |f, k| relit[f][k]);
+                            let (l2, h1) = errors(&video, &t.video, captured.width, captured.height);
+                            let by_class = captured.classes.as_ref().map(|c| l2_by_class(&video, &t.video, c));
+                            (l2, h1, by_class)
+                        }
+                        None => (f64::NAN, f64::NAN, None),
+                    };
+                    let class = |name: &str| by_class.as_ref().and_then(|b| b.iter().find(|(n, _)| *n == name)).map_or(f64::NAN, |(_, e)| *e);
+                    let bytes: usize = kept.iter().map(|p| Precision::F16.pixel_bytes(p.indices.len())).sum();
+                    let (rule_name, value) = rule.describe();
+                    rows.push(Row {
+                        capture: capture.to_string(),
+                        samples: subset.len(),
+                        capture_seconds,
+                        method: reconstruction.name(),
+                        basis: kernel.name().into(),
+                        rule: rule_name.into(),
+                        value,
+                        pixels_per_second: pixels.len() as f64 / (reconstruct_seconds + compress_seconds + select_seconds).max(1e-9),
+                        bytes_per_pixel: bytes as f64 / pixels.len().max(1) as f64,
+                        relight_seconds,
+                        e_avg,
+                        l2_truth,
+                        h1_truth,
+                        l2_diffuse: class("diffuse"),
+                        l2_shadowed: class("shadowed"),
+                        l2_specular: class("specular"),
+                        front_time: false,
+                        front_bytes: false,
+                        front_capture: false,
+                    });
+                }
+            }
+            progress.step();
+        }
+    }
+    progress.finish();
+    if rows.is_empty() {
+        return Err(JobError::Invalid(format!("no setting could run on this dataset: {}", skipped.join("; "))));
+    }
+    mark_fronts(&mut rows);
+    let mut files = write(&spec.out, &rows)?;
+    let bracketing = config.as_ref().filter(|c| c.is_simulated()).and_then(|_| bracketing(&captured, &spec.out));
+    if let Some(b) = &bracketing {
+        let csv =
+            format!("bracket,hardware_seconds,hdr_l2_truth\nfull,{},{}\nadaptive,{},{}\n", b.full_seconds, b.hdr_full, b.adaptive_seconds, b.hdr_adaptive);
+        std::fs::write(spec.out.join("bracketing.csv"), csv).map_err(JobError::write(&spec.out.join("bracketing.csv")))?;
+        files.push("bracketing.csv".into());
+    }
+    Ok(TradeoffReport { pixels: pixels.len(), rows, bracketing, skipped, truth: truth.is_some(), files })
+}
+
+/// Full against adaptive bracketing of the dataset's simulated rig, from its config
+/// snapshot (written beside the study's files while it runs); None, said in the log, when
+/// the rig cannot be simulated here.
+#[cfg(feature = "simulated-rig")]
+fn bracketing(captured: &Captured, out: &Path) -> Option<Bracketing> {
+    use super::bracketing::{bracketing, BracketingSpec};
+    let config = out.join(".tradeoff-rig.toml");
+    let run = || -> Result<Bracketing, JobError> {
+        std::fs::write(&config, &captured.manifest.config_toml).map_err(JobError::write(&config))?;
+        let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().map_err(JobError::write(&config))?;
+        let r = runtime.block_on(bracketing(&BracketingSpec { config: config.clone(), every: 10 }))?;
+        Ok(Bracketing {
+            directions_studied: r.studied,
+            full_seconds: r.hardware_full.as_secs_f64(),
+            adaptive_seconds: r.hardware_adaptive.as_secs_f64(),
+            hdr_full: r.hdr_full,
+            hdr_adaptive: r.hdr_adaptive,
+        })
+    };
+    let result = run();
+    let _ = std::fs::remove_file(&config);
+    result.map_err(|e| tracing::warn!("no bracketing comparison: {e}")).ok()
+}
+
+#[cfg(not(feature = "simulated-rig"))]
+fn bracketing(_: &Captured, _: &Path) -> Option<Bracketing> {
+    None
+}
+
+/// The hardware time of capturing only `subset`: the rig's timing model (every part one
+/// after another, as `study bracketing` gives it) with as many turntable steps as the
+/// subset visits and its samples spread evenly over them.
+fn capture_time(config: &crate::rig::RigConfig, captured: &Captured, subset: &[usize]) -> f64 {
+    let mut steps: Vec<u32> = subset.iter().map(|&i| captured.manifest.sample[i].step).collect();
+    steps.sort_unstable();
+    steps.dedup();
+    let mut config = config.clone();
+    config.rig.turntable_steps = steps.len().max(1) as u32;
+    config.rig.lights = (subset.len() / steps.len().max(1)).max(1) as u32;
+    hardware_time(&config).total().as_secs_f64()
+}
+
+/// Every pixel's kept coefficients under each rule, a chunk of pixels at a time, with the
+/// transform's seconds and each rule's selection seconds.
+fn compress(grids: &[[Vec<f32>; 3]], kernel: Kernel, grid: LatLong, rules: &[Rule]) -> (Vec<(Vec<Sparse>, f64)>, f64) {
+    let compressors: Vec<Compressor> = rules.iter().map(|&r| Compressor::new(kernel, grid, r)).collect();
+    let mut kept: Vec<(Vec<Sparse>, f64)> = rules.iter().map(|_| (Vec::with_capacity(grids.len()), 0.0)).collect();
+    let mut transform_seconds = 0.0;
+    for chunk in grids.chunks(CHUNK) {
+        let t = Instant::now();
+        let coeffs: Vec<[Vec<f32>; 3]> = chunk.par_iter().map(|g| compressors[0].transform(g.clone())).collect();
+        transform_seconds += t.elapsed().as_secs_f64();
+        for (compressor, (out, seconds)) in compressors.iter().zip(&mut kept) {
+            let t = Instant::now();
+            out.extend(coeffs.par_iter().map(|c| compressor.select(c)).collect::<Vec<_>>());
+            *seconds += t.elapsed().as_secs_f64();
+        }
+    }
+    (kept, transform_seconds)
+}
+
+/// The CSV, the JSON and the three Pareto plots; returns their names.
+fn write(out: &Path, rows: &[Row]) -> Result<Vec<String>, JobError> {
+    std::fs::create_dir_all(out).map_err(JobError::write(out))?;
+    let put = |name: &str, text: String| std::fs::write(out.join(name), text).map_err(JobError::write(&out.join(name)));
+    let mut csv = String::from(
+        "capture,samples,capture_seconds,method,basis,rule,value,pixels_per_second,bytes_per_pixel,relight_seconds,e_avg,l2_truth,h1_truth,l2_diffuse,l2_shadowed,l2_specular,front_time,front_bytes,front_capture\n",
+    );
+    for r in rows {
+        csv += &format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            r.capture,
+            r.samples,
+            r.capture_seconds,
+            r.method,
+            r.basis,
+            r.rule,
+            r.value,
+            r.pixels_per_second,
+            r.bytes_per_pixel,
+            r.relight_seconds,
+            r.e_avg,
+            r.l2_truth,
+            r.h1_truth,
+            r.l2_diffuse,
+            r.l2_shadowed,
+            r.l2_specular,
+            r.front_time,
+            r.front_bytes,
+            r.front_capture
+        );
+    }
+    put("tradeoff.csv", csv)?;
+    let json = serde_json::to_string_pretty(rows).map_err(|e| JobError::Draw(e.to_string()))?;
+    put("tradeoff.json", json + "\n")?;
+    let error = if rows.iter().any(|r| r.h1_truth.is_finite()) { "H1 error against the truth" } else { "E_avg" };
+    let plot = |name: &str, title: String, x_label: &str, x: &dyn Fn(&Row) -> f64, front: &dyn Fn(&Row) -> bool| {
+        let points: Vec<(f64, f64)> = rows.iter().map(|r| (x(r), r.error())).collect();
+        let marked: Vec<bool> = rows.iter().map(front).collect();
+        crate::eval::chart::scatter(&out.join(name), &title, x_label, &points, &marked).map_err(JobError::Draw)
+    };
+    plot("pareto_time.png", format!("{error} vs processing time"), "seconds per object pixel", &|r| 1.0 / r.pixels_per_second, &|r| r.front_time)?;
+    plot("pareto_bytes.png", format!("{error} vs field size"), "bytes per object pixel", &|r| r.bytes_per_pixel, &|r| r.front_bytes)?;
+    plot("pareto_capture.png", format!("{error} vs capture time"), "capture seconds", &|r| r.capture_seconds, &|r| r.front_capture)?;
+    Ok(["tradeoff.csv", "tradeoff.json", "pareto_time.png", "pareto_bytes.png", "pareto_capture.png"].map(String::from).to_vec())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn captures_and_rules_parse_and_bad_ones_say_the_forms() {
+        assert_eq!("steps:2".parse::<Capture>(), Ok(Capture::Steps(2)));
+        assert_eq!("every:4".parse::<Capture>(), Ok(Capture::Every(4)));
+        assert_eq!("regular".parse::<Capture>().map(|c| c.to_string()), Ok("regular".into()));
+        for bad in ["steps:0", "every:x", "half", "320"] {
+            assert!(bad.parse::<Capture>().is_err(), "{bad}");
+        }
+        assert_eq!(parse_rule("threshold:0.002", 16384), Ok(Rule::Threshold(0.002)));
+        assert_eq!(parse_rule("coeffs:256", 16384), Ok(Rule::Coeffs(256)));
+        for bad in ["threshold:2", "coeffs:0", "k:3", "coeffs"] {
+            assert!(parse_rule(bad, 16384).is_err(), "{bad}");
+        }
+    }
+}

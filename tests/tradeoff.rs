@@ -1,0 +1,89 @@
+//! `study tradeoff` on a dry-run capture of the small simulated rig: every setting
+//! measured, the fronts marked correctly, the files written, bad options refused.
+
+mod common;
+
+use common::{capture_sim_small, reflectrig, said};
+
+fn csv_rows(text: &str) -> Vec<std::collections::HashMap<String, String>> {
+    let mut lines = text.lines();
+    let head: Vec<String> = lines.next().unwrap_or_default().split(',').map(String::from).collect();
+    lines.map(|l| head.iter().cloned().zip(l.split(',').map(String::from)).collect()).collect()
+}
+
+#[test]
+fn the_tradeoff_study_measures_every_setting_and_marks_exactly_the_undominated_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = capture_sim_small(dir.path());
+    let out = dir.path().join("tradeoff");
+    let run = reflectrig(&[
+        "study",
+        "tradeoff",
+        data.to_str().unwrap(),
+        "--captures",
+        "all,regular,every:4",
+        "--methods",
+        "mba,wavelet97",
+        "--bases",
+        "haar,cdf97",
+        "--rules",
+        "threshold:0.01,coeffs:64",
+        "--frames",
+        "8",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let text = said(&run);
+    assert!(run.status.success(), "{text}");
+    // wavelet97 cannot take every 4th sample (not a lattice): skipped, and said why.
+    assert!(text.contains("skipped every:4 wavelet97") && text.contains("regular lattice"), "{text}");
+    for file in ["tradeoff.csv", "tradeoff.json", "pareto_time.png", "pareto_bytes.png", "pareto_capture.png", "bracketing.csv"] {
+        assert!(out.join(file).is_file(), "{file} missing: {text}");
+    }
+    let rows = csv_rows(&std::fs::read_to_string(out.join("tradeoff.csv")).unwrap());
+    // 3 captures × 2 methods, less the skipped one, × 2 bases × 2 rules.
+    assert_eq!(rows.len(), 5 * 2 * 2, "{text}");
+    let num = |r: &std::collections::HashMap<String, String>, k: &str| r[k].parse::<f64>().unwrap_or(f64::NAN);
+    for r in &rows {
+        for k in ["capture_seconds", "pixels_per_second", "bytes_per_pixel", "relight_seconds", "e_avg", "l2_truth", "h1_truth", "l2_diffuse", "l2_specular"] {
+            assert!(num(r, k).is_finite() && num(r, k) >= 0.0, "{k} of {r:?}");
+        }
+        if r["rule"] == "coeffs" {
+            // At most 64 kept: count, indices, scale and f16 values.
+            assert!(num(r, "bytes_per_pixel") <= (2 + 64 * 2 + 4 + 64 * 6) as f64, "{r:?}");
+        }
+    }
+    // Fewer directions: less capture time, and for MBA a larger error against the truth.
+    let pick =
+        |capture: &str| rows.iter().find(|r| r["capture"] == capture && r["method"] == "mba" && r["basis"] == "cdf97" && r["rule"] == "threshold").unwrap();
+    let (all, regular) = (pick("all"), pick("regular"));
+    assert!(num(regular, "capture_seconds") < 0.5 * num(all, "capture_seconds"), "{all:?} {regular:?}");
+    assert!(num(regular, "h1_truth") > num(all, "h1_truth"), "{all:?} {regular:?}");
+    // Each front is exactly the rows no other row beats on both its axes.
+    for (front, cost) in [("front_time", "pixels_per_second"), ("front_bytes", "bytes_per_pixel"), ("front_capture", "capture_seconds")] {
+        let c = |r: &std::collections::HashMap<String, String>| if cost == "pixels_per_second" { 1.0 / num(r, cost) } else { num(r, cost) };
+        for r in &rows {
+            let beaten =
+                rows.iter().any(|o| c(o) <= c(r) && num(o, "h1_truth") <= num(r, "h1_truth") && (c(o) < c(r) || num(o, "h1_truth") < num(r, "h1_truth")));
+            assert_eq!(r[front] == "true", !beaten, "{front} of {r:?}");
+        }
+    }
+    assert!(text.contains("on a front"), "{text}");
+    // The simulated rig's bracketing, full against adaptive: less time, the same error to 1 %.
+    let bracketing = csv_rows(&std::fs::read_to_string(out.join("bracketing.csv")).unwrap());
+    let (full, adaptive) = (&bracketing[0], &bracketing[1]);
+    assert!(num(adaptive, "hardware_seconds") < num(full, "hardware_seconds"), "{bracketing:?}");
+    assert!((num(adaptive, "hdr_l2_truth") / num(full, "hdr_l2_truth") - 1.0).abs() < 0.01, "{bracketing:?}");
+    assert!(!out.join(".tradeoff-rig.toml").exists(), "the study's scratch config is removed");
+}
+
+#[test]
+fn bad_tradeoff_options_are_refused_before_anything_is_read() {
+    for (flag, value, says) in
+        [("--captures", "half", "the captures are"), ("--rules", "threshold:2", "--threshold 2"), ("--methods", "nope", "unknown method")]
+    {
+        let out = reflectrig(&["study", "tradeoff", "/no/such/dataset", flag, value, "--out", "/tmp/unused-tradeoff"]);
+        assert_eq!(out.status.code(), Some(2), "{flag} {value}: {}", said(&out));
+        assert!(said(&out).contains(says), "{flag} {value}: {}", said(&out));
+    }
+}
