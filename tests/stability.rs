@@ -230,8 +230,11 @@ proptest! {
     }
 }
 
+/// A named pixel: its value and validity at each direction.
+type Pixel = (&'static str, Vec<[f32; 3]>, Vec<bool>);
+
 /// The pathological pixels, each over the [`directions`]: values and validity.
-fn pathological(dirs: &[[f64; 3]]) -> Vec<(&'static str, Vec<[f32; 3]>, Vec<bool>)> {
+fn pathological(dirs: &[[f64; 3]]) -> Vec<Pixel> {
     let n = dirs.len();
     let ok = vec![true; n];
     let smooth: Vec<[f32; 3]> = dirs.iter().map(|&d| pixel([0.3, 0.5, 0.5, 0.8], d)).collect();
@@ -254,7 +257,7 @@ fn pathological(dirs: &[[f64; 3]]) -> Vec<(&'static str, Vec<[f32; 3]>, Vec<bool
     ]
 }
 
-fn stack_of_pixels(dirs: &[[f64; 3]], pixels: &[(&str, Vec<[f32; 3]>, Vec<bool>)]) -> SampleStack {
+fn stack_of_pixels(dirs: &[[f64; 3]], pixels: &[Pixel]) -> SampleStack {
     let mut values = Vec::new();
     let mut valid = Vec::new();
     for s in 0..dirs.len() {

@@ -74,7 +74,7 @@ impl Capture {
         let samples = &captured.manifest.sample;
         Ok(match self {
             Capture::All => (0..samples.len()).collect(),
-            Capture::Steps(k) => (0..samples.len()).filter(|&i| samples[i].step % k == 0).collect(),
+            Capture::Steps(k) => (0..samples.len()).filter(|&i| samples[i].step.is_multiple_of(k)).collect(),
             Capture::Regular => crate::jobs::eval::Subset::Regular(samples.len() / 4).indices(captured)?,
             Capture::Every(k) => (0..samples.len()).step_by(k).collect(),
         })
