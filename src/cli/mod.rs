@@ -432,6 +432,17 @@ impl ExportArgs {
     }
 }
 
+/// The rotating sliver the studies relight.
+#[derive(Debug, Args)]
+pub struct SliverArgs {
+    /// Frames of the rotating sliver.
+    #[arg(long, default_value_t = 32)]
+    pub frames: usize,
+    /// The sliver's width in degrees.
+    #[arg(long, default_value_t = 11.25)]
+    pub width: f64,
+}
+
 #[derive(Debug, Args)]
 pub struct TradeoffArgs {
     pub dataset: PathBuf,
@@ -448,12 +459,8 @@ pub struct TradeoffArgs {
     /// The selection rules: threshold:T and coeffs:K.
     #[arg(long, value_delimiter = ',', default_value = "threshold:0.002,threshold:0.01,coeffs:256")]
     pub rules: Vec<String>,
-    /// Frames of the rotating sliver.
-    #[arg(long, default_value_t = 32)]
-    pub frames: usize,
-    /// The sliver's width in degrees.
-    #[arg(long, default_value_t = 11.25)]
-    pub width: f64,
+    #[command(flatten)]
+    pub sliver: SliverArgs,
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -472,8 +479,8 @@ impl TradeoffArgs {
                 .map(|r| reflectrig::jobs::study::tradeoff::parse_rule(r, cells))
                 .collect::<Result<_, _>>()
                 .map_err(|e| format!("--rules: {e}"))?,
-            frames: self.frames,
-            width_deg: self.width,
+            frames: self.sliver.frames,
+            width_deg: self.sliver.width,
             out: self.out.clone(),
         })
     }
@@ -485,12 +492,8 @@ pub struct CompressionArgs {
     /// The reconstruction to compress (as for eval).
     #[arg(long, default_value = "mba")]
     pub method: Method,
-    /// Frames of the rotating sliver.
-    #[arg(long, default_value_t = 32)]
-    pub frames: usize,
-    /// The sliver's width in degrees.
-    #[arg(long, default_value_t = 11.25)]
-    pub width: f64,
+    #[command(flatten)]
+    pub sliver: SliverArgs,
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -500,8 +503,8 @@ impl CompressionArgs {
         reflectrig::jobs::study::compression::CompressionSpec {
             dataset: self.dataset.clone(),
             method: self.method,
-            frames: self.frames,
-            width_deg: self.width,
+            frames: self.sliver.frames,
+            width_deg: self.sliver.width,
             out: self.out.clone(),
         }
     }

@@ -151,26 +151,32 @@ fn trim(v: f64) -> String {
     s.trim_end_matches('0').trim_end_matches('.').to_string()
 }
 
+/// Five gridlines and their percent labels, 0 to `top_pct`, on the plot area
+/// `(left, top, width, height)`.
+fn percent_axis(img: &mut RgbImage, (left, top, plot_w, plot_h): (i64, i64, i64, i64), top_pct: f64) {
+    for tick in 0..=4 {
+        let v = top_pct * tick as f64 / 4.0;
+        let y = top + plot_h - (plot_h as f64 * tick as f64 / 4.0) as i64;
+        fill(img, left, y, plot_w, 1, Rgb([200, 200, 200]));
+        let label = format!("{}%", trim(v));
+        text(img, left - 6 - text_width(&label, 1), y - 3, &label, 1, Rgb([0, 0, 0]));
+    }
+}
+
 /// A line chart of percentages against x on a log₂ axis (the paper's figures 9 and 10):
 /// one line per series, a dot at each point.
 pub fn lines(path: &Path, title: &str, x_label: &str, xs: &[f64], series: &[(String, Vec<f64>)]) -> Result<(), String> {
     let (left, top, right, bottom, width, height) = (70i64, 50i64, 150i64, 50i64, 640i64, 360i64);
     let (plot_w, plot_h) = (width - left - right, height - top - bottom);
     let mut img = RgbImage::from_pixel(width as u32, height as u32, Rgb([255, 255, 255]));
-    let (black, grey) = (Rgb([0, 0, 0]), Rgb([200, 200, 200]));
+    let black = Rgb([0, 0, 0]);
     let max = series.iter().flat_map(|s| s.1.iter()).copied().filter(|v| v.is_finite()).fold(0.0, f64::max);
     let top_pct = nice_ceiling(max * 100.0);
     let (lx0, lx1) = (xs.iter().copied().fold(f64::INFINITY, f64::min).log2(), xs.iter().copied().fold(0.0, f64::max).log2());
     let x_at = |x: f64| left + ((x.log2() - lx0) / (lx1 - lx0).max(1e-9) * plot_w as f64) as i64;
     let y_at = |v: f64| top + plot_h - ((v * 100.0 / top_pct).clamp(0.0, 1.0) * plot_h as f64) as i64;
     text(&mut img, left, 14, title, 2, black);
-    for tick in 0..=4 {
-        let v = top_pct * tick as f64 / 4.0;
-        let y = top + plot_h - (plot_h as f64 * tick as f64 / 4.0) as i64;
-        fill(&mut img, left, y, plot_w, 1, grey);
-        let label = format!("{}%", trim(v));
-        text(&mut img, left - 6 - text_width(&label, 1), y - 3, &label, 1, black);
-    }
+    percent_axis(&mut img, (left, top, plot_w, plot_h), top_pct);
     for &x in xs {
         let label = trim(x);
         text(&mut img, x_at(x) - text_width(&label, 1) / 2, top + plot_h + 8, &label, 1, black);
@@ -218,13 +224,7 @@ pub fn scatter(path: &Path, title: &str, x_label: &str, points: &[(f64, f64)], f
     let lx1 = shown.iter().map(|p| p.0.log10()).fold(f64::NEG_INFINITY, f64::max).ceil().max(lx0 + 1.0);
     let x_at = |x: f64| left + ((x.log10() - lx0) / (lx1 - lx0) * plot_w as f64) as i64;
     let y_at = |v: f64| top + plot_h - ((v * 100.0 / top_pct).clamp(0.0, 1.0) * plot_h as f64) as i64;
-    for tick in 0..=4 {
-        let v = top_pct * tick as f64 / 4.0;
-        let y = top + plot_h - (plot_h as f64 * tick as f64 / 4.0) as i64;
-        fill(&mut img, left, y, plot_w, 1, grey);
-        let label = format!("{}%", trim(v));
-        text(&mut img, left - 6 - text_width(&label, 1), y - 3, &label, 1, black);
-    }
+    percent_axis(&mut img, (left, top, plot_w, plot_h), top_pct);
     for decade in lx0 as i64..=lx1 as i64 {
         let x = x_at(10f64.powi(decade as i32));
         fill(&mut img, x, top, 1, plot_h, grey);

@@ -189,9 +189,7 @@ pub fn study(input: &Input, keep: Rule) -> (Vec<Row>, Vec<(Kernel, Video)>, Vide
             let (l2, h1) = errors(&video, &reference, input.width, input.height);
             let (l2_truth, h1_truth) = input.truth.map_or((f64::NAN, f64::NAN), |t| errors(&video, t, input.width, input.height));
             let avg = field.average_coefficients();
-            // As the f16 file stores each pixel: count, indices, scale and values.
-            let counts = field.offsets.windows(2).map(|w| w[1] - w[0]);
-            let bytes = counts.map(|n| crate::field::file::Precision::F16.pixel_bytes(n)).sum::<usize>() as f64 / field.pixels().max(1) as f64;
+            let bytes = field.bytes_per_pixel();
             let (name, value) = rule.describe();
             rows.push(Row {
                 basis: kernel.name().into(),

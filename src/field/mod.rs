@@ -392,6 +392,16 @@ impl Field {
         self.offsets.len().saturating_sub(1)
     }
 
+    /// Bytes per pixel of this field in a file of its precision.
+    pub fn bytes_per_pixel(&self) -> f64 {
+        let precision = match self.values {
+            Values::F16 { .. } => file::Precision::F16,
+            Values::F32(_) => file::Precision::F32,
+        };
+        let bytes: usize = self.offsets.windows(2).map(|w| precision.pixel_bytes(w[1] - w[0])).sum();
+        bytes as f64 / self.pixels().max(1) as f64
+    }
+
     /// Average kept coefficients per pixel.
     pub fn average_coefficients(&self) -> f64 {
         self.indices.len() as f64 / self.pixels().max(1) as f64

@@ -84,13 +84,20 @@ pub(super) fn truth(_: &Captured, _: &[Lighting]) -> Option<Truth> {
     None
 }
 
+/// Refuses a rotating sliver the studies cannot relight: no frames, too many, or a width
+/// that is not in (0°, 360°].
+pub(super) fn check_sliver(frames: usize, width_deg: f64) -> Result<(), JobError> {
+    if frames == 0 || frames > 100_000 {
+        return Err(JobError::Invalid(format!("--frames {frames}: give the rotating sliver's frames, from 1 to 100000")));
+    }
+    if !(width_deg.is_finite() && width_deg > 0.0 && width_deg <= 360.0) {
+        return Err(JobError::Invalid(format!("--width {width_deg}: give the sliver's width in degrees, > 0 and at most 360")));
+    }
+    Ok(())
+}
+
 pub fn compression(spec: &CompressionSpec) -> Result<CompressionReport, JobError> {
-    if spec.frames == 0 || spec.frames > 100_000 {
-        return Err(JobError::Invalid(format!("--frames {}: give the rotating sliver's frames, from 1 to 100000", spec.frames)));
-    }
-    if !(spec.width_deg.is_finite() && spec.width_deg > 0.0 && spec.width_deg <= 360.0) {
-        return Err(JobError::Invalid(format!("--width {}: give the sliver's width in degrees, > 0 and at most 360", spec.width_deg)));
-    }
+    check_sliver(spec.frames, spec.width_deg)?;
     super::super::refuse_output_inside(&spec.dataset, &spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     let method = spec.method.reconstruction(&captured.camera_frame()?);

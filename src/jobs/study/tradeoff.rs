@@ -138,12 +138,7 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
     if spec.captures.is_empty() || spec.methods.is_empty() || spec.bases.is_empty() || spec.rules.is_empty() {
         return Err(JobError::Invalid("give at least one capture, method, basis and rule".into()));
     }
-    if spec.frames == 0 || spec.frames > 100_000 {
-        return Err(JobError::Invalid(format!("--frames {}: give the rotating sliver's frames, from 1 to 100000", spec.frames)));
-    }
-    if !(spec.width_deg.is_finite() && spec.width_deg > 0.0 && spec.width_deg <= 360.0) {
-        return Err(JobError::Invalid(format!("--width {}: give the sliver's width in degrees, > 0 and at most 360", spec.width_deg)));
-    }
+    super::compression::check_sliver(spec.frames, spec.width_deg)?;
     super::super::refuse_output_inside(&spec.dataset, &spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     let camera = captured.camera_frame()?;
@@ -203,7 +198,6 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
                         None => (f64::NAN, f64::NAN, None),
                     };
                     let class = |name: &str| by_class.as_ref().and_then(|b| b.iter().find(|(n, _)| *n == name)).map_or(f64::NAN, |(_, e)| *e);
-                    let bytes: usize = kept.iter().map(|p| Precision::F16.pixel_bytes(p.indices.len())).sum();
                     let (rule_name, value) = rule.describe();
                     rows.push(Row {
                         capture: capture.to_string(),
@@ -214,7 +208,7 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
                         rule: rule_name.into(),
                         value,
                         pixels_per_second: pixels.len() as f64 / (reconstruct_seconds + compress_seconds + select_seconds).max(1e-9),
-                        bytes_per_pixel: bytes as f64 / pixels.len().max(1) as f64,
+                        bytes_per_pixel: field.bytes_per_pixel(),
                         relight_seconds,
                         e_avg,
                         l2_truth,
