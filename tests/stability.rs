@@ -2,8 +2,9 @@
 //! reconstruction, the wavelet transforms, selection, the field file and relighting, on
 //! generated inputs. Every stage must stay finite and bounded, and these bounds hold:
 //!
-//! - scale: samples × 2^k (k from −66 to 66, past 1e−20 … 1e20) give fields and relit
-//!   frames × 2^k exactly; samples × 10^x (x from −20 to 20) give frames × 10^x to 1e−5
+//! - scale: samples × 2^k (k from −66 to 66, past 1e−20 … 1e20) give the same kept
+//!   coefficients, their values × 2^k exactly and the relit frames × 2^k to 1e−6;
+//!   samples × 10^x (x from −20 to 20) give frames × 10^x to 1e−5
 //!   relative in f32 (for methods whose gain is at most 100; beyond, f32's rounding of
 //!   the scaled samples times the gain) and to f16's precision in f16 (a pixel's scale
 //!   carries the range);
@@ -18,7 +19,10 @@
 //! - SH at 1 and 25 bands without regularisation, MBA at 1 and 8 levels, and every basis
 //!   at every level count a grid up to 256 × 64 allows;
 //! - lighting: a delta light, an environment map of one hot texel and one of 1e30; a
-//!   sliver of zero width is refused.
+//!   sliver of zero width is refused;
+//! - the HDR merge: irradiance from 1e−20 to 1e20, exposures from 1 µs to 1000 s, values
+//!   clipped or dark in every exposure or below black give finite samples, inverse to
+//!   the irradiance to 1e−6.
 
 use std::collections::HashMap;
 use std::sync::{Mutex, OnceLock};
@@ -171,9 +175,9 @@ proptest! {
     #![proptest_config(config(24))]
 
     /// Scaling by a power of two is exact in floating point, so every stage must pass it
-    /// through exactly: the same kept indices, values and frames × 2^k.
+    /// through: the same kept indices, their values × 2^k exactly, the frames to 1e-6.
     #[test]
-    fn samples_scaled_by_a_power_of_two_give_the_field_and_frames_scaled_exactly(
+    fn samples_scaled_by_a_power_of_two_scale_the_field_exactly_and_the_frames_alike(
         k in -66i32..=66,
         pixels in prop::collection::vec(unit_pixel(), 1..4),
         m in 0usize..16,

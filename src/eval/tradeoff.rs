@@ -10,6 +10,8 @@ pub struct Row {
     /// The capture: `all`, `steps:K`, `320` or `every:K`.
     pub capture: String,
     pub samples: usize,
+    /// The captured samples the subset leaves out: what E_avg holds out.
+    pub held_out: usize,
     /// The rig's timing model for capturing only these samples (full bracket, every part
     /// one after another);
     /// NaN where the dataset carries no rig config to time.
@@ -44,12 +46,15 @@ pub struct Row {
 
 impl Row {
     /// The error the fronts are drawn with: H1 against the truth where there is one, else
-    /// E_avg.
+    /// E_avg where the subset holds samples out (at its own samples an interpolating
+    /// method's error is 0, which says nothing), else none (NaN: on no front).
     pub fn error(&self) -> f64 {
         if self.h1_truth.is_finite() {
             self.h1_truth
-        } else {
+        } else if self.held_out > 0 {
             self.e_avg
+        } else {
+            f64::NAN
         }
     }
 
@@ -89,5 +94,36 @@ mod tests {
         assert_eq!(pareto(&points), [true, true, false, false, true, false, false]);
         // Equal points both stay: neither is better on an axis.
         assert_eq!(pareto(&[(1.0, 1.0), (1.0, 1.0)]), [true, true]);
+    }
+
+    #[test]
+    fn without_truth_a_subset_that_holds_nothing_out_is_on_no_front() {
+        let row = |held_out, e_avg| Row {
+            capture: "all".into(),
+            samples: 8,
+            held_out,
+            capture_seconds: 1.0,
+            method: "linear".into(),
+            basis: "cdf97".into(),
+            rule: "coeffs".into(),
+            value: 4.0,
+            pixels_per_second: 10.0,
+            bytes_per_pixel: 100.0,
+            relight_seconds: 0.1,
+            e_avg,
+            l2_truth: f64::NAN,
+            h1_truth: f64::NAN,
+            l2_diffuse: f64::NAN,
+            l2_shadowed: f64::NAN,
+            l2_specular: f64::NAN,
+            front_time: false,
+            front_bytes: false,
+            front_capture: false,
+        };
+        // The interpolating fit's 0 at its own samples must not beat a held-out 0.3.
+        let mut rows = vec![row(0, 0.0), row(6, 0.3)];
+        mark_fronts(&mut rows);
+        assert!(!rows[0].front_time && !rows[0].front_bytes && !rows[0].front_capture);
+        assert!(rows[1].front_time && rows[1].front_bytes && rows[1].front_capture);
     }
 }

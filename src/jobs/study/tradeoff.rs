@@ -75,7 +75,11 @@ impl Capture {
         Ok(match self {
             Capture::All => (0..samples.len()).collect(),
             Capture::Steps(k) => (0..samples.len()).filter(|&i| samples[i].step.is_multiple_of(k)).collect(),
-            Capture::Regular => crate::jobs::eval::Subset::Regular(samples.len() / 4).indices(captured)?,
+            Capture::Regular => crate::jobs::eval::Subset::Regular(samples.len() / 4).indices(captured).map_err(|_| {
+                JobError::Invalid(
+                    "--captures regular needs the rig's plan of turntable steps × lights, which this dataset does not have; use every:K or all".into(),
+                )
+            })?,
             Capture::Every(k) => (0..samples.len()).step_by(k).collect(),
         })
     }
@@ -202,6 +206,7 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
                     rows.push(Row {
                         capture: capture.to_string(),
                         samples: subset.len(),
+                        held_out: stack.samples() - subset.len(),
                         capture_seconds,
                         method: reconstruction.name(),
                         basis: kernel.name().into(),
@@ -307,13 +312,14 @@ fn write(out: &Path, rows: &[Row]) -> Result<Vec<String>, JobError> {
     std::fs::create_dir_all(out).map_err(JobError::write(out))?;
     let put = |name: &str, text: String| std::fs::write(out.join(name), text).map_err(JobError::write(&out.join(name)));
     let mut csv = String::from(
-        "capture,samples,capture_seconds,method,basis,rule,value,pixels_per_second,bytes_per_pixel,relight_seconds,e_avg,l2_truth,h1_truth,l2_diffuse,l2_shadowed,l2_specular,front_time,front_bytes,front_capture\n",
+        "capture,samples,held_out,capture_seconds,method,basis,rule,value,pixels_per_second,bytes_per_pixel,relight_seconds,e_avg,l2_truth,h1_truth,l2_diffuse,l2_shadowed,l2_specular,front_time,front_bytes,front_capture\n",
     );
     for r in rows {
         csv += &format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             r.capture,
             r.samples,
+            r.held_out,
             r.capture_seconds,
             r.method,
             r.basis,
