@@ -190,26 +190,23 @@ pub fn calibration(r: &reflectrig::jobs::calibrate::CalibrateReport) -> String {
 /// The trade-off study: the settings on any front, by error, then what was skipped.
 pub fn tradeoff(report: &reflectrig::jobs::study::tradeoff::TradeoffReport) -> String {
     let error = if report.truth { "H1 truth" } else { "E_avg" };
+    let duration = |x: f64| reflectrig::rig::timing::human_duration(std::time::Duration::from_secs_f64(x));
+    let mut front: Vec<&reflectrig::eval::tradeoff::Row> = report.rows.iter().filter(|r| r.front_time || r.front_bytes || r.front_capture).collect();
+    front.sort_by(|a, b| a.error().total_cmp(&b.error()));
     let mut s = format!(
         "{} settings on {} object pixels; the {} on a front (t: error vs processing time, b: vs bytes, c: vs capture time), by {error}:\n",
         report.rows.len(),
         report.pixels,
-        report.rows.iter().filter(|r| r.front_time || r.front_bytes || r.front_capture).count()
+        front.len()
     );
     s += &format!(
         "{:<9} {:>7} {:<10} {:<9} {:<16} {:>9} {:>7} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8} {:>5}\n",
         "capture", "samples", "method", "basis", "rule", "capture", "px/s", "B/px", "E_avg", "L2 tr", "H1 tr", "L2 diff", "L2 spec", "front"
     );
-    let mut front: Vec<&reflectrig::eval::tradeoff::Row> = report.rows.iter().filter(|r| r.front_time || r.front_bytes || r.front_capture).collect();
-    front.sort_by(|a, b| a.error().total_cmp(&b.error()));
     for r in front {
         let rule = if r.rule == "threshold" { format!("threshold {}%", r.value * 100.0) } else { format!("{} {}", r.rule, r.value) };
         let marks: String = [(r.front_time, 't'), (r.front_bytes, 'b'), (r.front_capture, 'c')].iter().map(|&(on, c)| if on { c } else { '.' }).collect();
-        let capture = if r.capture_seconds.is_finite() {
-            reflectrig::rig::timing::human_duration(std::time::Duration::from_secs_f64(r.capture_seconds))
-        } else {
-            "-".into()
-        };
+        let capture = if r.capture_seconds.is_finite() { duration(r.capture_seconds) } else { "-".into() };
         s += &format!(
             "{:<9} {:>7} {:<10} {:<9} {:<16} {:>9} {:>7.0} {:>9.0} {:>7.2}% {:>7.2}% {:>7.2}% {:>7.2}% {:>7.2}% {:>5}\n",
             r.capture,
@@ -229,13 +226,12 @@ pub fn tradeoff(report: &reflectrig::jobs::study::tradeoff::TradeoffReport) -> S
         );
     }
     if let Some(b) = &report.bracketing {
-        let d = |x: f64| reflectrig::rig::timing::human_duration(std::time::Duration::from_secs_f64(x));
         s += &format!(
             "bracketing ({} directions studied): full {} at {:.3}% HDR error, adaptive {} at {:.3}%\n",
             b.directions_studied,
-            d(b.full_seconds),
+            duration(b.full_seconds),
             b.hdr_full * 100.0,
-            d(b.adaptive_seconds),
+            duration(b.adaptive_seconds),
             b.hdr_adaptive * 100.0
         );
     }

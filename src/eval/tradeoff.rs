@@ -7,7 +7,7 @@ use serde::Serialize;
 /// One setting of the whole chain and what it measured.
 #[derive(Debug, Clone, Serialize)]
 pub struct Row {
-    /// The capture: `all`, `steps:K`, `320` or `every:K`.
+    /// The capture: `all`, `steps:K`, `regular` or `every:K`.
     pub capture: String,
     pub samples: usize,
     /// The captured samples the subset leaves out: what E_avg holds out.
@@ -56,12 +56,6 @@ impl Row {
         } else {
             f64::NAN
         }
-    }
-
-    /// `capture method basis rule` as the table and plots name the row.
-    pub fn name(&self) -> String {
-        let value = if self.rule == "threshold" { format!("{}%", self.value * 100.0) } else { format!("{}", self.value) };
-        format!("{} {} {} {}:{}", self.capture, self.method, self.basis, self.rule, value)
     }
 }
 

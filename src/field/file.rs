@@ -84,16 +84,14 @@ impl Precision {
     }
 }
 
-/// The scale an f16 pixel's values are stored against: its largest |value| (1 for a
-/// pixel of zeros), so that every stored value is in [−1, 1] and scaling the pixel by any
-/// factor scales only this.
-pub fn f16_scale(values: &[f32]) -> f32 {
+/// A pixel's values as f16 stores them: the scale they are stored against, its largest
+/// |value| (1 for a pixel of zeros), and each value divided by it, so that every stored
+/// value is in [−1, 1] and scaling the pixel by any factor scales only the scale. The
+/// file and the in-memory [`Field`] both store them so.
+pub fn f16_scaled(values: &[f32]) -> (f32, impl Iterator<Item = half::f16> + '_) {
     let largest = values.iter().fold(0f32, |m, v| m.max(v.abs()));
-    if largest > 0.0 {
-        largest
-    } else {
-        1.0
-    }
+    let scale = if largest > 0.0 { largest } else { 1.0 };
+    (scale, values.iter().map(move |&v| half::f16::from_f32(v / scale)))
 }
 
 /// What a field file says about itself.
@@ -249,11 +247,9 @@ impl Encoder {
             match self.precision {
                 Precision::F16 if p.indices.is_empty() => {}
                 Precision::F16 => {
-                    let scale = f16_scale(&p.values);
+                    let (scale, stored) = f16_scaled(&p.values);
                     bytes.extend_from_slice(&scale.to_le_bytes());
-                    for &v in &p.values {
-                        bytes.extend_from_slice(&half::f16::from_f32(v / scale).to_le_bytes());
-                    }
+                    stored.for_each(|v| bytes.extend_from_slice(&v.to_le_bytes()));
                 }
                 Precision::F32 => {
                     for &v in &p.values {
@@ -566,7 +562,7 @@ mod tests {
         let back = Reader::open(&path).unwrap().tile(0).unwrap();
         for (want, got) in [&bright, &Sparse::default(), &dim].into_iter().zip(&back) {
             assert_eq!(want.indices, got.indices);
-            let scale = f16_scale(&want.values);
+            let scale = f16_scaled(&want.values).0;
             for (a, b) in want.values.iter().zip(&got.values) {
                 // f16's half ulp of the pixel's scale, or of the value where it is normal.
                 assert!((a - b).abs() <= (a.abs() * 4.9e-4).max(scale * 6e-8), "{a} read back as {b}");

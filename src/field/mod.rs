@@ -343,7 +343,7 @@ impl Compressor {
 
 /// Kept coefficient values in memory, RGB interleaved: f16 (as files store them by
 /// default; half the memory traffic of relighting), each pixel's against its scale as in
-/// the file ([`file::f16_scale`]), or f32.
+/// the file ([`file::f16_scaled`]), or f32.
 #[derive(Debug, Clone)]
 pub enum Values {
     F16 {
@@ -379,8 +379,8 @@ impl Field {
         self.indices.extend_from_slice(&pixel.indices);
         match &mut self.values {
             Values::F16 { values, scales } => {
-                let scale = file::f16_scale(&pixel.values);
-                values.extend(pixel.values.iter().map(|&x| half::f16::from_f32(x / scale)));
+                let (scale, stored) = file::f16_scaled(&pixel.values);
+                values.extend(stored);
                 scales.push(scale);
             }
             Values::F32(v) => v.extend_from_slice(&pixel.values),

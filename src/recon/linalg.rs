@@ -51,7 +51,7 @@ pub const MAX_GAIN: f64 = 1e4;
 /// 64 × 16 lat-long grid, 5.6° apart, fine for the low orders global bases have), the
 /// largest Σₛ |R(probe) per unit sample s|, from the product of the terms at the probes
 /// and the fit (`project(k, s)`: term k's weight of sample s; `basis(d)`: the terms at d).
-pub fn fit_gain(terms: usize, samples: usize, project: impl Fn(usize, usize) -> f64, basis: impl Fn([f64; 3]) -> Vec<f64>) -> f64 {
+fn fit_gain(terms: usize, samples: usize, project: impl Fn(usize, usize) -> f64, basis: impl Fn([f64; 3]) -> Vec<f64>) -> f64 {
     let probes = reflectrig_core::sphere::LatLong { cols: 64, rows: 16 };
     let at: Vec<Vec<f64>> = (0..probes.len()).map(|i| basis(probes.direction(i / probes.cols, i % probes.cols))).collect();
     let b = faer::Mat::<f64>::from_fn(probes.len(), terms, |i, k| at[i].get(k).copied().unwrap_or(0.0));

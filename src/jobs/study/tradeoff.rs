@@ -135,6 +135,13 @@ pub struct TradeoffReport {
     pub files: Vec<String>,
 }
 
+/// What one basis needs, whatever the capture and the method: each rule's compressor (its
+/// synthesis norms) and the sliver's frames projected.
+struct Basis {
+    compressors: Vec<Compressor>,
+    lights: Vec<[Vec<f32>; 3]>,
+}
+
 /// Pixels per chunk of the transform and selection: bounds the coefficients held at once.
 const CHUNK: usize = 256;
 
@@ -159,6 +166,14 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
     let config = crate::rig::RigConfig::parse(&spec.dataset.join("manifest.toml"), &captured.manifest.config_toml)
         .map_err(|e| tracing::warn!("no capture times: the manifest's config does not load ({e})"))
         .ok();
+    let bases: Vec<Basis> = spec
+        .bases
+        .iter()
+        .map(|&k| Basis {
+            compressors: spec.rules.iter().map(|&r| Compressor::new(k, grid, r)).collect(),
+            lights: frames.iter().map(|l| project(k, &grid, l)).collect(),
+        })
+        .collect();
     let mut rows = Vec::new();
     let mut skipped = Vec::new();
     progress.start((subsets.len() * spec.methods.len()) as u64, "capture × method");
@@ -183,10 +198,9 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
             let (pixel_errors, _, _) = e_avg::pixel_errors(reconstruction.as_ref(), &stack, subset)?;
             let e_avg = e_avg::rows("", &pixel_errors, None, 0.0)[0].e_avg;
             let input = Input { width: captured.width, height: captured.height, pixels: &pixels, grids: &grids, grid, frames: &frames, truth: None };
-            for &kernel in &spec.bases {
-                let (kept, compress_seconds) = compress(&grids, kernel, grid, &spec.rules);
-                let lights: Vec<[Vec<f32>; 3]> = frames.iter().map(|l| project(kernel, &grid, l)).collect();
-                for (&rule, (kept, select_seconds)) in spec.rules.iter().zip(kept) {
+            for Basis { compressors, lights } in &bases {
+                let (kept, compress_seconds) = compress(&grids, compressors);
+                for (compressor, (kept, select_seconds)) in compressors.iter().zip(kept) {
                     let mut field = Field::new(pixels.len(), 1, Precision::F16);
                     kept.iter().for_each(|p| field.push(p));
                     let t = Instant::now();
@@ -202,14 +216,14 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
                         None => (f64::NAN, f64::NAN, None),
                     };
                     let class = |name: &str| by_class.as_ref().and_then(|b| b.iter().find(|(n, _)| *n == name)).map_or(f64::NAN, |(_, e)| *e);
-                    let (rule_name, value) = rule.describe();
+                    let (rule_name, value) = compressor.rule.describe();
                     rows.push(Row {
                         capture: capture.to_string(),
                         samples: subset.len(),
                         held_out: stack.samples() - subset.len(),
                         capture_seconds,
                         method: reconstruction.name(),
-                        basis: kernel.name().into(),
+                        basis: compressor.kernel.name().into(),
                         rule: rule_name.into(),
                         value,
                         pixels_per_second: pixels.len() as f64 / (reconstruct_seconds + compress_seconds + select_seconds).max(1e-9),
@@ -288,11 +302,10 @@ fn capture_time(config: &crate::rig::RigConfig, captured: &Captured, subset: &[u
     hardware_time(&config).total().as_secs_f64()
 }
 
-/// Every pixel's kept coefficients under each rule, a chunk of pixels at a time, with the
-/// transform's seconds and each rule's selection seconds.
-fn compress(grids: &[[Vec<f32>; 3]], kernel: Kernel, grid: LatLong, rules: &[Rule]) -> (Vec<(Vec<Sparse>, f64)>, f64) {
-    let compressors: Vec<Compressor> = rules.iter().map(|&r| Compressor::new(kernel, grid, r)).collect();
-    let mut kept: Vec<(Vec<Sparse>, f64)> = rules.iter().map(|_| (Vec::with_capacity(grids.len()), 0.0)).collect();
+/// Every pixel's kept coefficients under each compressor's rule (all of one basis), a chunk
+/// of pixels at a time, with each rule's selection seconds and the transform's seconds.
+fn compress(grids: &[[Vec<f32>; 3]], compressors: &[Compressor]) -> (Vec<(Vec<Sparse>, f64)>, f64) {
+    let mut kept: Vec<(Vec<Sparse>, f64)> = compressors.iter().map(|_| (Vec::with_capacity(grids.len()), 0.0)).collect();
     let mut transform_seconds = 0.0;
     for chunk in grids.chunks(CHUNK) {
         let t = Instant::now();
