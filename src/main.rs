@@ -282,6 +282,10 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             let busy: f64 = p.stage_seconds.iter().sum::<f64>().max(1e-9);
             let shares: Vec<String> = jobs::process::STAGES.iter().zip(p.stage_seconds).map(|(s, t)| format!("{s} {:.0} %", 100.0 * t / busy)).collect();
             println!("{:.0} object pixels per second; time by stage: {}; peak memory {:.0} MB", p.pixels_per_second(), shares.join(", "), p.peak_memory_mb);
+            if p.models.len() > 1 || matches!(spec.method, reflectrig::recon::Method::Auto { .. }) {
+                let models: Vec<String> = p.models.iter().map(|(m, n)| format!("{m} {:.1} %", 100.0 * *n as f64 / p.pixels.max(1) as f64)).collect();
+                println!("pixels per model (mbaL: MBA stopped after L levels, kept as its lattice): {}", models.join(", "));
+            }
             Ok(ExitCode::SUCCESS)
         }
         Command::Relight(args) => {
@@ -301,6 +305,19 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             eprintln!("chart: {}", report.chart.display());
             Ok(ExitCode::SUCCESS)
         }
+        Command::Inspect(args) if args.model_map.is_some() => {
+            let field = args.model_map.clone().unwrap_or_default();
+            let method = reflectrig::field::file::Reader::open(&field)?.header.method;
+            let counts = reflectrig::eval::model_map::model_map(&field, &args.out)?;
+            let object: usize = counts.iter().filter(|(k, _)| *k != reflectrig::eval::model_map::Kept::Nothing).map(|(_, n)| n).sum();
+            let shares: Vec<String> = counts
+                .iter()
+                .filter(|(k, _)| *k != reflectrig::eval::model_map::Kept::Nothing)
+                .map(|(k, n)| format!("{} {:.1} %", k.name(&method), 100.0 * *n as f64 / object.max(1) as f64))
+                .collect();
+            println!("model map: {} ({} pixels kept: {})", args.out.display(), object, shares.join(", "));
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Inspect(args) => {
             let sheet = jobs::eval::inspect(&args.spec())?;
             println!("contact sheet: {}", sheet.display());
@@ -310,6 +327,13 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             let spec = args.spec();
             let report = jobs::study::compression::compression(&spec)?;
             print!("{}", cli::report::compression(&report));
+            println!("written to {}: {}", spec.out.display(), report.files.join(", "));
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Study { study: cli::Study::Auto(args) } => {
+            let spec = args.spec()?;
+            let report = jobs::study::auto::auto(&spec, &Bar::new())?;
+            print!("{}", cli::report::auto(&report));
             println!("written to {}: {}", spec.out.display(), report.files.join(", "));
             Ok(ExitCode::SUCCESS)
         }

@@ -160,3 +160,83 @@ fn peak_memory_stays_flat_when_the_image_grows_four_times() {
     let large = peak_memory(dir.path(), 192, 128);
     assert!(large <= 1.10 * small, "peak memory {small:.0} MB at 96×64, {large:.0} MB at 192×128");
 }
+
+/// `process --method auto --target 0.2` of [`dataset`] into `out` (`extra` added).
+fn process_auto(extra: &[&str], out: &Path) -> std::process::Output {
+    let mut args = vec!["process", dataset().to_str().unwrap(), "--method", "auto", "--target", "0.2", "--threshold", "0.002", "--out", out.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    reflectrig(&args)
+}
+
+#[test]
+fn auto_keeps_full_depth_pixels_exactly_as_mba_and_the_rest_as_lattices_in_a_version_3_field() {
+    use reflectrig::field::file::Reader;
+    let dir = tempfile::tempdir().unwrap();
+    let (auto, mba) = (dir.path().join("auto.field"), dir.path().join("mba.field"));
+    std::fs::write(&mba, whole()).unwrap();
+    let o = process_auto(&[], &auto);
+    assert!(o.status.success(), "{}", said(&o));
+    assert!(said(&o).contains("pixels per model"), "{}", said(&o));
+    let version = |p: &Path| u32::from_le_bytes(std::fs::read(p).unwrap()[8..12].try_into().unwrap());
+    assert_eq!((version(&auto), version(&mba)), (3, 2), "only a field with lattices is version 3");
+    let (mut a, mut m) = (Reader::open(&auto).unwrap(), Reader::open(&mba).unwrap());
+    let lattices = a.header.lattice.expect("an auto field records its lattices");
+    assert_eq!(a.header.method, "auto:0.2");
+    let cells = a.header.grid_cols * a.header.grid_rows;
+    let (mut full, mut shallow) = (0, 0);
+    for t in 0..a.tiles() {
+        for (pa, pm) in a.tile(t).unwrap().iter().zip(m.tile(t).unwrap()) {
+            match pa.indices.first() {
+                Some(&i) if i as usize >= cells => {
+                    // One level's controls, all of them, in order.
+                    let level = lattices.level_of(i as usize - cells).unwrap();
+                    let first = cells + lattices.offset(level);
+                    assert!(level < lattices.levels && pa.indices.iter().enumerate().all(|(k, &i)| i as usize == first + k));
+                    assert_eq!(pa.indices.len(), lattices.controls(level));
+                    shallow += 1;
+                }
+                Some(_) => {
+                    assert_eq!(*pa, pm, "a full-depth pixel differs from mba's");
+                    full += 1;
+                }
+                None => assert!(pm.indices.is_empty()),
+            }
+        }
+    }
+    assert!(full > 0 && shallow > 0, "{full} full-depth and {shallow} lattice pixels");
+    // The model map says the same: white for the full depth, colours for the lattices.
+    let map = dir.path().join("models.png");
+    let o = reflectrig(&["inspect", "--model-map", auto.to_str().unwrap(), "--out", map.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", said(&o));
+    let image = image::open(&map).unwrap().to_rgb8();
+    let white = image.pixels().filter(|p| p.0 == [255, 255, 255]).count();
+    let coloured = image.pixels().filter(|p| p.0 != [255, 255, 255] && p.0 != [0, 0, 0]).count();
+    assert_eq!((white, coloured), (full, shallow));
+    // It relights, lattices and all.
+    let frames = dir.path().join("frames");
+    let o = reflectrig(&["relight", auto.to_str().unwrap(), "--light", "sliver:30:20", "--out", frames.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", said(&o));
+    let auto_merged = dir.path().join("merged.field");
+    let parts: Vec<PathBuf> = (1..=2)
+        .map(|i| {
+            let part = dir.path().join(format!("auto-{i}.field"));
+            let o = process_auto(&["--shard", &format!("{i}/2")], &part);
+            assert!(o.status.success(), "{}", said(&o));
+            part
+        })
+        .collect();
+    let o = merge(&parts, &auto_merged);
+    assert!(o.status.success(), "{}", said(&o));
+    assert!(std::fs::read(&auto_merged).unwrap() == std::fs::read(&auto).unwrap(), "merged auto shards differ from the unsharded auto field");
+}
+
+#[test]
+fn target_is_refused_for_methods_other_than_auto_and_out_of_range() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("f.field");
+    let o = process(dataset(), &["--target", "0.1"], &out);
+    assert!(!o.status.success() && said(&o).contains("--target is for --method auto"), "{}", said(&o));
+    let o = reflectrig(&["process", dataset().to_str().unwrap(), "--method", "auto", "--target", "11", "--threshold", "0.002", "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success() && said(&o).contains("--target 11: a fraction from 0 to 10"), "{}", said(&o));
+    assert!(!out.exists());
+}

@@ -123,6 +123,7 @@ fn field_of(grids: &[[Vec<f32>; 3]], kernel: Kernel, rule: Rule, precision: Prec
         source: "stability".into(),
         tile_pixels: 3,
         part: None,
+        lattice: None,
     };
     let compressor = Compressor::new(kernel, GRID, rule);
     let mut w = Writer::create(&path, header).unwrap();

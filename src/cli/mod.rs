@@ -212,6 +212,45 @@ pub enum Study {
     /// The whole chain, capture subset × method × basis × rule: speed, bytes, capture
     /// time and accuracy side by side, with the Pareto fronts.
     Tradeoff(TradeoffArgs),
+    /// `--method auto` against `--method mba`, each through `process`: time, bytes and
+    /// pixels per model, E_avg, and the relit sliver against the ground truth.
+    Auto(AutoArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct AutoArgs {
+    pub dataset: PathBuf,
+    /// `auto`'s target: how much (relative) a pixel's held-out error may grow for fewer levels.
+    #[arg(long, default_value_t = reflectrig::recon::auto::DEFAULT_TARGET)]
+    pub target: f64,
+    /// The wavelet basis of the full-depth pixels.
+    #[arg(long, default_value = "cdf97")]
+    pub basis: Kernel,
+    /// Keep the K largest coefficients per pixel.
+    #[arg(long, conflicts_with = "threshold")]
+    pub coeffs: Option<usize>,
+    /// Keep per pixel the fewest that hold the relative L2 error under T [default: 0.002].
+    #[arg(long)]
+    pub threshold: Option<f64>,
+    #[command(flatten)]
+    pub sliver: SliverArgs,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+impl AutoArgs {
+    pub fn spec(&self) -> anyhow::Result<reflectrig::jobs::study::auto::AutoSpec> {
+        let threshold = if self.coeffs.is_none() { Some(self.threshold.unwrap_or(0.002)) } else { None };
+        Ok(reflectrig::jobs::study::auto::AutoSpec {
+            dataset: self.dataset.clone(),
+            target: with_target(Method::Auto { target: reflectrig::recon::auto::DEFAULT_TARGET }, Some(self.target)).map(|_| self.target)?,
+            basis: self.basis,
+            rule: Rule::from_options(self.coeffs, threshold, LatLong::RIG.len())?,
+            frames: self.sliver.frames,
+            width_deg: self.sliver.width,
+            out: self.out.clone(),
+        })
+    }
 }
 
 #[derive(Debug, Subcommand)]
@@ -230,9 +269,14 @@ pub enum FieldCommand {
 #[derive(Debug, Args)]
 pub struct ProcessArgs {
     pub dataset: PathBuf,
-    /// The reconstruction method (as for eval).
+    /// The reconstruction method (as for eval); `auto` models each pixel only as deep as
+    /// its held-out samples call for.
     #[arg(long, default_value = "mba")]
     pub method: Method,
+    /// With --method auto: how much (relative) a pixel's held-out error may grow for fewer
+    /// MBA levels [default: 0.02].
+    #[arg(long)]
+    pub target: Option<f64>,
     /// The wavelet basis: haar, legall53 or cdf97.
     #[arg(long, default_value = "cdf97")]
     pub basis: Kernel,
@@ -273,7 +317,7 @@ impl ProcessArgs {
     pub fn spec(&self) -> anyhow::Result<reflectrig::jobs::process::ProcessSpec> {
         Ok(reflectrig::jobs::process::ProcessSpec {
             dataset: self.dataset.clone(),
-            method: self.method,
+            method: with_target(self.method, self.target)?,
             basis: self.basis,
             rule: Rule::from_options(self.coeffs, self.threshold, LatLong::RIG.len())?,
             precision: self.precision,
@@ -341,10 +385,16 @@ impl EvalArgs {
 
 #[derive(Debug, Args)]
 pub struct InspectArgs {
-    pub dataset: PathBuf,
+    #[arg(required_unless_present = "model_map")]
+    pub dataset: Option<PathBuf>,
     /// A pixel to draw, as X,Y (repeat for more).
-    #[arg(long = "pixel", required = true, value_parser = parse_pixel)]
+    #[arg(long = "pixel", required_unless_present = "model_map", value_parser = parse_pixel)]
     pub pixels: Vec<(usize, usize)>,
+    /// Instead: a PNG (--out) of the model each pixel of this field keeps (black: none;
+    /// blue to red: MBA stopped after 1 to 8 levels, as `process --method auto` keeps it;
+    /// white: the full depth's wavelet coefficients).
+    #[arg(long, value_name = "FIELD", conflicts_with_all = ["dataset", "pixels"])]
+    pub model_map: Option<PathBuf>,
     /// Methods, comma-separated, or `all`.
     #[arg(long, default_value = "all")]
     pub methods: Methods,
@@ -361,13 +411,24 @@ pub struct InspectArgs {
 impl InspectArgs {
     pub fn spec(&self) -> reflectrig::jobs::eval::InspectSpec {
         reflectrig::jobs::eval::InspectSpec {
-            dataset: self.dataset.clone(),
+            dataset: self.dataset.clone().unwrap_or_default(),
             pixels: self.pixels.clone(),
             methods: self.methods.methods(),
             subset: self.subset,
             false_colour: self.false_colour,
             out: self.out.clone(),
         }
+    }
+}
+
+/// `method` with `--target`'s value, which only `auto` takes.
+fn with_target(method: Method, target: Option<f64>) -> anyhow::Result<Method> {
+    match (method, target) {
+        (m, None) => Ok(m),
+        (Method::Auto { .. }, Some(t)) => Ok(format!("auto:{t}")
+            .parse::<Method>()
+            .map_err(|_| anyhow::anyhow!("--target {t}: a fraction from 0 to 10 (0.02 lets the held-out error grow by 2 %)"))?),
+        (m, Some(_)) => anyhow::bail!("--target is for --method auto, not {m}"),
     }
 }
 

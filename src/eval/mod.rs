@@ -7,4 +7,5 @@ pub mod chart;
 pub mod compression;
 pub mod e_avg;
 pub mod inspect;
+pub mod model_map;
 pub mod tradeoff;

@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! "RRFIELD\0"            magic, 8 bytes
-//! u32                    format version (2; version 1 is still read)
+//! u32                    format version (3 with lattices, else 2; 1 is still read)
 //! u32 n, n bytes         header: JSON (image size, grid, basis, method, rule, value,
 //!                        precision, direction-set hash, source dataset, pixels per tile)
 //! u32 t                  number of tiles
@@ -13,6 +13,9 @@
 //!                        index, then for f16 (if count > 0) an f32 scale, then count × 3
 //!                        values (f16 or f32, RGB)
 //! ```
+//! An index below the grid's cell count is a wavelet coefficient; in a version-3 field
+//! (`--method auto`) the indices after them are MBA control-lattice controls, level after
+//! level as the header's `lattice` lays them out, and a pixel holds one or the other.
 //! An f16 value is stored divided by its pixel's scale, the pixel's largest |value|, and
 //! read back multiplied by it: f16's own range (6e-8 to 65504) would otherwise flush a
 //! dim pixel's coefficients to zero or refuse a bright one, and a field must scale with
@@ -29,11 +32,12 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::{Field, Sparse};
+use crate::recon::mba::Lattices;
 
 const MAGIC: &[u8; 8] = b"RRFIELD\0";
-/// The version this build writes.
-pub const VERSION: u32 = 2;
-/// The versions this build reads: 1 (f16 without a scale) and 2.
+/// The newest version this build writes (see [`Header::version`]).
+pub const VERSION: u32 = 3;
+/// The versions this build reads: 1 (f16 without a scale), 2 and 3 (lattices).
 const READS: std::ops::RangeInclusive<u32> = 1..=VERSION;
 const TABLE_ENTRY: usize = 24;
 /// The most pixels a field may have (a 400-megapixel image), and per tile.
@@ -120,6 +124,11 @@ pub struct Header {
     /// A whole field has none, and its header then reads as it always has.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub part: Option<Part>,
+    /// Set in a field of `--method auto`: the MBA control lattices that its pixels which
+    /// stop short of the full depth keep instead of wavelet coefficients. Their controls
+    /// are indexed after the grid's cells, level after level (version 3).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lattice: Option<Lattices>,
 }
 
 /// The tiles a partial field holds: part `index` of `count` (1-based), tiles
@@ -134,6 +143,22 @@ pub struct Part {
 }
 
 impl Header {
+    /// The version a file of this header is written as: 3 if it holds lattices, else 2, so
+    /// that a build that reads version 2 still reads every field without them.
+    pub fn version(&self) -> u32 {
+        if self.lattice.is_some() {
+            3
+        } else {
+            2
+        }
+    }
+
+    /// How many coefficient indices there are: the grid's cells, then the lattices'
+    /// controls.
+    pub fn indices(&self) -> usize {
+        self.grid_cols * self.grid_rows + self.lattice.map_or(0, |l| l.total())
+    }
+
     /// Tiles of the whole field.
     pub fn all_tiles(&self) -> usize {
         (self.width * self.height).div_ceil(self.tile_pixels.max(1))
@@ -202,7 +227,7 @@ impl Writer {
         let json = serde_json::to_vec(&header).map_err(|e| io(std::io::Error::other(e)))?;
         let expected_tiles = header.tiles_held().len();
         out.write_all(MAGIC).map_err(io)?;
-        out.write_all(&VERSION.to_le_bytes()).map_err(io)?;
+        out.write_all(&header.version().to_le_bytes()).map_err(io)?;
         out.write_all(&(json.len() as u32).to_le_bytes()).map_err(io)?;
         out.write_all(&json).map_err(io)?;
         out.write_all(&(expected_tiles as u32).to_le_bytes()).map_err(io)?;
@@ -376,6 +401,11 @@ impl Reader {
         let (Some(pixels), Some(_)) = (pixels, cells) else {
             return Err(invalid(format!("{} × {} pixels on a {} × {} grid", header.width, header.height, header.grid_cols, header.grid_rows)));
         };
+        if let Some(l) = header.lattice {
+            if version < 3 || !l.is_valid() || header.indices() > usize::from(u16::MAX) + 1 {
+                return Err(invalid(format!("lattices {l:?} in a version-{version} field of {} × {} cells", header.grid_cols, header.grid_rows)));
+            }
+        }
         if !(1..=MAX_TILE_PIXELS).contains(&header.tile_pixels) {
             return Err(invalid(format!("{} pixels per tile", header.tile_pixels)));
         }
@@ -439,7 +469,7 @@ impl Reader {
         let invalid = |what: String| FieldError::Invalid { path: self.path.clone(), what };
         let pixels = self.header.tile_pixels.min(self.header.width * self.header.height - t * self.header.tile_pixels);
         let size = self.header.precision.bytes();
-        let cells = self.header.grid_cols * self.header.grid_rows;
+        let cells = self.header.indices();
         let mut at = 0usize;
         let mut take = |n: usize| -> Result<&[u8], FieldError> {
             let s = bytes.get(at..at + n).ok_or_else(|| invalid(format!("tile {t} ends inside a pixel")))?;
@@ -452,7 +482,7 @@ impl Reader {
             let count = u16::from_le_bytes(take(2)?.try_into().unwrap_or_default()) as usize;
             let indices: Vec<u16> = take(2 * count)?.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect();
             if let Some(i) = indices.iter().find(|&&i| i as usize >= cells) {
-                return Err(invalid(format!("tile {t}: index {i} outside the {cells}-cell grid")));
+                return Err(invalid(format!("tile {t}: index {i} outside the field's {cells} coefficients")));
             }
             let scale = if scaled && count > 0 { f32::from_le_bytes(take(4)?.try_into().unwrap_or_default()) } else { 1.0 };
             if !(scale.is_finite() && scale > 0.0) {
@@ -507,6 +537,7 @@ mod tests {
             source: "somewhere".into(),
             tile_pixels: 4,
             part: None,
+            lattice: None,
         }
     }
 
@@ -617,10 +648,10 @@ mod tests {
         assert_eq!(r.version, 1);
         assert_eq!(r.tile(0).unwrap(), pixels, "these values are exact in f16");
         let mut newer = version_1(&pixels);
-        newer[8] = 3;
+        newer[8] = 4;
         std::fs::write(&path, newer).unwrap();
-        let e = Reader::open(&path).err().expect("version 3 opened").to_string();
-        assert!(e.contains("version 3") && e.contains("newer reflectrig"), "{e}");
+        let e = Reader::open(&path).err().expect("version 4 opened").to_string();
+        assert!(e.contains("version 4") && e.contains("newer reflectrig"), "{e}");
     }
 
     #[test]

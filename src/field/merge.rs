@@ -51,7 +51,7 @@ pub struct Merged {
 }
 
 /// What the parts must agree on, by name, as text for the message.
-fn identity(h: &Header) -> [(&'static str, String); 7] {
+fn identity(h: &Header) -> [(&'static str, String); 8] {
     [
         ("the dataset", format!("{} ({}×{}, directions {})", h.source, h.width, h.height, h.directions)),
         ("the method", h.method.clone()),
@@ -60,6 +60,7 @@ fn identity(h: &Header) -> [(&'static str, String); 7] {
         ("the precision", h.precision.to_string()),
         ("the grid", format!("{}×{} in tiles of {}", h.grid_cols, h.grid_rows, h.tile_pixels)),
         ("the shard count", h.part.map_or(0, |p| p.count).to_string()),
+        ("the lattices", h.lattice.map_or("none".into(), |l| format!("{l:?}"))),
     ]
 }
 
@@ -80,7 +81,7 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Merged, MergeError> {
         if reader.header.part.is_none() {
             return Err(MergeError::NotAPart { path: path.clone() });
         }
-        if reader.version != super::file::VERSION {
+        if reader.version < 2 {
             return Err(MergeError::OldFormat { path: path.clone(), version: reader.version });
         }
         readers.push(reader);
@@ -156,6 +157,7 @@ mod tests {
             source: "s".into(),
             tile_pixels: 2,
             part: Some(Part { index, count: 2, first_tile: index - 1, tiles: 1 }),
+            lattice: None,
         };
         let paths: Vec<PathBuf> = (1..=2).map(|i| dir.path().join(format!("part{i}.field"))).collect();
         for (i, path) in paths.iter().enumerate() {

@@ -21,7 +21,9 @@ use super::{JobError, ProgressSink};
 use crate::dataset::read::{Bands, Captured, BAND_BUDGET, TILE_PIXELS};
 use crate::field::file::{Header, Part, Precision, Writer};
 use crate::field::{Compressor, Rule, Selection, Sparse};
-use crate::recon::tile::reconstruct_tile_into;
+use crate::recon::auto::{AutoOperator, Model};
+use crate::recon::mba::Multilevel;
+use crate::recon::tile::{reconstruct_tile_into, SampleStack};
 use crate::recon::{Method, Target};
 use crate::wavelet::Kernel;
 
@@ -137,6 +139,9 @@ pub struct Processed {
     pub peak_memory_mb: f64,
     /// Thread-seconds in each of [`STAGES`].
     pub stage_seconds: [f64; 5],
+    /// Pixels per model (`auto`'s [`Model::name`]s, in order of depth; the method's name
+    /// for any other method).
+    pub models: Vec<(String, usize)>,
 }
 
 impl Processed {
@@ -198,6 +203,15 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
     let samples = captured.manifest.sample.len();
     let bands = Bands::new(&object, pixels, TILE_PIXELS, tiles.clone(), samples, spec.band_budget);
     let target = Target::Grid(grid);
+    // `auto`: its test and lattices, and the full depth's pixels go the `mba` way.
+    let auto = match spec.method {
+        Method::Auto { target: t } => {
+            Some(AutoOperator::new(&crate::recon::auto::Auto { target: t, mba: Multilevel::PAPER }, &captured.directions(), &Target::Points(Vec::new()))?)
+        }
+        _ => None,
+    };
+    let full_method: Box<dyn crate::recon::Reconstruction> = if auto.is_some() { Box::new(Multilevel::PAPER) } else { method };
+    let method = full_method;
     let shared = method.operator(&captured.directions(), &target)?;
     let compressor = Compressor::new(spec.basis, grid, spec.rule);
     let (kind, value) = spec.rule.describe();
@@ -207,7 +221,7 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         grid_cols: grid.cols,
         grid_rows: grid.rows,
         basis: spec.basis.name().into(),
-        method: method.name(),
+        method: if auto.is_some() { spec.method.to_string() } else { method.name() },
         rule: kind.into(),
         value,
         precision: spec.precision,
@@ -215,7 +229,9 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         source: spec.dataset.display().to_string(),
         tile_pixels: TILE_PIXELS,
         part: spec.shard.map(|s| Part { index: s.index, count: s.count, first_tile: tiles.start, tiles: tiles.len() }),
+        lattice: auto.as_ref().map(|a| a.lattices()),
     };
+    let models = Models::new(auto.as_ref().map_or(0, |a| a.lattices().levels));
     let in_run: usize = bands.bands.iter().enumerate().map(|(b, _)| bands.band_pixels(b).len()).sum();
     tracing::info!(
         "{in_run} object pixels in {} tiles{}, read in {} band(s) of at most {} MB of samples",
@@ -259,10 +275,25 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                         .map_init(
                             || (Vec::new(), Selection::default()),
                             |(values, selection), (_, sub)| -> Result<Vec<Sparse>, JobError> {
-                                clock.time(1, || reconstruct_tile_into(method.as_ref(), shared.as_ref(), &stack, &target, sub.clone(), values))?;
-                                let lanes = 3 * sub.len();
-                                clock.time(2, || compressor.transform_lanes(values, lanes));
-                                let pixels = clock.time(3, || compressor.select_lanes(values, lanes, selection));
+                                let full = |stack: &SampleStack, range: std::ops::Range<usize>, values: &mut Vec<f32>, selection: &mut Selection| {
+                                    clock.time(1, || reconstruct_tile_into(method.as_ref(), shared.as_ref(), stack, &target, range.clone(), values))?;
+                                    let lanes = 3 * range.len();
+                                    clock.time(2, || compressor.transform_lanes(values, lanes));
+                                    Ok::<_, JobError>(clock.time(3, || compressor.select_lanes(values, lanes, selection)))
+                                };
+                                let pixels = match &auto {
+                                    None => full(&stack, sub.clone(), values, selection)?,
+                                    Some(auto) => {
+                                        let (mut pixels, deep) = clock.time(1, || lattice_pixels(auto, &stack, sub.clone(), grid.len(), &models));
+                                        if !deep.is_empty() {
+                                            let gathered = stack.gather(&deep);
+                                            for (&k, pixel) in deep.iter().zip(full(&gathered, 0..deep.len(), values, selection)?) {
+                                                pixels[k - sub.start] = pixel;
+                                            }
+                                        }
+                                        pixels
+                                    }
+                                };
                                 progress.advance(sub.len() as u64);
                                 Ok(pixels)
                             },
@@ -298,7 +329,76 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
     let peak_memory_mb = super::peak_memory_mb();
     let seconds = started.elapsed().as_secs_f64();
     tracing::info!("peak memory {peak_memory_mb:.0} MB");
-    Ok(Processed { pixels: in_run, average_coefficients: kept as f64 / in_run.max(1) as f64, bytes, seconds, peak_memory_mb, stage_seconds: clock.seconds() })
+    let models = models.shares(in_run, &spec.method.to_string());
+    Ok(Processed {
+        pixels: in_run,
+        average_coefficients: kept as f64 / in_run.max(1) as f64,
+        bytes,
+        seconds,
+        peak_memory_mb,
+        stage_seconds: clock.seconds(),
+        models,
+    })
+}
+
+/// How many pixels `auto` gave each model: MBA stopped after 1, 2, … levels, then the full
+/// depth (the last).
+struct Models(Vec<AtomicU64>);
+
+impl Models {
+    fn new(levels: usize) -> Models {
+        Models((0..levels.max(1)).map(|_| AtomicU64::new(0)).collect())
+    }
+
+    fn count(&self, model: Model) {
+        let k = match model {
+            Model::Lattice(l) => l - 1,
+            Model::Full => self.0.len() - 1,
+        };
+        self.0[k].fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Each model's name and pixels, those of none left out; all `pixels` under `method`
+    /// when nothing was counted (every method but `auto`).
+    fn shares(&self, pixels: usize, method: &str) -> Vec<(String, usize)> {
+        let counted: Vec<usize> = self.0.iter().map(|c| c.load(Ordering::Relaxed) as usize).collect();
+        if counted.iter().sum::<usize>() == 0 {
+            return vec![(method.to_string(), pixels)];
+        }
+        let last = counted.len() - 1;
+        counted.into_iter().enumerate().filter(|&(_, n)| n > 0).map(|(k, n)| (if k == last { Model::Full } else { Model::Lattice(k + 1) }.name(), n)).collect()
+    }
+}
+
+/// `auto` on the pixels `range` of `stack`: each one's model by its held-out test (the full
+/// depth for a pixel with samples to leave out, which `mba` handles); the pixels that stop
+/// short keep their lattice, its controls indexed after the grid's `cells`. Returns every
+/// pixel's coefficients (the full depth's still empty) and the stack indices of those at
+/// the full depth.
+fn lattice_pixels(auto: &AutoOperator, stack: &SampleStack, range: std::ops::Range<usize>, cells: usize, models: &Models) -> (Vec<Sparse>, Vec<usize>) {
+    let input = stack.tile(range.clone());
+    let lanes = 3 * range.len();
+    let mut chosen = auto.choose(&input, lanes);
+    for (m, whole) in chosen.iter_mut().zip(stack.whole(range.clone())) {
+        if !whole {
+            *m = Model::Full;
+        }
+        models.count(*m);
+    }
+    let mut pixels = vec![Sparse::default(); range.len()];
+    let shallow: Vec<usize> = (0..range.len()).filter(|&j| chosen[j] != Model::Full).collect();
+    if !shallow.is_empty() {
+        // Their lanes side by side, fitted together.
+        let narrow: Vec<f32> = input.chunks_exact(lanes).flat_map(|row| shallow.iter().flat_map(move |&j| row[3 * j..3 * j + 3].iter().copied())).collect();
+        let their: Vec<Model> = shallow.iter().map(|&j| chosen[j]).collect();
+        let lattices = auto.lattices();
+        auto.fit_lattices(&narrow, 3 * shallow.len(), &their, |k, level, values| {
+            let first = cells + lattices.offset(level);
+            pixels[shallow[k]] = Sparse { indices: (first..first + lattices.controls(level)).map(|i| i as u16).collect(), values };
+        });
+    }
+    let deep = (0..range.len()).filter(|&j| chosen[j] == Model::Full).map(|j| range.start + j).collect();
+    (pixels, deep)
 }
 
 #[cfg(test)]

@@ -9,7 +9,7 @@ use reflectrig_core::sphere::LatLong;
 
 use super::{JobError, ProgressSink};
 use crate::field::file::Reader;
-use crate::relight::{project, relight, LightSpec};
+use crate::relight::{project_field, relight, LightSpec};
 use crate::wavelet::Kernel;
 
 /// What to relight, under what, and where the frames go.
@@ -43,7 +43,7 @@ pub fn relight_frames(spec: &RelightSpec, progress: &dyn ProgressSink) -> Result
     let mut busy = 0.0;
     for (f, lighting) in lightings.iter().enumerate() {
         let t = std::time::Instant::now();
-        let image = relight(&field, &project(kernel, &grid, &lighting.on_grid(&grid)));
+        let image = relight(&field, &project_field(kernel, h.lattice.as_ref(), &grid, &lighting.on_grid(&grid)));
         busy += t.elapsed().as_secs_f64();
         write_frame(&spec.out, f, h.width, h.height, &image)?;
         progress.step();

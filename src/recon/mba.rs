@@ -32,6 +32,59 @@ impl Multilevel {
     pub const PAPER: Multilevel = Multilevel { start: 2, levels: 6 };
 }
 
+/// The control lattices of a fit, level by level (1-based: level `l` has
+/// `start · 2^(l−1)` patches per side over [−extent, extent]² of the paraboloid disk). A
+/// field whose pixels keep a lattice instead of wavelet coefficients records these, so
+/// that relighting can evaluate each control's B-spline on the grid.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Lattices {
+    pub start: usize,
+    pub levels: usize,
+    pub extent: f64,
+}
+
+impl Lattices {
+    /// The most levels a field may hold (level 8 has 259² controls).
+    pub const MAX_LEVELS: usize = 8;
+
+    /// Whether the geometry is one a fit makes: a start of 1 to 16 patches, 1 to
+    /// [`Self::MAX_LEVELS`] levels, and an extent that holds the unit disk.
+    pub fn is_valid(&self) -> bool {
+        (1..=16).contains(&self.start) && (1..=Self::MAX_LEVELS).contains(&self.levels) && self.extent.is_finite() && (1.0..=4.0).contains(&self.extent)
+    }
+
+    fn lattice(&self, level: usize) -> Lattice {
+        Lattice { patches: self.start << (level - 1), extent: self.extent }
+    }
+
+    /// Controls of level `level` (1-based).
+    pub fn controls(&self, level: usize) -> usize {
+        self.lattice(level).len()
+    }
+
+    /// Where level `level`'s controls start among all levels' (level 1 at 0).
+    pub fn offset(&self, level: usize) -> usize {
+        (1..level).map(|l| self.controls(l)).sum()
+    }
+
+    /// Controls of every level together.
+    pub fn total(&self) -> usize {
+        self.offset(self.levels + 1)
+    }
+
+    /// The level whose controls hold position `k` of [`Self::total`].
+    pub fn level_of(&self, k: usize) -> Option<usize> {
+        (1..=self.levels).find(|&l| k < self.offset(l + 1))
+    }
+
+    /// The 16 (control, weight) pairs of level `level`'s spline in direction `d`; the
+    /// weights sum to 1 (a constant added to every control adds it to the spline).
+    pub fn weights(&self, level: usize, d: [f64; 3]) -> [(usize, f64); 16] {
+        self.lattice(level).weights(paraboloid::to_disk(d))
+    }
+}
+
 /// The uniform cubic B-spline basis at fraction `s` of a patch.
 fn basis(s: f64) -> [f64; 4] {
     let s2 = s * s;
@@ -84,6 +137,7 @@ struct Level {
 
 pub struct MbaOperator {
     inputs: usize,
+    lattices: Lattices,
     levels: Vec<Level>,
     evaluate: Sparse,
 }
@@ -160,6 +214,13 @@ impl Reconstruction for Multilevel {
     }
 
     fn operator(&self, samples: &[[f64; 3]], target: &Target) -> Result<Box<dyn Operator>, ReconError> {
+        Ok(Box::new(self.fitter(samples, target)?))
+    }
+}
+
+impl Multilevel {
+    /// The operator with its levels exposed ([`MbaOperator::fit`]), for `auto`.
+    pub fn fitter(&self, samples: &[[f64; 3]], target: &Target) -> Result<MbaOperator, ReconError> {
         if samples.is_empty() {
             return Err(ReconError::TooFewSamples { method: self.name(), needed: 1, got: 0 });
         }
@@ -167,30 +228,37 @@ impl Reconstruction for Multilevel {
         // The unit disk holds the hemisphere; a calibrated light just below the horizon
         // lands a little outside it.
         let extent = points.iter().flat_map(|p| [p[0].abs(), p[1].abs()]).fold(1.0, f64::max) * (1.0 + 1e-9);
+        let lattices = Lattices { start: self.start, levels: self.levels, extent };
         let mut levels = Vec::with_capacity(self.levels);
         for l in 0..self.levels {
-            let lattice = Lattice { patches: self.start << l, extent };
+            let lattice = lattices.lattice(l + 1);
             let approximate = approximation(lattice, &points);
             let at_samples = (l + 1 < self.levels).then(|| Sparse::from_rows(lattice.len(), points.iter().map(|&p| lattice.weights(p).to_vec())));
             levels.push(Level { lattice, approximate, at_samples });
         }
-        let finest = levels[levels.len() - 1].lattice;
-        let evaluate =
-            Sparse::from_rows(finest.len(), target.directions().into_iter().map(|d| finest.weights(paraboloid::to_disk(d)).to_vec()).collect::<Vec<_>>());
-        Ok(Box::new(MbaOperator { inputs: samples.len(), levels, evaluate }))
+        let evaluate = lattices.evaluation(self.levels, &target.directions());
+        Ok(MbaOperator { inputs: samples.len(), lattices, levels, evaluate })
     }
 }
 
-impl Operator for MbaOperator {
-    fn inputs(&self) -> usize {
-        self.inputs
+impl Lattices {
+    /// Level `level`'s spline at `directions`: (directions × controls).
+    pub fn evaluation(&self, level: usize, directions: &[[f64; 3]]) -> Sparse {
+        Sparse::from_rows(self.controls(level), directions.iter().map(|&d| self.weights(level, d).to_vec()).collect::<Vec<_>>())
+    }
+}
+
+impl MbaOperator {
+    /// The lattices this fit makes.
+    pub fn lattices(&self) -> Lattices {
+        self.lattices
     }
 
-    fn outputs(&self) -> usize {
-        self.evaluate.outputs()
-    }
-
-    fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
+    /// Fits `input` (samples × `lanes`) level by level, and after each of the first
+    /// `upto` levels hands `visit` the level (1-based), the collapsed control lattice of
+    /// the levels so far (controls × lanes) and each lane's mean, which the spline is
+    /// relative to: R = mean + spline(control).
+    pub fn fit(&self, input: &[f32], lanes: usize, upto: usize, mut visit: impl FnMut(usize, &[f32], &[f32])) {
         // The working lattices of this thread, reused from tile to tile.
         thread_local! {
             static BUFFERS: std::cell::RefCell<[Vec<f32>; 5]> = const { std::cell::RefCell::new([Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new()]) };
@@ -205,7 +273,7 @@ impl Operator for MbaOperator {
         }
         BUFFERS.with_borrow_mut(|[control, next, half, phi, scratch]| {
             scratch.resize(self.inputs * lanes, 0.0);
-            for (l, level) in self.levels.iter().enumerate() {
+            for (l, level) in self.levels.iter().enumerate().take(upto) {
                 phi.resize(level.lattice.len() * lanes, 0.0);
                 level.approximate.apply(&residual, lanes, phi);
                 if l == 0 {
@@ -216,16 +284,37 @@ impl Operator for MbaOperator {
                     std::mem::swap(control, next);
                     control.iter_mut().zip(phi.iter()).for_each(|(c, p)| *c += p);
                 }
-                if let Some(at) = &level.at_samples {
-                    at.apply(phi, lanes, scratch);
-                    residual.iter_mut().zip(scratch.iter()).for_each(|(r, s)| *r -= s);
+                if l + 1 < upto {
+                    if let Some(at) = &level.at_samples {
+                        at.apply(phi, lanes, scratch);
+                        residual.iter_mut().zip(scratch.iter()).for_each(|(r, s)| *r -= s);
+                    }
+                }
+                visit(l + 1, control, &mean);
+            }
+        });
+    }
+}
+
+impl Operator for MbaOperator {
+    fn inputs(&self) -> usize {
+        self.inputs
+    }
+
+    fn outputs(&self) -> usize {
+        self.evaluate.outputs()
+    }
+
+    fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
+        let levels = self.levels.len();
+        self.fit(input, lanes, levels, |level, control, mean| {
+            if level == levels {
+                self.evaluate.apply(control, lanes, out);
+                for row in out.chunks_exact_mut(lanes) {
+                    row.iter_mut().zip(mean).for_each(|(o, m)| *o += m);
                 }
             }
-            self.evaluate.apply(control, lanes, out);
         });
-        for row in out.chunks_exact_mut(lanes) {
-            row.iter_mut().zip(&mean).for_each(|(o, m)| *o += m);
-        }
     }
 }
 

@@ -7,6 +7,7 @@
 //! many pixels at once and falls back to a per-pixel operator only for pixels that have
 //! samples of their own to leave out.
 
+pub mod auto;
 pub mod hsh;
 pub mod idw;
 pub mod linalg;
@@ -75,8 +76,23 @@ pub enum ReconError {
 }
 
 /// The method names `parse` accepts, for help and errors.
-pub const METHOD_NAMES: &[&str] =
-    &["zoh", "linear", "idw", "idw<K>", "idw-all", "ptm", "sh<BANDS>", "sh<BANDS>:<TIKHONOV>", "wavelet53", "wavelet97", "mba", "hsh4", "hsh9"];
+pub const METHOD_NAMES: &[&str] = &[
+    "zoh",
+    "linear",
+    "idw",
+    "idw<K>",
+    "idw-all",
+    "ptm",
+    "sh<BANDS>",
+    "sh<BANDS>:<TIKHONOV>",
+    "wavelet53",
+    "wavelet97",
+    "mba",
+    "hsh4",
+    "hsh9",
+    "auto",
+    "auto:<TARGET>",
+];
 
 /// The methods `--methods all` runs: the paper's, in its order, then the hemispherical
 /// harmonics of the RTI viewers.
@@ -114,6 +130,11 @@ pub enum Method {
     Hsh {
         terms: usize,
     },
+    /// MBA stopped, per pixel, at the level its held-out error calls for ([`auto`]):
+    /// `target` is the relative growth of that error a pixel may take for fewer levels.
+    Auto {
+        target: f64,
+    },
 }
 
 impl std::str::FromStr for Method {
@@ -132,7 +153,12 @@ impl std::str::FromStr for Method {
             "mba" => Method::Mba,
             "hsh4" => Method::Hsh { terms: 4 },
             "hsh9" => Method::Hsh { terms: 9 },
+            "auto" => Method::Auto { target: auto::DEFAULT_TARGET },
             _ => {
+                if let Some(t) = name.strip_prefix("auto:") {
+                    let target = t.parse::<f64>().ok().filter(|t| t.is_finite() && *t >= 0.0 && *t <= 10.0).ok_or_else(unknown)?;
+                    return Ok(Method::Auto { target });
+                }
                 if let Some(k) = name.strip_prefix("idw") {
                     let k: usize = k.parse().map_err(|_| unknown())?;
                     if k == 0 {
@@ -177,6 +203,7 @@ impl Method {
             Method::Sh { bands, tikhonov } => Box::new(sh::SphericalHarmonics { bands, tikhonov }),
             Method::Wavelet(kernel) => Box::new(wavelet::WaveletInterpolation { kernel }),
             Method::Mba => Box::new(mba::Multilevel::PAPER),
+            Method::Auto { target } => Box::new(auto::Auto { target, mba: mba::Multilevel::PAPER }),
         }
     }
 

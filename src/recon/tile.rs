@@ -75,8 +75,33 @@ impl SampleStack {
         SampleStack { directions: samples.iter().map(|&s| self.directions[s]).collect(), pixels: p, values, valid }
     }
 
+    /// A stack of some of this one's pixels (indices into it), in their order.
+    pub fn gather(&self, pixels: &[usize]) -> SampleStack {
+        let p = self.pixels;
+        let mut values = Vec::with_capacity(self.samples() * pixels.len() * 3);
+        let mut valid = Vec::with_capacity(self.samples() * pixels.len());
+        for s in 0..self.samples() {
+            for &px in pixels {
+                values.extend_from_slice(&self.values[(s * p + px) * 3..(s * p + px) * 3 + 3]);
+                valid.push(self.valid[s * p + px]);
+            }
+        }
+        SampleStack { directions: self.directions.clone(), pixels: pixels.len(), values, valid }
+    }
+
+    /// Whether each pixel of `range` has every sample valid, in one pass over the samples.
+    pub fn whole(&self, range: Range<usize>) -> Vec<bool> {
+        let mut whole = vec![true; range.len()];
+        for s in 0..self.samples() {
+            for (w, &v) in whole.iter_mut().zip(&self.valid[s * self.pixels + range.start..s * self.pixels + range.end]) {
+                *w &= v;
+            }
+        }
+        whole
+    }
+
     /// The tile of pixels `range` as operator input (`samples × 3·len`), invalid values as 0.
-    fn tile(&self, range: Range<usize>) -> Vec<f32> {
+    pub fn tile(&self, range: Range<usize>) -> Vec<f32> {
         let (p, len) = (self.pixels, range.len());
         let mut out = vec![0f32; self.samples() * len * 3];
         for s in 0..self.samples() {
@@ -173,13 +198,7 @@ pub fn reconstruct_tile_into(
     let n = stack.samples();
     let mut cache: HashMap<Vec<bool>, Option<Box<dyn Operator>>> = HashMap::new();
     let mut fallbacks = 0;
-    // Which pixels of the tile have a sample to leave out, in one pass over the samples.
-    let mut whole = vec![true; range.len()];
-    for s in 0..n {
-        for (w, &v) in whole.iter_mut().zip(&stack.valid[s * stack.pixels + range.start..s * stack.pixels + range.end]) {
-            *w &= v;
-        }
-    }
+    let whole = stack.whole(range.clone());
     for (i, px) in range.clone().enumerate() {
         if whole[i] {
             continue;

@@ -11,6 +11,7 @@ use rayon::prelude::*;
 use reflectrig_core::lighting::{EnvMap, EnvMapError, Lighting};
 
 use crate::field::{Field, Values};
+use crate::recon::mba::Lattices;
 use crate::wavelet::{grid, Kernel};
 use reflectrig_core::sphere::LatLong;
 
@@ -108,6 +109,32 @@ pub fn project(kernel: Kernel, grid: &LatLong, radiance: &[Vec<f64>; 3]) -> [Vec
 }
 
 /// Pixels per parallel task of relighting.
+/// [`project`] for a field whose pixels may keep MBA lattices (`--method auto`): the
+/// wavelet coefficients' lighting, then each lattice control's, the lighting integrated
+/// against the control's B-spline on the grid. So a lattice pixel relights exactly as its
+/// spline sampled on the grid would.
+pub fn project_field(kernel: Kernel, lattice: Option<&Lattices>, grid: &LatLong, radiance: &[Vec<f64>; 3]) -> [Vec<f32>; 3] {
+    let mut out = project(kernel, grid, radiance);
+    let Some(lattices) = lattice else { return out };
+    let mut controls = [vec![0f64; lattices.total()], vec![0f64; lattices.total()], vec![0f64; lattices.total()]];
+    for i in 0..grid.len() {
+        let (row, col) = (i / grid.cols, i % grid.cols);
+        let (d, omega) = (grid.direction(row, col), grid.solid_angle(row));
+        for level in 1..=lattices.levels {
+            let first = lattices.offset(level);
+            for (k, w) in lattices.weights(level, d) {
+                for (control, light) in controls.iter_mut().zip(radiance) {
+                    control[first + k] += w * light[i] * omega;
+                }
+            }
+        }
+    }
+    for (o, c) in out.iter_mut().zip(controls) {
+        o.extend(c.iter().map(|&v| v as f32));
+    }
+    out
+}
+
 const CHUNK: usize = 4096;
 
 /// The relit image (RGB per pixel, row-major): Σ rᵢ lᵢ for every pixel of the field.
@@ -179,6 +206,34 @@ mod tests {
             let field = field_of(&[[r.clone(), r.clone(), r.clone()]], kernel, Rule::Coeffs(grid.len()));
             let got = relight(&field, &project(kernel, &grid, &light))[0][0];
             assert!((f64::from(got) / want - 1.0).abs() < 1e-5, "{kernel:?}: {got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn a_lattice_pixel_relights_as_its_spline_on_the_grid() {
+        let grid = LatLong::RIG;
+        let lattices = Lattices { start: 2, levels: 6, extent: 1.0 + 1e-9 };
+        let light = LightSpec::Sliver { azimuth_deg: 70.0, width_deg: 30.0 }.frames(&grid).unwrap().remove(0);
+        let projected = project_field(Kernel::Cdf97, Some(&lattices), &grid, &light);
+        for level in [1, 3, 5] {
+            let n = lattices.controls(level);
+            let controls: Vec<f32> = (0..n).map(|k| 0.5 + ((k * 37) % 17) as f32 / 17.0).collect();
+            let first = grid.len() + lattices.offset(level);
+            let pixel = crate::field::Sparse {
+                indices: (first..first + n).map(|i| i as u16).collect(),
+                values: controls.iter().flat_map(|&v| [v, 0.5 * v, 0.0]).collect(),
+            };
+            let mut field = Field::new(1, 1, crate::field::file::Precision::F32);
+            field.push(&pixel);
+            let got = relight(&field, &projected)[0];
+            let want: f64 = (0..grid.len())
+                .map(|i| {
+                    let r: f64 = lattices.weights(level, grid.direction(i / grid.cols, i % grid.cols)).iter().map(|&(k, w)| w * f64::from(controls[k])).sum();
+                    r * light[0][i] * grid.solid_angle(i / grid.cols)
+                })
+                .sum();
+            assert!((f64::from(got[0]) / want - 1.0).abs() < 1e-5, "level {level}: {} vs {want}", got[0]);
+            assert!((f64::from(got[1]) / want - 0.5).abs() < 1e-5 && got[2] == 0.0, "level {level}: {got:?}");
         }
     }
 

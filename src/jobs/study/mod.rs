@@ -4,7 +4,9 @@
 //! - `bracketing`: adaptive against full bracketing on the simulated rig.
 //! - `compression`: errors, sizes and relighting time per basis and selection rule.
 //! - `tradeoff`: the whole chain, capture subset × method × basis × rule, with its fronts.
+//! - `auto`: `--method auto` against `--method mba`, each through `process` itself.
 
+pub mod auto;
 #[cfg(feature = "simulated-rig")]
 pub mod bracketing;
 pub mod compression;

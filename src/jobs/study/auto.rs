@@ -1,0 +1,157 @@
+//! `study auto`: `--method auto` against `--method mba` on one dataset, in one run: both
+//! processed by `process` itself (time, bytes, pixels per model), E_avg of both by `eval`,
+//! and, for a simulated capture, both fields relit under the rotating sliver against the
+//! ground truth (L2 and H1, and L2 per pixel class). Writes `auto.json` and both fields.
+
+use std::path::PathBuf;
+
+use reflectrig_core::sphere::LatLong;
+use serde::Serialize;
+
+use super::super::eval::{eval, EvalSpec, Methods, Subset};
+use super::super::process::{process, ProcessSpec};
+use super::super::{JobError, ProgressSink, Silent};
+use super::compression::{check_sliver, truth};
+use crate::dataset::read::{Captured, BAND_BUDGET};
+use crate::eval::compression::{errors, l2_by_class, Video};
+use crate::field::file::{Precision, Reader};
+use crate::field::Rule;
+use crate::recon::Method;
+use crate::relight::{project_field, relight, LightSpec};
+use crate::wavelet::Kernel;
+
+#[derive(Debug, Clone)]
+pub struct AutoSpec {
+    pub dataset: PathBuf,
+    /// `auto`'s target (see `recon::auto`).
+    pub target: f64,
+    pub basis: Kernel,
+    pub rule: Rule,
+    /// Frames of the rotating sliver, and its width in degrees.
+    pub frames: usize,
+    pub width_deg: f64,
+    pub out: PathBuf,
+}
+
+/// One method's figures.
+#[derive(Debug, Clone, Serialize)]
+pub struct Side {
+    pub method: String,
+    /// Wall time of `process`, and its object pixels per second.
+    pub seconds: f64,
+    pub pixels_per_second: f64,
+    pub bytes: u64,
+    pub bytes_per_pixel: f64,
+    /// Pixels per model.
+    pub models: Vec<(String, usize)>,
+    /// E_avg over every pixel with light (eval's protocol: the regular 320, or every 4th
+    /// sample of an irregular set).
+    pub e_avg: f64,
+    /// Relit sliver against the ground truth (NaN without one).
+    pub l2_truth: f64,
+    pub h1_truth: f64,
+    pub l2_by_class: Vec<(String, f64)>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct AutoReport {
+    pub pixels: usize,
+    pub mba: Side,
+    pub auto: Side,
+    /// Samples E_avg reconstructs from, of how many.
+    pub e_avg_from: usize,
+    pub e_avg_of: usize,
+    pub files: Vec<String>,
+}
+
+impl AutoReport {
+    /// `mba`'s process time over `auto`'s.
+    pub fn speedup(&self) -> f64 {
+        self.mba.seconds / self.auto.seconds.max(1e-9)
+    }
+
+    /// `mba`'s field size over `auto`'s.
+    pub fn smaller(&self) -> f64 {
+        self.mba.bytes as f64 / self.auto.bytes.max(1) as f64
+    }
+}
+
+pub fn auto(spec: &AutoSpec, progress: &dyn ProgressSink) -> Result<AutoReport, JobError> {
+    check_sliver(spec.frames, spec.width_deg)?;
+    super::super::refuse_output_inside(&spec.dataset, &spec.out)?;
+    std::fs::create_dir_all(&spec.out).map_err(JobError::write(&spec.out))?;
+    let captured = Captured::open(&spec.dataset)?;
+    let auto = format!("auto:{}", spec.target).parse::<Method>().map_err(|e| JobError::Invalid(format!("--target {}: {e}", spec.target)))?;
+    let methods = [Method::Mba, auto];
+    // E_avg first (it reads the samples once for both), then each process run alone.
+    let subset = match Subset::Regular(320).indices(&captured) {
+        Ok(_) => Subset::Regular(320),
+        Err(_) => Subset::Every(4),
+    };
+    tracing::info!("E_avg of mba and {auto}");
+    let evaluated =
+        eval(&EvalSpec { dataset: spec.dataset.clone(), methods: Methods::List(methods.to_vec()), subset, chart: Some(spec.out.join("e_avg.png")) }, &Silent)?;
+    let sliver = LightSpec::SliverAnimation { frames: spec.frames, width_deg: spec.width_deg };
+    let lightings = sliver.lightings()?;
+    let truth = truth(&captured, &lightings);
+    let grid = LatLong::RIG;
+    let classes = captured.classes.clone();
+    let mut sides = Vec::new();
+    for method in methods {
+        let field = spec.out.join(format!("{}.field", if method == Method::Mba { "mba" } else { "auto" }));
+        let run = ProcessSpec {
+            dataset: spec.dataset.clone(),
+            method,
+            basis: spec.basis,
+            rule: spec.rule,
+            precision: Precision::F16,
+            shard: None,
+            band_budget: BAND_BUDGET,
+            out: field.clone(),
+        };
+        tracing::info!("process --method {method}");
+        let processed = process(&run, progress)?;
+        let e_avg = evaluated.rows.iter().find(|r| r.method == method.to_string() && r.class == "all").map_or(f64::NAN, |r| r.e_avg);
+        let (mut l2_truth, mut h1_truth, mut by_class) = (f64::NAN, f64::NAN, Vec::new());
+        if let Some(truth) = &truth {
+            let mut reader = Reader::open(&field)?;
+            let header = reader.header.clone();
+            let loaded = reader.read_all()?;
+            let video: Video =
+                lightings.iter().map(|l| relight(&loaded, &project_field(spec.basis, header.lattice.as_ref(), &grid, &l.on_grid(&grid)))).collect();
+            (l2_truth, h1_truth) = errors(&video, &truth.video, captured.width, captured.height);
+            if let Some(c) = &classes {
+                by_class = l2_by_class(&video, &truth.video, c).into_iter().map(|(n, e)| (n.to_string(), e)).collect();
+            }
+        }
+        sides.push(Side {
+            method: method.to_string(),
+            seconds: processed.seconds,
+            pixels_per_second: processed.pixels_per_second(),
+            bytes: processed.bytes,
+            bytes_per_pixel: processed.bytes as f64 / processed.pixels.max(1) as f64,
+            models: processed.models,
+            e_avg,
+            l2_truth,
+            h1_truth,
+            l2_by_class: by_class,
+        });
+    }
+    if truth.is_none() {
+        tracing::warn!("{}: not a simulated capture, so no ground truth; E_avg only", spec.dataset.display());
+    }
+    let auto_side = sides.pop().ok_or_else(|| JobError::Invalid("no auto run".into()))?;
+    let mba_side = sides.pop().ok_or_else(|| JobError::Invalid("no mba run".into()))?;
+    let report = AutoReport {
+        pixels: captured.object_pixels().len(),
+        mba: mba_side,
+        auto: auto_side,
+        e_avg_from: evaluated.from,
+        e_avg_of: evaluated.of,
+        files: vec!["auto.json".into(), "mba.field".into(), "auto.field".into(), "e_avg.png".into()],
+    };
+    let json = serde_json::to_vec_pretty(&report).map_err(|e| JobError::Invalid(e.to_string()))?;
+    let path = spec.out.join("auto.json");
+    std::fs::write(&path, json).map_err(JobError::write(&path))?;
+    Ok(report)
+}

@@ -1,0 +1,327 @@
+//! `auto`: each pixel modelled only as much as its own samples need.
+//!
+//! MBA's levels are nested: after level l the fit is one spline of `start · 2^(l−1)`
+//! patches per side, and each further level fits what the levels before it left. Per
+//! pixel, a held-out fit (a quarter of the samples left out, the others fitted level by
+//! level) measures each level's error on the left-out samples; the pixel keeps the fewest
+//! levels whose held-out error is within `target` (relative) of the full depth's, or under
+//! a tenth of `target` relative to the left-out samples themselves, plus one ([`DEEPER`]).
+//! That is where the held-out error stops falling: the finer levels would fit the samples'
+//! noise, or nothing. A pixel that needs the full depth is exactly the `mba` method's; one that stops
+//! earlier keeps its control lattice, refitted from all its samples, which needs no grid,
+//! transform or selection and is smaller than the full depth's wavelet coefficients.
+//!
+//! As a [`Reconstruction`] (for `eval`, `inspect` and the studies) the chosen spline is
+//! evaluated at the target; `process` stores the lattice itself (see `jobs::process`).
+
+use super::mba::{Lattices, MbaOperator, Multilevel};
+use super::operator::Sparse;
+use super::{Operator, ReconError, Reconstruction, Target};
+
+/// The default target: a level may be left out if the held-out error grows by at most 2 %.
+pub const DEFAULT_TARGET: f64 = 0.02;
+/// A level is also enough when its held-out error is under this fraction of `target`
+/// relative to the samples: noise-free samples of a smooth function would otherwise
+/// always call for the full depth, whose error keeps falling where none is visible.
+const FLOOR: f64 = 0.1;
+/// Levels kept beyond what the held-out fit needs: it has three quarters of the samples,
+/// and the fit of all of them resolves finer detail. Measured on `sim.toml`'s capture
+/// (`eval --methods auto`): E_avg 15.35 % without it, 14.23 % with it, 13.52 % for `mba`.
+const DEEPER: usize = 1;
+/// Below this many samples a pixel is not validated (a quarter of them would be too few to
+/// judge by) and gets the full depth.
+const MIN_SAMPLES: usize = 16;
+
+/// `auto[:TARGET]`: per pixel, MBA stopped at the level its held-out error calls for.
+#[derive(Debug, Clone, Copy)]
+pub struct Auto {
+    /// The relative growth of the held-out error a pixel may take for fewer levels.
+    pub target: f64,
+    pub mba: Multilevel,
+}
+
+/// What a pixel keeps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Model {
+    /// MBA stopped after this many levels, kept as its control lattice.
+    Lattice(usize),
+    /// MBA at its full depth, kept as the `mba` method's wavelet coefficients.
+    Full,
+}
+
+impl Model {
+    /// `mba` for the full depth, `mbaL` for MBA stopped after L levels.
+    pub fn name(&self) -> String {
+        match self {
+            Model::Lattice(l) => format!("mba{l}"),
+            Model::Full => "mba".into(),
+        }
+    }
+}
+
+/// The held-out test of every pixel: the fit of the kept three quarters of the samples,
+/// and each level's spline at the left-out quarter.
+pub struct Chooser {
+    train: Vec<usize>,
+    test: Vec<usize>,
+    fit: MbaOperator,
+    at_test: Vec<Sparse>,
+    at_train: Vec<Sparse>,
+    target: f64,
+}
+
+/// Whether sample `i` is in the held-out quarter: a fixed hash of its index (splitmix64),
+/// so that the choice is the same on every run and machine.
+fn held_out(i: usize) -> bool {
+    let mut z = (i as u64).wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    (z ^ (z >> 31)) % 4 == 3
+}
+
+impl Chooser {
+    /// The test for samples at `directions`; None if they are too few to test with.
+    pub fn new(auto: &Auto, directions: &[[f64; 3]]) -> Result<Option<Chooser>, ReconError> {
+        if directions.len() < MIN_SAMPLES {
+            return Ok(None);
+        }
+        // A quarter spread over the whole set, not every fourth index: the rig's samples
+        // run light by light, so every fourth would leave out whole elevations.
+        let (test, train): (Vec<usize>, Vec<usize>) = (0..directions.len()).partition(|&i| held_out(i));
+        let at = |set: &[usize]| set.iter().map(|&i| directions[i]).collect::<Vec<_>>();
+        let fit = auto.mba.fitter(&at(&train), &Target::Points(at(&test)))?;
+        let lattices = fit.lattices();
+        let at_test = (1..=lattices.levels).map(|l| lattices.evaluation(l, &at(&test))).collect();
+        let at_train = (1..=lattices.levels).map(|l| lattices.evaluation(l, &at(&train))).collect();
+        Ok(Some(Chooser { train, test, fit, at_test, at_train, target: auto.target }))
+    }
+
+    /// The model of each pixel of `input` (samples × `lanes`, three lanes a pixel).
+    pub fn choose(&self, input: &[f32], lanes: usize) -> Vec<Model> {
+        let levels = self.at_test.len();
+        let pixels = lanes / 3;
+        let rows = |set: &[usize]| -> Vec<f32> { set.iter().flat_map(|&s| input[s * lanes..(s + 1) * lanes].iter().copied()).collect() };
+        let (train, test) = (rows(&self.train), rows(&self.test));
+        // Squared held-out error per level and pixel, and the left-out samples' energy.
+        // Squared residual per level and pixel on the fitted samples themselves.
+        let mut error = vec![0f64; levels * pixels];
+        let mut residual = vec![0f64; levels * pixels];
+        let mut predicted = Vec::new();
+        self.fit.fit(&train, lanes, levels, |level, control, mean| {
+            for (at, samples, sums) in [(&self.at_test, &test, &mut error), (&self.at_train, &train, &mut residual)] {
+                predicted.resize(samples.len(), 0.0);
+                at[level - 1].apply(control, lanes, &mut predicted);
+                let sums = &mut sums[(level - 1) * pixels..level * pixels];
+                for (p, s) in predicted.chunks_exact(lanes).zip(samples.chunks_exact(lanes)) {
+                    for (j, e) in sums.iter_mut().enumerate() {
+                        for c in 3 * j..3 * j + 3 {
+                            *e += f64::from(s[c] - p[c] - mean[c]).powi(2);
+                        }
+                    }
+                }
+            }
+        });
+        let share = self.test.len() as f64 / self.train.len() as f64;
+        let mut energy = vec![0f64; pixels];
+        for s in test.chunks_exact(lanes) {
+            for (j, e) in energy.iter_mut().enumerate() {
+                *e += (3 * j..3 * j + 3).map(|c| f64::from(s[c]).powi(2)).sum::<f64>();
+            }
+        }
+        let (allowed, floor) = ((1.0 + self.target).powi(2), (FLOOR * self.target).powi(2));
+        (0..pixels)
+            .map(|j| {
+                let at = |level: usize| error[(level - 1) * pixels + j];
+                let full = at(levels);
+                if !(full.is_finite() && energy[j].is_finite()) {
+                    return Model::Full;
+                }
+                if energy[j] == 0.0 {
+                    // Nothing to judge by: a pixel of zeros needs one level, anything else
+                    // the full depth.
+                    let zero = input.chunks_exact(lanes).all(|row| row[3 * j..3 * j + 3].iter().all(|&v| v == 0.0));
+                    return if zero { Model::Lattice(1) } else { Model::Full };
+                }
+                // A level must also fit its own samples as well as the full depth predicts
+                // the left-out ones: a highlight that only a few samples catch is as
+                // unpredictable at every depth, and a shallow spline would smear it.
+                let fits = |level: usize| residual[(level - 1) * pixels + j] * share <= full;
+                (1..levels)
+                    .find(|&l| (at(l) <= allowed * full && fits(l)) || at(l) <= floor * energy[j])
+                    .map(|l| l + DEEPER)
+                    .filter(|&l| l < levels)
+                    .map_or(Model::Full, Model::Lattice)
+            })
+            .collect()
+    }
+}
+
+impl Reconstruction for Auto {
+    fn name(&self) -> String {
+        if self.target == DEFAULT_TARGET {
+            "auto".into()
+        } else {
+            format!("auto:{}", self.target)
+        }
+    }
+
+    fn operator(&self, samples: &[[f64; 3]], target: &Target) -> Result<Box<dyn Operator>, ReconError> {
+        Ok(Box::new(AutoOperator::new(self, samples, target)?))
+    }
+}
+
+/// The operator of `auto` for one set of sample directions: the test, the fit of all the
+/// samples, and each level's spline at the target.
+pub struct AutoOperator {
+    chooser: Option<Chooser>,
+    fit: MbaOperator,
+    at_target: Vec<Sparse>,
+}
+
+impl AutoOperator {
+    pub fn new(auto: &Auto, samples: &[[f64; 3]], target: &Target) -> Result<AutoOperator, ReconError> {
+        let fit = auto.mba.fitter(samples, target)?;
+        let lattices = fit.lattices();
+        let directions = target.directions();
+        let at_target = (1..=lattices.levels).map(|l| lattices.evaluation(l, &directions)).collect();
+        Ok(AutoOperator { chooser: Chooser::new(auto, samples)?, fit, at_target })
+    }
+
+    /// The lattices a pixel's [`Model::Lattice`] is one of.
+    pub fn lattices(&self) -> Lattices {
+        self.fit.lattices()
+    }
+
+    /// Each pixel's model; the full depth for all if the samples are too few to test.
+    pub fn choose(&self, input: &[f32], lanes: usize) -> Vec<Model> {
+        match &self.chooser {
+            Some(c) => c.choose(input, lanes),
+            None => vec![Model::Full; lanes / 3],
+        }
+    }
+
+    /// Fits the pixels of `input` whose model is a lattice, up to their level, and hands
+    /// `visit` each one's index and level and its lattice with its mean folded in
+    /// (controls × 3, RGB interleaved): the B-spline weights sum to one, so the lattice
+    /// alone is R.
+    pub fn fit_lattices(&self, input: &[f32], lanes: usize, models: &[Model], mut visit: impl FnMut(usize, usize, Vec<f32>)) {
+        let deepest = models.iter().filter_map(|m| if let Model::Lattice(l) = m { Some(*l) } else { None }).max();
+        let Some(deepest) = deepest else { return };
+        self.fit.fit(input, lanes, deepest, |level, control, mean| {
+            for (j, _) in models.iter().enumerate().filter(|(_, m)| **m == Model::Lattice(level)) {
+                let values = control.chunks_exact(lanes).flat_map(|row| (3 * j..3 * j + 3).map(|c| row[c] + mean[c])).collect();
+                visit(j, level, values);
+            }
+        });
+    }
+}
+
+impl Operator for AutoOperator {
+    fn inputs(&self) -> usize {
+        self.fit.inputs()
+    }
+
+    fn outputs(&self) -> usize {
+        self.fit.outputs()
+    }
+
+    fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
+        let models = self.choose(input, lanes);
+        let levels = self.at_target.len();
+        let outputs = self.outputs();
+        self.fit.fit(input, lanes, levels, |level, control, mean| {
+            let chosen: Vec<usize> = (0..models.len()).filter(|&j| models[j] == if level == levels { Model::Full } else { Model::Lattice(level) }).collect();
+            if chosen.is_empty() {
+                return;
+            }
+            // The chosen pixels' lanes side by side, through this level's spline.
+            let narrow = 3 * chosen.len();
+            let gathered: Vec<f32> =
+                control.chunks_exact(lanes).flat_map(|row| chosen.iter().flat_map(move |&j| row[3 * j..3 * j + 3].iter().copied())).collect();
+            let mut values = vec![0f32; outputs * narrow];
+            self.at_target[level - 1].apply(&gathered, narrow, &mut values);
+            for (o, v) in out.chunks_exact_mut(lanes).zip(values.chunks_exact(narrow)) {
+                for (k, &j) in chosen.iter().enumerate() {
+                    for c in 0..3 {
+                        o[3 * j + c] = v[3 * k + c] + mean[3 * j + c];
+                    }
+                }
+            }
+        });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use reflectrig_core::sphere::{direction_from_az_el, dot};
+
+    fn rig() -> Vec<[f64; 3]> {
+        crate::rig::DirectionSet::nominal(32, 40).directions().to_vec()
+    }
+
+    /// Pixels (three lanes each) of R(ω) = f(ω) at `directions`, as samples × lanes.
+    fn samples(directions: &[[f64; 3]], pixels: &[&dyn Fn([f64; 3]) -> f64]) -> Vec<f32> {
+        directions.iter().flat_map(|&d| pixels.iter().flat_map(move |f| [f(d) as f32; 3])).collect()
+    }
+
+    #[test]
+    fn a_smooth_pixel_keeps_few_levels_and_a_sharp_highlight_the_full_depth() {
+        let directions = rig();
+        let n = direction_from_az_el(0.7, 1.0);
+        let smooth = |d: [f64; 3]| 0.4 + 0.3 * d[2];
+        let highlight = |d: [f64; 3]| 0.05 + 5.0 * dot(d, n).max(0.0).powi(60);
+        let input = samples(&directions, &[&smooth, &highlight, &|_| 0.0]);
+        let choose = |target: f64| {
+            let auto = Auto { target, mba: Multilevel::PAPER };
+            AutoOperator::new(&auto, &directions, &Target::Points(directions.clone())).unwrap().choose(&input, 9)
+        };
+        let (strict, loose) = (choose(0.2), choose(1.0));
+        let Model::Lattice(l) = strict[0] else { panic!("{strict:?}") };
+        assert!(matches!(loose[0], Model::Lattice(k) if k < l), "{loose:?} against {strict:?}");
+        assert_eq!(choose(DEFAULT_TARGET)[1], Model::Full);
+        assert_eq!((strict[2], loose[2]), (Model::Lattice(1), Model::Lattice(1)));
+    }
+
+    #[test]
+    fn a_full_depth_pixel_is_exactly_mba_and_a_lattice_pixel_its_spline() {
+        let directions = rig();
+        let n = direction_from_az_el(2.0, 0.8);
+        let highlight = |d: [f64; 3]| 0.05 + 5.0 * dot(d, n).max(0.0).powi(60);
+        let smooth = |d: [f64; 3]| 0.2 + 0.1 * d[0];
+        let input = samples(&directions, &[&highlight, &smooth]);
+        let target = Target::Points(crate::rig::DirectionSet::nominal(7, 9).directions().to_vec());
+        let auto = Auto { target: DEFAULT_TARGET, mba: Multilevel::PAPER };
+        let op = AutoOperator::new(&auto, &directions, &target).unwrap();
+        let models = op.choose(&input, 6);
+        let Model::Lattice(level) = models[1] else { panic!("{models:?}") };
+        assert_eq!(models[0], Model::Full);
+        let mut got = vec![0f32; target.len() * 6];
+        op.apply(&input, 6, &mut got);
+        let mut mba = vec![0f32; target.len() * 6];
+        Multilevel::PAPER.operator(&directions, &target).unwrap().apply(&input, 6, &mut mba);
+        for (g, m) in got.chunks_exact(6).zip(mba.chunks_exact(6)) {
+            assert_eq!(g[..3], m[..3]);
+        }
+        // The lattice pixel: its folded lattice through its level's spline.
+        let mut kept = Vec::new();
+        op.fit_lattices(&input, 6, &models, |j, l, values| kept.push((j, l, values)));
+        assert_eq!(kept.len(), 1);
+        let (j, l, values) = &kept[0];
+        assert_eq!((*j, *l), (1, level));
+        let lattices = op.lattices();
+        for (d, g) in target.directions().iter().zip(got.chunks_exact(6)) {
+            let r: f64 = lattices.weights(level, *d).iter().map(|&(k, w)| w * f64::from(values[3 * k])).sum();
+            assert!((r - f64::from(g[3])).abs() < 1e-5, "{r} vs {}", g[3]);
+        }
+    }
+
+    #[test]
+    fn too_few_samples_to_test_give_the_full_depth() {
+        let directions = crate::rig::DirectionSet::nominal(3, 4).directions().to_vec();
+        let auto = Auto { target: DEFAULT_TARGET, mba: Multilevel::PAPER };
+        let op = AutoOperator::new(&auto, &directions, &Target::Points(directions.clone())).unwrap();
+        let input = samples(&directions, &[&|d| d[2]]);
+        assert_eq!(op.choose(&input, 3), vec![Model::Full]);
+    }
+}
