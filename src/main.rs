@@ -309,12 +309,9 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             let field = args.model_map.clone().unwrap_or_default();
             let method = reflectrig::field::file::Reader::open(&field)?.header.method;
             let counts = reflectrig::eval::model_map::model_map(&field, &args.out)?;
-            let object: usize = counts.iter().filter(|(k, _)| *k != reflectrig::eval::model_map::Kept::Nothing).map(|(_, n)| n).sum();
-            let shares: Vec<String> = counts
-                .iter()
-                .filter(|(k, _)| *k != reflectrig::eval::model_map::Kept::Nothing)
-                .map(|(k, n)| format!("{} {:.1} %", k.name(&method), 100.0 * *n as f64 / object.max(1) as f64))
-                .collect();
+            let object: usize = counts.iter().filter(|(m, _)| m.is_some()).map(|(_, n)| n).sum();
+            let shares: Vec<String> =
+                counts.iter().filter_map(|(m, n)| m.map(|m| format!("{} {:.1} %", m.name_in(&method), 100.0 * *n as f64 / object.max(1) as f64))).collect();
             println!("model map: {} ({} pixels kept: {})", args.out.display(), object, shares.join(", "));
             Ok(ExitCode::SUCCESS)
         }

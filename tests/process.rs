@@ -240,3 +240,30 @@ fn target_is_refused_for_methods_other_than_auto_and_out_of_range() {
     assert!(!o.status.success() && said(&o).contains("--target 11: a fraction from 0 to 10"), "{}", said(&o));
     assert!(!out.exists());
 }
+
+#[test]
+fn study_auto_measures_mba_and_each_target_through_process_in_one_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("study");
+    let o = reflectrig(&["study", "auto", dataset().to_str().unwrap(), "--targets", "0.02,1", "--frames", "8", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", said(&o));
+    assert!(said(&o).contains("auto:1 against mba"), "{}", said(&o));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("auto.json")).unwrap()).unwrap();
+    let pixels = report["pixels"].as_u64().unwrap();
+    let lattices = |side: &serde_json::Value| -> u64 {
+        let models = side["models"].as_array().unwrap();
+        assert_eq!(models.iter().map(|m| m[1].as_u64().unwrap()).sum::<u64>(), pixels, "{side}");
+        models.iter().filter(|m| m[0] != "mba").map(|m| m[1].as_u64().unwrap()).sum()
+    };
+    let (mba, autos) = (&report["mba"], report["auto"].as_array().unwrap());
+    assert_eq!((lattices(mba), autos.len()), (0, 2));
+    assert!(lattices(&autos[1]) >= lattices(&autos[0]), "a looser target keeps at least as many lattices");
+    for side in std::iter::once(mba).chain(autos) {
+        for key in ["e_avg", "l2_truth", "h1_truth", "seconds"] {
+            assert!(side[key].as_f64().is_some_and(|v| v.is_finite() && v > 0.0), "{key} of {side}");
+        }
+    }
+    for field in ["mba.field", "auto.field", "auto-1.field"] {
+        assert!(out.join(field).is_file(), "{field}");
+    }
+}

@@ -220,9 +220,10 @@ pub enum Study {
 #[derive(Debug, Args)]
 pub struct AutoArgs {
     pub dataset: PathBuf,
-    /// `auto`'s target: how much (relative) a pixel's held-out error may grow for fewer levels.
-    #[arg(long, default_value_t = reflectrig::recon::auto::DEFAULT_TARGET)]
-    pub target: f64,
+    /// `auto`'s targets, comma-separated, one run each: how much (relative) a pixel's
+    /// held-out error may grow for fewer levels.
+    #[arg(long, value_delimiter = ',', default_value = "0.02")]
+    pub targets: Vec<f64>,
     /// The wavelet basis of the full-depth pixels.
     #[arg(long, default_value = "cdf97")]
     pub basis: Kernel,
@@ -243,7 +244,7 @@ impl AutoArgs {
         let threshold = if self.coeffs.is_none() { Some(self.threshold.unwrap_or(0.002)) } else { None };
         Ok(reflectrig::jobs::study::auto::AutoSpec {
             dataset: self.dataset.clone(),
-            target: with_target(Method::Auto { target: reflectrig::recon::auto::DEFAULT_TARGET }, Some(self.target)).map(|_| self.target)?,
+            targets: self.targets.clone(),
             basis: self.basis,
             rule: Rule::from_options(self.coeffs, threshold, LatLong::RIG.len())?,
             frames: self.sliver.frames,

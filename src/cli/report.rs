@@ -241,12 +241,12 @@ pub fn tradeoff(report: &reflectrig::jobs::study::tradeoff::TradeoffReport) -> S
     s
 }
 
-/// `study auto`: both methods side by side, then auto's ratios to mba.
+/// `study auto`: mba and each auto side by side, then each auto's ratios to mba.
 pub fn auto(report: &reflectrig::jobs::study::auto::AutoReport) -> String {
     let mut s =
         format!("{} object pixels; E_avg from {} of {} samples; relit errors against the ground truth\n", report.pixels, report.e_avg_from, report.e_avg_of);
     s += &format!("{:<10} {:>8} {:>7} {:>9} {:>8} {:>8} {:>8}  pixels per model\n", "method", "process", "px/s", "B/px", "E_avg", "L2 tr", "H1 tr");
-    for side in [&report.mba, &report.auto] {
+    for side in std::iter::once(&report.mba).chain(&report.auto) {
         let models: Vec<String> = side.models.iter().map(|(m, n)| format!("{m} {:.1} %", 100.0 * *n as f64 / report.pixels.max(1) as f64)).collect();
         s += &format!(
             "{:<10} {:>7.1}s {:>7.0} {:>9.0} {:>7.2}% {:>7.2}% {:>7.2}%  {}\n",
@@ -261,13 +261,16 @@ pub fn auto(report: &reflectrig::jobs::study::auto::AutoReport) -> String {
         );
     }
     let change = |a: f64, b: f64| format!("{:+.1} %", 100.0 * (a / b - 1.0));
-    s += &format!(
-        "auto against mba: {:.2}× the speed, {:.2}× smaller, E_avg {}, L2 against the truth {}, H1 {}\n",
-        report.speedup(),
-        report.smaller(),
-        change(report.auto.e_avg, report.mba.e_avg),
-        change(report.auto.l2_truth, report.mba.l2_truth),
-        change(report.auto.h1_truth, report.mba.h1_truth)
-    );
+    for side in &report.auto {
+        s += &format!(
+            "{} against mba: {:.2}× the speed, {:.2}× smaller, E_avg {}, L2 against the truth {}, H1 {}\n",
+            side.method,
+            report.speedup(side),
+            report.smaller(side),
+            change(side.e_avg, report.mba.e_avg),
+            change(side.l2_truth, report.mba.l2_truth),
+            change(side.h1_truth, report.mba.h1_truth)
+        );
+    }
     s
 }

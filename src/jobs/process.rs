@@ -210,8 +210,7 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         }
         _ => None,
     };
-    let full_method: Box<dyn crate::recon::Reconstruction> = if auto.is_some() { Box::new(Multilevel::PAPER) } else { method };
-    let method = full_method;
+    let method: Box<dyn crate::recon::Reconstruction> = if auto.is_some() { Box::new(Multilevel::PAPER) } else { method };
     let shared = method.operator(&captured.directions(), &target)?;
     let compressor = Compressor::new(spec.basis, grid, spec.rule);
     let (kind, value) = spec.rule.describe();
@@ -366,7 +365,12 @@ impl Models {
             return vec![(method.to_string(), pixels)];
         }
         let last = counted.len() - 1;
-        counted.into_iter().enumerate().filter(|&(_, n)| n > 0).map(|(k, n)| (if k == last { Model::Full } else { Model::Lattice(k + 1) }.name(), n)).collect()
+        counted
+            .into_iter()
+            .enumerate()
+            .filter(|&(_, n)| n > 0)
+            .map(|(k, n)| (if k == last { Model::Full } else { Model::Lattice(k + 1) }.name_in(method), n))
+            .collect()
     }
 }
 

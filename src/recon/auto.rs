@@ -4,12 +4,14 @@
 //! patches per side, and each further level fits what the levels before it left. Per
 //! pixel, a held-out fit (a quarter of the samples left out, the others fitted level by
 //! level) measures each level's error on the left-out samples; the pixel keeps the fewest
-//! levels whose held-out error is within `target` (relative) of the full depth's, or under
-//! a tenth of `target` relative to the left-out samples themselves, plus one ([`DEEPER`]).
-//! That is where the held-out error stops falling: the finer levels would fit the samples'
-//! noise, or nothing. A pixel that needs the full depth is exactly the `mba` method's; one that stops
-//! earlier keeps its control lattice, refitted from all its samples, which needs no grid,
-//! transform or selection and is smaller than the full depth's wavelet coefficients.
+//! levels whose held-out error is within `target` (relative) of the full depth's and that
+//! fit their own samples as closely as the full depth predicts the left-out ones (or whose
+//! held-out error is under a tenth of `target` relative to the left-out samples), plus one
+//! ([`DEEPER`]). That is where the held-out error stops falling: the finer levels would fit
+//! the samples' noise, or nothing. A pixel that needs the full depth is exactly the `mba`
+//! method's; one that stops earlier keeps its control lattice, refitted from all its
+//! samples, which needs no grid, transform or selection and is smaller than the full
+//! depth's wavelet coefficients.
 //!
 //! As a [`Reconstruction`] (for `eval`, `inspect` and the studies) the chosen spline is
 //! evaluated at the target; `process` stores the lattice itself (see `jobs::process`).
@@ -26,7 +28,8 @@ pub const DEFAULT_TARGET: f64 = 0.02;
 const FLOOR: f64 = 0.1;
 /// Levels kept beyond what the held-out fit needs: it has three quarters of the samples,
 /// and the fit of all of them resolves finer detail. Measured on `sim.toml`'s capture
-/// (`eval --methods auto`): E_avg 15.35 % without it, 14.23 % with it, 13.52 % for `mba`.
+/// (`eval --methods mba,auto`): E_avg 14.63 % without it, 13.69 % with it, 13.52 % for
+/// `mba`.
 const DEEPER: usize = 1;
 /// Below this many samples a pixel is not validated (a quarter of them would be too few to
 /// judge by) and gets the full depth.
@@ -52,9 +55,16 @@ pub enum Model {
 impl Model {
     /// `mba` for the full depth, `mbaL` for MBA stopped after L levels.
     pub fn name(&self) -> String {
+        self.name_in("auto")
+    }
+
+    /// Its name in a field of `method`: there, the full model is the method's own
+    /// reconstruction (`mba` for `auto`).
+    pub fn name_in(&self, method: &str) -> String {
         match self {
             Model::Lattice(l) => format!("mba{l}"),
-            Model::Full => "mba".into(),
+            Model::Full if method.starts_with("auto") => "mba".into(),
+            Model::Full => method.to_string(),
         }
     }
 }
@@ -102,8 +112,8 @@ impl Chooser {
         let pixels = lanes / 3;
         let rows = |set: &[usize]| -> Vec<f32> { set.iter().flat_map(|&s| input[s * lanes..(s + 1) * lanes].iter().copied()).collect() };
         let (train, test) = (rows(&self.train), rows(&self.test));
-        // Squared held-out error per level and pixel, and the left-out samples' energy.
-        // Squared residual per level and pixel on the fitted samples themselves.
+        // Per level and pixel, the squared error on the left-out samples, and the squared
+        // residual on the fitted ones.
         let mut error = vec![0f64; levels * pixels];
         let mut residual = vec![0f64; levels * pixels];
         let mut predicted = Vec::new();

@@ -1,7 +1,8 @@
-//! `study auto`: `--method auto` against `--method mba` on one dataset, in one run: both
-//! processed by `process` itself (time, bytes, pixels per model), E_avg of both by `eval`,
-//! and, for a simulated capture, both fields relit under the rotating sliver against the
-//! ground truth (L2 and H1, and L2 per pixel class). Writes `auto.json` and both fields.
+//! `study auto`: `--method auto` at each target against `--method mba` on one dataset, in
+//! one run: each processed by `process` itself (time, bytes, pixels per model), E_avg of
+//! each by `eval`, and, for a simulated capture, each field relit under the rotating sliver
+//! against the ground truth (L2 and H1, and L2 per pixel class). Writes `auto.json` and
+//! the fields.
 
 use std::path::PathBuf;
 
@@ -23,8 +24,8 @@ use crate::wavelet::Kernel;
 #[derive(Debug, Clone)]
 pub struct AutoSpec {
     pub dataset: PathBuf,
-    /// `auto`'s target (see `recon::auto`).
-    pub target: f64,
+    /// `auto`'s targets (see `recon::auto`), one run each.
+    pub targets: Vec<f64>,
     pub basis: Kernel,
     pub rule: Rule,
     /// Frames of the rotating sliver, and its width in degrees.
@@ -57,7 +58,8 @@ pub struct Side {
 pub struct AutoReport {
     pub pixels: usize,
     pub mba: Side,
-    pub auto: Side,
+    /// One per target, in the order given.
+    pub auto: Vec<Side>,
     /// Samples E_avg reconstructs from, of how many.
     pub e_avg_from: usize,
     pub e_avg_of: usize,
@@ -65,14 +67,14 @@ pub struct AutoReport {
 }
 
 impl AutoReport {
-    /// `mba`'s process time over `auto`'s.
-    pub fn speedup(&self) -> f64 {
-        self.mba.seconds / self.auto.seconds.max(1e-9)
+    /// `mba`'s process time over `side`'s.
+    pub fn speedup(&self, side: &Side) -> f64 {
+        self.mba.seconds / side.seconds.max(1e-9)
     }
 
-    /// `mba`'s field size over `auto`'s.
-    pub fn smaller(&self) -> f64 {
-        self.mba.bytes as f64 / self.auto.bytes.max(1) as f64
+    /// `mba`'s field size over `side`'s.
+    pub fn smaller(&self, side: &Side) -> f64 {
+        self.mba.bytes as f64 / side.bytes.max(1) as f64
     }
 }
 
@@ -81,14 +83,19 @@ pub fn auto(spec: &AutoSpec, progress: &dyn ProgressSink) -> Result<AutoReport, 
     super::super::refuse_output_inside(&spec.dataset, &spec.out)?;
     std::fs::create_dir_all(&spec.out).map_err(JobError::write(&spec.out))?;
     let captured = Captured::open(&spec.dataset)?;
-    let auto = format!("auto:{}", spec.target).parse::<Method>().map_err(|e| JobError::Invalid(format!("--target {}: {e}", spec.target)))?;
-    let methods = [Method::Mba, auto];
+    if spec.targets.is_empty() {
+        return Err(JobError::Invalid("--targets: give at least one target".into()));
+    }
+    let mut methods = vec![Method::Mba];
+    for t in &spec.targets {
+        methods.push(format!("auto:{t}").parse::<Method>().map_err(|_| JobError::Invalid(format!("--targets: {t} is not a fraction from 0 to 10")))?);
+    }
     // E_avg first (it reads the samples once for both), then each process run alone.
     let subset = match Subset::Regular(320).indices(&captured) {
         Ok(_) => Subset::Regular(320),
         Err(_) => Subset::Every(4),
     };
-    tracing::info!("E_avg of mba and {auto}");
+    tracing::info!("E_avg of {} methods", methods.len());
     let evaluated =
         eval(&EvalSpec { dataset: spec.dataset.clone(), methods: Methods::List(methods.to_vec()), subset, chart: Some(spec.out.join("e_avg.png")) }, &Silent)?;
     let sliver = LightSpec::SliverAnimation { frames: spec.frames, width_deg: spec.width_deg };
@@ -97,8 +104,8 @@ pub fn auto(spec: &AutoSpec, progress: &dyn ProgressSink) -> Result<AutoReport, 
     let grid = LatLong::RIG;
     let classes = captured.classes.clone();
     let mut sides = Vec::new();
-    for method in methods {
-        let field = spec.out.join(format!("{}.field", if method == Method::Mba { "mba" } else { "auto" }));
+    for &method in &methods {
+        let field = spec.out.join(format!("{}.field", method.to_string().replace(':', "-")));
         let run = ProcessSpec {
             dataset: spec.dataset.clone(),
             method,
@@ -140,16 +147,10 @@ pub fn auto(spec: &AutoSpec, progress: &dyn ProgressSink) -> Result<AutoReport, 
     if truth.is_none() {
         tracing::warn!("{}: not a simulated capture, so no ground truth; E_avg only", spec.dataset.display());
     }
-    let auto_side = sides.pop().ok_or_else(|| JobError::Invalid("no auto run".into()))?;
-    let mba_side = sides.pop().ok_or_else(|| JobError::Invalid("no mba run".into()))?;
-    let report = AutoReport {
-        pixels: captured.object_pixels().len(),
-        mba: mba_side,
-        auto: auto_side,
-        e_avg_from: evaluated.from,
-        e_avg_of: evaluated.of,
-        files: vec!["auto.json".into(), "mba.field".into(), "auto.field".into(), "e_avg.png".into()],
-    };
+    let mut files = vec!["auto.json".to_string(), "e_avg.png".into()];
+    files.extend(methods.iter().map(|m| format!("{}.field", m.to_string().replace(':', "-"))));
+    let auto = sides.split_off(1);
+    let report = AutoReport { pixels: captured.object_pixels().len(), mba: sides.remove(0), auto, e_avg_from: evaluated.from, e_avg_of: evaluated.of, files };
     let json = serde_json::to_vec_pretty(&report).map_err(|e| JobError::Invalid(e.to_string()))?;
     let path = spec.out.join("auto.json");
     std::fs::write(&path, json).map_err(JobError::write(&path))?;
