@@ -76,7 +76,6 @@ pub struct Chooser {
     test: Vec<usize>,
     fit: MbaOperator,
     at_test: Vec<Sparse>,
-    at_train: Vec<Sparse>,
     target: f64,
 }
 
@@ -102,8 +101,7 @@ impl Chooser {
         let fit = auto.mba.fitter(&at(&train), &Target::Points(at(&test)))?;
         let lattices = fit.lattices();
         let at_test = (1..=lattices.levels).map(|l| lattices.evaluation(l, &at(&test))).collect();
-        let at_train = (1..=lattices.levels).map(|l| lattices.evaluation(l, &at(&train))).collect();
-        Ok(Some(Chooser { train, test, fit, at_test, at_train, target: auto.target }))
+        Ok(Some(Chooser { train, test, fit, at_test, target: auto.target }))
     }
 
     /// The model of each pixel of `input` (samples × `lanes`, three lanes a pixel).
@@ -113,21 +111,24 @@ impl Chooser {
         let rows = |set: &[usize]| -> Vec<f32> { set.iter().flat_map(|&s| input[s * lanes..(s + 1) * lanes].iter().copied()).collect() };
         let (train, test) = (rows(&self.train), rows(&self.test));
         // Per level and pixel, the squared error on the left-out samples, and the squared
-        // residual on the fitted ones.
+        // residual on the fitted ones (which the fit tracks itself, but for the last level).
         let mut error = vec![0f64; levels * pixels];
         let mut residual = vec![0f64; levels * pixels];
-        let mut predicted = Vec::new();
-        self.fit.fit(&train, lanes, levels, |level, control, mean| {
-            for (at, samples, sums) in [(&self.at_test, &test, &mut error), (&self.at_train, &train, &mut residual)] {
-                predicted.resize(samples.len(), 0.0);
-                at[level - 1].apply(control, lanes, &mut predicted);
-                let sums = &mut sums[(level - 1) * pixels..level * pixels];
-                for (p, s) in predicted.chunks_exact(lanes).zip(samples.chunks_exact(lanes)) {
-                    for (j, e) in sums.iter_mut().enumerate() {
-                        for c in 3 * j..3 * j + 3 {
-                            *e += f64::from(s[c] - p[c] - mean[c]).powi(2);
-                        }
+        let mut predicted = vec![0f32; test.len()];
+        self.fit.fit(&train, lanes, levels, |level, control, mean, left| {
+            self.at_test[level - 1].apply(control, lanes, &mut predicted);
+            let error = &mut error[(level - 1) * pixels..level * pixels];
+            for (p, s) in predicted.chunks_exact(lanes).zip(test.chunks_exact(lanes)) {
+                for (j, e) in error.iter_mut().enumerate() {
+                    for c in 3 * j..3 * j + 3 {
+                        *e += f64::from(s[c] - p[c] - mean[c]).powi(2);
                     }
+                }
+            }
+            let residual = &mut residual[(level - 1) * pixels..level * pixels];
+            for row in left.unwrap_or_default().chunks_exact(lanes) {
+                for (j, e) in residual.iter_mut().enumerate() {
+                    *e += row[3 * j..3 * j + 3].iter().map(|&r| f64::from(r).powi(2)).sum::<f64>();
                 }
             }
         });
@@ -217,7 +218,7 @@ impl AutoOperator {
     pub fn fit_lattices(&self, input: &[f32], lanes: usize, models: &[Model], mut visit: impl FnMut(usize, usize, Vec<f32>)) {
         let deepest = models.iter().filter_map(|m| if let Model::Lattice(l) = m { Some(*l) } else { None }).max();
         let Some(deepest) = deepest else { return };
-        self.fit.fit(input, lanes, deepest, |level, control, mean| {
+        self.fit.fit(input, lanes, deepest, |level, control, mean, _| {
             for (j, _) in models.iter().enumerate().filter(|(_, m)| **m == Model::Lattice(level)) {
                 let values = control.chunks_exact(lanes).flat_map(|row| (3 * j..3 * j + 3).map(|c| row[c] + mean[c])).collect();
                 visit(j, level, values);
@@ -239,7 +240,7 @@ impl Operator for AutoOperator {
         let models = self.choose(input, lanes);
         let levels = self.at_target.len();
         let outputs = self.outputs();
-        self.fit.fit(input, lanes, levels, |level, control, mean| {
+        self.fit.fit(input, lanes, levels, |level, control, mean, _| {
             let chosen: Vec<usize> = (0..models.len()).filter(|&j| models[j] == if level == levels { Model::Full } else { Model::Lattice(level) }).collect();
             if chosen.is_empty() {
                 return;

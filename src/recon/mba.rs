@@ -256,9 +256,10 @@ impl MbaOperator {
 
     /// Fits `input` (samples × `lanes`) level by level, and after each of the first
     /// `upto` levels hands `visit` the level (1-based), the collapsed control lattice of
-    /// the levels so far (controls × lanes) and each lane's mean, which the spline is
-    /// relative to: R = mean + spline(control).
-    pub fn fit(&self, input: &[f32], lanes: usize, upto: usize, mut visit: impl FnMut(usize, &[f32], &[f32])) {
+    /// the levels so far (controls × lanes), each lane's mean, which the spline is relative
+    /// to (R = mean + spline(control)), and what R leaves of the samples (samples × lanes)
+    /// at every level the next one fits from (None after the last).
+    pub fn fit(&self, input: &[f32], lanes: usize, upto: usize, mut visit: impl FnMut(usize, &[f32], &[f32], Option<&[f32]>)) {
         // The working lattices of this thread, reused from tile to tile.
         thread_local! {
             static BUFFERS: std::cell::RefCell<[Vec<f32>; 5]> = const { std::cell::RefCell::new([Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new()]) };
@@ -284,13 +285,15 @@ impl MbaOperator {
                     std::mem::swap(control, next);
                     control.iter_mut().zip(phi.iter()).for_each(|(c, p)| *c += p);
                 }
+                let mut left = None;
                 if l + 1 < upto {
                     if let Some(at) = &level.at_samples {
                         at.apply(phi, lanes, scratch);
                         residual.iter_mut().zip(scratch.iter()).for_each(|(r, s)| *r -= s);
+                        left = Some(residual.as_slice());
                     }
                 }
-                visit(l + 1, control, &mean);
+                visit(l + 1, control, &mean, left);
             }
         });
     }
@@ -307,7 +310,7 @@ impl Operator for MbaOperator {
 
     fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
         let levels = self.levels.len();
-        self.fit(input, lanes, levels, |level, control, mean| {
+        self.fit(input, lanes, levels, |level, control, mean, _| {
             if level == levels {
                 self.evaluate.apply(control, lanes, out);
                 for row in out.chunks_exact_mut(lanes) {

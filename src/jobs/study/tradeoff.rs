@@ -72,16 +72,17 @@ impl Capture {
     /// The sample indices of this capture of `captured`.
     fn indices(self, captured: &Captured) -> Result<Vec<usize>, JobError> {
         let samples = &captured.manifest.sample;
-        Ok(match self {
-            Capture::All => (0..samples.len()).collect(),
-            Capture::Steps(k) => (0..samples.len()).filter(|&i| samples[i].step.is_multiple_of(k)).collect(),
-            Capture::Regular => crate::jobs::eval::Subset::Regular(samples.len() / 4).indices(captured).map_err(|_| {
+        use crate::jobs::eval::Subset;
+        match self {
+            Capture::All => Subset::All.indices(captured),
+            Capture::Steps(k) => Ok((0..samples.len()).filter(|&i| samples[i].step.is_multiple_of(k)).collect()),
+            Capture::Regular => Subset::Regular(samples.len() / 4).indices(captured).map_err(|_| {
                 JobError::Invalid(
                     "--captures regular needs the rig's plan of turntable steps × lights, which this dataset does not have; use every:K or all".into(),
                 )
-            })?,
-            Capture::Every(k) => (0..samples.len()).step_by(k).collect(),
-        })
+            }),
+            Capture::Every(k) => Subset::Every(k).indices(captured),
+        }
     }
 }
 
