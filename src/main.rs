@@ -132,7 +132,12 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
         println!("\nthe capture's [processing] hand-off: {} reconstruction, {} coefficients, {}", p.method, p.basis, p.selection);
     }
     println!("the field: {}", field.display());
-    let relight = RelightSpec { field, light: LightSpec::SliverAnimation { frames: 32, width_deg: 11.25 }, out: out.join("relit") };
+    let relight = RelightSpec {
+        field,
+        light: LightSpec::SliverAnimation { frames: 32, width_deg: 11.25 },
+        out: out.join("relit"),
+        relighting: reflectrig::jobs::relight::Relighting::Cut(reflectrig::jobs::relight::DEFAULT_CUT),
+    };
     let relit = jobs::relight::relight_frames(&relight, &Bar::new())?;
     println!(
         "\nreflectrig relight: a light sliver 11.25° wide turning around the object, {} frames, {:.2} ms each",
@@ -297,6 +302,14 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
                 spec.out.display(),
                 relit.seconds_per_frame
             );
+            match relit.kept {
+                Some((kept, shared)) => println!(
+                    "lighting cut: {kept:.0} of the {shared:.0} coefficients the lighting and the field share kept per frame, estimated error at most {:.3} %{}",
+                    100.0 * relit.estimate,
+                    if relit.mapped { "" } else { " (an older field, laid out in memory: `reflectrig process` it again to map it)" }
+                ),
+                None => println!("exact: every kept coefficient of every pixel"),
+            }
             Ok(ExitCode::SUCCESS)
         }
         Command::Eval(args) => {

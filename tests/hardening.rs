@@ -386,3 +386,34 @@ fn a_manifest_edited_after_the_capture_says_so_without_a_debug_dump_or_advice_ab
     assert!(!text.contains("SimConfig {"), "{text}");
     assert!(text.contains("manifest.toml was edited") && !text.contains("leave out --config"), "{text}");
 }
+
+#[test]
+fn relighting_by_the_cut_stays_within_half_a_percent_of_exact_and_a_bad_cut_is_refused() {
+    use reflectrig_core::image_io::read_exr_rgb;
+    let dir = tempfile::tempdir().unwrap();
+    let (cut, exact) = (dir.path().join("cut"), dir.path().join("exact"));
+    let field = small_field().to_str().unwrap();
+    for (out, extra) in [(&cut, None), (&exact, Some("--exact"))] {
+        let mut args = vec!["relight", field, "--light", "sliver-anim:4:11.25", "--out", out.to_str().unwrap()];
+        args.extend(extra);
+        let o = reflectrig(&args);
+        assert!(o.status.success(), "{}", said(&o));
+        let says = if extra.is_some() { "exact" } else { "lighting cut" };
+        assert!(said(&o).contains(says), "{}", said(&o));
+    }
+    for f in 0..4 {
+        let name = format!("frame_{f:04}.exr");
+        let (a, b) = (read_exr_rgb(&cut.join(&name), 1 << 20).unwrap().2, read_exr_rgb(&exact.join(&name), 1 << 20).unwrap().2);
+        let num: f64 = a.iter().zip(&b).flat_map(|(x, y)| (0..3).map(move |c| f64::from(x[c] - y[c]).powi(2))).sum();
+        let den: f64 = b.iter().flat_map(|y| y.iter().map(|&v| f64::from(v).powi(2))).sum();
+        assert!(den > 0.0 && (num / den).sqrt() < 0.005, "frame {f}: {}", (num / den).sqrt());
+    }
+    let nowhere = dir.path().join("bad");
+    for bad in [&["--cut", "1.5"][..], &["--cut", "-0.1"], &["--cut", "0.01", "--exact"]] {
+        let mut args = vec!["relight", field, "--light", "dir:0:0", "--out", nowhere.to_str().unwrap()];
+        args.extend(bad);
+        let o = reflectrig(&args);
+        assert_eq!(o.status.code(), Some(2), "{bad:?}: {}", said(&o));
+        assert!(!nowhere.exists());
+    }
+}

@@ -296,9 +296,9 @@ fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
     assert!(out.status.success() && frames.join("frame_0000.exr").is_file(), "{}", String::from_utf8_lossy(&out.stderr));
     let out = reflectrig(&["relight", field.to_str().unwrap(), "--light", "lamp:1", "--out", frames.to_str().unwrap()]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("sliver-anim:FRAMES:WIDTH"));
-    // A damaged field is refused, never relit.
+    // A damaged field is refused, never relit: a byte of the last tile's directory.
     let mut bytes = std::fs::read(&field).unwrap();
-    let at = bytes.len() - 100;
+    let at = reflectrig::field::file::Reader::open(&field).unwrap().table().last().unwrap().0 as usize + 10;
     bytes[at] ^= 0xff;
     let damaged = dir.path().join("damaged.field");
     std::fs::write(&damaged, &bytes).unwrap();

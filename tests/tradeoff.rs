@@ -49,8 +49,10 @@ fn the_tradeoff_study_measures_every_setting_and_marks_exactly_the_undominated_o
             assert!(num(r, k).is_finite() && num(r, k) >= 0.0, "{k} of {r:?}");
         }
         if r["rule"] == "coeffs" {
-            // At most 64 kept: count, indices, scale and f16 values.
-            assert!(num(r, "bytes_per_pixel") <= (2 + 64 * 2 + 4 + 64 * 6) as f64, "{r:?}");
+            // At most 64 kept: the scale, then per kept coefficient its holder, f16 values
+            // and at most one directory entry (22 bytes), and the tile's own 8 bytes.
+            assert!(num(r, "bytes_per_pixel") <= (4 + 64 * (2 + 6 + 22) + 8) as f64, "{r:?}");
+            assert!(num(r, "bytes_per_pixel") >= (64 * 6 / 2) as f64, "most pixels keep 64: {r:?}");
         }
     }
     // Fewer directions: less capture time, and for MBA a larger error against the truth.

@@ -343,11 +343,28 @@ pub struct RelightArgs {
     /// Where the frames go: frame_NNNN.exr (linear) and frame_NNNN.png (tone-mapped).
     #[arg(long)]
     pub out: PathBuf,
+    /// The relative L2 error the lighting cut may add to a frame, as estimated (a fraction;
+    /// 0 keeps every coefficient the lighting and the field share, which is exact).
+    #[arg(long, default_value_t = reflectrig::jobs::relight::DEFAULT_CUT, value_parser = cut_error, conflicts_with = "exact")]
+    pub cut: f64,
+    /// Relight every pixel's every kept coefficient, the whole field in memory: the
+    /// reference the cut is measured against.
+    #[arg(long)]
+    pub exact: bool,
+}
+
+fn cut_error(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(e) if (0.0..1.0).contains(&e) => Ok(e),
+        _ => Err(format!("`{s}`: a fraction from 0 to below 1 (0.001 is 0.1 %)")),
+    }
 }
 
 impl RelightArgs {
     pub fn spec(&self) -> reflectrig::jobs::relight::RelightSpec {
-        reflectrig::jobs::relight::RelightSpec { field: self.field.clone(), light: self.light.clone(), out: self.out.clone() }
+        use reflectrig::jobs::relight::{RelightSpec, Relighting};
+        let relighting = if self.exact { Relighting::Exact } else { Relighting::Cut(self.cut) };
+        RelightSpec { field: self.field.clone(), light: self.light.clone(), out: self.out.clone(), relighting }
     }
 }
 

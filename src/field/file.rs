@@ -9,13 +9,17 @@
 //! t × (u64, u64, [u8;8]) each tile's offset and length in bytes, and the first 8 bytes
 //!                        of its SHA-256
 //! [u8; 32]               SHA-256 of everything above
-//! tiles                  per pixel of the tile, in image order: u16 count, count × u16
-//!                        index, then for f16 (if count > 0) an f32 scale, then count × 3
-//!                        values (f16 or f32, RGB)
+//! tiles                  each starting at a multiple of 8 bytes, laid out by
+//!                        coefficient (version 4, [`super::by_coefficient`]): per index
+//!                        held, the pixels that hold it and their values, contiguous
 //! ```
-//! An index below the grid's cell count is a wavelet coefficient; in a version-3 field
-//! (`--method auto`) the indices after them are MBA control-lattice controls, level after
-//! level as the header's `lattice` lays them out, and a pixel holds one or the other.
+//! Versions 2 and 3 (still read) laid tiles out by pixel: per pixel of the tile, in image
+//! order, u16 count, count × u16 index, then for f16 (if count > 0) an f32 scale, then
+//! count × 3 values (f16 or f32, RGB).
+//! An index below the grid's cell count is a wavelet coefficient; in a field with
+//! lattices (`--method auto`, version 3 or 4) the indices after them are MBA
+//! control-lattice controls, level after level as the header's `lattice` lays them out,
+//! and a pixel holds one or the other.
 //! An f16 value is stored divided by its pixel's scale, the pixel's largest |value|, and
 //! read back multiplied by it: f16's own range (6e-8 to 65504) would otherwise flush a
 //! dim pixel's coefficients to zero or refuse a bright one, and a field must scale with
@@ -31,14 +35,16 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use super::{Field, Sparse};
+use super::{by_coefficient, Field, Sparse};
 use crate::recon::mba::Lattices;
 
 const MAGIC: &[u8; 8] = b"RRFIELD\0";
-/// The newest version this build writes (see [`Header::version`]).
-pub const VERSION: u32 = 3;
-/// The versions this build reads: 1 (f16 without a scale), 2 and 3 (lattices).
+/// The version this build writes: tiles laid out by coefficient.
+pub const VERSION: u32 = 4;
+/// The versions this build reads: 1 (f16 without a scale), 2, 3 (lattices) and 4.
 const READS: std::ops::RangeInclusive<u32> = 1..=VERSION;
+/// Tiles start at multiples of this, so that their 2-byte arrays are aligned in a map.
+const TILE_ALIGN: u64 = 8;
 const TABLE_ENTRY: usize = 24;
 /// The most pixels a field may have (a 400-megapixel image), and per tile.
 const MAX_PIXELS: usize = 400 << 20;
@@ -79,12 +85,6 @@ impl Precision {
             Precision::F16 => 2,
             Precision::F32 => 4,
         }
-    }
-
-    /// Bytes of one pixel with `count` coefficients in a current field file.
-    pub fn pixel_bytes(self, count: usize) -> usize {
-        let scale = if self == Precision::F16 && count > 0 { 4 } else { 0 };
-        2 + 2 * count + scale + 3 * count * self.bytes()
     }
 }
 
@@ -143,16 +143,6 @@ pub struct Part {
 }
 
 impl Header {
-    /// The version a file of this header is written as: 3 if it holds lattices, else 2, so
-    /// that a build that reads version 2 still reads every field without them.
-    pub fn version(&self) -> u32 {
-        if self.lattice.is_some() {
-            3
-        } else {
-            2
-        }
-    }
-
     /// How many coefficient indices there are: the grid's cells, then the lattices'
     /// controls.
     pub fn indices(&self) -> usize {
@@ -221,13 +211,19 @@ pub struct Writer {
 impl Writer {
     pub fn create(path: &Path, header: Header) -> Result<Writer, FieldError> {
         let io = |source| FieldError::Io { path: path.to_path_buf(), source };
+        if !(1..=by_coefficient::MAX_TILE_PIXELS).contains(&header.tile_pixels) {
+            return Err(FieldError::Invalid {
+                path: path.to_path_buf(),
+                what: format!("{} pixels per tile, at most {}", header.tile_pixels, by_coefficient::MAX_TILE_PIXELS),
+            });
+        }
         let dir = crate::dataset::folder_of(path);
         let temp = tempfile::NamedTempFile::new_in(dir).map_err(io)?;
         let mut out = BufWriter::new(temp.reopen().map_err(io)?);
         let json = serde_json::to_vec(&header).map_err(|e| io(std::io::Error::other(e)))?;
         let expected_tiles = header.tiles_held().len();
         out.write_all(MAGIC).map_err(io)?;
-        out.write_all(&header.version().to_le_bytes()).map_err(io)?;
+        out.write_all(&VERSION.to_le_bytes()).map_err(io)?;
         out.write_all(&(json.len() as u32).to_le_bytes()).map_err(io)?;
         out.write_all(&json).map_err(io)?;
         out.write_all(&(expected_tiles as u32).to_le_bytes()).map_err(io)?;
@@ -257,40 +253,24 @@ pub struct Encoder {
 }
 
 impl Encoder {
-    /// A tile's bytes: per pixel its count, indices, scale (f16) and values. A value that
-    /// is not finite is refused: no file holds one.
+    /// A tile's bytes, laid out by coefficient. A value that is not finite is refused: no
+    /// file holds one.
     pub fn encode(&self, pixels: &[Sparse]) -> Result<Vec<u8>, FieldError> {
-        let mut bytes = Vec::with_capacity(pixels.iter().map(|p| self.precision.pixel_bytes(p.indices.len())).sum());
-        for p in pixels {
-            if let Some(v) = p.values.iter().find(|v| !v.is_finite()) {
-                return Err(FieldError::Invalid { path: self.path.clone(), what: format!("a coefficient of {v}, which no field stores") });
-            }
-            bytes.extend_from_slice(&(p.indices.len() as u16).to_le_bytes());
-            for i in &p.indices {
-                bytes.extend_from_slice(&i.to_le_bytes());
-            }
-            match self.precision {
-                Precision::F16 if p.indices.is_empty() => {}
-                Precision::F16 => {
-                    let (scale, stored) = f16_scaled(&p.values);
-                    bytes.extend_from_slice(&scale.to_le_bytes());
-                    stored.for_each(|v| bytes.extend_from_slice(&v.to_le_bytes()));
-                }
-                Precision::F32 => {
-                    for &v in &p.values {
-                        bytes.extend_from_slice(&v.to_le_bytes());
-                    }
-                }
-            }
+        if let Some(v) = pixels.iter().flat_map(|p| p.values.iter()).find(|v| !v.is_finite()) {
+            return Err(FieldError::Invalid { path: self.path.clone(), what: format!("a coefficient of {v}, which no field stores") });
         }
-        Ok(bytes)
+        by_coefficient::encode(pixels, self.precision).map_err(|e| FieldError::Invalid { path: self.path.clone(), what: e.to_string() })
     }
 }
 
 impl Writer {
     /// Appends the next tile's bytes, as an [`Encoder`] made them or a part holds them.
     pub fn append(&mut self, bytes: Vec<u8>) -> Result<(), FieldError> {
-        self.out.write_all(&bytes).map_err(|source| FieldError::Io { path: self.path.clone(), source })?;
+        let io = |source| FieldError::Io { path: self.path.clone(), source };
+        let pad = (TILE_ALIGN - self.position % TILE_ALIGN) % TILE_ALIGN;
+        self.out.write_all(&[0u8; TILE_ALIGN as usize][..pad as usize]).map_err(io)?;
+        self.position += pad;
+        self.out.write_all(&bytes).map_err(io)?;
         self.tiles.push((self.position, bytes.len() as u64, sha8(&bytes)));
         self.position += bytes.len() as u64;
         Ok(())
@@ -406,7 +386,8 @@ impl Reader {
                 return Err(invalid(format!("lattices {l:?} in a version-{version} field of {} × {} cells", header.grid_cols, header.grid_rows)));
             }
         }
-        if !(1..=MAX_TILE_PIXELS).contains(&header.tile_pixels) {
+        let most = if version >= 4 { by_coefficient::MAX_TILE_PIXELS } else { MAX_TILE_PIXELS };
+        if !(1..=most).contains(&header.tile_pixels) {
             return Err(invalid(format!("{} pixels per tile", header.tile_pixels)));
         }
         let all = pixels.div_ceil(header.tile_pixels);
@@ -427,9 +408,10 @@ impl Reader {
                 Some(e) if e <= len && *o >= table_end => end = end.max(e),
                 _ => return Err(truncated(&format!("tile {t} at byte {o} of {l} bytes, the file has {len} bytes"))),
             }
-            // Every pixel takes at least its 2-byte count.
+            // A pixel-major tile takes at least each pixel's 2-byte count; one by
+            // coefficient, its 4-byte directory length.
             let in_tile = header.tile_pixels.min(pixels - t * header.tile_pixels) as u64;
-            if *l < 2 * in_tile {
+            if (version < 4 && *l < 2 * in_tile) || (version >= 4 && (*l < 4 || o % 2 != 0)) {
                 return Err(invalid(format!("tile {t} of {l} bytes for {in_tile} pixels")));
             }
         }
@@ -445,6 +427,11 @@ impl Reader {
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Each tile's offset and length in bytes, and the first 8 bytes of its SHA-256.
+    pub fn table(&self) -> &[(u64, u64, [u8; 8])] {
+        &self.tiles
     }
 
     /// The bytes of the `k`-th tile this file holds, checked against its hash.
@@ -468,6 +455,11 @@ impl Reader {
         let bytes = self.tile_bytes(t)?;
         let invalid = |what: String| FieldError::Invalid { path: self.path.clone(), what };
         let pixels = self.header.tile_pixels.min(self.header.width * self.header.height - t * self.header.tile_pixels);
+        if self.version >= 4 {
+            return by_coefficient::Tile::parse(&bytes, pixels, self.header.precision, self.header.indices())
+                .and_then(|tile| tile.decode())
+                .map_err(|e| invalid(format!("tile {t}: {e}")));
+        }
         let size = self.header.precision.bytes();
         let cells = self.header.indices();
         let mut at = 0usize;
@@ -647,11 +639,20 @@ mod tests {
         let mut r = Reader::open(&path).unwrap();
         assert_eq!(r.version, 1);
         assert_eq!(r.tile(0).unwrap(), pixels, "these values are exact in f16");
+        // Relighting lays an older file out by coefficient in memory, the same pixels.
+        let mapped = super::super::mapped::MappedField::open(Reader::open(&path).unwrap()).unwrap();
+        assert!(!mapped.mapped);
+        let laid_out = super::super::by_coefficient::Tile::parse(mapped.tile_bytes(0), 2, Precision::F16, 16384).unwrap().decode().unwrap();
+        for (a, b) in laid_out.iter().zip(&pixels) {
+            // Now against the pixel's scale (100): half an f16 ulp of it.
+            assert_eq!(a.indices, b.indices);
+            assert!(a.values.iter().zip(&b.values).all(|(x, y)| (x - y).abs() <= 100.0 * 4.9e-4), "{a:?} vs {b:?}");
+        }
         let mut newer = version_1(&pixels);
-        newer[8] = 4;
+        newer[8] = 5;
         std::fs::write(&path, newer).unwrap();
-        let e = Reader::open(&path).err().expect("version 4 opened").to_string();
-        assert!(e.contains("version 4") && e.contains("newer reflectrig"), "{e}");
+        let e = Reader::open(&path).err().expect("version 5 opened").to_string();
+        assert!(e.contains("version 5") && e.contains("newer reflectrig"), "{e}");
     }
 
     #[test]

@@ -81,7 +81,7 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Merged, MergeError> {
         if reader.header.part.is_none() {
             return Err(MergeError::NotAPart { path: path.clone() });
         }
-        if reader.version < 2 {
+        if reader.version < super::file::VERSION {
             return Err(MergeError::OldFormat { path: path.clone(), version: reader.version });
         }
         readers.push(reader);

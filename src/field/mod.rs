@@ -10,9 +10,14 @@
 //! the total (an estimate of the relative L2 error: exact for an orthogonal basis, close
 //! for the biorthogonal ones; `study compression` measures the true one).
 
+pub mod by_coefficient;
 pub mod file;
+pub mod mapped;
 pub mod merge;
 
+use rayon::prelude::*;
+
+use crate::dataset::read::TILE_PIXELS;
 use crate::wavelet::{grid, Kernel};
 use reflectrig_core::sphere::LatLong;
 
@@ -392,13 +397,31 @@ impl Field {
         self.offsets.len().saturating_sub(1)
     }
 
-    /// Bytes per pixel of this field in a file of its precision.
+    /// Pixel p's kept coefficients (an f16 value times its pixel's scale).
+    pub fn pixel(&self, p: usize) -> Sparse {
+        let (a, b) = (self.offsets[p], self.offsets[p + 1]);
+        let values = match &self.values {
+            Values::F16 { values, scales } => values[3 * a..3 * b].iter().map(|v| v.to_f32() * scales[p]).collect(),
+            Values::F32(v) => v[3 * a..3 * b].to_vec(),
+        };
+        Sparse { indices: self.indices[a..b].to_vec(), values }
+    }
+
+    /// Bytes per pixel of this field's tiles in a field file of its precision, each tile
+    /// as the file lays it out (header and table aside: a few bytes per tile).
     pub fn bytes_per_pixel(&self) -> f64 {
         let precision = match self.values {
             Values::F16 { .. } => file::Precision::F16,
             Values::F32(_) => file::Precision::F32,
         };
-        let bytes: usize = self.offsets.windows(2).map(|w| precision.pixel_bytes(w[1] - w[0])).sum();
+        let tiles: Vec<usize> = (0..self.pixels()).step_by(TILE_PIXELS).collect();
+        let bytes: usize = tiles
+            .par_iter()
+            .map(|&first| {
+                let pixels: Vec<Sparse> = (first..(first + TILE_PIXELS).min(self.pixels())).map(|p| self.pixel(p)).collect();
+                by_coefficient::encode(&pixels, precision).map_or(0, |b| b.len().next_multiple_of(8))
+            })
+            .sum();
         bytes as f64 / self.pixels().max(1) as f64
     }
 

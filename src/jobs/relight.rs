@@ -1,6 +1,9 @@
 //! `relight`: a field under new lighting, one frame at a time; each frame's lighting is
-//! made, projected and written before the next, so an animation of any length holds one
-//! frame in memory.
+//! made, projected, cut and written before the next, so an animation of any length holds
+//! one frame in memory. The field is mapped ([`crate::field::mapped`]), so a frame reads
+//! only the runs of the coefficients its cut keeps and memory stays bounded whatever the
+//! field's size; `--exact` reads the whole field into memory and relights every pixel's
+//! every kept coefficient, the reference the cut is measured against.
 
 use std::path::{Path, PathBuf};
 
@@ -8,9 +11,27 @@ use reflectrig_core::image_io::{write_exr, write_preview};
 use reflectrig_core::sphere::LatLong;
 
 use super::{JobError, ProgressSink};
-use crate::field::file::Reader;
+use crate::field::file::{FieldError, Reader};
+use crate::field::mapped::MappedField;
+use crate::relight::cut::cut;
+use crate::relight::mapped::{relight_mapped, Damaged};
 use crate::relight::{project_field, relight, LightSpec};
 use crate::wavelet::Kernel;
+
+/// The relative L2 error the lighting cut may add by default, as estimated. Measured
+/// (`cargo bench --bench relight`), the added error is 1 to 4 times the estimate: 0.1 %
+/// keeps it under 0.5 % for the sliver, the sky and the directional light.
+pub const DEFAULT_CUT: f64 = 0.001;
+
+/// How frames are relit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Relighting {
+    /// The lighting cut at this estimated relative L2 error (0: every coefficient the
+    /// lighting and the field share, which is exact), on the mapped field.
+    Cut(f64),
+    /// Every pixel's every kept coefficient, the whole field in memory (`--exact`).
+    Exact,
+}
 
 /// What to relight, under what, and where the frames go.
 #[derive(Debug, Clone)]
@@ -20,36 +41,94 @@ pub struct RelightSpec {
     pub light: LightSpec,
     /// Where the frames go: `frame_NNNN.exr` (linear) and `frame_NNNN.png` (tone-mapped).
     pub out: PathBuf,
+    pub relighting: Relighting,
 }
 
 /// What `relight` did.
 #[derive(Debug, Clone)]
 pub struct Relit {
     pub frames: usize,
-    /// Mean seconds per frame to relight, without writing.
+    /// Mean seconds per frame to project, cut and relight, without writing.
     pub seconds_per_frame: f64,
+    /// With the cut: the mean of the lighting coefficients kept per frame, and of those
+    /// the lighting and field share.
+    pub kept: Option<(f64, f64)>,
+    /// With the cut: the largest estimated error it added to a frame.
+    pub estimate: f64,
+    /// Whether the field was mapped (version 4) rather than laid out in memory.
+    pub mapped: bool,
 }
 
 pub fn relight_frames(spec: &RelightSpec, progress: &dyn ProgressSink) -> Result<Relit, JobError> {
     super::refuse_output_inside(&spec.field, &spec.out)?;
     let lightings = spec.light.lightings()?;
-    let mut reader = Reader::open(&spec.field)?;
+    let reader = Reader::open(&spec.field)?;
     let h = reader.header.clone();
     let kernel: Kernel = h.basis.parse().map_err(|e| JobError::Invalid(format!("{}: {e}", spec.field.display())))?;
     let grid = LatLong { cols: h.grid_cols, rows: h.grid_rows };
-    let field = reader.read_all()?;
+    let source = match spec.relighting {
+        Relighting::Exact => {
+            let mut reader = reader;
+            Source::Exact(reader.read_all()?)
+        }
+        Relighting::Cut(error) => Source::Cut { field: Box::new(MappedField::open(reader)?), error },
+    };
+    let mapped = matches!(&source, Source::Cut { field, .. } if field.mapped);
     std::fs::create_dir_all(&spec.out).map_err(JobError::write(&spec.out))?;
     progress.start(lightings.len() as u64, "frames");
-    let mut busy = 0.0;
+    let (mut busy, mut kept, mut shared, mut estimate) = (0.0, 0usize, 0usize, 0f64);
     for (f, lighting) in lightings.iter().enumerate() {
         let t = std::time::Instant::now();
-        let image = relight(&field, &project_field(kernel, h.lattice.as_ref(), &grid, &lighting.on_grid(&grid)));
+        let light = project_field(kernel, h.lattice.as_ref(), &grid, &lighting.on_grid(&grid));
+        let (image, cut) = source.frame(&light, &spec.field)?;
         busy += t.elapsed().as_secs_f64();
+        if let Some((k, s, e)) = cut {
+            (kept, shared, estimate) = (kept + k, shared + s, estimate.max(e));
+        }
         write_frame(&spec.out, f, h.width, h.height, &image)?;
         progress.step();
     }
     progress.finish();
-    Ok(Relit { frames: lightings.len(), seconds_per_frame: busy / lightings.len().max(1) as f64 })
+    let frames = lightings.len().max(1) as f64;
+    Ok(Relit {
+        frames: lightings.len(),
+        seconds_per_frame: busy / frames,
+        kept: matches!(spec.relighting, Relighting::Cut(_)).then(|| (kept as f64 / frames, shared as f64 / frames)),
+        estimate,
+        mapped,
+    })
+}
+
+/// The field, as the relighting reads it.
+enum Source {
+    Exact(crate::field::Field),
+    Cut { field: Box<MappedField>, error: f64 },
+}
+
+impl Source {
+    /// A frame under the projected `light`, and with the cut, how many coefficients it
+    /// kept, of how many shared, and its estimated error.
+    #[allow(clippy::type_complexity)]
+    fn frame(&self, light: &[Vec<f32>; 3], path: &Path) -> Result<(Vec<[f32; 3]>, Option<(usize, usize, f64)>), JobError> {
+        match self {
+            Source::Exact(field) => Ok((relight(field, light), None)),
+            Source::Cut { field, error } => {
+                let kept = cut(light, &field.energy, *error);
+                let image = relight_mapped(field, &kept.coefficients).map_err(|d| damaged(path, d))?;
+                Ok((image, Some((kept.coefficients.len(), kept.candidates, kept.estimate))))
+            }
+        }
+    }
+}
+
+/// A tile the mapped path could not relight: its bytes changed since they were written
+/// (the checksum says so), or they hold what no field is written with.
+fn damaged(path: &Path, d: Damaged) -> JobError {
+    let checked = Reader::open(path).and_then(|mut r| r.tile_bytes(d.tile).map(|_| ()));
+    JobError::from(match checked {
+        Err(e) => e,
+        Ok(()) => FieldError::Invalid { path: path.to_path_buf(), what: format!("tile {} holds a value or scale that is not a finite number", d.tile) },
+    })
 }
 
 fn write_frame(dir: &Path, f: usize, width: usize, height: usize, image: &[[f32; 3]]) -> Result<(), JobError> {

@@ -4,6 +4,9 @@
 //! grid's inner product ∫ R L dω exactly; with only the kept rᵢ it is a short sparse dot
 //! product. The lighting is projected once per frame and shared by every pixel.
 
+pub mod cut;
+pub mod mapped;
+
 use std::path::PathBuf;
 use std::sync::Arc;
 

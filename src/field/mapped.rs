@@ -1,0 +1,180 @@
+//! A field file opened for relighting: a version-4 file mapped into memory, so that a
+//! frame pages in only the runs of the coefficients its lighting keeps and memory stays
+//! bounded whatever the field's size (the pages are the file's, and the system drops
+//! them as it needs). Opening checks every tile's directory against its CRC (about 2 % of the file) and
+//! sums each coefficient's energy over the field, which the lighting cut weighs; a run of
+//! values is read, and checked against its CRC, only when a frame first needs it. An older file is laid out by coefficient in memory instead.
+
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use super::by_coefficient::{self, Tile};
+use super::file::{FieldError, Header, Precision, Reader};
+
+/// Where a mapped field's bytes are.
+enum Bytes {
+    Map(memmap2::Mmap),
+    Owned(Vec<u8>),
+}
+
+impl std::ops::Deref for Bytes {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        match self {
+            Bytes::Map(m) => m,
+            Bytes::Owned(v) => v,
+        }
+    }
+}
+
+/// One tile's place: its bytes and the image pixels it covers.
+#[derive(Debug, Clone, Copy)]
+pub struct TileAt {
+    pub at: usize,
+    pub len: usize,
+    pub first_pixel: usize,
+    pub pixels: usize,
+}
+
+/// A whole field, laid out by coefficient, ready to relight.
+pub struct MappedField {
+    bytes: Bytes,
+    pub header: Header,
+    tiles: Vec<TileAt>,
+    /// Per coefficient index, Σ over the field's pixels of Σ_c value².
+    pub energy: Vec<f64>,
+    /// Whether the bytes are the file's own pages (version 4) rather than a copy.
+    pub mapped: bool,
+    /// Per tile, the number of its first run among all the field's runs.
+    first_run: Vec<usize>,
+    /// One bit per run: set once its CRC has been checked.
+    checked_runs: Vec<AtomicU64>,
+}
+
+impl MappedField {
+    /// Maps `reader`'s file (version 4), or lays an older one out in memory, and checks
+    /// every tile's directory.
+    pub fn open(reader: Reader) -> Result<MappedField, FieldError> {
+        if let Some(p) = reader.header.part {
+            return Err(FieldError::Partial { path: reader.path().to_path_buf(), index: p.index, count: p.count });
+        }
+        let header = reader.header.clone();
+        let path = reader.path().to_path_buf();
+        let pixels = header.width * header.height;
+        let place = |t: usize, at: usize, len: usize| {
+            let first_pixel = t * header.tile_pixels;
+            TileAt { at, len, first_pixel, pixels: header.tile_pixels.min(pixels - first_pixel) }
+        };
+        let (bytes, tiles, mapped) = if reader.version >= 4 {
+            let io = |source| FieldError::Io { path: reader.path().to_path_buf(), source };
+            let file = std::fs::File::open(reader.path()).map_err(io)?;
+            // SAFETY: the map is read only and bounds-checked at every read; a field file is
+            // written under another name and renamed into place, so a new `process` run
+            // replaces the inode rather than changing this one. Only another program
+            // truncating the file in place while it is mapped could fault the process.
+            let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io)?;
+            let tiles = reader.table().iter().enumerate().map(|(t, &(at, len, _))| place(t, at as usize, len as usize)).collect();
+            (Bytes::Map(map), tiles, true)
+        } else {
+            let mut reader = reader;
+            let mut owned = Vec::new();
+            let mut tiles = Vec::with_capacity(reader.tiles());
+            for t in 0..reader.tiles() {
+                let pixels = reader.tile(t)?;
+                let bytes = by_coefficient::encode(&pixels, header.precision)
+                    .map_err(|e| FieldError::Invalid { path: reader.path().to_path_buf(), what: format!("tile {t}: {e}") })?;
+                owned.resize(owned.len().next_multiple_of(8), 0);
+                tiles.push(place(t, owned.len(), bytes.len()));
+                owned.extend_from_slice(&bytes);
+            }
+            (Bytes::Owned(owned), tiles, false)
+        };
+        MappedField::checked(bytes, header, tiles, mapped).map_err(|(t, e)| match e {
+            by_coefficient::LayoutError::Checksum(_) => FieldError::Corrupted { path: path.to_path_buf(), what: format!("tile {t}: {e}") },
+            _ => FieldError::Invalid { path: path.to_path_buf(), what: format!("tile {t}: {e}") },
+        })
+    }
+
+    /// Checks every tile's directory and sums the energies.
+    fn checked(bytes: Bytes, header: Header, tiles: Vec<TileAt>, mapped: bool) -> Result<MappedField, (usize, by_coefficient::LayoutError)> {
+        let mut field = MappedField { bytes, energy: Vec::new(), header, tiles, mapped, first_run: Vec::new(), checked_runs: Vec::new() };
+        let mut energy = vec![0f64; field.header.indices()];
+        let (mut runs, mut first_run) = (0, Vec::with_capacity(field.tiles.len()));
+        for t in 0..field.tiles.len() {
+            let tile = Tile::parse(field.tile_bytes(t), field.tiles[t].pixels, field.header.precision, field.header.indices()).map_err(|e| (t, e))?;
+            for k in 0..tile.len() {
+                energy[usize::from(tile.index(k))] += tile.energy(k);
+            }
+            first_run.push(runs);
+            runs += tile.len();
+        }
+        (field.energy, field.first_run) = (energy, first_run);
+        field.checked_runs = (0..runs.div_ceil(64)).map(|_| AtomicU64::new(0)).collect();
+        Ok(field)
+    }
+
+    /// Whether run k of tile t is intact: its CRC is checked the first time it is asked
+    /// for, and remembered.
+    pub fn run_intact(&self, t: usize, tile: &Tile<'_>, k: usize) -> bool {
+        let bit = self.first_run[t] + k;
+        let (word, mask) = (&self.checked_runs[bit / 64], 1u64 << (bit % 64));
+        if word.load(Ordering::Relaxed) & mask != 0 {
+            return true;
+        }
+        let intact = tile.run_intact(k);
+        if intact {
+            word.fetch_or(mask, Ordering::Relaxed);
+        }
+        intact
+    }
+
+    /// Lays pixels' tiles out in memory as a mapped field would hold them: for tests and
+    /// benchmarks, which may repeat a tile (`order` lists each tile's bytes, by number).
+    pub fn from_tiles(header: Header, encoded: &[Vec<u8>], order: &[usize]) -> Result<MappedField, by_coefficient::LayoutError> {
+        let mut owned = Vec::new();
+        let mut places = Vec::with_capacity(encoded.len());
+        for bytes in encoded {
+            owned.resize(owned.len().next_multiple_of(8), 0);
+            places.push(owned.len());
+            owned.extend_from_slice(bytes);
+        }
+        let pixels = header.width * header.height;
+        let tiles: Vec<TileAt> = order
+            .iter()
+            .enumerate()
+            .map(|(t, &k)| {
+                let first_pixel = t * header.tile_pixels;
+                TileAt { at: places[k], len: encoded[k].len(), first_pixel, pixels: header.tile_pixels.min(pixels - first_pixel) }
+            })
+            .collect();
+        MappedField::checked(Bytes::Owned(owned), header, tiles, false).map_err(|(_, e)| e)
+    }
+
+    pub fn tiles(&self) -> &[TileAt] {
+        &self.tiles
+    }
+
+    /// Tile t's bytes (none past the last tile).
+    pub fn tile_bytes(&self, t: usize) -> &[u8] {
+        self.tiles.get(t).and_then(|&TileAt { at, len, .. }| self.bytes.get(at..at + len)).unwrap_or_default()
+    }
+
+    /// Tile t's arrays (its directory was checked on opening).
+    pub fn tile(&self, t: usize) -> Option<Tile<'_>> {
+        Tile::view(self.tile_bytes(t), self.tiles.get(t)?.pixels, self.header.precision).ok()
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.header.precision
+    }
+
+    /// Bytes the field's tiles take.
+    pub fn bytes(&self) -> usize {
+        self.tiles.iter().map(|t| t.len).sum()
+    }
+}
+
+/// Opens the field file at `path` for relighting.
+pub fn open(path: &Path) -> Result<MappedField, FieldError> {
+    MappedField::open(Reader::open(path)?)
+}

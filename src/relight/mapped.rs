@@ -1,0 +1,247 @@
+//! Relighting a field laid out by coefficient ([`MappedField`]) under a cut lighting:
+//! per tile, for each kept lighting coefficient the tile holds, its run of values is
+//! added into the tile's pixels, then each pixel is multiplied by its scale. The work and
+//! the memory read follow the kept coefficients, not the pixels' kept coefficients.
+
+use half::slice::HalfFloatSliceExt;
+use rayon::prelude::*;
+
+use crate::field::by_coefficient::Tile;
+use crate::field::file::Precision;
+use crate::field::mapped::MappedField;
+
+/// A tile that cannot be relit: a run whose CRC does not match, a run outside it, or a
+/// value or scale that is not a finite number (which no field file is written with).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Damaged {
+    pub tile: usize,
+}
+
+/// Run values as f32 into `out` (f16 in place where aligned, F16C where the CPU has it).
+fn widen(values: &[u8], precision: Precision, out: &mut Vec<f32>) {
+    match precision {
+        Precision::F16 => {
+            out.resize(values.len() / 2, 0.0);
+            match bytemuck::try_cast_slice::<u8, half::f16>(values) {
+                Ok(h) if cfg!(target_endian = "little") => h.convert_to_f32_slice(out),
+                _ => out.iter_mut().zip(values.chunks_exact(2)).for_each(|(o, b)| *o = half::f16::from_le_bytes([b[0], b[1]]).to_f32()),
+            }
+        }
+        Precision::F32 => {
+            out.clear();
+            out.extend(values.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])));
+        }
+    }
+}
+
+fn relight_tile(intact: impl Fn(usize) -> bool, tile: &Tile<'_>, kept: &[(u16, [f32; 3])], out: &mut [[f32; 3]], widened: &mut Vec<f32>) -> Option<()> {
+    let mut from = 0;
+    for &(index, l) in kept {
+        // Both lists ascend: search only past the last match.
+        let Some(k) = tile.find_from(index, from) else { continue };
+        from = k + 1;
+        if !intact(k) {
+            return None;
+        }
+        let run = tile.run(k)?;
+        widen(run.values, tile.precision(), widened);
+        match run.holders {
+            None => {
+                for (o, v) in out.iter_mut().zip(widened.chunks_exact(3)) {
+                    o[0] += v[0] * l[0];
+                    o[1] += v[1] * l[1];
+                    o[2] += v[2] * l[2];
+                }
+            }
+            Some(holders) => {
+                let add = |o: &mut [f32; 3], v: &[f32]| {
+                    o[0] += v[0] * l[0];
+                    o[1] += v[1] * l[1];
+                    o[2] += v[2] * l[2];
+                };
+                match bytemuck::try_cast_slice::<u8, u16>(holders) {
+                    Ok(h) if cfg!(target_endian = "little") => {
+                        for (&p, v) in h.iter().zip(widened.chunks_exact(3)) {
+                            add(out.get_mut(usize::from(p))?, v);
+                        }
+                    }
+                    _ => {
+                        for (b, v) in holders.chunks_exact(2).zip(widened.chunks_exact(3)) {
+                            add(out.get_mut(usize::from(u16::from_le_bytes([b[0], b[1]])))?, v);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    for (p, o) in out.iter_mut().enumerate() {
+        let s = tile.scale(p);
+        *o = o.map(|v| v * s);
+        if !o.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+    }
+    Some(())
+}
+
+/// The relit image (RGB per pixel, row-major): for every pixel, Σ rᵢ lᵢ over the `kept`
+/// lighting coefficients ([`super::cut::cut`]) that the pixel holds.
+pub fn relight_mapped(field: &MappedField, kept: &[(u16, [f32; 3])]) -> Result<Vec<[f32; 3]>, Damaged> {
+    let mut out = vec![[0f32; 3]; field.header.width * field.header.height];
+    let tile_pixels = field.header.tile_pixels.max(1);
+    out.par_chunks_mut(tile_pixels).enumerate().try_for_each_init(Vec::new, |widened, (t, pixels)| {
+        let tile = field.tile(t).filter(|tile| tile.pixels == pixels.len()).ok_or(Damaged { tile: t })?;
+        relight_tile(|k| field.run_intact(t, &tile, k), &tile, kept, pixels, widened).ok_or(Damaged { tile: t })
+    })?;
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::field::file::{Header, Writer};
+    use crate::field::{Compressor, Rule, Sparse};
+    use crate::relight::cut::cut;
+    use crate::relight::{project, relight, LightSpec};
+    use crate::wavelet::Kernel;
+    use reflectrig_core::sphere::LatLong;
+
+    /// 2500 pixels (two whole tiles and a part): lobes of varied centre, sharpness and
+    /// brightness (1e-20 to 1e20), and every seventh pixel empty.
+    fn pixels() -> Vec<Sparse> {
+        let grid = LatLong::RIG;
+        let c = Compressor::new(Kernel::Cdf97, grid, Rule::Threshold(0.002));
+        (0..2500)
+            .map(|p| {
+                if p % 7 == 3 {
+                    return Sparse::default();
+                }
+                let centre = reflectrig_core::sphere::direction_from_az_el(p as f64 * 0.37, 0.3 + (p % 11) as f64 * 0.1);
+                let (power, scale) = (2 + p % 40, [1e-20, 1.0, 1e20][p % 3]);
+                let r: Vec<f32> = (0..grid.len())
+                    .map(|i| {
+                        let d = grid.direction(i / grid.cols, i % grid.cols);
+                        (scale * (reflectrig_core::sphere::dot(d, centre).max(0.0).powi(power as i32) + 0.2 * d[2].max(0.0))) as f32
+                    })
+                    .collect();
+                c.compress([r.clone(), r.iter().map(|v| 0.5 * v).collect(), r.iter().map(|v| 0.8 * v).collect()])
+            })
+            .collect()
+    }
+
+    fn write(path: &std::path::Path, pixels: &[Sparse], precision: Precision) {
+        let header = Header {
+            width: 50,
+            height: 50,
+            grid_cols: 256,
+            grid_rows: 64,
+            basis: "cdf97".into(),
+            method: "mba".into(),
+            rule: "threshold".into(),
+            value: 0.002,
+            precision,
+            directions: String::new(),
+            source: "test".into(),
+            tile_pixels: 1024,
+            part: None,
+            lattice: None,
+        };
+        let mut w = Writer::create(path, header).unwrap();
+        for tile in pixels.chunks(1024) {
+            w.tile(tile).unwrap();
+        }
+        w.finish().unwrap();
+    }
+
+    fn relative_l2(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
+        // Each pixel weighed by its own brightness, so that 1e-20 and 1e20 pixels count alike.
+        let (mut num, mut den) = (0f64, 0f64);
+        for (x, y) in a.iter().zip(b) {
+            let norm: f64 = y.iter().map(|&v| f64::from(v).powi(2)).sum();
+            if norm > 0.0 {
+                num += x.iter().zip(y).map(|(&u, &v)| f64::from(u - v).powi(2)).sum::<f64>() / norm;
+                den += 1.0;
+            }
+        }
+        (num / den).sqrt()
+    }
+
+    #[test]
+    fn a_cut_of_zero_relights_bit_for_bit_as_the_exact_path() {
+        let dir = tempfile::tempdir().unwrap();
+        let grid = LatLong::RIG;
+        let px = pixels();
+        for precision in [Precision::F16, Precision::F32] {
+            let path = dir.path().join(format!("{precision}.field"));
+            write(&path, &px, precision);
+            let exact_field = crate::field::file::Reader::open(&path).unwrap().read_all().unwrap();
+            let mapped = crate::field::mapped::open(&path).unwrap();
+            assert!(mapped.mapped);
+            for spec in ["sliver:30:11.25", "dir:40:200", "sliver:300:90"] {
+                let light = project(Kernel::Cdf97, &grid, &spec.parse::<LightSpec>().unwrap().frames(&grid).unwrap()[0]);
+                let want = relight(&exact_field, &light);
+                let got = relight_mapped(&mapped, &cut(&light, &mapped.energy, 0.0).coefficients).unwrap();
+                assert!(want.iter().flatten().any(|&v| v != 0.0));
+                for (p, (a, b)) in got.iter().zip(&want).enumerate() {
+                    assert!(a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()), "{precision} {spec} pixel {p}: {a:?} vs {b:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_cut_adds_at_most_a_few_times_its_estimate_and_less_as_it_tightens() {
+        let dir = tempfile::tempdir().unwrap();
+        let grid = LatLong::RIG;
+        let path = dir.path().join("f.field");
+        write(&path, &pixels(), Precision::F16);
+        let mapped = crate::field::mapped::open(&path).unwrap();
+        for spec in ["sliver:30:11.25", "dir:40:200"] {
+            let light = project(Kernel::Cdf97, &grid, &spec.parse::<LightSpec>().unwrap().frames(&grid).unwrap()[0]);
+            let exact = relight_mapped(&mapped, &cut(&light, &mapped.energy, 0.0).coefficients).unwrap();
+            let mut last = (f64::INFINITY, 0);
+            for e in [0.01, 0.003, 0.001] {
+                let kept = cut(&light, &mapped.energy, e);
+                let added = relative_l2(&relight_mapped(&mapped, &kept.coefficients).unwrap(), &exact);
+                assert!(kept.estimate <= e && added <= 4.0 * e, "{spec} at {e}: added {added}, estimated {}", kept.estimate);
+                assert!(added <= last.0 && kept.coefficients.len() > last.1, "{spec} at {e}: {added} after {last:?}");
+                assert!(kept.coefficients.len() < kept.candidates, "{spec} at {e}: nothing cut");
+                last = (added, kept.coefficients.len());
+            }
+        }
+    }
+
+    #[test]
+    fn a_damaged_directory_is_refused_and_a_damaged_run_is_never_relit() {
+        let dir = tempfile::tempdir().unwrap();
+        let grid = LatLong::RIG;
+        let path = dir.path().join("f.field");
+        write(&path, &pixels(), Precision::F16);
+        let (offset, _, _) = crate::field::file::Reader::open(&path).unwrap().table()[1];
+        let good = std::fs::read(&path).unwrap();
+        let at = offset as usize;
+        let m = u32::from_le_bytes(good[at..at + 4].try_into().unwrap()) as usize;
+        // Tile 1's first scale: its directory's CRC no longer matches.
+        let mut bytes = good.clone();
+        bytes[at + 8 + 22 * m] ^= 0x10;
+        std::fs::write(&path, &bytes).unwrap();
+        let e = crate::field::mapped::open(&path).err().expect("opened").to_string();
+        assert!(e.contains("corrupted (tile 1: its directory"), "{e}");
+        // A byte of tile 1's first run (index 0, which every lighting keeps).
+        let mut bytes = good.clone();
+        bytes[at + 8 + 22 * m + 4 * 1024 + 1] ^= 0x10;
+        std::fs::write(&path, &bytes).unwrap();
+        let mapped = crate::field::mapped::open(&path).unwrap();
+        let light = project(Kernel::Cdf97, &grid, &LightSpec::Directional { theta_deg: 10.0, phi_deg: 0.0 }.frames(&grid).unwrap()[0]);
+        assert_eq!(relight_mapped(&mapped, &cut(&light, &mapped.energy, 0.001).coefficients), Err(Damaged { tile: 1 }));
+        let spec = crate::jobs::relight::RelightSpec {
+            field: path.clone(),
+            light: LightSpec::Directional { theta_deg: 10.0, phi_deg: 0.0 },
+            out: dir.path().join("frames"),
+            relighting: crate::jobs::relight::Relighting::Cut(0.001),
+        };
+        let e = crate::jobs::relight::relight_frames(&spec, &crate::jobs::Silent).unwrap_err().to_string();
+        assert!(e.contains("corrupted (tile 1"), "{e}");
+        assert!(!dir.path().join("frames/frame_0000.exr").exists());
+    }
+}
