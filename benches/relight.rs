@@ -206,7 +206,7 @@ fn main() {
         lattice: None,
     };
     let encoded: Vec<Vec<u8>> = tile_pixels.par_iter().map(|t| by_coefficient::encode(t, Precision::F16).expect("encode")).collect();
-    let mapped = MappedField::from_tiles(header, &encoded, &(0..tiles).collect::<Vec<_>>()).expect("layout");
+    let mapped = MappedField::from_tiles(header, &encoded).expect("layout");
     drop(encoded);
     let mut field = Field::new(pixels, 1, Precision::F16);
     for t in &tile_pixels {

@@ -1,9 +1,10 @@
 //! A field file opened for relighting: a version-4 file mapped into memory, so that a
 //! frame pages in only the runs of the coefficients its lighting keeps and memory stays
 //! bounded whatever the field's size (the pages are the file's, and the system drops
-//! them as it needs). Opening checks every tile's directory against its CRC (about 2 % of the file) and
-//! sums each coefficient's energy over the field, which the lighting cut weighs; a run of
-//! values is read, and checked against its CRC, only when a frame first needs it. An older file is laid out by coefficient in memory instead.
+//! them as it needs). Opening checks every tile's directory against its CRC (about 2 %
+//! of the file) and sums each coefficient's energy over the field, which the lighting
+//! cut weighs; a run of values is read, and checked against its CRC, only when a frame
+//! first needs it. An older file is laid out by coefficient in memory instead.
 
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -27,12 +28,12 @@ impl std::ops::Deref for Bytes {
     }
 }
 
-/// One tile's place: its bytes and the image pixels it covers.
+/// One tile's place: where its bytes are, and how many image pixels it covers (tile t
+/// covers pixels from t × the header's `tile_pixels` on).
 #[derive(Debug, Clone, Copy)]
 pub struct TileAt {
     pub at: usize,
     pub len: usize,
-    pub first_pixel: usize,
     pub pixels: usize,
 }
 
@@ -61,10 +62,7 @@ impl MappedField {
         let header = reader.header.clone();
         let path = reader.path().to_path_buf();
         let pixels = header.width * header.height;
-        let place = |t: usize, at: usize, len: usize| {
-            let first_pixel = t * header.tile_pixels;
-            TileAt { at, len, first_pixel, pixels: header.tile_pixels.min(pixels - first_pixel) }
-        };
+        let place = |t: usize, at: usize, len: usize| TileAt { at, len, pixels: header.tile_pixels.min(pixels - t * header.tile_pixels) };
         let (bytes, tiles, mapped) = if reader.version >= 4 {
             let io = |source| FieldError::Io { path: reader.path().to_path_buf(), source };
             let file = std::fs::File::open(reader.path()).map_err(io)?;
@@ -128,25 +126,20 @@ impl MappedField {
         intact
     }
 
-    /// Lays pixels' tiles out in memory as a mapped field would hold them: for tests and
-    /// benchmarks, which may repeat a tile (`order` lists each tile's bytes, by number).
-    pub fn from_tiles(header: Header, encoded: &[Vec<u8>], order: &[usize]) -> Result<MappedField, by_coefficient::LayoutError> {
+    /// A whole field's tiles, encoded ([`by_coefficient::encode`]), laid out in memory as
+    /// a mapped field holds them: for benchmarks.
+    pub fn from_tiles(header: Header, encoded: &[Vec<u8>]) -> Result<MappedField, by_coefficient::LayoutError> {
+        let pixels = header.width * header.height;
+        if encoded.len() != header.all_tiles() {
+            return Err(by_coefficient::LayoutError::Size(format!("{} tiles for {pixels} pixels of {} a tile", encoded.len(), header.tile_pixels)));
+        }
         let mut owned = Vec::new();
-        let mut places = Vec::with_capacity(encoded.len());
-        for bytes in encoded {
+        let mut tiles = Vec::with_capacity(encoded.len());
+        for (t, bytes) in encoded.iter().enumerate() {
             owned.resize(owned.len().next_multiple_of(8), 0);
-            places.push(owned.len());
+            tiles.push(TileAt { at: owned.len(), len: bytes.len(), pixels: header.tile_pixels.min(pixels - t * header.tile_pixels) });
             owned.extend_from_slice(bytes);
         }
-        let pixels = header.width * header.height;
-        let tiles: Vec<TileAt> = order
-            .iter()
-            .enumerate()
-            .map(|(t, &k)| {
-                let first_pixel = t * header.tile_pixels;
-                TileAt { at: places[k], len: encoded[k].len(), first_pixel, pixels: header.tile_pixels.min(pixels - first_pixel) }
-            })
-            .collect();
         MappedField::checked(Bytes::Owned(owned), header, tiles, false).map_err(|(_, e)| e)
     }
 

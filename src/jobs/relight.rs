@@ -19,7 +19,7 @@ use crate::relight::{project_field, relight, LightSpec};
 use crate::wavelet::Kernel;
 
 /// The relative L2 error the lighting cut may add by default, as estimated. Measured
-/// (`cargo bench --bench relight`), the added error is 1 to 4 times the estimate: 0.1 %
+/// (`cargo bench --bench relight`), the added error is 1 to 3.4 times the estimate: 0.1 %
 /// keeps it under 0.5 % for the sliver, the sky and the directional light.
 pub const DEFAULT_CUT: f64 = 0.001;
 
@@ -127,7 +127,7 @@ fn damaged(path: &Path, d: Damaged) -> JobError {
     let checked = Reader::open(path).and_then(|mut r| r.tile_bytes(d.tile).map(|_| ()));
     JobError::from(match checked {
         Err(e) => e,
-        Ok(()) => FieldError::Invalid { path: path.to_path_buf(), what: format!("tile {} holds a value or scale that is not a finite number", d.tile) },
+        Ok(()) => FieldError::Invalid { path: path.to_path_buf(), what: format!("tile {}: a run or a scale that no field is written with", d.tile) },
     })
 }
 

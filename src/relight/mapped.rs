@@ -11,7 +11,7 @@ use crate::field::file::Precision;
 use crate::field::mapped::MappedField;
 
 /// A tile that cannot be relit: a run whose CRC does not match, a run outside it, or a
-/// value or scale that is not a finite number (which no field file is written with).
+/// scale that is not a positive finite number (which no field file is written with).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Damaged {
     pub tile: usize,
@@ -34,16 +34,38 @@ fn widen(values: &[u8], precision: Precision, out: &mut Vec<f32>) {
     }
 }
 
+/// Asks the memory for `bytes` ahead of their use, so that the next run streams in while
+/// this one is added (the hardware's prefetcher starts over at each run).
+#[inline]
+fn prefetch(bytes: &[u8]) {
+    #[cfg(target_arch = "x86_64")]
+    for line in bytes.chunks(64) {
+        // SAFETY: a prefetch is a hint: it reads nothing into the program and never faults;
+        // SSE is part of every x86-64 target.
+        unsafe { std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T1 }>(line.as_ptr().cast()) };
+    }
+}
+
 fn relight_tile(intact: impl Fn(usize) -> bool, tile: &Tile<'_>, kept: &[(u16, [f32; 3])], out: &mut [[f32; 3]], widened: &mut Vec<f32>) -> Option<()> {
+    // The runs of the kept coefficients the tile holds (both lists ascend).
     let mut from = 0;
-    for &(index, l) in kept {
-        // Both lists ascend: search only past the last match.
-        let Some(k) = tile.find_from(index, from) else { continue };
-        from = k + 1;
+    let matched: Vec<(usize, [f32; 3])> = kept
+        .iter()
+        .filter_map(|&(index, l)| {
+            let k = tile.find_from(index, from)?;
+            from = k + 1;
+            Some((k, l))
+        })
+        .collect();
+    for (j, &(k, l)) in matched.iter().enumerate() {
         if !intact(k) {
             return None;
         }
         let run = tile.run(k)?;
+        if let Some(next) = matched.get(j + 1).and_then(|&(k, _)| tile.run(k)) {
+            prefetch(next.holders.unwrap_or_default());
+            prefetch(next.values);
+        }
         widen(run.values, tile.precision(), widened);
         match run.holders {
             None => {
@@ -74,12 +96,15 @@ fn relight_tile(intact: impl Fn(usize) -> bool, tile: &Tile<'_>, kept: &[(u16, [
             }
         }
     }
+    // The values passed their CRCs, and no file is written with one that is not finite;
+    // a scale is checked too (its directory's CRC covers it). A lighting bright enough to
+    // overflow f32 gives what the exact path gives.
     for (p, o) in out.iter_mut().enumerate() {
         let s = tile.scale(p);
-        *o = o.map(|v| v * s);
-        if !o.iter().all(|v| v.is_finite()) {
+        if !(s.is_finite() && s > 0.0) {
             return None;
         }
+        *o = o.map(|v| v * s);
     }
     Some(())
 }
