@@ -429,6 +429,11 @@ impl Reader {
         &self.path
     }
 
+    /// The open file (to map it).
+    pub fn file(&self) -> &File {
+        &self.file
+    }
+
     /// Each tile's offset and length in bytes, and the first 8 bytes of its SHA-256.
     pub fn table(&self) -> &[(u64, u64, [u8; 8])] {
         &self.tiles

@@ -65,26 +65,26 @@ impl MappedField {
         let place = |t: usize, at: usize, len: usize| TileAt { at, len, pixels: header.tile_pixels.min(pixels - t * header.tile_pixels) };
         let (bytes, tiles, mapped) = if reader.version >= 4 {
             let io = |source| FieldError::Io { path: reader.path().to_path_buf(), source };
-            let file = std::fs::File::open(reader.path()).map_err(io)?;
+            // The file the reader checked, not the path opened again.
+            let file = reader.file();
             // SAFETY: the map is read only and bounds-checked at every read; a field file is
             // written under another name and renamed into place, so a new `process` run
             // replaces the inode rather than changing this one. Only another program
             // truncating the file in place while it is mapped could fault the process.
-            let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io)?;
+            let map = unsafe { memmap2::Mmap::map(file) }.map_err(io)?;
             let tiles = reader.table().iter().enumerate().map(|(t, &(at, len, _))| place(t, at as usize, len as usize)).collect();
             (Bytes::Map(map), tiles, true)
         } else {
             let mut reader = reader;
-            let mut owned = Vec::new();
-            let mut tiles = Vec::with_capacity(reader.tiles());
+            let mut encoded = Vec::with_capacity(reader.tiles());
             for t in 0..reader.tiles() {
                 let pixels = reader.tile(t)?;
-                let bytes = by_coefficient::encode(&pixels, header.precision)
-                    .map_err(|e| FieldError::Invalid { path: reader.path().to_path_buf(), what: format!("tile {t}: {e}") })?;
-                owned.resize(owned.len().next_multiple_of(8), 0);
-                tiles.push(place(t, owned.len(), bytes.len()));
-                owned.extend_from_slice(&bytes);
+                encoded.push(
+                    by_coefficient::encode(&pixels, header.precision)
+                        .map_err(|e| FieldError::Invalid { path: path.clone(), what: format!("tile {t}: {e}") })?,
+                );
             }
+            let (owned, tiles) = lay_out(&header, &encoded);
             (Bytes::Owned(owned), tiles, false)
         };
         MappedField::checked(bytes, header, tiles, mapped).map_err(|(t, e)| match e {
@@ -133,13 +133,7 @@ impl MappedField {
         if encoded.len() != header.all_tiles() {
             return Err(by_coefficient::LayoutError::Size(format!("{} tiles for {pixels} pixels of {} a tile", encoded.len(), header.tile_pixels)));
         }
-        let mut owned = Vec::new();
-        let mut tiles = Vec::with_capacity(encoded.len());
-        for (t, bytes) in encoded.iter().enumerate() {
-            owned.resize(owned.len().next_multiple_of(8), 0);
-            tiles.push(TileAt { at: owned.len(), len: bytes.len(), pixels: header.tile_pixels.min(pixels - t * header.tile_pixels) });
-            owned.extend_from_slice(bytes);
-        }
+        let (owned, tiles) = lay_out(&header, encoded);
         MappedField::checked(Bytes::Owned(owned), header, tiles, false).map_err(|(_, e)| e)
     }
 
@@ -165,6 +159,20 @@ impl MappedField {
     pub fn bytes(&self) -> usize {
         self.tiles.iter().map(|t| t.len).sum()
     }
+}
+
+/// Encoded tiles one after another in memory, each starting at a multiple of 8 bytes as
+/// in a file, and their places.
+fn lay_out(header: &Header, encoded: &[Vec<u8>]) -> (Vec<u8>, Vec<TileAt>) {
+    let pixels = header.width * header.height;
+    let mut owned = Vec::new();
+    let mut tiles = Vec::with_capacity(encoded.len());
+    for (t, bytes) in encoded.iter().enumerate() {
+        owned.resize(owned.len().next_multiple_of(8), 0);
+        tiles.push(TileAt { at: owned.len(), len: bytes.len(), pixels: header.tile_pixels.min(pixels - t * header.tile_pixels) });
+        owned.extend_from_slice(bytes);
+    }
+    (owned, tiles)
 }
 
 /// Opens the field file at `path` for relighting.

@@ -22,8 +22,10 @@ pub struct Kept {
 /// field's per-coefficient `energy`, adding at most about `error` (relative L2; 0 keeps
 /// every candidate).
 pub fn cut(light: &[Vec<f32>; 3], energy: &[f64], error: f64) -> Kept {
-    let weight = |i: usize| energy[i] * light.iter().map(|l| f64::from(l[i]).powi(2)).sum::<f64>();
     let n = energy.len().min(light[0].len());
+    // Each weight once: the sort below compares them many times.
+    let weights: Vec<f64> = (0..n).map(|i| energy[i] * light.iter().map(|l| f64::from(l[i]).powi(2)).sum::<f64>()).collect();
+    let weight = |i: usize| weights[i];
     let mut order: Vec<usize> = (0..n).filter(|&i| weight(i) > 0.0 || (energy[i] > 0.0 && light.iter().any(|l| !l[i].is_finite()))).collect();
     let candidates = order.len();
     let total: f64 = order.iter().map(|&i| weight(i)).sum();

@@ -46,17 +46,24 @@ fn prefetch(bytes: &[u8]) {
     }
 }
 
-fn relight_tile(intact: impl Fn(usize) -> bool, tile: &Tile<'_>, kept: &[(u16, [f32; 3])], out: &mut [[f32; 3]], widened: &mut Vec<f32>) -> Option<()> {
+/// Buffers a worker reuses from tile to tile: the runs a tile matches, and a run's values
+/// widened to f32.
+#[derive(Default)]
+struct Scratch {
+    matched: Vec<(usize, [f32; 3])>,
+    widened: Vec<f32>,
+}
+
+fn relight_tile(intact: impl Fn(usize) -> bool, tile: &Tile<'_>, kept: &[(u16, [f32; 3])], out: &mut [[f32; 3]], scratch: &mut Scratch) -> Option<()> {
+    let Scratch { matched, widened } = scratch;
     // The runs of the kept coefficients the tile holds (both lists ascend).
     let mut from = 0;
-    let matched: Vec<(usize, [f32; 3])> = kept
-        .iter()
-        .filter_map(|&(index, l)| {
-            let k = tile.find_from(index, from)?;
-            from = k + 1;
-            Some((k, l))
-        })
-        .collect();
+    matched.clear();
+    matched.extend(kept.iter().filter_map(|&(index, l)| {
+        let k = tile.find_from(index, from)?;
+        from = k + 1;
+        Some((k, l))
+    }));
     for (j, &(k, l)) in matched.iter().enumerate() {
         if !intact(k) {
             return None;
@@ -67,33 +74,25 @@ fn relight_tile(intact: impl Fn(usize) -> bool, tile: &Tile<'_>, kept: &[(u16, [
             prefetch(next.values);
         }
         widen(run.values, tile.precision(), widened);
+        let add = |o: &mut [f32; 3], v: &[f32]| {
+            o[0] += v[0] * l[0];
+            o[1] += v[1] * l[1];
+            o[2] += v[2] * l[2];
+        };
         match run.holders {
-            None => {
-                for (o, v) in out.iter_mut().zip(widened.chunks_exact(3)) {
-                    o[0] += v[0] * l[0];
-                    o[1] += v[1] * l[1];
-                    o[2] += v[2] * l[2];
-                }
-            }
-            Some(holders) => {
-                let add = |o: &mut [f32; 3], v: &[f32]| {
-                    o[0] += v[0] * l[0];
-                    o[1] += v[1] * l[1];
-                    o[2] += v[2] * l[2];
-                };
-                match bytemuck::try_cast_slice::<u8, u16>(holders) {
-                    Ok(h) if cfg!(target_endian = "little") => {
-                        for (&p, v) in h.iter().zip(widened.chunks_exact(3)) {
-                            add(out.get_mut(usize::from(p))?, v);
-                        }
-                    }
-                    _ => {
-                        for (b, v) in holders.chunks_exact(2).zip(widened.chunks_exact(3)) {
-                            add(out.get_mut(usize::from(u16::from_le_bytes([b[0], b[1]])))?, v);
-                        }
+            None => out.iter_mut().zip(widened.chunks_exact(3)).for_each(|(o, v)| add(o, v)),
+            Some(holders) => match bytemuck::try_cast_slice::<u8, u16>(holders) {
+                Ok(h) if cfg!(target_endian = "little") => {
+                    for (&p, v) in h.iter().zip(widened.chunks_exact(3)) {
+                        add(out.get_mut(usize::from(p))?, v);
                     }
                 }
-            }
+                _ => {
+                    for (b, v) in holders.chunks_exact(2).zip(widened.chunks_exact(3)) {
+                        add(out.get_mut(usize::from(u16::from_le_bytes([b[0], b[1]])))?, v);
+                    }
+                }
+            },
         }
     }
     // The values passed their CRCs, and no file is written with one that is not finite;
@@ -114,9 +113,9 @@ fn relight_tile(intact: impl Fn(usize) -> bool, tile: &Tile<'_>, kept: &[(u16, [
 pub fn relight_mapped(field: &MappedField, kept: &[(u16, [f32; 3])]) -> Result<Vec<[f32; 3]>, Damaged> {
     let mut out = vec![[0f32; 3]; field.header.width * field.header.height];
     let tile_pixels = field.header.tile_pixels.max(1);
-    out.par_chunks_mut(tile_pixels).enumerate().try_for_each_init(Vec::new, |widened, (t, pixels)| {
+    out.par_chunks_mut(tile_pixels).enumerate().try_for_each_init(Scratch::default, |scratch, (t, pixels)| {
         let tile = field.tile(t).filter(|tile| tile.pixels == pixels.len()).ok_or(Damaged { tile: t })?;
-        relight_tile(|k| field.run_intact(t, &tile, k), &tile, kept, pixels, widened).ok_or(Damaged { tile: t })
+        relight_tile(|k| field.run_intact(t, &tile, k), &tile, kept, pixels, scratch).ok_or(Damaged { tile: t })
     })?;
     Ok(out)
 }
