@@ -9,7 +9,9 @@
 //! normal and roughness, on the rig's grid, compressed by the 0.2 % rule in f16), drawn
 //! at random with a random gain into 1024 tiles of 1024 pixels, so that no two tiles
 //! share bytes (the machine's caches see a whole megapixel). It is held in memory twice
-//! (by pixel for the exact path, by coefficient for the cut), about 10 GB.
+//! (by pixel for the exact path, by coefficient for the cut), about 10 GB. Then the same
+//! field in q9 (`process --precision q9`), relit by the cut, against the f16 field's
+//! exact frames: what the smaller values cost and save.
 //!
 //! `cargo bench --bench relight`; `REFLECTRIG_BENCH_PIXELS=N` for another size;
 //! `REFLECTRIG_BENCH_FIELD=FILE` relights a field file (`process`'s) the same way too.
@@ -17,6 +19,7 @@
 use std::time::Instant;
 
 use rayon::prelude::*;
+use reflectrig::field::by_coefficient::Coding;
 use reflectrig::field::file::{Header, Precision};
 use reflectrig::field::mapped::MappedField;
 use reflectrig::field::{by_coefficient, Compressor, Field, Rule, Sparse};
@@ -111,19 +114,40 @@ fn sky() -> EnvMap {
     EnvMap { width: w, height: h, data }
 }
 
-/// Times one lighting on both layouts and prints a row per cut.
-fn rows(name: &str, pixel_major: Option<&Field>, mapped: &MappedField, kernel: Kernel, grid: &LatLong, lighting: &Lighting, stream: f64) {
+/// Times one lighting on both layouts and prints a row per cut; hands back the frame
+/// with every coefficient. The added error is against that frame, or against `against`
+/// (another field's exact frame) when given.
+#[allow(clippy::too_many_arguments)]
+fn rows(
+    name: &str,
+    pixel_major: Option<&Field>,
+    mapped: &MappedField,
+    kernel: Kernel,
+    grid: &LatLong,
+    lighting: &Lighting,
+    stream: f64,
+    against: Option<&[[f32; 3]]>,
+) -> Vec<[f32; 3]> {
     let light = project_field(kernel, mapped.header.lattice.as_ref(), grid, &lighting.on_grid(grid));
     let all = cut(&light, &mapped.energy, 0.0);
-    let (t_all, exact) = time(3, || relight_mapped(mapped, &all.coefficients).expect("relight"));
-    if let Some(field) = pixel_major {
+    let (t_all, own) = time(3, || relight_mapped(mapped, &all.coefficients).expect("relight"));
+    let exact = against.unwrap_or(&own);
+    if let Some(against) = against {
+        println!(
+            "  {name} ({}): all {} coefficients: {:.1} ms, {:.3} % from the f16 field's exact frame",
+            mapped.precision(),
+            all.candidates,
+            t_all * 1e3,
+            relative_l2(&own, against) * 100.0
+        );
+    } else if let Some(field) = pixel_major {
         let (t_exact, reference) = time(3, || relight(field, &light));
         println!(
             "  {name}: exact (--exact, by pixel) {:.1} ms; by coefficient, all {} coefficients the lighting and field share: {:.1} ms (differs from exact by {:.1e})",
             t_exact * 1e3,
             all.candidates,
             t_all * 1e3,
-            relative_l2(&exact, &reference)
+            relative_l2(&own, &reference)
         );
     } else {
         println!("  {name}: by coefficient, all {} coefficients the lighting and field share: {:.1} ms", all.candidates, t_all * 1e3);
@@ -140,11 +164,12 @@ fn rows(name: &str, pixel_major: Option<&Field>, mapped: &MappedField, kernel: K
             t * 1e3,
             kept.coefficients.len(),
             kept.estimate * 100.0,
-            relative_l2(&image, &exact) * 100.0,
+            relative_l2(&image, exact) * 100.0,
             read as f64 / t / 1e9,
             100.0 * read as f64 / t / stream
         );
     }
+    own
 }
 
 /// The bytes of the runs a cut reads.
@@ -153,7 +178,7 @@ fn read_bytes(field: &MappedField, kept: &[(u16, [f32; 3])]) -> usize {
         .into_par_iter()
         .map(|t| {
             let Some(tile) = field.tile(t) else { return 0 };
-            kept.iter().filter_map(|&(i, _)| tile.find(i).and_then(|k| tile.run(k))).map(|r| r.values.len() + r.holders.map_or(0, |h| h.len())).sum::<usize>()
+            kept.iter().filter_map(|&(i, _)| tile.find(i).and_then(|k| tile.run(k))).map(|r| r.values.len() + r.holders.bytes().len()).sum::<usize>()
         })
         .sum()
 }
@@ -204,6 +229,7 @@ fn main() {
         tile_pixels: TILE,
         part: None,
         lattice: None,
+        denoise: None,
     };
     let encoded: Vec<Vec<u8>> = tile_pixels.par_iter().map(|t| by_coefficient::encode(t, Precision::F16).expect("encode")).collect();
     let mapped = MappedField::from_tiles(header, &encoded).expect("layout");
@@ -226,10 +252,22 @@ fn main() {
         ("sky (sun and glow)", Lighting::Env { map: std::sync::Arc::new(sky()), rotation_deg: 40.0 }),
         ("directional 40°, 30°", Lighting::Directional { theta_deg: 40.0, phi_deg: 30.0 }),
     ];
-    for (name, lighting) in &lightings {
-        rows(name, Some(&field), &mapped, kernel, &grid, lighting, stream);
-    }
+    let exact: Vec<Vec<[f32; 3]>> = lightings.iter().map(|(name, lighting)| rows(name, Some(&field), &mapped, kernel, &grid, lighting, stream, None)).collect();
     drop(field);
+    // The same field in q9, from the f16 tiles.
+    let q9: Vec<Vec<u8>> = (0..mapped.tiles().len())
+        .into_par_iter()
+        .map(|t| by_coefficient::encode(&mapped.tile(t).expect("tile").decode().expect("decode"), Precision::Q9).expect("encode"))
+        .collect();
+    let header = Header { precision: Precision::Q9, ..mapped.header.clone() };
+    let f16_bytes = mapped.bytes();
+    drop(mapped);
+    let mapped = MappedField::from_tiles(header, &q9).expect("layout");
+    drop(q9);
+    println!("the same field in q9: {:.1} GB by coefficient ({:.0} % of f16's)", mapped.bytes() as f64 / 1e9, 100.0 * mapped.bytes() as f64 / f16_bytes as f64);
+    for ((name, lighting), exact) in lightings.iter().zip(&exact) {
+        rows(name, None, &mapped, kernel, &grid, lighting, stream, Some(exact));
+    }
     drop(mapped);
 
     if let Ok(path) = std::env::var("REFLECTRIG_BENCH_FIELD") {
@@ -246,7 +284,30 @@ fn main() {
             field.average_coefficients()
         );
         for (name, lighting) in &lightings {
-            rows(name, Some(&field), &mapped, kernel, &grid, lighting, stream);
+            rows(name, Some(&field), &mapped, kernel, &grid, lighting, stream, None);
+        }
+        // The same tiles with holders as lists (version 4) and as bitmaps where smaller
+        // (version 5), in f16, and in q9: the default cut of the sliver, alternated.
+        let decoded: Vec<Vec<Sparse>> = (0..mapped.tiles().len()).into_par_iter().map(|t| mapped.tile(t).expect("tile").decode().expect("decode")).collect();
+        let codings =
+            [("f16, lists", Coding::of(4, Precision::F16)), ("f16, bitmaps", Coding::of(5, Precision::F16)), ("q9, bitmaps", Coding::of(5, Precision::Q9))];
+        let fields: Vec<(&str, MappedField)> = codings
+            .iter()
+            .map(|&(name, coding)| {
+                let encoded: Vec<Vec<u8>> = decoded.par_iter().map(|t| by_coefficient::encode_as(t, coding).expect("encode")).collect();
+                (name, MappedField::from_coded_tiles(Header { precision: coding.precision, ..mapped.header.clone() }, &encoded, coding).expect("layout"))
+            })
+            .collect();
+        let light = project_field(kernel, mapped.header.lattice.as_ref(), &grid, &lightings[0].1.on_grid(&grid));
+        let mut times = vec![Vec::new(); fields.len()];
+        for _ in 0..7 {
+            for (f, (_, m)) in fields.iter().enumerate() {
+                let kept = cut(&light, &m.energy, 0.001);
+                times[f].push(time(1, || relight_mapped(m, &kept.coefficients).expect("relight")).0);
+            }
+        }
+        for ((name, m), t) in fields.iter().zip(times) {
+            println!("  {}, --cut 0.001, {name}: {:.2} ms, {:.0} MB of tiles", lightings[0].0, median(t) * 1e3, m.bytes() as f64 / 1e6);
         }
     }
 }

@@ -1,6 +1,7 @@
 //! The compression study on the simulator's `spheres` scene, from exact reflectance
 //! samples reconstructed by MBA: the errors fall as K grows, and at 256 coefficients
-//! Haar's H1 error exceeds both 5/3's and 9/7's (paper §5.2).
+//! Haar's H1 error exceeds both 5/3's and 9/7's (paper §5.2); q9 stores each setting in
+//! fewer bytes than f16 at a little more error.
 
 mod common;
 
@@ -33,22 +34,44 @@ fn errors_fall_with_k_and_haar_flickers_most_at_256_coefficients() {
     let (tiles, _) = for_each_tile(mba.as_ref(), &stack, &Target::Grid(grid), |range, out| pixel_channels(out, range.len(), grid.len())).unwrap();
     let grids: Vec<[Vec<f32>; 3]> = tiles.into_iter().flatten().collect();
     let frames = LightSpec::SliverAnimation { frames: 32, width_deg: 11.25 }.frames(&grid).unwrap();
-    let input = Input { width: config.width as usize, height: config.height as usize, pixels: &pixels, grids: &grids, grid, frames: &frames, truth: None };
+    let input = Input {
+        width: config.width as usize,
+        height: config.height as usize,
+        pixels: &pixels,
+        grids: &grids,
+        grid,
+        frames: &frames,
+        truth: None,
+        operator: None,
+    };
     let (rows, shown, _) = study(&input, Rule::Coeffs(256));
-    assert_eq!(rows.len(), 30);
+    assert_eq!(rows.len(), 60);
     assert_eq!(shown.len(), 3);
-    let table: Vec<String> = rows.iter().map(|r| format!("{} {} {}: l2 {:.3}% h1 {:.3}%", r.basis, r.rule, r.value, r.l2 * 100.0, r.h1 * 100.0)).collect();
+    let table: Vec<String> = rows
+        .iter()
+        .map(|r| format!("{} {} {} {}: l2 {:.3}% h1 {:.3}% {:.0} B/px", r.basis, r.rule, r.value, r.precision, r.l2 * 100.0, r.h1 * 100.0, r.bytes_per_pixel))
+        .collect();
     let table = table.join("\n");
     for basis in ["haar", "legall53", "cdf97"] {
-        let l2: Vec<f64> = COEFFS.iter().map(|&k| rows.iter().find(|r| r.basis == basis && r.rule == "coeffs" && r.value == k as f64).unwrap().l2).collect();
+        let l2: Vec<f64> = COEFFS
+            .iter()
+            .map(|&k| rows.iter().find(|r| r.basis == basis && r.rule == "coeffs" && r.value == k as f64 && r.precision == "f16").unwrap().l2)
+            .collect();
         for w in l2.windows(2) {
             assert!(w[1] < w[0], "{basis}: L2 by K {l2:?}\n{table}");
         }
     }
-    let h1 = |basis: &str| rows.iter().find(|r| r.basis == basis && r.rule == "coeffs" && r.value == 256.0).unwrap().h1;
+    let h1 = |basis: &str| rows.iter().find(|r| r.basis == basis && r.rule == "coeffs" && r.value == 256.0 && r.precision == "f16").unwrap().h1;
     assert!(h1("haar") > h1("legall53") && h1("haar") > h1("cdf97"), "at 256 coefficients:\n{table}");
     for r in &rows {
         assert!(r.l2.is_finite() && r.h1.is_finite() && r.l2_truth.is_nan(), "{r:?}");
         assert!(r.ratio > 1.0 && r.bytes_per_pixel > 0.0, "{r:?}");
+    }
+    // q9 beside f16, setting by setting: the same coefficients in fewer bytes, at an error
+    // within a few tenths of a percent of H1 (more, or by chance less).
+    for q9 in rows.iter().filter(|r| r.precision == "q9") {
+        let f16 = rows.iter().find(|r| r.precision == "f16" && r.basis == q9.basis && r.rule == q9.rule && r.value == q9.value).unwrap();
+        assert!(q9.avg_coeffs == f16.avg_coeffs && q9.bytes_per_pixel < 0.8 * f16.bytes_per_pixel, "{q9:?} against {f16:?}\n{table}");
+        assert!((q9.h1 - f16.h1).abs() < 0.004, "{q9:?} against {f16:?}\n{table}");
     }
 }

@@ -178,7 +178,7 @@ fn auto_keeps_full_depth_pixels_exactly_as_mba_and_the_rest_as_lattices() {
     assert!(o.status.success(), "{}", said(&o));
     assert!(said(&o).contains("pixels per model"), "{}", said(&o));
     let version = |p: &Path| u32::from_le_bytes(std::fs::read(p).unwrap()[8..12].try_into().unwrap());
-    assert_eq!((version(&auto), version(&mba)), (4, 4), "both in the current version");
+    assert_eq!((version(&auto), version(&mba)), (5, 5), "both in the current version");
     let (mut a, mut m) = (Reader::open(&auto).unwrap(), Reader::open(&mba).unwrap());
     let lattices = a.header.lattice.expect("an auto field records its lattices");
     assert_eq!(a.header.method, "auto:0.2");

@@ -323,6 +323,28 @@ fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
     assert!(out.status.success() && stdout_p.contains("64.0 coefficients per pixel"), "{stdout_p}{}", String::from_utf8_lossy(&out.stderr));
     let out = reflectrig(&["process", dir.path().join("dataset").to_str().unwrap(), "--coeffs", "0", "--out", small.to_str().unwrap()]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--coeffs 0"));
+    // The noise-aware rule, in q9: fewer coefficients than the rule alone, recorded in the
+    // header, and relit; a nonsensical S is refused before anything is written.
+    let denoised = dir.path().join("denoised.field");
+    let data = dir.path().join("dataset");
+    let out =
+        reflectrig(&["process", data.to_str().unwrap(), "--threshold", "0.002", "--denoise", "2", "--precision", "q9", "--out", denoised.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let header = reflectrig::field::file::Reader::open(&denoised).unwrap().header;
+    assert_eq!((header.denoise, header.precision), (Some(2.0), reflectrig::field::file::Precision::Q9));
+    let plain = reflectrig::field::file::Reader::open(&field).unwrap().header;
+    assert_eq!((plain.denoise, &plain.rule, plain.value), (None, &header.rule, header.value), "the capture's own field: the same rule without denoising");
+    let coefficients = |f: &std::path::Path| reflectrig::field::file::Reader::open(f).unwrap().read_all().unwrap().average_coefficients();
+    assert!(coefficients(&denoised) < 0.8 * coefficients(&field), "{} against {}", coefficients(&denoised), coefficients(&field));
+    assert!(std::fs::metadata(&denoised).unwrap().len() * 2 < std::fs::metadata(&field).unwrap().len(), "q9 and denoised: under half the bytes");
+    let out = reflectrig(&["relight", denoised.to_str().unwrap(), "--light", "dir:30:45", "--out", dir.path().join("relit-q9").to_str().unwrap()]);
+    assert!(out.status.success() && dir.path().join("relit-q9/frame_0000.exr").is_file(), "{}", String::from_utf8_lossy(&out.stderr));
+    for bad in ["0", "-1", "nan", "1e9"] {
+        let refused = dir.path().join(format!("bad{bad}.field"));
+        let out = reflectrig(&["process", data.to_str().unwrap(), "--threshold", "0.002", &format!("--denoise={bad}"), "--out", refused.to_str().unwrap()]);
+        assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--denoise"), "{bad}: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(!refused.exists());
+    }
 
     // The compression study writes its table, JSON rows with the documented keys, and plots.
     let study = dir.path().join("study");
@@ -331,9 +353,9 @@ fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let rows: serde_json::Value = serde_json::from_slice(&std::fs::read(study.join("compression.json")).unwrap()).unwrap();
     let rows = rows.as_array().unwrap();
-    assert_eq!(rows.len(), 30);
+    assert_eq!(rows.len(), 84);
     for r in rows {
-        for key in ["basis", "rule", "value", "l2", "h1", "avg_coeffs", "bytes_per_pixel", "ratio", "relight_seconds"] {
+        for key in ["basis", "rule", "value", "precision", "l2", "h1", "avg_coeffs", "bytes_per_pixel", "ratio", "relight_seconds"] {
             assert!(r.get(key).is_some(), "{key} missing in {r}");
         }
         // A simulated capture has ground truth.

@@ -124,6 +124,7 @@ fn field_of(grids: &[[Vec<f32>; 3]], kernel: Kernel, rule: Rule, precision: Prec
         tile_pixels: 3,
         part: None,
         lattice: None,
+        denoise: None,
     };
     let compressor = Compressor::new(kernel, GRID, rule);
     let mut w = Writer::create(&path, header).unwrap();
@@ -224,7 +225,8 @@ proptest! {
         // The scaled samples are rounded to f32, and a method amplifies that by up to its
         // gain: 1e-5 holds for gains up to 100 (every method here but unregularised SH25).
         let f32_bound = 1e-5 * (operator::gain(op.as_ref()) / 100.0).max(1.0);
-        for (precision, rule, bound) in [(Precision::F32, Rule::Coeffs(GRID.len()), f32_bound), (Precision::F16, Rule::Threshold(0.002), 2e-3)] {
+        let (f16, q9) = ((Precision::F16, Rule::Threshold(0.002), 2e-3), (Precision::Q9, Rule::Threshold(0.002), 1e-2));
+        for (precision, rule, bound) in [(Precision::F32, Rule::Coeffs(GRID.len()), f32_bound), f16, q9] {
             let plain = frames(&field_of(&grids(method.as_ref(), op.as_ref(), stack_of(directions(), &pixels, 1.0)), kernel, rule, precision), &light);
             let scaled = frames(&field_of(&grids(method.as_ref(), op.as_ref(), stack_of(directions(), &pixels, scale as f32)), kernel, rule, precision), &light);
             prop_assert!(scaled.iter().all(|v| v.is_finite()));
@@ -296,7 +298,7 @@ fn pathological_pixels_relight_finitely_through_every_method_and_basis() {
             assert!(worst <= 50.0 * largest.max(1e-30), "{name}, {what}: R reaches {worst} for samples up to {largest}");
         }
         for kernel in Kernel::ALL {
-            for precision in [Precision::F16, Precision::F32] {
+            for precision in Precision::ALL {
                 let field = field_of(&g, kernel, Rule::Threshold(0.002), precision);
                 let relit = relight(&field, &lights(kernel)[0]);
                 assert!(relit.iter().flatten().all(|v| v.is_finite()), "{name} {kernel:?} {precision}: {relit:?}");

@@ -287,7 +287,10 @@ pub struct ProcessArgs {
     /// Keep per pixel the fewest that hold the relative L2 error under T (a fraction: 0.002 is 0.2 %).
     #[arg(long)]
     pub threshold: Option<f64>,
-    /// Value precision in the file: f16 or f32.
+    /// Drop first every coefficient within S times the noise the samples put in it (estimated per pixel), then apply the rule to the rest.
+    #[arg(long, value_name = "S")]
+    pub denoise: Option<f64>,
+    /// Value precision in the file: f16, f32, or q9 (a third smaller than f16, about 0.3 % off a relit frame; see the README).
     #[arg(long, default_value = "f16")]
     pub precision: Precision,
     /// Process only the I-th of N contiguous parts of the image (I/N, 1-based) into a partial
@@ -322,6 +325,12 @@ impl ProcessArgs {
             basis: self.basis,
             rule: Rule::from_options(self.coeffs, self.threshold, LatLong::RIG.len())?,
             precision: self.precision,
+            denoise: match self.denoise {
+                Some(s) if !(s.is_finite() && s > 0.0 && s <= 100.0) => {
+                    anyhow::bail!("--denoise {s}: give S, the noise levels a coefficient must stand out by, above 0 and at most 100 (2 is usual)")
+                }
+                s => s,
+            },
             shard: match self.shard.as_deref() {
                 None => None,
                 Some("slurm") => Some(Shard::from_slurm(|k| std::env::var(k).ok())?),

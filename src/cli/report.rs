@@ -49,16 +49,20 @@ fn eval_table(rows: &[Row]) -> String {
 /// The compression study's table, and the error by class against the ground truth.
 pub fn compression(report: &CompressionReport) -> String {
     let mut s = format!(
-        "{:<9} {:<9} {:>7} {:>8} {:>8} {:>9} {:>9} {:>8} {:>7} {:>7} {:>9}\n",
-        "basis", "rule", "value", "l2", "h1", "l2 truth", "h1 truth", "coeffs", "B/px", "ratio", "relight s"
+        "{:<9} {:<9} {:>7} {:<4} {:>8} {:>8} {:>9} {:>9} {:>8} {:>7} {:>7} {:>9}\n",
+        "basis", "rule", "value", "prec", "l2", "h1", "l2 truth", "h1 truth", "coeffs", "B/px", "ratio", "relight s"
     );
     for r in &report.rows {
-        let value = if r.rule == "threshold" { format!("{}%", r.value * 100.0) } else { format!("{}", r.value) };
+        let mut value = if r.rule == "threshold" { format!("{}%", r.value * 100.0) } else { format!("{}", r.value) };
+        if let Some(s) = r.denoise {
+            value += &format!(" d{s}");
+        }
         s += &format!(
-            "{:<9} {:<9} {:>7} {:>7.3}% {:>7.3}% {:>8.3}% {:>8.3}% {:>8.1} {:>7.0} {:>7.1} {:>9.5}\n",
+            "{:<9} {:<9} {:>7} {:<4} {:>7.3}% {:>7.3}% {:>8.3}% {:>8.3}% {:>8.1} {:>7.0} {:>7.1} {:>9.5}\n",
             r.basis,
             r.rule,
             value,
+            r.precision,
             r.l2 * 100.0,
             r.h1 * 100.0,
             r.l2_truth * 100.0,

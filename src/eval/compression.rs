@@ -1,7 +1,9 @@
-//! The compression study (paper §5.2, figures 9, 10 and 12): for each wavelet basis and
-//! selection rule, how far the relit images of a rotating light sliver move from the
-//! uncompressed reconstruction's (the compression's own error) and from the simulator's
-//! ground truth, beside the coefficients, bytes and relighting time it costs.
+//! The compression study (paper §5.2, figures 9, 10 and 12): for each wavelet basis,
+//! selection rule and stored precision ([`PRECISIONS`]), how far the relit images of a
+//! rotating light sliver move from the uncompressed reconstruction's (the compression's
+//! own error) and from the simulator's ground truth, beside the coefficients, bytes and
+//! relighting time it costs. Each setting is encoded as a field file's tiles and relit
+//! from them as `relight --cut 0` does, so that bytes and errors are the file's.
 //!
 //! Errors are over the space-time images: every column of the relit image over the
 //! frames (figure 12). Relative L2, and relative Sobolev H1, which adds the differences
@@ -13,8 +15,12 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::field::{Compressor, Field, Rule};
-use crate::relight::{project, relight};
+use crate::dataset::read::TILE_PIXELS;
+use crate::field::by_coefficient;
+use crate::field::file::{Header, Precision};
+use crate::field::mapped::MappedField;
+use crate::field::{Compressor, Rule, Sparse};
+use crate::relight::{cut::cut, mapped::relight_mapped, project};
 use crate::wavelet::Kernel;
 use reflectrig_core::sphere::LatLong;
 
@@ -24,6 +30,10 @@ pub type Video = Vec<Vec<[f32; 3]>>;
 /// The K values and thresholds of the study.
 pub const COEFFS: [usize; 6] = [64, 128, 256, 512, 1024, 4096];
 pub const THRESHOLDS: [f64; 4] = [0.001, 0.002, 0.005, 0.01];
+/// The noise-aware rule's S of the study's denoised rows (`--denoise S` with each threshold).
+pub const DENOISE: f64 = 2.0;
+/// The stored precisions of the study: the default, and the smaller one.
+pub const PRECISIONS: [Precision; 2] = [Precision::F16, Precision::Q9];
 
 /// One line of the study.
 #[derive(Debug, Clone, Serialize)]
@@ -31,6 +41,10 @@ pub struct Row {
     pub basis: String,
     pub rule: String,
     pub value: f64,
+    /// How the field file stores the values: `f16` or `q9`.
+    pub precision: String,
+    /// The noise-aware rule's S, for a denoised row.
+    pub denoise: Option<f64>,
     /// Against the uncompressed reconstruction.
     pub l2: f64,
     pub h1: f64,
@@ -38,11 +52,12 @@ pub struct Row {
     pub l2_truth: f64,
     pub h1_truth: f64,
     pub avg_coeffs: f64,
-    /// Of an f16 field file, per object pixel.
+    /// Of the field file's tiles, per object pixel.
     pub bytes_per_pixel: f64,
     /// The f32 grid's size (16384 × 3 × 4 bytes) over `bytes_per_pixel`.
     pub ratio: f64,
-    /// Mean time to relight one frame.
+    /// Mean time to relight one frame from the file's tiles, every lighting coefficient
+    /// kept (`--cut 0`).
     pub relight_seconds: f64,
 }
 
@@ -121,6 +136,8 @@ pub struct Input<'a> {
     /// Radiance of each frame on the grid.
     pub frames: &'a [[Vec<f64>; 3]],
     pub truth: Option<&'a Video>,
+    /// The reconstruction's shared operator, for the noise-aware rule's rows (none without).
+    pub operator: Option<&'a dyn crate::recon::operator::Operator>,
 }
 
 /// A video of the object pixels (`per_pixel(frame, k)` for object pixel k), black elsewhere.
@@ -156,7 +173,41 @@ pub fn uncompressed(input: &Input) -> Video {
     })
 }
 
-/// Every basis × rule of the study; also hands back each basis's video at `keep` (for the
+/// The object pixels' `kept` coefficients encoded as a field file's tiles in `precision`
+/// and relit from them under each of `lights` (every lighting coefficient kept): the
+/// video, the tiles' bytes per object pixel (each tile padded to 8 bytes, as in a file)
+/// and the mean time per frame. `None` if the tiles cannot be laid out, which selection
+/// never makes.
+fn relit_from_file(input: &Input, kernel: Kernel, rule: Rule, precision: Precision, kept: &[Sparse], lights: &[[Vec<f32>; 3]]) -> Option<(Video, f64, f64)> {
+    let encoded: Vec<Vec<u8>> = kept.par_chunks(TILE_PIXELS).map(|tile| by_coefficient::encode(tile, precision)).collect::<Result<_, _>>().ok()?;
+    let bytes = encoded.iter().map(|t| t.len().next_multiple_of(8)).sum::<usize>() as f64 / kept.len().max(1) as f64;
+    let (name, value) = rule.describe();
+    let header = Header {
+        width: kept.len(),
+        height: 1,
+        grid_cols: input.grid.cols,
+        grid_rows: input.grid.rows,
+        basis: kernel.name().into(),
+        method: "study".into(),
+        rule: name.into(),
+        value,
+        precision,
+        directions: String::new(),
+        source: String::new(),
+        tile_pixels: TILE_PIXELS,
+        part: None,
+        lattice: None,
+        denoise: None,
+    };
+    let field = MappedField::from_tiles(header, &encoded).ok()?;
+    drop(encoded);
+    let t = Instant::now();
+    let relit: Vec<Vec<[f32; 3]>> = lights.iter().map(|l| relight_mapped(&field, &cut(l, &field.energy, 0.0).coefficients)).collect::<Result<_, _>>().ok()?;
+    let seconds = t.elapsed().as_secs_f64() / lights.len().max(1) as f64;
+    Some((video_of(input, |f, k| relit[f][k]), bytes, seconds))
+}
+
+/// Every basis × rule × precision of the study; also hands back each basis's video at `keep` (for the
 /// space-time figure).
 pub fn study(input: &Input, keep: Rule) -> (Vec<Row>, Vec<(Kernel, Video)>, Video) {
     let reference = uncompressed(input);
@@ -176,36 +227,43 @@ pub fn study(input: &Input, keep: Rule) -> (Vec<Row>, Vec<(Kernel, Video)>, Vide
             })
             .collect();
         let lights: Vec<[Vec<f32>; 3]> = input.frames.iter().map(|l| project(kernel, &input.grid, l)).collect();
-        for &rule in &rules {
-            // f16 values against each pixel's scale, as the field file stores them by default.
-            let mut field = Field::new(input.pixels.len(), 1, crate::field::file::Precision::F16);
-            for kept in ranked.par_iter().map(|(coeffs, rank)| compressor.select_ranked(coeffs, rank, rule)).collect::<Vec<_>>() {
-                field.push(&kept);
-            }
-            let t = Instant::now();
-            let relit: Vec<Vec<[f32; 3]>> = lights.iter().map(|l| relight(&field, l)).collect();
-            let relight_seconds = t.elapsed().as_secs_f64() / lights.len().max(1) as f64;
-            let video = video_of(input, |f, k| relit[f][k]);
-            let (l2, h1) = errors(&video, &reference, input.width, input.height);
-            let (l2_truth, h1_truth) = input.truth.map_or((f64::NAN, f64::NAN), |t| errors(&video, t, input.width, input.height));
-            let avg = field.average_coefficients();
-            let bytes = field.bytes_per_pixel();
-            let (name, value) = rule.describe();
-            rows.push(Row {
-                basis: kernel.name().into(),
-                rule: name.into(),
-                value,
-                l2,
-                h1,
-                l2_truth,
-                h1_truth,
-                avg_coeffs: avg,
-                bytes_per_pixel: bytes,
-                ratio: (input.grid.len() * 12) as f64 / bytes,
-                relight_seconds,
-            });
-            if rule == keep {
-                shown.push((kernel, video));
+        // The thresholds again, denoised first, when the reconstruction's operator is known.
+        let gain = input.operator.map(|op| crate::field::noise::NoiseGain::measure(op, &compressor));
+        let denoisers: Vec<Compressor> = gain
+            .iter()
+            .flat_map(|g| THRESHOLDS.iter().map(|&t| Compressor::new(kernel, input.grid, Rule::Threshold(t)).denoising(g.clone(), DENOISE)))
+            .collect();
+        let settings = rules.iter().map(|&r| (r, None)).chain(denoisers.iter().map(|d| (d.rule, Some(d))));
+        for (rule, denoiser) in settings {
+            let kept: Vec<Sparse> = match denoiser {
+                None => ranked.par_iter().map(|(coeffs, rank)| compressor.select_ranked(coeffs, rank, rule)).collect(),
+                Some(d) => ranked.par_iter().map(|(coeffs, _)| d.select(coeffs)).collect(),
+            };
+            let avg = kept.iter().map(|p| p.indices.len()).sum::<usize>() as f64 / kept.len().max(1) as f64;
+            for precision in PRECISIONS {
+                let Some(video) = relit_from_file(input, kernel, rule, precision, &kept, &lights) else { continue };
+                let (video, bytes, relight_seconds) = video;
+                let (l2, h1) = errors(&video, &reference, input.width, input.height);
+                let (l2_truth, h1_truth) = input.truth.map_or((f64::NAN, f64::NAN), |t| errors(&video, t, input.width, input.height));
+                let (name, value) = rule.describe();
+                rows.push(Row {
+                    basis: kernel.name().into(),
+                    rule: name.into(),
+                    value,
+                    precision: precision.to_string(),
+                    denoise: denoiser.map(|_| DENOISE),
+                    l2,
+                    h1,
+                    l2_truth,
+                    h1_truth,
+                    avg_coeffs: avg,
+                    bytes_per_pixel: bytes,
+                    ratio: (input.grid.len() * 12) as f64 / bytes,
+                    relight_seconds,
+                });
+                if rule == keep && precision == Precision::F16 && denoiser.is_none() {
+                    shown.push((kernel, video));
+                }
             }
         }
     }

@@ -1,8 +1,8 @@
-//! A field tile laid out by coefficient (field format version 4): for each coefficient
-//! index that any pixel of the tile keeps, the pixels that keep it and their values,
-//! contiguous. Relighting under a cut lighting (Ng, Ramamoorthi and Hanrahan 2003) reads
-//! only the runs of the lighting's kept coefficients, and a mapped file pages in only
-//! those; a pixel-major tile would have to be read whole.
+//! A field tile laid out by coefficient (field format versions 4 and 5): for each
+//! coefficient index that any pixel of the tile keeps, the pixels that keep it and their
+//! values, contiguous. Relighting under a cut lighting (Ng, Ramamoorthi and Hanrahan 2003)
+//! reads only the runs of the lighting's kept coefficients, and a mapped file pages in
+//! only those; a pixel-major tile would have to be read whole.
 //!
 //! ```text
 //! u32 m                     coefficient indices held in the tile
@@ -11,15 +11,31 @@
 //! m × u16                   the indices, ascending
 //! m × u32                   how many of the tile's pixels hold each (1 to the tile's pixels)
 //! m × u32                   where each run starts, in bytes after the scales
-//! m × f64                   each run's energy: Σ over its pixels of Σ_c value² (f64:
-//!                           the squares of f32 values overflow f32)
+//! m × f64                   each run's energy: Σ over its pixels of Σ_c value², of the
+//!                           values as stored (f64: the squares of f32 values overflow f32)
 //! m × u32                   each run's CRC-32
-//! pixels × f32              (f16 only) each pixel's scale ([`super::file::f16_scaled`]);
-//!                           1 for a pixel that keeps nothing
-//! m runs, in index order    the holders (count × u16: pixel within the tile, ascending),
-//!                           left out when every pixel of the tile holds it; then
-//!                           count × 3 values (f16 or f32, RGB)
+//! pixels × f32              (f16) each pixel's scale, its largest |value|
+//!                           ([`super::file::f16_scaled`]); 1 for a pixel that keeps nothing
+//! pixels × 3 f32            (q9, instead) each pixel's scale per channel, the same per
+//!                           channel
+//! m runs, in index order    the holders, left out when every pixel of the tile holds the
+//!                           index, else as a bitmap of the tile's pixels (version 5, when
+//!                           smaller) or count × u16 (pixel within the tile, ascending);
+//!                           then count × 3 values
 //! ```
+//! Values, RGB, each divided by its pixel's scale unless f32: f16 or f32 as such, or q9
+//! (version 5): one u32 per coefficient, three 9-bit two's-complement mantissas m (red in
+//! the low bits) and a shared 5-bit exponent e on top, value = m × 2^−(e+7) × the pixel's
+//! scale of the channel. The exponent is the largest that keeps every |m| ≤ 255, so the
+//! largest channel has 8 or 9 significant bits whatever its magnitude, down to 2^−38 of
+//! the pixel's largest value. Scales per channel make a pixel's channels alike in
+//! magnitude (its colour is in the scales), so the shared exponent costs the smaller
+//! channels little; with one scale, a pixel's blue DC was quantised against its red.
+//! One step per run instead of an exponent per value would cost nothing per value, but
+//! it quantises a diffuse pixel's small detail coefficients against a highlight's large
+//! ones in the same tile: on `sim.toml`'s capture that was 2.5 % off a sliver's frame at
+//! 10 bits.
+//!
 //! Every part is a whole number of 2-byte units, so a tile that starts on an even byte
 //! (the writer starts each at a multiple of 8) has its u16 and f16 arrays aligned, and
 //! relighting reads them in place. The CRCs let a mapped field check what it reads and
@@ -33,6 +49,53 @@ use super::Sparse;
 pub const MAX_TILE_PIXELS: usize = 1 << 16;
 /// Bytes of one directory entry: index, count, start, energy, CRC.
 const DIRECTORY_ENTRY: usize = 2 + 4 + 4 + 8 + 4;
+/// The first field format version whose holders may be bitmaps.
+const BITMAPS_SINCE: u32 = 5;
+
+/// How a tile's runs are stored: the precision of their values, and whether their holders
+/// may be bitmaps (version 5 on).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Coding {
+    pub precision: Precision,
+    pub bitmaps: bool,
+}
+
+impl Coding {
+    /// The coding of a field file of this version and precision.
+    pub fn of(version: u32, precision: Precision) -> Coding {
+        Coding { precision, bitmaps: version >= BITMAPS_SINCE }
+    }
+
+    /// What this build writes.
+    pub fn current(precision: Precision) -> Coding {
+        Coding::of(super::file::VERSION, precision)
+    }
+
+    /// Bytes of the holders of a run of `count` of a tile's `pixels`.
+    fn holder_bytes(self, count: usize, pixels: usize) -> usize {
+        let bitmap = 2 * pixels.div_ceil(16);
+        if count == pixels {
+            0
+        } else if self.bitmaps && bitmap < 2 * count {
+            bitmap
+        } else {
+            2 * count
+        }
+    }
+
+    /// Bytes of a run's `count` × 3 values.
+    fn value_bytes(self, count: usize) -> usize {
+        match self.precision {
+            Precision::F16 => 6 * count,
+            Precision::F32 => 12 * count,
+            Precision::Q9 => 4 * count,
+        }
+    }
+
+    fn run_bytes(self, count: usize, pixels: usize) -> usize {
+        self.holder_bytes(count, pixels) + self.value_bytes(count)
+    }
+}
 
 /// What is wrong with a tile's bytes, or with pixels that cannot be laid out.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -64,7 +127,7 @@ fn u32_at(b: &[u8], i: usize) -> u32 {
 #[derive(Debug, Clone, Copy)]
 pub struct Tile<'a> {
     pub pixels: usize,
-    precision: Precision,
+    coding: Coding,
     indices: &'a [u8],
     counts: &'a [u8],
     starts: &'a [u8],
@@ -76,14 +139,127 @@ pub struct Tile<'a> {
     runs: &'a [u8],
 }
 
+/// Which of a tile's pixels hold a run's index.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Holders<'a> {
+    /// Every pixel of the tile.
+    All,
+    /// A u16 per holder, ascending (little-endian bytes).
+    List(&'a [u8]),
+    /// Bit p % 16 of u16 p / 16 is set for a holder p (little-endian bytes).
+    Bitmap(&'a [u8]),
+}
+
+impl Holders<'_> {
+    /// The holders' bytes (empty for all).
+    pub fn bytes(&self) -> &[u8] {
+        match self {
+            Holders::All => &[],
+            Holders::List(b) | Holders::Bitmap(b) => b,
+        }
+    }
+
+    /// Calls `f` with each holder, ascending, for `pixels` pixels; stops and says false if
+    /// `f` does.
+    pub fn each(&self, pixels: usize, mut f: impl FnMut(usize) -> bool) -> bool {
+        match self {
+            Holders::All => (0..pixels).all(f),
+            Holders::List(b) => b.chunks_exact(2).all(|h| f(usize::from(u16::from_le_bytes([h[0], h[1]])))),
+            Holders::Bitmap(b) => b.chunks_exact(2).enumerate().all(|(w, h)| {
+                let mut bits = u16::from_le_bytes([h[0], h[1]]);
+                while bits != 0 {
+                    if !f(16 * w + bits.trailing_zeros() as usize) {
+                        return false;
+                    }
+                    bits &= bits - 1;
+                }
+                true
+            }),
+        }
+    }
+}
+
 /// One coefficient's run in a tile.
 #[derive(Debug, Clone, Copy)]
 pub struct Run<'a> {
     pub index: u16,
-    /// The pixels (within the tile) that hold it, as u16 bytes; `None` when all do.
-    pub holders: Option<&'a [u8]>,
+    /// How many pixels hold it.
+    pub count: usize,
+    pub holders: Holders<'a>,
     /// 3 per holder, as the precision stores them.
     pub values: &'a [u8],
+}
+
+/// A run's `count` × 3 stored values as f32 into `out`, before its step and its pixels'
+/// scales (f16 in place where aligned, with F16C where the CPU has it).
+pub fn widen(values: &[u8], precision: Precision, count: usize, out: &mut Vec<f32>) {
+    use half::slice::HalfFloatSliceExt;
+    let n = 3 * count;
+    match precision {
+        Precision::F16 => {
+            out.resize(n, 0.0);
+            match bytemuck::try_cast_slice::<u8, half::f16>(&values[..2 * n]) {
+                Ok(h) if cfg!(target_endian = "little") => h.convert_to_f32_slice(out),
+                _ => out.iter_mut().zip(values.chunks_exact(2)).for_each(|(o, b)| *o = half::f16::from_le_bytes([b[0], b[1]]).to_f32()),
+            }
+        }
+        Precision::F32 => {
+            out.clear();
+            out.extend(values[..4 * n].chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])));
+        }
+        Precision::Q9 => {
+            out.resize(n, 0.0);
+            for (o, b) in out.chunks_exact_mut(3).zip(values[..4 * count].chunks_exact(4)) {
+                let word = u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                // 2^−(e+7) built as an f32 (e ≤ 31 keeps it normal); each mantissa shifted
+                // to the top, then arithmetically back, to extend its sign.
+                let unit = f32::from_bits((127 - 7 - (word >> 27)) << 23);
+                o[0] = ((word << 23) as i32 >> 23) as f32 * unit;
+                o[1] = ((word << 14) as i32 >> 23) as f32 * unit;
+                o[2] = ((word << 5) as i32 >> 23) as f32 * unit;
+            }
+        }
+    }
+}
+
+/// How many scales a pixel has: none (f32), one (f16), one per channel (q9).
+fn scales_per_pixel(precision: Precision) -> usize {
+    match precision {
+        Precision::F32 => 0,
+        Precision::F16 => 1,
+        Precision::Q9 => 3,
+    }
+}
+
+/// A pixel's scales, per channel (the same three for f16; ones for f32): its largest
+/// |value|, of all channels or of each, or 1 where that is 0.
+fn pixel_scales(precision: Precision, values: &[f32]) -> [f32; 3] {
+    match scales_per_pixel(precision) {
+        0 => [1.0; 3],
+        1 => [f16_scaled(values).0; 3],
+        _ => [0, 1, 2].map(|c| {
+            let largest = values.iter().skip(c).step_by(3).fold(0f32, |m, v| m.max(v.abs()));
+            if largest > 0.0 {
+                largest
+            } else {
+                1.0
+            }
+        }),
+    }
+}
+
+/// The q9 word of three values already divided by their pixel's scale (each in [−1, 1]).
+fn q9(u: [f32; 3]) -> (u32, [f32; 3]) {
+    let largest = u.iter().fold(0f32, |m, v| m.max(v.abs()));
+    // The largest e ≤ 31 with every |m| = |u| × 2^(e+7) rounding to at most 255.
+    let mut e = 0u32;
+    while e < 31 && largest * f32::from_bits((127 + 8 + e) << 23) < 255.5 {
+        e += 1;
+    }
+    let unit = f32::from_bits((127 + 7 + e) << 23);
+    let m = u.map(|v| (v * unit).round().clamp(-255.0, 255.0));
+    let field = |c: usize| ((m[c] as i32) as u32 & 0x1ff) << (9 * c);
+    (field(0) | field(1) | field(2) | e << 27, m.map(|m| m / unit))
 }
 
 impl<'a> Tile<'a> {
@@ -91,8 +267,11 @@ impl<'a> Tile<'a> {
     /// directory (sizes, order, and that the runs fill the tile exactly), not the
     /// holders' or values' content, so that opening a large field reads only its
     /// directories; [`Tile::decode`] checks the rest.
-    pub fn parse(bytes: &'a [u8], pixels: usize, precision: Precision, cells: usize) -> Result<Tile<'a>, LayoutError> {
-        let tile = Tile::view(bytes, pixels, precision)?;
+    pub fn parse(bytes: &'a [u8], pixels: usize, coding: Coding, cells: usize) -> Result<Tile<'a>, LayoutError> {
+        if coding.precision == Precision::Q9 && !coding.bitmaps {
+            return Err(LayoutError::Directory("q9 values in a version-4 tile".into()));
+        }
+        let tile = Tile::view(bytes, pixels, coding)?;
         let dir = |what: String| LayoutError::Directory(what);
         let m = tile.len();
         if m > cells {
@@ -117,7 +296,7 @@ impl<'a> Tile<'a> {
             if u32_at(starts, k) as usize != end {
                 return Err(dir(format!("index {index}'s run starts at byte {}, not {end}", u32_at(starts, k))));
             }
-            end += tile.run_bytes(count);
+            end += coding.run_bytes(count, pixels);
         }
         if end != tile.runs.len() {
             return Err(LayoutError::Size(format!("{} bytes of runs where the directory has {end}", tile.runs.len())));
@@ -127,13 +306,13 @@ impl<'a> Tile<'a> {
 
     /// The tile's arrays, without checking the directory's content: for a tile that
     /// [`Tile::parse`] has checked before. [`Tile::run`] still never reads past the bytes.
-    pub fn view(bytes: &'a [u8], pixels: usize, precision: Precision) -> Result<Tile<'a>, LayoutError> {
+    pub fn view(bytes: &'a [u8], pixels: usize, coding: Coding) -> Result<Tile<'a>, LayoutError> {
         let size = |what: &str| LayoutError::Size(what.to_string());
         if bytes.len() < 8 {
             return Err(size("ends before its directory"));
         }
         let m = u32_at(bytes, 0) as usize;
-        let scales_len = if precision == Precision::F16 { 4 * pixels } else { 0 };
+        let scales_len = 4 * scales_per_pixel(coding.precision) * pixels;
         let head = m
             .checked_mul(DIRECTORY_ENTRY)
             .and_then(|d| d.checked_add(8 + scales_len))
@@ -145,23 +324,15 @@ impl<'a> Tile<'a> {
         let (energies, rest) = rest.split_at(8 * m);
         let (crcs, scales) = rest.split_at(4 * m);
         let head_crc = (u32_at(bytes, 1), &bytes[8..head]);
-        Ok(Tile { pixels, precision, indices, counts, starts, energies, crcs, scales, head: head_crc, runs: &bytes[head..] })
+        Ok(Tile { pixels, coding, indices, counts, starts, energies, crcs, scales, head: head_crc, runs: &bytes[head..] })
     }
 
     fn run_bytes(&self, count: usize) -> usize {
-        let holders = if count < self.pixels { 2 * count } else { 0 };
-        holders + 3 * count * self.value_bytes()
-    }
-
-    pub fn value_bytes(&self) -> usize {
-        match self.precision {
-            Precision::F16 => 2,
-            Precision::F32 => 4,
-        }
+        self.coding.run_bytes(count, self.pixels)
     }
 
     pub fn precision(&self) -> Precision {
-        self.precision
+        self.coding.precision
     }
 
     /// How many indices the tile holds.
@@ -214,16 +385,24 @@ impl<'a> Tile<'a> {
         let count = u32_at(self.counts, k) as usize;
         let at = u32_at(self.starts, k) as usize;
         let bytes = self.runs.get(at..at.checked_add(self.run_bytes(count))?)?;
-        let (holders, values) = if count < self.pixels { bytes.split_at(2 * count) } else { (&bytes[..0], bytes) };
-        Some(Run { index: self.index(k), holders: (count < self.pixels).then_some(holders), values })
+        let (holders, values) = bytes.split_at(self.coding.holder_bytes(count, self.pixels));
+        let holders = if count == self.pixels {
+            Holders::All
+        } else if holders.len() == 2 * count {
+            Holders::List(holders)
+        } else {
+            Holders::Bitmap(holders)
+        };
+        Some(Run { index: self.index(k), count, holders, values })
     }
 
     /// Pixel p's scale (1 in an f32 tile).
-    pub fn scale(&self, p: usize) -> f32 {
-        if self.scales.is_empty() {
-            1.0
-        } else {
-            f32::from_le_bytes(self.scales[4 * p..4 * p + 4].try_into().unwrap_or_default())
+    pub fn scale(&self, p: usize) -> [f32; 3] {
+        let at = |i: usize| f32::from_le_bytes(self.scales[4 * i..4 * i + 4].try_into().unwrap_or_default());
+        match scales_per_pixel(self.coding.precision) {
+            0 => [1.0; 3],
+            1 => [at(p); 3],
+            _ => [0, 1, 2].map(|c| at(3 * p + c)),
         }
     }
 
@@ -234,49 +413,64 @@ impl<'a> Tile<'a> {
         let mut out = vec![Sparse::default(); self.pixels];
         for p in 0..self.pixels {
             let s = self.scale(p);
-            if !(s.is_finite() && s > 0.0) {
-                return Err(bad(format!("pixel {p}'s scale is {s}")));
+            if !s.iter().all(|s| s.is_finite() && *s > 0.0) {
+                return Err(bad(format!("pixel {p}'s scale is {s:?}")));
             }
         }
+        let mut widened = Vec::new();
         for k in 0..self.len() {
             let run = self.run(k).ok_or_else(|| bad(format!("run {k} outside the tile")))?;
             if !self.run_intact(k) {
                 return Err(LayoutError::Checksum(format!("index {}'s run", run.index)));
             }
-            let count = run.values.len() / (3 * self.value_bytes());
-            let mut last = None;
-            for j in 0..count {
-                let p = match run.holders {
-                    Some(h) => usize::from(u16_at(h, j)),
-                    None => j,
-                };
-                if p >= self.pixels || last.is_some_and(|l| l >= p) {
-                    return Err(bad(format!("index {}: holder {p} after {last:?} in a tile of {} pixels", run.index, self.pixels)));
+            widen(run.values, self.precision(), run.count, &mut widened);
+            let (mut j, mut last) = (0, None);
+            let mut failure = None;
+            let all_held = run.holders.each(self.pixels, |p| {
+                if p >= self.pixels || last.is_some_and(|l| l >= p) || j >= run.count {
+                    failure = Some(bad(format!("index {}: holder {p} after {last:?} in a tile of {} pixels", run.index, self.pixels)));
+                    return false;
                 }
                 last = Some(p);
-                let s = self.scale(p);
+                let factor = self.scale(p);
                 let pixel = &mut out[p];
                 pixel.indices.push(run.index);
                 for c in 0..3 {
-                    let e = 3 * j + c;
-                    let v = match self.precision {
-                        Precision::F16 => half::f16::from_bits(u16_at(run.values, e)).to_f32() * s,
-                        Precision::F32 => f32::from_le_bytes(run.values[4 * e..4 * e + 4].try_into().unwrap_or_default()),
-                    };
+                    let v = widened[3 * j + c] * factor[c];
                     if !v.is_finite() {
-                        return Err(bad(format!("index {}: a value of {v}", run.index)));
+                        failure = Some(bad(format!("index {}: a value of {v}", run.index)));
+                        return false;
                     }
                     pixel.values.push(v);
                 }
+                j += 1;
+                true
+            });
+            if let Some(e) = failure {
+                return Err(e);
+            }
+            if !all_held || j != run.count {
+                return Err(bad(format!("index {}: {j} holders where the directory has {}", run.index, run.count)));
             }
         }
         Ok(out)
     }
 }
 
-/// A tile's bytes, laid out by coefficient, from its pixels (each's indices strictly
-/// ascending, values finite). Deterministic: the same pixels give the same bytes.
+/// A tile's bytes, laid out by coefficient as this build writes them, from its pixels
+/// (each's indices strictly ascending, values finite). Deterministic: the same pixels give
+/// the same bytes.
 pub fn encode(pixels: &[Sparse], precision: Precision) -> Result<Vec<u8>, LayoutError> {
+    encode_as(pixels, Coding::current(precision))
+}
+
+/// [`encode`] in another coding: a version-4 tile (lists for holders) for tests and
+/// benchmarks. q9 needs version 5.
+pub fn encode_as(pixels: &[Sparse], coding: Coding) -> Result<Vec<u8>, LayoutError> {
+    let precision = coding.precision;
+    if precision == Precision::Q9 && !coding.bitmaps {
+        return Err(LayoutError::Pixels("q9 values in a version-4 tile".into()));
+    }
     let n = pixels.len();
     if n > MAX_TILE_PIXELS {
         return Err(LayoutError::Pixels(format!("{n} pixels in a tile, at most {MAX_TILE_PIXELS}")));
@@ -292,18 +486,17 @@ pub fn encode(pixels: &[Sparse], precision: Precision) -> Result<Vec<u8>, Layout
     }
     let held: Vec<u16> = (0..=u16::MAX).filter(|&i| counts[usize::from(i)] > 0).collect();
     let m = held.len();
-    let value_bytes = if precision == Precision::F16 { 2 } else { 4 };
-    let run_bytes = |count: usize| if count < n { 2 * count } else { 0 } + 3 * count * value_bytes;
-    // Each held index's run: its position among the runs, and cursors while filling.
-    let mut starts = Vec::with_capacity(m);
+    let scales: Vec<[f32; 3]> = pixels.iter().map(|p| pixel_scales(precision, &p.values)).collect();
     let mut run_of = vec![0u32; 1 << 16];
-    let mut total = 0usize;
     for (k, &i) in held.iter().enumerate() {
-        starts.push(total);
         run_of[usize::from(i)] = k as u32;
-        total += run_bytes(counts[usize::from(i)] as usize);
     }
-    let scales: Vec<f32> = pixels.iter().map(|p| f16_scaled(&p.values).0).collect();
+    let mut starts = Vec::with_capacity(m);
+    let mut total = 0usize;
+    for &i in &held {
+        starts.push(total);
+        total += coding.run_bytes(counts[usize::from(i)] as usize, n);
+    }
     let mut runs = vec![0u8; total];
     let mut filled = vec![0usize; m];
     let mut energies = vec![0f64; m];
@@ -314,19 +507,36 @@ pub fn encode(pixels: &[Sparse], precision: Precision) -> Result<Vec<u8>, Layout
             let e = filled[k];
             filled[k] += 1;
             let mut at = starts[k];
-            if count < n {
+            let holder_bytes = coding.holder_bytes(count, n);
+            if holder_bytes == 2 * count {
                 runs[at + 2 * e..at + 2 * e + 2].copy_from_slice(&(p as u16).to_le_bytes());
-                at += 2 * count;
+            } else if holder_bytes > 0 {
+                runs[at + 2 * (p / 16) + (p % 16) / 8] |= 1 << (p % 8);
             }
-            for c in 0..3 {
-                let v = px.values[3 * j + c];
-                energies[k] += f64::from(v) * f64::from(v);
-                let o = at + (3 * e + c) * value_bytes;
-                match precision {
-                    Precision::F16 => runs[o..o + 2].copy_from_slice(&half::f16::from_f32(v / scales[p]).to_le_bytes()),
-                    Precision::F32 => runs[o..o + 4].copy_from_slice(&v.to_le_bytes()),
+            at += holder_bytes;
+            let scale = scales[p];
+            let value = |c: usize| px.values[3 * j + c];
+            let stored: [f32; 3] = match precision {
+                Precision::F16 => {
+                    let h = [0, 1, 2].map(|c| half::f16::from_f32(value(c) / scale[c]));
+                    for (c, h) in h.iter().enumerate() {
+                        runs[at + 2 * (3 * e + c)..][..2].copy_from_slice(&h.to_le_bytes());
+                    }
+                    [0, 1, 2].map(|c| h[c].to_f32() * scale[c])
                 }
-            }
+                Precision::F32 => {
+                    for c in 0..3 {
+                        runs[at + 4 * (3 * e + c)..][..4].copy_from_slice(&value(c).to_le_bytes());
+                    }
+                    [0, 1, 2].map(value)
+                }
+                Precision::Q9 => {
+                    let (word, stored) = q9([0, 1, 2].map(|c| value(c) / scale[c]));
+                    runs[at + 4 * e..][..4].copy_from_slice(&word.to_le_bytes());
+                    [0, 1, 2].map(|c| stored[c] * scale[c])
+                }
+            };
+            energies[k] += stored.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>();
         }
     }
     let mut bytes = Vec::with_capacity(8 + DIRECTORY_ENTRY * m + 4 * n + total);
@@ -340,8 +550,8 @@ pub fn encode(pixels: &[Sparse], precision: Precision) -> Result<Vec<u8>, Layout
         let end = starts.get(k + 1).copied().unwrap_or(total);
         bytes.extend_from_slice(&crc32fast::hash(&runs[start..end]).to_le_bytes());
     }
-    if precision == Precision::F16 {
-        scales.iter().for_each(|s| bytes.extend_from_slice(&s.to_le_bytes()));
+    for s in &scales {
+        s[..scales_per_pixel(precision)].iter().for_each(|s| bytes.extend_from_slice(&s.to_le_bytes()));
     }
     let crc = crc32fast::hash(&bytes[8..]);
     bytes[4..8].copy_from_slice(&crc.to_le_bytes());
@@ -365,27 +575,111 @@ mod tests {
             .collect()
     }
 
+    /// The most value c of a coefficient may be off: none for f32; half an f16 ulp of the
+    /// pixel's scale; for q9, half a unit of the coefficient's largest channel (relative to
+    /// its scale) when 255 units hold it.
+    fn tolerance(precision: Precision, pixel: &Sparse, j: usize, c: usize) -> f32 {
+        let scales = pixel_scales(precision, &pixel.values);
+        match precision {
+            Precision::F32 => 0.0,
+            Precision::F16 => scales[0] * 4.9e-4,
+            Precision::Q9 => {
+                let largest = (0..3).map(|c| (pixel.values[3 * j + c] / scales[c]).abs()).fold(0f32, f32::max);
+                0.5001 * scales[c] * (largest / 127.5).max(2f32.powi(-38))
+            }
+        }
+    }
+
     #[test]
-    fn a_tile_laid_out_by_coefficient_decodes_to_its_pixels() {
-        for n in [1, 2, 7, 64] {
+    fn a_tile_laid_out_by_coefficient_decodes_to_its_pixels_in_every_precision() {
+        for n in [1, 2, 7, 64, 100] {
             // Up to 3 pixels, index 0's run is dense; past them pixel 3 keeps nothing.
             let want = pixels(n);
-            for precision in [Precision::F32, Precision::F16] {
+            for precision in Precision::ALL {
+                let coding = Coding::current(precision);
                 let bytes = encode(&want, precision).unwrap();
                 assert_eq!(bytes.len() % 2, 0);
-                let tile = Tile::parse(&bytes, want.len(), precision, 16384).unwrap();
-                assert_eq!(tile.run(0).unwrap().holders.is_none(), !want.iter().any(|p| p.indices.is_empty()), "{n}");
+                let tile = Tile::parse(&bytes, want.len(), coding, 16384).unwrap();
+                assert_eq!(tile.run(0).unwrap().holders == Holders::All, !want.iter().any(|p| p.indices.is_empty()), "{n}");
                 let got = tile.decode().unwrap();
-                for (a, b) in got.iter().zip(&want) {
+                for (p, (a, b)) in got.iter().zip(&want).enumerate() {
                     assert_eq!(a.indices, b.indices);
-                    let scale = f16_scaled(&b.values).0;
-                    let tolerance = if precision == Precision::F32 { 0.0 } else { scale * 4.9e-4 };
-                    assert!(a.values.iter().zip(&b.values).all(|(x, y)| (x - y).abs() <= tolerance), "{a:?} vs {b:?}");
+                    for (j, &i) in b.indices.iter().enumerate() {
+                        for c in 0..3 {
+                            let (x, y) = (a.values[3 * j + c], b.values[3 * j + c]);
+                            assert!((x - y).abs() <= tolerance(precision, b, j, c), "{precision} pixel {p} index {i}: {x} for {y}");
+                        }
+                    }
                 }
-                let energy: f64 = want.iter().filter(|p| p.indices.first() == Some(&0)).flat_map(|p| p.values[..3].iter()).map(|&v| f64::from(v).powi(2)).sum();
-                assert!((tile.energy(0) / energy - 1.0).abs() < 1e-12);
+                // The energies are the stored values'.
+                let energy: f64 = got.iter().filter(|p| p.indices.first() == Some(&0)).flat_map(|p| p.values[..3].iter()).map(|&v| f64::from(v).powi(2)).sum();
+                assert!((tile.energy(0) / energy - 1.0).abs() < 1e-6, "{precision}");
                 assert_eq!(tile.find(0), Some(0));
                 assert_eq!(tile.find(40), None);
+            }
+        }
+    }
+
+    #[test]
+    fn a_q9_word_holds_each_channel_to_a_unit_of_its_largest_from_1_down_to_2_to_the_minus_38() {
+        for u in [[1.0, -1.0, 0.0], [0.999, 0.5, -0.25], [-3e-5, 1e-7, 2e-5], [2f32.powi(-37), 0.0, -(2f32.powi(-38))], [1e-30, 0.0, 0.0], [0.0; 3]] {
+            let (word, stored) = q9(u);
+            let mut widened = Vec::new();
+            widen(&word.to_le_bytes(), Precision::Q9, 1, &mut widened);
+            assert_eq!(widened, stored, "{u:?}");
+            let largest = u.iter().fold(0f32, |m, v| m.max(v.abs()));
+            for c in 0..3 {
+                // Under half a unit: the largest channel needs at most 255 units, the unit
+                // is at least 2^−38.
+                let unit = (largest / 127.5).max(2f32.powi(-38));
+                assert!((stored[c] - u[c]).abs() <= 0.5 * unit, "{u:?} → {stored:?}");
+                assert!(stored[c].is_finite());
+            }
+        }
+    }
+
+    #[test]
+    fn holders_are_a_bitmap_where_it_is_smaller_than_a_list_and_read_back_alike() {
+        // 100 pixels: a bitmap is 14 bytes, so a run of 7 or fewer is a list, of 8 to 99
+        // a bitmap, of all 100 neither.
+        let indices = |p: usize| -> Vec<u16> { [(0, 100), (1, 7), (2, 8), (3, 99)].iter().filter(|&&(_, n)| p < n).map(|&(i, _)| i).collect() };
+        let px: Vec<Sparse> = (0..100)
+            .map(|p| {
+                let i = indices(p);
+                let values = i.iter().flat_map(|&i| [1.0 + p as f32, -(f32::from(i)), 0.5]).collect();
+                Sparse { indices: i, values }
+            })
+            .collect();
+        let bytes = encode(&px, Precision::F32).unwrap();
+        let tile = Tile::parse(&bytes, 100, Coding::current(Precision::F32), 16384).unwrap();
+        let kinds: Vec<&str> = (0..4)
+            .map(|k| match tile.run(k).unwrap().holders {
+                Holders::All => "all",
+                Holders::List(_) => "list",
+                Holders::Bitmap(_) => "bitmap",
+            })
+            .collect();
+        assert_eq!(kinds, ["all", "list", "bitmap", "bitmap"]);
+        assert_eq!(tile.decode().unwrap(), px);
+        // Version 4 read the same bytes' runs as lists: a version-4 coding of this tile
+        // does not fit its directory.
+        assert!(Tile::parse(&bytes, 100, Coding::of(4, Precision::F32), 16384).is_err());
+    }
+
+    #[test]
+    fn a_scaled_pixel_is_as_precise_relative_to_itself_beside_one_1e20_times_brighter() {
+        let px = vec![
+            Sparse { indices: vec![0, 5], values: vec![1e20, 5e19, 2e19, -3e19, 1e19, 0.0] },
+            Sparse { indices: vec![0, 5], values: vec![1.0, 0.5, 0.2, -0.3, 0.1, 0.0] },
+        ];
+        for precision in [Precision::F16, Precision::Q9] {
+            let bytes = encode(&px, precision).unwrap();
+            let got = Tile::parse(&bytes, 2, Coding::current(precision), 16384).unwrap().decode().unwrap();
+            let (a, b) = (&got[0].values, &got[1].values);
+            for c in 0..6 {
+                assert!((a[c] / 1e20 - b[c]).abs() <= 1e-6 * b[c].abs().max(1.0), "{precision}: {a:?} against {b:?}");
+                assert!((b[c] - px[1].values[c]).abs() <= 0.5 / 127.0, "{precision}: {b:?}");
+                assert_eq!(b[c] == 0.0, px[1].values[c] == 0.0);
             }
         }
     }
@@ -394,18 +688,19 @@ mod tests {
     fn a_damaged_directory_or_pixel_list_is_refused() {
         let px = pixels(9);
         let bytes = encode(&px, Precision::F16).unwrap();
-        assert!(Tile::parse(&bytes[..bytes.len() - 2], 9, Precision::F16, 16384).is_err());
-        assert!(Tile::parse(&bytes, 9, Precision::F16, 20).is_err(), "an index outside the field");
-        assert!(Tile::parse(&bytes, 8, Precision::F16, 16384).is_err(), "the wrong pixel count");
+        let f16 = Coding::current(Precision::F16);
+        assert!(Tile::parse(&bytes[..bytes.len() - 2], 9, f16, 16384).is_err());
+        assert!(Tile::parse(&bytes, 9, f16, 20).is_err(), "an index outside the field");
+        assert!(Tile::parse(&bytes, 8, f16, 16384).is_err(), "the wrong pixel count");
         let mut swapped = bytes.clone();
         swapped.swap(8, 10);
         swapped.swap(9, 11);
-        let e = Tile::parse(&swapped, 9, Precision::F16, 16384).unwrap_err().to_string();
+        let e = Tile::parse(&swapped, 9, f16, 16384).unwrap_err().to_string();
         assert!(e.contains("directory: checksum mismatch"), "indices out of order: {e}");
         let mut nan = bytes.clone();
         let last = nan.len() - 2;
         nan[last..].copy_from_slice(&half::f16::NAN.to_le_bytes());
-        let tile = Tile::parse(&nan, 9, Precision::F16, 16384).unwrap();
+        let tile = Tile::parse(&nan, 9, f16, 16384).unwrap();
         assert!(!tile.run_intact(tile.len() - 1) && tile.run_intact(0));
         let e = tile.decode().unwrap_err().to_string();
         assert!(e.contains("checksum mismatch"), "{e}");

@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! "RRFIELD\0"            magic, 8 bytes
-//! u32                    format version (3 with lattices, else 2; 1 is still read)
+//! u32                    format version (5; 1 to 4 are still read)
 //! u32 n, n bytes         header: JSON (image size, grid, basis, method, rule, value,
 //!                        precision, direction-set hash, source dataset, pixels per tile)
 //! u32 t                  number of tiles
@@ -10,14 +10,14 @@
 //!                        of its SHA-256
 //! [u8; 32]               SHA-256 of everything above
 //! tiles                  each starting at a multiple of 8 bytes, laid out by
-//!                        coefficient (version 4, [`super::by_coefficient`]): per index
-//!                        held, the pixels that hold it and their values, contiguous
+//!                        coefficient (versions 4 and 5, [`super::by_coefficient`]): per
+//!                        index held, the pixels that hold it and their values, contiguous
 //! ```
 //! Versions 2 and 3 (still read) laid tiles out by pixel: per pixel of the tile, in image
 //! order, u16 count, count × u16 index, then for f16 (if count > 0) an f32 scale, then
 //! count × 3 values (f16 or f32, RGB).
 //! An index below the grid's cell count is a wavelet coefficient; in a field with
-//! lattices (`--method auto`, version 3 or 4) the indices after them are MBA
+//! lattices (`--method auto`, version 3 on) the indices after them are MBA
 //! control-lattice controls, level after level as the header's `lattice` lays them out,
 //! and a pixel holds one or the other.
 //! An f16 value is stored divided by its pixel's scale, the pixel's largest |value|, and
@@ -40,8 +40,9 @@ use crate::recon::mba::Lattices;
 
 const MAGIC: &[u8; 8] = b"RRFIELD\0";
 /// The version this build writes: tiles laid out by coefficient.
-pub const VERSION: u32 = 4;
-/// The versions this build reads: 1 (f16 without a scale), 2, 3 (lattices) and 4.
+pub const VERSION: u32 = 5;
+/// The versions this build reads: 1 (f16 without a scale), 2, 3 (lattices), 4 (by
+/// coefficient) and 5 (quantised values, bitmaps of holders).
 const READS: std::ops::RangeInclusive<u32> = 1..=VERSION;
 /// Tiles start at multiples of this, so that their 2-byte arrays are aligned in a map.
 const TILE_ALIGN: u64 = 8;
@@ -56,6 +57,9 @@ const MAX_TILE_PIXELS: usize = 1 << 20;
 pub enum Precision {
     F16,
     F32,
+    /// Three 9-bit mantissas and a shared exponent in a u32, against each pixel's scale
+    /// (version 5 on; [`super::by_coefficient`]).
+    Q9,
 }
 
 impl std::str::FromStr for Precision {
@@ -65,7 +69,8 @@ impl std::str::FromStr for Precision {
         match s {
             "f16" => Ok(Precision::F16),
             "f32" => Ok(Precision::F32),
-            _ => Err(format!("`{s}`: the precisions are f16 and f32")),
+            "q9" => Ok(Precision::Q9),
+            _ => Err(format!("`{s}`: the precisions are f32, f16 and q9")),
         }
     }
 }
@@ -75,16 +80,26 @@ impl std::fmt::Display for Precision {
         f.write_str(match self {
             Precision::F16 => "f16",
             Precision::F32 => "f32",
+            Precision::Q9 => "q9",
         })
     }
 }
 
 impl Precision {
+    /// Every precision, in the order reports list them.
+    pub const ALL: [Precision; 3] = [Precision::F32, Precision::F16, Precision::Q9];
+
+    /// Bytes of a value in a version-2 or -3 tile (which held only f16 and f32).
     fn bytes(self) -> usize {
         match self {
             Precision::F16 => 2,
-            Precision::F32 => 4,
+            Precision::F32 | Precision::Q9 => 4,
         }
+    }
+
+    /// Whether values are stored against each pixel's scale.
+    pub fn is_scaled(self) -> bool {
+        self != Precision::F32
     }
 }
 
@@ -129,6 +144,9 @@ pub struct Header {
     /// are indexed after the grid's cells, level after level (version 3).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lattice: Option<Lattices>,
+    /// Set in a field of the noise-aware rule (`--denoise S`): S.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub denoise: Option<f64>,
 }
 
 /// The tiles a partial field holds: part `index` of `count` (1-based), tiles
@@ -386,6 +404,9 @@ impl Reader {
                 return Err(invalid(format!("lattices {l:?} in a version-{version} field of {} × {} cells", header.grid_cols, header.grid_rows)));
             }
         }
+        if header.precision == Precision::Q9 && version < 5 {
+            return Err(invalid(format!("{} values in a version-{version} field (q9 came with version 5)", header.precision)));
+        }
         let most = if version >= 4 { by_coefficient::MAX_TILE_PIXELS } else { MAX_TILE_PIXELS };
         if !(1..=most).contains(&header.tile_pixels) {
             return Err(invalid(format!("{} pixels per tile", header.tile_pixels)));
@@ -461,7 +482,7 @@ impl Reader {
         let invalid = |what: String| FieldError::Invalid { path: self.path.clone(), what };
         let pixels = self.header.tile_pixels.min(self.header.width * self.header.height - t * self.header.tile_pixels);
         if self.version >= 4 {
-            return by_coefficient::Tile::parse(&bytes, pixels, self.header.precision, self.header.indices())
+            return by_coefficient::Tile::parse(&bytes, pixels, by_coefficient::Coding::of(self.version, self.header.precision), self.header.indices())
                 .and_then(|tile| tile.decode())
                 .map_err(|e| invalid(format!("tile {t}: {e}")));
         }
@@ -535,6 +556,7 @@ mod tests {
             tile_pixels: 4,
             part: None,
             lattice: None,
+            denoise: None,
         }
     }
 
@@ -611,28 +633,85 @@ mod tests {
         }
     }
 
-    /// A version-1 file (f16 without scales), as earlier builds wrote it.
+    /// A file of an earlier version holding one tile, as earlier builds wrote it.
+    fn old_file(version: u32, precision: Precision, pixels: usize, tile: &[u8]) -> Vec<u8> {
+        let json = serde_json::to_vec(&Header { width: pixels, height: 1, tile_pixels: pixels, ..header(precision) }).unwrap();
+        let mut head = MAGIC.to_vec();
+        head.extend(version.to_le_bytes());
+        head.extend((json.len() as u32).to_le_bytes());
+        head.extend(&json);
+        head.extend(1u32.to_le_bytes());
+        let offset = ((head.len() + TABLE_ENTRY + 32) as u64).next_multiple_of(TILE_ALIGN);
+        head.extend(offset.to_le_bytes());
+        head.extend((tile.len() as u64).to_le_bytes());
+        head.extend(sha8(tile));
+        let check = Sha256::digest(&head);
+        head.extend(check);
+        head.resize(offset as usize, 0);
+        head.extend(tile);
+        head
+    }
+
+    /// A version-1 file (f16 without scales).
     fn version_1(pixels: &[Sparse]) -> Vec<u8> {
-        let json = serde_json::to_vec(&Header { width: pixels.len(), height: 1, tile_pixels: pixels.len(), ..header(Precision::F16) }).unwrap();
         let mut tile = Vec::new();
         for p in pixels {
             tile.extend((p.indices.len() as u16).to_le_bytes());
             p.indices.iter().for_each(|i| tile.extend(i.to_le_bytes()));
             p.values.iter().for_each(|&v| tile.extend(half::f16::from_f32(v).to_le_bytes()));
         }
-        let mut head = MAGIC.to_vec();
-        head.extend(1u32.to_le_bytes());
-        head.extend((json.len() as u32).to_le_bytes());
-        head.extend(&json);
-        head.extend(1u32.to_le_bytes());
-        let offset = (head.len() + TABLE_ENTRY + 32) as u64;
-        head.extend(offset.to_le_bytes());
-        head.extend((tile.len() as u64).to_le_bytes());
-        head.extend(sha8(&tile));
-        let check = Sha256::digest(&head);
-        head.extend(check);
-        head.extend(tile);
-        head
+        old_file(1, Precision::F16, pixels.len(), &tile)
+    }
+
+    #[test]
+    fn a_version_4_file_is_mapped_and_read_with_its_holders_as_lists() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("v4.field");
+        // 40 pixels, index 7 held by 30: version 5 would make its holders a bitmap.
+        let pixels: Vec<Sparse> = (0..40)
+            .map(|p| {
+                if p < 30 {
+                    Sparse { indices: vec![0, 7], values: vec![1.0, 2.0, 3.0, p as f32, 0.5, -0.5] }
+                } else {
+                    Sparse { indices: vec![0], values: vec![1.0; 3] }
+                }
+            })
+            .collect();
+        // A version-4 tile: the current layout with lists for holders.
+        let mut tile = by_coefficient::encode(&pixels, Precision::F16).unwrap();
+        let lists = {
+            let v5 = by_coefficient::Tile::parse(&tile, 40, by_coefficient::Coding::current(Precision::F16), 16384).unwrap();
+            assert!(matches!(v5.run(1).unwrap().holders, by_coefficient::Holders::Bitmap(_)));
+            let mut v4 = Vec::new();
+            let (count, head) = (30usize, 8 + 2 * 22 + 4 * 40);
+            // Run 0 (all 40) as it was, then run 1 with its 30 holders listed.
+            let run0 = 6 * 40;
+            v4.extend_from_slice(&tile[..head + run0]);
+            (0..count as u16).for_each(|p| v4.extend(p.to_le_bytes()));
+            let values_at = head + run0 + 2 * 40usize.div_ceil(16);
+            v4.extend_from_slice(&tile[values_at..]);
+            v4[8 + 2 * 2 + 4 * 2 + 4..][..4].copy_from_slice(&(run0 as u32).to_le_bytes());
+            let crc = crc32fast::hash(&v4[head + run0..]);
+            v4[8 + 2 * 2 + 4 * 2 * 2 + 8 * 2 + 4..][..4].copy_from_slice(&crc.to_le_bytes());
+            let dir_crc = crc32fast::hash(&v4[8..head]);
+            v4[4..8].copy_from_slice(&dir_crc.to_le_bytes());
+            v4
+        };
+        tile.clone_from(&lists);
+        std::fs::write(&path, old_file(4, Precision::F16, 40, &tile)).unwrap();
+        let mut r = Reader::open(&path).unwrap();
+        assert_eq!(r.version, 4);
+        let got = r.tile(0).unwrap();
+        assert_eq!(got.iter().map(|p| p.indices.clone()).collect::<Vec<_>>(), pixels.iter().map(|p| p.indices.clone()).collect::<Vec<_>>());
+        assert!(got.iter().zip(&pixels).all(|(a, b)| a.values.iter().zip(&b.values).all(|(x, y)| (x - y).abs() <= 30.0 * 4.9e-4)));
+        let mapped = super::super::mapped::MappedField::open(Reader::open(&path).unwrap()).unwrap();
+        assert!(mapped.mapped, "a version-4 file is mapped, not copied");
+        assert!(matches!(mapped.tile(0).unwrap().run(1).unwrap().holders, by_coefficient::Holders::List(_)));
+        // q9 in a version-4 header is refused.
+        let file = old_file(4, Precision::Q9, 40, &tile);
+        std::fs::write(&path, &file).unwrap();
+        let e = Reader::open(&path).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("q9 values in a version-4 field"), "{e}");
     }
 
     #[test]
@@ -647,17 +726,20 @@ mod tests {
         // Relighting lays an older file out by coefficient in memory, the same pixels.
         let mapped = super::super::mapped::MappedField::open(Reader::open(&path).unwrap()).unwrap();
         assert!(!mapped.mapped);
-        let laid_out = super::super::by_coefficient::Tile::parse(mapped.tile_bytes(0), 2, Precision::F16, 16384).unwrap().decode().unwrap();
+        let laid_out = super::super::by_coefficient::Tile::parse(mapped.tile_bytes(0), 2, super::super::by_coefficient::Coding::current(Precision::F16), 16384)
+            .unwrap()
+            .decode()
+            .unwrap();
         for (a, b) in laid_out.iter().zip(&pixels) {
             // Now against the pixel's scale (100): half an f16 ulp of it.
             assert_eq!(a.indices, b.indices);
             assert!(a.values.iter().zip(&b.values).all(|(x, y)| (x - y).abs() <= 100.0 * 4.9e-4), "{a:?} vs {b:?}");
         }
         let mut newer = version_1(&pixels);
-        newer[8] = 5;
+        newer[8] = 6;
         std::fs::write(&path, newer).unwrap();
-        let e = Reader::open(&path).err().expect("version 5 opened").to_string();
-        assert!(e.contains("version 5") && e.contains("newer reflectrig"), "{e}");
+        let e = Reader::open(&path).err().expect("version 6 opened").to_string();
+        assert!(e.contains("version 6") && e.contains("newer reflectrig"), "{e}");
     }
 
     #[test]

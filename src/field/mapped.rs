@@ -1,4 +1,4 @@
-//! A field file opened for relighting: a version-4 file mapped into memory, so that a
+//! A field file opened for relighting: a version-4 or -5 file mapped into memory, so that a
 //! frame pages in only the runs of the coefficients its lighting keeps and memory stays
 //! bounded whatever the field's size (the pages are the file's, and the system drops
 //! them as it needs). Opening checks every tile's directory against its CRC (about 2 %
@@ -9,7 +9,7 @@
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use super::by_coefficient::{self, Tile};
+use super::by_coefficient::{self, Coding, Tile};
 use super::file::{FieldError, Header, Precision, Reader};
 
 /// Where a mapped field's bytes are.
@@ -42,9 +42,11 @@ pub struct MappedField {
     bytes: Bytes,
     pub header: Header,
     tiles: Vec<TileAt>,
+    /// How the tiles' runs are stored (the file's version's, or this build's for a copy).
+    coding: Coding,
     /// Per coefficient index, Σ over the field's pixels of Σ_c value².
     pub energy: Vec<f64>,
-    /// Whether the bytes are the file's own pages (version 4) rather than a copy.
+    /// Whether the bytes are the file's own pages (version 4 on) rather than a copy.
     pub mapped: bool,
     /// Per tile, the number of its first run among all the field's runs.
     first_run: Vec<usize>,
@@ -53,7 +55,7 @@ pub struct MappedField {
 }
 
 impl MappedField {
-    /// Maps `reader`'s file (version 4), or lays an older one out in memory, and checks
+    /// Maps `reader`'s file (version 4 on), or lays an older one out in memory, and checks
     /// every tile's directory.
     pub fn open(reader: Reader) -> Result<MappedField, FieldError> {
         if let Some(p) = reader.header.part {
@@ -63,7 +65,7 @@ impl MappedField {
         let path = reader.path().to_path_buf();
         let pixels = header.width * header.height;
         let place = |t: usize, at: usize, len: usize| TileAt { at, len, pixels: header.tile_pixels.min(pixels - t * header.tile_pixels) };
-        let (bytes, tiles, mapped) = if reader.version >= 4 {
+        let (bytes, tiles, coding) = if reader.version >= 4 {
             let io = |source| FieldError::Io { path: reader.path().to_path_buf(), source };
             // The file the reader checked, not the path opened again.
             let file = reader.file();
@@ -73,7 +75,7 @@ impl MappedField {
             // truncating the file in place while it is mapped could fault the process.
             let map = unsafe { memmap2::Mmap::map(file) }.map_err(io)?;
             let tiles = reader.table().iter().enumerate().map(|(t, &(at, len, _))| place(t, at as usize, len as usize)).collect();
-            (Bytes::Map(map), tiles, true)
+            (Bytes::Map(map), tiles, Coding::of(reader.version, header.precision))
         } else {
             let mut reader = reader;
             let mut encoded = Vec::with_capacity(reader.tiles());
@@ -85,21 +87,22 @@ impl MappedField {
                 );
             }
             let (owned, tiles) = lay_out(&header, &encoded);
-            (Bytes::Owned(owned), tiles, false)
+            (Bytes::Owned(owned), tiles, Coding::current(header.precision))
         };
-        MappedField::checked(bytes, header, tiles, mapped).map_err(|(t, e)| match e {
+        MappedField::checked(bytes, header, tiles, coding).map_err(|(t, e)| match e {
             by_coefficient::LayoutError::Checksum(_) => FieldError::Corrupted { path: path.to_path_buf(), what: format!("tile {t}: {e}") },
             _ => FieldError::Invalid { path: path.to_path_buf(), what: format!("tile {t}: {e}") },
         })
     }
 
     /// Checks every tile's directory and sums the energies.
-    fn checked(bytes: Bytes, header: Header, tiles: Vec<TileAt>, mapped: bool) -> Result<MappedField, (usize, by_coefficient::LayoutError)> {
-        let mut field = MappedField { bytes, energy: Vec::new(), header, tiles, mapped, first_run: Vec::new(), checked_runs: Vec::new() };
+    fn checked(bytes: Bytes, header: Header, tiles: Vec<TileAt>, coding: Coding) -> Result<MappedField, (usize, by_coefficient::LayoutError)> {
+        let mapped = matches!(bytes, Bytes::Map(_));
+        let mut field = MappedField { bytes, energy: Vec::new(), header, tiles, coding, mapped, first_run: Vec::new(), checked_runs: Vec::new() };
         let mut energy = vec![0f64; field.header.indices()];
         let (mut runs, mut first_run) = (0, Vec::with_capacity(field.tiles.len()));
         for t in 0..field.tiles.len() {
-            let tile = Tile::parse(field.tile_bytes(t), field.tiles[t].pixels, field.header.precision, field.header.indices()).map_err(|e| (t, e))?;
+            let tile = Tile::parse(field.tile_bytes(t), field.tiles[t].pixels, coding, field.header.indices()).map_err(|e| (t, e))?;
             for k in 0..tile.len() {
                 energy[usize::from(tile.index(k))] += tile.energy(k);
             }
@@ -129,12 +132,18 @@ impl MappedField {
     /// A whole field's tiles, encoded ([`by_coefficient::encode`]), laid out in memory as
     /// a mapped field holds them: for benchmarks.
     pub fn from_tiles(header: Header, encoded: &[Vec<u8>]) -> Result<MappedField, by_coefficient::LayoutError> {
+        let coding = Coding::current(header.precision);
+        MappedField::from_coded_tiles(header, encoded, coding)
+    }
+
+    /// [`MappedField::from_tiles`] of tiles in another coding ([`by_coefficient::encode_as`]).
+    pub fn from_coded_tiles(header: Header, encoded: &[Vec<u8>], coding: Coding) -> Result<MappedField, by_coefficient::LayoutError> {
         let pixels = header.width * header.height;
         if encoded.len() != header.all_tiles() {
             return Err(by_coefficient::LayoutError::Size(format!("{} tiles for {pixels} pixels of {} a tile", encoded.len(), header.tile_pixels)));
         }
         let (owned, tiles) = lay_out(&header, encoded);
-        MappedField::checked(Bytes::Owned(owned), header, tiles, false).map_err(|(_, e)| e)
+        MappedField::checked(Bytes::Owned(owned), header, tiles, coding).map_err(|(_, e)| e)
     }
 
     pub fn tiles(&self) -> &[TileAt] {
@@ -148,7 +157,7 @@ impl MappedField {
 
     /// Tile t's arrays (its directory was checked on opening).
     pub fn tile(&self, t: usize) -> Option<Tile<'_>> {
-        Tile::view(self.tile_bytes(t), self.tiles.get(t)?.pixels, self.header.precision).ok()
+        Tile::view(self.tile_bytes(t), self.tiles.get(t)?.pixels, self.coding).ok()
     }
 
     pub fn precision(&self) -> Precision {

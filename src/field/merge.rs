@@ -56,7 +56,7 @@ fn identity(h: &Header) -> [(&'static str, String); 8] {
         ("the dataset", format!("{} ({}×{}, directions {})", h.source, h.width, h.height, h.directions)),
         ("the method", h.method.clone()),
         ("the basis", h.basis.clone()),
-        ("the rule", format!("{} {}", h.rule, h.value)),
+        ("the rule", format!("{} {}{}", h.rule, h.value, h.denoise.map(|s| format!(" denoised at {s}")).unwrap_or_default())),
         ("the precision", h.precision.to_string()),
         ("the grid", format!("{}×{} in tiles of {}", h.grid_cols, h.grid_rows, h.tile_pixels)),
         ("the shard count", h.part.map_or(0, |p| p.count).to_string()),
@@ -158,6 +158,7 @@ mod tests {
             tile_pixels: 2,
             part: Some(Part { index, count: 2, first_tile: index - 1, tiles: 1 }),
             lattice: None,
+            denoise: None,
         };
         let paths: Vec<PathBuf> = (1..=2).map(|i| dir.path().join(format!("part{i}.field"))).collect();
         for (i, path) in paths.iter().enumerate() {

@@ -8,12 +8,15 @@
 //! moves all channels together. `--coeffs K` keeps the K largest; `--threshold T` keeps
 //! the fewest largest whose dropped contributions, summed in squares, stay under T² times
 //! the total (an estimate of the relative L2 error: exact for an orthogonal basis, close
-//! for the biorthogonal ones; `study compression` measures the true one).
+//! for the biorthogonal ones; `study compression` measures the true one). With
+//! `--denoise S` ([`noise`]), the coefficients the samples' noise explains are dropped
+//! first, and the rule chooses from the rest.
 
 pub mod by_coefficient;
 pub mod file;
 pub mod mapped;
 pub mod merge;
+pub mod noise;
 
 use rayon::prelude::*;
 
@@ -131,6 +134,7 @@ pub struct Selection {
     key: Vec<u16>,
     bins: Vec<f64>,
     boundary: Vec<usize>,
+    noise: noise::NoiseScratch,
 }
 
 /// Turns R on the grid into kept wavelet coefficients.
@@ -139,11 +143,32 @@ pub struct Compressor {
     pub grid: LatLong,
     pub rule: Rule,
     norms: Vec<f32>,
+    /// The noise-aware rule's gains and S, if it applies.
+    denoise: Option<(noise::NoiseGain, f64)>,
 }
 
 impl Compressor {
     pub fn new(kernel: Kernel, grid: LatLong, rule: Rule) -> Compressor {
-        Compressor { kernel, grid, rule, norms: grid::synthesis_norms(kernel, &grid) }
+        Compressor { kernel, grid, rule, norms: grid::synthesis_norms(kernel, &grid), denoise: None }
+    }
+
+    /// This compressor, dropping first every coefficient within `sigmas` of the noise
+    /// that `gain` (measured for this compressor's transform) predicts.
+    pub fn denoising(self, gain: noise::NoiseGain, sigmas: f64) -> Compressor {
+        Compressor { denoise: Some((gain, sigmas)), ..self }
+    }
+
+    /// Zeroes the weight of every coefficient the pixel's noise explains, if this
+    /// compressor denoises.
+    fn drop_noise(&self, weight: &mut [f64], value: impl Fn(usize, usize) -> f32, scratch: &mut noise::NoiseScratch) {
+        if let Some((gain, sigmas)) = &self.denoise {
+            let sigma = gain.sigma(&value, scratch);
+            for (k, w) in weight.iter_mut().enumerate() {
+                if *w > 0.0 && !gain.clear(k, [value(k, 0), value(k, 1), value(k, 2)], sigma, *sigmas) {
+                    *w = 0.0;
+                }
+            }
+        }
     }
 
     /// The full coefficients of R given per channel (`rgb[c]` on the grid, row-major).
@@ -200,8 +225,17 @@ impl Compressor {
                 weights[j * n + i] = contribution(rgb[0], rgb[1], rgb[2], norm);
             }
         }
-        let out = (0..pixels).map(|j| self.choose(&weights[j * n..(j + 1) * n], |i, c| data[i * lanes + 3 * j + c], scratch)).collect();
+        let mut noise = std::mem::take(&mut scratch.noise);
+        let out = (0..pixels)
+            .map(|j| {
+                let value = |i: usize, c: usize| data[i * lanes + 3 * j + c];
+                let weight = &mut weights[j * n..(j + 1) * n];
+                self.drop_noise(weight, value, &mut noise);
+                self.choose(weight, value, scratch)
+            })
+            .collect();
         scratch.block = weights;
+        scratch.noise = noise;
         out
     }
 
@@ -217,6 +251,9 @@ impl Compressor {
         let mut weight = std::mem::take(&mut scratch.weight);
         weight.clear();
         weight.extend((0..self.grid.len()).map(|i| contribution(value(i, 0), value(i, 1), value(i, 2), f64::from(self.norms[i]).powi(2))));
+        let mut noise = std::mem::take(&mut scratch.noise);
+        self.drop_noise(&mut weight, &value, &mut noise);
+        scratch.noise = noise;
         let out = self.choose(&weight, value, scratch);
         scratch.weight = weight;
         out
@@ -373,9 +410,10 @@ pub struct Field {
 
 impl Field {
     pub fn new(width: usize, height: usize, precision: file::Precision) -> Field {
+        // q9 values are kept as the file's decode to (f16 could not hold every one).
         let values = match precision {
             file::Precision::F16 => Values::F16 { values: Vec::new(), scales: Vec::new() },
-            file::Precision::F32 => Values::F32(Vec::new()),
+            file::Precision::F32 | file::Precision::Q9 => Values::F32(Vec::new()),
         };
         Field { width, height, offsets: vec![0], indices: Vec::new(), values }
     }

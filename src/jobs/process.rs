@@ -95,6 +95,8 @@ pub struct ProcessSpec {
     pub basis: Kernel,
     pub rule: Rule,
     pub precision: Precision,
+    /// The noise-aware rule's S (`--denoise S`), if it applies.
+    pub denoise: Option<f64>,
     /// Only this part of the tiles, into a partial field.
     pub shard: Option<Shard>,
     /// Bytes one band of samples may take in memory ([`BAND_BUDGET`] by default).
@@ -113,6 +115,7 @@ impl ProcessSpec {
             basis: processing.basis,
             rule: processing.selection,
             precision: Precision::F16,
+            denoise: None,
             shard: None,
             band_budget: BAND_BUDGET,
             out: processed_field(dataset),
@@ -213,6 +216,13 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
     let method: Box<dyn crate::recon::Reconstruction> = if auto.is_some() { Box::new(Multilevel::PAPER) } else { method };
     let shared = method.operator(&captured.directions(), &target)?;
     let compressor = Compressor::new(spec.basis, grid, spec.rule);
+    let compressor = match spec.denoise {
+        Some(sigmas) => {
+            let gain = crate::field::noise::NoiseGain::measure(shared.as_ref(), &compressor);
+            compressor.denoising(gain, sigmas)
+        }
+        None => compressor,
+    };
     let (kind, value) = spec.rule.describe();
     let header = Header {
         width: captured.width,
@@ -229,6 +239,7 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         tile_pixels: TILE_PIXELS,
         part: spec.shard.map(|s| Part { index: s.index, count: s.count, first_tile: tiles.start, tiles: tiles.len() }),
         lattice: auto.as_ref().map(|a| a.lattices()),
+        denoise: spec.denoise,
     };
     let models = Models::new(auto.as_ref().map_or(0, |a| a.lattices().levels));
     let in_run: usize = bands.bands.iter().enumerate().map(|(b, _)| bands.band_pixels(b).len()).sum();

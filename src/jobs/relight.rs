@@ -55,7 +55,7 @@ pub struct Relit {
     pub kept: Option<(f64, f64)>,
     /// With the cut: the largest estimated error it added to a frame.
     pub estimate: f64,
-    /// Whether the field was mapped (version 4) rather than laid out in memory.
+    /// Whether the field was mapped (version 4 on) rather than laid out in memory.
     pub mapped: bool,
 }
 

@@ -93,8 +93,9 @@ fn process_arguments(spec: &ProcessSpec) -> Result<String, SlurmError> {
         Rule::Coeffs(k) => format!("--coeffs {k}"),
         Rule::Threshold(t) => format!("--threshold {t}"),
     };
+    let denoise = spec.denoise.map(|s| format!(" --denoise {s}")).unwrap_or_default();
     Ok(format!(
-        "process {} --method {} --basis {} {rule} --precision {} --band-mb {}",
+        "process {} --method {} --basis {} {rule}{denoise} --precision {} --band-mb {}",
         quote_path(&spec.dataset),
         quote(&method),
         spec.basis,
@@ -246,6 +247,7 @@ mod tests {
                 basis: crate::wavelet::Kernel::Cdf97,
                 rule: Rule::Threshold(0.002),
                 precision: crate::field::file::Precision::F16,
+                denoise: None,
                 shard: None,
                 band_budget: 64 << 20,
                 out: PathBuf::from("out.field"),

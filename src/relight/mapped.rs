@@ -3,10 +3,9 @@
 //! added into the tile's pixels, then each pixel is multiplied by its scale. The work and
 //! the memory read follow the kept coefficients, not the pixels' kept coefficients.
 
-use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
 
-use crate::field::by_coefficient::Tile;
+use crate::field::by_coefficient::{widen, Holders, Tile};
 use crate::field::file::Precision;
 use crate::field::mapped::MappedField;
 
@@ -15,23 +14,6 @@ use crate::field::mapped::MappedField;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Damaged {
     pub tile: usize,
-}
-
-/// Run values as f32 into `out` (f16 in place where aligned, F16C where the CPU has it).
-fn widen(values: &[u8], precision: Precision, out: &mut Vec<f32>) {
-    match precision {
-        Precision::F16 => {
-            out.resize(values.len() / 2, 0.0);
-            match bytemuck::try_cast_slice::<u8, half::f16>(values) {
-                Ok(h) if cfg!(target_endian = "little") => h.convert_to_f32_slice(out),
-                _ => out.iter_mut().zip(values.chunks_exact(2)).for_each(|(o, b)| *o = half::f16::from_le_bytes([b[0], b[1]]).to_f32()),
-            }
-        }
-        Precision::F32 => {
-            out.clear();
-            out.extend(values.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])));
-        }
-    }
 }
 
 /// Asks the memory for `bytes` ahead of their use, so that the next run streams in while
@@ -54,6 +36,53 @@ struct Scratch {
     widened: Vec<f32>,
 }
 
+/// Adds each of `values` × l into its holder's pixel of `out`, holder by holder; `None`
+/// if a holder is outside the tile or the values end before the holders (a file whose
+/// CRCs match was written so, but a crafted one need not be). The values come as an
+/// iterator zipped with the holders, which keeps the loops free of index checks.
+#[inline(always)]
+fn accumulate(holders: &Holders<'_>, out: &mut [[f32; 3]], l: [f32; 3], mut values: impl Iterator<Item = [f32; 3]>) -> Option<()> {
+    let add = |o: &mut [f32; 3], v: [f32; 3]| {
+        o[0] += v[0] * l[0];
+        o[1] += v[1] * l[1];
+        o[2] += v[2] * l[2];
+    };
+    match *holders {
+        Holders::All => out.iter_mut().zip(values).for_each(|(o, v)| add(o, v)),
+        Holders::List(list) => match bytemuck::try_cast_slice::<u8, u16>(list) {
+            // In place where the map aligns them (it does: tiles start at multiples of 8).
+            Ok(h) if cfg!(target_endian = "little") => {
+                for (&p, v) in h.iter().zip(values) {
+                    add(out.get_mut(usize::from(p))?, v);
+                }
+            }
+            _ => {
+                for (b, v) in list.chunks_exact(2).zip(values) {
+                    add(out.get_mut(usize::from(u16::from_le_bytes([b[0], b[1]])))?, v);
+                }
+            }
+        },
+        Holders::Bitmap(bits) => {
+            for (w, b) in bits.chunks_exact(2).enumerate() {
+                let mut word = u16::from_le_bytes([b[0], b[1]]);
+                while word != 0 {
+                    add(out.get_mut(16 * w + word.trailing_zeros() as usize)?, values.next()?);
+                    word &= word - 1;
+                }
+            }
+        }
+    }
+    Some(())
+}
+
+/// A q9 word's three values, before its pixel's scales.
+#[inline(always)]
+fn q9_values(b: &[u8]) -> [f32; 3] {
+    let word = u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+    let unit = f32::from_bits((127 - 7 - (word >> 27)) << 23);
+    [((word << 23) as i32 >> 23) as f32 * unit, ((word << 14) as i32 >> 23) as f32 * unit, ((word << 5) as i32 >> 23) as f32 * unit]
+}
+
 fn relight_tile(intact: impl Fn(usize) -> bool, tile: &Tile<'_>, kept: &[(u16, [f32; 3])], out: &mut [[f32; 3]], scratch: &mut Scratch) -> Option<()> {
     let Scratch { matched, widened } = scratch;
     // The runs of the kept coefficients the tile holds (both lists ascend).
@@ -70,29 +99,15 @@ fn relight_tile(intact: impl Fn(usize) -> bool, tile: &Tile<'_>, kept: &[(u16, [
         }
         let run = tile.run(k)?;
         if let Some(next) = matched.get(j + 1).and_then(|&(k, _)| tile.run(k)) {
-            prefetch(next.holders.unwrap_or_default());
+            prefetch(next.holders.bytes());
             prefetch(next.values);
         }
-        widen(run.values, tile.precision(), widened);
-        let add = |o: &mut [f32; 3], v: &[f32]| {
-            o[0] += v[0] * l[0];
-            o[1] += v[1] * l[1];
-            o[2] += v[2] * l[2];
-        };
-        match run.holders {
-            None => out.iter_mut().zip(widened.chunks_exact(3)).for_each(|(o, v)| add(o, v)),
-            Some(holders) => match bytemuck::try_cast_slice::<u8, u16>(holders) {
-                Ok(h) if cfg!(target_endian = "little") => {
-                    for (&p, v) in h.iter().zip(widened.chunks_exact(3)) {
-                        add(out.get_mut(usize::from(p))?, v);
-                    }
-                }
-                _ => {
-                    for (b, v) in holders.chunks_exact(2).zip(widened.chunks_exact(3)) {
-                        add(out.get_mut(usize::from(u16::from_le_bytes([b[0], b[1]])))?, v);
-                    }
-                }
-            },
+        if tile.precision() == Precision::Q9 {
+            // Decoded where they are added: a q9 word is as cheap to unpack as to copy.
+            accumulate(&run.holders, out, l, run.values.chunks_exact(4).map(q9_values))?;
+        } else {
+            widen(run.values, tile.precision(), run.count, widened);
+            accumulate(&run.holders, out, l, widened.chunks_exact(3).map(|v| [v[0], v[1], v[2]]))?;
         }
     }
     // The values passed their CRCs, and no file is written with one that is not finite;
@@ -100,10 +115,10 @@ fn relight_tile(intact: impl Fn(usize) -> bool, tile: &Tile<'_>, kept: &[(u16, [
     // overflow f32 gives what the exact path gives.
     for (p, o) in out.iter_mut().enumerate() {
         let s = tile.scale(p);
-        if !(s.is_finite() && s > 0.0) {
+        if !s.iter().all(|s| s.is_finite() && *s > 0.0) {
             return None;
         }
-        *o = o.map(|v| v * s);
+        *o = [o[0] * s[0], o[1] * s[1], o[2] * s[2]];
     }
     Some(())
 }
@@ -169,6 +184,7 @@ mod tests {
             tile_pixels: 1024,
             part: None,
             lattice: None,
+            denoise: None,
         };
         let mut w = Writer::create(path, header).unwrap();
         for tile in pixels.chunks(1024) {
@@ -209,6 +225,33 @@ mod tests {
                 for (p, (a, b)) in got.iter().zip(&want).enumerate() {
                     assert!(a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()), "{precision} {spec} pixel {p}: {a:?} vs {b:?}");
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn an_f16_or_q9_field_relights_as_its_decoded_values_do_and_near_the_f32_field() {
+        let dir = tempfile::tempdir().unwrap();
+        let grid = LatLong::RIG;
+        let px = pixels();
+        let f32_path = dir.path().join("f32.field");
+        write(&f32_path, &px, Precision::F32);
+        let f32_field = crate::field::mapped::open(&f32_path).unwrap();
+        // Per pixel, relative to itself: f16 is about 0.05 % off here, q9 0.4 %.
+        for (precision, bound) in [(Precision::F16, 0.001), (Precision::Q9, 0.006)] {
+            let path = dir.path().join(format!("{precision}.field"));
+            write(&path, &px, precision);
+            let decoded = crate::field::file::Reader::open(&path).unwrap().read_all().unwrap();
+            let mapped = crate::field::mapped::open(&path).unwrap();
+            for spec in ["sliver:30:11.25", "dir:40:200"] {
+                let light = project(Kernel::Cdf97, &grid, &spec.parse::<LightSpec>().unwrap().frames(&grid).unwrap()[0]);
+                let got = relight_mapped(&mapped, &cut(&light, &mapped.energy, 0.0).coefficients).unwrap();
+                // The step is applied to the lighting rather than to each value: f32 rounding apart.
+                let want = relight(&decoded, &light);
+                assert!(relative_l2(&got, &want) < 1e-5, "{precision} {spec}: {}", relative_l2(&got, &want));
+                let full = relight_mapped(&f32_field, &cut(&light, &f32_field.energy, 0.0).coefficients).unwrap();
+                let e = relative_l2(&got, &full);
+                assert!(e > 0.0 && e < bound, "{precision} {spec}: {e} from the f32 field's frame");
             }
         }
     }

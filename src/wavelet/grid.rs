@@ -22,6 +22,14 @@ fn levels(grid: &LatLong) -> Vec<(usize, usize)> {
     out
 }
 
+/// The level of coefficient `index`: 1 for the finest details, up to the number of
+/// levels for the last low band's coefficient (index 0).
+pub fn level_of(grid: &LatLong, index: usize) -> usize {
+    let (r, c) = (index / grid.cols, index % grid.cols);
+    // The last level whose band (before it) still holds (r, c).
+    levels(grid).iter().take_while(|&&(h, w)| r < h && c < w).count()
+}
+
 /// Whether the grid's sides are powers of two, as the transform needs.
 pub fn supports(grid: &LatLong) -> bool {
     grid.rows.is_power_of_two() && grid.cols.is_power_of_two()

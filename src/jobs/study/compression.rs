@@ -12,7 +12,7 @@ use crate::dataset::read::Captured;
 use crate::eval::compression::{self, Input, Row, Video, COEFFS, THRESHOLDS};
 use crate::field::Rule;
 use crate::jobs::JobError;
-use crate::recon::tile::for_each_tile;
+use crate::recon::tile::apply_tiles;
 use crate::recon::{Method, Target};
 use crate::relight::LightSpec;
 
@@ -105,8 +105,10 @@ pub fn compression(spec: &CompressionSpec) -> Result<CompressionReport, JobError
     let pixels = captured.object_pixels();
     let stack = captured.stack(&pixels)?;
     tracing::info!("reconstructing {} pixels by {}", pixels.len(), method.name());
-    let (tiles, _) =
-        for_each_tile(method.as_ref(), &stack, &Target::Grid(grid), |range, out| crate::recon::tile::pixel_channels(out, range.len(), grid.len()))?;
+    let shared = method.operator(&stack.directions, &Target::Grid(grid))?;
+    let (tiles, _) = apply_tiles(method.as_ref(), shared.as_ref(), &stack, &Target::Grid(grid), |range, out| {
+        crate::recon::tile::pixel_channels(out, range.len(), grid.len())
+    })?;
     let grids: Vec<[Vec<f32>; 3]> = tiles.into_iter().flatten().collect();
     let sliver = LightSpec::SliverAnimation { frames: spec.frames, width_deg: spec.width_deg };
     let lightings = sliver.lightings()?;
@@ -123,18 +125,36 @@ pub fn compression(spec: &CompressionSpec) -> Result<CompressionReport, JobError
         grid,
         frames: &frames,
         truth: truth.as_ref().map(|t| &t.video),
+        operator: Some(shared.as_ref()),
     };
-    tracing::info!("compressing and relighting: 3 bases × {} rules", COEFFS.len() + THRESHOLDS.len());
+    tracing::info!(
+        "compressing and relighting: 3 bases × {} rules ({} of them denoised) × {} precisions",
+        COEFFS.len() + 2 * THRESHOLDS.len(),
+        THRESHOLDS.len(),
+        compression::PRECISIONS.len()
+    );
     let (rows, shown, reference) = compression::study(&input, Rule::Coeffs(256));
 
     let out = &spec.out;
     std::fs::create_dir_all(out).map_err(JobError::write(out))?;
     let write = |name: &str, text: String| std::fs::write(out.join(name), text).map_err(JobError::write(&out.join(name)));
-    let mut csv = String::from("basis,rule,value,l2,h1,l2_truth,h1_truth,avg_coeffs,bytes_per_pixel,ratio,relight_seconds\n");
+    let mut csv = String::from("basis,rule,value,denoise,precision,l2,h1,l2_truth,h1_truth,avg_coeffs,bytes_per_pixel,ratio,relight_seconds\n");
     for r in &rows {
         csv += &format!(
-            "{},{},{},{},{},{},{},{},{},{},{}\n",
-            r.basis, r.rule, r.value, r.l2, r.h1, r.l2_truth, r.h1_truth, r.avg_coeffs, r.bytes_per_pixel, r.ratio, r.relight_seconds
+            "{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            r.basis,
+            r.rule,
+            r.value,
+            r.denoise.map(|s| s.to_string()).unwrap_or_default(),
+            r.precision,
+            r.l2,
+            r.h1,
+            r.l2_truth,
+            r.h1_truth,
+            r.avg_coeffs,
+            r.bytes_per_pixel,
+            r.ratio,
+            r.relight_seconds
         );
     }
     write("compression.csv", csv)?;
@@ -177,12 +197,13 @@ pub fn compression(spec: &CompressionSpec) -> Result<CompressionReport, JobError
     Ok(CompressionReport { method: method.name(), rows, by_class, files })
 }
 
-/// The error against K per basis (H1 and L2), and H1 by threshold.
+/// The error against K per basis (H1 and L2), and H1 by threshold, of the f16 fields.
 fn plots(out: &Path, rows: &[Row]) -> Result<(), JobError> {
+    let rows: Vec<&Row> = rows.iter().filter(|r| r.precision == "f16" && r.denoise.is_none()).collect();
     let series = |rule: &str, pick: &dyn Fn(&Row) -> f64| -> Vec<(String, Vec<f64>)> {
         crate::wavelet::Kernel::ALL
             .iter()
-            .map(|k| (k.name().to_string(), rows.iter().filter(|r| r.basis == k.name() && r.rule == rule).map(pick).collect()))
+            .map(|k| (k.name().to_string(), rows.iter().filter(|r| r.basis == k.name() && r.rule == rule).map(|r| pick(r)).collect()))
             .collect()
     };
     let xs: Vec<f64> = COEFFS.iter().map(|&k| k as f64).collect();

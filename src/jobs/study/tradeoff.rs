@@ -198,7 +198,8 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
             let grids: Vec<[Vec<f32>; 3]> = tiles.into_iter().flatten().collect();
             let (pixel_errors, _, _) = e_avg::pixel_errors(reconstruction.as_ref(), &stack, subset)?;
             let e_avg = e_avg::rows("", &pixel_errors, None, 0.0)[0].e_avg;
-            let input = Input { width: captured.width, height: captured.height, pixels: &pixels, grids: &grids, grid, frames: &frames, truth: None };
+            let input =
+                Input { width: captured.width, height: captured.height, pixels: &pixels, grids: &grids, grid, frames: &frames, truth: None, operator: None };
             for Basis { compressors, lights } in &bases {
                 let (kept, compress_seconds) = compress(&grids, compressors);
                 for (compressor, (kept, select_seconds)) in compressors.iter().zip(kept) {

@@ -1,0 +1,200 @@
+//! The noise-aware rule (`--denoise S`): a pixel keeps no coefficient that its samples'
+//! noise explains, and the selection rule chooses from the rest.
+//!
+//! The reconstruction is linear in the samples (R = A s), and so is the analysis (c = W R):
+//! independent noise of σ on every sample puts noise of σ gₖ on coefficient k, with
+//! gₖ² = Σᵢ (W A)ₖᵢ² over the samples i. [`NoiseGain::measure`] finds every gₖ once per
+//! run, by pushing unit samples through the method's shared operator and the transform.
+//!
+//! A pixel's σ, per channel, comes from its own coefficients at the finest level the
+//! noise reaches (the finest whose RMS gain is at least a tenth of the largest level's:
+//! finer than the samples' spacing, where a reconstruction puts little signal), those
+//! of them with a gain of at least 2 % of the largest. It is the median of |cₖ| / gₖ
+//! over them, / 0.6745 (the median absolute value of a unit normal), so that a
+//! highlight's few large coefficients there do not move it. A coefficient is then dropped
+//! when its value over its noise, in RMS over the channels, is under S.
+//!
+//! The noise is whatever the samples differ by from a smooth truth at that scale: sensor
+//! noise, and an uncalibrated spread of the lights' intensities. Measured on `sim.toml`'s
+//! capture against captures of the same scene without them, the estimate was 1.2 to 3.7
+//! times the noise the coefficients carry (10th and 90th percentiles, median 1.7; never
+//! under): what signal there is at that level only adds to it, so the rule errs towards
+//! dropping coefficients a few noise levels high, never towards keeping noise.
+
+use super::Compressor;
+use crate::recon::operator::Operator;
+
+/// The median absolute value of a unit normal variate.
+const MEDIAN_OF_NORMAL: f64 = 0.674_489_75;
+/// The estimator's level: the finest whose RMS gain is at least this fraction of the
+/// largest level's.
+const REFERENCE_LEVEL_GAIN: f64 = 0.1;
+/// The estimator's coefficients in that level: those whose gain is at least this fraction
+/// of the largest (the others are where the grid has no samples near, as under the camera).
+const REFERENCE_GAIN: f32 = 0.02;
+
+/// Each coefficient's noise per unit of sample noise, and the coefficients a pixel's σ is
+/// estimated from.
+#[derive(Debug, Clone)]
+pub struct NoiseGain {
+    /// gₖ per coefficient index.
+    pub gain: Vec<f32>,
+    /// The coefficients the pixels' σ is estimated from.
+    reference: Vec<usize>,
+}
+
+/// Buffers reused from pixel to pixel.
+#[derive(Default)]
+pub struct NoiseScratch {
+    ratios: Vec<f32>,
+}
+
+impl NoiseGain {
+    /// The gains of `shared` (the method's operator to the compressor's grid) followed by
+    /// the compressor's transform, from unit samples 48 at a time.
+    pub fn measure(shared: &dyn Operator, compressor: &Compressor) -> NoiseGain {
+        const BATCH: usize = 48;
+        let (n, m) = (shared.inputs(), shared.outputs());
+        let mut squares = vec![0f64; m];
+        let mut out = vec![0f32; m * BATCH];
+        for first in (0..n).step_by(BATCH) {
+            let lanes = BATCH.min(n - first);
+            let mut unit = vec![0f32; n * lanes];
+            for l in 0..lanes {
+                unit[(first + l) * lanes + l] = 1.0;
+            }
+            let out = &mut out[..m * lanes];
+            shared.apply(&unit, lanes, out);
+            compressor.transform_lanes(out, lanes);
+            for (k, row) in out.chunks_exact(lanes).enumerate() {
+                squares[k] += row.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>();
+            }
+        }
+        let gain: Vec<f32> = squares.iter().map(|&s| s.sqrt() as f32).collect();
+        let grid = &compressor.grid;
+        let level: Vec<usize> = (0..gain.len()).map(|k| crate::wavelet::grid::level_of(grid, k)).collect();
+        let levels = level.iter().copied().max().unwrap_or(0);
+        let rms: Vec<f64> = (0..=levels)
+            .map(|l| {
+                let (sum, n) = (0..gain.len()).filter(|&k| level[k] == l).fold((0f64, 0usize), |(s, n), k| (s + f64::from(gain[k]).powi(2), n + 1));
+                if n > 0 {
+                    (sum / n as f64).sqrt()
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let loudest = rms.iter().fold(0f64, |a, &r| a.max(r));
+        let finest = (1..=levels).find(|&l| rms[l] > 0.0 && rms[l] >= REFERENCE_LEVEL_GAIN * loudest).unwrap_or(1);
+        let largest = gain.iter().fold(0f32, |a, &g| a.max(g));
+        let reference = (0..gain.len()).filter(|&k| level[k] == finest && gain[k] > 0.0 && gain[k] >= REFERENCE_GAIN * largest).collect();
+        NoiseGain { gain, reference }
+    }
+
+    /// The pixel's σ per channel, from its coefficients `value(index, channel)`.
+    pub fn sigma(&self, value: impl Fn(usize, usize) -> f32, scratch: &mut NoiseScratch) -> [f32; 3] {
+        std::array::from_fn(|c| {
+            let ratios = &mut scratch.ratios;
+            ratios.clear();
+            ratios.extend(self.reference.iter().map(|&k| (value(k, c) / self.gain[k]).abs()).filter(|r| r.is_finite()));
+            if ratios.is_empty() {
+                return 0.0;
+            }
+            let mid = ratios.len() / 2;
+            let (_, median, _) = ratios.select_nth_unstable_by(mid, f32::total_cmp);
+            (f64::from(*median) / MEDIAN_OF_NORMAL) as f32
+        })
+    }
+
+    /// Whether coefficient k, of value `rgb`, stands out of a pixel's noise `sigma` by at
+    /// least `sigmas` (in RMS over the channels). A value where a channel has no noise
+    /// stands out of it.
+    pub fn clear(&self, k: usize, rgb: [f32; 3], sigma: [f32; 3], sigmas: f64) -> bool {
+        let g = f64::from(self.gain[k]);
+        let mut z2 = 0.0;
+        for c in 0..3 {
+            let noise = f64::from(sigma[c]) * g;
+            if noise > 0.0 {
+                z2 += (f64::from(rgb[c]) / noise).powi(2);
+            } else if rgb[c] != 0.0 {
+                return true;
+            }
+        }
+        z2 >= 3.0 * sigmas * sigmas
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::field::Rule;
+    use crate::wavelet::Kernel;
+    use reflectrig_core::sphere::LatLong;
+
+    /// Samples on the grid's own cells: R is the samples, so their noise is white on it.
+    struct Identity(usize);
+
+    impl Operator for Identity {
+        fn inputs(&self) -> usize {
+            self.0
+        }
+        fn outputs(&self) -> usize {
+            self.0
+        }
+        fn apply(&self, input: &[f32], _lanes: usize, out: &mut [f32]) {
+            out.copy_from_slice(input);
+        }
+    }
+
+    /// A unit normal variate from a seed (Box–Muller on two splitmix64 draws).
+    fn normal(seed: u64) -> f32 {
+        let mix = |mut z: u64| {
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (u, v) = (mix(seed.wrapping_mul(0x9e37_79b9_7f4a_7c15).wrapping_add(1)).max(1e-300), mix(seed ^ 0xdead_beef_cafe));
+        ((-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
+    }
+
+    #[test]
+    fn a_pixels_noise_is_estimated_from_its_own_coefficients_and_its_signal_stands_clear_of_it() {
+        let grid = LatLong { cols: 64, rows: 16 };
+        for kernel in Kernel::ALL {
+            let compressor = Compressor::new(kernel, grid, Rule::Threshold(0.002));
+            let gain = NoiseGain::measure(&Identity(grid.len()), &compressor);
+            assert!(gain.gain.iter().all(|g| g.is_finite() && *g > 0.0), "{kernel:?}");
+            for (trial, sigma) in [1e-3f32, 0.05, 3e4].into_iter().enumerate() {
+                // A smooth lobe of height 100 σ, its colour in the channels, plus white noise.
+                let noise = |c: usize| -> Vec<f32> { (0..grid.len()).map(|i| sigma * normal((trial * 3 + c) as u64 * 1_000_003 + i as u64)).collect() };
+                let lobe: Vec<f32> = (0..grid.len()).map(|i| (100.0 * sigma) * (-(((i % grid.cols) as f32 - 20.0) / 6.0).powi(2)).exp()).collect();
+                let noisy = compressor.transform([0, 1, 2].map(|c| lobe.iter().zip(noise(c)).map(|(s, n)| s * (1.0 + c as f32) / 3.0 + n).collect()));
+                let estimate = gain.sigma(|k, c| noisy[c][k], &mut NoiseScratch::default());
+                for (c, e) in estimate.iter().enumerate() {
+                    assert!((0.8..1.5).contains(&(e / sigma)), "{kernel:?} σ {sigma}: channel {c} estimated at {e}");
+                }
+                // Of pure noise, S = 3 keeps almost nothing; the lobe's largest coefficient stands clear.
+                let pure = compressor.transform([0, 1, 2].map(noise));
+                let kept = (0..grid.len()).filter(|&k| gain.clear(k, [pure[0][k], pure[1][k], pure[2][k]], estimate, 3.0)).count();
+                assert!(kept * 200 < grid.len(), "{kernel:?}: {kept} noise coefficients of {} kept", grid.len());
+                let largest = (0..grid.len()).max_by(|&a, &b| noisy[0][a].abs().total_cmp(&noisy[0][b].abs())).unwrap();
+                assert!(gain.clear(largest, [noisy[0][largest], noisy[1][largest], noisy[2][largest]], estimate, 3.0));
+            }
+        }
+    }
+
+    #[test]
+    fn a_channel_without_noise_keeps_what_it_holds_and_a_denoised_pixel_keeps_fewer() {
+        let grid = LatLong { cols: 32, rows: 8 };
+        let compressor = Compressor::new(Kernel::Cdf97, grid, Rule::Threshold(0.002));
+        let gain = NoiseGain::measure(&Identity(grid.len()), &compressor);
+        assert!(gain.clear(3, [0.0, 0.0, 1e-30], [1.0, 1.0, 0.0], 2.0));
+        assert!(!gain.clear(3, [0.0, 0.0, 0.0], [1.0, 1.0, 0.0], 2.0));
+        let r: [Vec<f32>; 3] = [0, 1, 2].map(|c| (0..grid.len()).map(|i| 1.0 + 0.01 * normal((c * 1000 + i) as u64)).collect());
+        let plain = compressor.compress(r.clone());
+        let denoiser = Compressor::new(Kernel::Cdf97, grid, Rule::Threshold(0.002)).denoising(gain, 2.0);
+        let denoised = denoiser.compress(r.clone());
+        assert!(denoised.indices.len() * 4 < plain.indices.len(), "{} of {}", denoised.indices.len(), plain.indices.len());
+        assert!(denoised.indices.contains(&0), "the constant survives");
+    }
+}
