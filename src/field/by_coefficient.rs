@@ -33,8 +33,8 @@
 //! channels little; with one scale, a pixel's blue DC was quantised against its red.
 //! One step per run instead of an exponent per value would cost nothing per value, but
 //! it quantises a diffuse pixel's small detail coefficients against a highlight's large
-//! ones in the same tile: on `sim.toml`'s capture that was 2.5 % off a sliver's frame at
-//! 10 bits.
+//! ones in the same tile: tried on `sim.toml`'s capture, that was 2.5 % off a sliver's
+//! frame at 10 bits.
 //!
 //! Every part is a whole number of 2-byte units, so a tile that starts on an even byte
 //! (the writer starts each at a multiple of 8) has its u16 and f16 arrays aligned, and

@@ -15,14 +15,18 @@
 //! when its value over its noise, in RMS over the channels, is under S.
 //!
 //! The noise is whatever the samples differ by from a smooth truth at that scale: sensor
-//! noise, and an uncalibrated spread of the lights' intensities. Measured on `sim.toml`'s
-//! capture against captures of the same scene without them, the estimate was 1.2 to 3.7
-//! times the noise the coefficients carry (10th and 90th percentiles, median 1.7; never
-//! under): what signal there is at that level only adds to it, so the rule errs towards
-//! dropping coefficients a few noise levels high, never towards keeping noise.
+//! noise, and an uncalibrated spread of the lights' intensities. A pixel reconstructed
+//! from fewer samples (some clipped or dark) has its own operator, whose gains are
+//! larger; its σ, estimated over the shared gains, takes in the overall factor.
+//!
+//! Compared once on `sim.toml`'s capture with captures of the same scene without the
+//! noise, the estimate was 1.2 to 3.7 times the noise the coefficients carry (10th and
+//! 90th percentiles of 48 pixels, median 1.7; never under): what signal there is at that
+//! level only adds to it, so the rule errs towards dropping coefficients a few noise
+//! levels high, never towards keeping noise.
 
 use super::Compressor;
-use crate::recon::operator::Operator;
+use crate::recon::operator::{for_each_weight_batch, Operator};
 
 /// The median absolute value of a unit normal variate.
 const MEDIAN_OF_NORMAL: f64 = 0.674_489_75;
@@ -51,25 +55,15 @@ pub struct NoiseScratch {
 
 impl NoiseGain {
     /// The gains of `shared` (the method's operator to the compressor's grid) followed by
-    /// the compressor's transform, from unit samples 48 at a time.
+    /// the compressor's transform, from unit samples.
     pub fn measure(shared: &dyn Operator, compressor: &Compressor) -> NoiseGain {
-        const BATCH: usize = 48;
-        let (n, m) = (shared.inputs(), shared.outputs());
-        let mut squares = vec![0f64; m];
-        let mut out = vec![0f32; m * BATCH];
-        for first in (0..n).step_by(BATCH) {
-            let lanes = BATCH.min(n - first);
-            let mut unit = vec![0f32; n * lanes];
-            for l in 0..lanes {
-                unit[(first + l) * lanes + l] = 1.0;
-            }
-            let out = &mut out[..m * lanes];
-            shared.apply(&unit, lanes, out);
+        let mut squares = vec![0f64; shared.outputs()];
+        for_each_weight_batch(shared, |out, lanes| {
             compressor.transform_lanes(out, lanes);
             for (k, row) in out.chunks_exact(lanes).enumerate() {
                 squares[k] += row.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>();
             }
-        }
+        });
         let gain: Vec<f32> = squares.iter().map(|&s| s.sqrt() as f32).collect();
         let grid = &compressor.grid;
         let level: Vec<usize> = (0..gain.len()).map(|k| crate::wavelet::grid::level_of(grid, k)).collect();

@@ -18,11 +18,23 @@ pub trait Operator: Send + Sync {
 
 /// The operator's gain in the max norm, max over outputs of Σ |weight| (its ∞-norm): the
 /// most a sample of magnitude 1 (all of them at once, with the worst signs) can make any
-/// output. Found by applying it to the identity, 48 inputs at a time.
+/// output.
 pub fn gain(op: &dyn Operator) -> f64 {
+    let mut sums = vec![0f64; op.outputs()];
+    for_each_weight_batch(op, |out, lanes| {
+        for (sum, row) in sums.iter_mut().zip(out.chunks_exact(lanes)) {
+            *sum += row.iter().map(|w| f64::from(w.abs())).sum::<f64>();
+        }
+    });
+    sums.into_iter().fold(0.0, f64::max)
+}
+
+/// The operator's weights, 48 inputs at a time: `visit(out, lanes)` gets the operator
+/// applied to `lanes` unit inputs (`outputs() × lanes`, row-major, lane l the weights of
+/// one input), and may change them.
+pub fn for_each_weight_batch(op: &dyn Operator, mut visit: impl FnMut(&mut [f32], usize)) {
     const BATCH: usize = 48;
     let (n, m) = (op.inputs(), op.outputs());
-    let mut sums = vec![0f64; m];
     let mut out = vec![0f32; m * BATCH];
     for first in (0..n).step_by(BATCH) {
         let lanes = BATCH.min(n - first);
@@ -30,13 +42,10 @@ pub fn gain(op: &dyn Operator) -> f64 {
         for l in 0..lanes {
             unit[(first + l) * lanes + l] = 1.0;
         }
-        out.resize(m * lanes, 0.0);
-        op.apply(&unit, lanes, &mut out);
-        for (sum, row) in sums.iter_mut().zip(out.chunks_exact(lanes)) {
-            *sum += row.iter().map(|w| f64::from(w.abs())).sum::<f64>();
-        }
+        let out = &mut out[..m * lanes];
+        op.apply(&unit, lanes, out);
+        visit(out, lanes);
     }
-    sums.into_iter().fold(0.0, f64::max)
 }
 
 /// `out += w · x`, the one inner loop of every operator.
