@@ -190,8 +190,8 @@ pub struct Run<'a> {
     pub values: &'a [u8],
 }
 
-/// A run's `count` × 3 stored values as f32 into `out`, before its step and its pixels'
-/// scales (f16 in place where aligned, with F16C where the CPU has it).
+/// A run's `count` × 3 stored values as f32 into `out`, before its pixels' scales (f16 in
+/// place where aligned, with F16C where the CPU has it).
 pub fn widen(values: &[u8], precision: Precision, count: usize, out: &mut Vec<f32>) {
     use half::slice::HalfFloatSliceExt;
     let n = 3 * count;
@@ -210,16 +210,20 @@ pub fn widen(values: &[u8], precision: Precision, count: usize, out: &mut Vec<f3
         Precision::Q9 => {
             out.resize(n, 0.0);
             for (o, b) in out.chunks_exact_mut(3).zip(values[..4 * count].chunks_exact(4)) {
-                let word = u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-                // 2^−(e+7) built as an f32 (e ≤ 31 keeps it normal); each mantissa shifted
-                // to the top, then arithmetically back, to extend its sign.
-                let unit = f32::from_bits((127 - 7 - (word >> 27)) << 23);
-                o[0] = ((word << 23) as i32 >> 23) as f32 * unit;
-                o[1] = ((word << 14) as i32 >> 23) as f32 * unit;
-                o[2] = ((word << 5) as i32 >> 23) as f32 * unit;
+                o.copy_from_slice(&q9_values(b));
             }
         }
     }
+}
+
+/// The three values of a q9 word (4 little-endian bytes), before its pixel's scales.
+#[inline(always)]
+pub fn q9_values(b: &[u8]) -> [f32; 3] {
+    let word = u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+    // 2^−(e+7) built as an f32 (e ≤ 31 keeps it normal); each mantissa shifted to the
+    // top, then arithmetically back, to extend its sign.
+    let unit = f32::from_bits((127 - 7 - (word >> 27)) << 23);
+    [((word << 23) as i32 >> 23) as f32 * unit, ((word << 14) as i32 >> 23) as f32 * unit, ((word << 5) as i32 >> 23) as f32 * unit]
 }
 
 /// How many scales a pixel has: none (f32), one (f16), one per channel (q9).

@@ -5,7 +5,7 @@
 
 use rayon::prelude::*;
 
-use crate::field::by_coefficient::{widen, Holders, Tile};
+use crate::field::by_coefficient::{q9_values, widen, Holders, Tile};
 use crate::field::file::Precision;
 use crate::field::mapped::MappedField;
 
@@ -73,14 +73,6 @@ fn accumulate(holders: &Holders<'_>, out: &mut [[f32; 3]], l: [f32; 3], mut valu
         }
     }
     Some(())
-}
-
-/// A q9 word's three values, before its pixel's scales.
-#[inline(always)]
-fn q9_values(b: &[u8]) -> [f32; 3] {
-    let word = u32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-    let unit = f32::from_bits((127 - 7 - (word >> 27)) << 23);
-    [((word << 23) as i32 >> 23) as f32 * unit, ((word << 14) as i32 >> 23) as f32 * unit, ((word << 5) as i32 >> 23) as f32 * unit]
 }
 
 fn relight_tile(intact: impl Fn(usize) -> bool, tile: &Tile<'_>, kept: &[(u16, [f32; 3])], out: &mut [[f32; 3]], scratch: &mut Scratch) -> Option<()> {
