@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Every test of the project, as a newcomer and CI run them. It checks for what the tests
-# need and installs what is missing (Slurm and munge, from Debian's packages, for the
-# Slurm runner's test against a real one-machine cluster), checks that the controller
-# builds without the simulated rig, then runs the whole test suite with the
+# need and installs what is missing (from Debian's packages: Slurm and munge, for the
+# Slurm runner's test against a real one-machine cluster; chromium and chromium-driver,
+# for the viewer's tests in a real browser), checks that the controller compiles without
+# the simulated rig, then runs the whole test suite with the
 # fault-injection hooks that the crash and full-disk tests need. Extra arguments go to
 # `cargo test`.
 set -euo pipefail
@@ -16,6 +17,9 @@ fi
 # System packages: Slurm's daemons and client (slurm-wlm brings munge).
 missing=()
 { command -v sbatch && [ -x /usr/sbin/slurmctld ] && [ -x /usr/sbin/slurmd ] && [ -x /usr/sbin/munged ]; } >/dev/null 2>&1 || missing+=(slurm-wlm)
+# Headless Chromium and its WebDriver, for the viewer's tests in a real browser.
+[ -x /usr/bin/chromium ] || missing+=(chromium)
+[ -x /usr/bin/chromedriver ] || missing+=(chromium-driver)
 if [ ${#missing[@]} -gt 0 ]; then
   if [ "$(id -u)" -eq 0 ]; then
     sudo=()
@@ -25,13 +29,14 @@ if [ ${#missing[@]} -gt 0 ]; then
     echo "the tests need ${missing[*]} (Debian packages); install them as root: apt-get install -y ${missing[*]}" >&2
     exit 1
   fi
-  echo "installing ${missing[*]} (for the Slurm runner's test)" >&2
+  echo "installing ${missing[*]} (for the Slurm runner's and the viewer's tests)" >&2
   "${sudo[@]}" apt-get update -qq
   DEBIAN_FRONTEND=noninteractive "${sudo[@]}" apt-get install -y -qq "${missing[@]}" >/dev/null
 fi
 
 # The controller alone: no scene renderer linked (tests/architecture.rs checks the
-# dependency graph; this proves the code behind the feature gates compiles).
-cargo build --release --no-default-features -p reflectrig --bin reflectrig
+# dependency graph; this proves the code behind the feature gates compiles). A check, not
+# a build: a second release build of the whole crate costs CI minutes and proves no more.
+cargo check --release --no-default-features -p reflectrig --bin reflectrig
 
 cargo test --workspace --release --features reflectrig/fault-injection "$@"

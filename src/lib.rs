@@ -24,4 +24,5 @@ pub mod jobs;
 pub mod recon;
 pub mod relight;
 pub mod rig;
+pub mod view;
 pub mod wavelet;

@@ -40,13 +40,14 @@ fn error_chain(e: &(dyn std::error::Error + 'static)) -> String {
     text
 }
 
-async fn shutdown_signal() {
+/// SIGTERM or SIGINT, logged with what the program does next.
+async fn shutdown_signal(next: &'static str) {
     use tokio::signal::unix::{signal, SignalKind};
     match (signal(SignalKind::terminate()), signal(SignalKind::interrupt())) {
         (Ok(mut term), Ok(mut int)) => {
             tokio::select! {
-                _ = term.recv() => tracing::info!("SIGTERM: finishing the exposure in flight"),
-                _ = int.recv() => tracing::info!("SIGINT: finishing the exposure in flight"),
+                _ = term.recv() => tracing::info!("SIGTERM: {next}"),
+                _ = int.recv() => tracing::info!("SIGINT: {next}"),
             }
         }
         _ => std::future::pending().await,
@@ -59,6 +60,36 @@ fn client(socket: Option<PathBuf>, method: &str, uri: &str) -> anyhow::Result<Ex
     let (status, body) = runtime()?.block_on(reflectrig::daemon::client::request(&socket, method, uri, None))?;
     println!("{}", serde_json::to_string_pretty(&body)?);
     Ok(if (200..300).contains(&status) { ExitCode::SUCCESS } else { ExitCode::from(1) })
+}
+
+/// `view`: the pages made first (a field's textures take a while), then served until
+/// SIGINT or SIGTERM.
+fn view(args: cli::ViewArgs) -> anyhow::Result<ExitCode> {
+    use reflectrig::view;
+    let (pages, what) = match (&args.daemon, &args.field) {
+        (Some(socket), _) => {
+            let socket = socket.clone().unwrap_or_else(reflectrig::daemon::default_socket);
+            let what = format!("the daemon's capture at {}", socket.display());
+            (view::daemon::DaemonPages::new(socket).router(), what)
+        }
+        (None, Some(field)) => {
+            let pages = view::field::FieldPages::open(field, args.env_maps.as_deref())?;
+            (pages.router(), field.display().to_string())
+        }
+        (None, None) => anyhow::bail!("name a field, or --daemon"),
+    };
+    let token = view::random_token().map_err(|e| anyhow::anyhow!("cannot make a token from /dev/urandom: {e}"))?;
+    runtime()?.block_on(async {
+        let listener =
+            tokio::net::TcpListener::bind(("127.0.0.1", args.port)).await.map_err(|e| anyhow::anyhow!("cannot listen on 127.0.0.1:{}: {e}", args.port))?;
+        let port = listener.local_addr()?.port();
+        println!("{what}: open http://127.0.0.1:{port}/{token}/");
+        use std::io::Write;
+        std::io::stdout().flush()?;
+        view::serve(listener, view::site(&token, pages), shutdown_signal("stopping")).await?;
+        anyhow::Ok(())
+    })?;
+    Ok(ExitCode::SUCCESS)
 }
 
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
@@ -226,7 +257,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             runtime()?.block_on(async {
                 let listener = reflectrig::daemon::bind(&socket).map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", socket.display()))?;
                 tracing::info!("listening on {}", socket.display());
-                reflectrig::daemon::serve(listener, shutdown_signal()).await?;
+                reflectrig::daemon::serve(listener, shutdown_signal("finishing the exposure in flight")).await?;
                 let _ = std::fs::remove_file(&socket);
                 tracing::info!("stopped; lights off");
                 anyhow::Ok(())
@@ -293,6 +324,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        Command::View(args) => view(args),
         Command::Relight(args) => {
             let spec = args.spec();
             let relit = jobs::relight::relight_frames(&spec, &Bar::new())?;

@@ -89,15 +89,30 @@ pub fn srgb_encode(v: f32) -> f32 {
     }
 }
 
+/// The white of a preview: the 99th percentile of the pixels' largest channel, over the
+/// pixels with light (1 for an image without any).
+pub fn preview_white(image: &[[f32; 3]]) -> f32 {
+    let mut lum: Vec<f32> = image.iter().map(|p| p.iter().copied().fold(0.0, f32::max)).filter(|&v| v > 0.0).collect();
+    lum.sort_by(f32::total_cmp);
+    lum.get(lum.len() * 99 / 100).copied().unwrap_or(1.0).max(1e-12)
+}
+
+/// 8-bit RGB for display: each value over `white`, clamped to [0, 1], sRGB-encoded or
+/// left linear, rounded (NaN shows black).
+pub fn display_bytes(image: &[[f32; 3]], white: f32, srgb: bool) -> Vec<u8> {
+    let map = |v: f32| {
+        let v = (v / white).clamp(0.0, 1.0);
+        let v = if v.is_nan() { 0.0 } else { v };
+        ((if srgb { srgb_encode(v) } else { v }) * 255.0).round() as u8
+    };
+    image.iter().flat_map(|p| p.map(map)).collect()
+}
+
 /// Writes an 8-bit sRGB preview of a linear image, exposed so that the 99th percentile of
 /// the lit pixels is white.
 pub fn write_preview(path: &Path, width: usize, height: usize, image: &[[f32; 3]]) -> Result<(), ImageError> {
     check_size(path, image.len(), width, height)?;
-    let mut lum: Vec<f32> = image.iter().map(|p| p.iter().copied().fold(0.0, f32::max)).filter(|&v| v > 0.0).collect();
-    lum.sort_by(f32::total_cmp);
-    let white = lum.get(lum.len() * 99 / 100).copied().unwrap_or(1.0).max(1e-12);
-    let srgb = |v: f32| (srgb_encode(v / white) * 255.0).round() as u8;
-    let data: Vec<u8> = image.iter().flat_map(|p| p.map(srgb)).collect();
+    let data = display_bytes(image, preview_white(image), true);
     image::RgbImage::from_raw(width as u32, height as u32, data)
         .ok_or_else(|| ImageError::Write { path: path.to_path_buf(), why: "size mismatch".into() })?
         .save_with_format(path, image::ImageFormat::Png)

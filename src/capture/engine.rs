@@ -782,9 +782,19 @@ async fn session<C: Camera>(
                     p.lights_off_error = Some(e.to_string());
                 }
             });
-            if control.changed().await.is_err() {
-                outcome = Outcome::Aborted;
-                break 'samples;
+            // While it waits, the samples still being written count as they land.
+            let mut written = written_rx.clone();
+            loop {
+                tokio::select! {
+                    changed = control.changed() => {
+                        if changed.is_err() {
+                            outcome = Outcome::Aborted;
+                            break 'samples;
+                        }
+                        break;
+                    }
+                    Ok(()) = written.changed() => progress.send_modify(|p| p.done = done_before + *written.borrow_and_update()),
+                }
             }
         }
         progress.send_modify(|p| {

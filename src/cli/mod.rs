@@ -162,6 +162,9 @@ pub enum Command {
     },
     /// Relight a field under new lighting.
     Relight(RelightArgs),
+    /// Serve a page on 127.0.0.1 that relights a field in the browser (WebGL2), or, with
+    /// --daemon, shows and steers the daemon's capture.
+    View(ViewArgs),
     /// Measure reconstruction error (E_avg) per method and pixel class.
     Eval(EvalArgs),
     /// Draw reconstructed reflectance functions of chosen pixels.
@@ -360,6 +363,22 @@ pub struct RelightArgs {
     /// reference the cut is measured against.
     #[arg(long)]
     pub exact: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct ViewArgs {
+    /// A field file written by `process`.
+    #[arg(required_unless_present = "daemon", conflicts_with = "daemon")]
+    pub field: Option<PathBuf>,
+    /// The port on 127.0.0.1 (0: any free one).
+    #[arg(long, default_value_t = 0)]
+    pub port: u16,
+    /// A folder of lat-long .exr environment maps to light the field with.
+    #[arg(long, conflicts_with = "daemon")]
+    pub env_maps: Option<PathBuf>,
+    /// Show the daemon's capture instead, from its socket (default: as `daemon`'s).
+    #[arg(long, num_args = 0..=1, value_name = "SOCKET")]
+    pub daemon: Option<Option<PathBuf>>,
 }
 
 fn cut_error(s: &str) -> Result<f64, String> {

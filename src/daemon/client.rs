@@ -1,5 +1,5 @@
 //! The daemon's clients (`reflectrig status|pause|resume|abort`): one HTTP request over
-//! the Unix socket, the JSON answer back.
+//! the Unix socket, the JSON answer back; and the event stream, for `view --daemon`.
 
 use std::path::Path;
 
@@ -19,6 +19,16 @@ pub enum ClientError {
 
 /// Sends one request; returns the HTTP status and the body as JSON.
 pub async fn request(socket: &Path, method: &str, uri: &str, body: Option<serde_json::Value>) -> Result<(u16, serde_json::Value), ClientError> {
+    let response = send(socket, method, uri, body).await?;
+    let status = response.status().as_u16();
+    let body = response.into_body().collect().await.map_err(|e| ClientError::Http(e.to_string()))?.to_bytes();
+    let json = serde_json::from_slice(&body).unwrap_or_else(|_| serde_json::Value::String(String::from_utf8_lossy(&body).to_string()));
+    Ok((status, json))
+}
+
+/// Sends one request; returns the response with its body still to come (`GET /events`,
+/// which streams for as long as the daemon runs).
+pub async fn send(socket: &Path, method: &str, uri: &str, body: Option<serde_json::Value>) -> Result<hyper::Response<hyper::body::Incoming>, ClientError> {
     let stream = tokio::net::UnixStream::connect(socket).await.map_err(|source| ClientError::Connect { path: socket.display().to_string(), source })?;
     let (mut sender, conn) = hyper::client::conn::http1::handshake(TokioIo::new(stream)).await.map_err(|e| ClientError::Http(e.to_string()))?;
     tokio::spawn(conn);
@@ -30,9 +40,5 @@ pub async fn request(socket: &Path, method: &str, uri: &str, body: Option<serde_
         .header("content-type", "application/json")
         .body(Full::new(Bytes::from(bytes)))
         .map_err(|e| ClientError::Http(e.to_string()))?;
-    let response = sender.send_request(request).await.map_err(|e| ClientError::Http(e.to_string()))?;
-    let status = response.status().as_u16();
-    let body = response.into_body().collect().await.map_err(|e| ClientError::Http(e.to_string()))?.to_bytes();
-    let json = serde_json::from_slice(&body).unwrap_or_else(|_| serde_json::Value::String(String::from_utf8_lossy(&body).to_string()));
-    Ok((status, json))
+    sender.send_request(request).await.map_err(|e| ClientError::Http(e.to_string()))
 }
