@@ -164,13 +164,20 @@ async fn the_browsers_frame_matches_relight_and_a_drag_relights_it() {
         .then(PointerAction::Up { button: MOUSE_BUTTON_LEFT });
     client.perform_actions(drag).await.unwrap();
     until(&client, "document.body.dataset.light && !document.body.dataset.light.startsWith('dir:30.000:45.000')", "a frame under the dragged light").await;
+    // The drag's last frame: the count holds still for half a second.
+    let mut frames = data(&client, "frames").await;
+    loop {
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let now = data(&client, "frames").await;
+        if now == frames {
+            break;
+        }
+        frames = now;
+    }
     let light = data(&client, "light").await;
     let parts: Vec<f64> = light.trim_start_matches("dir:").split(':').map(|v| v.parse().unwrap()).collect();
     // The pointer ended up and to the left of the centre: φ in the second quadrant.
     assert!(parts[1] > 90.0 && parts[1] < 180.0 && parts[0] > 10.0, "{light}");
-    let frames = data(&client, "frames").await;
-    tokio::time::sleep(Duration::from_millis(500)).await;
-    until(&client, &format!("document.body.dataset.frames == '{frames}'"), "the drag's last frame").await;
     let (_, _, dragged) = pixels(&client, "#frame").await;
     let moved = dragged.iter().zip(&shot).filter(|(a, b)| a.abs_diff(**b) > 8).count();
     assert!(moved * 10 > shot.len(), "only {moved} of {} values changed by more than 8 levels", shot.len());
@@ -222,9 +229,19 @@ async fn the_daemon_page_shows_the_capture_and_its_buttons_steer_it() {
     until(&client, "Number(document.body.dataset.done) > 0 && (document.body.dataset.preview || '0x0') != '0x0'", "samples done and a preview").await;
     client.find(Locator::Id("pause")).await.unwrap().click().await.unwrap();
     until(&client, "document.body.dataset.state == 'paused'", "the pause").await;
-    // Paused, the map shows exactly the journaled samples.
-    let done: usize = data(&client, "done").await.parse().unwrap();
-    until(&client, &format!("document.body.dataset.mapped == '{done}'"), "the map of the directions done").await;
+    // Paused, the page's count and its map are the journal's, once the samples still
+    // being written when it paused have landed.
+    let manifest = reflectrig::dataset::Manifest::read(&data_dir).unwrap();
+    let t0 = Instant::now();
+    loop {
+        let journaled = reflectrig::dataset::journal::Journal::entries(&data_dir, &manifest).unwrap().len().to_string();
+        let (done, mapped) = (data(&client, "done").await, data(&client, "mapped").await);
+        if done == journaled && mapped == journaled {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "journaled {journaled}, the page says {done} done and maps {mapped}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
     assert_eq!(data(&client, "preview").await, "48x36", "the last sample's preview at the camera's size");
     client.find(Locator::Id("resume")).await.unwrap().click().await.unwrap();
     until(&client, "document.body.dataset.state == 'capturing'", "the resume").await;
@@ -237,4 +254,16 @@ async fn the_daemon_page_shows_the_capture_and_its_buttons_steer_it() {
     view_task.await.unwrap().unwrap();
     let _ = stop_daemon.send(());
     daemon_task.await.unwrap().unwrap();
+}
+
+#[test]
+fn view_refuses_a_missing_field_or_maps_folder_before_serving() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("nothing.field");
+    let out = reflectrig(&["view", missing.to_str().unwrap()]);
+    assert!(!out.status.success() && said(&out).contains("nothing.field") && !said(&out).contains("http://"), "{}", said(&out));
+    let out = reflectrig(&["view"]);
+    assert!(!out.status.success() && said(&out).contains("--daemon"), "{}", said(&out));
+    let out = reflectrig(&["view", missing.to_str().unwrap(), "--daemon"]);
+    assert!(!out.status.success() && said(&out).contains("cannot be used with"), "{}", said(&out));
 }

@@ -366,9 +366,9 @@ pub struct RelightArgs {
 }
 
 #[derive(Debug, Args)]
+#[command(group(clap::ArgGroup::new("what").required(true).args(["field", "daemon"])))]
 pub struct ViewArgs {
     /// A field file written by `process`.
-    #[arg(required_unless_present = "daemon", conflicts_with = "daemon")]
     pub field: Option<PathBuf>,
     /// The port on 127.0.0.1 (0: any free one).
     #[arg(long, default_value_t = 0)]

@@ -4,7 +4,8 @@
 //! to the daemon over its Unix socket and reads the dataset the daemon names; it keeps no
 //! state of its own.
 
-use std::path::PathBuf;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use axum::body::Body;
@@ -15,9 +16,9 @@ use axum::routing::{get, post};
 use axum::{Json, Router};
 use reflectrig_core::image_io::{display_bytes, preview_white};
 
-use super::{embedded, refusal};
+use super::{embedded, png, refusal};
 use crate::daemon::client::{request, send};
-use crate::dataset::journal::Journal;
+use crate::dataset::journal::{Entry, Journal};
 use crate::dataset::{read_sample_rgb, sample_file, Manifest};
 
 /// The daemon's socket, shared by the handlers.
@@ -73,25 +74,31 @@ async fn events(State(d): State<DaemonPages>) -> Response {
 
 /// Every planned sample's direction (object frame) and whether it is journaled.
 async fn directions(State(d): State<DaemonPages>) -> Response {
-    let dataset = match d.dataset().await {
-        Ok(p) => p,
-        Err(r) => return r,
-    };
-    let work = tokio::task::spawn_blocking(move || {
-        let manifest = Manifest::read(&dataset).map_err(|e| e.to_string())?;
-        let done = Journal::entries(&dataset, &manifest).map_err(|e| e.to_string())?;
+    from_journal(&d, |_, manifest, done| {
         let samples: Vec<_> = manifest.sample.iter().map(|s| serde_json::json!({ "direction": s.direction, "done": done.contains_key(&s.index) })).collect();
-        Ok::<_, String>(serde_json::json!({ "samples": samples }))
-    });
-    match work.await {
-        Ok(Ok(json)) => Json(json).into_response(),
-        Ok(Err(why)) => refusal(StatusCode::SERVICE_UNAVAILABLE, why),
-        Err(e) => refusal(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
-    }
+        Ok(Json(serde_json::json!({ "samples": samples })).into_response())
+    })
+    .await
 }
 
 /// The last journaled sample, exposed as `relight`'s PNG frames are.
 async fn preview(State(d): State<DaemonPages>) -> Response {
+    from_journal(&d, |dataset, _, done| {
+        let last = done.values().max_by(|a, b| a.finished.total_cmp(&b.finished)).ok_or("no sample is done yet")?;
+        // The journal names the file; only the sample's own name is read.
+        let (w, h, rgb) = read_sample_rgb(&dataset.join(sample_file(last.index)))?;
+        let image: Vec<[f32; 3]> = rgb.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect();
+        png(w, h, display_bytes(&image, preview_white(&image), true))
+    })
+    .await
+}
+
+/// `answer` of the daemon's dataset, its manifest and its journal, read off the runtime's
+/// threads (a journal of many samples takes a while).
+async fn from_journal(
+    d: &DaemonPages,
+    answer: impl FnOnce(&Path, &Manifest, &BTreeMap<usize, Entry>) -> Result<Response, String> + Send + 'static,
+) -> Response {
     let dataset = match d.dataset().await {
         Ok(p) => p,
         Err(r) => return r,
@@ -99,18 +106,10 @@ async fn preview(State(d): State<DaemonPages>) -> Response {
     let work = tokio::task::spawn_blocking(move || {
         let manifest = Manifest::read(&dataset).map_err(|e| e.to_string())?;
         let done = Journal::entries(&dataset, &manifest).map_err(|e| e.to_string())?;
-        let last = done.values().max_by(|a, b| a.finished.total_cmp(&b.finished)).ok_or("no sample is done yet")?;
-        // The journal names the file; only the sample's own name is read.
-        let (w, h, rgb) = read_sample_rgb(&dataset.join(sample_file(last.index)))?;
-        let image: Vec<[f32; 3]> = rgb.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect();
-        let bytes = display_bytes(&image, preview_white(&image), true);
-        let rgb = image::RgbImage::from_raw(w as u32, h as u32, bytes).ok_or("the sample's size")?;
-        let mut png = Vec::new();
-        rgb.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).map_err(|e| e.to_string())?;
-        Ok::<_, String>(png)
+        answer(&dataset, &manifest, &done)
     });
     match work.await {
-        Ok(Ok(png)) => ([(header::CONTENT_TYPE, "image/png"), (header::CACHE_CONTROL, "no-store")], png).into_response(),
+        Ok(Ok(response)) => response,
         Ok(Err(why)) => refusal(StatusCode::SERVICE_UNAVAILABLE, why),
         Err(e) => refusal(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
     }

@@ -21,7 +21,7 @@ use reflectrig_core::sphere::LatLong;
 use serde::Deserialize;
 
 use super::gpu::{GpuError, GpuField, LAYER_WIDTH};
-use super::{embedded, refusal};
+use super::{embedded, png, refusal};
 use crate::field::file::{FieldError, Reader};
 use crate::field::mapped::MappedField;
 use crate::jobs::relight::DEFAULT_CUT;
@@ -244,15 +244,10 @@ async fn frame(State(pages): State<FieldPages>, Query(q): Query<LightQuery>) -> 
         let image =
             relight_mapped(field, &kept.coefficients).map_err(|d| (StatusCode::INTERNAL_SERVER_ERROR, format!("tile {} of the field is damaged", d.tile)))?;
         let white = exposure.map_or_else(|| preview_white(&image), f32::recip);
-        let (w, h) = (field.header.width as u32, field.header.height as u32);
-        let rgb =
-            image::RgbImage::from_raw(w, h, display_bytes(&image, white, srgb)).ok_or((StatusCode::INTERNAL_SERVER_ERROR, "the frame's size".to_string()))?;
-        let mut png = Vec::new();
-        rgb.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).map_err(|e| (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
-        Ok(png)
+        png(field.header.width, field.header.height, display_bytes(&image, white, srgb)).map_err(|e| (StatusCode::INTERNAL_SERVER_ERROR, e))
     });
     match work.await {
-        Ok(Ok(png)) => ([(header::CONTENT_TYPE, "image/png"), (header::CACHE_CONTROL, "no-store")], png).into_response(),
+        Ok(Ok(response)) => response,
         Ok(Err((status, why))) => refusal(status, why),
         Err(e) => refusal(StatusCode::INTERNAL_SERVER_ERROR, format!("the frame failed: {e}")),
     }
@@ -261,29 +256,13 @@ async fn frame(State(pages): State<FieldPages>, Query(q): Query<LightQuery>) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::field::file::{Header, Precision, Writer};
+    use crate::field::file::{Precision, Writer};
     use crate::field::Sparse;
 
     /// A 5 × 3 field of a few coefficients per pixel, and a folder with one map.
     fn pages(dir: &Path) -> FieldPages {
         let path = dir.join("f.field");
-        let header = Header {
-            width: 5,
-            height: 3,
-            grid_cols: 256,
-            grid_rows: 64,
-            basis: "haar".into(),
-            method: "mba".into(),
-            rule: "coeffs".into(),
-            value: 3.0,
-            precision: Precision::F16,
-            directions: String::new(),
-            source: String::new(),
-            tile_pixels: 1024,
-            part: None,
-            lattice: None,
-            denoise: None,
-        };
+        let header = crate::view::gpu::tests::header(5, 3, Precision::F16);
         let pixels: Vec<Sparse> =
             (0..15).map(|p| Sparse { indices: vec![0, 1 + p as u16, 300], values: vec![1.0, 0.5, 0.25, 0.1 * p as f32, 0.0, 1.0, -0.2, 0.3, 0.4] }).collect();
         let mut w = Writer::create(&path, header).unwrap();

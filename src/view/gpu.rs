@@ -100,12 +100,13 @@ impl GpuField {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::field::file::{Header, Precision};
     use crate::field::Sparse;
 
-    fn header(width: usize, height: usize, precision: Precision) -> Header {
+    /// A whole field's header for a test's tiles.
+    pub(crate) fn header(width: usize, height: usize, precision: Precision) -> Header {
         Header {
             width,
             height,

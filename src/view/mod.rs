@@ -51,6 +51,14 @@ pub fn refusal(status: StatusCode, why: impl Into<String>) -> Response {
     (status, [(header::CONTENT_TYPE, "text/plain; charset=utf-8"), (header::CACHE_CONTROL, "no-store")], why.into()).into_response()
 }
 
+/// An 8-bit RGB image as a PNG answer.
+pub fn png(width: usize, height: usize, rgb: Vec<u8>) -> Result<Response, String> {
+    let image = image::RgbImage::from_raw(width as u32, height as u32, rgb).ok_or_else(|| format!("not a {width} × {height} image"))?;
+    let mut bytes = Vec::new();
+    image.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png).map_err(|e| e.to_string())?;
+    Ok(([(header::CONTENT_TYPE, "image/png"), (header::CACHE_CONTROL, "no-store")], bytes).into_response())
+}
+
 /// A file compiled into the binary.
 pub fn embedded(content_type: &'static str, body: &'static str) -> Response {
     ([(header::CONTENT_TYPE, content_type), (header::CACHE_CONTROL, "no-store")], body).into_response()

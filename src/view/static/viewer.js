@@ -14,10 +14,10 @@ const state = {
   theta: 30, phi: 45,
   azimuth: 0, width: 11.25,
   map: null, rotation: 0,
-  base: hash.has("exposure") ? Number(hash.get("exposure")) : null, // null: auto from the next frame
+  base: Number(hash.get("exposure")) > 0 ? Number(hash.get("exposure")) : null, // null: auto from the next frame
   stops: 0,
   display: hash.get("display") === "linear" ? "linear" : "srgb",
-  zoom: hash.has("zoom") ? Math.max(1, Math.floor(Number(hash.get("zoom")))) : null,
+  zoom: Number(hash.get("zoom")) >= 1 ? Math.floor(Number(hash.get("zoom"))) : null, // null: fit the page
 };
 if (hash.has("light")) parseLight(hash.get("light"));
 
