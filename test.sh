@@ -34,13 +34,12 @@ if [ ${#missing[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive "${sudo[@]}" apt-get install -y -qq "${missing[@]}" >/dev/null
 fi
 
-# Without debug info: the release profile keeps line tables for profiling the benches,
-# which the tests do not need and which cost minutes of compiling and linking.
-export CARGO_PROFILE_RELEASE_DEBUG=0
-
 # The controller alone: no scene renderer linked (tests/architecture.rs checks the
 # dependency graph; this proves the code behind the feature gates compiles). A check, not
 # a build: a second release build of the whole crate costs CI minutes and proves no more.
 cargo check --release --no-default-features -p reflectrig --bin reflectrig
 
-cargo test --workspace --release --features reflectrig/fault-injection "$@"
+# Without debug info: the release profile keeps line tables for profiling the benches,
+# which the tests do not need and which cost minutes of compiling and linking. (Set after
+# the check, which then reuses what clippy checked in CI.)
+CARGO_PROFILE_RELEASE_DEBUG=0 cargo test --workspace --release --features reflectrig/fault-injection "$@"
