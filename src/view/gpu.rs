@@ -84,7 +84,8 @@ impl GpuField {
     /// Pixel p's relit value under `light` (the lighting's coefficients per index, RGB),
     /// computed from the textures' bytes exactly as the shader does: the tests' check
     /// that the layout says what the shader reads.
-    pub fn relight_pixel(&self, p: usize, light: &[[f32; 3]]) -> [f32; 3] {
+    #[cfg(test)]
+    fn relight_pixel(&self, p: usize, light: &[[f32; 3]]) -> [f32; 3] {
         let word = |i: usize| u32::from_le_bytes(self.pixels[16 * p + 4 * i..16 * p + 4 * i + 4].try_into().unwrap_or_default());
         let (start, n, scale) = (word(0) as usize, word(1) as usize, f32::from_bits(word(2)));
         let mut acc = [0f32; 3];
