@@ -230,6 +230,7 @@ fn main() {
         part: None,
         lattice: None,
         denoise: None,
+        lobes: None,
     };
     let encoded: Vec<Vec<u8>> = tile_pixels.par_iter().map(|t| by_coefficient::encode(t, Precision::F16).expect("encode")).collect();
     let mapped = MappedField::from_tiles(header, &encoded).expect("layout");

@@ -322,6 +322,10 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
                 let models: Vec<String> = p.models.iter().map(|(m, n)| format!("{m} {:.1} %", 100.0 * *n as f64 / p.pixels.max(1) as f64)).collect();
                 println!("pixels per model (mbaL: MBA stopped after L levels, kept as its lattice): {}", models.join(", "));
             }
+            if let Some((outcomes, lobes)) = &p.lobes {
+                let shares: Vec<String> = outcomes.iter().map(|(m, n)| format!("{m} {:.1} %", 100.0 * *n as f64 / p.pixels.max(1) as f64)).collect();
+                println!("specular lobes: {lobes} kept; pixels by the fit's outcome: {}", shares.join(", "));
+            }
             Ok(ExitCode::SUCCESS)
         }
         Command::View(args) => view(args),
@@ -369,6 +373,13 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             let spec = args.spec();
             let report = jobs::study::compression::compression(&spec)?;
             print!("{}", cli::report::compression(&report));
+            println!("written to {}: {}", spec.out.display(), report.files.join(", "));
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Study { study: cli::Study::Lobes(args) } => {
+            let spec = args.spec();
+            let report = jobs::study::lobes::lobes(&spec)?;
+            print!("{}", cli::report::lobes(&report));
             println!("written to {}: {}", spec.out.display(), report.files.join(", "));
             Ok(ExitCode::SUCCESS)
         }

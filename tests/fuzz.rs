@@ -364,6 +364,7 @@ fn field_file() -> Vec<u8> {
         part: None,
         lattice: None,
         denoise: None,
+        lobes: None,
     };
     let mut w = Writer::create(&path, header).unwrap();
     let pixel = Sparse { indices: vec![0, 7], values: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0] };

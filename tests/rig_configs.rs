@@ -346,6 +346,49 @@ fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
         assert!(!refused.exists());
     }
 
+    // Specular lobes: fitted where the spheres' highlights are, kept in a version-6 field
+    // with the camera they are seen from, relit by both paths alike, and sharded runs
+    // merge into the same bytes.
+    let lobed = dir.path().join("lobes.field");
+    let out = reflectrig(&["process", data.to_str().unwrap(), "--threshold", "0.002", "--lobes", "--out", lobed.to_str().unwrap()]);
+    let stdout_l = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && stdout_l.contains("specular lobes: "), "{stdout_l}{}", String::from_utf8_lossy(&out.stderr));
+    let reader = reflectrig::field::file::Reader::open(&lobed).unwrap();
+    assert_eq!(reader.version, 6);
+    assert!(reader.header.lobes.is_some_and(|m| m.rule == reflectrig::recon::lobe::Rule::DEFAULT));
+    let with = reflectrig::field::mapped::open(&lobed).unwrap();
+    assert!(!with.lobes.is_empty(), "no lobe on sim-small's spheres: {stdout_l}");
+    let (p, lobe) = *with.lobes.iter().find(|(_, l)| l.centre[2] > 0.3).expect("a lobe well above the horizon");
+    let (theta, phi) = reflectrig_core::sphere::theta_phi(lobe.centre);
+    let light = format!("dir:{}:{}", theta.to_degrees().min(90.0), phi.to_degrees());
+    let frame = |field: &std::path::Path, name: &str, exact: bool| {
+        let out_dir = dir.path().join(name);
+        let mut args = vec!["relight", field.to_str().unwrap(), "--light", &light, "--out", out_dir.to_str().unwrap()];
+        if exact {
+            args.push("--exact");
+        }
+        let out = reflectrig(&args);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        reflectrig_core::image_io::read_exr_rgb(&out_dir.join("frame_0000.exr"), 1 << 24).unwrap().2
+    };
+    let (cut, exact, plain) = (frame(&lobed, "lobes-cut", false), frame(&lobed, "lobes-exact", true), frame(&field, "plain-at-lobe", true));
+    assert!((cut[p][1] - exact[p][1]).abs() <= 0.02 * exact[p][1].abs(), "cut {:?} against exact {:?}", cut[p], exact[p]);
+    assert!(exact.iter().flatten().all(|v| v.is_finite()));
+    // Under a light at its own centre, the lobe's pixel holds at least the lobe's height.
+    assert!(f64::from(exact[p][1]) >= 0.8 * lobe.rgb[1], "{:?} for a lobe {lobe:?} (without lobes: {:?})", exact[p], plain[p]);
+    let part = |i: usize| {
+        let path = dir.path().join(format!("lobes.part{i}"));
+        let shard = format!("{i}/2");
+        let out = reflectrig(&["process", data.to_str().unwrap(), "--threshold", "0.002", "--lobes", "--shard", &shard, "--out", path.to_str().unwrap()]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        path
+    };
+    let (a, b) = (part(1), part(2));
+    let merged = dir.path().join("lobes.merged");
+    let out = reflectrig(&["field", "merge", b.to_str().unwrap(), a.to_str().unwrap(), "--out", merged.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(std::fs::read(&merged).unwrap() == std::fs::read(&lobed).unwrap(), "merged parts with lobes differ from the whole run");
+
     // The compression study writes its table, JSON rows with the documented keys, and plots.
     let study = dir.path().join("study");
     let out =

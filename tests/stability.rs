@@ -125,6 +125,7 @@ fn field_of(grids: &[[Vec<f32>; 3]], kernel: Kernel, rule: Rule, precision: Prec
         part: None,
         lattice: None,
         denoise: None,
+        lobes: None,
     };
     let compressor = Compressor::new(kernel, GRID, rule);
     let mut w = Writer::create(&path, header).unwrap();

@@ -218,6 +218,35 @@ pub enum Study {
     /// `--method auto` against `--method mba`, each through `process`: time, bytes and
     /// pixels per model, E_avg, and the relit sliver against the ground truth.
     Auto(AutoArgs),
+    /// Specular lobes (`process --lobes`) against none and against the plain sum of the
+    /// samples: the relit sliver's L2, H1 and jitter per pixel class, against the simulator's
+    /// ground truth.
+    Lobes(LobesArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct LobesArgs {
+    /// A dry-run capture of a simulated rig.
+    pub dataset: PathBuf,
+    /// The reconstruction of the smooth part (as for eval).
+    #[arg(long, default_value = "mba")]
+    pub method: Method,
+    #[command(flatten)]
+    pub sliver: SliverArgs,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+impl LobesArgs {
+    pub fn spec(&self) -> reflectrig::jobs::study::lobes::LobesSpec {
+        reflectrig::jobs::study::lobes::LobesSpec {
+            dataset: self.dataset.clone(),
+            method: self.method,
+            frames: self.sliver.frames,
+            width_deg: self.sliver.width,
+            out: self.out.clone(),
+        }
+    }
 }
 
 #[derive(Debug, Args)]
@@ -293,6 +322,9 @@ pub struct ProcessArgs {
     /// Drop first every coefficient within S times the noise the samples put in it (estimated per pixel), then apply the rule to the rest.
     #[arg(long, value_name = "S")]
     pub denoise: Option<f64>,
+    /// Fit a specular lobe (GGX, its own centre, width and colour) where a pixel's samples show a highlight narrower than the rig resolves, take it off before reconstruction, and store it in the field (version 6), so that relighting moves highlights continuously.
+    #[arg(long)]
+    pub lobes: bool,
     /// Value precision in the file: f16, f32, or q9 (a third smaller than f16, about 0.3 % off a relit frame; see the README).
     #[arg(long, default_value = "f16")]
     pub precision: Precision,
@@ -334,6 +366,7 @@ impl ProcessArgs {
                 }
                 s => s,
             },
+            lobes: self.lobes.then_some(reflectrig::recon::lobe::Rule::DEFAULT),
             shard: match self.shard.as_deref() {
                 None => None,
                 Some("slurm") => Some(Shard::from_slurm(|k| std::env::var(k).ok())?),

@@ -278,3 +278,55 @@ pub fn auto(report: &reflectrig::jobs::study::auto::AutoReport) -> String {
     }
     s
 }
+
+/// `study lobes`'s table: per class, each variant's L2, H1 and J against the ground truth.
+pub fn lobes(report: &reflectrig::jobs::study::lobes::LobesReport) -> String {
+    let outcomes: Vec<String> = report.outcomes.iter().map(|(o, n)| format!("{o} {n}")).collect();
+    let mut s = format!(
+        "{} lobes kept; pixels by the fit's outcome: {}; fit {:.1} s against {:.1} s to reconstruct by {}\n",
+        report.lobes,
+        outcomes.join(", "),
+        report.fit_seconds,
+        report.reconstruct_seconds,
+        report.method
+    );
+    s += "relit sliver against the ground truth (L2 / H1 / J, %)\n";
+    let classes: Vec<&str> = report.rows.iter().map(|r| r.class.as_str()).fold(Vec::new(), |mut v, c| {
+        if !v.contains(&c) {
+            v.push(c);
+        }
+        v
+    });
+    s += &format!("{:<18}", "");
+    for c in &classes {
+        let n = report.rows.iter().find(|r| r.class == *c).map_or(0, |r| r.pixels);
+        s += &format!(" {:>22}", format!("{c} ({n})"));
+    }
+    s += "\n";
+    let mut variants: Vec<&str> = Vec::new();
+    for r in &report.rows {
+        if !variants.contains(&r.variant.as_str()) {
+            variants.push(&r.variant);
+        }
+    }
+    for v in variants {
+        s += &format!("{v:<18}");
+        for c in &classes {
+            let e = report.rows.iter().find(|r| r.variant == v && r.class == *c).map(|r| r.errors);
+            s += &match e {
+                Some(e) => format!(" {:>22}", format!("{:.2} / {:.2} / {:.2}", 100.0 * e.l2, 100.0 * e.h1, 100.0 * e.jitter)),
+                None => format!(" {:>22}", "-"),
+            };
+        }
+        s += "\n";
+    }
+    s += &format!(
+        "default field (cdf97, 0.2 %, f16): {:.0} B/px without lobes, {:.0} with; worst pixel made worse by a lobe: {:.2} % of its truth norm ({} over {:.0} %)\n",
+        report.bytes_per_pixel[0],
+        report.bytes_per_pixel[1],
+        100.0 * report.worst_growth,
+        report.worse_than_limit,
+        100.0 * reflectrig::jobs::study::lobes::WORSE_LIMIT
+    );
+    s
+}

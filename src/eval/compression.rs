@@ -63,13 +63,35 @@ pub struct Row {
 
 /// Relative L2 and H1 errors of `video` against `reference`, over space-time images.
 pub fn errors(video: &Video, reference: &Video, width: usize, height: usize) -> (f64, f64) {
+    let e = errors_over(video, reference, width, height, &|_| true);
+    (e.l2, e.h1)
+}
+
+/// The errors of a relit video against its reference.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Errors {
+    /// Relative L2.
+    pub l2: f64,
+    /// Relative H1: L2 plus the differences down each column and from frame to frame
+    /// (periodic).
+    pub h1: f64,
+    /// Temporal jitter J = ‖∂ₜR − ∂ₜG‖ / ‖∂ₜG‖, ∂ₜ the difference between consecutive
+    /// frames (periodic): how much the relit change from frame to frame departs from the
+    /// reference's, so that a highlight that jumps between samples counts where it
+    /// should glide.
+    pub jitter: f64,
+}
+
+/// [`Errors`] of `video` against `reference` over the pixels `keep` accepts (a column's
+/// difference counts when both its pixels are kept).
+pub fn errors_over(video: &Video, reference: &Video, width: usize, height: usize, keep: &dyn Fn(usize) -> bool) -> Errors {
     let frames = reference.len();
     let at = |v: &Video, f: usize, x: usize, y: usize| v[f][y * width + x];
-    let (mut e0, mut r0, mut e1, mut r1) = (0f64, 0f64, 0f64, 0f64);
+    let (mut e0, mut r0, mut e1, mut r1, mut et, mut rt) = (0f64, 0f64, 0f64, 0f64, 0f64, 0f64);
     for f in 0..frames {
         let next = (f + 1) % frames;
         for y in 0..height {
-            for x in 0..width {
+            for x in (0..width).filter(|&x| keep(y * width + x)) {
                 let (a, r) = (at(video, f, x, y), at(reference, f, x, y));
                 for c in 0..3 {
                     let e = f64::from(a[c]) - f64::from(r[c]);
@@ -80,12 +102,15 @@ pub fn errors(video: &Video, reference: &Video, width: usize, height: usize) -> 
                         let dr = f64::from(r2[c]) - f64::from(r[c]);
                         e1 += de * de;
                         r1 += dr * dr;
+                        (de * de, dr * dr)
                     };
-                    if y + 1 < height {
+                    if y + 1 < height && keep((y + 1) * width + x) {
                         grad(at(video, f, x, y + 1), at(reference, f, x, y + 1));
                     }
                     if frames > 1 {
-                        grad(at(video, next, x, y), at(reference, next, x, y));
+                        let (de, dr) = grad(at(video, next, x, y), at(reference, next, x, y));
+                        et += de;
+                        rt += dr;
                     }
                 }
             }
@@ -100,7 +125,7 @@ pub fn errors(video: &Video, reference: &Video, width: usize, height: usize) -> 
             f64::INFINITY
         }
     };
-    (ratio(e0, r0), ratio(e0 + e1, r0 + r1))
+    Errors { l2: ratio(e0, r0), h1: ratio(e0 + e1, r0 + r1), jitter: ratio(et, rt) }
 }
 
 /// Relative L2 error of `video` against `reference` over the pixels of each class
@@ -198,6 +223,7 @@ fn relit_from_file(input: &Input, kernel: Kernel, rule: Rule, precision: Precisi
         part: None,
         lattice: None,
         denoise: None,
+        lobes: None,
     };
     let field = MappedField::from_tiles(header, &encoded).ok()?;
     drop(encoded);
@@ -205,6 +231,16 @@ fn relit_from_file(input: &Input, kernel: Kernel, rule: Rule, precision: Precisi
     let relit: Vec<Vec<[f32; 3]>> = lights.iter().map(|l| relight_mapped(&field, &cut(l, &field.energy, 0.0).coefficients)).collect::<Result<_, _>>().ok()?;
     let seconds = t.elapsed().as_secs_f64() / lights.len().max(1) as f64;
     Some((video_of(input, |f, k| relit[f][k]), bytes, seconds))
+}
+
+/// The object pixels compressed by `kernel` and `rule` into a field's tiles in
+/// `precision`, relit under each frame from them: the video, bytes per object pixel and
+/// seconds per frame (as a row of [`study`] measures them).
+pub fn compressed(input: &Input, kernel: Kernel, rule: Rule, precision: Precision) -> Option<(Video, f64, f64)> {
+    let compressor = Compressor::new(kernel, input.grid, rule);
+    let kept: Vec<Sparse> = input.grids.par_iter().map(|r| compressor.compress(r.clone())).collect();
+    let lights: Vec<[Vec<f32>; 3]> = input.frames.iter().map(|l| project(kernel, &input.grid, l)).collect();
+    relit_from_file(input, kernel, rule, precision, &kept, &lights)
 }
 
 /// Every basis × rule × precision of the study; also hands back each basis's video at `keep` (for the

@@ -7,5 +7,6 @@ pub mod chart;
 pub mod compression;
 pub mod e_avg;
 pub mod inspect;
+pub mod lobes;
 pub mod model_map;
 pub mod tradeoff;

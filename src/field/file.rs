@@ -2,7 +2,8 @@
 //!
 //! ```text
 //! "RRFIELD\0"            magic, 8 bytes
-//! u32                    format version (5; 1 to 4 are still read)
+//! u32                    format version (5, or 6 for a field with specular lobes;
+//!                        1 to 4 are still read)
 //! u32 n, n bytes         header: JSON (image size, grid, basis, method, rule, value,
 //!                        precision, direction-set hash, source dataset, pixels per tile)
 //! u32 t                  number of tiles
@@ -10,8 +11,9 @@
 //!                        of its SHA-256
 //! [u8; 32]               SHA-256 of everything above
 //! tiles                  each starting at a multiple of 8 bytes, laid out by
-//!                        coefficient (versions 4 and 5, [`super::by_coefficient`]): per
-//!                        index held, the pixels that hold it and their values, contiguous
+//!                        coefficient (versions 4 on, [`super::by_coefficient`]): per
+//!                        index held, the pixels that hold it and their values, contiguous;
+//!                        in version 6, after the tile's lobes ([`super::lobes`])
 //! ```
 //! Versions 2 and 3 (still read) laid tiles out by pixel: per pixel of the tile, in image
 //! order, u16 count, count × u16 index, then for f16 (if count > 0) an f32 scale, then
@@ -39,11 +41,22 @@ use super::{by_coefficient, Field, Sparse};
 use crate::recon::mba::Lattices;
 
 const MAGIC: &[u8; 8] = b"RRFIELD\0";
-/// The version this build writes: tiles laid out by coefficient.
-pub const VERSION: u32 = 5;
+/// The newest version this build writes: a field with lobes; one without is version 5
+/// ([`version_for`]).
+pub const VERSION: u32 = super::lobes::SINCE;
 /// The versions this build reads: 1 (f16 without a scale), 2, 3 (lattices), 4 (by
-/// coefficient) and 5 (quantised values, bitmaps of holders).
+/// coefficient), 5 (quantised values, bitmaps of holders) and 6 (specular lobes).
 const READS: std::ops::RangeInclusive<u32> = 1..=VERSION;
+
+/// The version a field of this header is written in: 6 with lobes, else 5, so that a
+/// field without them reads in a build that knows no lobes.
+pub fn version_for(header: &Header) -> u32 {
+    if header.lobes.is_some() {
+        super::lobes::SINCE
+    } else {
+        5
+    }
+}
 /// Tiles start at multiples of this, so that their 2-byte arrays are aligned in a map.
 const TILE_ALIGN: u64 = 8;
 const TABLE_ENTRY: usize = 24;
@@ -147,6 +160,10 @@ pub struct Header {
     /// Set in a field of the noise-aware rule (`--denoise S`): S.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub denoise: Option<f64>,
+    /// Set in a field with specular lobes (`process --lobes`, version 6): the camera's
+    /// direction they are seen from and the rule that detected them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lobes: Option<crate::recon::lobe::Model>,
 }
 
 /// The tiles a partial field holds: part `index` of `count` (1-based), tiles
@@ -241,7 +258,7 @@ impl Writer {
         let json = serde_json::to_vec(&header).map_err(|e| io(std::io::Error::other(e)))?;
         let expected_tiles = header.tiles_held().len();
         out.write_all(MAGIC).map_err(io)?;
-        out.write_all(&VERSION.to_le_bytes()).map_err(io)?;
+        out.write_all(&version_for(&header).to_le_bytes()).map_err(io)?;
         out.write_all(&(json.len() as u32).to_le_bytes()).map_err(io)?;
         out.write_all(&json).map_err(io)?;
         out.write_all(&(expected_tiles as u32).to_le_bytes()).map_err(io)?;
@@ -259,7 +276,7 @@ impl Writer {
 
     /// What encodes tiles for this file, on any thread.
     pub fn encoder(&self) -> Encoder {
-        Encoder { path: self.path.clone(), precision: self.header.precision }
+        Encoder { path: self.path.clone(), precision: self.header.precision, lobes: self.header.lobes.is_some() }
     }
 }
 
@@ -268,12 +285,39 @@ impl Writer {
 pub struct Encoder {
     path: PathBuf,
     precision: Precision,
+    /// Whether the file holds lobes (version 6): each tile's bytes start with them.
+    lobes: bool,
 }
 
 impl Encoder {
     /// A tile's bytes, laid out by coefficient. A value that is not finite is refused: no
     /// file holds one.
     pub fn encode(&self, pixels: &[Sparse]) -> Result<Vec<u8>, FieldError> {
+        self.encode_with_lobes(pixels, &[])
+    }
+
+    /// [`Encoder::encode`] with each pixel's lobes (`lobes` empty, or one list per pixel).
+    /// Lobes in a file without them are refused.
+    pub fn encode_with_lobes(&self, pixels: &[Sparse], lobes: &[Vec<crate::recon::lobe::Lobe>]) -> Result<Vec<u8>, FieldError> {
+        let invalid = |what: String| FieldError::Invalid { path: self.path.clone(), what };
+        if !lobes.is_empty() && (!self.lobes || lobes.len() != pixels.len()) {
+            return Err(invalid(format!(
+                "lobes for {} of {} pixels in a field {} lobes",
+                lobes.len(),
+                pixels.len(),
+                if self.lobes { "with" } else { "without" }
+            )));
+        }
+        let coefficients = self.coefficients(pixels)?;
+        if !self.lobes {
+            return Ok(coefficients);
+        }
+        let mut bytes = super::lobes::encode(if lobes.is_empty() { &[] } else { lobes }).map_err(|e| invalid(e.to_string()))?;
+        bytes.extend_from_slice(&coefficients);
+        Ok(bytes)
+    }
+
+    fn coefficients(&self, pixels: &[Sparse]) -> Result<Vec<u8>, FieldError> {
         if let Some(v) = pixels.iter().flat_map(|p| p.values.iter()).find(|v| !v.is_finite()) {
             return Err(FieldError::Invalid { path: self.path.clone(), what: format!("a coefficient of {v}, which no field stores") });
         }
@@ -404,6 +448,9 @@ impl Reader {
                 return Err(invalid(format!("lattices {l:?} in a version-{version} field of {} × {} cells", header.grid_cols, header.grid_rows)));
             }
         }
+        if header.lobes.is_some() != (version >= super::lobes::SINCE) || header.lobes.is_some_and(|m| !m.is_valid()) {
+            return Err(invalid(format!("a version-{version} field with lobes {:?}", header.lobes)));
+        }
         if header.precision == Precision::Q9 && version < 5 {
             return Err(invalid(format!("{} values in a version-{version} field (q9 came with version 5)", header.precision)));
         }
@@ -475,6 +522,12 @@ impl Reader {
 
     /// The pixels of tile `t`, checked against the tile's hash and the grid.
     pub fn tile(&mut self, t: usize) -> Result<Vec<Sparse>, FieldError> {
+        Ok(self.tile_with_lobes(t)?.0)
+    }
+
+    /// [`Reader::tile`] and the tile's lobes, as (pixel within the tile, lobe).
+    #[allow(clippy::type_complexity)]
+    pub fn tile_with_lobes(&mut self, t: usize) -> Result<(Vec<Sparse>, Vec<(usize, crate::recon::lobe::Lobe)>), FieldError> {
         if let Some(p) = self.header.part {
             return Err(FieldError::Partial { path: self.path.clone(), index: p.index, count: p.count });
         }
@@ -482,9 +535,18 @@ impl Reader {
         let invalid = |what: String| FieldError::Invalid { path: self.path.clone(), what };
         let pixels = self.header.tile_pixels.min(self.header.width * self.header.height - t * self.header.tile_pixels);
         if self.version >= 4 {
-            return by_coefficient::Tile::parse(&bytes, pixels, by_coefficient::Coding::of(self.version, self.header.precision), self.header.indices())
-                .and_then(|tile| tile.decode())
-                .map_err(|e| invalid(format!("tile {t}: {e}")));
+            let layout = |e: by_coefficient::LayoutError| invalid(format!("tile {t}: {e}"));
+            let (lobes, coefficients) = if self.version >= super::lobes::SINCE {
+                let (block, rest) = super::lobes::split(&bytes).map_err(layout)?;
+                (super::lobes::decode(block, pixels, self.header.lobes.map_or([0.0, 0.0, 1.0], |m| m.view)).map_err(layout)?, rest)
+            } else {
+                (Vec::new(), &bytes[..])
+            };
+            let decoded =
+                by_coefficient::Tile::parse(coefficients, pixels, by_coefficient::Coding::of(self.version, self.header.precision), self.header.indices())
+                    .and_then(|tile| tile.decode())
+                    .map_err(layout)?;
+            return Ok((decoded, lobes));
         }
         let size = self.header.precision.bytes();
         let cells = self.header.indices();
@@ -518,7 +580,7 @@ impl Reader {
         if at != bytes.len() {
             return Err(invalid(format!("tile {t} has {} bytes past its last pixel", bytes.len() - at)));
         }
-        Ok(out)
+        Ok((out, Vec::new()))
     }
 
     /// The whole field in memory.
@@ -528,7 +590,9 @@ impl Reader {
         }
         let mut field = Field::new(self.header.width, self.header.height, self.header.precision);
         for t in 0..self.tiles() {
-            for p in self.tile(t)? {
+            let (pixels, lobes) = self.tile_with_lobes(t)?;
+            field.lobes.extend(lobes.into_iter().map(|(p, l)| (t * self.header.tile_pixels + p, l)));
+            for p in pixels {
                 field.push(&p);
             }
         }
@@ -557,6 +621,7 @@ mod tests {
             part: None,
             lattice: None,
             denoise: None,
+            lobes: None,
         }
     }
 
@@ -575,6 +640,45 @@ mod tests {
             w.tile(chunk).unwrap();
         }
         w.finish().unwrap();
+    }
+
+    #[test]
+    fn a_field_with_lobes_is_version_6_and_its_lobes_come_back_by_pixel_in_both_readers() {
+        use crate::recon::lobe::{Lobe, Model, Rule};
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("lobes.field");
+        let model = Model { view: [0.0, 0.0, 1.0], rule: Rule::DEFAULT };
+        let lobe = |alpha: f64| Lobe { centre: [0.0, 0.6, 0.8], view: model.view, alpha, rgb: [2.0, 1.0, 0.5] };
+        let mut w = Writer::create(&path, Header { lobes: Some(model), ..header(Precision::F16) }).unwrap();
+        let encoder = w.encoder();
+        for (t, chunk) in pixels().chunks(4).enumerate() {
+            // Pixel 1 of tile 0 and pixel 2 of tile 3 (image pixel 14) have lobes.
+            let lobes: Vec<Vec<Lobe>> = (0..chunk.len())
+                .map(|p| match (t, p) {
+                    (0, 1) => vec![lobe(0.02), lobe(0.05)],
+                    (3, 2) => vec![lobe(0.1)],
+                    _ => vec![],
+                })
+                .collect();
+            w.append(encoder.encode_with_lobes(chunk, &lobes).unwrap()).unwrap();
+        }
+        w.finish().unwrap();
+        let mut r = Reader::open(&path).unwrap();
+        assert_eq!((r.version, r.header.lobes), (6, Some(model)));
+        let field = r.read_all().unwrap();
+        let at: Vec<(usize, f64)> = field.lobes.iter().map(|(p, l)| (*p, (l.alpha * 1e6).round() / 1e6)).collect();
+        assert_eq!(at, [(1, 0.02), (1, 0.05), (14, 0.1)]);
+        for (p, want) in pixels().iter().enumerate() {
+            assert_eq!(field.pixel(p).indices, want.indices, "pixel {p}");
+        }
+        let mapped = super::super::mapped::MappedField::open(Reader::open(&path).unwrap()).unwrap();
+        assert_eq!(mapped.lobes.iter().map(|(p, _)| *p).collect::<Vec<_>>(), [1, 1, 14]);
+        // The same pixels without lobes are version 5, and refuse lobes.
+        let plain = dir.path().join("plain.field");
+        write(&plain, Precision::F16);
+        assert_eq!(Reader::open(&plain).unwrap().version, 5);
+        let w = Writer::create(&plain, header(Precision::F16)).unwrap();
+        assert!(w.encoder().encode_with_lobes(&pixels()[..1], &[vec![lobe(0.02)]]).is_err());
     }
 
     #[test]
@@ -736,10 +840,10 @@ mod tests {
             assert!(a.values.iter().zip(&b.values).all(|(x, y)| (x - y).abs() <= 100.0 * 4.9e-4), "{a:?} vs {b:?}");
         }
         let mut newer = version_1(&pixels);
-        newer[8] = 6;
+        newer[8] = 7;
         std::fs::write(&path, newer).unwrap();
-        let e = Reader::open(&path).err().expect("version 6 opened").to_string();
-        assert!(e.contains("version 6") && e.contains("newer reflectrig"), "{e}");
+        let e = Reader::open(&path).err().expect("version 7 opened").to_string();
+        assert!(e.contains("version 7") && e.contains("newer reflectrig"), "{e}");
     }
 
     #[test]

@@ -48,6 +48,9 @@ pub struct MappedField {
     pub energy: Vec<f64>,
     /// Whether the bytes are the file's own pages (version 4 on) rather than a copy.
     pub mapped: bool,
+    /// The specular lobes of a field with them (version 6): (image pixel, lobe), by pixel.
+    /// Read and checked on opening: a few per cent of the pixels have one, 32 bytes each.
+    pub lobes: Vec<(usize, crate::recon::lobe::Lobe)>,
     /// Per tile, the number of its first run among all the field's runs.
     first_run: Vec<usize>,
     /// One bit per run: set once its CRC has been checked.
@@ -65,6 +68,7 @@ impl MappedField {
         let path = reader.path().to_path_buf();
         let pixels = header.width * header.height;
         let place = |t: usize, at: usize, len: usize| TileAt { at, len, pixels: header.tile_pixels.min(pixels - t * header.tile_pixels) };
+        let mut lobes = Vec::new();
         let (bytes, tiles, coding) = if reader.version >= 4 {
             let io = |source| FieldError::Io { path: reader.path().to_path_buf(), source };
             // The file the reader checked, not the path opened again.
@@ -74,7 +78,19 @@ impl MappedField {
             // replaces the inode rather than changing this one. Only another program
             // truncating the file in place while it is mapped could fault the process.
             let map = unsafe { memmap2::Mmap::map(file) }.map_err(io)?;
-            let tiles = reader.table().iter().enumerate().map(|(t, &(at, len, _))| place(t, at as usize, len as usize)).collect();
+            let mut tiles: Vec<TileAt> = reader.table().iter().enumerate().map(|(t, &(at, len, _))| place(t, at as usize, len as usize)).collect();
+            if reader.version >= super::lobes::SINCE {
+                // The lobes come first in each tile: the runs start after them.
+                for (t, tile) in tiles.iter_mut().enumerate() {
+                    let invalid = |e: by_coefficient::LayoutError| FieldError::Invalid { path: path.clone(), what: format!("tile {t}: {e}") };
+                    let bytes = map.get(tile.at..tile.at + tile.len).unwrap_or_default();
+                    let (block, _) = super::lobes::split(bytes).map_err(invalid)?;
+                    let first = t * header.tile_pixels;
+                    let view = header.lobes.map_or([0.0, 0.0, 1.0], |m| m.view);
+                    lobes.extend(super::lobes::decode(block, tile.pixels, view).map_err(invalid)?.into_iter().map(|(p, l)| (first + p, l)));
+                    (tile.at, tile.len) = (tile.at + block.len(), tile.len - block.len());
+                }
+            }
             (Bytes::Map(map), tiles, Coding::of(reader.version, header.precision))
         } else {
             let mut reader = reader;
@@ -89,16 +105,19 @@ impl MappedField {
             let (owned, tiles) = lay_out(&header, &encoded);
             (Bytes::Owned(owned), tiles, Coding::current(header.precision))
         };
-        MappedField::checked(bytes, header, tiles, coding).map_err(|(t, e)| match e {
+        let mut field = MappedField::checked(bytes, header, tiles, coding).map_err(|(t, e)| match e {
             by_coefficient::LayoutError::Checksum(_) => FieldError::Corrupted { path: path.to_path_buf(), what: format!("tile {t}: {e}") },
             _ => FieldError::Invalid { path: path.to_path_buf(), what: format!("tile {t}: {e}") },
-        })
+        })?;
+        field.lobes = lobes;
+        Ok(field)
     }
 
     /// Checks every tile's directory and sums the energies.
     fn checked(bytes: Bytes, header: Header, tiles: Vec<TileAt>, coding: Coding) -> Result<MappedField, (usize, by_coefficient::LayoutError)> {
         let mapped = matches!(bytes, Bytes::Map(_));
-        let mut field = MappedField { bytes, energy: Vec::new(), header, tiles, coding, mapped, first_run: Vec::new(), checked_runs: Vec::new() };
+        let mut field =
+            MappedField { bytes, energy: Vec::new(), header, tiles, coding, mapped, lobes: Vec::new(), first_run: Vec::new(), checked_runs: Vec::new() };
         let mut energy = vec![0f64; field.header.indices()];
         let (mut runs, mut first_run) = (0, Vec::with_capacity(field.tiles.len()));
         for t in 0..field.tiles.len() {

@@ -81,7 +81,7 @@ pub fn merge(parts: &[PathBuf], out: &Path) -> Result<Merged, MergeError> {
         if reader.header.part.is_none() {
             return Err(MergeError::NotAPart { path: path.clone() });
         }
-        if reader.version < super::file::VERSION {
+        if reader.version != super::file::version_for(&reader.header) {
             return Err(MergeError::OldFormat { path: path.clone(), version: reader.version });
         }
         readers.push(reader);
@@ -159,6 +159,7 @@ mod tests {
             part: Some(Part { index, count: 2, first_tile: index - 1, tiles: 1 }),
             lattice: None,
             denoise: None,
+            lobes: None,
         };
         let paths: Vec<PathBuf> = (1..=2).map(|i| dir.path().join(format!("part{i}.field"))).collect();
         for (i, path) in paths.iter().enumerate() {

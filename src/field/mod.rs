@@ -14,6 +14,7 @@
 
 pub mod by_coefficient;
 pub mod file;
+pub mod lobes;
 pub mod mapped;
 pub mod merge;
 pub mod noise;
@@ -406,6 +407,9 @@ pub struct Field {
     pub indices: Vec<u16>,
     /// Three per entry.
     pub values: Values,
+    /// The specular lobes of a field with them (`process --lobes`): (image pixel, lobe),
+    /// by pixel.
+    pub lobes: Vec<(usize, crate::recon::lobe::Lobe)>,
 }
 
 impl Field {
@@ -415,7 +419,7 @@ impl Field {
             file::Precision::F16 => Values::F16 { values: Vec::new(), scales: Vec::new() },
             file::Precision::F32 | file::Precision::Q9 => Values::F32(Vec::new()),
         };
-        Field { width, height, offsets: vec![0], indices: Vec::new(), values }
+        Field { width, height, offsets: vec![0], indices: Vec::new(), values, lobes: Vec::new() }
     }
 
     pub fn push(&mut self, pixel: &Sparse) {

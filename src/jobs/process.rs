@@ -22,6 +22,7 @@ use crate::dataset::read::{Bands, Captured, BAND_BUDGET, TILE_PIXELS};
 use crate::field::file::{Header, Part, Precision, Writer};
 use crate::field::{Compressor, Rule, Selection, Sparse};
 use crate::recon::auto::{AutoOperator, Model};
+use crate::recon::lobe::{self, Lobe, Outcome, Rule as LobeRule};
 use crate::recon::mba::Multilevel;
 use crate::recon::tile::{reconstruct_tile_into, SampleStack};
 use crate::recon::{Method, Target};
@@ -97,6 +98,9 @@ pub struct ProcessSpec {
     pub precision: Precision,
     /// The noise-aware rule's S (`--denoise S`), if it applies.
     pub denoise: Option<f64>,
+    /// Specular lobes fitted by this rule and taken off before reconstruction
+    /// (`--lobes`), if asked for.
+    pub lobes: Option<LobeRule>,
     /// Only this part of the tiles, into a partial field.
     pub shard: Option<Shard>,
     /// Bytes one band of samples may take in memory ([`BAND_BUDGET`] by default).
@@ -116,6 +120,7 @@ impl ProcessSpec {
             rule: processing.selection,
             precision: Precision::F16,
             denoise: None,
+            lobes: None,
             shard: None,
             band_budget: BAND_BUDGET,
             out: processed_field(dataset),
@@ -145,6 +150,9 @@ pub struct Processed {
     /// Pixels per model (`auto`'s [`Model::name`]s, in order of depth; the method's name
     /// for any other method).
     pub models: Vec<(String, usize)>,
+    /// With `--lobes`: pixels per outcome of the lobe fit ([`Outcome::name`]; `1 lobe`,
+    /// `2 lobes`), and the lobes kept.
+    pub lobes: Option<(Vec<(String, usize)>, usize)>,
 }
 
 impl Processed {
@@ -198,7 +206,9 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
     let started = Instant::now();
     let grid = LatLong::RIG;
     let captured = Captured::open(&spec.dataset)?;
-    let method = spec.method.reconstruction(&captured.camera_frame()?);
+    let camera = captured.camera_frame()?;
+    let method = spec.method.reconstruction(&camera);
+    let view = camera.camera;
     let object = captured.object_pixels();
     let pixels = captured.width * captured.height;
     let all_tiles = pixels.div_ceil(TILE_PIXELS);
@@ -240,8 +250,11 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         part: spec.shard.map(|s| Part { index: s.index, count: s.count, first_tile: tiles.start, tiles: tiles.len() }),
         lattice: auto.as_ref().map(|a| a.lattices()),
         denoise: spec.denoise,
+        lobes: spec.lobes.map(|rule| crate::recon::lobe::Model { view, rule }),
     };
     let models = Models::new(auto.as_ref().map_or(0, |a| a.lattices().levels));
+    let outcomes = Outcomes::default();
+    let directions = captured.directions();
     let in_run: usize = bands.bands.iter().enumerate().map(|(b, _)| bands.band_pixels(b).len()).sum();
     tracing::info!(
         "{in_run} object pixels in {} tiles{}, read in {} band(s) of at most {} MB of samples",
@@ -280,21 +293,41 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                             within.clone().step_by(step).map(move |s| (t, s..(s + step).min(within.end)))
                         })
                         .collect();
-                    let done: Vec<Vec<Sparse>> = blocks
+                    let done: Vec<(Vec<Sparse>, Vec<Vec<Lobe>>)> = blocks
                         .par_iter()
                         .map_init(
                             || (Vec::new(), Selection::default()),
-                            |(values, selection), (_, sub)| -> Result<Vec<Sparse>, JobError> {
+                            |(values, selection), (_, sub)| -> Result<(Vec<Sparse>, Vec<Vec<Lobe>>), JobError> {
                                 let full = |stack: &SampleStack, range: std::ops::Range<usize>, values: &mut Vec<f32>, selection: &mut Selection| {
                                     clock.time(1, || reconstruct_tile_into(method.as_ref(), shared.as_ref(), stack, &target, range.clone(), values))?;
                                     let lanes = 3 * range.len();
                                     clock.time(2, || compressor.transform_lanes(values, lanes));
                                     Ok::<_, JobError>(clock.time(3, || compressor.select_lanes(values, lanes, selection)))
                                 };
+                                // With lobes, the block's samples are copied and the lobes
+                                // taken off them; the smooth rest goes on as any pixel.
+                                let (lobes, without) = match &spec.lobes {
+                                    None => (Vec::new(), None),
+                                    Some(rule) => {
+                                        let (fits, rest) = clock.time(1, || lobe::take_off(&stack, sub.clone(), &directions, view, rule));
+                                        let lobes = fits
+                                            .into_iter()
+                                            .map(|fit| {
+                                                outcomes.count(fit.outcome, fit.lobes.len());
+                                                fit.lobes
+                                            })
+                                            .collect();
+                                        (lobes, Some(rest))
+                                    }
+                                };
+                                let (stack, sub) = match &without {
+                                    None => (&stack, sub.clone()),
+                                    Some(rest) => (rest, 0..sub.len()),
+                                };
                                 let pixels = match &auto {
-                                    None => full(&stack, sub.clone(), values, selection)?,
+                                    None => full(stack, sub.clone(), values, selection)?,
                                     Some(auto) => {
-                                        let (mut pixels, deep) = clock.time(1, || lattice_pixels(auto, &stack, sub.clone(), grid.len(), &models));
+                                        let (mut pixels, deep) = clock.time(1, || lattice_pixels(auto, stack, sub.clone(), grid.len(), &models));
                                         if !deep.is_empty() {
                                             let gathered = stack.gather(&deep);
                                             for (&k, pixel) in deep.iter().zip(full(&gathered, 0..deep.len(), values, selection)?) {
@@ -305,21 +338,31 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                                     }
                                 };
                                 progress.advance(sub.len() as u64);
-                                Ok(pixels)
+                                Ok((pixels, lobes))
                             },
                         )
                         .collect::<Result<_, _>>()?;
                     // Into tiles of image pixels (background pixels keep nothing).
                     let mut cells: Vec<Vec<Sparse>> =
                         batch.clone().map(|t| vec![Sparse::default(); ((t + 1) * TILE_PIXELS).min(pixels) - t * TILE_PIXELS]).collect();
-                    for ((t, sub), block) in blocks.iter().zip(done) {
+                    let mut lobe_cells: Vec<Vec<Vec<Lobe>>> =
+                        if spec.lobes.is_some() { cells.iter().map(|c| vec![Vec::new(); c.len()]).collect() } else { vec![Vec::new(); cells.len()] };
+                    for ((t, sub), (block, lobes)) in blocks.iter().zip(done) {
                         let (image, within) = (bands.tile_pixels(*t), bands.in_band(b, *t));
-                        for (k, pixel) in sub.clone().zip(block) {
+                        for (i, (k, pixel)) in sub.clone().zip(block).enumerate() {
                             kept += pixel.indices.len();
-                            cells[t - batch.start][image[k - within.start] - t * TILE_PIXELS] = pixel;
+                            let at = image[k - within.start] - t * TILE_PIXELS;
+                            cells[t - batch.start][at] = pixel;
+                            if let Some(l) = lobes.get(i) {
+                                lobe_cells[t - batch.start][at] = l.clone();
+                            }
                         }
                     }
-                    let encoded: Vec<Vec<u8>> = cells.par_iter().map(|tile| clock.time(4, || encoder.encode(tile))).collect::<Result<_, _>>()?;
+                    let encoded: Vec<Vec<u8>> = cells
+                        .par_iter()
+                        .zip(&lobe_cells)
+                        .map(|(tile, lobes)| clock.time(4, || encoder.encode_with_lobes(tile, lobes)))
+                        .collect::<Result<_, _>>()?;
                     for bytes in encoded {
                         // A closed channel: the writer failed, and says why below.
                         if to_writer.send(bytes).is_err() {
@@ -348,7 +391,37 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         peak_memory_mb,
         stage_seconds: clock.seconds(),
         models,
+        lobes: spec.lobes.map(|_| outcomes.shares()),
     })
+}
+
+/// How many pixels each outcome of the lobe fit had, and how many lobes were kept.
+#[derive(Default)]
+struct Outcomes {
+    /// smooth, 1 lobe, 2 lobes, not a lobe, off peak, crowded; lobes.
+    counts: [AtomicU64; 7],
+}
+
+impl Outcomes {
+    const NAMES: [&'static str; 6] = ["smooth", "1 lobe", "2 lobes", "not a lobe", "off peak", "crowded"];
+
+    fn count(&self, outcome: Outcome, lobes: usize) {
+        let k = match outcome {
+            Outcome::Smooth => 0,
+            Outcome::Lobes(1) => 1,
+            Outcome::Lobes(_) => 2,
+            Outcome::NotALobe => 3,
+            Outcome::OffPeak => 4,
+            Outcome::Crowded => 5,
+        };
+        self.counts[k].fetch_add(1, Ordering::Relaxed);
+        self.counts[6].fetch_add(lobes as u64, Ordering::Relaxed);
+    }
+
+    fn shares(&self) -> (Vec<(String, usize)>, usize) {
+        let n = |k: usize| self.counts[k].load(Ordering::Relaxed) as usize;
+        (Self::NAMES.iter().enumerate().map(|(k, name)| (name.to_string(), n(k))).collect(), n(6))
+    }
 }
 
 /// How many pixels `auto` gave each model: MBA stopped after 1, 2, … levels, then the full

@@ -80,7 +80,8 @@ pub fn relight_frames(spec: &RelightSpec, progress: &dyn ProgressSink) -> Result
     for (f, lighting) in lightings.iter().enumerate() {
         let t = std::time::Instant::now();
         let light = project_field(kernel, h.lattice.as_ref(), &grid, &lighting.on_grid(&grid));
-        let (image, cut) = source.frame(&light, &spec.field)?;
+        let (mut image, cut) = source.frame(&light, &spec.field)?;
+        crate::relight::add_lobes(&mut image, source.lobes(), lighting, &grid);
         busy += t.elapsed().as_secs_f64();
         if let Some((k, s, e)) = cut {
             (kept, shared, estimate) = (kept + k, shared + s, estimate.max(e));
@@ -106,6 +107,13 @@ enum Source {
 }
 
 impl Source {
+    fn lobes(&self) -> &[(usize, crate::recon::lobe::Lobe)] {
+        match self {
+            Source::Exact(field) => &field.lobes,
+            Source::Cut { field, .. } => &field.lobes,
+        }
+    }
+
     /// A frame under the projected `light`, and with the cut, how many coefficients it
     /// kept, of how many shared, and its estimated error.
     #[allow(clippy::type_complexity)]

@@ -94,8 +94,14 @@ fn process_arguments(spec: &ProcessSpec) -> Result<String, SlurmError> {
         Rule::Threshold(t) => format!("--threshold {t}"),
     };
     let denoise = spec.denoise.map(|s| format!(" --denoise {s}")).unwrap_or_default();
+    // Only the default rule is on the command line; another would not reach the shards.
+    let lobes = match spec.lobes {
+        None => "",
+        Some(r) if r == crate::recon::lobe::Rule::DEFAULT => " --lobes",
+        Some(_) => return Err(SlurmError::Method("lobes by a rule other than --lobes's".into())),
+    };
     Ok(format!(
-        "process {} --method {} --basis {} {rule}{denoise} --precision {} --band-mb {}",
+        "process {} --method {} --basis {} {rule}{denoise}{lobes} --precision {} --band-mb {}",
         quote_path(&spec.dataset),
         quote(&method),
         spec.basis,
@@ -248,6 +254,7 @@ mod tests {
                 rule: Rule::Threshold(0.002),
                 precision: crate::field::file::Precision::F16,
                 denoise: None,
+                lobes: None,
                 shard: None,
                 band_budget: 64 << 20,
                 out: PathBuf::from("out.field"),

@@ -12,6 +12,7 @@ pub mod hsh;
 pub mod idw;
 pub mod linalg;
 pub mod linear;
+pub mod lobe;
 pub mod mba;
 pub mod operator;
 pub mod ptm;

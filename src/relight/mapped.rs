@@ -177,6 +177,7 @@ mod tests {
             part: None,
             lattice: None,
             denoise: None,
+            lobes: None,
         };
         let mut w = Writer::create(path, header).unwrap();
         for tile in pixels.chunks(1024) {

@@ -178,6 +178,23 @@ pub fn relight(field: &Field, light: &[Vec<f32>; 3]) -> Vec<[f32; 3]> {
     out
 }
 
+/// Adds each of a field's specular `lobes` ((image pixel, lobe), as [`Field::lobes`] and
+/// [`crate::field::mapped::MappedField::lobes`] hold them) into its pixel of `image`,
+/// integrated against `lighting` ([`crate::recon::lobe::relit`]): exactly for a
+/// directional light, on `grid`'s lit cells otherwise.
+pub fn add_lobes(image: &mut [[f32; 3]], lobes: &[(usize, crate::recon::lobe::Lobe)], lighting: &Lighting, grid: &LatLong) {
+    if lobes.is_empty() {
+        return;
+    }
+    let weighted = lighting.weighted_directions(grid);
+    let values: Vec<[f32; 3]> = lobes.par_iter().map(|(_, lobe)| crate::recon::lobe::relit(std::slice::from_ref(lobe), &weighted)).collect();
+    for ((p, _), v) in lobes.iter().zip(values) {
+        if let Some(px) = image.get_mut(*p) {
+            *px = std::array::from_fn(|c| px[c] + v[c]);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use std::str::FromStr;

@@ -94,6 +94,7 @@ impl FieldPages {
             "lighting": { "indices": indices, "width": LIGHTING_WIDTH, "rows": indices.div_ceil(LIGHTING_WIDTH) },
             "env_maps": env.iter().map(|(name, _)| name).collect::<Vec<_>>(),
             "cut": DEFAULT_CUT,
+            "lobes": field.lobes.len(),
         });
         let grid = LatLong { cols: h.grid_cols, rows: h.grid_rows };
         Ok(FieldPages(Arc::new(Inner { field, kernel, grid, pixels: gpu.pixels.into(), coefficients: gpu.coefficients.into(), meta, env })))
@@ -241,8 +242,12 @@ async fn frame(State(pages): State<FieldPages>, Query(q): Query<LightQuery>) -> 
         };
         let kept = pages.kept(&q.light, q.cut().map_err(|e| (StatusCode::BAD_REQUEST, e))?).map_err(|e| (StatusCode::BAD_REQUEST, e))?;
         let field = &pages.0.field;
-        let image =
+        let mut image =
             relight_mapped(field, &kept.coefficients).map_err(|d| (StatusCode::INTERNAL_SERVER_ERROR, format!("tile {} of the field is damaged", d.tile)))?;
+        if !field.lobes.is_empty() {
+            let lighting = pages.lighting(&q.light).map_err(|e| (StatusCode::BAD_REQUEST, e))?;
+            crate::relight::add_lobes(&mut image, &field.lobes, &lighting, &pages.0.grid);
+        }
         let white = exposure.map_or_else(|| preview_white(&image), f32::recip);
         png(field.header.width, field.header.height, display_bytes(&image, white, srgb)).map_err(|e| (StatusCode::INTERNAL_SERVER_ERROR, e))
     });

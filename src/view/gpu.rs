@@ -124,6 +124,7 @@ pub(crate) mod tests {
             part: None,
             lattice: None,
             denoise: None,
+            lobes: None,
         }
     }
 

@@ -86,7 +86,7 @@ pub(super) fn truth(_: &Captured, _: &[Lighting]) -> Option<Truth> {
 
 /// Refuses a rotating sliver the studies cannot relight: no frames, too many, or a width
 /// that is not in (0°, 360°].
-pub(super) fn check_sliver(frames: usize, width_deg: f64) -> Result<(), JobError> {
+pub(crate) fn check_sliver(frames: usize, width_deg: f64) -> Result<(), JobError> {
     if frames == 0 || frames > 100_000 {
         return Err(JobError::Invalid(format!("--frames {frames}: give the rotating sliver's frames, from 1 to 100000")));
     }

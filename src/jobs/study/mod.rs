@@ -5,9 +5,11 @@
 //! - `compression`: errors, sizes and relighting time per basis and selection rule.
 //! - `tradeoff`: the whole chain, capture subset × method × basis × rule, with its fronts.
 //! - `auto`: `--method auto` against `--method mba`, each through `process` itself.
+//! - `lobes`: the relit sliver with and without specular lobes, against the ground truth.
 
 pub mod auto;
 #[cfg(feature = "simulated-rig")]
 pub mod bracketing;
 pub mod compression;
+pub mod lobes;
 pub mod tradeoff;

@@ -357,9 +357,11 @@ async function main() {
   envs.value = state.map ?? "";
   zoom = state.zoom ?? Math.max(1, Math.floor(720 / Math.max(meta.width, meta.height)));
   const canvas = $("frame");
-  const gl = hash.has("server") ? null : canvas.getContext("webgl2", { preserveDrawingBuffer: true, antialias: false });
+  const gl = hash.has("server") || meta.lobes > 0 ? null : canvas.getContext("webgl2", { preserveDrawingBuffer: true, antialias: false });
   const floats = gl && gl.getExtension("EXT_color_buffer_float");
-  if (gl && floats) {
+  if (meta.lobes > 0) {
+    message(`This field has ${meta.lobes} specular lobes, which the shader does not evaluate: showing frames relit by the server instead, which is slower.`);
+  } else if (gl && floats) {
     canvas.width = meta.width * zoom;
     canvas.height = meta.height * zoom;
     const pixels = await download("pixels.bin", "the pixels");

@@ -1,0 +1,107 @@
+//! The lobe study's measures (issue 18): the relit rotating sliver with and without
+//! specular lobes ([`crate::recon::lobe`]) against the simulator's ground truth, per pixel
+//! class, by L2, H1 and the temporal jitter J ([`super::compression::Errors`]), beside
+//! the plain sum of the samples with solid-angle weights (what a Light Stage does), and
+//! the pixels a lobe made worse.
+
+use rayon::prelude::*;
+use reflectrig_core::sphere::{dot, LatLong};
+
+use super::compression::Video;
+use crate::recon::tile::SampleStack;
+
+/// The relit video of the samples themselves: per frame, each sample weighted by the
+/// lighting over its Voronoi cell (the cells of `grid` nearest its direction), radiance ×
+/// solid angle. No reconstruction: a Light Stage's relighting. Invalid samples count as
+/// 0. `pixels[k]` is stack pixel k's image pixel.
+pub fn sample_sum(stack: &SampleStack, pixels: &[usize], frames: &[[Vec<f64>; 3]], grid: &LatLong, image_pixels: usize) -> Video {
+    let nearest: Vec<usize> = (0..grid.len())
+        .into_par_iter()
+        .map(|i| {
+            let d = grid.direction(i / grid.cols, i % grid.cols);
+            (0..stack.samples()).max_by(|&a, &b| dot(stack.directions[a], d).total_cmp(&dot(stack.directions[b], d))).unwrap_or(0)
+        })
+        .collect();
+    frames
+        .iter()
+        .map(|l| {
+            let mut weights = vec![[0f64; 3]; stack.samples()];
+            for (i, &j) in nearest.iter().enumerate() {
+                let omega = grid.solid_angle(i / grid.cols);
+                for c in 0..3 {
+                    weights[j][c] += l[c][i] * omega;
+                }
+            }
+            let mut image = vec![[0f32; 3]; image_pixels];
+            let lit: Vec<usize> = (0..stack.samples()).filter(|&j| weights[j].iter().any(|&w| w != 0.0)).collect();
+            let relit: Vec<[f32; 3]> = (0..stack.pixels)
+                .into_par_iter()
+                .map(|k| {
+                    let mut acc = [0f64; 3];
+                    for &j in &lit {
+                        if stack.valid[j * stack.pixels + k] {
+                            let v = stack.rgb(j, k);
+                            for c in 0..3 {
+                                acc[c] += f64::from(v[c]) * weights[j][c];
+                            }
+                        }
+                    }
+                    acc.map(|v| v as f32)
+                })
+                .collect();
+            for (k, &p) in pixels.iter().enumerate() {
+                image[p] = relit[k];
+            }
+            image
+        })
+        .collect()
+}
+
+/// The pixels `candidates` whose error against `truth` over all frames grew from `before`
+/// to `after`, relative to the pixel's own truth norm: the worst growth (0 if none grew)
+/// and how many grew by more than `limit`.
+pub fn worst_growth(before: &Video, after: &Video, truth: &Video, candidates: &[usize], limit: f64) -> (f64, usize) {
+    let norm = |v: &Video, p: usize| -> f64 {
+        v.iter().zip(truth).map(|(f, t)| (0..3).map(|c| (f64::from(f[p][c]) - f64::from(t[p][c])).powi(2)).sum::<f64>()).sum::<f64>().sqrt()
+    };
+    let growth: Vec<f64> = candidates
+        .par_iter()
+        .map(|&p| {
+            let own = truth.iter().map(|t| t[p].iter().map(|&v| f64::from(v).powi(2)).sum::<f64>()).sum::<f64>().sqrt();
+            if own > 0.0 {
+                (norm(after, p) - norm(before, p)) / own
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    (growth.iter().copied().fold(0.0, f64::max), growth.iter().filter(|&&g| g > limit).count())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_sample_sum_of_a_constant_pixel_under_a_uniform_sky_is_the_hemispheres_solid_angle() {
+        let grid = LatLong { cols: 64, rows: 16 };
+        let directions: Vec<[f64; 3]> =
+            (0..40).map(|k| reflectrig_core::sphere::direction_from_theta_phi(0.1 + 1.3 * (k % 5) as f64 / 4.0, k as f64 * 0.7)).collect();
+        let n = directions.len();
+        let stack = SampleStack { directions, pixels: 1, values: vec![0.5; n * 3], valid: vec![true; n] };
+        let sky = [vec![1.0; grid.len()], vec![1.0; grid.len()], vec![1.0; grid.len()]];
+        let v = sample_sum(&stack, &[1], &[sky], &grid, 2);
+        let hemisphere: f64 = (0..grid.len()).map(|i| grid.solid_angle(i / grid.cols)).sum();
+        assert_eq!(v[0][0], [0.0; 3]);
+        assert!((f64::from(v[0][1][0]) - 0.5 * hemisphere).abs() < 1e-4, "{:?}", v[0][1]);
+    }
+
+    #[test]
+    fn only_pixels_that_got_worse_count_as_grown() {
+        let truth: Video = vec![vec![[1.0; 3], [1.0; 3]]; 2];
+        let before: Video = vec![vec![[1.1; 3], [1.0; 3]]; 2];
+        let after: Video = vec![vec![[1.0; 3], [1.05; 3]]; 2];
+        let (worst, over) = worst_growth(&before, &after, &truth, &[0, 1], 0.01);
+        assert!((worst - 0.05).abs() < 1e-6 && over == 1, "{worst} {over}");
+    }
+}

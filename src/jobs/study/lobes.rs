@@ -1,0 +1,210 @@
+//! `study lobes`: what specular lobes (`process --lobes`, [`crate::recon::lobe`]) buy on a
+//! simulated capture. The rotating sliver relit from the reconstruction without lobes and
+//! from the reconstruction of the samples with their lobes taken off plus the lobes
+//! relit analytically, both uncompressed and as `process`'s default field (CDF 9/7 at
+//! the 0.2 % rule, f16) — against the simulator's ground truth per pixel class, by L2, H1
+//! and the temporal jitter J, beside the plain sum of the samples with solid-angle
+//! weights (a Light Stage's relighting), measured in one run. Also: the fit's outcomes,
+//! the worst pixel a lobe made worse, and the fit's time against the reconstruction's.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use reflectrig_core::sphere::LatLong;
+use serde::Serialize;
+
+use crate::dataset::read::Captured;
+use crate::eval::compression::{self, errors_over, Errors, Input, Video};
+use crate::field::file::Precision;
+use crate::field::Rule;
+use crate::jobs::JobError;
+use crate::recon::lobe::{self, Outcome, Rule as LobeRule};
+use crate::recon::tile::apply_tiles;
+use crate::recon::{Method, Target};
+use crate::relight::LightSpec;
+use crate::wavelet::Kernel;
+
+#[derive(Debug, Clone)]
+pub struct LobesSpec {
+    pub dataset: PathBuf,
+    /// The reconstruction of the smooth part (and of the pixels without lobes).
+    pub method: Method,
+    pub frames: usize,
+    pub width_deg: f64,
+    pub out: PathBuf,
+}
+
+/// A pixel that a lobe makes worse by more than this share of its own truth norm is a
+/// defect (issue 18's bound).
+pub const WORSE_LIMIT: f64 = 0.01;
+
+/// One line of the study: a way of relighting, over one class of pixels.
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    /// `sample sum`, `mba`, `mba + lobes`, `mba field`, `mba + lobes field`.
+    pub variant: String,
+    /// `object` (every object pixel), or a class of the simulator's mask.
+    pub class: String,
+    pub pixels: usize,
+    #[serde(flatten)]
+    pub errors: Errors,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct LobesReport {
+    pub method: String,
+    pub rows: Vec<Row>,
+    /// Pixels per outcome of the fit ([`Outcome::name`]), and the lobes kept.
+    pub outcomes: Vec<(String, usize)>,
+    pub lobes: usize,
+    /// Of the pixels with lobes, the most one got worse (relative to its truth norm),
+    /// and how many got worse by more than [`WORSE_LIMIT`], uncompressed.
+    pub worst_growth: f64,
+    pub worse_than_limit: usize,
+    /// Bytes per object pixel of the default field, without and with lobes.
+    pub bytes_per_pixel: [f64; 2],
+    /// Seconds to reconstruct every pixel, and to fit and take off the lobes.
+    pub reconstruct_seconds: f64,
+    pub fit_seconds: f64,
+    pub files: Vec<String>,
+}
+
+/// Which image pixels a row counts.
+type Keep<'a> = Box<dyn Fn(usize) -> bool + 'a>;
+
+pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
+    super::compression::check_sliver(spec.frames, spec.width_deg)?;
+    crate::jobs::refuse_output_inside(&spec.dataset, &spec.out)?;
+    let captured = Captured::open(&spec.dataset)?;
+    let camera = captured.camera_frame()?;
+    let method = spec.method.reconstruction(&camera);
+    let grid = LatLong::RIG;
+    let pixels = captured.object_pixels();
+    let lightings = LightSpec::SliverAnimation { frames: spec.frames, width_deg: spec.width_deg }.lightings()?;
+    let (Some(truth), Some(classes)) = (super::compression::truth(&captured, &lightings), captured.classes.clone()) else {
+        return Err(JobError::Invalid(format!(
+            "{}: the lobe study needs the simulator's ground truth and pixel classes: a dry-run capture of a simulated rig, in a build with the simulated rig",
+            spec.dataset.display()
+        )));
+    };
+    let stack = captured.stack(&pixels)?;
+    let directions = stack.directions.clone();
+    let shared = method.operator(&directions, &Target::Grid(grid))?;
+    let reconstruct = |stack: &crate::recon::tile::SampleStack| -> Result<Vec<[Vec<f32>; 3]>, JobError> {
+        let (tiles, _) = apply_tiles(method.as_ref(), shared.as_ref(), stack, &Target::Grid(grid), |range, out| {
+            crate::recon::tile::pixel_channels(out, range.len(), grid.len())
+        })?;
+        Ok(tiles.into_iter().flatten().collect())
+    };
+    tracing::info!("reconstructing {} pixels by {}, without lobes", pixels.len(), method.name());
+    let t = Instant::now();
+    let plain = reconstruct(&stack)?;
+    let reconstruct_seconds = t.elapsed().as_secs_f64();
+    tracing::info!("fitting lobes");
+    let t = Instant::now();
+    let (fits, rest) = lobe::take_off(&stack, 0..stack.pixels, &directions, camera.camera, &LobeRule::DEFAULT);
+    let fit_seconds = t.elapsed().as_secs_f64();
+    tracing::info!("reconstructing the pixels without their lobes");
+    let smooth = reconstruct(&rest)?;
+    drop(rest);
+
+    let frames: Vec<[Vec<f64>; 3]> = lightings.iter().map(|l| l.on_grid(&grid)).collect();
+    let input = |grids| Input {
+        width: captured.width,
+        height: captured.height,
+        pixels: &pixels,
+        grids,
+        grid,
+        frames: &frames,
+        truth: Some(&truth.video),
+        operator: None,
+    };
+    let (plain_in, smooth_in) = (input(&plain), input(&smooth));
+    let image_lobes: Vec<(usize, lobe::Lobe)> = fits.iter().zip(&pixels).flat_map(|(f, &p)| f.lobes.iter().map(move |l| (p, *l))).collect();
+    let with_lobes = |mut video: Video| {
+        for (frame, lighting) in video.iter_mut().zip(&lightings) {
+            crate::relight::add_lobes(frame, &image_lobes, lighting, &grid);
+        }
+        video
+    };
+    tracing::info!("relighting {} frames: the samples, both reconstructions and both fields", frames.len());
+    let field = |input: &Input| {
+        compression::compressed(input, Kernel::Cdf97, Rule::Threshold(0.002), Precision::F16)
+            .ok_or_else(|| JobError::Invalid("the field's tiles could not be laid out".into()))
+    };
+    let (plain_field, plain_bytes, _) = field(&plain_in)?;
+    let (smooth_field, smooth_bytes, _) = field(&smooth_in)?;
+    let plain_video = compression::uncompressed(&plain_in);
+    let lobes_video = with_lobes(compression::uncompressed(&smooth_in));
+    let variants: Vec<(&str, Video)> = vec![
+        ("sample sum", crate::eval::lobes::sample_sum(&stack, &pixels, &frames, &grid, captured.width * captured.height)),
+        ("mba", plain_video.clone()),
+        ("mba + lobes", lobes_video.clone()),
+        ("mba field", plain_field),
+        ("mba + lobes field", with_lobes(smooth_field)),
+    ];
+    let (worst_growth, worse_than_limit) = crate::eval::lobes::worst_growth(
+        &plain_video,
+        &lobes_video,
+        &truth.video,
+        &fits.iter().zip(&pixels).filter(|(f, _)| !f.lobes.is_empty()).map(|(_, &p)| p).collect::<Vec<_>>(),
+        WORSE_LIMIT,
+    );
+    let object: Vec<bool> = {
+        let mut m = vec![false; captured.width * captured.height];
+        for &p in &pixels {
+            m[p] = true;
+        }
+        m
+    };
+    let mut rows = Vec::new();
+    for (name, video) in &variants {
+        let mut classes_of: Vec<(&str, Keep)> = vec![("object", Box::new(|p: usize| object[p]))];
+        for &(class, grey) in &crate::eval::e_avg::CLASSES {
+            let classes = &classes;
+            classes_of.push((class, Box::new(move |p: usize| classes.get(p) == Some(&grey))));
+        }
+        for (class, keep) in &classes_of {
+            let count = (0..object.len()).filter(|&p| keep(p)).count();
+            rows.push(Row {
+                variant: name.to_string(),
+                class: class.to_string(),
+                pixels: count,
+                errors: errors_over(video, &truth.video, captured.width, captured.height, keep.as_ref()),
+            });
+        }
+    }
+    let mut counts: Vec<(String, usize)> = Vec::new();
+    for f in &fits {
+        let name = match f.outcome {
+            Outcome::Lobes(n) => format!("{n} lobe{}", if n == 1 { "" } else { "s" }),
+            o => o.name().to_string(),
+        };
+        match counts.iter_mut().find(|(n, _)| *n == name) {
+            Some((_, c)) => *c += 1,
+            None => counts.push((name, 1)),
+        }
+    }
+    counts.sort();
+    let report = LobesReport {
+        method: method.name(),
+        rows,
+        outcomes: counts,
+        lobes: image_lobes.len(),
+        worst_growth,
+        worse_than_limit,
+        bytes_per_pixel: [plain_bytes, smooth_bytes],
+        reconstruct_seconds,
+        fit_seconds,
+        files: vec!["lobes.csv".into(), "lobes.json".into()],
+    };
+    std::fs::create_dir_all(&spec.out).map_err(JobError::write(&spec.out))?;
+    let mut csv = String::from("variant,class,pixels,l2,h1,jitter\n");
+    for r in &report.rows {
+        csv += &format!("{},{},{},{},{},{}\n", r.variant, r.class, r.pixels, r.errors.l2, r.errors.h1, r.errors.jitter);
+    }
+    let write = |name: &str, text: String| std::fs::write(spec.out.join(name), text).map_err(JobError::write(&spec.out.join(name)));
+    write("lobes.csv", csv)?;
+    write("lobes.json", serde_json::to_string_pretty(&report).map_err(|e| JobError::Draw(e.to_string()))? + "\n")?;
+    Ok(report)
+}
