@@ -388,6 +388,18 @@ fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
     let out = reflectrig(&["field", "merge", b.to_str().unwrap(), a.to_str().unwrap(), "--out", merged.to_str().unwrap()]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(std::fs::read(&merged).unwrap() == std::fs::read(&lobed).unwrap(), "merged parts with lobes differ from the whole run");
+    // The lobe study: every variant over every class, and lobes that do not make the
+    // specular pixels worse than no lobes.
+    let study = dir.path().join("lobe-study");
+    let out = reflectrig(&["study", "lobes", data.to_str().unwrap(), "--frames", "4", "--out", study.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let csv = std::fs::read_to_string(study.join("lobes.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 5 * 4, "{csv}");
+    let l2 = |variant: &str| -> f64 {
+        let line = csv.lines().find(|l| l.starts_with(&format!("{variant},specular,"))).unwrap_or_else(|| panic!("{variant}: {csv}"));
+        line.split(',').nth(3).unwrap().parse().unwrap()
+    };
+    assert!(l2("mba + lobes") <= l2("mba") && l2("mba").is_finite(), "{csv}");
 
     // The compression study writes its table, JSON rows with the documented keys, and plots.
     let study = dir.path().join("study");
