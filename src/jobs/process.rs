@@ -22,7 +22,7 @@ use crate::dataset::read::{Bands, Captured, BAND_BUDGET, TILE_PIXELS};
 use crate::field::file::{Header, Part, Precision, Writer};
 use crate::field::{Compressor, Rule, Selection, Sparse};
 use crate::recon::auto::{AutoOperator, Model};
-use crate::recon::lobe::{self, Lobe, Outcome, Rule as LobeRule};
+use crate::recon::lobe::{self, Lobe, Rule as LobeRule};
 use crate::recon::mba::Multilevel;
 use crate::recon::tile::{reconstruct_tile_into, SampleStack};
 use crate::recon::{Method, Target};
@@ -150,8 +150,8 @@ pub struct Processed {
     /// Pixels per model (`auto`'s [`Model::name`]s, in order of depth; the method's name
     /// for any other method).
     pub models: Vec<(String, usize)>,
-    /// With `--lobes`: pixels per outcome of the lobe fit ([`Outcome::name`]; `1 lobe`,
-    /// `2 lobes`), and the lobes kept.
+    /// With `--lobes`: pixels per outcome of the lobe fit ([`lobe::Tally`]), and the
+    /// lobes kept.
     pub lobes: Option<(Vec<(String, usize)>, usize)>,
 }
 
@@ -253,7 +253,7 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         lobes: spec.lobes.map(|rule| crate::recon::lobe::Model { view, rule }),
     };
     let models = Models::new(auto.as_ref().map_or(0, |a| a.lattices().levels));
-    let outcomes = Outcomes::default();
+    let tally = lobe::Tally::default();
     let directions = captured.directions();
     let in_run: usize = bands.bands.iter().enumerate().map(|(b, _)| bands.band_pixels(b).len()).sum();
     tracing::info!(
@@ -310,14 +310,8 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                                     None => (Vec::new(), None),
                                     Some(rule) => {
                                         let (fits, rest) = clock.time(1, || lobe::take_off(&stack, sub.clone(), &directions, view, rule));
-                                        let lobes = fits
-                                            .into_iter()
-                                            .map(|fit| {
-                                                outcomes.count(fit.outcome, fit.lobes.len());
-                                                fit.lobes
-                                            })
-                                            .collect();
-                                        (lobes, Some(rest))
+                                        tally.count(&fits);
+                                        (fits.into_iter().map(|fit| fit.lobes).collect(), Some(rest))
                                     }
                                 };
                                 let (stack, sub) = match &without {
@@ -391,37 +385,8 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         peak_memory_mb,
         stage_seconds: clock.seconds(),
         models,
-        lobes: spec.lobes.map(|_| outcomes.shares()),
+        lobes: spec.lobes.map(|_| tally.shares()),
     })
-}
-
-/// How many pixels each outcome of the lobe fit had, and how many lobes were kept.
-#[derive(Default)]
-struct Outcomes {
-    /// smooth, 1 lobe, 2 lobes, not a lobe, off peak, crowded; lobes.
-    counts: [AtomicU64; 7],
-}
-
-impl Outcomes {
-    const NAMES: [&'static str; 6] = ["smooth", "1 lobe", "2 lobes", "not a lobe", "off peak", "crowded"];
-
-    fn count(&self, outcome: Outcome, lobes: usize) {
-        let k = match outcome {
-            Outcome::Smooth => 0,
-            Outcome::Lobes(1) => 1,
-            Outcome::Lobes(_) => 2,
-            Outcome::NotALobe => 3,
-            Outcome::OffPeak => 4,
-            Outcome::Crowded => 5,
-        };
-        self.counts[k].fetch_add(1, Ordering::Relaxed);
-        self.counts[6].fetch_add(lobes as u64, Ordering::Relaxed);
-    }
-
-    fn shares(&self) -> (Vec<(String, usize)>, usize) {
-        let n = |k: usize| self.counts[k].load(Ordering::Relaxed) as usize;
-        (Self::NAMES.iter().enumerate().map(|(k, name)| (name.to_string(), n(k))).collect(), n(6))
-    }
 }
 
 /// How many pixels `auto` gave each model: MBA stopped after 1, 2, … levels, then the full

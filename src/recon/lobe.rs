@@ -150,14 +150,39 @@ pub enum Outcome {
 
 impl Outcome {
     /// Its name in reports.
-    pub fn name(self) -> &'static str {
+    pub fn name(self) -> String {
         match self {
-            Outcome::Smooth => "smooth",
-            Outcome::Lobes(_) => "lobes",
-            Outcome::NotALobe => "not a lobe",
-            Outcome::OffPeak => "off peak",
-            Outcome::Crowded => "crowded",
+            Outcome::Smooth => "smooth".into(),
+            Outcome::Lobes(1) => "1 lobe".into(),
+            Outcome::Lobes(n) => format!("{n} lobes"),
+            Outcome::NotALobe => "not a lobe".into(),
+            Outcome::OffPeak => "off peak".into(),
+            Outcome::Crowded => "crowded".into(),
         }
+    }
+}
+
+/// How many pixels had each outcome, by name, and how many lobes they kept: what
+/// `process --lobes` and `study lobes` report.
+#[derive(Debug, Default)]
+pub struct Tally {
+    outcomes: std::sync::Mutex<std::collections::BTreeMap<String, usize>>,
+    lobes: std::sync::atomic::AtomicUsize,
+}
+
+impl Tally {
+    pub fn count(&self, fits: &[Fit]) {
+        let mut outcomes = self.outcomes.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        for f in fits {
+            *outcomes.entry(f.outcome.name()).or_default() += 1;
+        }
+        self.lobes.fetch_add(fits.iter().map(|f| f.lobes.len()).sum(), std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Pixels per outcome, by name, and the lobes kept.
+    pub fn shares(&self) -> (Vec<(String, usize)>, usize) {
+        let outcomes = self.outcomes.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        (outcomes.iter().map(|(k, v)| (k.clone(), *v)).collect(), self.lobes.load(std::sync::atomic::Ordering::Relaxed))
     }
 }
 

@@ -18,7 +18,7 @@ use crate::eval::compression::{self, errors_over, Errors, Input, Video};
 use crate::field::file::Precision;
 use crate::field::Rule;
 use crate::jobs::JobError;
-use crate::recon::lobe::{self, Outcome, Rule as LobeRule};
+use crate::recon::lobe::{self, Rule as LobeRule};
 use crate::recon::tile::apply_tiles;
 use crate::recon::{Method, Target};
 use crate::relight::LightSpec;
@@ -54,7 +54,7 @@ pub struct Row {
 pub struct LobesReport {
     pub method: String,
     pub rows: Vec<Row>,
-    /// Pixels per outcome of the fit ([`Outcome::name`]), and the lobes kept.
+    /// Pixels per outcome of the fit ([`lobe::Outcome::name`]), and the lobes kept.
     pub outcomes: Vec<(String, usize)>,
     pub lobes: usize,
     /// Of the pixels with lobes, the most one got worse (relative to its truth norm),
@@ -174,18 +174,9 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
             });
         }
     }
-    let mut counts: Vec<(String, usize)> = Vec::new();
-    for f in &fits {
-        let name = match f.outcome {
-            Outcome::Lobes(n) => format!("{n} lobe{}", if n == 1 { "" } else { "s" }),
-            o => o.name().to_string(),
-        };
-        match counts.iter_mut().find(|(n, _)| *n == name) {
-            Some((_, c)) => *c += 1,
-            None => counts.push((name, 1)),
-        }
-    }
-    counts.sort();
+    let tally = lobe::Tally::default();
+    tally.count(&fits);
+    let (counts, _) = tally.shares();
     let report = LobesReport {
         method: method.name(),
         rows,
