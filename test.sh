@@ -34,7 +34,7 @@ if [ ${#missing[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive "${sudo[@]}" apt-get install -y -qq "${missing[@]}" >/dev/null
 fi
 
-# The controller alone: no scene renderer linked (tests/architecture.rs checks the
+# The controller alone: no scene renderer linked (tests/it/architecture.rs checks the
 # dependency graph; this proves the code behind the feature gates compiles). A check, not
 # a build: a second release build of the whole crate costs CI minutes and proves no more.
 cargo check --release --no-default-features -p reflectrig --bin reflectrig

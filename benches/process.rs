@@ -8,6 +8,10 @@
 //!
 //! `cargo bench --bench process` (about 6 minutes on 2 cores without the 1 MP size).
 //! The datasets go to a temporary folder (`TMPDIR`), one at a time.
+//!
+//! `REFLECTRIG_BENCH_LOBES=DATASET` instead times `process` on that dataset with
+//! `--lobes` against without, in turns (three rounds), and prints the ratio of the
+//! medians: what specular lobes cost (issue 18 asks for at most 1.5 times).
 
 use std::path::Path;
 use std::process::Command;
@@ -48,7 +52,49 @@ fn mba_alone(pixels: usize) -> f64 {
     pixels as f64 / t.elapsed().as_secs_f64()
 }
 
+/// `process` of `dataset` into `field`, with `extra` arguments: its wall time and its
+/// report's stage shares.
+fn timed_process(dataset: &str, field: &Path, extra: &[&str]) -> (f64, String) {
+    let t = Instant::now();
+    let out = Command::new(env!("CARGO_BIN_EXE_reflectrig"))
+        .args(["process", dataset, "--method", "mba", "--basis", "cdf97", "--threshold", "0.002"])
+        .args(extra)
+        .args(["--out", field.to_str().unwrap_or_default()])
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("process");
+    let seconds = t.elapsed().as_secs_f64();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    (seconds, stdout.split("time by stage: ").nth(1).and_then(|s| s.split(';').next()).unwrap_or("?").to_string())
+}
+
+/// `process --lobes` against `process`, in turns on the same dataset.
+fn lobes_against_none(dataset: &str) {
+    let root = tempfile::tempdir().expect("temp dir");
+    let field = root.path().join("field");
+    let (mut with, mut without) = (Vec::new(), Vec::new());
+    for round in 1..=3 {
+        let (plain, stages) = timed_process(dataset, &field, &[]);
+        println!("round {round}: without lobes {plain:.1} s ({stages})");
+        let (lobed, stages) = timed_process(dataset, &field, &["--lobes"]);
+        println!("round {round}: with lobes    {lobed:.1} s ({stages})");
+        without.push(plain);
+        with.push(lobed);
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (a, b) = (median(&mut with), median(&mut without));
+    println!("process --lobes: {a:.1} s against {b:.1} s without (medians of 3): {:.2} times", a / b);
+}
+
 fn main() {
+    if let Ok(dataset) = std::env::var("REFLECTRIG_BENCH_LOBES") {
+        lobes_against_none(&dataset);
+        return;
+    }
     let root = tempfile::tempdir().expect("temp dir");
     let mut sizes = vec![(256, 192), (576, 432)];
     if std::env::var("REFLECTRIG_BENCH_1MP").is_ok_and(|v| v == "1") {

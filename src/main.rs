@@ -151,9 +151,10 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
         methods: "zoh,linear,ptm,sh5,sh15,wavelet97,mba".parse::<Methods>()?.methods(),
         subset: Subset::All,
         false_colour: false,
+        lobes: None,
         out: out.join("inspect"),
     };
-    let sheet = jobs::eval::inspect(&inspect)?;
+    let sheet = jobs::eval::inspect(&inspect)?.sheet;
     let listed: Vec<String> = pixels.iter().map(|(x, y)| format!("{x},{y}")).collect();
     println!("\nreflectrig inspect: reconstructed functions of pixels {} on the paraboloid disk", listed.join(" and "));
     println!("the contact sheet: {}", sheet.display());
@@ -316,7 +317,12 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
                 p.seconds
             );
             let busy: f64 = p.stage_seconds.iter().sum::<f64>().max(1e-9);
-            let shares: Vec<String> = jobs::process::STAGES.iter().zip(p.stage_seconds).map(|(s, t)| format!("{s} {:.0} %", 100.0 * t / busy)).collect();
+            let shares: Vec<String> = jobs::process::STAGES
+                .iter()
+                .zip(p.stage_seconds)
+                .filter(|&(s, t)| *s != "lobes" || t > 0.0)
+                .map(|(s, t)| format!("{s} {:.0} %", 100.0 * t / busy))
+                .collect();
             println!("{:.0} object pixels per second; time by stage: {}; peak memory {:.0} MB", p.pixels_per_second(), shares.join(", "), p.peak_memory_mb);
             if p.models.len() > 1 || matches!(spec.method, reflectrig::recon::Method::Auto { .. }) {
                 let models: Vec<String> = p.models.iter().map(|(m, n)| format!("{m} {:.1} %", 100.0 * *n as f64 / p.pixels.max(1) as f64)).collect();
@@ -365,8 +371,20 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Inspect(args) => {
-            let sheet = jobs::eval::inspect(&args.spec())?;
-            println!("contact sheet: {}", sheet.display());
+            let inspected = jobs::eval::inspect(&args.spec())?;
+            for ((x, y), fit) in args.pixels.iter().zip(&inspected.fits) {
+                let lobes: Vec<String> = fit
+                    .lobes
+                    .iter()
+                    .map(|l| {
+                        let (theta, phi) = reflectrig_core::sphere::theta_phi(l.centre);
+                        format!("a lobe at θ {:.2}° φ {:.2}°, α {:.4}", theta.to_degrees(), phi.to_degrees(), l.alpha)
+                    })
+                    .collect();
+                let lobes = if lobes.is_empty() { String::new() } else { format!(": {}", lobes.join("; ")) };
+                println!("pixel {x},{y}: {}{lobes}", fit.outcome.name());
+            }
+            println!("contact sheet: {}", inspected.sheet.display());
             Ok(ExitCode::SUCCESS)
         }
         Command::Study { study: cli::Study::Compression(args) } => {

@@ -483,6 +483,12 @@ pub struct InspectArgs {
     /// Draw luminance in false colour instead of the pixel's own colour.
     #[arg(long)]
     pub false_colour: bool,
+    /// Also fit each pixel's specular lobes (as `process --lobes`) and draw, beside each
+    /// method, METHOD+lobes: its reconstruction of the samples without the lobes plus the
+    /// lobes, each lobe's half height outlined and its centre crossed in magenta; the fits
+    /// go to lobes.csv.
+    #[arg(long)]
+    pub lobes: bool,
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -495,6 +501,7 @@ impl InspectArgs {
             methods: self.methods.methods(),
             subset: self.subset,
             false_colour: self.false_colour,
+            lobes: self.lobes.then_some(reflectrig::recon::lobe::Rule::DEFAULT),
             out: self.out.clone(),
         }
     }

@@ -328,5 +328,9 @@ pub fn lobes(report: &reflectrig::jobs::study::lobes::LobesReport) -> String {
         report.worse_than_limit,
         100.0 * reflectrig::jobs::study::lobes::WORSE_LIMIT
     );
+    if !report.worst_pixels.is_empty() {
+        let worst: Vec<String> = report.worst_pixels.iter().map(|(x, y, g)| format!("{x},{y} ({:.1} %)", 100.0 * g)).collect();
+        s += &format!("made worse (inspect --lobes --pixel X,Y draws them): {}\n", worst.join(", "));
+    }
     s
 }

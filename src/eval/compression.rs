@@ -235,10 +235,13 @@ fn relit_from_file(input: &Input, kernel: Kernel, rule: Rule, precision: Precisi
 
 /// The object pixels compressed by `kernel` and `rule` into a field's tiles in
 /// `precision`, relit under each frame from them: the video, bytes per object pixel and
-/// seconds per frame (as a row of [`study`] measures them).
-pub fn compressed(input: &Input, kernel: Kernel, rule: Rule, precision: Precision) -> Option<(Video, f64, f64)> {
+/// seconds per frame (as a row of [`study`] measures them). `beyond[k]`: the energy of
+/// object pixel k's specular lobes, kept apart from its grid (none if empty; see
+/// [`Compressor::compress_beyond`]).
+pub fn compressed(input: &Input, kernel: Kernel, rule: Rule, precision: Precision, beyond: &[f64]) -> Option<(Video, f64, f64)> {
     let compressor = Compressor::new(kernel, input.grid, rule);
-    let kept: Vec<Sparse> = input.grids.par_iter().map(|r| compressor.compress(r.clone())).collect();
+    let kept: Vec<Sparse> =
+        input.grids.par_iter().enumerate().map(|(k, r)| compressor.compress_beyond(r.clone(), beyond.get(k).copied().unwrap_or(0.0))).collect();
     let lights: Vec<[Vec<f32>; 3]> = input.frames.iter().map(|l| project(kernel, &input.grid, l)).collect();
     relit_from_file(input, kernel, rule, precision, &kept, &lights)
 }

@@ -57,10 +57,11 @@ pub fn sample_sum(stack: &SampleStack, pixels: &[usize], frames: &[[Vec<f64>; 3]
         .collect()
 }
 
-/// The pixels `candidates` whose error against `truth` over all frames grew from `before`
-/// to `after`, relative to the pixel's own truth norm: the worst growth (0 if none grew)
-/// and how many grew by more than `limit`.
-pub fn worst_growth(before: &Video, after: &Video, truth: &Video, candidates: &[usize], limit: f64) -> (f64, usize) {
+/// How much the pixels `candidates`' error against `truth` over all frames grew from
+/// `before` to `after`, relative to each pixel's own truth norm: every pixel that grew by
+/// more than `limit`, the worst first, as (image pixel, growth), and the worst growth of
+/// all (0 if none grew).
+pub fn worst_growth(before: &Video, after: &Video, truth: &Video, candidates: &[usize], limit: f64) -> (Vec<(usize, f64)>, f64) {
     let norm = |v: &Video, p: usize| -> f64 {
         v.iter().zip(truth).map(|(f, t)| (0..3).map(|c| (f64::from(f[p][c]) - f64::from(t[p][c])).powi(2)).sum::<f64>()).sum::<f64>().sqrt()
     };
@@ -75,7 +76,9 @@ pub fn worst_growth(before: &Video, after: &Video, truth: &Video, candidates: &[
             }
         })
         .collect();
-    (growth.iter().copied().fold(0.0, f64::max), growth.iter().filter(|&&g| g > limit).count())
+    let mut worse: Vec<(usize, f64)> = candidates.iter().copied().zip(growth.iter().copied()).filter(|&(_, g)| g > limit).collect();
+    worse.sort_by(|a, b| b.1.total_cmp(&a.1));
+    (worse, growth.iter().copied().fold(0.0, f64::max))
 }
 
 #[cfg(test)]
@@ -101,7 +104,7 @@ mod tests {
         let truth: Video = vec![vec![[1.0; 3], [1.0; 3]]; 2];
         let before: Video = vec![vec![[1.1; 3], [1.0; 3]]; 2];
         let after: Video = vec![vec![[1.0; 3], [1.05; 3]]; 2];
-        let (worst, over) = worst_growth(&before, &after, &truth, &[0, 1], 0.01);
-        assert!((worst - 0.05).abs() < 1e-6 && over == 1, "{worst} {over}");
+        let (worse, worst) = worst_growth(&before, &after, &truth, &[0, 1], 0.01);
+        assert!((worst - 0.05).abs() < 1e-6 && worse.len() == 1 && worse[0].0 == 1, "{worst} {worse:?}");
     }
 }

@@ -210,13 +210,16 @@ impl Compressor {
 
     /// Selects from full coefficients by this compressor's rule.
     pub fn select(&self, coeffs: &[Vec<f32>; 3]) -> Sparse {
-        self.select_with(|i, c| coeffs[c][i], &mut Selection::default())
+        self.select_with(|i, c| coeffs[c][i], &mut Selection::default(), 0.0)
     }
 
     /// Selects the coefficients of every pixel of a transformed tile (`lanes` lanes, three
     /// per pixel, as [`Compressor::transform_lanes`] has them). The contributions are
     /// computed in one pass over the tile, cell by cell, which keeps its reads sequential.
-    pub fn select_lanes(&self, data: &[f32], lanes: usize, scratch: &mut Selection) -> Vec<Sparse> {
+    /// `beyond[j]` (if given) is energy of pixel j's function that these coefficients do
+    /// not hold — its specular lobes' — which a threshold's allowance counts too (see
+    /// [`Compressor::compress_beyond`]).
+    pub fn select_lanes(&self, data: &[f32], lanes: usize, scratch: &mut Selection, beyond: &[f64]) -> Vec<Sparse> {
         let (n, pixels) = (self.grid.len(), lanes / 3);
         let mut weights = std::mem::take(&mut scratch.block);
         weights.resize(n * pixels, 0.0);
@@ -232,7 +235,7 @@ impl Compressor {
                 let value = |i: usize, c: usize| data[i * lanes + 3 * j + c];
                 let weight = &mut weights[j * n..(j + 1) * n];
                 self.drop_noise(weight, value, &mut noise);
-                self.choose(weight, value, scratch)
+                self.choose(weight, value, scratch, beyond.get(j).copied().unwrap_or(0.0))
             })
             .collect();
         scratch.block = weights;
@@ -248,21 +251,21 @@ impl Compressor {
     /// and only the bin that straddles it is sorted. Sums run in index order rather than
     /// in rank order, so a pixel whose cut falls within rounding of the allowance (about
     /// 1e-15 of its energy) may keep one coefficient more or less than the sorted rule.
-    fn select_with(&self, value: impl Fn(usize, usize) -> f32, scratch: &mut Selection) -> Sparse {
+    fn select_with(&self, value: impl Fn(usize, usize) -> f32, scratch: &mut Selection, beyond: f64) -> Sparse {
         let mut weight = std::mem::take(&mut scratch.weight);
         weight.clear();
         weight.extend((0..self.grid.len()).map(|i| contribution(value(i, 0), value(i, 1), value(i, 2), f64::from(self.norms[i]).powi(2))));
         let mut noise = std::mem::take(&mut scratch.noise);
         self.drop_noise(&mut weight, &value, &mut noise);
         scratch.noise = noise;
-        let out = self.choose(&weight, value, scratch);
+        let out = self.choose(&weight, value, scratch, beyond);
         scratch.weight = weight;
         out
     }
 
     /// The rule applied to one pixel's contributions `weight` (coefficient values from
-    /// `value(index, channel)`).
-    fn choose(&self, weight: &[f64], value: impl Fn(usize, usize) -> f32, scratch: &mut Selection) -> Sparse {
+    /// `value(index, channel)`), `beyond` the energy of the pixel's function outside them.
+    fn choose(&self, weight: &[f64], value: impl Fn(usize, usize) -> f32, scratch: &mut Selection, beyond: f64) -> Sparse {
         let n = self.grid.len();
         let Selection { key, bins, boundary, .. } = scratch;
         let kept: Vec<usize> = match self.rule {
@@ -289,7 +292,7 @@ impl Compressor {
                         (lo, hi) = (lo.min(k), hi.max(k));
                     }
                 }
-                let allowed = t * t * total;
+                let allowed = t * t * (total + beyond.max(0.0));
                 let mut dropped = 0.0;
                 let cut = if lo <= hi { lo + straddling(&bins[lo..=hi], &mut dropped, allowed) } else { BINS };
                 if lo <= hi {
@@ -367,6 +370,16 @@ impl Compressor {
     /// Transform and select.
     pub fn compress(&self, rgb: [Vec<f32>; 3]) -> Sparse {
         self.select(&self.transform(rgb))
+    }
+
+    /// [`Compressor::compress`] of the smooth part of a function whose specular lobes are
+    /// kept apart and hold `beyond` more energy on the grid: a threshold's allowance is
+    /// the rule's share of the whole function, lobes included, as it would be for the
+    /// pixel without lobes. (Against the smooth part alone, a pixel whose lobe took its
+    /// highlight would keep more coefficients for the same error in its relit frames.)
+    pub fn compress_beyond(&self, rgb: [Vec<f32>; 3], beyond: f64) -> Sparse {
+        let coeffs = self.transform(rgb);
+        self.select_with(|i, c| coeffs[c][i], &mut Selection::default(), beyond)
     }
 
     /// R on the grid from kept coefficients (for errors and tests).
@@ -518,6 +531,26 @@ mod tests {
     }
 
     #[test]
+    fn energy_kept_apart_widens_a_thresholds_allowance_by_its_share_of_the_whole() {
+        let grid = LatLong::RIG;
+        let r = lobe(&grid);
+        // In the solid-angle-weighted norm that the selection measures.
+        let energy: f64 = r.iter().map(|ch| ch.iter().enumerate().map(|(i, &v)| grid.solid_angle(i / grid.cols) * f64::from(v).powi(2)).sum::<f64>()).sum();
+        // Haar: orthogonal up to per-band scale, so the coefficients' energy is the grid's.
+        let c = Compressor::new(Kernel::Haar, grid, Rule::Threshold(0.002));
+        // Nothing apart: the same choice as compress.
+        assert_eq!(c.compress_beyond(r.clone(), 0.0), c.compress(r.clone()));
+        // Three times the energy apart: the allowance of a function twice as large in norm.
+        let apart = c.compress_beyond(r.clone(), 3.0 * energy);
+        let wider = Compressor::new(Kernel::Haar, grid, Rule::Threshold(0.004)).compress(r.clone());
+        assert!(apart.indices.len() < c.compress(r.clone()).indices.len());
+        assert!(apart.indices.len().abs_diff(wider.indices.len()) <= wider.indices.len() / 50, "{} against {}", apart.indices.len(), wider.indices.len());
+        // A rule of a count ignores it.
+        let k = Compressor::new(Kernel::Cdf97, grid, Rule::Coeffs(100));
+        assert_eq!(k.compress_beyond(r.clone(), 3.0 * energy).indices.len(), 100);
+    }
+
+    #[test]
     fn the_threshold_rule_keeps_the_estimated_error_under_its_bound() {
         let grid = LatLong::RIG;
         let r = lobe(&grid);
@@ -562,7 +595,7 @@ mod tests {
                             tile[i * lanes + ch] = 0.5 * coeffs[ch][grid.len() - 1 - i];
                         }
                     }
-                    let both = c.select_lanes(&tile, lanes, &mut Selection::default());
+                    let both = c.select_lanes(&tile, lanes, &mut Selection::default(), &[]);
                     assert_eq!(both[1], c.select(&coeffs), "{kernel:?} {rule:?}: the tile's second pixel");
                 }
             }

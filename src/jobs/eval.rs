@@ -1,12 +1,13 @@
 //! `eval`: E_avg of each reconstruction method per pixel class, with a bar chart; and
 //! `inspect`: the reconstructed functions of chosen pixels, drawn on the paraboloid disk.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use super::{JobError, ProgressSink};
 use crate::dataset::read::{Bands, Captured, BAND_BUDGET, TILE_PIXELS};
 use crate::eval::e_avg::{self, Row};
 use crate::eval::{chart, inspect};
+use crate::recon::lobe::{self, Fit, Rule as LobeRule};
 use crate::recon::{self, Method};
 use crate::rig::DirectionSet;
 
@@ -213,11 +214,25 @@ pub struct InspectSpec {
     pub subset: Subset,
     /// Luminance in false colour instead of the pixel's own colour.
     pub false_colour: bool,
+    /// Fit each pixel's lobes by this rule (as `process --lobes`) and draw, beside each
+    /// method, the method's reconstruction of the samples without them plus the lobes,
+    /// each lobe outlined.
+    pub lobes: Option<LobeRule>,
     pub out: PathBuf,
 }
 
-/// Runs `inspect`; returns the contact sheet's path.
-pub fn inspect(spec: &InspectSpec) -> Result<PathBuf, JobError> {
+/// What `inspect` drew.
+#[derive(Debug)]
+pub struct Inspected {
+    /// The contact sheet.
+    pub sheet: PathBuf,
+    /// With [`InspectSpec::lobes`]: each pixel's fit, in the order of
+    /// [`InspectSpec::pixels`], also written to `lobes.csv`.
+    pub fits: Vec<Fit>,
+}
+
+/// Runs `inspect`.
+pub fn inspect(spec: &InspectSpec) -> Result<Inspected, JobError> {
     let captured = Captured::open(&spec.dataset)?;
     let camera = captured.camera_frame()?;
     let methods: Vec<_> = spec.methods.iter().map(|m| m.reconstruction(&camera)).collect();
@@ -230,7 +245,41 @@ pub fn inspect(spec: &InspectSpec) -> Result<PathBuf, JobError> {
     let pixels: Vec<usize> = spec.pixels.iter().map(|&(x, y)| y * captured.width + x).collect();
     let stack = captured.stack(&pixels)?.select(&sub);
     let palette = if spec.false_colour { inspect::Palette::FalseColour } else { inspect::Palette::Colour };
-    let disks = inspect::disks(&methods, &stack, palette)?;
-    let names: Vec<String> = methods.iter().map(|m| m.name()).collect();
-    inspect::write(&spec.out, &spec.pixels, &names, &disks).map_err(JobError::Draw)
+    let scale = inspect::scales(&stack);
+    let mut disks = inspect::disks(&methods, &stack, palette, &scale, &[])?;
+    let mut names: Vec<String> = methods.iter().map(|m| m.name()).collect();
+    let mut fits = Vec::new();
+    if let Some(rule) = &spec.lobes {
+        let (fitted, rest) = lobe::take_off_all(&stack, &stack.directions, camera.camera, rule);
+        let lobes: Vec<Vec<lobe::Lobe>> = fitted.iter().map(|f| f.lobes.clone()).collect();
+        let with = inspect::disks(&methods, &rest, palette, &scale, &lobes)?;
+        // Each method's column, then the same with lobes.
+        for (p, with) in with.into_iter().enumerate() {
+            let plain = std::mem::take(&mut disks[p]);
+            disks[p] = plain.into_iter().zip(with).flat_map(|(a, b)| [a, b]).collect();
+        }
+        names = names.into_iter().flat_map(|n| [n.clone(), format!("{n}+lobes")]).collect();
+        std::fs::create_dir_all(&spec.out).map_err(|e| JobError::Draw(format!("cannot create {}: {e}", spec.out.display())))?;
+        write_lobes(&spec.out.join("lobes.csv"), &spec.pixels, &fitted)?;
+        fits = fitted;
+    }
+    let sheet = inspect::write(&spec.out, &spec.pixels, &names, &disks).map_err(JobError::Draw)?;
+    Ok(Inspected { sheet, fits })
+}
+
+/// `lobes.csv`: a line per fitted lobe (or per pixel without one), its centre as zenith
+/// and azimuth angles in degrees (object frame), its width α and its height per channel.
+fn write_lobes(path: &Path, pixels: &[(usize, usize)], fits: &[Fit]) -> Result<(), JobError> {
+    let mut csv = String::from("x,y,outcome,lobe,theta_deg,phi_deg,alpha,r,g,b\n");
+    for (&(x, y), fit) in pixels.iter().zip(fits) {
+        if fit.lobes.is_empty() {
+            csv += &format!("{x},{y},{},,,,,,,\n", fit.outcome.name());
+        }
+        for (k, l) in fit.lobes.iter().enumerate() {
+            let (theta, phi) = reflectrig_core::sphere::theta_phi(l.centre);
+            let (theta, phi) = (theta.to_degrees(), phi.to_degrees());
+            csv += &format!("{x},{y},{},{k},{theta:.3},{phi:.3},{:.5},{:.6e},{:.6e},{:.6e}\n", fit.outcome.name(), l.alpha, l.rgb[0], l.rgb[1], l.rgb[2]);
+        }
+    }
+    std::fs::write(path, csv).map_err(|e| JobError::Draw(format!("cannot write {}: {e}", path.display())))
 }

@@ -134,7 +134,7 @@ pub fn processed_field(dataset: &Path) -> PathBuf {
 }
 
 /// The stages of `process`, in order, as its report names them.
-pub const STAGES: [&str; 5] = ["read", "reconstruct", "transform", "select", "write"];
+pub const STAGES: [&str; 6] = ["read", "reconstruct", "transform", "select", "write", "lobes"];
 
 /// What `process` did.
 #[derive(Debug, Clone)]
@@ -145,8 +145,9 @@ pub struct Processed {
     pub bytes: u64,
     pub seconds: f64,
     pub peak_memory_mb: f64,
-    /// Thread-seconds in each of [`STAGES`].
-    pub stage_seconds: [f64; 5],
+    /// Thread-seconds in each of [`STAGES`] (`lobes`: fitting and taking them off, with
+    /// `--lobes`).
+    pub stage_seconds: [f64; 6],
     /// Pixels per model (`auto`'s [`Model::name`]s, in order of depth; the method's name
     /// for any other method).
     pub models: Vec<(String, usize)>,
@@ -184,9 +185,18 @@ fn batches(bands: &Bands, tiles: std::ops::Range<usize>) -> Vec<std::ops::Range<
 /// Object pixels per batch: about 60 MB of kept coefficients at the 0.2 % rule.
 const BATCH_PIXELS: usize = 2048;
 
+/// Per pixel of a reconstructed tile (`values`, `lanes` lanes on the grid of
+/// `grid_cells`), the energy its `lobes` add ([`lobe::energy_added`]). Empty without lobes.
+fn lobe_energy(values: &[f32], lanes: usize, lobes: &[&[Lobe]], grid_cells: &[(Option<[f64; 3]>, f64)]) -> Vec<f64> {
+    if lobes.iter().all(|l| l.is_empty()) {
+        return Vec::new();
+    }
+    lobes.iter().enumerate().map(|(j, lobes)| lobe::energy_added(lobes, |i, c| values[i * lanes + 3 * j + c], grid_cells)).collect()
+}
+
 /// Thread-nanoseconds per stage, added to from every worker.
 #[derive(Default)]
-struct Clock([AtomicU64; 5]);
+struct Clock([AtomicU64; 6]);
 
 impl Clock {
     fn time<T>(&self, stage: usize, f: impl FnOnce() -> T) -> T {
@@ -196,7 +206,7 @@ impl Clock {
         out
     }
 
-    fn seconds(&self) -> [f64; 5] {
+    fn seconds(&self) -> [f64; 6] {
         std::array::from_fn(|s| self.0[s].load(Ordering::Relaxed) as f64 / 1e9)
     }
 }
@@ -255,6 +265,8 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
     let models = Models::new(auto.as_ref().map_or(0, |a| a.lattices().levels));
     let tally = lobe::Tally::default();
     let directions = captured.directions();
+    // The grid's cells as the lobes' share of each pixel's energy needs them.
+    let grid_cells = if spec.lobes.is_some() { lobe::grid_cells(&grid, view) } else { Vec::new() };
     let in_run: usize = bands.bands.iter().enumerate().map(|(b, _)| bands.band_pixels(b).len()).sum();
     tracing::info!(
         "{in_run} object pixels in {} tiles{}, read in {} band(s) of at most {} MB of samples",
@@ -298,18 +310,24 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                         .map_init(
                             || (Vec::new(), Selection::default()),
                             |(values, selection), (_, sub)| -> Result<(Vec<Sparse>, Vec<Vec<Lobe>>), JobError> {
-                                let full = |stack: &SampleStack, range: std::ops::Range<usize>, values: &mut Vec<f32>, selection: &mut Selection| {
+                                // `lobes`: those of the range's pixels (none without --lobes).
+                                let full = |stack: &SampleStack,
+                                            range: std::ops::Range<usize>,
+                                            values: &mut Vec<f32>,
+                                            selection: &mut Selection,
+                                            lobes: &[&[Lobe]]| {
                                     clock.time(1, || reconstruct_tile_into(method.as_ref(), shared.as_ref(), stack, &target, range.clone(), values))?;
                                     let lanes = 3 * range.len();
+                                    let beyond = if lobes.is_empty() { Vec::new() } else { clock.time(5, || lobe_energy(values, lanes, lobes, &grid_cells)) };
                                     clock.time(2, || compressor.transform_lanes(values, lanes));
-                                    Ok::<_, JobError>(clock.time(3, || compressor.select_lanes(values, lanes, selection)))
+                                    Ok::<_, JobError>(clock.time(3, || compressor.select_lanes(values, lanes, selection, &beyond)))
                                 };
                                 // With lobes, the block's samples are copied and the lobes
                                 // taken off them; the smooth rest goes on as any pixel.
                                 let (lobes, without) = match &spec.lobes {
                                     None => (Vec::new(), None),
                                     Some(rule) => {
-                                        let (fits, rest) = clock.time(1, || lobe::take_off(&stack, sub.clone(), &directions, view, rule));
+                                        let (fits, rest) = clock.time(5, || lobe::take_off(&stack, sub.clone(), &directions, view, rule));
                                         tally.count(&fits);
                                         (fits.into_iter().map(|fit| fit.lobes).collect(), Some(rest))
                                     }
@@ -318,13 +336,15 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                                     None => (&stack, sub.clone()),
                                     Some(rest) => (rest, 0..sub.len()),
                                 };
+                                let lobes_of: Vec<&[Lobe]> = lobes.iter().map(Vec::as_slice).collect();
                                 let pixels = match &auto {
-                                    None => full(stack, sub.clone(), values, selection)?,
+                                    None => full(stack, sub.clone(), values, selection, &lobes_of)?,
                                     Some(auto) => {
                                         let (mut pixels, deep) = clock.time(1, || lattice_pixels(auto, stack, sub.clone(), grid.len(), &models));
                                         if !deep.is_empty() {
                                             let gathered = stack.gather(&deep);
-                                            for (&k, pixel) in deep.iter().zip(full(&gathered, 0..deep.len(), values, selection)?) {
+                                            let deep_lobes: Vec<&[Lobe]> = deep.iter().filter_map(|&k| lobes_of.get(k - sub.start).copied()).collect();
+                                            for (&k, pixel) in deep.iter().zip(full(&gathered, 0..deep.len(), values, selection, &deep_lobes)?) {
                                                 pixels[k - sub.start] = pixel;
                                             }
                                         }

@@ -16,8 +16,9 @@
 //!
 //! The fit is separable least squares (variable projection): for a centre and width, the
 //! RGB amplitude and a quadratic background over the cap around the peak are linear and
-//! solved exactly (SVD); the centre's two tangent offsets and the width are found by
-//! Levenberg–Marquardt, each step solved by SVD of the damped Jacobian (never the normal
+//! solved exactly (the background's SVD once per peak, each trial lobe projected off it);
+//! the centre's two tangent offsets and the width are found by Levenberg–Marquardt, each
+//! step's damped system solved from one SVD of the scaled Jacobian (never the normal
 //! equations). A lobe is kept only when it is a lobe: it explains most of what the
 //! background alone leaves, it is narrow ([`ALPHA_MAX`]; a wider highlight is resolved
 //! by the samples and left to the wavelets), it sits by the brightest sample, and it
@@ -27,7 +28,7 @@
 use nalgebra::{DMatrix, DVector};
 
 use super::tile::SampleStack;
-use reflectrig_core::sphere::{angle_between, dot, unit};
+use reflectrig_core::sphere::{angle_between, dot, unit, LatLong};
 
 /// The narrowest and widest lobe fitted. Wider than about 0.15, a lobe's half width at
 /// half height (about 16° in light directions) spans several sample spacings, so the
@@ -98,8 +99,22 @@ pub struct Lobe {
 
 /// s(ω) of a lobe of `centre` and `alpha` seen from `view` (1 at the centre).
 pub fn shape(centre: [f64; 3], view: [f64; 3], alpha: f64, d: [f64; 3]) -> f64 {
-    let half = |u: [f64; 3]| unit([u[0] + view[0], u[1] + view[1], u[2] + view[2]]);
-    let (Some(axis), Some(h)) = (half(centre), half(d)) else { return 0.0 };
+    match (half(centre, view), half(d, view)) {
+        (Some(axis), Some(h)) => shape_of_half(axis, alpha, h),
+        _ => 0.0,
+    }
+}
+
+/// The half vector (u + v)/|u + v| of a light direction `u` seen from `view`; `None`
+/// opposite the view. A lobe's axis is its centre's.
+pub fn half(u: [f64; 3], view: [f64; 3]) -> Option<[f64; 3]> {
+    unit([u[0] + view[0], u[1] + view[1], u[2] + view[2]])
+}
+
+/// [`shape`] from the lobe's axis and a direction's half vector `h` ([`half`]): for
+/// evaluating many lobes seen from one view at the same directions, each direction's
+/// half vector computed once.
+pub fn shape_of_half(axis: [f64; 3], alpha: f64, h: [f64; 3]) -> f64 {
     let x = dot(axis, h);
     if x <= 0.0 {
         return 0.0;
@@ -208,9 +223,33 @@ struct Cap {
     directions: Vec<[f64; 3]>,
     basis: DMatrix<f64>,
     values: DMatrix<f64>,
+    /// An orthonormal basis of `basis`'s columns (its SVD's left singular vectors), and
+    /// what of `values` it leaves: with them, the least squares of the background and a
+    /// lobe is the lobe's column projected off the background (see [`residuals`]).
+    orthonormal: DMatrix<f64>,
+    background: DMatrix<f64>,
+    /// Each direction's half vector with the view.
+    halves: Vec<Option<[f64; 3]>>,
     peak: [f64; 3],
     view: [f64; 3],
     frame: ([f64; 3], [f64; 3]),
+}
+
+/// Singular values at or below this are taken as zero in the caps' least squares.
+const RANK_EPS: f64 = 1e-12;
+
+impl Cap {
+    /// The cap of samples `directions` with their `values` (rows × 3) over the background
+    /// `basis`; `None` if its SVD fails.
+    fn new(directions: Vec<[f64; 3]>, basis: DMatrix<f64>, values: DMatrix<f64>, peak: [f64; 3], view: [f64; 3], frame: ([f64; 3], [f64; 3])) -> Option<Cap> {
+        let svd = basis.clone().svd(true, false);
+        let u = svd.u.as_ref()?;
+        let kept: Vec<usize> = (0..svd.singular_values.len()).filter(|&k| svd.singular_values[k] > RANK_EPS).collect();
+        let orthonormal = DMatrix::from_fn(basis.nrows(), kept.len(), |i, k| u[(i, kept[k])]);
+        let background = &values - &orthonormal * (orthonormal.transpose() * &values);
+        let halves = directions.iter().map(|&d| half(d, view)).collect();
+        Some(Cap { directions, basis, values, orthonormal, background, halves, peak, view, frame })
+    }
 }
 
 /// The lobe's nonlinear parameters: the centre's tangent offsets from the peak, and the
@@ -225,7 +264,7 @@ fn lobe_of(cap: &Cap, p: &[f64; 3]) -> ([f64; 3], f64) {
 /// Least squares of `values` (rows × 3) on `basis`'s columns, by SVD; the coefficients and
 /// the residual matrix. `None` if the SVD fails.
 fn solve(basis: &DMatrix<f64>, values: &DMatrix<f64>) -> Option<(DMatrix<f64>, DMatrix<f64>)> {
-    let x = basis.clone().svd(true, true).solve(values, 1e-12).ok()?;
+    let x = basis.clone().svd(true, true).solve(values, RANK_EPS).ok()?;
     let r = values - basis * &x;
     Some((x, r))
 }
@@ -240,11 +279,37 @@ fn with_lobe(cap: &Cap, centre: [f64; 3], alpha: f64) -> DMatrix<f64> {
     b
 }
 
-/// The residuals (all channels) of the best background and lobe at parameters `p`.
+/// The residuals (all channels) of the best background and lobe at parameters `p`: the
+/// lobe's column with the background projected off (twice, which keeps it orthogonal to
+/// working precision), and what of the values that background leaves with the lobe's
+/// share taken off. The same least squares as an SVD of the background and lobe together,
+/// without a factorisation per evaluation.
 fn residuals(cap: &Cap, p: &[f64; 3]) -> Option<DVector<f64>> {
     let (c, a) = lobe_of(cap, p);
-    let (_, r) = solve(&with_lobe(cap, c, a), &cap.values)?;
-    Some(DVector::from_iterator(r.len(), r.iter().copied()))
+    let axis = half(c, cap.view);
+    let mut column = DVector::from_iterator(
+        cap.halves.len(),
+        cap.halves.iter().map(|&h| match (axis, h) {
+            (Some(axis), Some(h)) => shape_of_half(axis, a, h),
+            _ => 0.0,
+        }),
+    );
+    for _ in 0..2 {
+        column -= &cap.orthonormal * (cap.orthonormal.transpose() * &column);
+    }
+    let norm2 = column.norm_squared();
+    let m = cap.directions.len();
+    let mut r = DVector::from_iterator(m * 3, cap.background.iter().copied());
+    if norm2.sqrt() > RANK_EPS {
+        for ch in 0..3 {
+            let rest = cap.background.column(ch);
+            let height = column.dot(&rest) / norm2;
+            for i in 0..m {
+                r[ch * m + i] -= height * column[i];
+            }
+        }
+    }
+    r.iter().all(|v| v.is_finite()).then_some(r)
 }
 
 /// Levenberg–Marquardt from `p`: the parameters and their squared residual.
@@ -254,7 +319,7 @@ fn minimise(cap: &Cap, mut p: [f64; 3]) -> Option<([f64; 3], f64)> {
     let mut lambda = 1e-3f64;
     for _ in 0..40 {
         let h = 1e-6;
-        let mut jac = DMatrix::<f64>::zeros(r.len() + 3, 3);
+        let mut jac = DMatrix::<f64>::zeros(r.len(), 3);
         for k in 0..3 {
             let mut q = p;
             q[k] += h;
@@ -263,22 +328,32 @@ fn minimise(cap: &Cap, mut p: [f64; 3]) -> Option<([f64; 3], f64)> {
                 jac[(i, k)] = (rq[i] - r[i]) / h;
             }
         }
-        let scale: Vec<f64> = (0..3).map(|k| jac.column(k).rows(0, r.len()).norm().max(1e-12)).collect();
+        // Marquardt's scaling D (the columns' norms): in δ̃ = D δ, each step minimises
+        // |J D⁻¹ δ̃ + r|² + λ |δ̃|², that is [J D⁻¹; √λ I] δ̃ = [−r; 0], solved for every λ
+        // from one SVD of J D⁻¹ = U Σ Vᵀ: δ̃ = V diag(σ / (σ² + λ)) Uᵀ (−r).
+        let scale: Vec<f64> = (0..3).map(|k| jac.column(k).norm().max(1e-12)).collect();
+        for (k, &norm) in scale.iter().enumerate() {
+            jac.column_mut(k).unscale_mut(norm);
+        }
+        let svd = jac.svd(true, true);
+        let (Some(u), Some(v_t)) = (&svd.u, &svd.v_t) else { return None };
+        let projected = u.transpose() * &r;
         let mut improved = false;
         for _ in 0..8 {
-            // [J; √λ D] δ = [−r; 0], D the columns' norms (Marquardt's scaling).
-            for k in 0..3 {
-                for kk in 0..3 {
-                    jac[(r.len() + k, kk)] = if k == kk { lambda.sqrt() * scale[k] } else { 0.0 };
+            let mut scaled = DVector::<f64>::zeros(3);
+            for (i, &sigma) in svd.singular_values.iter().enumerate() {
+                let denominator = sigma * sigma + lambda;
+                if denominator > 0.0 {
+                    scaled -= v_t.row(i).transpose() * (sigma / denominator * projected[i]);
                 }
             }
-            let rhs = DVector::from_iterator(r.len() + 3, r.iter().map(|v| -v).chain([0.0; 3]));
-            let Ok(step) = jac.clone().svd(true, true).solve(&rhs, 1e-14) else { return None };
+            let step = [scaled[0] / scale[0], scaled[1] / scale[1], scaled[2] / scale[2]];
+            let step_norm = (step[0] * step[0] + step[1] * step[1] + step[2] * step[2]).sqrt();
             let q = [p[0] + step[0], p[1] + step[1], p[2] + step[2]];
             if let Some(rq) = residuals(cap, &q) {
                 let c = rq.norm_squared();
                 if c.is_finite() && c < cost {
-                    let small = step.norm() < 1e-9 || cost - c < 1e-12 * cost;
+                    let small = step_norm < 1e-9 || cost - c < 1e-12 * cost;
                     (p, r, cost) = (q, rq, c);
                     lambda = (lambda / 3.0).max(1e-12);
                     improved = true;
@@ -310,15 +385,16 @@ fn fit_peak(directions: &[[f64; 3]], work: &[Option<[f64; 3]>], view: [f64; 3], 
         return None;
     }
     let peak = directions[j];
-    let radius = rule.cap_deg.to_radians();
-    let inside: Vec<usize> = (0..directions.len()).filter(|&k| work[k].is_some() && angle_between(directions[k], peak) <= radius).collect();
+    // Within the cap's radius of the peak: cos of the angle at least cos of the radius.
+    let cos_radius = rule.cap_deg.to_radians().cos();
+    let inside: Vec<usize> = (0..directions.len()).filter(|&k| work[k].is_some() && dot(directions[k], peak) >= cos_radius).collect();
     // A quadratic background and a lobe: seven unknowns per channel, with room to spare.
     if inside.len() < 15 {
         return None;
     }
     let mut lum: Vec<f64> = inside.iter().filter_map(|&k| work[k].map(luminance)).collect();
-    lum.sort_by(f64::total_cmp);
-    let median = lum[lum.len() / 2];
+    let middle = lum.len() / 2;
+    let median = *lum.select_nth_unstable_by(middle, f64::total_cmp).1;
     if top < rule.contrast * median.max(0.0) {
         return None;
     }
@@ -330,9 +406,8 @@ fn fit_peak(directions: &[[f64; 3]], work: &[Option<[f64; 3]>], view: [f64; 3], 
         [1.0, u, v, u * u, u * v, v * v][c]
     });
     let values = DMatrix::from_fn(m, 3, |i, c| work[inside[i]].map_or(0.0, |v| v[c]));
-    let cap = Cap { directions: inside.iter().map(|&k| directions[k]).collect(), basis, values, peak, view, frame };
-    let Some((_, background)) = solve(&cap.basis, &cap.values) else { return Some(Err(Outcome::NotALobe)) };
-    let alone = background.norm_squared();
+    let Some(cap) = Cap::new(inside.iter().map(|&k| directions[k]).collect(), basis, values, peak, view, frame) else { return Some(Err(Outcome::NotALobe)) };
+    let alone = cap.background.norm_squared();
     // Starts: sharp and moderate, centred on the peak (logit of the width's place).
     let logit = |a: f64| {
         let t = (a - ALPHA_MIN) / (ALPHA_MAX - ALPHA_MIN);
@@ -404,18 +479,30 @@ pub fn fit(directions: &[[f64; 3]], samples: &[Option<[f32; 3]>], view: [f64; 3]
 
 /// The pixels `range` of `stack`, each with its lobes fitted ([`fit`]) and taken off its
 /// samples: each pixel's fit, and a stack of those pixels without their lobes (what the
-/// smooth part is reconstructed from). Pixels are fitted in parallel.
+/// smooth part is reconstructed from). One thread: `process` runs blocks in parallel, and
+/// times each block's fit; [`take_off_all`] fits a whole stack in parallel.
 pub fn take_off(stack: &SampleStack, range: std::ops::Range<usize>, directions: &[[f64; 3]], view: [f64; 3], rule: &Rule) -> (Vec<Fit>, SampleStack) {
+    let rest = stack.gather(&range.collect::<Vec<_>>());
+    let fits: Vec<Fit> = (0..rest.pixels).map(|k| fit(directions, &samples_of(&rest, k), view, rule)).collect();
+    subtract(fits, rest, directions)
+}
+
+/// [`take_off`] of every pixel of `stack`, fitted in parallel.
+pub fn take_off_all(stack: &SampleStack, directions: &[[f64; 3]], view: [f64; 3], rule: &Rule) -> (Vec<Fit>, SampleStack) {
     use rayon::prelude::*;
-    let mut rest = stack.gather(&range.collect::<Vec<_>>());
-    let (n, p) = (rest.samples(), rest.pixels);
-    let fits: Vec<Fit> = (0..p)
-        .into_par_iter()
-        .map(|k| {
-            let samples: Vec<Option<[f32; 3]>> = (0..n).map(|s| rest.valid[s * p + k].then(|| rest.rgb(s, k))).collect();
-            fit(directions, &samples, view, rule)
-        })
-        .collect();
+    let rest = stack.gather(&(0..stack.pixels).collect::<Vec<_>>());
+    let fits: Vec<Fit> = (0..rest.pixels).into_par_iter().map(|k| fit(directions, &samples_of(&rest, k), view, rule)).collect();
+    subtract(fits, rest, directions)
+}
+
+/// Pixel `k`'s samples, `None` where not valid.
+fn samples_of(stack: &SampleStack, k: usize) -> Vec<Option<[f32; 3]>> {
+    (0..stack.samples()).map(|s| stack.valid[s * stack.pixels + k].then(|| stack.rgb(s, k))).collect()
+}
+
+/// `rest` with each pixel's fitted lobes taken off its samples.
+fn subtract(fits: Vec<Fit>, mut rest: SampleStack, directions: &[[f64; 3]]) -> (Vec<Fit>, SampleStack) {
+    let p = rest.pixels;
     for (k, f) in fits.iter().enumerate() {
         for lobe in &f.lobes {
             for (s, &d) in directions.iter().enumerate() {
@@ -428,6 +515,39 @@ pub fn take_off(stack: &SampleStack, range: std::ops::Range<usize>, directions: 
         }
     }
     (fits, rest)
+}
+
+/// Each cell of `grid` as the lobes' energy on it needs it ([`energy_added`]): its
+/// direction's half vector with `view` ([`half`]) and its solid angle.
+pub fn grid_cells(grid: &LatLong, view: [f64; 3]) -> Vec<(Option<[f64; 3]>, f64)> {
+    (0..grid.len()).map(|i| (half(grid.direction(i / grid.cols, i % grid.cols), view), grid.solid_angle(i / grid.cols))).collect()
+}
+
+/// The energy `lobes` add to a pixel's function on a grid, in the solid-angle-weighted L2
+/// norm that a field's selection measures: Σ ω |smooth + lobes|² − Σ ω |smooth|² over the
+/// cells ([`grid_cells`], seen from the lobes' view) and channels, `smooth(cell, channel)`
+/// the rest of the function. A threshold rule counts it in its allowance
+/// ([`crate::field::Compressor::compress_beyond`]).
+pub fn energy_added(lobes: &[Lobe], smooth: impl Fn(usize, usize) -> f32, cells: &[(Option<[f64; 3]>, f64)]) -> f64 {
+    if lobes.is_empty() {
+        return 0.0;
+    }
+    let axes: Vec<Option<[f64; 3]>> = lobes.iter().map(|l| half(l.centre, l.view)).collect();
+    let mut added = 0.0;
+    for (i, &(h, omega)) in cells.iter().enumerate() {
+        let Some(h) = h else { continue };
+        let mut l = [0.0; 3];
+        for (lobe, axis) in lobes.iter().zip(&axes) {
+            let s = axis.map_or(0.0, |axis| shape_of_half(axis, lobe.alpha, h));
+            for (c, lc) in l.iter_mut().enumerate() {
+                *lc += lobe.rgb[c] * s;
+            }
+        }
+        for (c, &lc) in l.iter().enumerate() {
+            added += omega * lc * (2.0 * f64::from(smooth(i, c)) + lc);
+        }
+    }
+    added
 }
 
 /// The lobes' share of a relit pixel: Σ over the lighting's directions of the lobe's

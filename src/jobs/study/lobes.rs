@@ -10,6 +10,8 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use rayon::prelude::*;
+
 use reflectrig_core::sphere::LatLong;
 use serde::Serialize;
 
@@ -38,6 +40,9 @@ pub struct LobesSpec {
 /// defect (issue 18's bound).
 pub const WORSE_LIMIT: f64 = 0.01;
 
+/// How many of the pixels a lobe made worse the report names.
+pub const WORST_LISTED: usize = 10;
+
 /// One line of the study: a way of relighting, over one class of pixels.
 #[derive(Debug, Clone, Serialize)]
 pub struct Row {
@@ -61,6 +66,9 @@ pub struct LobesReport {
     /// and how many got worse by more than [`WORSE_LIMIT`], uncompressed.
     pub worst_growth: f64,
     pub worse_than_limit: usize,
+    /// The worst of those (at most [`WORST_LISTED`]), as (x, y, growth), the worst first:
+    /// for `inspect --lobes`.
+    pub worst_pixels: Vec<(usize, usize, f64)>,
     /// Bytes per object pixel of the default field, without and with lobes.
     pub bytes_per_pixel: [f64; 2],
     /// Seconds to reconstruct every pixel, and to fit and take off the lobes.
@@ -102,7 +110,7 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
     let reconstruct_seconds = t.elapsed().as_secs_f64();
     tracing::info!("fitting lobes");
     let t = Instant::now();
-    let (fits, rest) = lobe::take_off(&stack, 0..stack.pixels, &directions, camera.camera, &LobeRule::DEFAULT);
+    let (fits, rest) = lobe::take_off_all(&stack, &directions, camera.camera, &LobeRule::DEFAULT);
     let fit_seconds = t.elapsed().as_secs_f64();
     tracing::info!("reconstructing the pixels without their lobes");
     let smooth = reconstruct(&rest)?;
@@ -128,12 +136,15 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
         video
     };
     tracing::info!("relighting {} frames: the samples, both reconstructions and both fields", frames.len());
-    let field = |input: &Input| {
-        compression::compressed(input, Kernel::Cdf97, Rule::Threshold(0.002), Precision::F16)
+    let field = |input: &Input, beyond: &[f64]| {
+        compression::compressed(input, Kernel::Cdf97, Rule::Threshold(0.002), Precision::F16, beyond)
             .ok_or_else(|| JobError::Invalid("the field's tiles could not be laid out".into()))
     };
-    let (plain_field, plain_bytes, _) = field(&plain_in)?;
-    let (smooth_field, smooth_bytes, _) = field(&smooth_in)?;
+    // The lobes' energy counts in the rule's allowance, as process counts it.
+    let cells = lobe::grid_cells(&grid, camera.camera);
+    let beyond: Vec<f64> = fits.par_iter().zip(&smooth).map(|(f, rest)| lobe::energy_added(&f.lobes, |i, c| rest[c][i], &cells)).collect();
+    let (plain_field, plain_bytes, _) = field(&plain_in, &[])?;
+    let (smooth_field, smooth_bytes, _) = field(&smooth_in, &beyond)?;
     let plain_video = compression::uncompressed(&plain_in);
     let lobes_video = with_lobes(compression::uncompressed(&smooth_in));
     let variants: Vec<(&str, Video)> = vec![
@@ -143,7 +154,7 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
         ("mba field", plain_field),
         ("mba + lobes field", with_lobes(smooth_field)),
     ];
-    let (worst_growth, worse_than_limit) = crate::eval::lobes::worst_growth(
+    let (worse, worst_growth) = crate::eval::lobes::worst_growth(
         &plain_video,
         &lobes_video,
         &truth.video,
@@ -183,7 +194,8 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
         outcomes: counts,
         lobes: image_lobes.len(),
         worst_growth,
-        worse_than_limit,
+        worse_than_limit: worse.len(),
+        worst_pixels: worse.iter().take(WORST_LISTED).map(|&(p, g)| (p % captured.width, p / captured.width, g)).collect(),
         bytes_per_pixel: [plain_bytes, smooth_bytes],
         reconstruct_seconds,
         fit_seconds,

@@ -2,7 +2,7 @@
 //! world's ptys, with `reflectrig-sim gphoto2` as the camera program downloading 16-bit
 //! PNGs, writes the same samples as a dry run of the same rig. (RAW downloads: `raw.rs`.)
 
-mod common;
+use crate::common;
 
 use std::process::Command;
 

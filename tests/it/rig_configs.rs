@@ -1,7 +1,7 @@
 //! Rig configs: every shipped file validates, and each way a config can be wrong is caught
 //! with an error that names the line and the key, through the library and the CLI alike.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 
@@ -376,6 +376,23 @@ fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
     assert!(exact.iter().flatten().all(|v| v.is_finite()));
     // Under a light at its own centre, the lobe's pixel holds at least the lobe's height.
     assert!(f64::from(exact[p][1]) >= 0.8 * lobe.rgb[1], "{:?} for a lobe {lobe:?} (without lobes: {:?})", exact[p], plain[p]);
+    // inspect draws that pixel's lobe over its function, fitted as process fitted it.
+    let (x, y) = (p % reader.header.width, p / reader.header.width);
+    let drawn = dir.path().join("inspect-lobes");
+    let out = reflectrig(&["inspect", data.to_str().unwrap(), "--pixel", &format!("{x},{y}"), "--methods", "mba", "--lobes", "--out", drawn.to_str().unwrap()]);
+    let stdout_i = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && stdout_i.contains(&format!("pixel {x},{y}: ")) && stdout_i.contains("a lobe at θ"),
+        "{stdout_i}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(drawn.join(format!("x{x}_y{y}_mba.png")).is_file() && drawn.join(format!("x{x}_y{y}_mba+lobes.png")).is_file());
+    let magenta = |name: &str| image::open(drawn.join(format!("x{x}_y{y}_{name}.png"))).unwrap().to_rgb8().pixels().filter(|p| p.0 == [255, 0, 255]).count();
+    assert!(magenta("mba+lobes") >= 16 && magenta("mba") == 0, "the lobe is not marked");
+    let csv = std::fs::read_to_string(drawn.join("lobes.csv")).unwrap();
+    let line = csv.lines().find(|l| l.starts_with(&format!("{x},{y},")) && l.split(',').nth(3) == Some("0")).unwrap_or_else(|| panic!("{csv}"));
+    let theta_drawn: f64 = line.split(',').nth(4).unwrap().parse().unwrap();
+    assert!((theta_drawn - theta.to_degrees()).abs() < 0.01, "inspect's lobe at θ {theta_drawn}°, the field's at {}°", theta.to_degrees());
     let part = |i: usize| {
         let path = dir.path().join(format!("lobes.part{i}"));
         let shard = format!("{i}/2");

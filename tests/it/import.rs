@@ -1,6 +1,6 @@
 //! Importing another rig's captures (`.lp` + 16-bit PNG) and evaluating them.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Command;

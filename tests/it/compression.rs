@@ -3,7 +3,7 @@
 //! Haar's H1 error exceeds both 5/3's and 9/7's (paper §5.2); q9 stores each setting in
 //! fewer bytes than f16 at a little more error.
 
-mod common;
+use crate::common;
 
 use reflectrig::eval::compression::{study, Input, COEFFS};
 use reflectrig::field::Rule;

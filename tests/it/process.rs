@@ -2,7 +2,7 @@
 //! refusals, the band reader's refusals of damaged samples, and memory that stays flat
 //! as the image grows.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;

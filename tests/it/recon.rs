@@ -1,7 +1,7 @@
 //! Reconstruction against the simulator's ground truth: the paper's ordering of the
 //! methods on the `spheres` scene, from exact reflectance samples.
 
-mod common;
+use crate::common;
 
 use reflectrig::eval::e_avg;
 use reflectrig::recon::tile::SampleStack;

@@ -3,7 +3,7 @@
 //! colour matrix and EXIF), against dry runs of the same world; the EXIF and ISO checks;
 //! and `remerge` of the kept RAW files.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};

@@ -2,7 +2,7 @@
 //! (not from the writers): `.rti` (HSH), the web folder, `.lp`; the camera frame they
 //! share, checked against the simulator's own image geometry; bad requests refused.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;

@@ -2,7 +2,7 @@
 //! a clear error and changes nothing, or handled; none makes the program panic, hang or
 //! write where it should not. One test per defect found, named after it.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Output;

@@ -4,7 +4,7 @@
 //! the hemisphere that changes the image, the server's frames where WebGL is off, the
 //! token's refusal, and the daemon's page steering a capture.
 
-mod common;
+use crate::common;
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::path::{Path, PathBuf};

@@ -3,7 +3,7 @@
 //! checked against the world's true lights; a capture that names the calibration relights
 //! closer to the ground truth than one with the nominal geometry.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;

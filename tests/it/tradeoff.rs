@@ -1,7 +1,7 @@
 //! `study tradeoff` on a dry-run capture of the small simulated rig: every setting
 //! measured, the fronts marked correctly, the files written, bad options refused.
 
-mod common;
+use crate::common;
 
 use common::{capture_sim_small, reflectrig, said};
 

@@ -1,7 +1,7 @@
 //! The control daemon over its Unix socket: sessions started, steered and watched;
 //! malformed requests refused without harm; shutdown leaves a resumable dataset.
 
-mod common;
+use crate::common;
 
 use std::os::unix::fs::PermissionsExt;
 use std::path::Path;

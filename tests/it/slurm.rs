@@ -2,7 +2,7 @@
 //! munge) started by `contrib/slurm/local-cluster.sh` in a scratch folder and stopped
 //! when the test ends, however it ends. `./test.sh` installs the packages when missing.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -2,7 +2,7 @@
 //! the world's reflectance in physical units, that SIGKILL anywhere resumes to the very
 //! same bytes, and that every fault ends in a complete dataset or a resumable pause.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
