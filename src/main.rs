@@ -377,8 +377,8 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
                     .lobes
                     .iter()
                     .map(|l| {
-                        let (theta, phi) = reflectrig_core::sphere::theta_phi(l.centre);
-                        format!("a lobe at θ {:.2}° φ {:.2}°, α {:.4}", theta.to_degrees(), phi.to_degrees(), l.alpha)
+                        let (theta, phi) = l.centre_deg();
+                        format!("a lobe at θ {theta:.2}° φ {phi:.2}°, α {:.4}", l.alpha)
                     })
                     .collect();
                 let lobes = if lobes.is_empty() { String::new() } else { format!(": {}", lobes.join("; ")) };

@@ -276,8 +276,7 @@ fn write_lobes(path: &Path, pixels: &[(usize, usize)], fits: &[Fit]) -> Result<(
             csv += &format!("{x},{y},{},,,,,,,\n", fit.outcome.name());
         }
         for (k, l) in fit.lobes.iter().enumerate() {
-            let (theta, phi) = reflectrig_core::sphere::theta_phi(l.centre);
-            let (theta, phi) = (theta.to_degrees(), phi.to_degrees());
+            let (theta, phi) = l.centre_deg();
             csv += &format!("{x},{y},{},{k},{theta:.3},{phi:.3},{:.5},{:.6e},{:.6e},{:.6e}\n", fit.outcome.name(), l.alpha, l.rgb[0], l.rgb[1], l.rgb[2]);
         }
     }

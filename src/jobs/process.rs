@@ -186,11 +186,8 @@ fn batches(bands: &Bands, tiles: std::ops::Range<usize>) -> Vec<std::ops::Range<
 const BATCH_PIXELS: usize = 2048;
 
 /// Per pixel of a reconstructed tile (`values`, `lanes` lanes on the grid of
-/// `grid_cells`), the energy its `lobes` add ([`lobe::energy_added`]). Empty without lobes.
+/// `grid_cells`), the energy its `lobes` add ([`lobe::energy_added`]).
 fn lobe_energy(values: &[f32], lanes: usize, lobes: &[&[Lobe]], grid_cells: &[(Option<[f64; 3]>, f64)]) -> Vec<f64> {
-    if lobes.iter().all(|l| l.is_empty()) {
-        return Vec::new();
-    }
     lobes.iter().enumerate().map(|(j, lobes)| lobe::energy_added(lobes, |i, c| values[i * lanes + 3 * j + c], grid_cells)).collect()
 }
 

@@ -132,6 +132,13 @@ impl Lobe {
         self.rgb.map(|a| a * s)
     }
 
+    /// The centre's zenith and azimuth angles in degrees (object frame), as reports give
+    /// them.
+    pub fn centre_deg(&self) -> (f64, f64) {
+        let (theta, phi) = reflectrig_core::sphere::theta_phi(self.centre);
+        (theta.to_degrees(), phi.to_degrees())
+    }
+
     /// Whether every parameter is finite and in range: what a field may store.
     pub fn is_valid(&self) -> bool {
         let unit_length = |v: [f64; 3]| (dot(v, v) - 1.0).abs() < 1e-3;
