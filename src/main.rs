@@ -137,7 +137,7 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
     println!("  manifest.toml, journal.jsonl, samples/NNNN.exr (f32 RGB, radiance per unit irradiance), classes.png");
 
     println!("\nreflectrig eval: E_avg of every method, reconstructed from the 320 regular samples, against all 1280\n");
-    let eval = EvalSpec { dataset: dataset.clone(), methods: Methods::All, subset: Subset::Regular(320), chart: Some(out.join("e_avg.png")) };
+    let eval = EvalSpec { dataset: dataset.clone(), methods: Methods::All, subset: Subset::Regular(320), chart: Some(out.join("e_avg.png")), lobes: false };
     let report = jobs::eval::eval(&eval, &Bar::new())?;
     print!("{}", cli::report::eval(&report, cli::Format::Table)?);
     println!("the chart: {}", report.chart.display());

@@ -454,11 +454,21 @@ pub struct EvalArgs {
     /// Where to write the bar chart (default: `<DATASET>-e_avg.png` beside the dataset).
     #[arg(long)]
     pub chart: Option<PathBuf>,
+    /// Also each method with specular lobes (`METHOD+lobes`), fitted to the subset as
+    /// `process --lobes` fits them.
+    #[arg(long)]
+    pub lobes: bool,
 }
 
 impl EvalArgs {
     pub fn spec(&self) -> reflectrig::jobs::eval::EvalSpec {
-        reflectrig::jobs::eval::EvalSpec { dataset: self.dataset.clone(), methods: self.methods.clone(), subset: self.subset, chart: self.chart.clone() }
+        reflectrig::jobs::eval::EvalSpec {
+            dataset: self.dataset.clone(),
+            methods: self.methods.clone(),
+            subset: self.subset,
+            chart: self.chart.clone(),
+            lobes: self.lobes,
+        }
     }
 }
 
@@ -608,6 +618,9 @@ pub struct TradeoffArgs {
     pub rules: Vec<String>,
     #[command(flatten)]
     pub sliver: SliverArgs,
+    /// Also each method with specular lobes (`METHOD+lobes`), as `process --lobes` does.
+    #[arg(long)]
+    pub lobes: bool,
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -628,6 +641,7 @@ impl TradeoffArgs {
                 .map_err(|e| format!("--rules: {e}"))?,
             frames: self.sliver.frames,
             width_deg: self.sliver.width,
+            lobes: self.lobes,
             out: self.out.clone(),
         })
     }

@@ -74,10 +74,10 @@ pub fn compression(report: &CompressionReport) -> String {
         );
     }
     if !report.by_class.is_empty() {
-        s += &format!("\nL2 against the ground truth by class, before compression ({}):\n", report.method);
-        s += &format!("{:<9} {:>13} {:>18}\n", "class", "reconstructed", "exact R on grid");
+        s += &format!("\nagainst the ground truth by class, before compression ({}; L2 / H1 / J, %):\n", report.method);
+        s += &format!("{:<9} {:>23} {:>23} {:>16}\n", "class", "reconstructed", "with lobes", "exact R on grid");
         for c in &report.by_class {
-            s += &format!("{:<9} {:>12.3}% {:>17.3}%\n", c.class, c.reconstructed * 100.0, c.exact_on_grid * 100.0);
+            s += &format!("{:<9} {:>23} {:>23} {:>15.2}%\n", c.class, percents(&c.reconstructed), percents(&c.with_lobes), c.exact_on_grid * 100.0);
         }
     }
     s
@@ -280,6 +280,11 @@ pub fn auto(report: &reflectrig::jobs::study::auto::AutoReport) -> String {
 }
 
 /// `study lobes`'s table: per class, each variant's L2, H1 and J against the ground truth.
+/// L2 / H1 / J in percent, as the truth tables print them.
+fn percents(e: &reflectrig::eval::compression::Errors) -> String {
+    format!("{:.2} / {:.2} / {:.2}", 100.0 * e.l2, 100.0 * e.h1, 100.0 * e.jitter)
+}
+
 pub fn lobes(report: &reflectrig::jobs::study::lobes::LobesReport) -> String {
     let outcomes: Vec<String> = report.outcomes.iter().map(|(o, n)| format!("{o} {n}")).collect();
     let mut s = format!(
@@ -314,7 +319,7 @@ pub fn lobes(report: &reflectrig::jobs::study::lobes::LobesReport) -> String {
         for c in &classes {
             let e = report.rows.iter().find(|r| r.variant == v && r.class == *c).map(|r| r.errors);
             s += &match e {
-                Some(e) => format!(" {:>22}", format!("{:.2} / {:.2} / {:.2}", 100.0 * e.l2, 100.0 * e.h1, 100.0 * e.jitter)),
+                Some(e) => format!(" {:>22}", percents(&e)),
                 None => format!(" {:>22}", "-"),
             };
         }

@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 
+use crate::recon::lobe;
 use crate::recon::tile::{apply_tiles, SampleStack};
 use crate::recon::{Operator, ReconError, Reconstruction, Target};
 
@@ -32,7 +33,7 @@ pub struct Row {
 pub fn pixel_errors(method: &dyn Reconstruction, stack: &SampleStack, subset: &[usize]) -> Result<(Vec<Option<f64>>, usize, f64), ReconError> {
     let start = Instant::now();
     let shared = operator(method, &stack.directions, subset)?;
-    let (errors, fallbacks, _) = pixel_errors_with(method, shared.as_ref(), stack, subset)?;
+    let (errors, fallbacks, _) = pixel_errors_with(method, shared.as_ref(), stack, subset, None)?;
     Ok((errors, fallbacks, start.elapsed().as_secs_f64()))
 }
 
@@ -44,15 +45,24 @@ pub fn operator(method: &dyn Reconstruction, directions: &[[f64; 3]], subset: &[
 }
 
 /// [`pixel_errors`] with its shared operator already built; the time is the
-/// reconstruction's alone.
+/// reconstruction's alone. With `lobes` (the camera's direction, unit, object frame), each
+/// pixel's specular lobes are first fitted to the subset by `process --lobes`'s rule and
+/// taken off, the rest is reconstructed, and the lobes are added back at every direction:
+/// the time then includes the fit.
 pub fn pixel_errors_with(
     method: &dyn Reconstruction,
     shared: &dyn Operator,
     stack: &SampleStack,
     subset: &[usize],
+    lobes: Option<[f64; 3]>,
 ) -> Result<(Vec<Option<f64>>, usize, f64), ReconError> {
     let start = Instant::now();
-    let from = stack.select(subset);
+    let mut from = stack.select(subset);
+    let mut fits = Vec::new();
+    if let Some(view) = lobes {
+        let directions = from.directions.clone();
+        (fits, from) = lobe::take_off_all(&from, &directions, view, &lobe::Rule::DEFAULT);
+    }
     let target = Target::Points(stack.directions.clone());
     let (tiles, fallbacks) = apply_tiles(method, shared, &from, &target, |range, out| {
         let lanes = range.len() * 3;
@@ -61,14 +71,19 @@ pub fn pixel_errors_with(
             .enumerate()
             .map(|(i, px)| {
                 let (mut num, mut den) = (0f64, 0f64);
+                let own: &[lobe::Lobe] = fits.get(px).map_or(&[], |f| &f.lobes);
                 for m in 0..stack.samples() {
                     if !stack.valid[m * stack.pixels + px] {
                         continue;
                     }
                     let s = stack.rgb(m, px);
+                    let added = own.iter().fold([0.0; 3], |a, l| {
+                        let v = l.value(stack.directions[m]);
+                        std::array::from_fn(|c| a[c] + v[c])
+                    });
                     for c in 0..3 {
-                        let r = out[m * lanes + 3 * i + c];
-                        let e = f64::from(s[c]) - f64::from(r);
+                        let r = f64::from(out[m * lanes + 3 * i + c]) + added[c];
+                        let e = f64::from(s[c]) - r;
                         num += e * e;
                         den += f64::from(s[c]) * f64::from(s[c]);
                     }

@@ -210,7 +210,7 @@ impl Compressor {
 
     /// Selects from full coefficients by this compressor's rule.
     pub fn select(&self, coeffs: &[Vec<f32>; 3]) -> Sparse {
-        self.select_with(|i, c| coeffs[c][i], &mut Selection::default(), 0.0)
+        self.select_beyond(coeffs, 0.0)
     }
 
     /// Selects the coefficients of every pixel of a transformed tile (`lanes` lanes, three
@@ -378,7 +378,12 @@ impl Compressor {
     /// pixel without lobes. (Against the smooth part alone, a pixel whose lobe took its
     /// highlight would keep more coefficients for the same error in its relit frames.)
     pub fn compress_beyond(&self, rgb: [Vec<f32>; 3], beyond: f64) -> Sparse {
-        let coeffs = self.transform(rgb);
+        self.select_beyond(&self.transform(rgb), beyond)
+    }
+
+    /// [`Compressor::select`] with `beyond` more energy kept apart, as
+    /// [`Compressor::compress_beyond`] counts it.
+    pub fn select_beyond(&self, coeffs: &[Vec<f32>; 3], beyond: f64) -> Sparse {
         self.select_with(|i, c| coeffs[c][i], &mut Selection::default(), beyond)
     }
 

@@ -103,6 +103,9 @@ pub struct EvalSpec {
     pub subset: Subset,
     /// Where to write the bar chart (default: `<DATASET>-e_avg.png` beside the dataset).
     pub chart: Option<PathBuf>,
+    /// Also each method with specular lobes (`METHOD+lobes`): the lobes fitted to the
+    /// subset as `process --lobes` fits them, the rest reconstructed by the method.
+    pub lobes: bool,
 }
 
 /// What `eval` measured.
@@ -135,11 +138,16 @@ pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, 
     tracing::info!("reading {samples} samples of {} pixels in {} band(s)", pixels.len(), bands.bands.len());
     let camera = captured.camera_frame()?;
     let methods: Vec<_> = methods.iter().map(|m| m.reconstruction(&camera)).collect();
+    // Each method, then (with `lobes`) the same with lobes seen from the camera.
+    let variants: Vec<(usize, Option<[f64; 3]>)> =
+        (0..methods.len()).flat_map(|m| std::iter::once((m, None)).chain(spec.lobes.then_some((m, Some(camera.camera))))).collect();
+    let name = |&(m, lobes): &(usize, Option<[f64; 3]>)| if lobes.is_some() { format!("{}+lobes", methods[m].name()) } else { methods[m].name() };
     // Per method: its shared operator (the same for every band, so built once), its sums
     // and its seconds; None if it cannot run here.
     let directions = captured.directions();
-    let mut runs: Vec<Option<Run>> = Vec::with_capacity(methods.len());
-    for method in &methods {
+    let mut runs: Vec<Option<Run>> = Vec::with_capacity(variants.len());
+    for &(m, _) in &variants {
+        let method = &methods[m];
         let t = std::time::Instant::now();
         match e_avg::operator(method.as_ref(), &directions, &sub) {
             Ok(op) => runs.push(Some((op, e_avg::Sums::default(), t.elapsed().as_secs_f64()))),
@@ -153,15 +161,16 @@ pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, 
             Err(e) => return Err(e.into()),
         }
     }
-    progress.start((bands.bands.len() * methods.len()) as u64, "method × band");
+    progress.start((bands.bands.len() * variants.len()) as u64, "method × band");
     for b in 0..bands.bands.len() {
         let band = bands.band_pixels(b);
         let stack = captured.stack(band)?;
         let classes: Option<Vec<u8>> = captured.classes.as_ref().map(|c| band.iter().map(|&p| c[p]).collect());
-        for (method, run) in methods.iter().zip(&mut runs) {
-            progress.message(&method.name());
+        for (variant, run) in variants.iter().zip(&mut runs) {
+            progress.message(&name(variant));
+            let (method, lobes) = (&methods[variant.0], variant.1);
             if let Some((op, sum, seconds)) = run {
-                let (errors, fallbacks, s) = e_avg::pixel_errors_with(method.as_ref(), op.as_ref(), &stack, &sub)?;
+                let (errors, fallbacks, s) = e_avg::pixel_errors_with(method.as_ref(), op.as_ref(), &stack, &sub, lobes)?;
                 if fallbacks > 0 {
                     tracing::debug!("{}: {fallbacks} pixels with invalid samples reconstructed on their own", method.name());
                 }
@@ -174,7 +183,7 @@ pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, 
     progress.finish();
     let with_classes = captured.classes.is_some();
     let rows: Vec<Row> =
-        methods.iter().zip(&runs).filter_map(|(m, r)| r.as_ref().map(|(_, sum, seconds)| sum.rows(&m.name(), with_classes, *seconds))).flatten().collect();
+        variants.iter().zip(&runs).filter_map(|(v, r)| r.as_ref().map(|(_, sum, seconds)| sum.rows(&name(v), with_classes, *seconds))).flatten().collect();
     let chart = spec.chart.clone().unwrap_or_else(|| super::beside(&spec.dataset, "-e_avg.png"));
     let report = EvalReport { rows, from: sub.len(), of: captured.manifest.sample.len(), chart };
     write_chart(&report)?;

@@ -21,8 +21,9 @@
 //! step's damped system solved from one SVD of the scaled Jacobian (never the normal
 //! equations). A lobe is kept only when it is a lobe: it explains most of what the
 //! background alone leaves, it is narrow ([`ALPHA_MAX`]; a wider highlight is resolved
-//! by the samples and left to the wavelets), it sits by the brightest sample, and it
-//! leaves nothing of its own size behind (a second highlight inside the cap). Otherwise
+//! by the samples and left to the wavelets), it sits by the brightest sample, it leaves
+//! nothing of its own size behind (a second highlight inside the cap), and no sample in
+//! shadow lies where it would be bright (a shadow's edge through the highlight). Otherwise
 //! the pixel stays as it was and the reason is counted ([`Outcome`]).
 
 use nalgebra::{DMatrix, DVector};
@@ -34,7 +35,9 @@ use reflectrig_core::sphere::{angle_between, dot, unit, LatLong};
 /// half height (about 16° in light directions) spans several sample spacings, so the
 /// samples resolve it and the wavelets keep it. Narrower than 0.01 (0.7°), the samples
 /// 4.5° to 5.6° apart cannot tell its width from its height: on `sim.toml`'s capture, fits
-/// allowed down to 0.004 put lobes there 10 to 30 times too bright.
+/// allowed down to 0.004 put lobes there 10 to 30 times too bright. A fit that ends at
+/// this bound (within 5 %) is refused: its width is whatever the bound says, not what the samples say
+/// (on `sim.toml`'s capture, such lobes sat on one noisy sample of a pixel in shadow).
 pub const ALPHA_MIN: f64 = 0.01;
 /// The most a lobe's height may exceed the brightest sample of its cap: a taller one is
 /// extrapolated between samples further than they determine. Measured on `sim.toml`'s
@@ -45,6 +48,14 @@ pub const PEAK_OVER_SAMPLE: f64 = 20.0;
 pub const ALPHA_MAX: f64 = 0.15;
 /// The most lobes a pixel gets (a double highlight).
 pub const MAX_LOBES: usize = 2;
+/// A sample of the cap at most this share of the brightest one is in shadow (the
+/// simulator's shadowed samples read 0 within noise, 1e-6 of a highlight).
+pub const DARK: f64 = 1e-3;
+/// A lobe that would be brighter than this share of the brightest sample at a sample in
+/// shadow is cut by the shadow's edge ([`Outcome::CutByShadow`]). On `sim.toml`'s
+/// capture, the pixels a lobe made worst had such a sample 4.5° to 7° from the centre,
+/// where the lobe gave 3.6 % to 6.4 % of the brightest sample and the truth 0.
+pub const SHADOW_EDGE: f64 = 0.01;
 
 /// The detection rule: when a pixel's peak is fitted, and when the fit is kept.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -159,7 +170,8 @@ pub enum Outcome {
     /// One or two lobes kept.
     Lobes(usize),
     /// A peak was tried and refused: the fit did not converge or was not a lobe (too
-    /// wide, too little explained, taller than the samples allow, negative); the pixel
+    /// wide, too narrow for the samples to tell its width, too little explained, taller
+    /// than the samples allow, negative, centred below the horizon); the pixel
     /// stays as it was.
     NotALobe,
     /// The fitted centre left the brightest sample (pulled between two highlights, or
@@ -168,6 +180,10 @@ pub enum Outcome {
     /// A second highlight shares the cap, so one lobe cannot hold it: the pixel stays as
     /// it was.
     Crowded,
+    /// A shadow's edge crosses the highlight: a sample in shadow where the lobe would be
+    /// bright. The lobe cannot follow the edge, and fitted to the lit side alone it is
+    /// taller and wider than the highlight; the pixel stays as it was.
+    CutByShadow,
 }
 
 impl Outcome {
@@ -180,6 +196,7 @@ impl Outcome {
             Outcome::NotALobe => "not a lobe".into(),
             Outcome::OffPeak => "off peak".into(),
             Outcome::Crowded => "crowded".into(),
+            Outcome::CutByShadow => "cut by shadow".into(),
         }
     }
 }
@@ -429,7 +446,10 @@ fn fit_peak(directions: &[[f64; 3]], work: &[Option<[f64; 3]>], view: [f64; 3], 
     // Written so that a NaN anywhere refuses the lobe.
     let explained = cost <= rule.explained * alone;
     let positive = rgb.iter().all(|v| v.is_finite() && *v >= 0.0) && luminance(rgb) > 0.0;
-    if !explained || alpha > 0.95 * ALPHA_MAX || tall || !positive {
+    // At either bound of the width, the bound and not the samples set it. No light comes
+    // from below the horizon: a centre there is extrapolated from the tail.
+    let inside_bounds = (1.05 * ALPHA_MIN..=0.95 * ALPHA_MAX).contains(&alpha);
+    if !explained || !inside_bounds || tall || !positive || centre[2] <= 0.0 {
         return Some(Err(Outcome::NotALobe));
     }
     if angle_between(centre, peak) > rule.offset_deg.to_radians() {
@@ -438,6 +458,10 @@ fn fit_peak(directions: &[[f64; 3]], work: &[Option<[f64; 3]>], view: [f64; 3], 
     let worst = (0..m).map(|i| luminance([r[(i, 0)], r[(i, 1)], r[(i, 2)]]).abs()).fold(0.0, f64::max);
     if worst > rule.crowded * luminance(rgb) {
         return Some(Err(Outcome::Crowded));
+    }
+    let in_shadow = |i: usize| luminance([cap.values[(i, 0)], cap.values[(i, 1)], cap.values[(i, 2)]]) <= DARK * top;
+    if (0..m).any(|i| in_shadow(i) && luminance(rgb) * shape(centre, view, alpha, cap.directions[i]) > SHADOW_EDGE * top) {
+        return Some(Err(Outcome::CutByShadow));
     }
     Some(Ok(Lobe { centre, view, alpha, rgb }))
 }
@@ -681,6 +705,34 @@ mod tests {
         assert!(fit_at(&dirs, &s, &Rule::DEFAULT).lobes.is_empty());
         // Entirely dark.
         assert_eq!(fit_at(&dirs, &vec![Some([0.0; 3]); dirs.len()], &Rule::DEFAULT).outcome, Outcome::Smooth);
+    }
+
+    #[test]
+    fn a_highlight_cut_by_a_shadows_edge_gets_no_lobe() {
+        let dirs = rig();
+        let mut cut = 0;
+        for (i, centre) in centres_between_samples(&dirs).into_iter().enumerate() {
+            let (e1, _) = tangent_frame(centre);
+            let whole = samples(&dirs, &[lobe(centre, 0.04, [6.0, 5.0, 4.0])], 0.3, 0.0, i as u64);
+            // Dark beyond an edge 3° past the centre: what shadow leaves of the highlight.
+            let lit: Vec<Option<[f32; 3]>> = whole.iter().zip(&dirs).map(|(v, &d)| if dot(d, e1) > -0.05 { *v } else { Some([0.0; 3]) }).collect();
+            let fit = fit_at(&dirs, &lit, &Rule::DEFAULT);
+            assert!(fit.lobes.is_empty(), "centre {i}: {fit:?}");
+            cut += usize::from(fit.outcome == Outcome::CutByShadow);
+        }
+        assert!(cut >= 3, "{cut} of 5 refused as cut by shadow");
+    }
+
+    #[test]
+    fn one_bright_sample_on_a_dark_pixel_gets_no_lobe() {
+        let dirs = rig();
+        // A pixel in shadow, its samples at the noise floor, and one sample 50 times them in
+        // one channel (what sim.toml's capture showed at 129,118): no width to fit.
+        let spike = dirs.iter().position(|d| d[2] > 0.2 && d[2] < 0.25).unwrap_or(0);
+        let s: Vec<Option<[f32; 3]>> =
+            (0..dirs.len()).map(|j| Some(if j == spike { [0.0008, 0.022, 0.003] } else { [4e-4 * (1.0 + 0.3 * normal(j as u64)) as f32; 3] })).collect();
+        let fit = fit_at(&dirs, &s, &Rule::DEFAULT);
+        assert!(fit.lobes.is_empty(), "{fit:?}");
     }
 
     #[test]

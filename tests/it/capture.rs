@@ -311,15 +311,16 @@ async fn too_much_ambient_light_pauses_before_any_sample_is_taken() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn adaptive_bracketing_takes_fewer_exposures_and_resumes_to_the_same_bytes() {
-    let text = sim_small().replace("bracketing = \"full\"", "bracketing = \"adaptive\"");
+    // 8 steps × 10 lights: the bracket's choice is per sample, so a tenth of the rig shows it.
+    let text = common::sim_small_reduced(8, 10).replace("bracketing = \"full\"", "bracketing = \"adaptive\"");
     let whole = tempfile::tempdir().unwrap();
     let (outcome, _) = in_process(&text, whole.path(), false, None).await;
     assert_eq!(outcome, Outcome::Complete);
     let journal = std::fs::read_to_string(whole.path().join("journal.jsonl")).unwrap();
     let taken: usize = journal.lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["exposures_s"].as_array().unwrap().len()).sum();
-    assert!(taken < 1280 * 4, "adaptive took {taken} exposures, the full bracket 5120");
+    assert!(taken < 80 * 4, "adaptive took {taken} exposures, the full bracket 320");
     let split = tempfile::tempdir().unwrap();
-    let (outcome, _) = in_process(&text, split.path(), false, Some(300)).await;
+    let (outcome, _) = in_process(&text, split.path(), false, Some(30)).await;
     assert_eq!(outcome, Outcome::Aborted);
     let (outcome, _) = in_process(&text, split.path(), true, None).await;
     assert_eq!(outcome, Outcome::Complete);
@@ -586,22 +587,33 @@ impl Seeded {
 #[cfg_attr(not(feature = "fault-injection"), ignore = "needs the fault-injection feature: run ./test.sh")]
 fn a_capture_killed_at_random_moments_resumes_each_time_to_the_same_bytes() {
     // 10 kills here; REFLECTRIG_SOAK_KILLS=100 for the long soak. The seed is printed, and
-    // REFLECTRIG_SOAK_SEED repeats a run.
+    // REFLECTRIG_SOAK_SEED repeats a run. The rig is sim-small cut to 8 steps × 10 lights
+    // (80 samples, a 16th of its time): every kill point and resume path is the same, and
+    // ten kills cost what one of the whole rig did.
     let kills: u64 = std::env::var("REFLECTRIG_SOAK_KILLS").ok().and_then(|v| v.parse().ok()).unwrap_or(10);
     let seed: u64 = std::env::var("REFLECTRIG_SOAK_SEED").ok().and_then(|v| v.parse().ok()).unwrap_or(20261215);
     println!("soak: {kills} kills, seed {seed}");
     let mut rng = Seeded(seed.max(1));
-    let config = common::sim_small_path();
+    let work = tempfile::tempdir().unwrap();
+    let config = work.path().join("rig.toml");
+    std::fs::write(&config, common::sim_small_reduced(8, 10)).unwrap();
+    let capture = |data: &Path| ["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()].map(String::from);
+    let reference_dir = work.path().join("reference");
+    let out = reflectrig_with(&capture(&reference_dir).each_ref().map(String::as_str), &[]);
+    assert!(out.status.success(), "{}", common::said(&out));
+    let reference = files(&reference_dir);
+    assert_eq!(reference.len(), 80);
     for k in 0..kills {
         let kill = match rng.below(3) {
-            0 => format!("file-write:{}", 1 + rng.below(1281)),
-            1 => format!("journal-append:{}", 1 + rng.below(1280)),
-            _ => format!("after-ms:{}", 20 + rng.below(2000)),
+            0 => format!("file-write:{}", 1 + rng.below(81)),
+            1 => format!("journal-append:{}", 1 + rng.below(80)),
+            // The whole capture takes about 1.5 s here.
+            _ => format!("after-ms:{}", 20 + rng.below(1500)),
         };
         println!("soak kill {k}: {kill}");
-        let dir = tempfile::tempdir().unwrap();
-        let data = dir.path().join("dataset");
-        let args = ["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()];
+        let data = work.path().join(format!("dataset-{k}"));
+        let args = capture(&data);
+        let args = args.each_ref().map(String::as_str);
         let out = if let Some(ms) = kill.strip_prefix("after-ms:") {
             let mut child = Command::new(common::reflectrig_bin()).args(args).env("RUST_LOG", "warn").stdout(std::process::Stdio::null()).spawn().unwrap();
             std::thread::sleep(Duration::from_millis(ms.parse().unwrap()));
@@ -619,6 +631,6 @@ fn a_capture_killed_at_random_moments_resumes_each_time_to_the_same_bytes() {
             };
             assert!(resumed.status.success(), "kill {k} ({kill}, seed {seed}): the resume failed: {}", common::said(&resumed));
         }
-        assert_same_as_reference(&data);
+        assert!(files(&data) == reference, "kill {k} ({kill}, seed {seed}): the samples differ from the fault-free capture");
     }
 }

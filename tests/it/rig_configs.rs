@@ -436,12 +436,21 @@ fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
     for file in ["compression.csv", "h1_vs_coeffs.png", "l2_vs_coeffs.png", "h1_by_threshold.png", "spacetime.png", "truth_by_class.csv"] {
         assert!(study.join(file).is_file(), "{file}");
     }
-    // The truth error by class: the reconstruction's, beside the grid's own (exact R), which is smaller.
+    // The truth error by class: the reconstruction's, beside the grid's own (exact R), which
+    // is smaller; with lobes, the specular class's error falls to less than half (5.9 % to
+    // 2.2 % here) and the others' stays.
     let by_class = std::fs::read_to_string(study.join("truth_by_class.csv")).unwrap();
+    assert!(by_class.starts_with("class,l2_uncompressed,l2_exact_on_grid,h1_uncompressed,jitter_uncompressed,l2_with_lobes,"), "{by_class}");
     for (line, class) in by_class.lines().skip(1).zip(["diffuse", "shadowed", "specular"]) {
-        let f: Vec<&str> = line.split(',').collect();
-        let (recon, exact): (f64, f64) = (f[1].parse().unwrap(), f[2].parse().unwrap());
-        assert!(f[0] == class && exact.is_finite() && exact < recon, "{line}");
+        let f: Vec<f64> = line.split(',').skip(1).map(|v| v.parse().unwrap()).collect();
+        let (recon, exact, lobes) = (f[0], f[1], f[4]);
+        assert!(line.starts_with(class) && exact.is_finite() && exact < recon, "{line}");
+        assert!(f.iter().all(|e| e.is_finite() && *e >= 0.0), "{line}");
+        if class == "specular" {
+            assert!(lobes < 0.5 * recon, "with lobes {lobes} against {recon}: {line}");
+        } else {
+            assert!(lobes <= 1.01 * recon, "with lobes {lobes} against {recon}: {line}");
+        }
     }
 
     // eval as JSON: one object per (method, class) with the documented keys.
@@ -462,6 +471,16 @@ fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
     let e = |m: &str| rows.iter().find(|r| r["method"] == m && r["class"] == "all").unwrap()["e_avg"].as_f64().unwrap();
     assert!(e("mba") < e("zoh"), "{rows:?}");
     assert!(chart.is_file());
+    // With --lobes, each method again with lobes fitted to the subset: the held-out error of
+    // the specular pixels falls (31.7 % to 26.1 % here), the diffuse pixels' stays.
+    let out = reflectrig(&["eval", dataset.to_str().unwrap(), "--methods", "mba", "--lobes", "--format", "json", "--chart", chart.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rows: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rows = rows.as_array().unwrap();
+    let e = |m: &str, class: &str| rows.iter().find(|r| r["method"] == m && r["class"] == class).unwrap()["e_avg"].as_f64().unwrap();
+    assert_eq!(rows.len(), 8, "{rows:?}");
+    assert!(e("mba+lobes", "specular") < 0.9 * e("mba", "specular"), "{rows:?}");
+    assert_eq!(e("mba+lobes", "diffuse"), e("mba", "diffuse"), "{rows:?}");
 
     // Bad input says what is wrong and what to do.
     let out = reflectrig(&["eval", dataset.to_str().unwrap(), "--methods", "spline"]);

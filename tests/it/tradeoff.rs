@@ -30,6 +30,7 @@ fn the_tradeoff_study_measures_every_setting_and_marks_exactly_the_undominated_o
         "threshold:0.01,coeffs:64",
         "--frames",
         "8",
+        "--lobes",
         "--out",
         out.to_str().unwrap(),
     ]);
@@ -41,8 +42,10 @@ fn the_tradeoff_study_measures_every_setting_and_marks_exactly_the_undominated_o
         assert!(out.join(file).is_file(), "{file} missing: {text}");
     }
     let rows = csv_rows(&std::fs::read_to_string(out.join("tradeoff.csv")).unwrap());
-    // 3 captures × 2 methods, less the skipped one, × 2 bases × 2 rules.
-    assert_eq!(rows.len(), 5 * 2 * 2, "{text}");
+    // 3 captures × 2 methods, each without and with lobes, less the skipped two, × 2
+    // bases × 2 rules.
+    assert!(text.contains("skipped every:4 wavelet97+lobes"), "{text}");
+    assert_eq!(rows.len(), 10 * 2 * 2, "{text}");
     let num = |r: &std::collections::HashMap<String, String>, k: &str| r[k].parse::<f64>().unwrap_or(f64::NAN);
     for r in &rows {
         for k in ["capture_seconds", "pixels_per_second", "bytes_per_pixel", "relight_seconds", "e_avg", "l2_truth", "h1_truth", "l2_diffuse", "l2_specular"] {
@@ -54,6 +57,16 @@ fn the_tradeoff_study_measures_every_setting_and_marks_exactly_the_undominated_o
             assert!(num(r, "bytes_per_pixel") <= (4 + 64 * (2 + 6 + 22) + 8) as f64, "{r:?}");
             assert!(num(r, "bytes_per_pixel") >= (64 * 6 / 2) as f64, "most pixels keep 64: {r:?}");
         }
+    }
+    // Lobes: the specular pixels closer to the truth for every setting (20.4 % to 1.7 % for
+    // MBA from every sample, cdf97 at 1 %), the diffuse pixels as they were.
+    for r in rows.iter().filter(|r| r["method"].ends_with("+lobes")) {
+        let plain = rows
+            .iter()
+            .find(|o| o["capture"] == r["capture"] && r["method"] == format!("{}+lobes", o["method"]) && o["basis"] == r["basis"] && o["rule"] == r["rule"])
+            .unwrap_or_else(|| panic!("no row without lobes for {r:?}"));
+        assert!(num(r, "l2_specular") < num(plain, "l2_specular"), "{r:?} against {plain:?}");
+        assert!((num(r, "l2_diffuse") / num(plain, "l2_diffuse") - 1.0).abs() < 0.01, "{r:?} against {plain:?}");
     }
     // Fewer directions: less capture time, and for MBA a larger error against the truth.
     let pick =

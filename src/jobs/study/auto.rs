@@ -96,8 +96,10 @@ pub fn auto(spec: &AutoSpec, progress: &dyn ProgressSink) -> Result<AutoReport, 
         Err(_) => Subset::Every(4),
     };
     tracing::info!("E_avg of {} methods", methods.len());
-    let evaluated =
-        eval(&EvalSpec { dataset: spec.dataset.clone(), methods: Methods::List(methods.to_vec()), subset, chart: Some(spec.out.join("e_avg.png")) }, &Silent)?;
+    let evaluated = eval(
+        &EvalSpec { dataset: spec.dataset.clone(), methods: Methods::List(methods.to_vec()), subset, chart: Some(spec.out.join("e_avg.png")), lobes: false },
+        &Silent,
+    )?;
     let sliver = LightSpec::SliverAnimation { frames: spec.frames, width_deg: spec.width_deg };
     let lightings = sliver.lightings()?;
     let truth = truth(&captured, &lightings);

@@ -9,10 +9,9 @@ use reflectrig_core::lighting::Lighting;
 use reflectrig_core::sphere::LatLong;
 
 use crate::dataset::read::Captured;
-use crate::eval::compression::{self, Input, Row, Video, COEFFS, THRESHOLDS};
+use crate::eval::compression::{self, errors_over, Errors, Input, Row, Video, COEFFS, THRESHOLDS};
 use crate::field::Rule;
 use crate::jobs::JobError;
-use crate::recon::tile::apply_tiles;
 use crate::recon::{Method, Target};
 use crate::relight::LightSpec;
 
@@ -28,13 +27,16 @@ pub struct CompressionSpec {
     pub out: PathBuf,
 }
 
-/// L2 against the ground truth of one pixel class, before compression: the
-/// reconstruction's, and that of the world's exact reflectance on the same grid (what the
-/// grid alone costs).
+/// The error against the ground truth of one pixel class, before compression: the
+/// reconstruction's, the same with specular lobes, and the L2 of the world's exact
+/// reflectance on the same grid (what the grid alone costs).
 #[derive(Debug, Clone)]
 pub struct ClassError {
     pub class: &'static str,
-    pub reconstructed: f64,
+    pub reconstructed: Errors,
+    /// As `process --lobes` models the pixels: the reconstruction of the samples with their
+    /// lobes taken off, plus the lobes relit analytically.
+    pub with_lobes: Errors,
     pub exact_on_grid: f64,
 }
 
@@ -100,16 +102,14 @@ pub fn compression(spec: &CompressionSpec) -> Result<CompressionReport, JobError
     check_sliver(spec.frames, spec.width_deg)?;
     super::super::refuse_output_inside(&spec.dataset, &spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
-    let method = spec.method.reconstruction(&captured.camera_frame()?);
+    let camera = captured.camera_frame()?;
+    let method = spec.method.reconstruction(&camera);
     let grid = LatLong::RIG;
     let pixels = captured.object_pixels();
     let stack = captured.stack(&pixels)?;
     tracing::info!("reconstructing {} pixels by {}", pixels.len(), method.name());
     let shared = method.operator(&stack.directions, &Target::Grid(grid))?;
-    let (tiles, _) = apply_tiles(method.as_ref(), shared.as_ref(), &stack, &Target::Grid(grid), |range, out| {
-        crate::recon::tile::pixel_channels(out, range.len(), grid.len())
-    })?;
-    let grids: Vec<[Vec<f32>; 3]> = tiles.into_iter().flatten().collect();
+    let grids = super::lobes::reconstruct(method.as_ref(), shared.as_ref(), &stack, grid)?;
     let sliver = LightSpec::SliverAnimation { frames: spec.frames, width_deg: spec.width_deg };
     let lightings = sliver.lightings()?;
     let frames: Vec<[Vec<f64>; 3]> = lightings.iter().map(|l| l.on_grid(&grid)).collect();
@@ -162,18 +162,30 @@ pub fn compression(spec: &CompressionSpec) -> Result<CompressionReport, JobError
     write("compression.json", json + "\n")?;
     plots(out, &rows)?;
     // Where the error against the truth comes from: the uncompressed reconstruction, per
-    // class, beside the world's exact reflectance on the same grid (the grid's own share).
+    // class, beside the same with specular lobes and the world's exact reflectance on the
+    // same grid (the grid's own share).
     let by_class = match (&truth, &captured.classes) {
         (Some(truth), Some(classes)) => {
             let exact = compression::uncompressed(&Input { grids: &(truth.exact)(&pixels, grid), ..input });
-            let rows: Vec<ClassError> = compression::l2_by_class(&reference, &truth.video, classes)
-                .into_iter()
+            let lobed = super::lobes::smooth(method.as_ref(), shared.as_ref(), &stack, grid, camera.camera)?;
+            let lobes = super::lobes::by_image_pixel(&lobed.fits, &pixels);
+            let with_lobes = super::lobes::add_lobes(compression::uncompressed(&Input { grids: &lobed.grids, ..input }), &lobes, &lightings, &grid);
+            let over = |video: &Video, grey: u8| errors_over(video, &truth.video, captured.width, captured.height, &|p| classes.get(p) == Some(&grey));
+            let rows: Vec<ClassError> = crate::eval::e_avg::CLASSES
+                .iter()
                 .zip(compression::l2_by_class(&exact, &truth.video, classes))
-                .map(|((class, reconstructed), (_, exact_on_grid))| ClassError { class, reconstructed, exact_on_grid })
+                .map(|(&(class, grey), (_, exact_on_grid))| ClassError {
+                    class,
+                    reconstructed: over(&reference, grey),
+                    with_lobes: over(&with_lobes, grey),
+                    exact_on_grid,
+                })
                 .collect();
-            let mut csv = String::from("class,l2_uncompressed,l2_exact_on_grid\n");
+            let mut csv =
+                String::from("class,l2_uncompressed,l2_exact_on_grid,h1_uncompressed,jitter_uncompressed,l2_with_lobes,h1_with_lobes,jitter_with_lobes\n");
             for r in &rows {
-                csv += &format!("{},{},{}\n", r.class, r.reconstructed, r.exact_on_grid);
+                let (a, b) = (&r.reconstructed, &r.with_lobes);
+                csv += &format!("{},{},{},{},{},{},{},{}\n", r.class, a.l2, r.exact_on_grid, a.h1, a.jitter, b.l2, b.h1, b.jitter);
             }
             write("truth_by_class.csv", csv)?;
             rows

@@ -12,6 +12,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
+use reflectrig_core::lighting::Lighting;
 use reflectrig_core::sphere::LatLong;
 use serde::Serialize;
 
@@ -21,8 +22,8 @@ use crate::field::file::Precision;
 use crate::field::Rule;
 use crate::jobs::JobError;
 use crate::recon::lobe::{self, Rule as LobeRule};
-use crate::recon::tile::apply_tiles;
-use crate::recon::{Method, Target};
+use crate::recon::tile::{apply_tiles, SampleStack};
+use crate::recon::{Method, Operator, Reconstruction, Target};
 use crate::relight::LightSpec;
 use crate::wavelet::Kernel;
 
@@ -96,25 +97,12 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
         )));
     };
     let stack = captured.stack(&pixels)?;
-    let directions = stack.directions.clone();
-    let shared = method.operator(&directions, &Target::Grid(grid))?;
-    let reconstruct = |stack: &crate::recon::tile::SampleStack| -> Result<Vec<[Vec<f32>; 3]>, JobError> {
-        let (tiles, _) = apply_tiles(method.as_ref(), shared.as_ref(), stack, &Target::Grid(grid), |range, out| {
-            crate::recon::tile::pixel_channels(out, range.len(), grid.len())
-        })?;
-        Ok(tiles.into_iter().flatten().collect())
-    };
+    let shared = method.operator(&stack.directions, &Target::Grid(grid))?;
     tracing::info!("reconstructing {} pixels by {}, without lobes", pixels.len(), method.name());
     let t = Instant::now();
-    let plain = reconstruct(&stack)?;
+    let plain = reconstruct(method.as_ref(), shared.as_ref(), &stack, grid)?;
     let reconstruct_seconds = t.elapsed().as_secs_f64();
-    tracing::info!("fitting lobes");
-    let t = Instant::now();
-    let (fits, rest) = lobe::take_off_all(&stack, &directions, camera.camera, &LobeRule::DEFAULT);
-    let fit_seconds = t.elapsed().as_secs_f64();
-    tracing::info!("reconstructing the pixels without their lobes");
-    let smooth = reconstruct(&rest)?;
-    drop(rest);
+    let Smooth { fits, grids: smooth, fit_seconds } = smooth(method.as_ref(), shared.as_ref(), &stack, grid, camera.camera)?;
 
     let frames: Vec<[Vec<f64>; 3]> = lightings.iter().map(|l| l.on_grid(&grid)).collect();
     let input = |grids| Input {
@@ -128,13 +116,8 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
         operator: None,
     };
     let (plain_in, smooth_in) = (input(&plain), input(&smooth));
-    let image_lobes: Vec<(usize, lobe::Lobe)> = fits.iter().zip(&pixels).flat_map(|(f, &p)| f.lobes.iter().map(move |l| (p, *l))).collect();
-    let with_lobes = |mut video: Video| {
-        for (frame, lighting) in video.iter_mut().zip(&lightings) {
-            crate::relight::add_lobes(frame, &image_lobes, lighting, &grid);
-        }
-        video
-    };
+    let image_lobes = by_image_pixel(&fits, &pixels);
+    let with_lobes = |video: Video| add_lobes(video, &image_lobes, &lightings, &grid);
     tracing::info!("relighting {} frames: the samples, both reconstructions and both fields", frames.len());
     let field = |input: &Input, beyond: &[f64]| {
         compression::compressed(input, Kernel::Cdf97, Rule::Threshold(0.002), Precision::F16, beyond)
@@ -210,4 +193,43 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
     write("lobes.csv", csv)?;
     write("lobes.json", serde_json::to_string_pretty(&report).map_err(|e| JobError::Draw(e.to_string()))? + "\n")?;
     Ok(report)
+}
+
+/// R of every pixel of a stack on the grid, by `method` with its `shared` operator.
+pub(super) fn reconstruct(method: &dyn Reconstruction, shared: &dyn Operator, stack: &SampleStack, grid: LatLong) -> Result<Vec<[Vec<f32>; 3]>, JobError> {
+    let (tiles, _) = apply_tiles(method, shared, stack, &Target::Grid(grid), |range, out| crate::recon::tile::pixel_channels(out, range.len(), grid.len()))?;
+    Ok(tiles.into_iter().flatten().collect())
+}
+
+/// A stack's pixels as `process --lobes` models them before compression: each pixel's
+/// lobes, and R of its samples with the lobes taken off, reconstructed on the grid.
+pub(super) struct Smooth {
+    pub(super) fits: Vec<lobe::Fit>,
+    pub(super) grids: Vec<[Vec<f32>; 3]>,
+    /// Seconds to fit and take off the lobes.
+    pub(super) fit_seconds: f64,
+}
+
+/// Fits the lobes of every pixel of `stack` seen from `view` and reconstructs the rest.
+pub(super) fn smooth(method: &dyn Reconstruction, shared: &dyn Operator, stack: &SampleStack, grid: LatLong, view: [f64; 3]) -> Result<Smooth, JobError> {
+    tracing::info!("fitting lobes");
+    let t = Instant::now();
+    let (fits, rest) = lobe::take_off_all(stack, &stack.directions, view, &LobeRule::DEFAULT);
+    let fit_seconds = t.elapsed().as_secs_f64();
+    tracing::info!("reconstructing the pixels without their lobes");
+    let grids = reconstruct(method, shared, &rest, grid)?;
+    Ok(Smooth { fits, grids, fit_seconds })
+}
+
+/// The fits' lobes by image pixel (`pixels` maps a fit to its pixel).
+pub(super) fn by_image_pixel(fits: &[lobe::Fit], pixels: &[usize]) -> Vec<(usize, lobe::Lobe)> {
+    fits.iter().zip(pixels).flat_map(|(f, &p)| f.lobes.iter().map(move |l| (p, *l))).collect()
+}
+
+/// `video` (a frame per lighting) with the lobes relit under each lighting added.
+pub(super) fn add_lobes(mut video: Video, lobes: &[(usize, lobe::Lobe)], lightings: &[Lighting], grid: &LatLong) -> Video {
+    for (frame, lighting) in video.iter_mut().zip(lightings) {
+        crate::relight::add_lobes(frame, lobes, lighting, grid);
+    }
+    video
 }

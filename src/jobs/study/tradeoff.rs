@@ -21,6 +21,7 @@ use crate::eval::tradeoff::{mark_fronts, Row};
 use crate::field::file::Precision;
 use crate::field::{Compressor, Field, Rule, Sparse};
 use crate::jobs::{JobError, ProgressSink};
+use crate::recon::lobe;
 use crate::recon::tile::{for_each_tile, pixel_channels};
 use crate::recon::{Method, ReconError, Target};
 use crate::relight::{project, relight, LightSpec};
@@ -107,6 +108,10 @@ pub struct TradeoffSpec {
     pub frames: usize,
     /// The sliver's width in degrees.
     pub width_deg: f64,
+    /// Also each method with specular lobes (`METHOD+lobes`), as `process --lobes` models
+    /// the pixels: the lobes fitted to the capture's samples and taken off, the rest
+    /// reconstructed and compressed, the lobes relit analytically.
+    pub lobes: bool,
     pub out: PathBuf,
 }
 
@@ -181,14 +186,17 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
     for (capture, subset) in &subsets {
         let capture_seconds = config.as_ref().map_or(f64::NAN, |c| capture_time(c, &captured, subset));
         let sub = stack.select(subset);
-        for method in &spec.methods {
+        for (method, lobes) in spec.methods.iter().flat_map(|m| std::iter::once((m, false)).chain(spec.lobes.then_some((m, true)))) {
             let reconstruction = method.reconstruction(&camera);
-            progress.message(&format!("{capture} {}", reconstruction.name()));
+            let name = if lobes { format!("{}+lobes", reconstruction.name()) } else { reconstruction.name() };
+            progress.message(&format!("{capture} {name}"));
             let t = Instant::now();
-            let tiles = match for_each_tile(reconstruction.as_ref(), &sub, &Target::Grid(grid), |range, out| pixel_channels(out, range.len(), grid.len())) {
+            let lobed = lobes.then(|| lobe::take_off_all(&sub, &sub.directions, camera.camera, &lobe::Rule::DEFAULT));
+            let from = lobed.as_ref().map_or(&sub, |(_, rest)| rest);
+            let tiles = match for_each_tile(reconstruction.as_ref(), from, &Target::Grid(grid), |range, out| pixel_channels(out, range.len(), grid.len())) {
                 Ok((tiles, _)) => tiles,
                 Err(e @ (ReconError::Irregular { .. } | ReconError::Undetermined { .. } | ReconError::TooFewSamples { .. })) => {
-                    skipped.push(format!("{capture} {}: {e}", reconstruction.name()));
+                    skipped.push(format!("{capture} {name}: {e}"));
                     progress.step();
                     continue;
                 }
@@ -196,26 +204,43 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
             };
             let reconstruct_seconds = t.elapsed().as_secs_f64();
             let grids: Vec<[Vec<f32>; 3]> = tiles.into_iter().flatten().collect();
-            let (pixel_errors, _, _) = e_avg::pixel_errors(reconstruction.as_ref(), &stack, subset)?;
+            let operator = e_avg::operator(reconstruction.as_ref(), &stack.directions, subset)?;
+            let (pixel_errors, _, _) = e_avg::pixel_errors_with(reconstruction.as_ref(), operator.as_ref(), &stack, subset, lobes.then_some(camera.camera))?;
             let e_avg = e_avg::rows("", &pixel_errors, None, 0.0)[0].e_avg;
             let input =
                 Input { width: captured.width, height: captured.height, pixels: &pixels, grids: &grids, grid, frames: &frames, truth: None, operator: None };
+            // With lobes: them by image pixel, and what they add to each pixel's energy on
+            // the grid, which a threshold's allowance counts (as process counts it).
+            let (image_lobes, beyond) = match &lobed {
+                Some((fits, _)) => {
+                    let cells = lobe::grid_cells(&grid, camera.camera);
+                    let beyond: Vec<f64> = fits.par_iter().zip(&grids).map(|(f, rest)| lobe::energy_added(&f.lobes, |i, c| rest[c][i], &cells)).collect();
+                    (Some(super::lobes::by_image_pixel(fits, &pixels)), beyond)
+                }
+                None => (None, Vec::new()),
+            };
             for Basis { compressors, lights } in &bases {
-                let (kept, compress_seconds) = compress(&grids, compressors);
+                let (kept, compress_seconds) = compress(&grids, compressors, &beyond);
                 for (compressor, (kept, select_seconds)) in compressors.iter().zip(kept) {
                     let mut field = Field::new(pixels.len(), 1, Precision::F16);
                     kept.iter().for_each(|p| field.push(p));
                     let t = Instant::now();
                     let relit: Vec<Vec<[f32; 3]>> = lights.iter().map(|l| relight(&field, l)).collect();
-                    let relight_seconds = t.elapsed().as_secs_f64() / lights.len() as f64;
-                    let (l2_truth, h1_truth, by_class) = match &truth {
-                        Some(t) => {
-                            let video = video_of(&input, |f, k| relit[f][k]);
-                            let (l2, h1) = errors(&video, &t.video, captured.width, captured.height);
-                            let by_class = captured.classes.as_ref().map(|c| l2_by_class(&video, &t.video, c));
+                    let mut relight_seconds = t.elapsed().as_secs_f64();
+                    let mut video = (truth.is_some() || image_lobes.is_some()).then(|| video_of(&input, |f, k| relit[f][k]));
+                    if let Some(lobes) = &image_lobes {
+                        let t = Instant::now();
+                        video = video.map(|plain| super::lobes::add_lobes(plain, lobes, &lightings, &grid));
+                        relight_seconds += t.elapsed().as_secs_f64();
+                    }
+                    let relight_seconds = relight_seconds / lights.len() as f64;
+                    let (l2_truth, h1_truth, by_class) = match (&truth, &video) {
+                        (Some(t), Some(video)) => {
+                            let (l2, h1) = errors(video, &t.video, captured.width, captured.height);
+                            let by_class = captured.classes.as_ref().map(|c| l2_by_class(video, &t.video, c));
                             (l2, h1, by_class)
                         }
-                        None => (f64::NAN, f64::NAN, None),
+                        _ => (f64::NAN, f64::NAN, None),
                     };
                     let class = |name: &str| by_class.as_ref().and_then(|b| b.iter().find(|(n, _)| *n == name)).map_or(f64::NAN, |(_, e)| *e);
                     let (rule_name, value) = compressor.rule.describe();
@@ -224,7 +249,7 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
                         samples: subset.len(),
                         held_out: stack.samples() - subset.len(),
                         capture_seconds,
-                        method: reconstruction.name(),
+                        method: name.clone(),
                         basis: compressor.kernel.name().into(),
                         rule: rule_name.into(),
                         value,
@@ -306,16 +331,18 @@ fn capture_time(config: &crate::rig::RigConfig, captured: &Captured, subset: &[u
 
 /// Every pixel's kept coefficients under each compressor's rule (all of one basis), a chunk
 /// of pixels at a time, with each rule's selection seconds and the transform's seconds.
-fn compress(grids: &[[Vec<f32>; 3]], compressors: &[Compressor]) -> (Vec<(Vec<Sparse>, f64)>, f64) {
+/// `beyond` is each pixel's energy kept apart (its lobes'), or empty for none.
+fn compress(grids: &[[Vec<f32>; 3]], compressors: &[Compressor], beyond: &[f64]) -> (Vec<(Vec<Sparse>, f64)>, f64) {
     let mut kept: Vec<(Vec<Sparse>, f64)> = compressors.iter().map(|_| (Vec::with_capacity(grids.len()), 0.0)).collect();
     let mut transform_seconds = 0.0;
-    for chunk in grids.chunks(CHUNK) {
+    for (k, chunk) in grids.chunks(CHUNK).enumerate() {
         let t = Instant::now();
         let coeffs: Vec<[Vec<f32>; 3]> = chunk.par_iter().map(|g| compressors[0].transform(g.clone())).collect();
         transform_seconds += t.elapsed().as_secs_f64();
+        let apart = |i: usize| beyond.get(k * CHUNK + i).copied().unwrap_or(0.0);
         for (compressor, (out, seconds)) in compressors.iter().zip(&mut kept) {
             let t = Instant::now();
-            out.extend(coeffs.par_iter().map(|c| compressor.select(c)).collect::<Vec<_>>());
+            out.extend(coeffs.par_iter().enumerate().map(|(i, c)| compressor.select_beyond(c, apart(i))).collect::<Vec<_>>());
             *seconds += t.elapsed().as_secs_f64();
         }
     }
