@@ -7,7 +7,8 @@
 //!   samples × 10^x (x from −20 to 20) give frames × 10^x to 1e−5
 //!   relative in f32 (for methods whose gain is at most 100; beyond, f32's rounding of
 //!   the scaled samples times the gain) and to f16's precision in f16 (a pixel's scale
-//!   carries the range);
+//!   carries the range), plus, at a threshold rule, twice the rule's own error (f32's
+//!   rounding may swap coefficients tied at the cutoff);
 //! - pathological pixels (zero, constant, one sample 1e6 times the rest, all but three
 //!   samples dropped, every sample clipped, alternating read noise) relight finitely, a
 //!   zero pixel to zero, a constant one to the constant's irradiance within 2 %, and
@@ -155,6 +156,19 @@ fn relative(a: &[f64], b: &[f64]) -> f64 {
     (num / den.max(f64::MIN_POSITIVE)).sqrt()
 }
 
+/// What a threshold rule may add to [`relative`] between two fields of almost equal grids:
+/// coefficients tied at the cutoff (common where a method interpolates linearly) are kept
+/// in one and dropped in the other once f32 rounds the grids apart, which moves a frame by
+/// up to the rule's own truncation error, twice over. That error is measured on the plain
+/// field against all its coefficients, so a broken scaled field still shows. Zero for
+/// rules that keep every coefficient.
+fn cutoff_error(grids: &[[Vec<f32>; 3]], kernel: Kernel, rule: Rule, precision: Precision, frames_at_rule: &[f64], lights: &[[Vec<f32>; 3]]) -> f64 {
+    if rule == Rule::Coeffs(GRID.len()) {
+        return 0.0;
+    }
+    relative(frames_at_rule, &frames(&field_of(grids, kernel, Rule::Coeffs(GRID.len()), precision), lights))
+}
+
 fn field_values(f: &Field) -> Vec<f32> {
     let sparse = (0..f.pixels()).map(|p| f.offsets[p + 1] - f.offsets[p]).sum::<usize>();
     assert_eq!(sparse, f.indices.len());
@@ -227,13 +241,43 @@ proptest! {
         // gain: 1e-5 holds for gains up to 100 (every method here but unregularised SH25).
         let f32_bound = 1e-5 * (operator::gain(op.as_ref()) / 100.0).max(1.0);
         let (f16, q9) = ((Precision::F16, Rule::Threshold(0.002), 2e-3), (Precision::Q9, Rule::Threshold(0.002), 1e-2));
+        let (plain_grids, scaled_grids) = (grids(method.as_ref(), op.as_ref(), stack_of(directions(), &pixels, 1.0)), grids(method.as_ref(), op.as_ref(), stack_of(directions(), &pixels, scale as f32)));
         for (precision, rule, bound) in [(Precision::F32, Rule::Coeffs(GRID.len()), f32_bound), f16, q9] {
-            let plain = frames(&field_of(&grids(method.as_ref(), op.as_ref(), stack_of(directions(), &pixels, 1.0)), kernel, rule, precision), &light);
-            let scaled = frames(&field_of(&grids(method.as_ref(), op.as_ref(), stack_of(directions(), &pixels, scale as f32)), kernel, rule, precision), &light);
+            let plain = frames(&field_of(&plain_grids, kernel, rule, precision), &light);
+            let scaled = frames(&field_of(&scaled_grids, kernel, rule, precision), &light);
             prop_assert!(scaled.iter().all(|v| v.is_finite()));
             let want: Vec<f64> = plain.iter().map(|v| v * scale).collect();
             let e = relative(&scaled, &want);
+            let bound = bound + 2.0 * cutoff_error(&plain_grids, kernel, rule, precision, &plain, &light);
             prop_assert!(e <= bound, "{} {:?} {:?} at 1e{:.2}: {:e} relative", name, kernel, precision, x, e);
+        }
+    }
+}
+
+/// Found by the scale property: linear's Haar coefficients tie at the 0.2 % rule's cutoff,
+/// and f32's rounding of samples × 10^−14.36 swaps three of them, which moves the
+/// directional light's frame by 0.7 %. Kept all, the frames follow the factor to 3e-7.
+#[test]
+fn coefficients_tied_at_the_cutoff_move_scaled_frames_by_no_more_than_the_rules_own_error() {
+    let all = methods();
+    let (name, method) = &all[1];
+    assert_eq!(name, "linear");
+    let op = shared(name, method.as_ref());
+    let pixels = [[0.7921489899004238, 0.8671435869552109, 0.8156160727400487, 0.4536827440455975]];
+    let scale = 10f64.powf(-14.357605068362817);
+    let light = lights(Kernel::Haar);
+    let (plain_grids, scaled_grids) = (grids(method.as_ref(), op.as_ref(), stack_of(directions(), &pixels, 1.0)), grids(method.as_ref(), op.as_ref(), stack_of(directions(), &pixels, scale as f32)));
+    for rule in [Rule::Threshold(0.002), Rule::Coeffs(GRID.len())] {
+        let (plain, scaled) = (field_of(&plain_grids, Kernel::Haar, rule, Precision::F16), field_of(&scaled_grids, Kernel::Haar, rule, Precision::F16));
+        let (fp, fs) = (frames(&plain, &light), frames(&scaled, &light));
+        let want: Vec<f64> = fp.iter().map(|v| v * scale).collect();
+        let e = relative(&fs, &want);
+        let cutoff = cutoff_error(&plain_grids, Kernel::Haar, rule, Precision::F16, &fp, &light);
+        assert!(e <= 2e-3 + 2.0 * cutoff, "{rule:?}: {e:e} relative, the rule's own error {cutoff:e}");
+        if rule == Rule::Coeffs(GRID.len()) {
+            assert!(e <= 1e-6, "all kept: {e:e}");
+        } else {
+            assert_ne!(plain.indices, scaled.indices, "the tie this test is about is gone; find another");
         }
     }
 }
@@ -554,3 +598,4 @@ fn a_pixel_whose_valid_samples_leave_a_global_fit_undetermined_is_filled_from_th
         assert!(worst <= 50.0 * largest, "{name}: R reaches {worst} for samples up to {largest}");
     }
 }
+
