@@ -11,7 +11,8 @@
 //! share bytes (the machine's caches see a whole megapixel). It is held in memory twice
 //! (by pixel for the exact path, by coefficient for the cut), about 10 GB. Then the same
 //! field in q9 (`process --precision q9`), relit by the cut, against the f16 field's
-//! exact frames: what the smaller values cost and save.
+//! exact frames: what the smaller values cost and save (q9's words are unpacked in the
+//! lanes that add them, so its frames read fewer bytes at the same rate).
 //!
 //! `cargo bench --bench relight`; `REFLECTRIG_BENCH_PIXELS=N` for another size;
 //! `REFLECTRIG_BENCH_FIELD=FILE` relights a field file (`process`'s) the same way too.
@@ -23,7 +24,6 @@ use reflectrig::field::by_coefficient::Coding;
 use reflectrig::field::file::{Header, Precision};
 use reflectrig::field::mapped::MappedField;
 use reflectrig::field::{by_coefficient, Compressor, Field, Rule, Sparse};
-use reflectrig::relight::cut::cut;
 use reflectrig::relight::mapped::relight_mapped;
 use reflectrig::relight::{project_field, relight};
 use reflectrig::wavelet::Kernel;
@@ -115,8 +115,8 @@ fn sky() -> EnvMap {
 }
 
 /// Times one lighting on both layouts and prints a row per cut; hands back the frame
-/// with every coefficient. The added error is against that frame, or against `against`
-/// (another field's exact frame) when given.
+/// with every coefficient. The added error is against that frame; with `against`
+/// (another field's exact frame), the distance from it too.
 #[allow(clippy::too_many_arguments)]
 fn rows(
     name: &str,
@@ -129,9 +129,8 @@ fn rows(
     against: Option<&[[f32; 3]]>,
 ) -> Vec<[f32; 3]> {
     let light = project_field(kernel, mapped.header.lattice.as_ref(), grid, &lighting.on_grid(grid));
-    let all = cut(&light, &mapped.energy, 0.0);
+    let all = mapped.cut(&light, 0.0);
     let (t_all, own) = time(3, || relight_mapped(mapped, &all.coefficients).expect("relight"));
-    let exact = against.unwrap_or(&own);
     if let Some(against) = against {
         println!(
             "  {name} ({}): all {} coefficients: {:.1} ms, {:.3} % from the f16 field's exact frame",
@@ -154,17 +153,19 @@ fn rows(
     }
     for e in CUTS {
         let (t, (kept, image)) = time(5, || {
-            let kept = cut(&light, &mapped.energy, e);
+            let kept = mapped.cut(&light, e);
             let image = relight_mapped(mapped, &kept.coefficients).expect("relight");
             (kept, image)
         });
         let read: usize = read_bytes(mapped, &kept.coefficients);
+        // Against another field's exact frame: the cut's own error, then the distance.
+        let from_other = against.map(|a| format!(" ({:.3} % from the f16 field's exact frame)", relative_l2(&image, a) * 100.0)).unwrap_or_default();
         println!(
-            "    --cut {e:<6}  {:>7.1} ms   kept {:>4}   estimated {:.3} %   added error {:.3} %   {:.1} GB/s read ({:.0} % of streaming)",
+            "    --cut {e:<6}  {:>7.1} ms   kept {:>4}   estimated {:.3} %   added error {:.3} %{from_other}   {:.1} GB/s read ({:.0} % of streaming)",
             t * 1e3,
             kept.coefficients.len(),
             kept.estimate * 100.0,
-            relative_l2(&image, exact) * 100.0,
+            relative_l2(&image, &own) * 100.0,
             read as f64 / t / 1e9,
             100.0 * read as f64 / t / stream
         );
@@ -303,7 +304,7 @@ fn main() {
         let mut times = vec![Vec::new(); fields.len()];
         for _ in 0..7 {
             for (f, (_, m)) in fields.iter().enumerate() {
-                let kept = cut(&light, &m.energy, 0.001);
+                let kept = m.cut(&light, 0.001);
                 times[f].push(time(1, || relight_mapped(m, &kept.coefficients).expect("relight")).0);
             }
         }

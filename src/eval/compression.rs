@@ -20,7 +20,7 @@ use crate::field::by_coefficient;
 use crate::field::file::{Header, Precision};
 use crate::field::mapped::MappedField;
 use crate::field::{Compressor, Rule, Sparse};
-use crate::relight::{cut::cut, mapped::relight_mapped, project};
+use crate::relight::{mapped::relight_mapped, project};
 use crate::wavelet::Kernel;
 use reflectrig_core::sphere::LatLong;
 
@@ -228,7 +228,7 @@ fn relit_from_file(input: &Input, kernel: Kernel, rule: Rule, precision: Precisi
     let field = MappedField::from_tiles(header, &encoded).ok()?;
     drop(encoded);
     let t = Instant::now();
-    let relit: Vec<Vec<[f32; 3]>> = lights.iter().map(|l| relight_mapped(&field, &cut(l, &field.energy, 0.0).coefficients)).collect::<Result<_, _>>().ok()?;
+    let relit: Vec<Vec<[f32; 3]>> = lights.iter().map(|l| relight_mapped(&field, &field.cut(l, 0.0).coefficients)).collect::<Result<_, _>>().ok()?;
     let seconds = t.elapsed().as_secs_f64() / lights.len().max(1) as f64;
     Some((video_of(input, |f, k| relit[f][k]), bytes, seconds))
 }

@@ -11,6 +11,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use super::by_coefficient::{self, Coding, Tile};
 use super::file::{FieldError, Header, Precision, Reader};
+use crate::relight::cut;
 
 /// Where a mapped field's bytes are.
 enum Bytes {
@@ -46,6 +47,9 @@ pub struct MappedField {
     coding: Coding,
     /// Per coefficient index, Σ over the field's pixels of Σ_c value².
     pub energy: Vec<f64>,
+    /// Per coefficient index, how many of the field's pixels hold it: what relighting it
+    /// reads, in values.
+    pub held: Vec<u64>,
     /// Whether the bytes are the file's own pages (version 4 on) rather than a copy.
     pub mapped: bool,
     /// The specular lobes of a field with them (version 6): (image pixel, lobe), by pixel.
@@ -116,21 +120,37 @@ impl MappedField {
     /// Checks every tile's directory and sums the energies.
     fn checked(bytes: Bytes, header: Header, tiles: Vec<TileAt>, coding: Coding) -> Result<MappedField, (usize, by_coefficient::LayoutError)> {
         let mapped = matches!(bytes, Bytes::Map(_));
-        let mut field =
-            MappedField { bytes, energy: Vec::new(), header, tiles, coding, mapped, lobes: Vec::new(), first_run: Vec::new(), checked_runs: Vec::new() };
-        let mut energy = vec![0f64; field.header.indices()];
+        let mut field = MappedField {
+            bytes,
+            energy: Vec::new(),
+            held: Vec::new(),
+            header,
+            tiles,
+            coding,
+            mapped,
+            lobes: Vec::new(),
+            first_run: Vec::new(),
+            checked_runs: Vec::new(),
+        };
+        let (mut energy, mut held) = (vec![0f64; field.header.indices()], vec![0u64; field.header.indices()]);
         let (mut runs, mut first_run) = (0, Vec::with_capacity(field.tiles.len()));
         for t in 0..field.tiles.len() {
             let tile = Tile::parse(field.tile_bytes(t), field.tiles[t].pixels, coding, field.header.indices()).map_err(|e| (t, e))?;
             for k in 0..tile.len() {
                 energy[usize::from(tile.index(k))] += tile.energy(k);
+                held[usize::from(tile.index(k))] += tile.count(k) as u64;
             }
             first_run.push(runs);
             runs += tile.len();
         }
-        (field.energy, field.first_run) = (energy, first_run);
+        (field.energy, field.held, field.first_run) = (energy, held, first_run);
         field.checked_runs = (0..runs.div_ceil(64)).map(|_| AtomicU64::new(0)).collect();
         Ok(field)
+    }
+
+    /// The cut of a frame's `light` against this field ([`cut::cut`]).
+    pub fn cut(&self, light: &[Vec<f32>; 3], error: f64) -> cut::Kept {
+        cut::cut(light, &self.energy, &self.held, error)
     }
 
     /// Whether run k of tile t is intact: its CRC is checked the first time it is asked

@@ -13,7 +13,6 @@ use reflectrig_core::sphere::LatLong;
 use super::{JobError, ProgressSink};
 use crate::field::file::{FieldError, Reader};
 use crate::field::mapped::MappedField;
-use crate::relight::cut::cut;
 use crate::relight::mapped::{relight_mapped, Damaged};
 use crate::relight::{project_field, relight, LightSpec};
 use crate::wavelet::Kernel;
@@ -121,7 +120,7 @@ impl Source {
         match self {
             Source::Exact(field) => Ok((relight(field, light), None)),
             Source::Cut { field, error } => {
-                let kept = cut(light, &field.energy, *error);
+                let kept = field.cut(light, *error);
                 let image = relight_mapped(field, &kept.coefficients).map_err(|d| damaged(path, d))?;
                 Ok((image, Some((kept.coefficients.len(), kept.candidates, kept.estimate))))
             }

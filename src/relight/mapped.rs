@@ -28,55 +28,322 @@ fn prefetch(bytes: &[u8]) {
     }
 }
 
-/// Buffers a worker reuses from tile to tile: the runs a tile matches, and a run's values
-/// widened to f32.
+/// Buffers a worker reuses from tile to tile: the runs a tile matches, a run's values
+/// widened to f32, and a q9 tile's sums per channel.
 #[derive(Default)]
 struct Scratch {
     matched: Vec<(usize, [f32; 3])>,
     widened: Vec<f32>,
+    planes: [Vec<f32>; 3],
 }
 
-/// Adds each of `values` × l into its holder's pixel of `out`, holder by holder; `None`
-/// if a holder is outside the tile or the values end before the holders (a file whose
-/// CRCs match was written so, but a crafted one need not be). The values come as an
-/// iterator zipped with the holders, which keeps the loops free of index checks.
+/// `out[k] += values[k] × l[k % 3]` over RGB triples laid flat (the two the same length),
+/// in 24-lane blocks whose light pattern repeats, so that the compiler vectorises it. A
+/// multiply then an add, as the by-pixel path does them, never fused: a cut of 0 stays
+/// bit for bit the exact path.
 #[inline(always)]
-fn accumulate(holders: &Holders<'_>, out: &mut [[f32; 3]], l: [f32; 3], mut values: impl Iterator<Item = [f32; 3]>) -> Option<()> {
-    let add = |o: &mut [f32; 3], v: [f32; 3]| {
-        o[0] += v[0] * l[0];
-        o[1] += v[1] * l[1];
-        o[2] += v[2] * l[2];
-    };
-    match *holders {
-        Holders::All => out.iter_mut().zip(values).for_each(|(o, v)| add(o, v)),
-        Holders::List(list) => match bytemuck::try_cast_slice::<u8, u16>(list) {
-            // In place where the map aligns them (it does: tiles start at multiples of 8).
-            Ok(h) if cfg!(target_endian = "little") => {
-                for (&p, v) in h.iter().zip(values) {
-                    add(out.get_mut(usize::from(p))?, v);
-                }
-            }
-            _ => {
-                for (b, v) in list.chunks_exact(2).zip(values) {
-                    add(out.get_mut(usize::from(u16::from_le_bytes([b[0], b[1]])))?, v);
-                }
-            }
-        },
-        Holders::Bitmap(bits) => {
-            for (w, b) in bits.chunks_exact(2).enumerate() {
-                let mut word = u16::from_le_bytes([b[0], b[1]]);
-                while word != 0 {
-                    add(out.get_mut(16 * w + word.trailing_zeros() as usize)?, values.next()?);
-                    word &= word - 1;
-                }
-            }
+fn add_flat_portable(out: &mut [f32], values: &[f32], l: [f32; 3]) {
+    let pattern: [f32; 24] = std::array::from_fn(|k| l[k % 3]);
+    let mut o = out.chunks_exact_mut(24);
+    let mut v = values.chunks_exact(24);
+    for (o, v) in (&mut o).zip(&mut v) {
+        for k in 0..24 {
+            o[k] += v[k] * pattern[k];
         }
+    }
+    for ((o, v), p) in o.into_remainder().iter_mut().zip(v.remainder()).zip(pattern) {
+        *o += v * p;
+    }
+}
+
+/// [`add_flat_portable`] compiled for AVX's 8 lanes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn add_flat_avx(out: &mut [f32], values: &[f32], l: [f32; 3]) {
+    add_flat_portable(out, values, l)
+}
+
+/// [`add_flat_portable`] with the widest lanes the CPU has.
+#[inline]
+fn add_flat(out: &mut [f32], values: &[f32], l: [f32; 3]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the CPU has AVX, checked just above.
+        return unsafe { add_flat_avx(out, values, l) };
+    }
+    add_flat_portable(out, values, l)
+}
+
+/// [`add_flat`] for a run of q9 words (4 bytes each) into sums per channel (three
+/// planes of one length, one word each): each word's mantissas and exponent unpacked in
+/// the lanes that add it, so that nothing is written but the sums.
+#[inline(always)]
+fn add_q9_portable(planes: [&mut [f32]; 3], words: &[u8], l: [f32; 3]) {
+    let [r, g, b] = planes;
+    for (((r, g), b), w) in r.iter_mut().zip(g.iter_mut()).zip(b.iter_mut()).zip(words.chunks_exact(4)) {
+        let v = q9_values(w);
+        *r += v[0] * l[0];
+        *g += v[1] * l[1];
+        *b += v[2] * l[2];
+    }
+}
+
+/// [`add_q9_portable`] compiled for AVX2 (its 8-lane integer shifts).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn add_q9_avx2(planes: [&mut [f32]; 3], words: &[u8], l: [f32; 3]) {
+    add_q9_portable(planes, words, l)
+}
+
+/// [`add_q9_portable`] with the widest lanes the CPU has.
+#[inline]
+fn add_q9(planes: [&mut [f32]; 3], words: &[u8], l: [f32; 3]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        return unsafe { add_q9_avx2(planes, words, l) };
+    }
+    add_q9_portable(planes, words, l)
+}
+
+/// Where a run's values go, holder by holder: its pixels, from the value numbered `v` on.
+/// Each method says `None` for pixels outside the tile or values beyond the run's (a file
+/// whose CRCs match was written so, but a crafted one need not be).
+trait Sink {
+    /// `pixels` hold the run, one value each.
+    fn block(&mut self, pixels: std::ops::Range<usize>, v: usize) -> Option<()>;
+
+    /// The pixels 16 w + i whose bit i of `bits` is set hold the run.
+    fn word(&mut self, w: usize, bits: u16, v: usize) -> Option<()>;
+}
+
+/// [`Sink::word`] holder by holder.
+#[inline(always)]
+fn each_holder(sink: &mut impl Sink, w: usize, mut bits: u16, mut v: usize) -> Option<()> {
+    while bits != 0 {
+        let p = 16 * w + bits.trailing_zeros() as usize;
+        sink.block(p..p + 1, v)?;
+        v += 1;
+        bits &= bits - 1;
     }
     Some(())
 }
 
-fn relight_tile(intact: impl Fn(usize) -> bool, tile: &Tile<'_>, kept: &[(u16, [f32; 3])], out: &mut [[f32; 3]], scratch: &mut Scratch) -> Option<()> {
-    let Scratch { matched, widened } = scratch;
+/// Walks a run's holders in a tile of `pixels` into `sink`: every pixel, and each
+/// stretch of whole bitmap words, as one block.
+#[inline(always)]
+fn walk(holders: &Holders<'_>, pixels: usize, sink: &mut impl Sink) -> Option<()> {
+    match *holders {
+        Holders::All => sink.block(0..pixels, 0),
+        Holders::List(list) => match bytemuck::try_cast_slice::<u8, u16>(list) {
+            // In place where the map aligns them (it does: tiles start at multiples of 8).
+            Ok(h) if cfg!(target_endian = "little") => {
+                for (v, &p) in h.iter().enumerate() {
+                    sink.block(usize::from(p)..usize::from(p) + 1, v)?;
+                }
+                Some(())
+            }
+            _ => {
+                for (v, b) in list.chunks_exact(2).enumerate() {
+                    let p = usize::from(u16::from_le_bytes([b[0], b[1]]));
+                    sink.block(p..p + 1, v)?;
+                }
+                Some(())
+            }
+        },
+        Holders::Bitmap(bits) => {
+            let word = |w: usize| bits.get(2 * w..2 * w + 2).map(|b| u16::from_le_bytes([b[0], b[1]]));
+            let (n, mut w, mut v) = (bits.len() / 2, 0, 0);
+            while w < n {
+                let bits = word(w)?;
+                if bits == u16::MAX {
+                    let mut end = w + 1;
+                    while end < n && word(end)? == u16::MAX {
+                        end += 1;
+                    }
+                    sink.block(16 * w..16 * end, v)?;
+                    v += 16 * (end - w);
+                    w = end;
+                    continue;
+                }
+                sink.word(w, bits, v)?;
+                v += bits.count_ones() as usize;
+                w += 1;
+            }
+            Some(())
+        }
+    }
+}
+
+/// An f16 or f32 run's widened values (3 per holder) × l, into the tile's RGB sums.
+struct Interleaved<'a> {
+    out: &'a mut [[f32; 3]],
+    values: &'a [f32],
+    l: [f32; 3],
+    /// Whether the CPU has AVX-512 (checked once per frame).
+    avx512: bool,
+}
+
+impl Sink for Interleaved<'_> {
+    #[inline(always)]
+    fn block(&mut self, pixels: std::ops::Range<usize>, v: usize) -> Option<()> {
+        let (values, l) = (self.values.get(3 * v..3 * (v + pixels.len()))?, self.l);
+        let out = self.out.get_mut(pixels)?.as_flattened_mut();
+        if out.len() == 3 {
+            out[0] += values[0] * l[0];
+            out[1] += values[1] * l[1];
+            out[2] += values[2] * l[2];
+        } else {
+            add_flat(out, values, l);
+        }
+        Some(())
+    }
+
+    #[inline(always)]
+    fn word(&mut self, w: usize, bits: u16, v: usize) -> Option<()> {
+        #[cfg(target_arch = "x86_64")]
+        if self.avx512 {
+            let n = bits.count_ones() as usize;
+            let (values, out) = (self.values.get(3 * v..3 * (v + n))?, self.out.get_mut(16 * w..16 * w + 16));
+            if let Some(out) = out {
+                // SAFETY: the CPU has AVX-512 and BMI2 (`avx512`); `values` holds the word's
+                // 3 × n values and `out` its 16 pixels, as the function needs.
+                unsafe { avx512::interleaved_word(out.as_flattened_mut(), values, bits, self.l) };
+                return Some(());
+            }
+        }
+        each_holder(self, w, bits, v)
+    }
+}
+
+/// A q9 run's words × l, into the tile's sums per channel.
+struct Planar<'a> {
+    planes: &'a mut [Vec<f32>; 3],
+    words: &'a [u8],
+    l: [f32; 3],
+    avx512: bool,
+}
+
+impl Sink for Planar<'_> {
+    #[inline(always)]
+    fn block(&mut self, pixels: std::ops::Range<usize>, v: usize) -> Option<()> {
+        let (words, l) = (self.words.get(4 * v..4 * (v + pixels.len()))?, self.l);
+        let [r, g, b] = self.planes;
+        if pixels.len() == 1 {
+            let (p, x) = (pixels.start, q9_values(words));
+            *r.get_mut(p)? += x[0] * l[0];
+            *g.get_mut(p)? += x[1] * l[1];
+            *b.get_mut(p)? += x[2] * l[2];
+        } else {
+            add_q9([r.get_mut(pixels.clone())?, g.get_mut(pixels.clone())?, b.get_mut(pixels)?], words, l);
+        }
+        Some(())
+    }
+
+    #[inline(always)]
+    fn word(&mut self, w: usize, bits: u16, v: usize) -> Option<()> {
+        #[cfg(target_arch = "x86_64")]
+        if self.avx512 {
+            let n = bits.count_ones() as usize;
+            let words = self.words.get(4 * v..4 * (v + n))?;
+            let [r, g, b] = self.planes;
+            let span = 16 * w..16 * w + 16;
+            if let (Some(r), Some(g), Some(b)) = (r.get_mut(span.clone()), g.get_mut(span.clone()), b.get_mut(span)) {
+                // SAFETY: the CPU has AVX-512 (`avx512`); `words` holds the word's n q9
+                // words and each plane its 16 pixels, as the function needs.
+                unsafe { avx512::planar_word([r, g, b], words, bits, self.l) };
+                return Some(());
+            }
+        }
+        each_holder(self, w, bits, v)
+    }
+}
+
+/// One bitmap word's 16 pixels at a time: the held pixels' values, stored one after the
+/// other, expanded into their lanes (`vexpandps`), multiplied and added under the word's
+/// mask, so that the pixels not held keep their sums bit for bit.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    /// Whether the CPU has what these need.
+    pub fn available() -> bool {
+        is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("bmi2")
+    }
+
+    /// `out` (16 pixels × RGB) += the `values` (3 per set bit of `bits`, in order) × l.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F and BMI2; `out.len() == 48`; `values.len() == 3 × bits.count_ones()`.
+    #[target_feature(enable = "avx512f,bmi2")]
+    pub unsafe fn interleaved_word(out: &mut [f32], values: &[f32], bits: u16, l: [f32; 3]) {
+        debug_assert!(out.len() == 48 && values.len() == 3 * bits.count_ones() as usize);
+        // Each pixel's bit three times: lanes 3i, 3i + 1, 3i + 2.
+        let lanes = _pdep_u64(u64::from(bits), 0x2492_4924_9249) * 7;
+        let pattern: [f32; 48] = std::array::from_fn(|k| l[k % 3]);
+        let mut from = values.as_ptr();
+        for block in 0..3 {
+            let mask = (lanes >> (16 * block)) as u16;
+            // SAFETY: the expansion reads count_ones(mask) values from `from`, and the three
+            // masks together count the 3 × count_ones(bits) that `values` holds; `out` and
+            // `pattern` have 16 lanes at 16 × block.
+            unsafe {
+                let x = _mm512_maskz_expandloadu_ps(mask, from);
+                let at = out.as_mut_ptr().add(16 * block);
+                let sum =
+                    _mm512_mask_add_ps(_mm512_loadu_ps(at), mask, _mm512_loadu_ps(at), _mm512_mul_ps(x, _mm512_loadu_ps(pattern.as_ptr().add(16 * block))));
+                _mm512_storeu_ps(at, sum);
+                from = from.add(mask.count_ones() as usize);
+            }
+        }
+    }
+
+    /// Each plane's 16 pixels += their channel of the q9 `words` (one per set bit of
+    /// `bits`, in order) × l.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F; each plane is 16 long; `words.len() == 4 × bits.count_ones()`.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn planar_word(planes: [&mut [f32]; 3], words: &[u8], bits: u16, l: [f32; 3]) {
+        debug_assert!(planes.iter().all(|p| p.len() == 16) && words.len() == 4 * bits.count_ones() as usize);
+        // SAFETY: the expansion reads count_ones(bits) u32s, which `words` holds (unaligned
+        // loads); each plane has the 16 lanes written.
+        unsafe {
+            let w = _mm512_maskz_expandloadu_epi32(bits, words.as_ptr().cast());
+            // As `q9_values`: 2^−(e+7) from the top 5 bits, each 9-bit mantissa sign-extended.
+            let unit = _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_sub_epi32(_mm512_set1_epi32(127 - 7), _mm512_srli_epi32::<27>(w))));
+            let channels = [
+                _mm512_srai_epi32::<23>(_mm512_slli_epi32::<23>(w)),
+                _mm512_srai_epi32::<23>(_mm512_slli_epi32::<14>(w)),
+                _mm512_srai_epi32::<23>(_mm512_slli_epi32::<5>(w)),
+            ];
+            for ((plane, m), l) in planes.into_iter().zip(channels).zip(l) {
+                let value = _mm512_mul_ps(_mm512_cvtepi32_ps(m), unit);
+                let at = plane.as_mut_ptr();
+                let sum = _mm512_mask_add_ps(_mm512_loadu_ps(at), bits, _mm512_loadu_ps(at), _mm512_mul_ps(value, _mm512_set1_ps(l)));
+                _mm512_storeu_ps(at, sum);
+            }
+        }
+    }
+}
+
+/// Whether this CPU takes the AVX-512 word paths.
+fn avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    return avx512::available();
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+fn relight_tile(
+    intact: impl Fn(usize) -> bool,
+    tile: &Tile<'_>,
+    kept: &[(u16, [f32; 3])],
+    out: &mut [[f32; 3]],
+    scratch: &mut Scratch,
+    avx512: bool,
+) -> Option<()> {
+    let Scratch { matched, widened, planes } = scratch;
     // The runs of the kept coefficients the tile holds (both lists ascend).
     let mut from = 0;
     matched.clear();
@@ -85,6 +352,13 @@ fn relight_tile(intact: impl Fn(usize) -> bool, tile: &Tile<'_>, kept: &[(u16, [
         from = k + 1;
         Some((k, l))
     }));
+    let q9 = tile.precision() == Precision::Q9;
+    if q9 {
+        planes.iter_mut().for_each(|p| {
+            p.clear();
+            p.resize(out.len(), 0.0);
+        });
+    }
     for (j, &(k, l)) in matched.iter().enumerate() {
         if !intact(k) {
             return None;
@@ -94,12 +368,16 @@ fn relight_tile(intact: impl Fn(usize) -> bool, tile: &Tile<'_>, kept: &[(u16, [
             prefetch(next.holders.bytes());
             prefetch(next.values);
         }
-        if tile.precision() == Precision::Q9 {
-            // Decoded where they are added: a q9 word is as cheap to unpack as to copy.
-            accumulate(&run.holders, out, l, run.values.chunks_exact(4).map(q9_values))?;
+        if q9 {
+            walk(&run.holders, out.len(), &mut Planar { planes, words: run.values, l, avx512 })?;
         } else {
             widen(run.values, tile.precision(), run.count, widened);
-            accumulate(&run.holders, out, l, widened.chunks_exact(3).map(|v| [v[0], v[1], v[2]]))?;
+            walk(&run.holders, out.len(), &mut Interleaved { out, values: widened, l, avx512 })?;
+        }
+    }
+    if q9 {
+        for (p, o) in out.iter_mut().enumerate() {
+            *o = [planes[0][p], planes[1][p], planes[2][p]];
         }
     }
     // The values passed their CRCs, and no file is written with one that is not finite;
@@ -118,11 +396,16 @@ fn relight_tile(intact: impl Fn(usize) -> bool, tile: &Tile<'_>, kept: &[(u16, [
 /// The relit image (RGB per pixel, row-major): for every pixel, Σ rᵢ lᵢ over the `kept`
 /// lighting coefficients ([`super::cut::cut`]) that the pixel holds.
 pub fn relight_mapped(field: &MappedField, kept: &[(u16, [f32; 3])]) -> Result<Vec<[f32; 3]>, Damaged> {
+    relight_mapped_using(field, kept, avx512())
+}
+
+/// [`relight_mapped`], with the AVX-512 word paths or without.
+fn relight_mapped_using(field: &MappedField, kept: &[(u16, [f32; 3])], avx512: bool) -> Result<Vec<[f32; 3]>, Damaged> {
     let mut out = vec![[0f32; 3]; field.header.width * field.header.height];
     let tile_pixels = field.header.tile_pixels.max(1);
     out.par_chunks_mut(tile_pixels).enumerate().try_for_each_init(Scratch::default, |scratch, (t, pixels)| {
         let tile = field.tile(t).filter(|tile| tile.pixels == pixels.len()).ok_or(Damaged { tile: t })?;
-        relight_tile(|k| field.run_intact(t, &tile, k), &tile, kept, pixels, scratch).ok_or(Damaged { tile: t })
+        relight_tile(|k| field.run_intact(t, &tile, k), &tile, kept, pixels, scratch, avx512).ok_or(Damaged { tile: t })
     })?;
     Ok(out)
 }
@@ -130,21 +413,23 @@ pub fn relight_mapped(field: &MappedField, kept: &[(u16, [f32; 3])]) -> Result<V
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::field::by_coefficient::Run;
     use crate::field::file::{Header, Writer};
     use crate::field::{Compressor, Rule, Sparse};
-    use crate::relight::cut::cut;
     use crate::relight::{project, relight, LightSpec};
     use crate::wavelet::Kernel;
     use reflectrig_core::sphere::LatLong;
 
     /// 2500 pixels (two whole tiles and a part): lobes of varied centre, sharpness and
-    /// brightness (1e-20 to 1e20), and every seventh pixel empty.
+    /// brightness (1e-20 to 1e20); in the first tile every seventh pixel is empty (no
+    /// whole bitmap word), in the second every 37th (stretches of whole words), in the
+    /// last none (runs of every pixel).
     fn pixels() -> Vec<Sparse> {
         let grid = LatLong::RIG;
         let c = Compressor::new(Kernel::Cdf97, grid, Rule::Threshold(0.002));
         (0..2500)
             .map(|p| {
-                if p % 7 == 3 {
+                if (p < 1024 && p % 7 == 3) || ((1024..2048).contains(&p) && p % 37 == 3) {
                     return Sparse::default();
                 }
                 let centre = reflectrig_core::sphere::direction_from_az_el(p as f64 * 0.37, 0.3 + (p % 11) as f64 * 0.1);
@@ -210,14 +495,47 @@ mod tests {
             let exact_field = crate::field::file::Reader::open(&path).unwrap().read_all().unwrap();
             let mapped = crate::field::mapped::open(&path).unwrap();
             assert!(mapped.mapped);
+            // Every way of holding a run is here: all pixels, whole bitmap words, lists.
+            let runs: Vec<Run<'_>> = (0..3).flat_map(|t| mapped.tile(t).map(|tile| (0..tile.len()).filter_map(move |k| tile.run(k)))).flatten().collect();
+            assert!(runs.iter().any(|r| matches!(r.holders, Holders::All)));
+            assert!(runs.iter().any(|r| matches!(r.holders, Holders::Bitmap(b) if b.chunks_exact(2).any(|w| w == [0xff, 0xff]))));
+            assert!(runs.iter().any(|r| matches!(r.holders, Holders::List(_))));
             for spec in ["sliver:30:11.25", "dir:40:200", "sliver:300:90"] {
-                let light = project(Kernel::Cdf97, &grid, &spec.parse::<LightSpec>().unwrap().frames(&grid).unwrap()[0]);
+                // Tinted, so that a channel mixed up shows.
+                let mut light = project(Kernel::Cdf97, &grid, &spec.parse::<LightSpec>().unwrap().frames(&grid).unwrap()[0]);
+                light[1].iter_mut().for_each(|l| *l *= 0.5);
+                light[2].iter_mut().for_each(|l| *l *= -0.25);
                 let want = relight(&exact_field, &light);
-                let got = relight_mapped(&mapped, &cut(&light, &mapped.energy, 0.0).coefficients).unwrap();
+                let got = relight_mapped(&mapped, &mapped.cut(&light, 0.0).coefficients).unwrap();
                 assert!(want.iter().flatten().any(|&v| v != 0.0));
                 for (p, (a, b)) in got.iter().zip(&want).enumerate() {
                     assert!(a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()), "{precision} {spec} pixel {p}: {a:?} vs {b:?}");
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn the_avx512_word_paths_relight_bit_for_bit_as_the_portable_ones() {
+        if !avx512() {
+            eprintln!("no AVX-512 here: only the portable paths run");
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let grid = LatLong::RIG;
+        let px = pixels();
+        for precision in [Precision::F16, Precision::F32, Precision::Q9] {
+            let path = dir.path().join(format!("{precision}.field"));
+            write(&path, &px, precision);
+            let mapped = crate::field::mapped::open(&path).unwrap();
+            let mut light = project(Kernel::Cdf97, &grid, &LightSpec::Sliver { azimuth_deg: 30.0, width_deg: 40.0 }.frames(&grid).unwrap()[0]);
+            light[1].iter_mut().for_each(|l| *l *= 0.5);
+            light[2].iter_mut().for_each(|l| *l *= -0.25);
+            let kept = mapped.cut(&light, 0.0).coefficients;
+            let (wide, portable) = (relight_mapped_using(&mapped, &kept, true).unwrap(), relight_mapped_using(&mapped, &kept, false).unwrap());
+            assert!(portable.iter().flatten().any(|&v| v != 0.0));
+            for (p, (a, b)) in wide.iter().zip(&portable).enumerate() {
+                assert!(a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()), "{precision} pixel {p}: {a:?} vs {b:?}");
             }
         }
     }
@@ -237,12 +555,14 @@ mod tests {
             let decoded = crate::field::file::Reader::open(&path).unwrap().read_all().unwrap();
             let mapped = crate::field::mapped::open(&path).unwrap();
             for spec in ["sliver:30:11.25", "dir:40:200"] {
-                let light = project(Kernel::Cdf97, &grid, &spec.parse::<LightSpec>().unwrap().frames(&grid).unwrap()[0]);
-                let got = relight_mapped(&mapped, &cut(&light, &mapped.energy, 0.0).coefficients).unwrap();
+                let mut light = project(Kernel::Cdf97, &grid, &spec.parse::<LightSpec>().unwrap().frames(&grid).unwrap()[0]);
+                light[1].iter_mut().for_each(|l| *l *= 0.5);
+                light[2].iter_mut().for_each(|l| *l *= -0.25);
+                let got = relight_mapped(&mapped, &mapped.cut(&light, 0.0).coefficients).unwrap();
                 // The step is applied to the lighting rather than to each value: f32 rounding apart.
                 let want = relight(&decoded, &light);
                 assert!(relative_l2(&got, &want) < 1e-5, "{precision} {spec}: {}", relative_l2(&got, &want));
-                let full = relight_mapped(&f32_field, &cut(&light, &f32_field.energy, 0.0).coefficients).unwrap();
+                let full = relight_mapped(&f32_field, &f32_field.cut(&light, 0.0).coefficients).unwrap();
                 let e = relative_l2(&got, &full);
                 assert!(e > 0.0 && e < bound, "{precision} {spec}: {e} from the f32 field's frame");
             }
@@ -258,10 +578,10 @@ mod tests {
         let mapped = crate::field::mapped::open(&path).unwrap();
         for spec in ["sliver:30:11.25", "dir:40:200"] {
             let light = project(Kernel::Cdf97, &grid, &spec.parse::<LightSpec>().unwrap().frames(&grid).unwrap()[0]);
-            let exact = relight_mapped(&mapped, &cut(&light, &mapped.energy, 0.0).coefficients).unwrap();
+            let exact = relight_mapped(&mapped, &mapped.cut(&light, 0.0).coefficients).unwrap();
             let mut last = (f64::INFINITY, 0);
             for e in [0.01, 0.003, 0.001] {
-                let kept = cut(&light, &mapped.energy, e);
+                let kept = mapped.cut(&light, e);
                 let added = relative_l2(&relight_mapped(&mapped, &kept.coefficients).unwrap(), &exact);
                 assert!(kept.estimate <= e && added <= 4.0 * e, "{spec} at {e}: added {added}, estimated {}", kept.estimate);
                 assert!(added <= last.0 && kept.coefficients.len() > last.1, "{spec} at {e}: {added} after {last:?}");
@@ -293,7 +613,7 @@ mod tests {
         std::fs::write(&path, &bytes).unwrap();
         let mapped = crate::field::mapped::open(&path).unwrap();
         let light = project(Kernel::Cdf97, &grid, &LightSpec::Directional { theta_deg: 10.0, phi_deg: 0.0 }.frames(&grid).unwrap()[0]);
-        assert_eq!(relight_mapped(&mapped, &cut(&light, &mapped.energy, 0.001).coefficients), Err(Damaged { tile: 1 }));
+        assert_eq!(relight_mapped(&mapped, &mapped.cut(&light, 0.001).coefficients), Err(Damaged { tile: 1 }));
         let spec = crate::jobs::relight::RelightSpec {
             field: path.clone(),
             light: LightSpec::Directional { theta_deg: 10.0, phi_deg: 0.0 },

@@ -25,7 +25,7 @@ use super::{embedded, png, refusal};
 use crate::field::file::{FieldError, Reader};
 use crate::field::mapped::MappedField;
 use crate::jobs::relight::DEFAULT_CUT;
-use crate::relight::cut::{cut, Kept};
+use crate::relight::cut::Kept;
 use crate::relight::mapped::relight_mapped;
 use crate::relight::{project_field, LightSpec};
 use crate::wavelet::Kernel;
@@ -141,7 +141,7 @@ impl FieldPages {
         let lighting = self.lighting(spec)?;
         let i = &self.0;
         let light = project_field(i.kernel, i.field.header.lattice.as_ref(), &i.grid, &lighting.on_grid(&i.grid));
-        Ok(cut(&light, &i.field.energy, error))
+        Ok(i.field.cut(&light, error))
     }
 }
 

@@ -266,7 +266,10 @@ fn coefficients_tied_at_the_cutoff_move_scaled_frames_by_no_more_than_the_rules_
     let pixels = [[0.7921489899004238, 0.8671435869552109, 0.8156160727400487, 0.4536827440455975]];
     let scale = 10f64.powf(-14.357605068362817);
     let light = lights(Kernel::Haar);
-    let (plain_grids, scaled_grids) = (grids(method.as_ref(), op.as_ref(), stack_of(directions(), &pixels, 1.0)), grids(method.as_ref(), op.as_ref(), stack_of(directions(), &pixels, scale as f32)));
+    let (plain_grids, scaled_grids) = (
+        grids(method.as_ref(), op.as_ref(), stack_of(directions(), &pixels, 1.0)),
+        grids(method.as_ref(), op.as_ref(), stack_of(directions(), &pixels, scale as f32)),
+    );
     for rule in [Rule::Threshold(0.002), Rule::Coeffs(GRID.len())] {
         let (plain, scaled) = (field_of(&plain_grids, Kernel::Haar, rule, Precision::F16), field_of(&scaled_grids, Kernel::Haar, rule, Precision::F16));
         let (fp, fs) = (frames(&plain, &light), frames(&scaled, &light));
@@ -598,4 +601,3 @@ fn a_pixel_whose_valid_samples_leave_a_global_fit_undetermined_is_filled_from_th
         assert!(worst <= 50.0 * largest, "{name}: R reaches {worst} for samples up to {largest}");
     }
 }
-
