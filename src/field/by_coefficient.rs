@@ -352,12 +352,12 @@ impl<'a> Tile<'a> {
         u16_at(self.indices, k)
     }
 
-    /// Run k's energy, Σ over its pixels of Σ_c value².
     /// How many of the tile's pixels hold run k.
     pub fn count(&self, k: usize) -> usize {
         u32_at(self.counts, k) as usize
     }
 
+    /// Run k's energy, Σ over its pixels of Σ_c value².
     pub fn energy(&self, k: usize) -> f64 {
         f64::from_le_bytes(self.energies[8 * k..8 * k + 8].try_into().unwrap_or_default())
     }

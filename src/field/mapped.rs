@@ -11,7 +11,6 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use super::by_coefficient::{self, Coding, Tile};
 use super::file::{FieldError, Header, Precision, Reader};
-use crate::relight::cut;
 
 /// Where a mapped field's bytes are.
 enum Bytes {
@@ -146,11 +145,6 @@ impl MappedField {
         (field.energy, field.held, field.first_run) = (energy, held, first_run);
         field.checked_runs = (0..runs.div_ceil(64)).map(|_| AtomicU64::new(0)).collect();
         Ok(field)
-    }
-
-    /// The cut of a frame's `light` against this field ([`cut::cut`]).
-    pub fn cut(&self, light: &[Vec<f32>; 3], error: f64) -> cut::Kept {
-        cut::cut(light, &self.energy, &self.held, error)
     }
 
     /// Whether run k of tile t is intact: its CRC is checked the first time it is asked

@@ -52,6 +52,13 @@ pub fn cut(light: &[Vec<f32>; 3], energy: &[f64], held: &[u64], error: f64) -> K
     Kept { coefficients: order.iter().map(|&i| (i as u16, [light[0][i], light[1][i], light[2][i]])).collect(), estimate, candidates }
 }
 
+impl crate::field::mapped::MappedField {
+    /// The cut of a frame's `light` against this field's energies and holders.
+    pub fn cut(&self, light: &[Vec<f32>; 3], error: f64) -> Kept {
+        cut(light, &self.energy, &self.held, error)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -180,6 +180,8 @@ struct Interleaved<'a> {
     out: &'a mut [[f32; 3]],
     values: &'a [f32],
     l: [f32; 3],
+    /// l[k % 3] for 16 pixels' lanes, made once per run.
+    pattern: [f32; 48],
     /// Whether the CPU has AVX-512 (checked once per frame).
     avx512: bool,
 }
@@ -208,7 +210,7 @@ impl Sink for Interleaved<'_> {
             if let Some(out) = out {
                 // SAFETY: the CPU has AVX-512 and BMI2 (`avx512`); `values` holds the word's
                 // 3 × n values and `out` its 16 pixels, as the function needs.
-                unsafe { avx512::interleaved_word(out.as_flattened_mut(), values, bits, self.l) };
+                unsafe { avx512::interleaved_word(out.as_flattened_mut(), values, bits, &self.pattern) };
                 return Some(());
             }
         }
@@ -271,16 +273,16 @@ mod avx512 {
         is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("bmi2")
     }
 
-    /// `out` (16 pixels × RGB) += the `values` (3 per set bit of `bits`, in order) × l.
+    /// `out` (16 pixels × RGB) += the `values` (3 per set bit of `bits`, in order) × the
+    /// light's `pattern` (its RGB over the 48 lanes).
     ///
     /// # Safety
     /// The CPU has AVX-512F and BMI2; `out.len() == 48`; `values.len() == 3 × bits.count_ones()`.
     #[target_feature(enable = "avx512f,bmi2")]
-    pub unsafe fn interleaved_word(out: &mut [f32], values: &[f32], bits: u16, l: [f32; 3]) {
+    pub unsafe fn interleaved_word(out: &mut [f32], values: &[f32], bits: u16, pattern: &[f32; 48]) {
         debug_assert!(out.len() == 48 && values.len() == 3 * bits.count_ones() as usize);
         // Each pixel's bit three times: lanes 3i, 3i + 1, 3i + 2.
         let lanes = _pdep_u64(u64::from(bits), 0x2492_4924_9249) * 7;
-        let pattern: [f32; 48] = std::array::from_fn(|k| l[k % 3]);
         let mut from = values.as_ptr();
         for block in 0..3 {
             let mask = (lanes >> (16 * block)) as u16;
@@ -372,7 +374,8 @@ fn relight_tile(
             walk(&run.holders, out.len(), &mut Planar { planes, words: run.values, l, avx512 })?;
         } else {
             widen(run.values, tile.precision(), run.count, widened);
-            walk(&run.holders, out.len(), &mut Interleaved { out, values: widened, l, avx512 })?;
+            let pattern = std::array::from_fn(|k| l[k % 3]);
+            walk(&run.holders, out.len(), &mut Interleaved { out, values: widened, l, pattern, avx512 })?;
         }
     }
     if q9 {
