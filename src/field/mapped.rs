@@ -116,7 +116,7 @@ impl MappedField {
         Ok(field)
     }
 
-    /// Checks every tile's directory and sums the energies.
+    /// Checks every tile's directory and sums the energies and the holders.
     fn checked(bytes: Bytes, header: Header, tiles: Vec<TileAt>, coding: Coding) -> Result<MappedField, (usize, by_coefficient::LayoutError)> {
         let mapped = matches!(bytes, Bytes::Map(_));
         let mut field = MappedField {
