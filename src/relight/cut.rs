@@ -34,9 +34,10 @@ pub fn cut(light: &[Vec<f32>; 3], energy: &[f64], held: &[u64], error: f64) -> K
     let mut estimate = 0.0;
     // A lighting the weights cannot measure (beyond f64) is not cut.
     if error > 0.0 && total.is_finite() && total > 0.0 {
-        // Dropped first: the most values read per unit of weight.
-        let cost = |i: usize| held.get(i).map_or(1.0, |&h| h as f64) / weight(i);
-        order.sort_unstable_by(|&a, &b| cost(b).total_cmp(&cost(a)).then(a.cmp(&b)));
+        // Dropped first: the most values read per unit of weight (each cost once, as the
+        // weights).
+        let costs: Vec<f64> = (0..n).map(|i| held.get(i).map_or(1.0, |&h| h as f64) / weights[i]).collect();
+        order.sort_unstable_by(|&a, &b| costs[b].total_cmp(&costs[a]).then(a.cmp(&b)));
         let allowed = error * error * total;
         let mut dropped = 0.0;
         order.retain(|&i| {

@@ -37,13 +37,13 @@ struct Scratch {
     planes: [Vec<f32>; 3],
 }
 
-/// `out[k] += values[k] × l[k % 3]` over RGB triples laid flat (the two the same length),
-/// in 24-lane blocks whose light pattern repeats, so that the compiler vectorises it. A
+/// `out[k] += values[k] × pattern[k % 24]` over RGB triples laid flat (the two the same
+/// length; the `pattern` is the light's RGB over the lanes, `l[k % 3]`), in 24-lane
+/// blocks whose pattern repeats, so that the compiler vectorises it. A
 /// multiply then an add, as the by-pixel path does them, never fused: a cut of 0 stays
 /// bit for bit the exact path.
 #[inline(always)]
-fn add_flat_portable(out: &mut [f32], values: &[f32], l: [f32; 3]) {
-    let pattern: [f32; 24] = std::array::from_fn(|k| l[k % 3]);
+fn add_flat_portable(out: &mut [f32], values: &[f32], pattern: &[f32; 48]) {
     let mut o = out.chunks_exact_mut(24);
     let mut v = values.chunks_exact(24);
     for (o, v) in (&mut o).zip(&mut v) {
@@ -59,19 +59,19 @@ fn add_flat_portable(out: &mut [f32], values: &[f32], l: [f32; 3]) {
 /// [`add_flat_portable`] compiled for AVX's 8 lanes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx")]
-fn add_flat_avx(out: &mut [f32], values: &[f32], l: [f32; 3]) {
-    add_flat_portable(out, values, l)
+fn add_flat_avx(out: &mut [f32], values: &[f32], pattern: &[f32; 48]) {
+    add_flat_portable(out, values, pattern)
 }
 
 /// [`add_flat_portable`] with the widest lanes the CPU has.
 #[inline]
-fn add_flat(out: &mut [f32], values: &[f32], l: [f32; 3]) {
+fn add_flat(out: &mut [f32], values: &[f32], pattern: &[f32; 48]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx") {
         // SAFETY: the CPU has AVX, checked just above.
-        return unsafe { add_flat_avx(out, values, l) };
+        return unsafe { add_flat_avx(out, values, pattern) };
     }
-    add_flat_portable(out, values, l)
+    add_flat_portable(out, values, pattern)
 }
 
 /// [`add_flat`] for a run of q9 words (4 bytes each) into sums per channel (three
@@ -179,8 +179,7 @@ fn walk(holders: &Holders<'_>, pixels: usize, sink: &mut impl Sink) -> Option<()
 struct Interleaved<'a> {
     out: &'a mut [[f32; 3]],
     values: &'a [f32],
-    l: [f32; 3],
-    /// l[k % 3] for 16 pixels' lanes, made once per run.
+    /// The light's RGB, l[k % 3], over 16 pixels' lanes: made once per run.
     pattern: [f32; 48],
     /// Whether the CPU has AVX-512 (checked once per frame).
     avx512: bool,
@@ -189,7 +188,7 @@ struct Interleaved<'a> {
 impl Sink for Interleaved<'_> {
     #[inline(always)]
     fn block(&mut self, pixels: std::ops::Range<usize>, v: usize) -> Option<()> {
-        let (values, l) = (self.values.get(3 * v..3 * (v + pixels.len()))?, self.l);
+        let (values, l) = (self.values.get(3 * v..3 * (v + pixels.len()))?, &self.pattern);
         let out = self.out.get_mut(pixels)?.as_flattened_mut();
         if out.len() == 3 {
             out[0] += values[0] * l[0];
@@ -375,23 +374,19 @@ fn relight_tile(
         } else {
             widen(run.values, tile.precision(), run.count, widened);
             let pattern = std::array::from_fn(|k| l[k % 3]);
-            walk(&run.holders, out.len(), &mut Interleaved { out, values: widened, l, pattern, avx512 })?;
-        }
-    }
-    if q9 {
-        for (p, o) in out.iter_mut().enumerate() {
-            *o = [planes[0][p], planes[1][p], planes[2][p]];
+            walk(&run.holders, out.len(), &mut Interleaved { out, values: widened, pattern, avx512 })?;
         }
     }
     // The values passed their CRCs, and no file is written with one that is not finite;
     // a scale is checked too (its directory's CRC covers it). A lighting bright enough to
-    // overflow f32 gives what the exact path gives.
+    // overflow f32 gives what the exact path gives. A q9 tile's sums come from its planes.
     for (p, o) in out.iter_mut().enumerate() {
         let s = tile.scale(p);
         if !s.iter().all(|s| s.is_finite() && *s > 0.0) {
             return None;
         }
-        *o = [o[0] * s[0], o[1] * s[1], o[2] * s[2]];
+        let sum = if q9 { [planes[0][p], planes[1][p], planes[2][p]] } else { *o };
+        *o = [sum[0] * s[0], sum[1] * s[1], sum[2] * s[2]];
     }
     Some(())
 }
