@@ -127,6 +127,25 @@ fn straddling(bins: &[f64], dropped: &mut f64, allowed: f64) -> usize {
     bins.len()
 }
 
+/// Each pixel's contributions ([`contribution`]) of a transformed tile (`lanes` lanes, three
+/// a pixel, cell after cell) into `weights`, pixel after pixel ([`pixel_stride`] apart).
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
+fn contributions_by_pixel(data: &[f32], lanes: usize, norms: &[f32], weights: &mut [f64]) {
+    for (i, (row, &norm)) in data.chunks_exact(lanes).zip(norms).enumerate() {
+        let norm = f64::from(norm).powi(2);
+        for (j, rgb) in row.chunks_exact(3).enumerate() {
+            weights[j * pixel_stride(norms.len()) + i] = contribution(rgb[0], rgb[1], rgb[2], norm);
+        }
+    }
+}
+
+/// Where each pixel's contributions start in [`contributions_by_pixel`]'s buffer: `n` a
+/// pixel and a cache line more, since a power-of-two stride puts every pixel's store of a
+/// cell in the same cache set.
+fn pixel_stride(n: usize) -> usize {
+    n + 8
+}
+
 /// Buffers reused from pixel to pixel by [`Compressor::select_lanes`].
 #[derive(Default)]
 pub struct Selection {
@@ -222,18 +241,13 @@ impl Compressor {
     pub fn select_lanes(&self, data: &[f32], lanes: usize, scratch: &mut Selection, beyond: &[f64]) -> Vec<Sparse> {
         let (n, pixels) = (self.grid.len(), lanes / 3);
         let mut weights = std::mem::take(&mut scratch.block);
-        weights.resize(n * pixels, 0.0);
-        for (i, row) in data.chunks_exact(lanes).enumerate() {
-            let norm = f64::from(self.norms[i]).powi(2);
-            for (j, rgb) in row.chunks_exact(3).enumerate() {
-                weights[j * n + i] = contribution(rgb[0], rgb[1], rgb[2], norm);
-            }
-        }
+        weights.resize(pixel_stride(n) * pixels, 0.0);
+        contributions_by_pixel(data, lanes, &self.norms, &mut weights);
         let mut noise = std::mem::take(&mut scratch.noise);
         let out = (0..pixels)
             .map(|j| {
                 let value = |i: usize, c: usize| data[i * lanes + 3 * j + c];
-                let weight = &mut weights[j * n..(j + 1) * n];
+                let weight = &mut weights[j * pixel_stride(n)..][..n];
                 self.drop_noise(weight, value, &mut noise);
                 self.choose(weight, value, scratch, beyond.get(j).copied().unwrap_or(0.0))
             })

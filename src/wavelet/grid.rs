@@ -7,7 +7,7 @@
 //! Besides forward and inverse (synthesis), the transpose of the synthesis: relighting
 //! projects the lighting with it, so that Σ rᵢ lᵢ is the grid's inner product exactly.
 
-use super::{forward_bands, inverse_bands, inverse_transposed_bands, Boundary, Kernel};
+use super::{forward_swept, inverse_bands, inverse_transposed_bands, Boundary, Kernel, HALO};
 use reflectrig_core::sphere::LatLong;
 
 /// The band sizes (rows, cols) before each level, finest first.
@@ -88,15 +88,40 @@ fn pass<const L: usize>(
         }
     };
     match op {
-        Op::Forward | Op::Transposed => {
+        Op::Forward => {
+            // Each band with a halo of the other end for a periodic signal (see
+            // `forward_swept`), the steps in one sweep, and the scale as it is written back.
+            let halo = if boundary == Boundary::Periodic { HALO } else { 0 };
+            let ext = half + 2 * halo;
+            buf.resize(2 * ext, [0.0; L]);
+            for i in 0..len {
+                let k = if i.is_multiple_of(2) { halo + i / 2 } else { ext + halo + i / 2 };
+                buf[k] = widen(&data[at(i)..at(i) + L]);
+            }
+            for band in [0, ext] {
+                for k in 0..halo {
+                    buf[band + k] = buf[band + halo + (k + half * HALO - halo) % half];
+                    buf[band + halo + half + k] = buf[band + halo + k % half];
+                }
+            }
+            let (s, d) = buf.split_at_mut(ext);
+            forward_swept(kernel, s, d);
+            let (ks, kd) = kernel.scale();
+            for (cells, first, k) in [(0..half, halo, ks), (half..len, ext + halo - half, kd)] {
+                for i in cells {
+                    let (src, dst): (&[f64; L], &mut [f32; L]) = (&buf[first + i], (&mut data[at(i)..at(i) + L]).try_into().expect("L lanes"));
+                    for q in 0..L {
+                        dst[q] = (src[q] * k) as f32;
+                    }
+                }
+            }
+        }
+        Op::Transposed => {
             for i in 0..len {
                 buf[band(i)] = widen(&data[at(i)..at(i) + L]);
             }
             let (s, d) = buf.split_at_mut(half);
-            match op {
-                Op::Forward => forward_bands(kernel, boundary, s, d),
-                _ => inverse_transposed_bands(kernel, boundary, s, d),
-            }
+            inverse_transposed_bands(kernel, boundary, s, d);
             for i in 0..len {
                 narrow(&mut data[at(i)..at(i) + L], &buf[i]);
             }

@@ -82,7 +82,7 @@ impl Kernel {
     }
 
     /// (low, high) band scale after the steps.
-    fn scale(self) -> (f64, f64) {
+    pub(crate) fn scale(self) -> (f64, f64) {
         match self {
             Kernel::Cdf97 => (1.0 / K97, K97),
             _ => (1.0, 1.0),
@@ -198,6 +198,40 @@ pub fn forward_bands<const L: usize>(kernel: Kernel, boundary: Boundary, s: &mut
     scale(d, kd, false);
 }
 
+/// Cells a periodic signal is extended by at each end for [`forward_swept`]: more than the
+/// cells that the clamped ends spoil (one per two steps, at most two for CDF 9/7).
+pub(crate) const HALO: usize = 4;
+
+/// [`forward_bands`]' lifting steps (not its scale) in one sweep over the bands, bit for
+/// bit the same: step j runs j / 2 cells behind the first, so that every step reads its
+/// neighbours after the step before it and before the step after it, and the bands are
+/// read from memory once instead of once a step. The ends are clamped, which is the
+/// symmetric boundary; a periodic signal is passed extended by [`HALO`] cells of its
+/// other end on each side, whose clamped ends then spoil only the extension.
+#[inline(always)]
+pub(crate) fn forward_swept<const L: usize>(kernel: Kernel, s: &mut [[f64; L]], d: &mut [[f64; L]]) {
+    let n = s.len().min(d.len());
+    if n == 0 {
+        return;
+    }
+    // `out += w0 · x0 + w1 · x1` over lanes, as [`lift`] adds it.
+    let step_lanes = |o: &mut [f64; L], w0: f64, x0: &[f64; L], w1: f64, x1: &[f64; L]| {
+        for k in 0..L {
+            o[k] += w0 * x0[k] + w1 * x1[k];
+        }
+    };
+    let steps = kernel.steps();
+    for t in 0..n + (steps.len() - 1) / 2 {
+        for (j, &step) in steps.iter().enumerate() {
+            let Some(p) = t.checked_sub(j / 2).filter(|&p| p < n) else { continue };
+            match step {
+                Step::Predict { here, next } => step_lanes(&mut d[p], here, &s[p], next, &s[(p + 1).min(n - 1)]),
+                Step::Update { prev, here } => step_lanes(&mut s[p], prev, &d[p.saturating_sub(1)], here, &d[p]),
+            }
+        }
+    }
+}
+
 /// The inverse of [`forward_bands`] in place: the low and high bands become the even and
 /// odd samples.
 #[inline(always)]
@@ -293,6 +327,30 @@ mod tests {
                     let (tl, th) = inverse_transposed(kernel, boundary, &x);
                     let tx: f64 = l.iter().zip(&tl).chain(h.iter().zip(&th)).map(|(a, b)| a * b).sum();
                     assert!((sx - tx).abs() < 1e-9 * sx.abs().max(1.0), "{kernel:?} {boundary:?} n={n}: {sx} vs {tx}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_swept_lifting_gives_the_bits_of_the_lifting_step_by_step() {
+        for kernel in Kernel::ALL {
+            for boundary in [Boundary::Periodic, Boundary::Symmetric] {
+                for n in [2, 4, 6, 10, 18, 64, 256] {
+                    for x in patterns(n) {
+                        let (s, d) = forward(kernel, boundary, &x);
+                        let (ks, kd) = kernel.scale();
+                        let (mut s2, mut d2) = split(&x);
+                        let h = n / 2;
+                        let halo = if boundary == Boundary::Periodic { HALO } else { 0 };
+                        let extend = |b: &[[f64; 1]]| -> Vec<[f64; 1]> { (0..h + 2 * halo).map(|k| b[(k + h * HALO - halo) % h]).collect() };
+                        (s2, d2) = (extend(&s2), extend(&d2));
+                        forward_swept(kernel, &mut s2, &mut d2);
+                        for (k, (a, b)) in s.iter().zip(&s2[halo..halo + h]).chain(d.iter().zip(&d2[halo..halo + h])).enumerate() {
+                            let scaled = b[0] * if k < h { ks } else { kd };
+                            assert_eq!(a.to_bits(), scaled.to_bits(), "{kernel:?} {boundary:?} n={n} at {k}: {a} vs {scaled}");
+                        }
+                    }
                 }
             }
         }
