@@ -44,27 +44,37 @@ pub fn operator(method: &dyn Reconstruction, directions: &[[f64; 3]], subset: &[
     method.operator(&from, &Target::Points(directions.to_vec()))
 }
 
+/// Each pixel's specular lobes fitted to the `subset` of `stack` by `process --lobes`'s
+/// rule, seen from `view` (the camera's direction, unit, object frame), and the subset's
+/// samples with them taken off: what [`pixel_errors_with`] reconstructs a method with
+/// lobes from. The same for every method, so a caller fits them once.
+pub fn lobes_off(stack: &SampleStack, subset: &[usize], view: [f64; 3]) -> (Vec<lobe::Fit>, SampleStack) {
+    let from = stack.select(subset);
+    lobe::take_off_all(&from, &from.directions, view, &lobe::Rule::DEFAULT)
+}
+
 /// [`pixel_errors`] with its shared operator already built; the time is the
-/// reconstruction's alone. With `lobes` (the camera's direction, unit, object frame), each
-/// pixel's specular lobes are first fitted to the subset by `process --lobes`'s rule and
-/// taken off, the rest is reconstructed, and the lobes are added back at every direction:
-/// the time then includes the fit.
+/// reconstruction's alone. With `lobed` ([`lobes_off`] of the same subset), the pixels'
+/// samples without their lobes are reconstructed and the lobes are added back at every
+/// direction.
 pub fn pixel_errors_with(
     method: &dyn Reconstruction,
     shared: &dyn Operator,
     stack: &SampleStack,
     subset: &[usize],
-    lobes: Option<[f64; 3]>,
+    lobed: Option<&(Vec<lobe::Fit>, SampleStack)>,
 ) -> Result<(Vec<Option<f64>>, usize, f64), ReconError> {
     let start = Instant::now();
-    let mut from = stack.select(subset);
-    let mut fits = Vec::new();
-    if let Some(view) = lobes {
-        let directions = from.directions.clone();
-        (fits, from) = lobe::take_off_all(&from, &directions, view, &lobe::Rule::DEFAULT);
-    }
+    let selected;
+    let (fits, from): (&[lobe::Fit], &SampleStack) = match lobed {
+        Some((fits, rest)) => (fits, rest),
+        None => {
+            selected = stack.select(subset);
+            (&[], &selected)
+        }
+    };
     let target = Target::Points(stack.directions.clone());
-    let (tiles, fallbacks) = apply_tiles(method, shared, &from, &target, |range, out| {
+    let (tiles, fallbacks) = apply_tiles(method, shared, from, &target, |range, out| {
         let lanes = range.len() * 3;
         range
             .clone()

@@ -119,9 +119,6 @@ pub struct EvalReport {
     pub chart: PathBuf,
 }
 
-/// One method of an `eval` under way: its shared operator, its error sums, its seconds.
-type Run = (Box<dyn recon::Operator>, e_avg::Sums, f64);
-
 pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, JobError> {
     let methods = spec.methods.methods();
     let captured = Captured::open(&spec.dataset)?;
@@ -142,35 +139,44 @@ pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, 
     let variants: Vec<(usize, Option<[f64; 3]>)> =
         (0..methods.len()).flat_map(|m| std::iter::once((m, None)).chain(spec.lobes.then_some((m, Some(camera.camera))))).collect();
     let name = |&(m, lobes): &(usize, Option<[f64; 3]>)| if lobes.is_some() { format!("{}+lobes", methods[m].name()) } else { methods[m].name() };
-    // Per method: its shared operator (the same for every band, so built once), its sums
-    // and its seconds; None if it cannot run here.
+    // Per method: its shared operator (the same for every band and for the method with
+    // lobes, so built once) and the seconds that took; None if it cannot run here.
     let directions = captured.directions();
-    let mut runs: Vec<Option<Run>> = Vec::with_capacity(variants.len());
-    for &(m, _) in &variants {
-        let method = &methods[m];
+    let mut operators: Vec<Option<(Box<dyn recon::Operator>, f64)>> = Vec::with_capacity(methods.len());
+    for method in &methods {
         let t = std::time::Instant::now();
         match e_avg::operator(method.as_ref(), &directions, &sub) {
-            Ok(op) => runs.push(Some((op, e_avg::Sums::default(), t.elapsed().as_secs_f64()))),
+            Ok(op) => operators.push(Some((op, t.elapsed().as_secs_f64()))),
             // `all` on a calibrated or imported direction set: the lattice methods cannot
             // run (nor global fits the directions do not determine), the others can; say
             // so and go on. Asked for by name, it is an error.
             Err(e @ (recon::ReconError::Irregular { .. } | recon::ReconError::Undetermined { .. })) if spec.methods == Methods::All => {
                 tracing::warn!("skipping {}: {e}", method.name());
-                runs.push(None);
+                operators.push(None);
             }
             Err(e) => return Err(e.into()),
         }
     }
+    // Per variant: its error sums and its seconds, the operator's building counted in each.
+    let mut runs: Vec<Option<(e_avg::Sums, f64)>> =
+        variants.iter().map(|&(m, _)| operators[m].as_ref().map(|&(_, built)| (e_avg::Sums::default(), built))).collect();
     progress.start((bands.bands.len() * variants.len()) as u64, "method × band");
     for b in 0..bands.bands.len() {
         let band = bands.band_pixels(b);
         let stack = captured.stack(band)?;
         let classes: Option<Vec<u8>> = captured.classes.as_ref().map(|c| band.iter().map(|&p| c[p]).collect());
+        // The band's lobes, fitted once for every method with lobes, and the seconds that
+        // took, which each of them is charged.
+        let lobed = spec.lobes.then(|| {
+            let t = std::time::Instant::now();
+            (e_avg::lobes_off(&stack, &sub, camera.camera), t.elapsed().as_secs_f64())
+        });
         for (variant, run) in variants.iter().zip(&mut runs) {
             progress.message(&name(variant));
-            let (method, lobes) = (&methods[variant.0], variant.1);
-            if let Some((op, sum, seconds)) = run {
-                let (errors, fallbacks, s) = e_avg::pixel_errors_with(method.as_ref(), op.as_ref(), &stack, &sub, lobes)?;
+            let (method, lobes) = (&methods[variant.0], variant.1.and(lobed.as_ref()));
+            if let (Some((op, _)), Some((sum, seconds))) = (&operators[variant.0], run) {
+                let (errors, fallbacks, s) = e_avg::pixel_errors_with(method.as_ref(), op.as_ref(), &stack, &sub, lobes.map(|(l, _)| l))?;
+                *seconds += lobes.map_or(0.0, |(_, fitting)| *fitting);
                 if fallbacks > 0 {
                     tracing::debug!("{}: {fallbacks} pixels with invalid samples reconstructed on their own", method.name());
                 }
@@ -183,7 +189,7 @@ pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, 
     progress.finish();
     let with_classes = captured.classes.is_some();
     let rows: Vec<Row> =
-        variants.iter().zip(&runs).filter_map(|(v, r)| r.as_ref().map(|(_, sum, seconds)| sum.rows(&name(v), with_classes, *seconds))).flatten().collect();
+        variants.iter().zip(&runs).filter_map(|(v, r)| r.as_ref().map(|(sum, seconds)| sum.rows(&name(v), with_classes, *seconds))).flatten().collect();
     let chart = spec.chart.clone().unwrap_or_else(|| super::beside(&spec.dataset, "-e_avg.png"));
     let report = EvalReport { rows, from: sub.len(), of: captured.manifest.sample.len(), chart };
     write_chart(&report)?;

@@ -186,13 +186,22 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
     for (capture, subset) in &subsets {
         let capture_seconds = config.as_ref().map_or(f64::NAN, |c| capture_time(c, &captured, subset));
         let sub = stack.select(subset);
+        // The subset's lobes, fitted once for every method with lobes, and the seconds that
+        // took, which each of them is charged.
+        let fitted = spec.lobes.then(|| {
+            let t = Instant::now();
+            (e_avg::lobes_off(&stack, subset, camera.camera), t.elapsed().as_secs_f64())
+        });
         for (method, lobes) in spec.methods.iter().flat_map(|m| std::iter::once((m, false)).chain(spec.lobes.then_some((m, true)))) {
             let reconstruction = method.reconstruction(&camera);
             let name = if lobes { format!("{}+lobes", reconstruction.name()) } else { reconstruction.name() };
             progress.message(&format!("{capture} {name}"));
             let t = Instant::now();
-            let lobed = lobes.then(|| lobe::take_off_all(&sub, &sub.directions, camera.camera, &lobe::Rule::DEFAULT));
-            let from = lobed.as_ref().map_or(&sub, |(_, rest)| rest);
+            let (lobed, fitting) = match &fitted {
+                Some((lobed, seconds)) if lobes => (Some(lobed), *seconds),
+                _ => (None, 0.0),
+            };
+            let from = lobed.map_or(&sub, |(_, rest)| rest);
             let tiles = match for_each_tile(reconstruction.as_ref(), from, &Target::Grid(grid), |range, out| pixel_channels(out, range.len(), grid.len())) {
                 Ok((tiles, _)) => tiles,
                 Err(e @ (ReconError::Irregular { .. } | ReconError::Undetermined { .. } | ReconError::TooFewSamples { .. })) => {
@@ -202,16 +211,16 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
                 }
                 Err(e) => return Err(e.into()),
             };
-            let reconstruct_seconds = t.elapsed().as_secs_f64();
+            let reconstruct_seconds = t.elapsed().as_secs_f64() + fitting;
             let grids: Vec<[Vec<f32>; 3]> = tiles.into_iter().flatten().collect();
             let operator = e_avg::operator(reconstruction.as_ref(), &stack.directions, subset)?;
-            let (pixel_errors, _, _) = e_avg::pixel_errors_with(reconstruction.as_ref(), operator.as_ref(), &stack, subset, lobes.then_some(camera.camera))?;
+            let (pixel_errors, _, _) = e_avg::pixel_errors_with(reconstruction.as_ref(), operator.as_ref(), &stack, subset, lobed)?;
             let e_avg = e_avg::rows("", &pixel_errors, None, 0.0)[0].e_avg;
             let input =
                 Input { width: captured.width, height: captured.height, pixels: &pixels, grids: &grids, grid, frames: &frames, truth: None, operator: None };
             // With lobes: them by image pixel, and what they add to each pixel's energy on
             // the grid, which a threshold's allowance counts (as process counts it).
-            let (image_lobes, beyond) = match &lobed {
+            let (image_lobes, beyond) = match lobed {
                 Some((fits, _)) => {
                     let cells = lobe::grid_cells(&grid, camera.camera);
                     let beyond: Vec<f64> = fits.par_iter().zip(&grids).map(|(f, rest)| lobe::energy_added(&f.lobes, |i, c| rest[c][i], &cells)).collect();
