@@ -139,9 +139,9 @@ fn contributions_by_pixel(data: &[f32], lanes: usize, norms: &[f32], weights: &m
     }
 }
 
-/// Where each pixel's contributions start in [`contributions_by_pixel`]'s buffer: `n` a
-/// pixel and a cache line more, since a power-of-two stride puts every pixel's store of a
-/// cell in the same cache set.
+/// How far apart each pixel's `n` contributions lie in [`contributions_by_pixel`]'s buffer:
+/// a cache line (8 values) more than `n`, since at a power-of-two stride every pixel's
+/// store of a cell went to the same cache set.
 fn pixel_stride(n: usize) -> usize {
     n + 8
 }
