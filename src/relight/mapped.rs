@@ -63,12 +63,12 @@ fn add_flat_avx(out: &mut [f32], values: &[f32], pattern: &[f32; 48]) {
     add_flat_portable(out, values, pattern)
 }
 
-/// [`add_flat_portable`] with the widest lanes the CPU has.
+/// [`add_flat_portable`] with the widest lanes of `simd`.
 #[inline]
-fn add_flat(out: &mut [f32], values: &[f32], pattern: &[f32; 48]) {
+fn add_flat(out: &mut [f32], values: &[f32], pattern: &[f32; 48], simd: Simd) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx") {
-        // SAFETY: the CPU has AVX, checked just above.
+    if simd.avx {
+        // SAFETY: the CPU has AVX (`simd`, detected).
         return unsafe { add_flat_avx(out, values, pattern) };
     }
     add_flat_portable(out, values, pattern)
@@ -95,12 +95,12 @@ fn add_q9_avx2(planes: [&mut [f32]; 3], words: &[u8], l: [f32; 3]) {
     add_q9_portable(planes, words, l)
 }
 
-/// [`add_q9_portable`] with the widest lanes the CPU has.
+/// [`add_q9_portable`] with the widest lanes of `simd`.
 #[inline]
-fn add_q9(planes: [&mut [f32]; 3], words: &[u8], l: [f32; 3]) {
+fn add_q9(planes: [&mut [f32]; 3], words: &[u8], l: [f32; 3], simd: Simd) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2, checked just above.
+    if simd.avx2 {
+        // SAFETY: the CPU has AVX2 (`simd`, detected).
         return unsafe { add_q9_avx2(planes, words, l) };
     }
     add_q9_portable(planes, words, l)
@@ -181,8 +181,7 @@ struct Interleaved<'a> {
     values: &'a [f32],
     /// The light's RGB, l[k % 3], over 16 pixels' lanes: made once per run.
     pattern: [f32; 48],
-    /// Whether the CPU has AVX-512 (checked once per frame).
-    avx512: bool,
+    simd: Simd,
 }
 
 impl Sink for Interleaved<'_> {
@@ -195,7 +194,7 @@ impl Sink for Interleaved<'_> {
             out[1] += values[1] * l[1];
             out[2] += values[2] * l[2];
         } else {
-            add_flat(out, values, l);
+            add_flat(out, values, l, self.simd);
         }
         Some(())
     }
@@ -203,11 +202,11 @@ impl Sink for Interleaved<'_> {
     #[inline(always)]
     fn word(&mut self, w: usize, bits: u16, v: usize) -> Option<()> {
         #[cfg(target_arch = "x86_64")]
-        if self.avx512 {
+        if self.simd.avx512 {
             let n = bits.count_ones() as usize;
             let (values, out) = (self.values.get(3 * v..3 * (v + n))?, self.out.get_mut(16 * w..16 * w + 16));
             if let Some(out) = out {
-                // SAFETY: the CPU has AVX-512 and BMI2 (`avx512`); `values` holds the word's
+                // SAFETY: the CPU has AVX-512 and BMI2 (`simd.avx512`); `values` holds the word's
                 // 3 × n values and `out` its 16 pixels, as the function needs.
                 unsafe { avx512::interleaved_word(out.as_flattened_mut(), values, bits, &self.pattern) };
                 return Some(());
@@ -222,7 +221,7 @@ struct Planar<'a> {
     planes: &'a mut [Vec<f32>; 3],
     words: &'a [u8],
     l: [f32; 3],
-    avx512: bool,
+    simd: Simd,
 }
 
 impl Sink for Planar<'_> {
@@ -236,7 +235,7 @@ impl Sink for Planar<'_> {
             *g.get_mut(p)? += x[1] * l[1];
             *b.get_mut(p)? += x[2] * l[2];
         } else {
-            add_q9([r.get_mut(pixels.clone())?, g.get_mut(pixels.clone())?, b.get_mut(pixels)?], words, l);
+            add_q9([r.get_mut(pixels.clone())?, g.get_mut(pixels.clone())?, b.get_mut(pixels)?], words, l, self.simd);
         }
         Some(())
     }
@@ -244,13 +243,13 @@ impl Sink for Planar<'_> {
     #[inline(always)]
     fn word(&mut self, w: usize, bits: u16, v: usize) -> Option<()> {
         #[cfg(target_arch = "x86_64")]
-        if self.avx512 {
+        if self.simd.avx512 {
             let n = bits.count_ones() as usize;
             let words = self.words.get(4 * v..4 * (v + n))?;
             let [r, g, b] = self.planes;
             let span = 16 * w..16 * w + 16;
             if let (Some(r), Some(g), Some(b)) = (r.get_mut(span.clone()), g.get_mut(span.clone()), b.get_mut(span)) {
-                // SAFETY: the CPU has AVX-512 (`avx512`); `words` holds the word's n q9
+                // SAFETY: the CPU has AVX-512 (`simd.avx512`); `words` holds the word's n q9
                 // words and each plane its 16 pixels, as the function needs.
                 unsafe { avx512::planar_word([r, g, b], words, bits, self.l) };
                 return Some(());
@@ -328,12 +327,29 @@ mod avx512 {
     }
 }
 
-/// Whether this CPU takes the AVX-512 word paths.
-fn avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    return avx512::available();
-    #[cfg(not(target_arch = "x86_64"))]
-    false
+/// The SIMD paths a frame takes, detected once for it rather than at every run.
+#[derive(Debug, Clone, Copy)]
+struct Simd {
+    /// AVX: the f16 and f32 runs' blocks.
+    avx: bool,
+    /// AVX2: the q9 runs' blocks.
+    avx2: bool,
+    /// AVX-512 and BMI2: partial bitmap words.
+    avx512: bool,
+}
+
+impl Simd {
+    /// The portable paths only.
+    #[cfg(test)]
+    const PORTABLE: Simd = Simd { avx: false, avx2: false, avx512: false };
+
+    /// What this CPU has.
+    fn detect() -> Simd {
+        #[cfg(target_arch = "x86_64")]
+        return Simd { avx: is_x86_feature_detected!("avx"), avx2: is_x86_feature_detected!("avx2"), avx512: avx512::available() };
+        #[cfg(not(target_arch = "x86_64"))]
+        Simd { avx: false, avx2: false, avx512: false }
+    }
 }
 
 fn relight_tile(
@@ -342,7 +358,7 @@ fn relight_tile(
     kept: &[(u16, [f32; 3])],
     out: &mut [[f32; 3]],
     scratch: &mut Scratch,
-    avx512: bool,
+    simd: Simd,
 ) -> Option<()> {
     let Scratch { matched, widened, planes } = scratch;
     // The runs of the kept coefficients the tile holds (both lists ascend).
@@ -370,11 +386,11 @@ fn relight_tile(
             prefetch(next.values);
         }
         if q9 {
-            walk(&run.holders, out.len(), &mut Planar { planes, words: run.values, l, avx512 })?;
+            walk(&run.holders, out.len(), &mut Planar { planes, words: run.values, l, simd })?;
         } else {
             widen(run.values, tile.precision(), run.count, widened);
             let pattern = std::array::from_fn(|k| l[k % 3]);
-            walk(&run.holders, out.len(), &mut Interleaved { out, values: widened, pattern, avx512 })?;
+            walk(&run.holders, out.len(), &mut Interleaved { out, values: widened, pattern, simd })?;
         }
     }
     // The values passed their CRCs, and no file is written with one that is not finite;
@@ -394,16 +410,16 @@ fn relight_tile(
 /// The relit image (RGB per pixel, row-major): for every pixel, Σ rᵢ lᵢ over the `kept`
 /// lighting coefficients ([`super::cut::cut`]) that the pixel holds.
 pub fn relight_mapped(field: &MappedField, kept: &[(u16, [f32; 3])]) -> Result<Vec<[f32; 3]>, Damaged> {
-    relight_mapped_using(field, kept, avx512())
+    relight_mapped_using(field, kept, Simd::detect())
 }
 
-/// [`relight_mapped`], with the AVX-512 word paths or without.
-fn relight_mapped_using(field: &MappedField, kept: &[(u16, [f32; 3])], avx512: bool) -> Result<Vec<[f32; 3]>, Damaged> {
+/// [`relight_mapped`] by the SIMD paths `simd` allows.
+fn relight_mapped_using(field: &MappedField, kept: &[(u16, [f32; 3])], simd: Simd) -> Result<Vec<[f32; 3]>, Damaged> {
     let mut out = vec![[0f32; 3]; field.header.width * field.header.height];
     let tile_pixels = field.header.tile_pixels.max(1);
     out.par_chunks_mut(tile_pixels).enumerate().try_for_each_init(Scratch::default, |scratch, (t, pixels)| {
         let tile = field.tile(t).filter(|tile| tile.pixels == pixels.len()).ok_or(Damaged { tile: t })?;
-        relight_tile(|k| field.run_intact(t, &tile, k), &tile, kept, pixels, scratch, avx512).ok_or(Damaged { tile: t })
+        relight_tile(|k| field.run_intact(t, &tile, k), &tile, kept, pixels, scratch, simd).ok_or(Damaged { tile: t })
     })?;
     Ok(out)
 }
@@ -515,7 +531,7 @@ mod tests {
 
     #[test]
     fn the_avx512_word_paths_relight_bit_for_bit_as_the_portable_ones() {
-        if !avx512() {
+        if !Simd::detect().avx512 {
             eprintln!("no AVX-512 here: only the portable paths run");
             return;
         }
@@ -530,7 +546,8 @@ mod tests {
             light[1].iter_mut().for_each(|l| *l *= 0.5);
             light[2].iter_mut().for_each(|l| *l *= -0.25);
             let kept = mapped.cut(&light, 0.0).coefficients;
-            let (wide, portable) = (relight_mapped_using(&mapped, &kept, true).unwrap(), relight_mapped_using(&mapped, &kept, false).unwrap());
+            let (wide, portable) =
+                (relight_mapped_using(&mapped, &kept, Simd::detect()).unwrap(), relight_mapped_using(&mapped, &kept, Simd::PORTABLE).unwrap());
             assert!(portable.iter().flatten().any(|&v| v != 0.0));
             for (p, (a, b)) in wide.iter().zip(&portable).enumerate() {
                 assert!(a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()), "{precision} pixel {p}: {a:?} vs {b:?}");
