@@ -496,10 +496,6 @@ pub fn encode_as(pixels: &[Sparse], coding: Coding) -> Result<Vec<u8>, LayoutErr
     let held: Vec<u16> = (0..=u16::MAX).filter(|&i| counts[usize::from(i)] > 0).collect();
     let m = held.len();
     let scales: Vec<[f32; 3]> = pixels.iter().map(|p| pixel_scales(precision, &p.values)).collect();
-    let mut run_of = vec![0u32; 1 << 16];
-    for (k, &i) in held.iter().enumerate() {
-        run_of[usize::from(i)] = k as u32;
-    }
     let mut starts = Vec::with_capacity(m);
     let mut total = 0usize;
     for &i in &held {
@@ -507,47 +503,8 @@ pub fn encode_as(pixels: &[Sparse], coding: Coding) -> Result<Vec<u8>, LayoutErr
         total += coding.run_bytes(counts[usize::from(i)] as usize, n);
     }
     let mut runs = vec![0u8; total];
-    let mut filled = vec![0usize; m];
     let mut energies = vec![0f64; m];
-    for (p, px) in pixels.iter().enumerate() {
-        for (j, &i) in px.indices.iter().enumerate() {
-            let k = run_of[usize::from(i)] as usize;
-            let count = counts[usize::from(i)] as usize;
-            let e = filled[k];
-            filled[k] += 1;
-            let mut at = starts[k];
-            let holder_bytes = coding.holder_bytes(count, n);
-            if holder_bytes == 2 * count {
-                runs[at + 2 * e..at + 2 * e + 2].copy_from_slice(&(p as u16).to_le_bytes());
-            } else if holder_bytes > 0 {
-                runs[at + 2 * (p / 16) + (p % 16) / 8] |= 1 << (p % 8);
-            }
-            at += holder_bytes;
-            let scale = scales[p];
-            let value = |c: usize| px.values[3 * j + c];
-            let stored: [f32; 3] = match precision {
-                Precision::F16 => {
-                    let h = [0, 1, 2].map(|c| half::f16::from_f32(value(c) / scale[c]));
-                    for (c, h) in h.iter().enumerate() {
-                        runs[at + 2 * (3 * e + c)..][..2].copy_from_slice(&h.to_le_bytes());
-                    }
-                    [0, 1, 2].map(|c| h[c].to_f32() * scale[c])
-                }
-                Precision::F32 => {
-                    for c in 0..3 {
-                        runs[at + 4 * (3 * e + c)..][..4].copy_from_slice(&value(c).to_le_bytes());
-                    }
-                    [0, 1, 2].map(value)
-                }
-                Precision::Q9 => {
-                    let (word, stored) = q9([0, 1, 2].map(|c| value(c) / scale[c]));
-                    runs[at + 4 * e..][..4].copy_from_slice(&word.to_le_bytes());
-                    [0, 1, 2].map(|c| stored[c] * scale[c])
-                }
-            };
-            energies[k] += stored.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>();
-        }
-    }
+    lay_out(pixels, &held, &counts, &starts, &scales, coding, &mut runs, &mut energies);
     let mut bytes = Vec::with_capacity(8 + DIRECTORY_ENTRY * m + 4 * n + total);
     bytes.extend_from_slice(&(m as u32).to_le_bytes());
     bytes.extend_from_slice(&[0u8; 4]);
@@ -566,6 +523,79 @@ pub fn encode_as(pixels: &[Sparse], coding: Coding) -> Result<Vec<u8>, LayoutErr
     bytes[4..8].copy_from_slice(&crc.to_le_bytes());
     bytes.extend_from_slice(&runs);
     Ok(bytes)
+}
+
+/// [`encode_as`]'s runs and their energies: every pixel's entries put in the runs that
+/// `starts` (by position in `held`) opens in `runs`. Compiled for F16C as well, so that
+/// the f16 conversions are single instructions and not calls.
+#[multiversion::multiversion(targets("x86_64+avx+f16c"))]
+#[allow(clippy::too_many_arguments)]
+fn lay_out(pixels: &[Sparse], held: &[u16], counts: &[u32], starts: &[usize], scales: &[[f32; 3]], coding: Coding, runs: &mut [u8], energies: &mut [f64]) {
+    let (n, precision) = (pixels.len(), coding.precision);
+    let mut filled = vec![0usize; held.len()];
+    // Sixteen pixels at a time (one word of a bitmap), run by run: each run gets the
+    // group's entries side by side and its bitmap word in one store, where pixel by pixel
+    // every entry went to a different run of a buffer far larger than the cache, and a
+    // bitmap's bit was read back to be set. Within a run the pixels still come in order,
+    // so the bytes and the energies' sums are the same.
+    let mut group_of = vec![0u16; 1 << 16];
+    for (group, members) in pixels.chunks(16).enumerate() {
+        for (g, px) in members.iter().enumerate() {
+            for &i in &px.indices {
+                group_of[usize::from(i)] |= 1 << g;
+            }
+        }
+        let mut next = [0usize; 16];
+        for (k, &i) in held.iter().enumerate() {
+            let mut mask = std::mem::take(&mut group_of[usize::from(i)]);
+            if mask == 0 {
+                continue;
+            }
+            let count = counts[usize::from(i)] as usize;
+            let holder_bytes = coding.holder_bytes(count, n);
+            let list = holder_bytes == 2 * count;
+            if holder_bytes > 0 && !list {
+                runs[starts[k] + 2 * group..][..2].copy_from_slice(&mask.to_le_bytes());
+            }
+            while mask != 0 {
+                let g = mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                let (p, px) = (16 * group + g, &members[g]);
+                let j = next[g];
+                next[g] += 1;
+                let e = filled[k];
+                filled[k] += 1;
+                let at = starts[k];
+                if list {
+                    runs[at + 2 * e..at + 2 * e + 2].copy_from_slice(&(p as u16).to_le_bytes());
+                }
+                let at = at + holder_bytes;
+                let scale = scales[p];
+                let value = |c: usize| px.values[3 * j + c];
+                let stored: [f32; 3] = match precision {
+                    Precision::F16 => {
+                        let h = [half::f16::from_f32(value(0) / scale[0]), half::f16::from_f32(value(1) / scale[1]), half::f16::from_f32(value(2) / scale[2])];
+                        for (c, h) in h.iter().enumerate() {
+                            runs[at + 2 * (3 * e + c)..][..2].copy_from_slice(&h.to_le_bytes());
+                        }
+                        [h[0].to_f32() * scale[0], h[1].to_f32() * scale[1], h[2].to_f32() * scale[2]]
+                    }
+                    Precision::F32 => {
+                        for c in 0..3 {
+                            runs[at + 4 * (3 * e + c)..][..4].copy_from_slice(&value(c).to_le_bytes());
+                        }
+                        [0, 1, 2].map(value)
+                    }
+                    Precision::Q9 => {
+                        let (word, stored) = q9([0, 1, 2].map(|c| value(c) / scale[c]));
+                        runs[at + 4 * e..][..4].copy_from_slice(&word.to_le_bytes());
+                        [0, 1, 2].map(|c| stored[c] * scale[c])
+                    }
+                };
+                energies[k] += stored.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>();
+            }
+        }
+    }
 }
 
 #[cfg(test)]

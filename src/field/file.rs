@@ -241,7 +241,15 @@ pub struct Writer {
     tiles: Vec<(u64, u64, [u8; 8])>,
     position: u64,
     expected_tiles: usize,
+    /// Bytes appended since the file was last synced.
+    unsynced: u64,
 }
+
+/// Appended bytes the writer lets the kernel hold before it syncs them: the page cache
+/// would otherwise keep a whole field (Linux writes back after 10 % of memory or minutes),
+/// and the sync in [`Writer::finish`] would then wait for all of it while nothing else
+/// runs. Synced on the way, the writing overlaps the processing.
+const SYNC_EVERY: u64 = 16 << 20;
 
 impl Writer {
     pub fn create(path: &Path, header: Header) -> Result<Writer, FieldError> {
@@ -265,7 +273,7 @@ impl Writer {
         let table_at = (8 + 4 + 4 + json.len() + 4) as u64;
         out.write_all(&vec![0u8; expected_tiles * TABLE_ENTRY + 32]).map_err(io)?;
         let position = table_at + (expected_tiles * TABLE_ENTRY + 32) as u64;
-        Ok(Writer { path: path.to_path_buf(), temp, out, header, table_at, tiles: Vec::new(), position, expected_tiles })
+        Ok(Writer { path: path.to_path_buf(), temp, out, header, table_at, tiles: Vec::new(), position, expected_tiles, unsynced: 0 })
     }
 
     /// Appends the next tile: its pixels' kept coefficients, in image order.
@@ -335,6 +343,12 @@ impl Writer {
         self.out.write_all(&bytes).map_err(io)?;
         self.tiles.push((self.position, bytes.len() as u64, sha8(&bytes)));
         self.position += bytes.len() as u64;
+        self.unsynced += pad + bytes.len() as u64;
+        if self.unsynced >= SYNC_EVERY {
+            self.out.flush().map_err(io)?;
+            self.out.get_ref().sync_data().map_err(io)?;
+            self.unsynced = 0;
+        }
         Ok(())
     }
 

@@ -146,6 +146,23 @@ fn pixel_stride(n: usize) -> usize {
     n + 8
 }
 
+/// Merges `extra` into `kept`, both ascending and disjoint, in place from the back: the
+/// straddling bin's few indices join thousands already in order, which a sort would
+/// compare again.
+fn merge_ascending(kept: &mut Vec<usize>, extra: &[usize]) {
+    let (mut a, mut b) = (kept.len(), extra.len());
+    kept.resize(a + b, 0);
+    while b > 0 {
+        if a > 0 && kept[a - 1] > extra[b - 1] {
+            kept[a + b - 1] = kept[a - 1];
+            a -= 1;
+        } else {
+            kept[a + b - 1] = extra[b - 1];
+            b -= 1;
+        }
+    }
+}
+
 /// Buffers reused from pixel to pixel by [`Compressor::select_lanes`].
 #[derive(Default)]
 pub struct Selection {
@@ -154,6 +171,8 @@ pub struct Selection {
     key: Vec<u16>,
     bins: Vec<f64>,
     boundary: Vec<usize>,
+    /// Indices joining `kept` from the straddling bin, ascending.
+    extra: Vec<usize>,
     noise: noise::NoiseScratch,
 }
 
@@ -281,7 +300,7 @@ impl Compressor {
     /// `value(index, channel)`), `beyond` the energy of the pixel's function outside them.
     fn choose(&self, weight: &[f64], value: impl Fn(usize, usize) -> f32, scratch: &mut Selection, beyond: f64) -> Sparse {
         let n = self.grid.len();
-        let Selection { key, bins, boundary, .. } = scratch;
+        let Selection { key, bins, boundary, extra, .. } = scratch;
         let kept: Vec<usize> = match self.rule {
             Rule::Coeffs(k) => {
                 let mut order: Vec<usize> = (0..n).filter(|&i| weight[i] > 0.0).collect();
@@ -333,9 +352,10 @@ impl Compressor {
                     }
                     let sub_cut = straddling(bins, &mut dropped, allowed);
                     bins[..BINS].fill(0.0);
-                    kept.extend(boundary.iter().copied().filter(|&i| sub(i) > sub_cut));
+                    extra.clear();
+                    extra.extend(boundary.iter().copied().filter(|&i| sub(i) > sub_cut));
+                    merge_ascending(&mut kept, extra);
                     boundary.retain(|&i| sub(i) == sub_cut);
-                    kept.sort_unstable();
                 }
                 // The straddling bin, smallest first (ties: the larger index goes first, as
                 // the ranking drops them), dropped one by one while the allowance holds.
@@ -349,8 +369,10 @@ impl Compressor {
                     dropped += weight[i];
                 }
                 if first_kept < boundary.len() {
-                    kept.extend_from_slice(&boundary[first_kept..]);
-                    kept.sort_unstable();
+                    extra.clear();
+                    extra.extend_from_slice(&boundary[first_kept..]);
+                    extra.sort_unstable();
+                    merge_ascending(&mut kept, extra);
                 }
                 kept
             }
@@ -528,6 +550,18 @@ mod tests {
             den += w * f64::from(*x).powi(2);
         }
         (num / den).sqrt()
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn merging_two_disjoint_ascending_lists_gives_their_sorted_union(set in proptest::collection::btree_map(0usize..5000, proptest::bool::ANY, 0..300)) {
+            let (mut kept, extra): (Vec<usize>, Vec<usize>) = {
+                let (a, b): (Vec<_>, Vec<_>) = set.iter().partition(|(_, &to_kept)| to_kept);
+                (a.into_iter().map(|(&i, _)| i).collect(), b.into_iter().map(|(&i, _)| i).collect())
+            };
+            merge_ascending(&mut kept, &extra);
+            proptest::prop_assert_eq!(kept, set.keys().copied().collect::<Vec<_>>());
+        }
     }
 
     #[test]

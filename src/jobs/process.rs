@@ -277,14 +277,16 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
     let clock = Clock::default();
     let step = crate::recon::tile::tile_pixels(grid.len());
     let mut kept = 0usize;
-    // The field is written on a thread of its own while the next tiles are made; the
-    // channel's bound keeps a few encoded tiles in flight.
-    let (to_writer, from_makers) = std::sync::mpsc::sync_channel::<Vec<u8>>(4);
-    let encoder = writer.encoder();
+    // The field is encoded and written on a thread of its own while the next tiles are
+    // made, so that neither a batch's few tiles of uneven size nor the wait for the last of
+    // its blocks leaves a core idle; the channel's bound keeps a few tiles in flight.
+    let (to_writer, from_makers) = std::sync::mpsc::sync_channel::<(Vec<Sparse>, Vec<Vec<Lobe>>)>(4);
     std::thread::scope(|scope| -> Result<(), JobError> {
         let written = scope.spawn(|| -> Result<(), JobError> {
             let mut writer = writer;
-            for bytes in from_makers {
+            let encoder = writer.encoder();
+            for (tile, lobes) in from_makers {
+                let bytes = clock.time(4, || encoder.encode_with_lobes(&tile, &lobes))?;
                 clock.time(4, || writer.append(bytes))?;
             }
             Ok(clock.time(4, || writer.finish())?)
@@ -369,14 +371,9 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                             }
                         }
                     }
-                    let encoded: Vec<Vec<u8>> = cells
-                        .par_iter()
-                        .zip(&lobe_cells)
-                        .map(|(tile, lobes)| clock.time(4, || encoder.encode_with_lobes(tile, lobes)))
-                        .collect::<Result<_, _>>()?;
-                    for bytes in encoded {
+                    for tile in cells.into_iter().zip(lobe_cells) {
                         // A closed channel: the writer failed, and says why below.
-                        if to_writer.send(bytes).is_err() {
+                        if to_writer.send(tile).is_err() {
                             return Ok(());
                         }
                     }
