@@ -677,6 +677,86 @@ mod tests {
         }
     }
 
+    /// The layout pixel by pixel, as tiles were written before [`lay_out`] went sixteen
+    /// pixels at a time: the files of both must be the same bytes.
+    #[allow(clippy::too_many_arguments)]
+    fn lay_out_pixel_by_pixel(
+        pixels: &[Sparse],
+        held: &[u16],
+        counts: &[u32],
+        starts: &[usize],
+        scales: &[[f32; 3]],
+        coding: Coding,
+        runs: &mut [u8],
+        energies: &mut [f64],
+    ) {
+        let n = pixels.len();
+        let mut filled = vec![0usize; held.len()];
+        for (p, px) in pixels.iter().enumerate() {
+            for (j, &i) in px.indices.iter().enumerate() {
+                let k = held.binary_search(&i).unwrap();
+                let count = counts[usize::from(i)] as usize;
+                let e = filled[k];
+                filled[k] += 1;
+                let holder_bytes = coding.holder_bytes(count, n);
+                if holder_bytes == 2 * count {
+                    runs[starts[k] + 2 * e..][..2].copy_from_slice(&(p as u16).to_le_bytes());
+                } else if holder_bytes > 0 {
+                    runs[starts[k] + 2 * (p / 16) + (p % 16) / 8] |= 1 << (p % 8);
+                }
+                let at = starts[k] + holder_bytes;
+                let (v, scale) = (&px.values[3 * j..3 * j + 3], scales[p]);
+                let stored: [f32; 3] = match coding.precision {
+                    Precision::F16 => std::array::from_fn(|c| {
+                        let h = half::f16::from_f32(v[c] / scale[c]);
+                        runs[at + 2 * (3 * e + c)..][..2].copy_from_slice(&h.to_le_bytes());
+                        h.to_f32() * scale[c]
+                    }),
+                    Precision::F32 => std::array::from_fn(|c| {
+                        runs[at + 4 * (3 * e + c)..][..4].copy_from_slice(&v[c].to_le_bytes());
+                        v[c]
+                    }),
+                    Precision::Q9 => {
+                        let (word, stored) = q9(std::array::from_fn(|c| v[c] / scale[c]));
+                        runs[at + 4 * e..][..4].copy_from_slice(&word.to_le_bytes());
+                        std::array::from_fn(|c| stored[c] * scale[c])
+                    }
+                };
+                energies[k] += stored.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>();
+            }
+        }
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn the_layout_sixteen_pixels_at_a_time_writes_the_bytes_of_the_layout_pixel_by_pixel(
+            tile in proptest::collection::vec(proptest::collection::btree_map(0u16..300, (-1e3f32..1e3, -1.0f32..1.0, -1e-3f32..1e-3), 0..60), 1..90),
+        ) {
+            let pixels: Vec<Sparse> = tile
+                .iter()
+                .map(|held| Sparse { indices: held.keys().copied().collect(), values: held.values().flat_map(|&(a, b, c)| [a, b, c]).collect() })
+                .collect();
+            for precision in Precision::ALL {
+                let coding = Coding::current(precision);
+                let mut counts = vec![0u32; 1 << 16];
+                pixels.iter().flat_map(|p| &p.indices).for_each(|&i| counts[usize::from(i)] += 1);
+                let held: Vec<u16> = (0..=u16::MAX).filter(|&i| counts[usize::from(i)] > 0).collect();
+                let scales: Vec<[f32; 3]> = pixels.iter().map(|p| pixel_scales(precision, &p.values)).collect();
+                let mut starts = vec![0];
+                for &i in &held {
+                    starts.push(starts.last().unwrap() + coding.run_bytes(counts[usize::from(i)] as usize, pixels.len()));
+                }
+                let total = starts.pop().unwrap();
+                let (mut runs, mut energies) = (vec![0u8; total], vec![0f64; held.len()]);
+                let (mut want, mut want_energies) = (vec![0u8; total], vec![0f64; held.len()]);
+                lay_out(&pixels, &held, &counts, &starts, &scales, coding, &mut runs, &mut energies);
+                lay_out_pixel_by_pixel(&pixels, &held, &counts, &starts, &scales, coding, &mut want, &mut want_energies);
+                proptest::prop_assert!(runs == want, "{}", precision);
+                proptest::prop_assert_eq!(energies.iter().map(|e| e.to_bits()).collect::<Vec<_>>(), want_energies.iter().map(|e| e.to_bits()).collect::<Vec<_>>());
+            }
+        }
+    }
+
     #[test]
     fn holders_are_a_bitmap_where_it_is_smaller_than_a_list_and_read_back_alike() {
         // 100 pixels: a bitmap is 14 bytes, so a run of 7 or fewer is a list, of 8 to 99

@@ -171,14 +171,14 @@ pub fn compression(spec: &CompressionSpec) -> Result<CompressionReport, JobError
             let lobes = super::lobes::by_image_pixel(&lobed.fits, &pixels);
             let with_lobes = super::lobes::add_lobes(compression::uncompressed(&Input { grids: &lobed.grids, ..input }), &lobes, &lightings, &grid);
             let over = |video: &Video, grey: u8| errors_over(video, &truth.video, captured.width, captured.height, &|p| classes.get(p) == Some(&grey));
+            // Every column by one measure, so that a class without pixels reads alike in all.
             let rows: Vec<ClassError> = crate::eval::e_avg::CLASSES
                 .iter()
-                .zip(compression::l2_by_class(&exact, &truth.video, classes))
-                .map(|(&(class, grey), (_, exact_on_grid))| ClassError {
+                .map(|&(class, grey)| ClassError {
                     class,
                     reconstructed: over(&reference, grey),
                     with_lobes: over(&with_lobes, grey),
-                    exact_on_grid,
+                    exact_on_grid: over(&exact, grey).l2,
                 })
                 .collect();
             let mut csv =
