@@ -280,6 +280,88 @@ mod tests {
         ]
     }
 
+    /// A 2-D transform level by level through the 1-D lifting in f64 (`forward` or
+    /// `inverse` of this module's parent), each line rounded to f32 as the grid holds it
+    /// between passes.
+    fn lines_in_f64(kernel: Kernel, grid: &LatLong, x: &[f32], op: Op) -> Vec<f32> {
+        let cols = grid.cols;
+        let mut y = x.to_vec();
+        let line = |y: &mut [f32], len: usize, index: &dyn Fn(usize) -> usize, boundary: Boundary| {
+            let signal: Vec<f64> = (0..len).map(|i| f64::from(y[index(i)])).collect();
+            let out = match op {
+                Op::Forward => {
+                    let (s, d) = crate::wavelet::forward(kernel, boundary, &signal);
+                    [s, d].concat()
+                }
+                _ => crate::wavelet::inverse(kernel, boundary, &signal[..len / 2], &signal[len / 2..]),
+            };
+            for (i, v) in out.into_iter().enumerate() {
+                y[index(i)] = v as f32;
+            }
+        };
+        let rows = |y: &mut [f32], h: usize, w: usize| (0..h).for_each(|r| line(y, w, &|i| r * cols + i, Boundary::Periodic));
+        let columns = |y: &mut [f32], h: usize, w: usize| (0..w).for_each(|c| line(y, h, &|i| i * cols + c, Boundary::Symmetric));
+        match op {
+            Op::Forward => {
+                for (h, w) in levels(grid) {
+                    if w > 1 {
+                        rows(&mut y, h, w);
+                    }
+                    if h > 1 {
+                        columns(&mut y, h, w);
+                    }
+                }
+            }
+            _ => {
+                for (h, w) in levels(grid).into_iter().rev() {
+                    if h > 1 {
+                        columns(&mut y, h, w);
+                    }
+                    if w > 1 {
+                        rows(&mut y, h, w);
+                    }
+                }
+            }
+        }
+        y
+    }
+
+    /// The grid's transforms lift in f64 and round to f32 once a pass, every lane of a
+    /// tile alike (48 at once, then one by one). This pins the precision as well as the
+    /// arithmetic: the forward lifting in f32, tried, raised `study compression`'s L2 on
+    /// sim.toml's capture by up to 2.6e-6 (0.8 %, 9/7 at 4,096 coefficients, f16).
+    #[test]
+    fn the_2d_transforms_of_many_lanes_give_the_bits_of_the_1d_lifting_in_f64_line_by_line() {
+        for grid in GRIDS {
+            for kernel in Kernel::ALL {
+                let pats = patterns(&grid);
+                // A tile's 48 lanes and one more: the patterns in turn, every other round
+                // of them scaled far from 1.
+                let lanes = 49;
+                let lane = |l: usize| -> Vec<f32> {
+                    let scale = if (l / pats.len()) % 2 == 1 { 1e-12 } else { 1.0 };
+                    pats[l % pats.len()].iter().map(|v| v * scale).collect()
+                };
+                for op in [Op::Forward, Op::Inverse] {
+                    let mut data = vec![0f32; grid.len() * lanes];
+                    for l in 0..lanes {
+                        for (i, v) in lane(l).into_iter().enumerate() {
+                            data[i * lanes + l] = v;
+                        }
+                    }
+                    transform(kernel, &grid, &mut data, Lanes { stride: lanes, first: 0, lanes }, op);
+                    for l in 0..lanes {
+                        let reference = lines_in_f64(kernel, &grid, &lane(l), op);
+                        for (i, want) in reference.into_iter().enumerate() {
+                            let got = data[i * lanes + l];
+                            assert_eq!(got.to_bits(), want.to_bits(), "{kernel:?} {grid:?} {op:?} lane {l} cell {i}: {got} against {want}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
     #[test]
     fn the_2d_transform_reconstructs_perfectly_within_f32_rounding() {
         for grid in GRIDS {
