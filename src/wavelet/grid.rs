@@ -280,9 +280,9 @@ mod tests {
         ]
     }
 
-    /// A 2-D transform level by level through the 1-D lifting in f64 (`forward` or
-    /// `inverse` of this module's parent), each line rounded to f32 as the grid holds it
-    /// between passes.
+    /// A 2-D transform level by level through the 1-D lifting in f64 (`forward`,
+    /// `inverse` or `inverse_transposed` of this module's parent), each line rounded to
+    /// f32 as the grid holds it between passes.
     fn lines_in_f64(kernel: Kernel, grid: &LatLong, x: &[f32], op: Op) -> Vec<f32> {
         let cols = grid.cols;
         let mut y = x.to_vec();
@@ -293,7 +293,11 @@ mod tests {
                     let (s, d) = crate::wavelet::forward(kernel, boundary, &signal);
                     [s, d].concat()
                 }
-                _ => crate::wavelet::inverse(kernel, boundary, &signal[..len / 2], &signal[len / 2..]),
+                Op::Transposed => {
+                    let (s, d) = crate::wavelet::inverse_transposed(kernel, boundary, &signal);
+                    [s, d].concat()
+                }
+                Op::Inverse => crate::wavelet::inverse(kernel, boundary, &signal[..len / 2], &signal[len / 2..]),
             };
             for (i, v) in out.into_iter().enumerate() {
                 y[index(i)] = v as f32;
@@ -302,7 +306,7 @@ mod tests {
         let rows = |y: &mut [f32], h: usize, w: usize| (0..h).for_each(|r| line(y, w, &|i| r * cols + i, Boundary::Periodic));
         let columns = |y: &mut [f32], h: usize, w: usize| (0..w).for_each(|c| line(y, h, &|i| i * cols + c, Boundary::Symmetric));
         match op {
-            Op::Forward => {
+            Op::Forward | Op::Transposed => {
                 for (h, w) in levels(grid) {
                     if w > 1 {
                         rows(&mut y, h, w);
@@ -312,7 +316,7 @@ mod tests {
                     }
                 }
             }
-            _ => {
+            Op::Inverse => {
                 for (h, w) in levels(grid).into_iter().rev() {
                     if h > 1 {
                         columns(&mut y, h, w);
@@ -326,8 +330,9 @@ mod tests {
         y
     }
 
-    /// The grid's transforms lift in f64 and round to f32 once a pass, every lane of a
-    /// tile alike (48 at once, then one by one). This pins the precision as well as the
+    /// The grid's transforms (forward, synthesis and its transpose, which relighting
+    /// projects the lighting with) lift in f64 and round to f32 once a pass, every lane of
+    /// a tile alike (48 at once, then one by one). This pins the precision as well as the
     /// arithmetic: the forward lifting in f32, tried, raised `study compression`'s L2 on
     /// sim.toml's capture by up to 2.6e-6 (0.8 %, 9/7 at 4,096 coefficients, f16).
     #[test]
@@ -342,7 +347,7 @@ mod tests {
                     let scale = if (l / pats.len()) % 2 == 1 { 1e-12 } else { 1.0 };
                     pats[l % pats.len()].iter().map(|v| v * scale).collect()
                 };
-                for op in [Op::Forward, Op::Inverse] {
+                for op in [Op::Forward, Op::Inverse, Op::Transposed] {
                     let mut data = vec![0f32; grid.len() * lanes];
                     for l in 0..lanes {
                         for (i, v) in lane(l).into_iter().enumerate() {
