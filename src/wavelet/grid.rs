@@ -343,20 +343,19 @@ mod tests {
                 // A tile's 48 lanes and one more: the patterns in turn, every other round
                 // of them scaled far from 1.
                 let lanes = 49;
-                let lane = |l: usize| -> Vec<f32> {
-                    let scale = if (l / pats.len()) % 2 == 1 { 1e-12 } else { 1.0 };
-                    pats[l % pats.len()].iter().map(|v| v * scale).collect()
-                };
+                let inputs: Vec<Vec<f32>> = (0..lanes)
+                    .map(|l| {
+                        let scale = if (l / pats.len()) % 2 == 1 { 1e-12 } else { 1.0 };
+                        pats[l % pats.len()].iter().map(|v| v * scale).collect()
+                    })
+                    .collect();
+                // The tile, cell after cell, its lanes side by side.
+                let tile: Vec<f32> = (0..grid.len()).flat_map(|i| inputs.iter().map(move |x| x[i])).collect();
                 for op in [Op::Forward, Op::Inverse, Op::Transposed] {
-                    let mut data = vec![0f32; grid.len() * lanes];
-                    for l in 0..lanes {
-                        for (i, v) in lane(l).into_iter().enumerate() {
-                            data[i * lanes + l] = v;
-                        }
-                    }
+                    let mut data = tile.clone();
                     transform(kernel, &grid, &mut data, Lanes { stride: lanes, first: 0, lanes }, op);
-                    for l in 0..lanes {
-                        let reference = lines_in_f64(kernel, &grid, &lane(l), op);
+                    for (l, x) in inputs.iter().enumerate() {
+                        let reference = lines_in_f64(kernel, &grid, x, op);
                         for (i, want) in reference.into_iter().enumerate() {
                             let got = data[i * lanes + l];
                             assert_eq!(got.to_bits(), want.to_bits(), "{kernel:?} {grid:?} {op:?} lane {l} cell {i}: {got} against {want}");
