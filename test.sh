@@ -37,9 +37,8 @@ fi
 # The controller alone: no scene renderer linked (tests/it/architecture.rs checks the
 # dependency graph; this proves the code behind the feature gates compiles). A check, not
 # a build: a second release build of the whole crate costs CI minutes and proves no more.
-cargo check --release --no-default-features -p reflectrig --bin reflectrig
+# All targets, so that the dev-dependencies' features are those of the tests' build and
+# CI's lints, and Cargo checks no dependency twice.
+cargo check --release --no-default-features -p reflectrig --all-targets
 
-# Without debug info: the release profile keeps line tables for profiling the benches,
-# which the tests do not need and which cost minutes of compiling and linking. (Set after
-# the check, which then reuses what clippy checked in CI.)
-CARGO_PROFILE_RELEASE_DEBUG=0 cargo test --workspace --release --features reflectrig/fault-injection "$@"
+cargo test --workspace --release --features reflectrig/fault-injection "$@"
