@@ -71,6 +71,33 @@ pub fn capture_sim_small(dir: &Path) -> PathBuf {
     data
 }
 
+/// sim-small's dry-run capture, made once for the whole test binary and shared by its
+/// tests, which only read it: [`copy_of_sim_small`] gives a test a copy to damage.
+pub fn sim_small_dataset() -> &'static Path {
+    static DATASET: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    DATASET.get_or_init(|| {
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("sim-small-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        capture_sim_small(&dir)
+    })
+}
+
+/// A copy of [`sim_small_dataset`] in `dir/dataset`, for a test that changes its files.
+pub fn copy_of_sim_small(dir: &Path) -> PathBuf {
+    let (from, to) = (sim_small_dataset(), dir.join("dataset"));
+    for sub in ["", "samples"] {
+        std::fs::create_dir_all(to.join(sub)).unwrap();
+        for entry in std::fs::read_dir(from.join(sub)).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_file() {
+                std::fs::copy(&path, to.join(sub).join(path.file_name().unwrap())).unwrap();
+            }
+        }
+    }
+    to
+}
+
 /// A world served by `reflectrig-sim serve` on ptys and a camera socket, stopped when
 /// dropped.
 pub struct ServedWorld {

@@ -114,17 +114,35 @@ fn object_capture(dir: &Path, calibration: Option<&Path>) -> PathBuf {
     data
 }
 
-/// The relit sliver's L2 against the ground truth, per class, from `study compression`.
+/// The relit sliver's L2 against the ground truth, per class, from `study tradeoff` of the
+/// capture's own setting (MBA, 9/7, the 0.2 % rule).
 fn truth_l2(data: &Path, out: &Path) -> std::collections::BTreeMap<String, f64> {
-    let o = reflectrig(&["study", "compression", data.to_str().unwrap(), "--frames", "8", "--out", out.to_str().unwrap()]);
+    let o = reflectrig(&[
+        "study",
+        "tradeoff",
+        data.to_str().unwrap(),
+        "--captures",
+        "all",
+        "--methods",
+        "mba",
+        "--bases",
+        "cdf97",
+        "--rules",
+        "threshold:0.002",
+        "--frames",
+        "8",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", said(&o));
-    std::fs::read_to_string(out.join("truth_by_class.csv"))
-        .unwrap()
-        .lines()
-        .skip(1)
-        .map(|l| {
-            let v: Vec<&str> = l.split(',').collect();
-            (v[0].to_string(), v[1].parse().unwrap())
+    let text = std::fs::read_to_string(out.join("tradeoff.csv")).unwrap();
+    let mut lines = text.lines().map(|l| l.split(',').collect::<Vec<&str>>());
+    let (head, row) = (lines.next().unwrap(), lines.next().unwrap());
+    ["diffuse", "shadowed", "specular"]
+        .into_iter()
+        .map(|class| {
+            let column = head.iter().position(|&h| h == format!("l2_{class}")).unwrap_or_else(|| panic!("no l2_{class} in {text}"));
+            (class.to_string(), row[column].parse().unwrap())
         })
         .collect()
 }

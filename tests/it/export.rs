@@ -4,23 +4,11 @@
 
 use crate::common;
 
-use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
+use std::path::Path;
 
-use common::{reflectrig, said};
+use common::{reflectrig, said, sim_small_dataset as dataset};
 use reflectrig::dataset::read::Captured;
 use reflectrig::export::fit::{fit_each, Basis, Lights};
-
-/// One dry-run capture of sim-small, shared by the tests of this file.
-fn dataset() -> &'static Path {
-    static DATASET: OnceLock<PathBuf> = OnceLock::new();
-    DATASET.get_or_init(|| {
-        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("export-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        common::capture_sim_small(&dir)
-    })
-}
 
 /// The hemispherical harmonics as the page gives them, with RTIViewer's horizon clamp.
 fn hsh(l: [f64; 3]) -> [f64; 9] {

@@ -7,13 +7,7 @@ use crate::common;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use common::{reflectrig, said};
-
-/// sim-small's dry-run capture, made once for this file's tests.
-fn dataset() -> &'static Path {
-    static DATASET: OnceLock<PathBuf> = OnceLock::new();
-    DATASET.get_or_init(|| common::capture_sim_small(&tempfile::tempdir().unwrap().keep()))
-}
+use common::{reflectrig, said, sim_small_dataset as dataset};
 
 /// `process` with MBA, 9/7 and the 0.2 % rule, unless `extra` gives `--coeffs`.
 fn process(data: &Path, extra: &[&str], out: &Path) -> std::process::Output {
@@ -114,14 +108,7 @@ fn merge_refuses_other_runs_missing_or_repeated_shards_truncated_parts_and_whole
 #[test]
 fn a_sample_truncated_in_the_middle_is_refused_naming_it_and_nothing_is_written() {
     let dir = tempfile::tempdir().unwrap();
-    let copy = dir.path().join("dataset");
-    std::fs::create_dir_all(copy.join("samples")).unwrap();
-    for entry in std::fs::read_dir(dataset()).unwrap().chain(std::fs::read_dir(dataset().join("samples")).unwrap()) {
-        let path = entry.unwrap().path();
-        if path.is_file() {
-            std::fs::copy(&path, copy.join(path.strip_prefix(dataset()).unwrap())).unwrap();
-        }
-    }
+    let copy = common::copy_of_sim_small(dir.path());
     let victim = copy.join("samples/0700.exr");
     let bytes = std::fs::read(&victim).unwrap();
     std::fs::write(&victim, &bytes[..bytes.len() * 2 / 3]).unwrap();

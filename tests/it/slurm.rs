@@ -61,7 +61,8 @@ fn process(cluster: &Cluster, data: &Path, extra: &[&str], out: &Path) -> std::p
 fn a_slurm_job_array_of_four_shards_and_its_merge_write_the_unsharded_field_and_a_failed_shard_is_named() {
     let cluster = Cluster::start();
     let dir = tempfile::tempdir().unwrap();
-    let data = common::capture_sim_small(dir.path());
+    // Its own copy: a sample of it is cut below.
+    let data = common::copy_of_sim_small(dir.path());
     let whole = dir.path().join("whole.field");
     let o = process(&cluster, &data, &[], &whole);
     assert!(o.status.success(), "{}", said(&o));

@@ -3,7 +3,7 @@
 
 use crate::common;
 
-use common::{capture_sim_small, reflectrig, said};
+use common::{reflectrig, said, sim_small_dataset};
 
 fn csv_rows(text: &str) -> Vec<std::collections::HashMap<String, String>> {
     let mut lines = text.lines();
@@ -14,7 +14,7 @@ fn csv_rows(text: &str) -> Vec<std::collections::HashMap<String, String>> {
 #[test]
 fn the_tradeoff_study_measures_every_setting_and_marks_exactly_the_undominated_ones() {
     let dir = tempfile::tempdir().unwrap();
-    let data = capture_sim_small(dir.path());
+    let data = sim_small_dataset();
     let out = dir.path().join("tradeoff");
     let run = reflectrig(&[
         "study",

@@ -100,7 +100,7 @@ fn differences(a: &[u8], b: &[u8]) -> (u8, f64) {
 
 /// sim-small's field at the default rule, and `relight`'s frame for `light`.
 fn field_and_frame(dir: &Path, light: &str) -> (PathBuf, usize, usize, Vec<[f32; 3]>) {
-    let data = common::capture_sim_small(dir);
+    let data = common::sim_small_dataset();
     let field = dir.join("small.field");
     let out = reflectrig(&["process", data.to_str().unwrap(), "--threshold", "0.002", "--out", field.to_str().unwrap()]);
     assert!(out.status.success(), "{}", said(&out));
