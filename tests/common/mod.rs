@@ -98,6 +98,13 @@ pub fn copy_of_sim_small(dir: &Path) -> PathBuf {
     to
 }
 
+/// A CSV file's rows, each a map from its header's names to the row's fields.
+pub fn csv_rows(text: &str) -> Vec<std::collections::HashMap<String, String>> {
+    let mut lines = text.lines();
+    let head: Vec<String> = lines.next().unwrap_or_default().split(',').map(String::from).collect();
+    lines.map(|l| head.iter().cloned().zip(l.split(',').map(String::from)).collect()).collect()
+}
+
 /// A world served by `reflectrig-sim serve` on ptys and a camera socket, stopped when
 /// dropped.
 pub struct ServedWorld {

@@ -135,14 +135,13 @@ fn truth_l2(data: &Path, out: &Path) -> std::collections::BTreeMap<String, f64> 
         out.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", said(&o));
-    let text = std::fs::read_to_string(out.join("tradeoff.csv")).unwrap();
-    let mut lines = text.lines().map(|l| l.split(',').collect::<Vec<&str>>());
-    let (head, row) = (lines.next().unwrap(), lines.next().unwrap());
+    let rows = common::csv_rows(&std::fs::read_to_string(out.join("tradeoff.csv")).unwrap());
+    let row = rows.first().expect("a row of tradeoff.csv");
     ["diffuse", "shadowed", "specular"]
         .into_iter()
         .map(|class| {
-            let column = head.iter().position(|&h| h == format!("l2_{class}")).unwrap_or_else(|| panic!("no l2_{class} in {text}"));
-            (class.to_string(), row[column].parse().unwrap())
+            let value = row.get(&format!("l2_{class}")).unwrap_or_else(|| panic!("no l2_{class} in {row:?}"));
+            (class.to_string(), value.parse().unwrap())
         })
         .collect()
 }

@@ -3,13 +3,7 @@
 
 use crate::common;
 
-use common::{reflectrig, said, sim_small_dataset};
-
-fn csv_rows(text: &str) -> Vec<std::collections::HashMap<String, String>> {
-    let mut lines = text.lines();
-    let head: Vec<String> = lines.next().unwrap_or_default().split(',').map(String::from).collect();
-    lines.map(|l| head.iter().cloned().zip(l.split(',').map(String::from)).collect()).collect()
-}
+use common::{csv_rows, reflectrig, said, sim_small_dataset};
 
 #[test]
 fn the_tradeoff_study_measures_every_setting_and_marks_exactly_the_undominated_ones() {
