@@ -241,23 +241,27 @@ fn pixel_scales(precision: Precision, values: &[f32]) -> [f32; 3] {
     match scales_per_pixel(precision) {
         0 => [1.0; 3],
         1 => [f16_scaled(values).0; 3],
-        _ => [0, 1, 2].map(|c| {
-            let largest = values.iter().skip(c).step_by(3).fold(0f32, |m, v| m.max(v.abs()));
-            if largest > 0.0 {
-                largest
-            } else {
-                1.0
-            }
-        }),
+        _ => {
+            let largest = values.chunks_exact(3).fold([0f32; 3], |m, v| [0, 1, 2].map(|c| m[c].max(v[c].abs())));
+            largest.map(|l| if l > 0.0 { l } else { 1.0 })
+        }
     }
 }
 
 /// The q9 word of three values already divided by their pixel's scale (each in [−1, 1]).
+#[inline(always)]
 fn q9(u: [f32; 3]) -> (u32, [f32; 3]) {
     let largest = u.iter().fold(0f32, |m, v| m.max(v.abs()));
-    // The largest e ≤ 31 with every |m| = |u| × 2^(e+7) rounding to at most 255.
-    let mut e = 0u32;
-    while e < 31 && largest * f32::from_bits((127 + 8 + e) << 23) < 255.5 {
+    // The largest e ≤ 31 with every |m| = |u| × 2^(e+7) rounding to at most 255: the
+    // first e whose test passes (the test is exact, scaling by a power of two), searched
+    // from the exponent of `largest`, which leaves it at most one step away.
+    let short = |e: u32| largest * f32::from_bits((127 + 8 + e) << 23) < 255.5;
+    let exponent = ((largest.to_bits() >> 23) & 0xff) as i32 - 127;
+    let mut e = (-exponent).clamp(0, 31) as u32;
+    while e > 0 && !short(e - 1) {
+        e -= 1;
+    }
+    while e < 31 && short(e) {
         e += 1;
     }
     let unit = f32::from_bits((127 + 7 + e) << 23);
@@ -502,97 +506,173 @@ pub fn encode_as(pixels: &[Sparse], coding: Coding) -> Result<Vec<u8>, LayoutErr
         starts.push(total);
         total += coding.run_bytes(counts[usize::from(i)] as usize, n);
     }
-    let mut runs = vec![0u8; total];
+    // One buffer: the runs are laid out in place after the directory and the scales, which
+    // are filled in after them (they hold the runs' energies and CRCs).
+    let head = 8 + DIRECTORY_ENTRY * m + 4 * scales_per_pixel(precision) * n;
+    let mut bytes = vec![0u8; head + total];
+    let (directory, runs) = bytes.split_at_mut(head);
     let mut energies = vec![0f64; m];
-    lay_out(pixels, &held, &counts, &starts, &scales, coding, &mut runs, &mut energies);
-    let mut bytes = Vec::with_capacity(8 + DIRECTORY_ENTRY * m + 4 * n + total);
-    bytes.extend_from_slice(&(m as u32).to_le_bytes());
-    bytes.extend_from_slice(&[0u8; 4]);
-    held.iter().for_each(|i| bytes.extend_from_slice(&i.to_le_bytes()));
-    held.iter().for_each(|&i| bytes.extend_from_slice(&counts[usize::from(i)].to_le_bytes()));
-    starts.iter().for_each(|&s| bytes.extend_from_slice(&(s as u32).to_le_bytes()));
-    energies.iter().for_each(|e| bytes.extend_from_slice(&e.to_le_bytes()));
+    lay_out(pixels, &held, &counts, &starts, &scales, coding, runs, &mut energies);
+    let mut at = 0;
+    let mut put = |b: &[u8]| {
+        directory[at..at + b.len()].copy_from_slice(b);
+        at += b.len();
+    };
+    put(&(m as u32).to_le_bytes());
+    put(&[0u8; 4]);
+    held.iter().for_each(|i| put(&i.to_le_bytes()));
+    held.iter().for_each(|&i| put(&counts[usize::from(i)].to_le_bytes()));
+    starts.iter().for_each(|&s| put(&(s as u32).to_le_bytes()));
+    energies.iter().for_each(|e| put(&e.to_le_bytes()));
     for (k, &start) in starts.iter().enumerate() {
         let end = starts.get(k + 1).copied().unwrap_or(total);
-        bytes.extend_from_slice(&crc32fast::hash(&runs[start..end]).to_le_bytes());
+        put(&crc32fast::hash(&runs[start..end]).to_le_bytes());
     }
     for s in &scales {
-        s[..scales_per_pixel(precision)].iter().for_each(|s| bytes.extend_from_slice(&s.to_le_bytes()));
+        s[..scales_per_pixel(precision)].iter().for_each(|s| put(&s.to_le_bytes()));
     }
-    let crc = crc32fast::hash(&bytes[8..]);
+    let crc = crc32fast::hash(&bytes[8..head]);
     bytes[4..8].copy_from_slice(&crc.to_le_bytes());
-    bytes.extend_from_slice(&runs);
     Ok(bytes)
 }
 
 /// [`encode_as`]'s runs and their energies: every pixel's entries put in the runs that
-/// `starts` (by position in `held`) opens in `runs`. Compiled for F16C as well, so that
-/// the f16 conversions are single instructions and not calls.
-#[multiversion::multiversion(targets("x86_64+avx+f16c"))]
+/// `starts` (by position in `held`) opens in `runs`. Each precision has its own loop, with
+/// the entry's store inlined, compiled for AVX and F16C as well where the CPU has them:
+/// there an f16 entry takes one division and one conversion each way for its three values.
 #[allow(clippy::too_many_arguments)]
 fn lay_out(pixels: &[Sparse], held: &[u16], counts: &[u32], starts: &[usize], scales: &[[f32; 3]], coding: Coding, runs: &mut [u8], energies: &mut [f64]) {
-    let (n, precision) = (pixels.len(), coding.precision);
-    let mut filled = vec![0usize; held.len()];
-    // Sixteen pixels at a time (one word of a bitmap), run by run: each run gets the
-    // group's entries side by side and its bitmap word in one store, where pixel by pixel
-    // every entry went to a different run of a buffer far larger than the cache, and a
-    // bitmap's bit was read back to be set. Within a run the pixels still come in order,
-    // so the bytes and the energies' sums are the same.
-    let mut group_of = vec![0u16; 1 << 16];
-    for (group, members) in pixels.chunks(16).enumerate() {
-        for (g, px) in members.iter().enumerate() {
-            for &i in &px.indices {
-                group_of[usize::from(i)] |= 1 << g;
-            }
-        }
-        let mut next = [0usize; 16];
-        for (k, &i) in held.iter().enumerate() {
-            let mut mask = std::mem::take(&mut group_of[usize::from(i)]);
-            if mask == 0 {
-                continue;
-            }
-            let count = counts[usize::from(i)] as usize;
-            let holder_bytes = coding.holder_bytes(count, n);
-            let list = holder_bytes == 2 * count;
-            if holder_bytes > 0 && !list {
-                runs[starts[k] + 2 * group..][..2].copy_from_slice(&mask.to_le_bytes());
-            }
-            while mask != 0 {
-                let g = mask.trailing_zeros() as usize;
-                mask &= mask - 1;
-                let (p, px) = (16 * group + g, &members[g]);
-                let j = next[g];
-                next[g] += 1;
-                let e = filled[k];
-                filled[k] += 1;
-                let at = starts[k];
-                if list {
-                    runs[at + 2 * e..at + 2 * e + 2].copy_from_slice(&(p as u16).to_le_bytes());
+    let at = Layout { pixels, held, counts, starts, coding };
+    #[cfg(target_arch = "x86_64")]
+    if is_x86_feature_detected!("avx") && is_x86_feature_detected!("f16c") {
+        // SAFETY: the CPU has AVX and F16C, as the function needs.
+        return unsafe { lay_out_avx(&at, scales, runs, energies) };
+    }
+    lay_out_portable(&at, scales, runs, energies)
+}
+
+/// [`lay_out`] on any CPU.
+fn lay_out_portable(at: &Layout<'_>, scales: &[[f32; 3]], runs: &mut [u8], energies: &mut [f64]) {
+    match at.coding.precision {
+        Precision::F16 => at.fill(runs, energies, 6, |dst, v, p| store_f16(dst, v, scales[p][0])),
+        Precision::F32 => at.fill(runs, energies, 12, |dst, v, _| store_f32(dst, v)),
+        Precision::Q9 => at.fill(runs, energies, 4, |dst, v, p| store_q9(dst, v, scales[p])),
+    }
+}
+
+/// [`lay_out`] on a CPU with AVX and F16C. The f16 store in SIMD gives [`store_f16`]'s
+/// bits: IEEE division rounds each lane as a scalar division does, and the conversions
+/// round to nearest even, as `half`'s do.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,f16c")]
+fn lay_out_avx(at: &Layout<'_>, scales: &[[f32; 3]], runs: &mut [u8], energies: &mut [f64]) {
+    use std::arch::x86_64::*;
+    match at.coding.precision {
+        Precision::F16 => at.fill(runs, energies, 6, |dst, v, p| {
+            let scale = _mm_set1_ps(scales[p][0]);
+            let h = _mm_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(_mm_div_ps(_mm_set_ps(0.0, v[2], v[1], v[0]), scale));
+            dst.copy_from_slice(&(_mm_cvtsi128_si64(h) as u64).to_le_bytes()[..6]);
+            let mut stored = [0f32; 4];
+            // SAFETY: `stored` holds the four lanes.
+            unsafe { _mm_storeu_ps(stored.as_mut_ptr(), _mm_mul_ps(_mm_cvtph_ps(h), scale)) };
+            squares(&stored)
+        }),
+        Precision::F32 => at.fill(runs, energies, 12, |dst, v, _| store_f32(dst, v)),
+        Precision::Q9 => at.fill(runs, energies, 4, |dst, v, p| store_q9(dst, v, scales[p])),
+    }
+}
+
+/// Σ_c v_c² in f64 of an entry's three values, channel by channel (each run's energy adds
+/// these, entry by entry).
+#[inline(always)]
+fn squares(v: &[f32]) -> f64 {
+    v[..3].iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>()
+}
+
+/// An f16 entry: the three values against the pixel's scale; the squares of the values as
+/// stored.
+#[inline(always)]
+fn store_f16(dst: &mut [u8], v: &[f32], scale: f32) -> f64 {
+    let h = [0, 1, 2].map(|c| half::f16::from_f32(v[c] / scale));
+    for (c, h) in h.iter().enumerate() {
+        dst[2 * c..2 * c + 2].copy_from_slice(&h.to_le_bytes());
+    }
+    squares(&h.map(|h| h.to_f32() * scale))
+}
+
+/// An f32 entry, and its squares.
+#[inline(always)]
+fn store_f32(dst: &mut [u8], v: &[f32]) -> f64 {
+    for (c, &v) in v[..3].iter().enumerate() {
+        dst[4 * c..4 * c + 4].copy_from_slice(&v.to_le_bytes());
+    }
+    squares(v)
+}
+
+/// A q9 entry against the pixel's scales per channel; the squares of the values as stored.
+#[inline(always)]
+fn store_q9(dst: &mut [u8], v: &[f32], scale: [f32; 3]) -> f64 {
+    let (word, stored) = q9([0, 1, 2].map(|c| v[c] / scale[c]));
+    dst.copy_from_slice(&word.to_le_bytes());
+    squares(&[0, 1, 2].map(|c| stored[c] * scale[c]))
+}
+
+/// What [`lay_out`] lays out, and where.
+struct Layout<'a> {
+    pixels: &'a [Sparse],
+    held: &'a [u16],
+    counts: &'a [u32],
+    starts: &'a [usize],
+    coding: Coding,
+}
+
+impl Layout<'_> {
+    /// Every pixel's entries into the runs, `store(entry's bytes, its three values, pixel)`
+    /// writing each and returning the squares of its values as stored.
+    ///
+    /// Sixteen pixels at a time (one word of a bitmap), run by run: each run gets the
+    /// group's entries side by side and its bitmap word in one store, where pixel by pixel
+    /// every entry went to a different run of a buffer far larger than the cache, and a
+    /// bitmap's bit was read back to be set. Within a run the pixels still come in order,
+    /// so the bytes and the energies' sums are the same.
+    #[inline(always)]
+    fn fill(&self, runs: &mut [u8], energies: &mut [f64], entry: usize, mut store: impl FnMut(&mut [u8], &[f32], usize) -> f64) {
+        let n = self.pixels.len();
+        let mut filled = vec![0usize; self.held.len()];
+        let mut group_of = vec![0u16; 1 << 16];
+        for (group, members) in self.pixels.chunks(16).enumerate() {
+            for (g, px) in members.iter().enumerate() {
+                for &i in &px.indices {
+                    group_of[usize::from(i)] |= 1 << g;
                 }
-                let at = at + holder_bytes;
-                let scale = scales[p];
-                let value = |c: usize| px.values[3 * j + c];
-                let stored: [f32; 3] = match precision {
-                    Precision::F16 => {
-                        let h = [half::f16::from_f32(value(0) / scale[0]), half::f16::from_f32(value(1) / scale[1]), half::f16::from_f32(value(2) / scale[2])];
-                        for (c, h) in h.iter().enumerate() {
-                            runs[at + 2 * (3 * e + c)..][..2].copy_from_slice(&h.to_le_bytes());
-                        }
-                        [h[0].to_f32() * scale[0], h[1].to_f32() * scale[1], h[2].to_f32() * scale[2]]
+            }
+            let mut next = [0usize; 16];
+            for (k, &i) in self.held.iter().enumerate() {
+                let mut mask = std::mem::take(&mut group_of[usize::from(i)]);
+                if mask == 0 {
+                    continue;
+                }
+                let holder_bytes = self.coding.holder_bytes(self.counts[usize::from(i)] as usize, n);
+                let list = holder_bytes == 2 * self.counts[usize::from(i)] as usize;
+                let start = self.starts[k];
+                if holder_bytes > 0 && !list {
+                    runs[start + 2 * group..][..2].copy_from_slice(&mask.to_le_bytes());
+                }
+                let (mut e, mut energy) = (filled[k], energies[k]);
+                while mask != 0 {
+                    let g = mask.trailing_zeros() as usize;
+                    mask &= mask - 1;
+                    let p = 16 * group + g;
+                    let j = next[g];
+                    next[g] += 1;
+                    if list {
+                        runs[start + 2 * e..][..2].copy_from_slice(&(p as u16).to_le_bytes());
                     }
-                    Precision::F32 => {
-                        for c in 0..3 {
-                            runs[at + 4 * (3 * e + c)..][..4].copy_from_slice(&value(c).to_le_bytes());
-                        }
-                        [0, 1, 2].map(value)
-                    }
-                    Precision::Q9 => {
-                        let (word, stored) = q9([0, 1, 2].map(|c| value(c) / scale[c]));
-                        runs[at + 4 * e..][..4].copy_from_slice(&word.to_le_bytes());
-                        [0, 1, 2].map(|c| stored[c] * scale[c])
-                    }
-                };
-                energies[k] += stored.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>();
+                    let values = &members[g].values[3 * j..3 * j + 3];
+                    energy += store(&mut runs[start + holder_bytes + entry * e..][..entry], values, p);
+                    e += 1;
+                }
+                (filled[k], energies[k]) = (e, energy);
             }
         }
     }
@@ -656,6 +736,30 @@ mod tests {
                 assert_eq!(tile.find(0), Some(0));
                 assert_eq!(tile.find(40), None);
             }
+        }
+    }
+
+    #[test]
+    fn a_q9_exponent_is_the_first_that_fits_as_counting_up_from_zero_finds_it() {
+        // The search from the exponent of the largest against the count from 0 that it
+        // replaced, at and around each threshold, for normal, subnormal and zero values.
+        let counted = |largest: f32| {
+            let mut e = 0u32;
+            while e < 31 && largest * f32::from_bits((127 + 8 + e) << 23) < 255.5 {
+                e += 1;
+            }
+            e
+        };
+        let mut values = vec![0.0, f32::from_bits(1), 1.0, 0.999, 0.5, 1e-30];
+        for e in 0..45 {
+            let threshold = 255.5 * 2f32.powi(-8 - e);
+            for x in [threshold, threshold.next_up(), threshold.next_down(), 2f32.powi(-e), 1.5 * 2f32.powi(-e)] {
+                values.push(x);
+            }
+        }
+        for largest in values.into_iter().filter(|x| *x <= 1.0) {
+            let (word, _) = q9([largest, -0.5 * largest, 0.0]);
+            assert_eq!(word >> 27, counted(largest), "{largest:e}");
         }
     }
 
@@ -749,10 +853,17 @@ mod tests {
                 let total = starts.pop().unwrap();
                 let (mut runs, mut energies) = (vec![0u8; total], vec![0f64; held.len()]);
                 let (mut want, mut want_energies) = (vec![0u8; total], vec![0f64; held.len()]);
-                lay_out(&pixels, &held, &counts, &starts, &scales, coding, &mut runs, &mut energies);
                 lay_out_pixel_by_pixel(&pixels, &held, &counts, &starts, &scales, coding, &mut want, &mut want_energies);
+                let bits = |e: &[f64]| e.iter().map(|e| e.to_bits()).collect::<Vec<_>>();
+                // What this CPU runs (AVX and F16C, where it has them), and the portable path.
+                lay_out(&pixels, &held, &counts, &starts, &scales, coding, &mut runs, &mut energies);
                 proptest::prop_assert!(runs == want, "{}", precision);
-                proptest::prop_assert_eq!(energies.iter().map(|e| e.to_bits()).collect::<Vec<_>>(), want_energies.iter().map(|e| e.to_bits()).collect::<Vec<_>>());
+                proptest::prop_assert_eq!(bits(&energies), bits(&want_energies));
+                let (mut runs, mut energies) = (vec![0u8; total], vec![0f64; held.len()]);
+                let at = Layout { pixels: &pixels, held: &held, counts: &counts, starts: &starts, coding };
+                lay_out_portable(&at, &scales, &mut runs, &mut energies);
+                proptest::prop_assert!(runs == want, "{} (portable)", precision);
+                proptest::prop_assert_eq!(bits(&energies), bits(&want_energies));
             }
         }
     }
