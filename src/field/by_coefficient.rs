@@ -512,7 +512,7 @@ pub fn encode_as(pixels: &[Sparse], coding: Coding) -> Result<Vec<u8>, LayoutErr
     let mut bytes = vec![0u8; head + total];
     let (directory, runs) = bytes.split_at_mut(head);
     let mut energies = vec![0f64; m];
-    lay_out(pixels, &held, &counts, &starts, &scales, coding, runs, &mut energies);
+    lay_out(&Layout { pixels, held: &held, counts: &counts, starts: &starts, coding }, &scales, runs, &mut energies);
     let mut at = 0;
     let mut put = |b: &[u8]| {
         directory[at..at + b.len()].copy_from_slice(b);
@@ -540,24 +540,18 @@ pub fn encode_as(pixels: &[Sparse], coding: Coding) -> Result<Vec<u8>, LayoutErr
 /// `starts` (by position in `held`) opens in `runs`. Each precision has its own loop, with
 /// the entry's store inlined, compiled for AVX and F16C as well where the CPU has them:
 /// there an f16 entry takes one division and one conversion each way for its three values.
-#[allow(clippy::too_many_arguments)]
-fn lay_out(pixels: &[Sparse], held: &[u16], counts: &[u32], starts: &[usize], scales: &[[f32; 3]], coding: Coding, runs: &mut [u8], energies: &mut [f64]) {
-    let at = Layout { pixels, held, counts, starts, coding };
+fn lay_out(at: &Layout<'_>, scales: &[[f32; 3]], runs: &mut [u8], energies: &mut [f64]) {
     #[cfg(target_arch = "x86_64")]
     if is_x86_feature_detected!("avx") && is_x86_feature_detected!("f16c") {
         // SAFETY: the CPU has AVX and F16C, as the function needs.
-        return unsafe { lay_out_avx(&at, scales, runs, energies) };
+        return unsafe { lay_out_avx(at, scales, runs, energies) };
     }
-    lay_out_portable(&at, scales, runs, energies)
+    lay_out_portable(at, scales, runs, energies)
 }
 
 /// [`lay_out`] on any CPU.
 fn lay_out_portable(at: &Layout<'_>, scales: &[[f32; 3]], runs: &mut [u8], energies: &mut [f64]) {
-    match at.coding.precision {
-        Precision::F16 => at.fill(runs, energies, 6, |dst, v, p| store_f16(dst, v, scales[p][0])),
-        Precision::F32 => at.fill(runs, energies, 12, |dst, v, _| store_f32(dst, v)),
-        Precision::Q9 => at.fill(runs, energies, 4, |dst, v, p| store_q9(dst, v, scales[p])),
-    }
+    lay_out_with(at, scales, runs, energies, store_f16)
 }
 
 /// [`lay_out`] on a CPU with AVX and F16C. The f16 store in SIMD gives [`store_f16`]'s
@@ -567,16 +561,23 @@ fn lay_out_portable(at: &Layout<'_>, scales: &[[f32; 3]], runs: &mut [u8], energ
 #[target_feature(enable = "avx,f16c")]
 fn lay_out_avx(at: &Layout<'_>, scales: &[[f32; 3]], runs: &mut [u8], energies: &mut [f64]) {
     use std::arch::x86_64::*;
+    lay_out_with(at, scales, runs, energies, |dst, v, scale| {
+        let scale = _mm_set1_ps(scale);
+        let h = _mm_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(_mm_div_ps(_mm_set_ps(0.0, v[2], v[1], v[0]), scale));
+        dst.copy_from_slice(&(_mm_cvtsi128_si64(h) as u64).to_le_bytes()[..6]);
+        let mut stored = [0f32; 4];
+        // SAFETY: `stored` holds the four lanes.
+        unsafe { _mm_storeu_ps(stored.as_mut_ptr(), _mm_mul_ps(_mm_cvtph_ps(h), scale)) };
+        squares(&stored)
+    })
+}
+
+/// The loop of `at`'s precision, with `f16` storing an f16 entry (its bytes, its three
+/// values, its pixel's scale) and returning the squares of the values as stored.
+#[inline(always)]
+fn lay_out_with(at: &Layout<'_>, scales: &[[f32; 3]], runs: &mut [u8], energies: &mut [f64], f16: impl Fn(&mut [u8], &[f32], f32) -> f64) {
     match at.coding.precision {
-        Precision::F16 => at.fill(runs, energies, 6, |dst, v, p| {
-            let scale = _mm_set1_ps(scales[p][0]);
-            let h = _mm_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(_mm_div_ps(_mm_set_ps(0.0, v[2], v[1], v[0]), scale));
-            dst.copy_from_slice(&(_mm_cvtsi128_si64(h) as u64).to_le_bytes()[..6]);
-            let mut stored = [0f32; 4];
-            // SAFETY: `stored` holds the four lanes.
-            unsafe { _mm_storeu_ps(stored.as_mut_ptr(), _mm_mul_ps(_mm_cvtph_ps(h), scale)) };
-            squares(&stored)
-        }),
+        Precision::F16 => at.fill(runs, energies, 6, |dst, v, p| f16(dst, v, scales[p][0])),
         Precision::F32 => at.fill(runs, energies, 12, |dst, v, _| store_f32(dst, v)),
         Precision::Q9 => at.fill(runs, energies, 4, |dst, v, p| store_q9(dst, v, scales[p])),
     }
@@ -856,11 +857,11 @@ mod tests {
                 lay_out_pixel_by_pixel(&pixels, &held, &counts, &starts, &scales, coding, &mut want, &mut want_energies);
                 let bits = |e: &[f64]| e.iter().map(|e| e.to_bits()).collect::<Vec<_>>();
                 // What this CPU runs (AVX and F16C, where it has them), and the portable path.
-                lay_out(&pixels, &held, &counts, &starts, &scales, coding, &mut runs, &mut energies);
+                let at = Layout { pixels: &pixels, held: &held, counts: &counts, starts: &starts, coding };
+                lay_out(&at, &scales, &mut runs, &mut energies);
                 proptest::prop_assert!(runs == want, "{}", precision);
                 proptest::prop_assert_eq!(bits(&energies), bits(&want_energies));
                 let (mut runs, mut energies) = (vec![0u8; total], vec![0f64; held.len()]);
-                let at = Layout { pixels: &pixels, held: &held, counts: &counts, starts: &starts, coding };
                 lay_out_portable(&at, &scales, &mut runs, &mut energies);
                 proptest::prop_assert!(runs == want, "{} (portable)", precision);
                 proptest::prop_assert_eq!(bits(&energies), bits(&want_energies));
