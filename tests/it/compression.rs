@@ -1,9 +1,11 @@
 //! The compression study on the simulator's `spheres` scene, from exact reflectance
 //! samples reconstructed by MBA: the errors fall as K grows, and at 256 coefficients
 //! Haar's H1 error exceeds both 5/3's and 9/7's (paper §5.2); q9 stores each setting in
-//! fewer bytes than f16 at a little more error.
+//! fewer bytes than f16 at a little more error. And `study compression` of sim-small's
+//! capture: its table, JSON rows, plots and the error against the truth by class.
 
 use crate::common;
+use common::reflectrig;
 
 use reflectrig::eval::compression::{study, Input, COEFFS};
 use reflectrig::field::Rule;
@@ -73,5 +75,44 @@ fn errors_fall_with_k_and_haar_flickers_most_at_256_coefficients() {
         let f16 = rows.iter().find(|r| r.precision == "f16" && r.basis == q9.basis && r.rule == q9.rule && r.value == q9.value).unwrap();
         assert!(q9.avg_coeffs == f16.avg_coeffs && q9.bytes_per_pixel < 0.8 * f16.bytes_per_pixel, "{q9:?} against {f16:?}\n{table}");
         assert!((q9.h1 - f16.h1).abs() < 0.004, "{q9:?} against {f16:?}\n{table}");
+    }
+}
+
+#[test]
+fn the_compression_study_writes_its_table_json_rows_plots_and_the_truth_error_by_class() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = common::sim_small_dataset();
+    // The compression study writes its table, JSON rows with the documented keys, and plots.
+    let study = dir.path().join("study");
+    let out = reflectrig(&["study", "compression", data.to_str().unwrap(), "--frames", "8", "--width", "45", "--out", study.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rows: serde_json::Value = serde_json::from_slice(&std::fs::read(study.join("compression.json")).unwrap()).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 84);
+    for r in rows {
+        for key in ["basis", "rule", "value", "precision", "l2", "h1", "avg_coeffs", "bytes_per_pixel", "ratio", "relight_seconds"] {
+            assert!(r.get(key).is_some(), "{key} missing in {r}");
+        }
+        // A simulated capture has ground truth.
+        assert!(r["h1_truth"].as_f64().is_some_and(|e| e.is_finite() && e > 0.0), "{r}");
+    }
+    for file in ["compression.csv", "h1_vs_coeffs.png", "l2_vs_coeffs.png", "h1_by_threshold.png", "spacetime.png", "truth_by_class.csv"] {
+        assert!(study.join(file).is_file(), "{file}");
+    }
+    // The truth error by class: the reconstruction's, beside the grid's own (exact R), which
+    // is smaller; with lobes, the specular class's error falls to less than half (5.9 % to
+    // 2.2 % here) and the others' stays.
+    let by_class = std::fs::read_to_string(study.join("truth_by_class.csv")).unwrap();
+    assert!(by_class.starts_with("class,l2_uncompressed,l2_exact_on_grid,h1_uncompressed,jitter_uncompressed,l2_with_lobes,"), "{by_class}");
+    for (line, class) in by_class.lines().skip(1).zip(["diffuse", "shadowed", "specular"]) {
+        let f: Vec<f64> = line.split(',').skip(1).map(|v| v.parse().unwrap()).collect();
+        let (recon, exact, lobes) = (f[0], f[1], f[4]);
+        assert!(line.starts_with(class) && exact.is_finite() && exact < recon, "{line}");
+        assert!(f.iter().all(|e| e.is_finite() && *e >= 0.0), "{line}");
+        if class == "specular" {
+            assert!(lobes < 0.5 * recon, "with lobes {lobes} against {recon}: {line}");
+        } else {
+            assert!(lobes <= 1.01 * recon, "with lobes {lobes} against {recon}: {line}");
+        }
     }
 }

@@ -1,6 +1,7 @@
 //! `process` at scale: sharded runs merged into the very bytes of an unsharded one, merge's
 //! refusals, the band reader's refusals of damaged samples, and memory that stays flat
-//! as the image grows.
+//! as the image grows; and its options on sim-small's capture: K coefficients, the noise
+//! rule in q9, specular lobes and the lobe study.
 
 use crate::common;
 
@@ -253,4 +254,121 @@ fn study_auto_measures_mba_and_each_target_through_process_in_one_run() {
     for field in ["mba.field", "auto.field", "auto-1.field"] {
         assert!(out.join(field).is_file(), "{field}");
     }
+}
+
+#[test]
+fn k_coefficients_in_f32_and_the_noise_rule_in_q9_are_kept_and_relit_and_a_bad_noise_factor_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, field) = (dataset(), reflectrig::jobs::process::processed_field(dataset()));
+    // K coefficients in f32.
+    let small = dir.path().join("k64.field");
+    let out = reflectrig(&["process", data.to_str().unwrap(), "--basis", "haar", "--coeffs", "64", "--precision", "f32", "--out", small.to_str().unwrap()]);
+    let stdout_p = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && stdout_p.contains("64.0 coefficients per pixel"), "{stdout_p}{}", String::from_utf8_lossy(&out.stderr));
+    let out = reflectrig(&["process", data.to_str().unwrap(), "--coeffs", "0", "--out", small.to_str().unwrap()]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--coeffs 0"));
+    // The noise-aware rule, in q9: fewer coefficients than the rule alone, recorded in the
+    // header, and relit; a nonsensical S is refused before anything is written.
+    let denoised = dir.path().join("denoised.field");
+    let out =
+        reflectrig(&["process", data.to_str().unwrap(), "--threshold", "0.002", "--denoise", "2", "--precision", "q9", "--out", denoised.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let header = reflectrig::field::file::Reader::open(&denoised).unwrap().header;
+    assert_eq!((header.denoise, header.precision), (Some(2.0), reflectrig::field::file::Precision::Q9));
+    let plain = reflectrig::field::file::Reader::open(&field).unwrap().header;
+    assert_eq!((plain.denoise, &plain.rule, plain.value), (None, &header.rule, header.value), "the capture's own field: the same rule without denoising");
+    let coefficients = |f: &std::path::Path| reflectrig::field::file::Reader::open(f).unwrap().read_all().unwrap().average_coefficients();
+    assert!(coefficients(&denoised) < 0.8 * coefficients(&field), "{} against {}", coefficients(&denoised), coefficients(&field));
+    assert!(std::fs::metadata(&denoised).unwrap().len() * 2 < std::fs::metadata(&field).unwrap().len(), "q9 and denoised: under half the bytes");
+    let out = reflectrig(&["relight", denoised.to_str().unwrap(), "--light", "dir:30:45", "--out", dir.path().join("relit-q9").to_str().unwrap()]);
+    assert!(out.status.success() && dir.path().join("relit-q9/frame_0000.exr").is_file(), "{}", String::from_utf8_lossy(&out.stderr));
+    for bad in ["0", "-1", "nan", "1e9"] {
+        let refused = dir.path().join(format!("bad{bad}.field"));
+        let out = reflectrig(&["process", data.to_str().unwrap(), "--threshold", "0.002", &format!("--denoise={bad}"), "--out", refused.to_str().unwrap()]);
+        assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--denoise"), "{bad}: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(!refused.exists());
+    }
+}
+
+#[test]
+fn lobes_are_fitted_at_the_highlights_relit_alike_by_both_paths_drawn_by_inspect_and_merged_from_shards() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, field) = (dataset(), reflectrig::jobs::process::processed_field(dataset()));
+    // Specular lobes: fitted where the spheres' highlights are, kept in a version-6 field
+    // with the camera they are seen from, relit by both paths alike, and sharded runs
+    // merge into the same bytes.
+    let lobed = dir.path().join("lobes.field");
+    let out = reflectrig(&["process", data.to_str().unwrap(), "--threshold", "0.002", "--lobes", "--out", lobed.to_str().unwrap()]);
+    let stdout_l = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && stdout_l.contains("specular lobes: "), "{stdout_l}{}", String::from_utf8_lossy(&out.stderr));
+    let reader = reflectrig::field::file::Reader::open(&lobed).unwrap();
+    assert_eq!(reader.version, 6);
+    assert!(reader.header.lobes.is_some_and(|m| m.rule == reflectrig::recon::lobe::Rule::DEFAULT));
+    let with = reflectrig::field::mapped::open(&lobed).unwrap();
+    assert!(!with.lobes.is_empty(), "no lobe on sim-small's spheres: {stdout_l}");
+    let (p, lobe) = *with.lobes.iter().find(|(_, l)| l.centre[2] > 0.3).expect("a lobe well above the horizon");
+    let (theta, phi) = reflectrig_core::sphere::theta_phi(lobe.centre);
+    let light = format!("dir:{}:{}", theta.to_degrees().min(90.0), phi.to_degrees());
+    let frame = |field: &std::path::Path, name: &str, exact: bool| {
+        let out_dir = dir.path().join(name);
+        let mut args = vec!["relight", field.to_str().unwrap(), "--light", &light, "--out", out_dir.to_str().unwrap()];
+        if exact {
+            args.push("--exact");
+        }
+        let out = reflectrig(&args);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        reflectrig_core::image_io::read_exr_rgb(&out_dir.join("frame_0000.exr"), 1 << 24).unwrap().2
+    };
+    let (cut, exact, plain) = (frame(&lobed, "lobes-cut", false), frame(&lobed, "lobes-exact", true), frame(&field, "plain-at-lobe", true));
+    assert!((cut[p][1] - exact[p][1]).abs() <= 0.02 * exact[p][1].abs(), "cut {:?} against exact {:?}", cut[p], exact[p]);
+    assert!(exact.iter().flatten().all(|v| v.is_finite()));
+    // Under a light at its own centre, the lobe's pixel holds at least the lobe's height.
+    assert!(f64::from(exact[p][1]) >= 0.8 * lobe.rgb[1], "{:?} for a lobe {lobe:?} (without lobes: {:?})", exact[p], plain[p]);
+    // inspect draws that pixel's lobe over its function, fitted as process fitted it.
+    let (x, y) = (p % reader.header.width, p / reader.header.width);
+    let drawn = dir.path().join("inspect-lobes");
+    let out = reflectrig(&["inspect", data.to_str().unwrap(), "--pixel", &format!("{x},{y}"), "--methods", "mba", "--lobes", "--out", drawn.to_str().unwrap()]);
+    let stdout_i = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && stdout_i.contains(&format!("pixel {x},{y}: ")) && stdout_i.contains("a lobe at θ"),
+        "{stdout_i}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(drawn.join(format!("x{x}_y{y}_mba.png")).is_file() && drawn.join(format!("x{x}_y{y}_mba+lobes.png")).is_file());
+    let magenta = |name: &str| image::open(drawn.join(format!("x{x}_y{y}_{name}.png"))).unwrap().to_rgb8().pixels().filter(|p| p.0 == [255, 0, 255]).count();
+    assert!(magenta("mba+lobes") >= 16 && magenta("mba") == 0, "the lobe is not marked");
+    let csv = std::fs::read_to_string(drawn.join("lobes.csv")).unwrap();
+    let line = csv.lines().find(|l| l.starts_with(&format!("{x},{y},")) && l.split(',').nth(3) == Some("0")).unwrap_or_else(|| panic!("{csv}"));
+    let theta_drawn: f64 = line.split(',').nth(4).unwrap().parse().unwrap();
+    assert!((theta_drawn - theta.to_degrees()).abs() < 0.01, "inspect's lobe at θ {theta_drawn}°, the field's at {}°", theta.to_degrees());
+    let part = |i: usize| {
+        let path = dir.path().join(format!("lobes.part{i}"));
+        let shard = format!("{i}/2");
+        let out = reflectrig(&["process", data.to_str().unwrap(), "--threshold", "0.002", "--lobes", "--shard", &shard, "--out", path.to_str().unwrap()]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        path
+    };
+    let (a, b) = (part(1), part(2));
+    let merged = dir.path().join("lobes.merged");
+    let out = reflectrig(&["field", "merge", b.to_str().unwrap(), a.to_str().unwrap(), "--out", merged.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(std::fs::read(&merged).unwrap() == std::fs::read(&lobed).unwrap(), "merged parts with lobes differ from the whole run");
+}
+
+#[test]
+fn the_lobe_study_measures_every_variant_and_lobes_do_not_worsen_the_specular_pixels() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset();
+    // The lobe study: every variant over every class, and lobes that do not make the
+    // specular pixels worse than no lobes.
+    let study = dir.path().join("lobe-study");
+    let out = reflectrig(&["study", "lobes", data.to_str().unwrap(), "--frames", "4", "--out", study.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let csv = std::fs::read_to_string(study.join("lobes.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 5 * 4, "{csv}");
+    let l2 = |variant: &str| -> f64 {
+        let line = csv.lines().find(|l| l.starts_with(&format!("{variant},specular,"))).unwrap_or_else(|| panic!("{variant}: {csv}"));
+        line.split(',').nth(3).unwrap().parse().unwrap()
+    };
+    assert!(l2("mba + lobes") <= l2("mba") && l2("mba").is_finite(), "{csv}");
 }
