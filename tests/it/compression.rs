@@ -82,7 +82,6 @@ fn errors_fall_with_k_and_haar_flickers_most_at_256_coefficients() {
 fn the_compression_study_writes_its_table_json_rows_plots_and_the_truth_error_by_class() {
     let dir = tempfile::tempdir().unwrap();
     let data = common::sim_small_dataset();
-    // The compression study writes its table, JSON rows with the documented keys, and plots.
     let study = dir.path().join("study");
     let out = reflectrig(&["study", "compression", data.to_str().unwrap(), "--frames", "8", "--width", "45", "--out", study.to_str().unwrap()]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));

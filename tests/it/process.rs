@@ -270,8 +270,7 @@ fn k_coefficients_in_f32_and_the_noise_rule_in_q9_are_kept_and_relit_and_a_bad_n
     // The noise-aware rule, in q9: fewer coefficients than the rule alone, recorded in the
     // header, and relit; a nonsensical S is refused before anything is written.
     let denoised = dir.path().join("denoised.field");
-    let out =
-        reflectrig(&["process", data.to_str().unwrap(), "--threshold", "0.002", "--denoise", "2", "--precision", "q9", "--out", denoised.to_str().unwrap()]);
+    let out = process(data, &["--denoise", "2", "--precision", "q9"], &denoised);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let header = reflectrig::field::file::Reader::open(&denoised).unwrap().header;
     assert_eq!((header.denoise, header.precision), (Some(2.0), reflectrig::field::file::Precision::Q9));
@@ -284,7 +283,7 @@ fn k_coefficients_in_f32_and_the_noise_rule_in_q9_are_kept_and_relit_and_a_bad_n
     assert!(out.status.success() && dir.path().join("relit-q9/frame_0000.exr").is_file(), "{}", String::from_utf8_lossy(&out.stderr));
     for bad in ["0", "-1", "nan", "1e9"] {
         let refused = dir.path().join(format!("bad{bad}.field"));
-        let out = reflectrig(&["process", data.to_str().unwrap(), "--threshold", "0.002", &format!("--denoise={bad}"), "--out", refused.to_str().unwrap()]);
+        let out = process(data, &[&format!("--denoise={bad}")], &refused);
         assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--denoise"), "{bad}: {}", String::from_utf8_lossy(&out.stderr));
         assert!(!refused.exists());
     }
@@ -298,7 +297,7 @@ fn lobes_are_fitted_at_the_highlights_relit_alike_by_both_paths_drawn_by_inspect
     // with the camera they are seen from, relit by both paths alike, and sharded runs
     // merge into the same bytes.
     let lobed = dir.path().join("lobes.field");
-    let out = reflectrig(&["process", data.to_str().unwrap(), "--threshold", "0.002", "--lobes", "--out", lobed.to_str().unwrap()]);
+    let out = process(data, &["--lobes"], &lobed);
     let stdout_l = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success() && stdout_l.contains("specular lobes: "), "{stdout_l}{}", String::from_utf8_lossy(&out.stderr));
     let reader = reflectrig::field::file::Reader::open(&lobed).unwrap();
@@ -341,17 +340,11 @@ fn lobes_are_fitted_at_the_highlights_relit_alike_by_both_paths_drawn_by_inspect
     let line = csv.lines().find(|l| l.starts_with(&format!("{x},{y},")) && l.split(',').nth(3) == Some("0")).unwrap_or_else(|| panic!("{csv}"));
     let theta_drawn: f64 = line.split(',').nth(4).unwrap().parse().unwrap();
     assert!((theta_drawn - theta.to_degrees()).abs() < 0.01, "inspect's lobe at θ {theta_drawn}°, the field's at {}°", theta.to_degrees());
-    let part = |i: usize| {
-        let path = dir.path().join(format!("lobes.part{i}"));
-        let shard = format!("{i}/2");
-        let out = reflectrig(&["process", data.to_str().unwrap(), "--threshold", "0.002", "--lobes", "--shard", &shard, "--out", path.to_str().unwrap()]);
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-        path
-    };
-    let (a, b) = (part(1), part(2));
+    let mut parts = parts(dir.path(), 2, &["--lobes"]);
+    parts.reverse();
     let merged = dir.path().join("lobes.merged");
-    let out = reflectrig(&["field", "merge", b.to_str().unwrap(), a.to_str().unwrap(), "--out", merged.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = merge(&parts, &merged);
+    assert!(out.status.success(), "{}", said(&out));
     assert!(std::fs::read(&merged).unwrap() == std::fs::read(&lobed).unwrap(), "merged parts with lobes differ from the whole run");
 }
 
@@ -359,8 +352,6 @@ fn lobes_are_fitted_at_the_highlights_relit_alike_by_both_paths_drawn_by_inspect
 fn the_lobe_study_measures_every_variant_and_lobes_do_not_worsen_the_specular_pixels() {
     let dir = tempfile::tempdir().unwrap();
     let data = dataset();
-    // The lobe study: every variant over every class, and lobes that do not make the
-    // specular pixels worse than no lobes.
     let study = dir.path().join("lobe-study");
     let out = reflectrig(&["study", "lobes", data.to_str().unwrap(), "--frames", "4", "--out", study.to_str().unwrap()]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));

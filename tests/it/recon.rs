@@ -59,7 +59,6 @@ fn the_papers_ordering_holds_for_the_whole_object_of_the_spheres_scene() {
 fn eval_as_json_has_a_row_per_method_and_class_and_lobes_lower_the_specular_error() {
     let dir = tempfile::tempdir().unwrap();
     let dataset = common::sim_small_dataset();
-    // eval as JSON: one object per (method, class) with the documented keys.
     let chart = dir.path().join("chart.png");
     let out = reflectrig(&["eval", dataset.to_str().unwrap(), "--methods", "zoh,mba", "--format", "json", "--chart", chart.to_str().unwrap()]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
