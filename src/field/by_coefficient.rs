@@ -49,6 +49,12 @@ use super::Sparse;
 pub const MAX_TILE_PIXELS: usize = 1 << 16;
 /// Bytes of one directory entry: index, count, start, energy, CRC.
 const DIRECTORY_ENTRY: usize = 2 + 4 + 4 + 8 + 4;
+
+/// The bytes before a tile's runs: its count and CRC, the directory of `held` runs and the
+/// pixels' scales (None past `usize`).
+fn head_bytes(held: usize, pixels: usize, precision: Precision) -> Option<usize> {
+    held.checked_mul(DIRECTORY_ENTRY)?.checked_add(8)?.checked_add(4usize.checked_mul(scales_per_pixel(precision))?.checked_mul(pixels)?)
+}
 /// The first field format version whose holders may be bitmaps.
 const BITMAPS_SINCE: u32 = 5;
 
@@ -320,12 +326,7 @@ impl<'a> Tile<'a> {
             return Err(size("ends before its directory"));
         }
         let m = u32_at(bytes, 0) as usize;
-        let scales_len = 4 * scales_per_pixel(coding.precision) * pixels;
-        let head = m
-            .checked_mul(DIRECTORY_ENTRY)
-            .and_then(|d| d.checked_add(8 + scales_len))
-            .filter(|&h| h <= bytes.len())
-            .ok_or_else(|| size("ends inside its directory"))?;
+        let head = head_bytes(m, pixels, coding.precision).filter(|&h| h <= bytes.len()).ok_or_else(|| size("ends inside its directory"))?;
         let (indices, rest) = bytes[8..head].split_at(2 * m);
         let (counts, rest) = rest.split_at(4 * m);
         let (starts, rest) = rest.split_at(4 * m);
@@ -508,7 +509,7 @@ pub fn encode_as(pixels: &[Sparse], coding: Coding) -> Result<Vec<u8>, LayoutErr
     }
     // One buffer: the runs are laid out in place after the directory and the scales, which
     // are filled in after them (they hold the runs' energies and CRCs).
-    let head = 8 + DIRECTORY_ENTRY * m + 4 * scales_per_pixel(precision) * n;
+    let head = head_bytes(m, n, precision).ok_or_else(|| LayoutError::Size(format!("{n} pixels' directory overflows")))?;
     let mut bytes = vec![0u8; head + total];
     let (directory, runs) = bytes.split_at_mut(head);
     let mut energies = vec![0f64; m];
@@ -531,6 +532,7 @@ pub fn encode_as(pixels: &[Sparse], coding: Coding) -> Result<Vec<u8>, LayoutErr
     for s in &scales {
         s[..scales_per_pixel(precision)].iter().for_each(|s| put(&s.to_le_bytes()));
     }
+    debug_assert_eq!(at, head, "the head written is the head laid out");
     let crc = crc32fast::hash(&bytes[8..head]);
     bytes[4..8].copy_from_slice(&crc.to_le_bytes());
     Ok(bytes)
@@ -653,8 +655,9 @@ impl Layout<'_> {
                 if mask == 0 {
                     continue;
                 }
-                let holder_bytes = self.coding.holder_bytes(self.counts[usize::from(i)] as usize, n);
-                let list = holder_bytes == 2 * self.counts[usize::from(i)] as usize;
+                let count = self.counts[usize::from(i)] as usize;
+                let holder_bytes = self.coding.holder_bytes(count, n);
+                let list = holder_bytes == 2 * count;
                 let start = self.starts[k];
                 if holder_bytes > 0 && !list {
                     runs[start + 2 * group..][..2].copy_from_slice(&mask.to_le_bytes());

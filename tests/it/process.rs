@@ -52,6 +52,13 @@ fn merge(parts: &[PathBuf], out: &Path) -> std::process::Output {
     reflectrig(&args)
 }
 
+/// Merges `parts` into `out` and asserts that it succeeds and gives the bytes of `whole`.
+fn assert_merges_into(parts: &[PathBuf], out: &Path, whole: &[u8], what: &str) {
+    let o = merge(parts, out);
+    assert!(o.status.success(), "{what}: {}", said(&o));
+    assert!(std::fs::read(out).unwrap() == whole, "{what}: the merged field differs from the unsharded one");
+}
+
 #[test]
 fn sharded_runs_merge_into_the_bytes_of_an_unsharded_run_for_1_2_3_and_7_shards() {
     let dir = tempfile::tempdir().unwrap();
@@ -59,10 +66,7 @@ fn sharded_runs_merge_into_the_bytes_of_an_unsharded_run_for_1_2_3_and_7_shards(
         let mut parts = parts(dir.path(), count, &[]);
         // Merge takes the parts in any order.
         parts.reverse();
-        let out = dir.path().join(format!("merged-{count}.field"));
-        let o = merge(&parts, &out);
-        assert!(o.status.success(), "{count} shards: {}", said(&o));
-        assert!(std::fs::read(&out).unwrap() == *whole(), "{count} shards: the merged field differs from the unsharded one");
+        assert_merges_into(&parts, &dir.path().join(format!("merged-{count}.field")), whole(), &format!("{count} shards"));
     }
 }
 
@@ -213,9 +217,7 @@ fn auto_keeps_full_depth_pixels_exactly_as_mba_and_the_rest_as_lattices() {
             part
         })
         .collect();
-    let o = merge(&parts, &auto_merged);
-    assert!(o.status.success(), "{}", said(&o));
-    assert!(std::fs::read(&auto_merged).unwrap() == std::fs::read(&auto).unwrap(), "merged auto shards differ from the unsharded auto field");
+    assert_merges_into(&parts, &auto_merged, &std::fs::read(&auto).unwrap(), "auto shards");
 }
 
 #[test]
@@ -342,10 +344,7 @@ fn lobes_are_fitted_at_the_highlights_relit_alike_by_both_paths_drawn_by_inspect
     assert!((theta_drawn - theta.to_degrees()).abs() < 0.01, "inspect's lobe at θ {theta_drawn}°, the field's at {}°", theta.to_degrees());
     let mut parts = parts(dir.path(), 2, &["--lobes"]);
     parts.reverse();
-    let merged = dir.path().join("lobes.merged");
-    let out = merge(&parts, &merged);
-    assert!(out.status.success(), "{}", said(&out));
-    assert!(std::fs::read(&merged).unwrap() == std::fs::read(&lobed).unwrap(), "merged parts with lobes differ from the whole run");
+    assert_merges_into(&parts, &dir.path().join("lobes.merged"), &std::fs::read(&lobed).unwrap(), "shards with lobes");
 }
 
 #[test]
