@@ -77,9 +77,13 @@ fn pass<const L: usize>(
     let half = len / 2;
     let band = |i: usize| if i.is_multiple_of(2) { i / 2 } else { half + i / 2 };
     let at = |i: usize| index(i) * stride + first;
-    let widen = |src: &[f32]| -> [f64; L] {
+    // Into the buffer's cell in place: a returned array would be built on the stack and
+    // copied.
+    let widen = |dst: &mut [f64; L], src: &[f32]| {
         let src: &[f32; L] = src[..L].try_into().expect("L lanes");
-        std::array::from_fn(|k| f64::from(src[k]))
+        for k in 0..L {
+            dst[k] = f64::from(src[k]);
+        }
     };
     let narrow = |dst: &mut [f32], src: &[f64; L]| {
         let dst: &mut [f32; L] = (&mut dst[..L]).try_into().expect("L lanes");
@@ -96,7 +100,7 @@ fn pass<const L: usize>(
             buf.resize(2 * ext, [0.0; L]);
             for i in 0..len {
                 let k = if i.is_multiple_of(2) { halo + i / 2 } else { ext + halo + i / 2 };
-                buf[k] = widen(&data[at(i)..at(i) + L]);
+                widen(&mut buf[k], &data[at(i)..at(i) + L]);
             }
             for band in [0, ext] {
                 for k in 0..halo {
@@ -118,7 +122,7 @@ fn pass<const L: usize>(
         }
         Op::Transposed => {
             for i in 0..len {
-                buf[band(i)] = widen(&data[at(i)..at(i) + L]);
+                widen(&mut buf[band(i)], &data[at(i)..at(i) + L]);
             }
             let (s, d) = buf.split_at_mut(half);
             inverse_transposed_bands(kernel, boundary, s, d);
@@ -128,7 +132,7 @@ fn pass<const L: usize>(
         }
         Op::Inverse => {
             for i in 0..len {
-                buf[i] = widen(&data[at(i)..at(i) + L]);
+                widen(&mut buf[i], &data[at(i)..at(i) + L]);
             }
             let (s, d) = buf.split_at_mut(half);
             inverse_bands(kernel, boundary, s, d);
@@ -141,41 +145,74 @@ fn pass<const L: usize>(
 
 /// One direction of the 2-D transform (fine-to-coarse for the forward transform and the
 /// transposed synthesis, coarse-to-fine for the synthesis) over `L` lanes.
+///
+/// `LC` is a multiple of `L`: where the `L` lanes are all of the buffer's (`at` is
+/// `(L, 0)`), `LC / L` adjacent columns lie side by side in memory, and the column pass
+/// lifts them together as `LC` lanes. Each lane's arithmetic is the same; a column pass
+/// then reads whole runs of memory instead of one cell's lanes a grid row apart, which
+/// the caches hold badly (a row of 256 cells of 48 lanes is 48 KB).
 #[inline(always)]
-fn levels_of<const L: usize>(kernel: Kernel, grid: &LatLong, data: &mut [f32], at: (usize, usize), op: Op) {
-    let cols = grid.cols;
-    let mut buf: Vec<[f64; L]> = Vec::with_capacity(cols.max(grid.rows));
-    let rows_pass = |data: &mut [f32], buf: &mut Vec<[f64; L]>, h: usize, w: usize| {
-        for r in 0..h {
-            pass(data, at, w, |i| r * cols + i, kernel, Boundary::Periodic, op, buf);
-        }
-    };
-    let cols_pass = |data: &mut [f32], buf: &mut Vec<[f64; L]>, h: usize, w: usize| {
-        for c in 0..w {
-            pass(data, at, h, |i| i * cols + c, kernel, Boundary::Symmetric, op, buf);
-        }
-    };
+fn levels_of<const L: usize, const LC: usize>(kernel: Kernel, grid: &LatLong, data: &mut [f32], at: (usize, usize), op: Op) {
+    let mut buf: Vec<[f64; L]> = Vec::with_capacity(grid.cols.max(grid.rows));
+    let mut wide: Vec<[f64; LC]> = Vec::with_capacity(grid.rows);
     match op {
         Op::Forward | Op::Transposed => {
             for (h, w) in levels(grid) {
                 if w > 1 {
-                    rows_pass(data, &mut buf, h, w);
+                    rows_pass(kernel, grid, data, at, op, &mut buf, h, w);
                 }
                 if h > 1 {
-                    cols_pass(data, &mut buf, h, w);
+                    cols_pass(kernel, grid, data, at, op, (&mut buf, &mut wide), h, w);
                 }
             }
         }
         Op::Inverse => {
             for (h, w) in levels(grid).into_iter().rev() {
                 if h > 1 {
-                    cols_pass(data, &mut buf, h, w);
+                    cols_pass(kernel, grid, data, at, op, (&mut buf, &mut wide), h, w);
                 }
                 if w > 1 {
-                    rows_pass(data, &mut buf, h, w);
+                    rows_pass(kernel, grid, data, at, op, &mut buf, h, w);
                 }
             }
         }
+    }
+}
+
+/// One level's pass over the first `w` cells of the band's `h` rows (periodic in φ).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn rows_pass<const L: usize>(kernel: Kernel, grid: &LatLong, data: &mut [f32], at: (usize, usize), op: Op, buf: &mut Vec<[f64; L]>, h: usize, w: usize) {
+    let cols = grid.cols;
+    for r in 0..h {
+        pass(data, at, w, |i| r * cols + i, kernel, Boundary::Periodic, op, buf);
+    }
+}
+
+/// One level's pass down the band's first `w` columns, `h` cells each (symmetric in θ),
+/// `LC / L` of them at once where they lie side by side (see [`levels_of`]).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn cols_pass<const L: usize, const LC: usize>(
+    kernel: Kernel,
+    grid: &LatLong,
+    data: &mut [f32],
+    at: (usize, usize),
+    op: Op,
+    (buf, wide): (&mut Vec<[f64; L]>, &mut Vec<[f64; LC]>),
+    h: usize,
+    w: usize,
+) {
+    let (cols, group) = (grid.cols, LC / L);
+    let mut c = 0;
+    if group > 1 && at == (L, 0) {
+        while c + group <= w {
+            pass(data, at, h, |i| i * cols + c, kernel, Boundary::Symmetric, op, wide);
+            c += group;
+        }
+    }
+    for c in c..w {
+        pass(data, at, h, |i| i * cols + c, kernel, Boundary::Symmetric, op, buf);
     }
 }
 
@@ -190,19 +227,19 @@ fn transform(kernel: Kernel, grid: &LatLong, data: &mut [f32], layout: Lanes, op
         let at = (layout.stride, lane);
         lane += match end - lane {
             48.. => {
-                levels_of::<48>(kernel, grid, data, at, op);
+                levels_of::<48, 96>(kernel, grid, data, at, op);
                 48
             }
             16.. => {
-                levels_of::<16>(kernel, grid, data, at, op);
+                levels_of::<16, 16>(kernel, grid, data, at, op);
                 16
             }
             4.. => {
-                levels_of::<4>(kernel, grid, data, at, op);
+                levels_of::<4, 4>(kernel, grid, data, at, op);
                 4
             }
             _ => {
-                levels_of::<1>(kernel, grid, data, at, op);
+                levels_of::<1, 1>(kernel, grid, data, at, op);
                 1
             }
         };
@@ -340,25 +377,27 @@ mod tests {
         for grid in GRIDS {
             for kernel in Kernel::ALL {
                 let pats = patterns(&grid);
-                // A tile's 48 lanes and one more: the patterns in turn, every other round
-                // of them scaled far from 1.
-                let lanes = 49;
-                let inputs: Vec<Vec<f32>> = (0..lanes)
-                    .map(|l| {
-                        let scale = if (l / pats.len()) % 2 == 1 { 1e-12 } else { 1.0 };
-                        pats[l % pats.len()].iter().map(|v| v * scale).collect()
-                    })
-                    .collect();
-                // The tile, cell after cell, its lanes side by side.
-                let tile: Vec<f32> = (0..grid.len()).flat_map(|i| inputs.iter().map(move |x| x[i])).collect();
-                for op in [Op::Forward, Op::Inverse, Op::Transposed] {
-                    let mut data = tile.clone();
-                    transform(kernel, &grid, &mut data, Lanes { stride: lanes, first: 0, lanes }, op);
-                    for (l, x) in inputs.iter().enumerate() {
-                        let reference = lines_in_f64(kernel, &grid, x, op);
-                        for (i, want) in reference.into_iter().enumerate() {
-                            let got = data[i * lanes + l];
-                            assert_eq!(got.to_bits(), want.to_bits(), "{kernel:?} {grid:?} {op:?} lane {l} cell {i}: {got} against {want}");
+                // A tile's 48 lanes alone (whose column passes lift adjacent columns
+                // together), and with one more lane (whose do not): the patterns in turn,
+                // every other round of them scaled far from 1.
+                for lanes in [48, 49] {
+                    let inputs: Vec<Vec<f32>> = (0..lanes)
+                        .map(|l| {
+                            let scale = if (l / pats.len()) % 2 == 1 { 1e-12 } else { 1.0 };
+                            pats[l % pats.len()].iter().map(|v| v * scale).collect()
+                        })
+                        .collect();
+                    // The tile, cell after cell, its lanes side by side.
+                    let tile: Vec<f32> = (0..grid.len()).flat_map(|i| inputs.iter().map(move |x| x[i])).collect();
+                    for op in [Op::Forward, Op::Inverse, Op::Transposed] {
+                        let mut data = tile.clone();
+                        transform(kernel, &grid, &mut data, Lanes { stride: lanes, first: 0, lanes }, op);
+                        for (l, x) in inputs.iter().enumerate() {
+                            let reference = lines_in_f64(kernel, &grid, x, op);
+                            for (i, want) in reference.into_iter().enumerate() {
+                                let got = data[i * lanes + l];
+                                assert_eq!(got.to_bits(), want.to_bits(), "{kernel:?} {grid:?} {op:?} {lanes} lanes, lane {l} cell {i}: {got} against {want}");
+                            }
                         }
                     }
                 }
