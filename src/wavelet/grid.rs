@@ -58,6 +58,26 @@ impl Lanes {
     pub const ONE: Lanes = Lanes { stride: 1, first: 0, lanes: 1 };
 }
 
+/// `L` lanes of f32 into a buffer's cell, in place (a returned array would be built on
+/// the stack and copied). A function, not a closure: a closure may be left out of line,
+/// and then it is compiled without the caller's SIMD features.
+#[inline(always)]
+fn widen<const L: usize>(dst: &mut [f64; L], src: &[f32]) {
+    let src: &[f32; L] = src[..L].try_into().expect("L lanes");
+    for k in 0..L {
+        dst[k] = f64::from(src[k]);
+    }
+}
+
+/// A buffer's cell back into `L` lanes of f32.
+#[inline(always)]
+fn narrow<const L: usize>(dst: &mut [f32], src: &[f64; L]) {
+    let dst: &mut [f32; L] = (&mut dst[..L]).try_into().expect("L lanes");
+    for k in 0..L {
+        dst[k] = src[k] as f32;
+    }
+}
+
 /// One 1-D level over `len` cells of `data` at `index(0..len)`, `L` lanes from lane
 /// `first` of each cell (`stride` apart), through the reused line buffer `buf`: samples
 /// are split into even and odd halves, or bands merged back.
@@ -77,20 +97,6 @@ fn pass<const L: usize>(
     let half = len / 2;
     let band = |i: usize| if i.is_multiple_of(2) { i / 2 } else { half + i / 2 };
     let at = |i: usize| index(i) * stride + first;
-    // Into the buffer's cell in place: a returned array would be built on the stack and
-    // copied.
-    let widen = |dst: &mut [f64; L], src: &[f32]| {
-        let src: &[f32; L] = src[..L].try_into().expect("L lanes");
-        for k in 0..L {
-            dst[k] = f64::from(src[k]);
-        }
-    };
-    let narrow = |dst: &mut [f32], src: &[f64; L]| {
-        let dst: &mut [f32; L] = (&mut dst[..L]).try_into().expect("L lanes");
-        for k in 0..L {
-            dst[k] = src[k] as f32;
-        }
-    };
     match op {
         Op::Forward => {
             // Each band with a halo of the other end for a periodic signal (see
