@@ -164,42 +164,62 @@ fn approximation(lattice: Lattice, points: &[[f64; 2]]) -> Sparse {
 fn refine(coarse: &[f32], patches: usize, lanes: usize) -> Vec<f32> {
     let (mut half, mut fine) = (Vec::new(), Vec::new());
     refine_into(coarse, patches, lanes, &mut half, &mut fine);
+    fine.truncate((2 * patches + 3).pow(2) * lanes);
     fine
 }
 
-/// [`refine`] into `fine`, through `half`: buffers a caller reuses.
+/// The first `len` values of a reused buffer, grown (with zeros) if it is shorter. A
+/// buffer that only ever grows is not filled again each time a finer level needs it.
+fn at_least(buffer: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    if buffer.len() < len {
+        buffer.resize(len, 0.0);
+    }
+    &mut buffer[..len]
+}
+
+/// [`refine`] into the first `(2·patches + 3)² · lanes` values of `fine`, through
+/// `half`: buffers a caller reuses, grown when they are short and never shrunk. Every
+/// value is written by its first tap (`0 + w · x`, the bits of adding it to a zeroed
+/// buffer), so the buffers are not cleared first. Compiled for the SIMD widths the CPU may have, as
+/// the operators are (the same bits from each).
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 fn refine_into(coarse: &[f32], patches: usize, lanes: usize, half: &mut Vec<f32>, fine: &mut Vec<f32>) {
     let (cs, fs) = (patches + 3, 2 * patches + 3);
     // Fine node K from coarse nodes: odd K = 2k−1 → (c[k−1] + 6c[k] + c[k+1]) / 8;
     // even K = 2k → (c[k] + c[k+1]) / 2.
-    let stencil = |k_fine: usize| -> Vec<(usize, f32)> {
+    let stencil = |k_fine: usize| -> ([(usize, f32); 3], usize) {
         if k_fine % 2 == 1 {
             let k = k_fine.div_ceil(2);
-            vec![(k - 1, 0.125), (k, 0.75), (k + 1, 0.125)]
+            ([(k - 1, 0.125), (k, 0.75), (k + 1, 0.125)], 3)
         } else {
             let k = k_fine / 2;
-            vec![(k, 0.5), (k + 1, 0.5)]
+            ([(k, 0.5), (k + 1, 0.5), (0, 0.0)], 2)
         }
     };
-    // Along the first index: rows of cs·lanes values.
-    half.clear();
-    half.resize(fs * cs * lanes, 0.0);
-    let row = cs * lanes;
-    for kf in 0..fs {
-        let out = &mut half[kf * row..(kf + 1) * row];
-        for (k, w) in stencil(kf) {
-            axpy(out, w, &coarse[k * row..(k + 1) * row]);
+    #[inline(always)]
+    fn taps(out: &mut [f32], taps: &[(usize, f32)], x: impl Fn(usize) -> std::ops::Range<usize>, from: &[f32]) {
+        let ((k, w), rest) = taps.split_first().expect("a stencil has taps");
+        for (o, &v) in out.iter_mut().zip(&from[x(*k)]) {
+            *o = 0.0 + w * v;
+        }
+        for &(k, w) in rest {
+            axpy(out, w, &from[x(k)]);
         }
     }
+    // Along the first index: rows of cs·lanes values.
+    let half = at_least(half, fs * cs * lanes);
+    let row = cs * lanes;
+    for kf in 0..fs {
+        let (stencil, n) = stencil(kf);
+        taps(&mut half[kf * row..(kf + 1) * row], &stencil[..n], |k| k * row..(k + 1) * row, coarse);
+    }
     // Along the second index, within each row.
-    fine.clear();
-    fine.resize(fs * fs * lanes, 0.0);
+    let fine = at_least(fine, fs * fs * lanes);
     for r in 0..fs {
         for kf in 0..fs {
+            let (stencil, n) = stencil(kf);
             let out = &mut fine[(r * fs + kf) * lanes..(r * fs + kf + 1) * lanes];
-            for (k, w) in stencil(kf) {
-                axpy(out, w, &half[(r * cs + k) * lanes..(r * cs + k + 1) * lanes]);
-            }
+            taps(out, &stencil[..n], |k| (r * cs + k) * lanes..(r * cs + k + 1) * lanes, half);
         }
     }
 }
@@ -272,18 +292,20 @@ impl MbaOperator {
         for row in residual.chunks_exact_mut(lanes) {
             row.iter_mut().zip(&mean).for_each(|(r, m)| *r -= m);
         }
+        // The buffers only grow (see `at_least`), so each level works on their first
+        // values.
         BUFFERS.with_borrow_mut(|[control, next, half, phi, scratch]| {
-            scratch.resize(self.inputs * lanes, 0.0);
+            let scratch = at_least(scratch, self.inputs * lanes);
             for (l, level) in self.levels.iter().enumerate().take(upto) {
-                phi.resize(level.lattice.len() * lanes, 0.0);
+                let n = level.lattice.len() * lanes;
+                let phi = at_least(phi, n);
                 level.approximate.apply(&residual, lanes, phi);
                 if l == 0 {
-                    control.clear();
-                    control.extend_from_slice(phi);
+                    at_least(control, n).copy_from_slice(phi);
                 } else {
                     refine_into(control, self.levels[l - 1].lattice.patches, lanes, half, next);
                     std::mem::swap(control, next);
-                    control.iter_mut().zip(phi.iter()).for_each(|(c, p)| *c += p);
+                    control[..n].iter_mut().zip(phi.iter()).for_each(|(c, p)| *c += p);
                 }
                 let mut left = None;
                 if l + 1 < upto {
@@ -293,7 +315,7 @@ impl MbaOperator {
                         left = Some(residual.as_slice());
                     }
                 }
-                visit(l + 1, control, &mean, left);
+                visit(l + 1, &control[..n], &mean, left);
             }
         });
     }
