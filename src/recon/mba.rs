@@ -360,6 +360,34 @@ mod tests {
         }
     }
 
+    /// A thread's lattices are reused from fit to fit, grown but never cleared: what a
+    /// wider fit left in them must not reach the next one.
+    #[test]
+    fn a_fit_gives_the_same_bits_whatever_the_fits_before_it_on_its_thread() {
+        let directions = crate::rig::DirectionSet::nominal(8, 10).directions().to_vec();
+        let target = Target::Points(crate::rig::DirectionSet::nominal(5, 7).directions().to_vec());
+        let op = Multilevel::PAPER.fitter(&directions, &target).expect("operator");
+        let samples =
+            |lanes: usize, seed: usize| -> Vec<f32> { (0..directions.len() * lanes).map(|i| ((i * 7919 + seed) % 211) as f32 / 50.0 - 2.0).collect() };
+        let apply = |input: &[f32], lanes: usize| {
+            let mut out = vec![0f32; target.len() * lanes];
+            op.apply(input, lanes, &mut out);
+            out
+        };
+        let (narrow, wide) = (samples(3, 1), samples(48, 2));
+        let alone = std::thread::scope(|s| s.spawn(|| apply(&narrow, 3)).join().expect("thread"));
+        let after_wide = std::thread::scope(|s| {
+            s.spawn(|| {
+                apply(&wide, 48);
+                apply(&narrow, 3)
+            })
+            .join()
+            .expect("thread")
+        });
+        assert!(alone.iter().zip(&after_wide).all(|(a, b)| a.to_bits() == b.to_bits()));
+        assert!(alone.iter().any(|v| *v != 0.0));
+    }
+
     #[test]
     fn basis_is_a_partition_of_unity() {
         for s in [0.0, 0.25, 0.5, 0.999, 1.0] {
