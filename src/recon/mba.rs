@@ -180,8 +180,8 @@ fn at_least(buffer: &mut Vec<f32>, len: usize) -> &mut [f32] {
 /// [`refine`] into the first `(2·patches + 3)² · lanes` values of `fine`, through
 /// `half`: buffers a caller reuses, grown when they are short and never shrunk. Every
 /// value is written by its first tap (`0 + w · x`, the bits of adding it to a zeroed
-/// buffer), so the buffers are not cleared first. Compiled for the SIMD widths the CPU may have, as
-/// the operators are (the same bits from each).
+/// buffer), so the buffers are not cleared first. Compiled for the SIMD widths the CPU
+/// may have, as the operators are (the same bits from each).
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 fn refine_into(coarse: &[f32], patches: usize, lanes: usize, half: &mut Vec<f32>, fine: &mut Vec<f32>) {
     let (cs, fs) = (patches + 3, 2 * patches + 3);
@@ -196,14 +196,15 @@ fn refine_into(coarse: &[f32], patches: usize, lanes: usize, half: &mut Vec<f32>
             ([(k, 0.5), (k + 1, 0.5), (0, 0.0)], 2)
         }
     };
+    // `out = Σ w · from[node k]` over the stencil's taps, in their order.
     #[inline(always)]
-    fn taps(out: &mut [f32], taps: &[(usize, f32)], x: impl Fn(usize) -> std::ops::Range<usize>, from: &[f32]) {
-        let ((k, w), rest) = taps.split_first().expect("a stencil has taps");
-        for (o, &v) in out.iter_mut().zip(&from[x(*k)]) {
+    fn taps(out: &mut [f32], stencil: &[(usize, f32)], node: impl Fn(usize) -> std::ops::Range<usize>, from: &[f32]) {
+        let ((k, w), rest) = stencil.split_first().expect("a stencil has taps");
+        for (o, &v) in out.iter_mut().zip(&from[node(*k)]) {
             *o = 0.0 + w * v;
         }
         for &(k, w) in rest {
-            axpy(out, w, &from[x(k)]);
+            axpy(out, w, &from[node(k)]);
         }
     }
     // Along the first index: rows of cs·lanes values.
