@@ -55,6 +55,7 @@ const DIRECTORY_ENTRY: usize = 2 + 4 + 4 + 8 + 4;
 fn head_bytes(held: usize, pixels: usize, precision: Precision) -> Option<usize> {
     held.checked_mul(DIRECTORY_ENTRY)?.checked_add(8)?.checked_add(4usize.checked_mul(scales_per_pixel(precision))?.checked_mul(pixels)?)
 }
+
 /// The first field format version whose holders may be bitmaps.
 const BITMAPS_SINCE: u32 = 5;
 

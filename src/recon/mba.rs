@@ -164,7 +164,6 @@ fn approximation(lattice: Lattice, points: &[[f64; 2]]) -> Sparse {
 fn refine(coarse: &[f32], patches: usize, lanes: usize) -> Vec<f32> {
     let (mut half, mut fine) = (Vec::new(), Vec::new());
     refine_into(coarse, patches, lanes, &mut half, &mut fine);
-    fine.truncate((2 * patches + 3).pow(2) * lanes);
     fine
 }
 

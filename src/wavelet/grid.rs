@@ -160,7 +160,8 @@ fn pass<const L: usize>(
 #[inline(always)]
 fn levels_of<const L: usize, const LC: usize>(kernel: Kernel, grid: &LatLong, data: &mut [f32], at: (usize, usize), op: Op) {
     let mut buf: Vec<[f64; L]> = Vec::with_capacity(grid.cols.max(grid.rows));
-    let mut wide: Vec<[f64; LC]> = Vec::with_capacity(grid.rows);
+    // Allocated by its first grouped pass only.
+    let mut wide: Vec<[f64; LC]> = Vec::new();
     match op {
         Op::Forward | Op::Transposed => {
             for (h, w) in levels(grid) {

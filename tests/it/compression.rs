@@ -5,7 +5,7 @@
 //! capture: its table, JSON rows, plots and the error against the truth by class.
 
 use crate::common;
-use common::reflectrig;
+use common::{reflectrig, said};
 
 use reflectrig::eval::compression::{study, Input, COEFFS};
 use reflectrig::field::Rule;
@@ -84,7 +84,7 @@ fn the_compression_study_writes_its_table_json_rows_plots_and_the_truth_error_by
     let data = common::sim_small_dataset();
     let study = dir.path().join("study");
     let out = reflectrig(&["study", "compression", data.to_str().unwrap(), "--frames", "8", "--width", "45", "--out", study.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{}", said(&out));
     let rows: serde_json::Value = serde_json::from_slice(&std::fs::read(study.join("compression.json")).unwrap()).unwrap();
     let rows = rows.as_array().unwrap();
     assert_eq!(rows.len(), 84);

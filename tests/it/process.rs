@@ -265,15 +265,14 @@ fn k_coefficients_in_f32_and_the_noise_rule_in_q9_are_kept_and_relit_and_a_bad_n
     // K coefficients in f32.
     let small = dir.path().join("k64.field");
     let out = reflectrig(&["process", data.to_str().unwrap(), "--basis", "haar", "--coeffs", "64", "--precision", "f32", "--out", small.to_str().unwrap()]);
-    let stdout_p = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success() && stdout_p.contains("64.0 coefficients per pixel"), "{stdout_p}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success() && String::from_utf8_lossy(&out.stdout).contains("64.0 coefficients per pixel"), "{}", said(&out));
     let out = reflectrig(&["process", data.to_str().unwrap(), "--coeffs", "0", "--out", small.to_str().unwrap()]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--coeffs 0"));
     // The noise-aware rule, in q9: fewer coefficients than the rule alone, recorded in the
     // header, and relit; a nonsensical S is refused before anything is written.
     let denoised = dir.path().join("denoised.field");
     let out = process(data, &["--denoise", "2", "--precision", "q9"], &denoised);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{}", said(&out));
     let header = reflectrig::field::file::Reader::open(&denoised).unwrap().header;
     assert_eq!((header.denoise, header.precision), (Some(2.0), reflectrig::field::file::Precision::Q9));
     let plain = reflectrig::field::file::Reader::open(&field).unwrap().header;
@@ -282,11 +281,11 @@ fn k_coefficients_in_f32_and_the_noise_rule_in_q9_are_kept_and_relit_and_a_bad_n
     assert!(coefficients(&denoised) < 0.8 * coefficients(&field), "{} against {}", coefficients(&denoised), coefficients(&field));
     assert!(std::fs::metadata(&denoised).unwrap().len() * 2 < std::fs::metadata(&field).unwrap().len(), "q9 and denoised: under half the bytes");
     let out = reflectrig(&["relight", denoised.to_str().unwrap(), "--light", "dir:30:45", "--out", dir.path().join("relit-q9").to_str().unwrap()]);
-    assert!(out.status.success() && dir.path().join("relit-q9/frame_0000.exr").is_file(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success() && dir.path().join("relit-q9/frame_0000.exr").is_file(), "{}", said(&out));
     for bad in ["0", "-1", "nan", "1e9"] {
         let refused = dir.path().join(format!("bad{bad}.field"));
         let out = process(data, &[&format!("--denoise={bad}")], &refused);
-        assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--denoise"), "{bad}: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--denoise"), "{bad}: {}", said(&out));
         assert!(!refused.exists());
     }
 }
@@ -300,13 +299,12 @@ fn lobes_are_fitted_at_the_highlights_relit_alike_by_both_paths_drawn_by_inspect
     // merge into the same bytes.
     let lobed = dir.path().join("lobes.field");
     let out = process(data, &["--lobes"], &lobed);
-    let stdout_l = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success() && stdout_l.contains("specular lobes: "), "{stdout_l}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success() && String::from_utf8_lossy(&out.stdout).contains("specular lobes: "), "{}", said(&out));
     let reader = reflectrig::field::file::Reader::open(&lobed).unwrap();
     assert_eq!(reader.version, 6);
     assert!(reader.header.lobes.is_some_and(|m| m.rule == reflectrig::recon::lobe::Rule::DEFAULT));
     let with = reflectrig::field::mapped::open(&lobed).unwrap();
-    assert!(!with.lobes.is_empty(), "no lobe on sim-small's spheres: {stdout_l}");
+    assert!(!with.lobes.is_empty(), "no lobe on sim-small's spheres: {}", said(&out));
     let (p, lobe) = *with.lobes.iter().find(|(_, l)| l.centre[2] > 0.3).expect("a lobe well above the horizon");
     let (theta, phi) = reflectrig_core::sphere::theta_phi(lobe.centre);
     let light = format!("dir:{}:{}", theta.to_degrees().min(90.0), phi.to_degrees());
@@ -317,7 +315,7 @@ fn lobes_are_fitted_at_the_highlights_relit_alike_by_both_paths_drawn_by_inspect
             args.push("--exact");
         }
         let out = reflectrig(&args);
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(out.status.success(), "{}", said(&out));
         reflectrig_core::image_io::read_exr_rgb(&out_dir.join("frame_0000.exr"), 1 << 24).unwrap().2
     };
     let (cut, exact, plain) = (frame(&lobed, "lobes-cut", false), frame(&lobed, "lobes-exact", true), frame(&field, "plain-at-lobe", true));
@@ -330,11 +328,7 @@ fn lobes_are_fitted_at_the_highlights_relit_alike_by_both_paths_drawn_by_inspect
     let drawn = dir.path().join("inspect-lobes");
     let out = reflectrig(&["inspect", data.to_str().unwrap(), "--pixel", &format!("{x},{y}"), "--methods", "mba", "--lobes", "--out", drawn.to_str().unwrap()]);
     let stdout_i = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success() && stdout_i.contains(&format!("pixel {x},{y}: ")) && stdout_i.contains("a lobe at θ"),
-        "{stdout_i}{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success() && stdout_i.contains(&format!("pixel {x},{y}: ")) && stdout_i.contains("a lobe at θ"), "{}", said(&out));
     assert!(drawn.join(format!("x{x}_y{y}_mba.png")).is_file() && drawn.join(format!("x{x}_y{y}_mba+lobes.png")).is_file());
     let magenta = |name: &str| image::open(drawn.join(format!("x{x}_y{y}_{name}.png"))).unwrap().to_rgb8().pixels().filter(|p| p.0 == [255, 0, 255]).count();
     assert!(magenta("mba+lobes") >= 16 && magenta("mba") == 0, "the lobe is not marked");
@@ -353,7 +347,7 @@ fn the_lobe_study_measures_every_variant_and_lobes_do_not_worsen_the_specular_pi
     let data = dataset();
     let study = dir.path().join("lobe-study");
     let out = reflectrig(&["study", "lobes", data.to_str().unwrap(), "--frames", "4", "--out", study.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{}", said(&out));
     let csv = std::fs::read_to_string(study.join("lobes.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 5 * 4, "{csv}");
     let l2 = |variant: &str| -> f64 {

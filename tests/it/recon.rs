@@ -3,7 +3,7 @@
 //! capture as JSON, with and without lobes.
 
 use crate::common;
-use common::reflectrig;
+use common::{reflectrig, said};
 
 use reflectrig::eval::e_avg;
 use reflectrig::recon::tile::SampleStack;
@@ -55,34 +55,39 @@ fn the_papers_ordering_holds_for_the_whole_object_of_the_spheres_scene() {
     assert!(e["mba"] <= 1.1 * best, "mba should be best or within 10 % of it: {table}");
 }
 
+/// `eval` of `dataset` with `args`, as JSON rows.
+fn eval_rows(dataset: &std::path::Path, args: &[&str]) -> Vec<serde_json::Value> {
+    let out = reflectrig(&[&["eval", dataset.to_str().unwrap(), "--format", "json"], args].concat());
+    assert!(out.status.success(), "{}", said(&out));
+    let rows: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    rows.as_array().unwrap().clone()
+}
+
+/// The E_avg of `method` over the pixels of `class` in `eval`'s rows.
+fn e_avg_of(rows: &[serde_json::Value], method: &str, class: &str) -> f64 {
+    rows.iter().find(|r| r["method"] == method && r["class"] == class).unwrap_or_else(|| panic!("no {method}, {class} in {rows:?}"))["e_avg"].as_f64().unwrap()
+}
+
 #[test]
 fn eval_as_json_has_a_row_per_method_and_class_and_lobes_lower_the_specular_error() {
     let dir = tempfile::tempdir().unwrap();
     let dataset = common::sim_small_dataset();
     let chart = dir.path().join("chart.png");
-    let out = reflectrig(&["eval", dataset.to_str().unwrap(), "--methods", "zoh,mba", "--format", "json", "--chart", chart.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let rows: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let rows = rows.as_array().unwrap();
+    let rows = eval_rows(dataset, &["--methods", "zoh,mba", "--chart", chart.to_str().unwrap()]);
     assert_eq!(rows.len(), 8, "{rows:?}");
-    for r in rows {
+    for r in &rows {
         for key in ["method", "class", "e_avg", "seconds"] {
             assert!(r.get(key).is_some(), "{r}");
         }
         let e = r["e_avg"].as_f64().unwrap();
         assert!(e.is_finite() && e > 0.0 && e < 1.0, "{r}");
     }
-    let e = |m: &str| rows.iter().find(|r| r["method"] == m && r["class"] == "all").unwrap()["e_avg"].as_f64().unwrap();
-    assert!(e("mba") < e("zoh"), "{rows:?}");
+    assert!(e_avg_of(&rows, "mba", "all") < e_avg_of(&rows, "zoh", "all"), "{rows:?}");
     assert!(chart.is_file());
     // With --lobes, each method again with lobes fitted to the subset: the held-out error of
     // the specular pixels falls (31.7 % to 26.1 % here), the diffuse pixels' stays.
-    let out = reflectrig(&["eval", dataset.to_str().unwrap(), "--methods", "mba", "--lobes", "--format", "json", "--chart", chart.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let rows: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let rows = rows.as_array().unwrap();
-    let e = |m: &str, class: &str| rows.iter().find(|r| r["method"] == m && r["class"] == class).unwrap()["e_avg"].as_f64().unwrap();
+    let rows = eval_rows(dataset, &["--methods", "mba", "--lobes", "--chart", chart.to_str().unwrap()]);
     assert_eq!(rows.len(), 8, "{rows:?}");
-    assert!(e("mba+lobes", "specular") < 0.9 * e("mba", "specular"), "{rows:?}");
-    assert_eq!(e("mba+lobes", "diffuse"), e("mba", "diffuse"), "{rows:?}");
+    assert!(e_avg_of(&rows, "mba+lobes", "specular") < 0.9 * e_avg_of(&rows, "mba", "specular"), "{rows:?}");
+    assert_eq!(e_avg_of(&rows, "mba+lobes", "diffuse"), e_avg_of(&rows, "mba", "diffuse"), "{rows:?}");
 }
