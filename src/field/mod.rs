@@ -127,13 +127,14 @@ fn straddling(bins: &[f64], dropped: &mut f64, allowed: f64) -> usize {
     bins.len()
 }
 
-/// Each pixel's contributions ([`contribution`]) of a transformed tile (`lanes` lanes, three
-/// a pixel, cell after cell) into `weights`, pixel after pixel ([`pixel_stride`] apart).
+/// The contributions ([`contribution`]) of the first `pixels` pixels of a transformed tile
+/// (`lanes` lanes, three a pixel, cell after cell) into `weights`, pixel after pixel
+/// ([`pixel_stride`] apart).
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
-fn contributions_by_pixel(data: &[f32], lanes: usize, norms: &[f32], weights: &mut [f64]) {
+fn contributions_by_pixel(data: &[f32], lanes: usize, pixels: usize, norms: &[f32], weights: &mut [f64]) {
     for (i, (row, &norm)) in data.chunks_exact(lanes).zip(norms).enumerate() {
         let norm = f64::from(norm).powi(2);
-        for (j, rgb) in row.chunks_exact(3).enumerate() {
+        for (j, rgb) in row[..3 * pixels].chunks_exact(3).enumerate() {
             weights[j * pixel_stride(norms.len()) + i] = contribution(rgb[0], rgb[1], rgb[2], norm);
         }
     }
@@ -251,17 +252,18 @@ impl Compressor {
         self.select_beyond(coeffs, 0.0)
     }
 
-    /// Selects the coefficients of every pixel of a transformed tile (`lanes` lanes, three
-    /// per pixel, as [`Compressor::transform_lanes`] has them). The contributions are
-    /// computed in one pass over the tile, cell by cell, which keeps its reads sequential.
-    /// `beyond[j]` (if given) is energy of pixel j's function that these coefficients do
-    /// not hold — its specular lobes' — which a threshold's allowance counts too (see
-    /// [`Compressor::compress_beyond`]).
-    pub fn select_lanes(&self, data: &[f32], lanes: usize, scratch: &mut Selection, beyond: &[f64]) -> Vec<Sparse> {
-        let (n, pixels) = (self.grid.len(), lanes / 3);
+    /// Selects the coefficients of the first `pixels` pixels of a transformed tile (`lanes`
+    /// lanes, three per pixel, as [`Compressor::transform_lanes`] has them; any lanes
+    /// beyond are padding). The contributions are computed in one pass over the tile, cell
+    /// by cell, which keeps its reads sequential. `beyond[j]` (if given) is energy of pixel
+    /// j's function that these coefficients do not hold — its specular lobes' — which a
+    /// threshold's allowance counts too (see [`Compressor::compress_beyond`]).
+    pub fn select_lanes(&self, data: &[f32], lanes: usize, pixels: usize, scratch: &mut Selection, beyond: &[f64]) -> Vec<Sparse> {
+        let n = self.grid.len();
+        debug_assert!(3 * pixels <= lanes);
         let mut weights = std::mem::take(&mut scratch.block);
         weights.resize(pixel_stride(n) * pixels, 0.0);
-        contributions_by_pixel(data, lanes, &self.norms, &mut weights);
+        contributions_by_pixel(data, lanes, pixels, &self.norms, &mut weights);
         let mut noise = std::mem::take(&mut scratch.noise);
         let out = (0..pixels)
             .map(|j| {
@@ -639,16 +641,19 @@ mod tests {
                     let coeffs = c.transform(input.clone());
                     let sorted = c.select_ranked(&coeffs, &c.rank(&coeffs), rule);
                     assert_eq!(c.select(&coeffs).indices, sorted.indices, "{kernel:?} {rule:?}");
-                    // The tile form, with the pixel among others, agrees too.
-                    let lanes = 6;
+                    // The tile form, with the pixel among others and a padding pixel after
+                    // them (which is not selected), agrees too.
+                    let lanes = 9;
                     let mut tile = vec![0f32; grid.len() * lanes];
                     for i in 0..grid.len() {
                         for ch in 0..3 {
                             tile[i * lanes + 3 + ch] = coeffs[ch][i];
                             tile[i * lanes + ch] = 0.5 * coeffs[ch][grid.len() - 1 - i];
+                            tile[i * lanes + 6 + ch] = 2.0 * coeffs[ch][i];
                         }
                     }
-                    let both = c.select_lanes(&tile, lanes, &mut Selection::default(), &[]);
+                    let both = c.select_lanes(&tile, lanes, 2, &mut Selection::default(), &[]);
+                    assert_eq!(both.len(), 2, "{kernel:?} {rule:?}: the padding pixel was selected");
                     assert_eq!(both[1], c.select(&coeffs), "{kernel:?} {rule:?}: the tile's second pixel");
                 }
             }

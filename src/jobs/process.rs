@@ -24,7 +24,7 @@ use crate::field::{Compressor, Rule, Selection, Sparse};
 use crate::recon::auto::{AutoOperator, Model};
 use crate::recon::lobe::{self, Lobe, Rule as LobeRule};
 use crate::recon::mba::Multilevel;
-use crate::recon::tile::{reconstruct_tile_into, SampleStack};
+use crate::recon::tile::{padded_lanes, reconstruct_tile_into, SampleStack};
 use crate::recon::{Method, Target};
 use crate::wavelet::Kernel;
 
@@ -304,63 +304,85 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                             within.clone().step_by(step).map(move |s| (t, s..(s + step).min(within.end)))
                         })
                         .collect();
-                    let done: Vec<(Vec<Sparse>, Vec<Vec<Lobe>>)> = blocks
+                    // `lobes`: those of the range's pixels (none without --lobes).
+                    let full = |stack: &SampleStack, range: std::ops::Range<usize>, values: &mut Vec<f32>, selection: &mut Selection, lobes: &[&[Lobe]]| {
+                        let lanes = padded_lanes(range.len());
+                        clock.time(1, || reconstruct_tile_into(method.as_ref(), shared.as_ref(), stack, &target, range.clone(), lanes, values))?;
+                        let beyond = if lobes.is_empty() { Vec::new() } else { clock.time(5, || lobe_energy(values, lanes, lobes, &grid_cells)) };
+                        clock.time(2, || compressor.transform_lanes(values, lanes));
+                        Ok::<_, JobError>(clock.time(3, || compressor.select_lanes(values, lanes, range.len(), selection, &beyond)))
+                    };
+                    let mut done: Vec<Block> = blocks
                         .par_iter()
                         .map_init(
                             || (Vec::new(), Selection::default()),
-                            |(values, selection), (_, sub)| -> Result<(Vec<Sparse>, Vec<Vec<Lobe>>), JobError> {
-                                // `lobes`: those of the range's pixels (none without --lobes).
-                                let full = |stack: &SampleStack,
-                                            range: std::ops::Range<usize>,
-                                            values: &mut Vec<f32>,
-                                            selection: &mut Selection,
-                                            lobes: &[&[Lobe]]| {
-                                    clock.time(1, || reconstruct_tile_into(method.as_ref(), shared.as_ref(), stack, &target, range.clone(), values))?;
-                                    let lanes = 3 * range.len();
-                                    let beyond = if lobes.is_empty() { Vec::new() } else { clock.time(5, || lobe_energy(values, lanes, lobes, &grid_cells)) };
-                                    clock.time(2, || compressor.transform_lanes(values, lanes));
-                                    Ok::<_, JobError>(clock.time(3, || compressor.select_lanes(values, lanes, selection, &beyond)))
-                                };
+                            |(values, selection), (_, sub)| -> Result<Block, JobError> {
                                 // With lobes, the block's samples are copied and the lobes
                                 // taken off them; the smooth rest goes on as any pixel.
-                                let (lobes, without) = match &spec.lobes {
+                                let (lobes, rest) = match &spec.lobes {
                                     None => (Vec::new(), None),
                                     Some(rule) => {
                                         let (fits, rest) = clock.time(5, || lobe::take_off(&stack, sub.clone(), &directions, view, rule));
                                         tally.count(&fits);
-                                        (fits.into_iter().map(|fit| fit.lobes).collect(), Some(rest))
+                                        (fits.into_iter().map(|fit| fit.lobes).collect::<Vec<_>>(), Some(rest))
                                     }
                                 };
-                                let (stack, sub) = match &without {
+                                let (from, within) = match &rest {
                                     None => (&stack, sub.clone()),
                                     Some(rest) => (rest, 0..sub.len()),
                                 };
-                                let lobes_of: Vec<&[Lobe]> = lobes.iter().map(Vec::as_slice).collect();
-                                let pixels = match &auto {
-                                    None => full(stack, sub.clone(), values, selection, &lobes_of)?,
+                                let block = match &auto {
+                                    None => {
+                                        let lobes_of: Vec<&[Lobe]> = lobes.iter().map(Vec::as_slice).collect();
+                                        let pixels = full(from, within, values, selection, &lobes_of)?;
+                                        progress.advance(sub.len() as u64);
+                                        Block { pixels, lobes, rest: None, deep: Vec::new() }
+                                    }
                                     Some(auto) => {
-                                        let (mut pixels, deep) = clock.time(1, || lattice_pixels(auto, stack, sub.clone(), grid.len(), &models));
-                                        if !deep.is_empty() {
-                                            let gathered = stack.gather(&deep);
-                                            let deep_lobes: Vec<&[Lobe]> = deep.iter().filter_map(|&k| lobes_of.get(k - sub.start).copied()).collect();
-                                            for (&k, pixel) in deep.iter().zip(full(&gathered, 0..deep.len(), values, selection, &deep_lobes)?) {
-                                                pixels[k - sub.start] = pixel;
-                                            }
-                                        }
-                                        pixels
+                                        let (pixels, deep) = clock.time(1, || lattice_pixels(auto, from, within.clone(), grid.len(), &models));
+                                        progress.advance((sub.len() - deep.len()) as u64);
+                                        // As indices into the block.
+                                        let deep = deep.into_iter().map(|k| k - within.start).collect();
+                                        Block { pixels, lobes, rest, deep }
                                     }
                                 };
-                                progress.advance(sub.len() as u64);
-                                Ok((pixels, lobes))
+                                Ok(block)
                             },
                         )
                         .collect::<Result<_, _>>()?;
+                    // `auto`'s pixels at the full depth, pooled from the batch's blocks into
+                    // whole tiles: a block's few of them alone would be padded to one (see
+                    // `padded_lanes`), and cost all of a tile of `mba`.
+                    let pool: Vec<(usize, usize)> = done.iter().enumerate().flat_map(|(i, block)| block.deep.iter().map(move |&k| (i, k))).collect();
+                    let pooled: Vec<Vec<Sparse>> = pool
+                        .par_chunks(step)
+                        .map_init(
+                            || (Vec::new(), Selection::default()),
+                            |(values, selection), part| -> Result<Vec<Sparse>, JobError> {
+                                let sources: Vec<(&SampleStack, usize)> = part
+                                    .iter()
+                                    .map(|&(i, k)| match &done[i].rest {
+                                        None => (&stack, blocks[i].1.start + k),
+                                        Some(rest) => (rest, k),
+                                    })
+                                    .collect();
+                                let gathered = clock.time(1, || SampleStack::gather_from(&stack.directions, &sources));
+                                let lobes: Vec<&[Lobe]> = part.iter().filter_map(|&(i, k)| done[i].lobes.get(k).map(Vec::as_slice)).collect();
+                                let pixels = full(&gathered, 0..part.len(), values, selection, &lobes)?;
+                                progress.advance(part.len() as u64);
+                                Ok(pixels)
+                            },
+                        )
+                        .collect::<Result<_, _>>()?;
+                    for (&(i, k), pixel) in pool.iter().zip(pooled.into_iter().flatten()) {
+                        done[i].pixels[k] = pixel;
+                    }
                     // Into tiles of image pixels (background pixels keep nothing).
                     let mut cells: Vec<Vec<Sparse>> =
                         batch.clone().map(|t| vec![Sparse::default(); ((t + 1) * TILE_PIXELS).min(pixels) - t * TILE_PIXELS]).collect();
                     let mut lobe_cells: Vec<Vec<Vec<Lobe>>> =
                         if spec.lobes.is_some() { cells.iter().map(|c| vec![Vec::new(); c.len()]).collect() } else { vec![Vec::new(); cells.len()] };
-                    for ((t, sub), (block, lobes)) in blocks.iter().zip(done) {
+                    for ((t, sub), Block { pixels: block, lobes, .. }) in blocks.iter().zip(done) {
                         let (image, within) = (bands.tile_pixels(*t), bands.in_band(b, *t));
                         for (i, (k, pixel)) in sub.clone().zip(block).enumerate() {
                             kept += pixel.indices.len();
@@ -403,6 +425,17 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
     })
 }
 
+/// A block of a batch once its pixels are made, but for `auto`'s at the full depth: every
+/// pixel's coefficients (those at the full depth still empty), its lobes (with --lobes),
+/// the samples with the lobes taken off (with --lobes and `auto`, for the pixels at the
+/// full depth), and those pixels (indices into the block).
+struct Block {
+    pixels: Vec<Sparse>,
+    lobes: Vec<Vec<Lobe>>,
+    rest: Option<SampleStack>,
+    deep: Vec<usize>,
+}
+
 /// How many pixels `auto` gave each model: MBA stopped after 1, 2, … levels, then the full
 /// depth (the last).
 struct Models(Vec<AtomicU64>);
@@ -443,9 +476,10 @@ impl Models {
 /// pixel's coefficients (the full depth's still empty) and the stack indices of those at
 /// the full depth.
 fn lattice_pixels(auto: &AutoOperator, stack: &SampleStack, range: std::ops::Range<usize>, cells: usize, models: &Models) -> (Vec<Sparse>, Vec<usize>) {
-    let input = stack.tile(range.clone());
-    let lanes = 3 * range.len();
+    let lanes = padded_lanes(range.len());
+    let input = stack.tile_in(range.clone(), lanes);
     let mut chosen = auto.choose(&input, lanes);
+    chosen.truncate(range.len());
     for (m, whole) in chosen.iter_mut().zip(stack.whole(range.clone())) {
         if !whole {
             *m = Model::Full;
@@ -455,11 +489,19 @@ fn lattice_pixels(auto: &AutoOperator, stack: &SampleStack, range: std::ops::Ran
     let mut pixels = vec![Sparse::default(); range.len()];
     let shallow: Vec<usize> = (0..range.len()).filter(|&j| chosen[j] != Model::Full).collect();
     if !shallow.is_empty() {
-        // Their lanes side by side, fitted together.
-        let narrow: Vec<f32> = input.chunks_exact(lanes).flat_map(|row| shallow.iter().flat_map(move |&j| row[3 * j..3 * j + 3].iter().copied())).collect();
-        let their: Vec<Model> = shallow.iter().map(|&j| chosen[j]).collect();
+        // Their lanes side by side, fitted together (padded, the padding's model the full
+        // depth, which `fit_lattices` leaves alone).
+        let narrow_lanes = padded_lanes(shallow.len());
+        let mut narrow = vec![0f32; stack.samples() * narrow_lanes];
+        for (to, row) in narrow.chunks_exact_mut(narrow_lanes).zip(input.chunks_exact(lanes)) {
+            for (k, &j) in shallow.iter().enumerate() {
+                to[3 * k..3 * k + 3].copy_from_slice(&row[3 * j..3 * j + 3]);
+            }
+        }
+        let mut their: Vec<Model> = shallow.iter().map(|&j| chosen[j]).collect();
+        their.resize(narrow_lanes / 3, Model::Full);
         let lattices = auto.lattices();
-        auto.fit_lattices(&narrow, 3 * shallow.len(), &their, |k, level, values| {
+        auto.fit_lattices(&narrow, narrow_lanes, &their, |k, level, values| {
             let first = cells + lattices.offset(level);
             pixels[shallow[k]] = Sparse { indices: (first..first + lattices.controls(level)).map(|i| i as u16).collect(), values };
         });

@@ -77,16 +77,24 @@ impl SampleStack {
 
     /// A stack of some of this one's pixels (indices into it), in their order.
     pub fn gather(&self, pixels: &[usize]) -> SampleStack {
-        let p = self.pixels;
-        let mut values = Vec::with_capacity(self.samples() * pixels.len() * 3);
-        let mut valid = Vec::with_capacity(self.samples() * pixels.len());
-        for s in 0..self.samples() {
-            for &px in pixels {
-                values.extend_from_slice(&self.values[(s * p + px) * 3..(s * p + px) * 3 + 3]);
-                valid.push(self.valid[s * p + px]);
+        let sources: Vec<(&SampleStack, usize)> = pixels.iter().map(|&px| (self, px)).collect();
+        SampleStack::gather_from(&self.directions, &sources)
+    }
+
+    /// A stack of pixels of several stacks of the samples at `directions` (each `(stack,
+    /// pixel)`), in their order.
+    pub fn gather_from(directions: &[[f64; 3]], sources: &[(&SampleStack, usize)]) -> SampleStack {
+        let mut values = Vec::with_capacity(directions.len() * sources.len() * 3);
+        let mut valid = Vec::with_capacity(directions.len() * sources.len());
+        for s in 0..directions.len() {
+            for &(stack, px) in sources {
+                debug_assert_eq!(stack.samples(), directions.len());
+                let at = s * stack.pixels + px;
+                values.extend_from_slice(&stack.values[at * 3..at * 3 + 3]);
+                valid.push(stack.valid[at]);
             }
         }
-        SampleStack { directions: self.directions.clone(), pixels: pixels.len(), values, valid }
+        SampleStack { directions: directions.to_vec(), pixels: sources.len(), values, valid }
     }
 
     /// Whether each pixel of `range` has every sample valid, in one pass over the samples.
@@ -102,11 +110,18 @@ impl SampleStack {
 
     /// The tile of pixels `range` as operator input (`samples × 3·len`), invalid values as 0.
     pub fn tile(&self, range: Range<usize>) -> Vec<f32> {
+        self.tile_in(range.clone(), 3 * range.len())
+    }
+
+    /// [`SampleStack::tile`] in `lanes` lanes (at least the range's), the extra ones zero:
+    /// see [`padded_lanes`].
+    pub fn tile_in(&self, range: Range<usize>, lanes: usize) -> Vec<f32> {
         let (p, len) = (self.pixels, range.len());
-        let mut out = vec![0f32; self.samples() * len * 3];
+        debug_assert!(lanes >= 3 * len);
+        let mut out = vec![0f32; self.samples() * lanes];
         for s in 0..self.samples() {
             let src = &self.values[(s * p + range.start) * 3..(s * p + range.end) * 3];
-            let dst = &mut out[s * len * 3..(s + 1) * len * 3];
+            let dst = &mut out[s * lanes..s * lanes + len * 3];
             let valid = &self.valid[s * p + range.start..s * p + range.end];
             for ((d, v), &ok) in dst.chunks_exact_mut(3).zip(src.chunks_exact(3)).zip(valid) {
                 if ok {
@@ -122,6 +137,16 @@ impl SampleStack {
 /// multiple of 16 so that the lanes (3 per pixel) split into the operators' 16-lane chunks.
 pub fn tile_pixels(outputs: usize) -> usize {
     ((1_000_000 / (outputs * 3).max(1)).clamp(16, 64) / 16) * 16
+}
+
+/// The lanes a block of `pixels` is processed in: the next whole tile of 16 pixels (48
+/// lanes), the extra lanes zero. The operators, the fit and the transform run 48 lanes at
+/// a time, then narrower groups, down to one lane at a time, several times slower per
+/// lane; a block of a few pixels (the last of an image tile's object pixels, or the pixels
+/// `auto` keeps at the full depth) would spend most of its time there. Each lane's
+/// arithmetic is the same in any group, so the padding changes no value.
+pub fn padded_lanes(pixels: usize) -> usize {
+    3 * pixels.next_multiple_of(16)
 }
 
 /// A tile's result (`cells × 3·pixels`, lanes interleaved) split per pixel into its three
@@ -176,11 +201,12 @@ pub fn reconstruct_tile(
     range: Range<usize>,
 ) -> Result<(Vec<f32>, usize), ReconError> {
     let mut out = Vec::new();
-    let fallbacks = reconstruct_tile_into(method, shared, stack, target, range, &mut out)?;
+    let fallbacks = reconstruct_tile_into(method, shared, stack, target, range.clone(), 3 * range.len(), &mut out)?;
     Ok((out, fallbacks))
 }
 
-/// [`reconstruct_tile`] into `out` (resized to `target.len() × 3·tile`), so that a caller
+/// [`reconstruct_tile`] into `out` (resized to `target.len() × lanes`, `lanes` at least
+/// the tile's, the extra ones from zero samples: see [`padded_lanes`]), so that a caller
 /// going through many tiles reuses one buffer; returns the pixels that fell back.
 pub fn reconstruct_tile_into(
     method: &dyn Reconstruction,
@@ -188,10 +214,10 @@ pub fn reconstruct_tile_into(
     stack: &SampleStack,
     target: &Target,
     range: Range<usize>,
+    lanes: usize,
     out: &mut Vec<f32>,
 ) -> Result<usize, ReconError> {
-    let lanes = range.len() * 3;
-    let input = stack.tile(range.clone());
+    let input = stack.tile_in(range.clone(), lanes);
     // Every operator writes all of its output, so what a reused buffer held is overwritten.
     out.resize(target.len() * lanes, 0.0);
     shared.apply(&input, lanes, out);

@@ -220,6 +220,39 @@ fn auto_keeps_full_depth_pixels_exactly_as_mba_and_the_rest_as_lattices() {
     assert_merges_into(&parts, &auto_merged, &std::fs::read(&auto).unwrap(), "auto shards");
 }
 
+/// `auto` makes its full-depth pixels pooled from many blocks (and, with lobes, from the
+/// blocks' samples with the lobes taken off): each must still be its own.
+#[test]
+fn auto_with_lobes_keeps_every_lobe_and_full_depth_pixel_exactly_as_mba_with_lobes() {
+    use reflectrig::field::file::Reader;
+    let dir = tempfile::tempdir().unwrap();
+    let (auto, mba) = (dir.path().join("auto.field"), dir.path().join("mba.field"));
+    let o = process(dataset(), &["--lobes"], &mba);
+    assert!(o.status.success(), "{}", said(&o));
+    let o = process_auto(&["--lobes"], &auto);
+    assert!(o.status.success(), "{}", said(&o));
+    let (mut a, mut m) = (Reader::open(&auto).unwrap(), Reader::open(&mba).unwrap());
+    let cells = a.header.grid_cols * a.header.grid_rows;
+    let (mut full, mut shallow) = (0, 0);
+    for t in 0..a.tiles() {
+        for (pa, pm) in a.tile(t).unwrap().iter().zip(m.tile(t).unwrap()) {
+            match pa.indices.first() {
+                Some(&i) if i as usize >= cells => shallow += 1,
+                Some(_) => {
+                    assert_eq!(*pa, pm, "a full-depth pixel differs from mba's");
+                    full += 1;
+                }
+                None => assert!(pm.indices.is_empty()),
+            }
+        }
+    }
+    assert!(full > 16 && shallow > 0, "{full} full-depth and {shallow} lattice pixels");
+    let lobes = |p: &Path| reflectrig::field::mapped::open(p).unwrap().lobes;
+    let (with_auto, with_mba) = (lobes(&auto), lobes(&mba));
+    assert!(!with_mba.is_empty());
+    assert_eq!(with_auto, with_mba);
+}
+
 #[test]
 fn target_is_refused_for_methods_other_than_auto_and_out_of_range() {
     let dir = tempfile::tempdir().unwrap();
