@@ -351,8 +351,8 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                         )
                         .collect::<Result<_, _>>()?;
                     // `auto`'s pixels at the full depth, pooled from the batch's blocks into
-                    // whole tiles: a block's few of them alone would be padded to one (see
-                    // `padded_lanes`), and cost all of a tile of `mba`.
+                    // whole blocks: a block's few of them alone would be padded to a whole
+                    // one (see `padded_lanes`) and cost as much as `mba`'s block.
                     let pool: Vec<(usize, usize)> = done.iter().enumerate().flat_map(|(i, block)| block.deep.iter().map(move |&k| (i, k))).collect();
                     let pooled: Vec<Vec<Sparse>> = pool
                         .par_chunks(step)
