@@ -336,14 +336,12 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                                         let lobes_of: Vec<&[Lobe]> = lobes.iter().map(Vec::as_slice).collect();
                                         let pixels = full(from, within, values, selection, &lobes_of)?;
                                         progress.advance(sub.len() as u64);
-                                        Block { pixels, lobes, rest: None, deep: Vec::new() }
+                                        Block { pixels, lobes, rest: None, deep: Vec::new(), input: Vec::new(), whole: Vec::new() }
                                     }
                                     Some(auto) => {
-                                        let (pixels, deep) = clock.time(1, || lattice_pixels(auto, from, within.clone(), grid.len(), &models));
-                                        progress.advance((sub.len() - deep.len()) as u64);
-                                        // As indices into the block.
-                                        let deep = deep.into_iter().map(|k| k - within.start).collect();
-                                        Block { pixels, lobes, rest, deep }
+                                        let chosen = clock.time(1, || lattice_pixels(auto, from, within.clone(), grid.len(), &models));
+                                        progress.advance((sub.len() - chosen.deep.len()) as u64);
+                                        Block { pixels: chosen.pixels, lobes, rest, deep: chosen.deep, input: chosen.input, whole: chosen.whole }
                                     }
                                 };
                                 Ok(block)
@@ -359,14 +357,12 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                         .map_init(
                             || (Vec::new(), Selection::default()),
                             |(values, selection), part| -> Result<Vec<Sparse>, JobError> {
-                                let sources: Vec<(&SampleStack, usize)> = part
-                                    .iter()
-                                    .map(|&(i, k)| match &done[i].rest {
-                                        None => (&stack, blocks[i].1.start + k),
-                                        Some(rest) => (rest, k),
+                                let gathered = clock.time(1, || {
+                                    pooled(&done, part, &stack.directions, |i| match &done[i].rest {
+                                        None => (&stack, blocks[i].1.start),
+                                        Some(rest) => (rest, 0),
                                     })
-                                    .collect();
-                                let gathered = clock.time(1, || SampleStack::gather_from(&stack.directions, &sources));
+                                });
                                 let lobes: Vec<&[Lobe]> = part.iter().filter_map(|&(i, k)| done[i].lobes.get(k).map(Vec::as_slice)).collect();
                                 let pixels = full(&gathered, 0..part.len(), values, selection, &lobes)?;
                                 progress.advance(part.len() as u64);
@@ -427,13 +423,43 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
 
 /// A block of a batch once its pixels are made, but for `auto`'s at the full depth: every
 /// pixel's coefficients (those at the full depth still empty), its lobes (with --lobes),
-/// the samples with the lobes taken off (with --lobes and `auto`, for the pixels at the
-/// full depth), and those pixels (indices into the block).
+/// and, with `auto`, what [`pooled`] makes those pixels' samples from.
 struct Block {
     pixels: Vec<Sparse>,
     lobes: Vec<Vec<Lobe>>,
+    /// The block's samples with the lobes taken off (with --lobes and `auto`).
     rest: Option<SampleStack>,
+    /// The pixels at the full depth (indices into the block).
     deep: Vec<usize>,
+    /// The held-out test's input: the block as [`SampleStack::tile_in`] lays it out.
+    input: Vec<f32>,
+    /// Whether each pixel has every sample valid.
+    whole: Vec<bool>,
+}
+
+/// The samples of the pixels `part` (`(block, index in it)`) of `blocks`, copied from each
+/// block's held-out input, which holds them side by side, instead of gathered again from
+/// rows a band's width apart. Validity is read from the pixel's own stack (`source(block)`:
+/// the stack and the block's first pixel in it) only for a pixel with invalid samples,
+/// which the input holds as zeros, as [`SampleStack::tile_in`] would.
+fn pooled<'a>(blocks: &[Block], part: &[(usize, usize)], directions: &[[f64; 3]], source: impl Fn(usize) -> (&'a SampleStack, usize)) -> SampleStack {
+    let samples = directions.len();
+    let mut values = Vec::with_capacity(samples * part.len() * 3);
+    let mut valid = Vec::with_capacity(samples * part.len());
+    for s in 0..samples {
+        for &(b, k) in part {
+            let block = &blocks[b];
+            let lanes = block.input.len() / samples;
+            values.extend_from_slice(&block.input[s * lanes + 3 * k..s * lanes + 3 * k + 3]);
+            valid.push(
+                block.whole[k] || {
+                    let (stack, start) = source(b);
+                    stack.valid[s * stack.pixels + start + k]
+                },
+            );
+        }
+    }
+    SampleStack { directions: directions.to_vec(), pixels: part.len(), values, valid }
 }
 
 /// How many pixels `auto` gave each model: MBA stopped after 1, 2, … levels, then the full
@@ -470,17 +496,28 @@ impl Models {
     }
 }
 
+/// What [`lattice_pixels`] made of a block.
+struct Chosen {
+    /// Every pixel's coefficients, the full depth's still empty.
+    pixels: Vec<Sparse>,
+    /// The pixels at the full depth (indices into the block).
+    deep: Vec<usize>,
+    /// The held-out test's input (see [`Block`]).
+    input: Vec<f32>,
+    /// Whether each pixel has every sample valid.
+    whole: Vec<bool>,
+}
+
 /// `auto` on the pixels `range` of `stack`: each one's model by its held-out test (the full
 /// depth for a pixel with samples to leave out, which `mba` handles); the pixels that stop
-/// short keep their lattice, its controls indexed after the grid's `cells`. Returns every
-/// pixel's coefficients (the full depth's still empty) and the stack indices of those at
-/// the full depth.
-fn lattice_pixels(auto: &AutoOperator, stack: &SampleStack, range: std::ops::Range<usize>, cells: usize, models: &Models) -> (Vec<Sparse>, Vec<usize>) {
+/// short keep their lattice, its controls indexed after the grid's `cells`.
+fn lattice_pixels(auto: &AutoOperator, stack: &SampleStack, range: std::ops::Range<usize>, cells: usize, models: &Models) -> Chosen {
     let lanes = padded_lanes(range.len());
     let input = stack.tile_in(range.clone(), lanes);
     let mut chosen = auto.choose(&input, lanes);
     chosen.truncate(range.len());
-    for (m, whole) in chosen.iter_mut().zip(stack.whole(range.clone())) {
+    let whole = stack.whole(range.clone());
+    for (m, &whole) in chosen.iter_mut().zip(&whole) {
         if !whole {
             *m = Model::Full;
         }
@@ -506,8 +543,8 @@ fn lattice_pixels(auto: &AutoOperator, stack: &SampleStack, range: std::ops::Ran
             pixels[shallow[k]] = Sparse { indices: (first..first + lattices.controls(level)).map(|i| i as u16).collect(), values };
         });
     }
-    let deep = (0..range.len()).filter(|&j| chosen[j] == Model::Full).map(|j| range.start + j).collect();
-    (pixels, deep)
+    let deep = (0..range.len()).filter(|&j| chosen[j] == Model::Full).collect();
+    Chosen { pixels, deep, input, whole }
 }
 
 #[cfg(test)]

@@ -77,24 +77,16 @@ impl SampleStack {
 
     /// A stack of some of this one's pixels (indices into it), in their order.
     pub fn gather(&self, pixels: &[usize]) -> SampleStack {
-        let sources: Vec<(&SampleStack, usize)> = pixels.iter().map(|&px| (self, px)).collect();
-        SampleStack::gather_from(&self.directions, &sources)
-    }
-
-    /// A stack of pixels of several stacks of the samples at `directions` (each `(stack,
-    /// pixel)`), in their order.
-    pub fn gather_from(directions: &[[f64; 3]], sources: &[(&SampleStack, usize)]) -> SampleStack {
-        let mut values = Vec::with_capacity(directions.len() * sources.len() * 3);
-        let mut valid = Vec::with_capacity(directions.len() * sources.len());
-        for s in 0..directions.len() {
-            for &(stack, px) in sources {
-                debug_assert_eq!(stack.samples(), directions.len());
-                let at = s * stack.pixels + px;
-                values.extend_from_slice(&stack.values[at * 3..at * 3 + 3]);
-                valid.push(stack.valid[at]);
+        let p = self.pixels;
+        let mut values = Vec::with_capacity(self.samples() * pixels.len() * 3);
+        let mut valid = Vec::with_capacity(self.samples() * pixels.len());
+        for s in 0..self.samples() {
+            for &px in pixels {
+                values.extend_from_slice(&self.values[(s * p + px) * 3..(s * p + px) * 3 + 3]);
+                valid.push(self.valid[s * p + px]);
             }
         }
-        SampleStack { directions: directions.to_vec(), pixels: sources.len(), values, valid }
+        SampleStack { directions: self.directions.clone(), pixels: pixels.len(), values, valid }
     }
 
     /// Whether each pixel of `range` has every sample valid, in one pass over the samples.

@@ -160,6 +160,32 @@ fn process_auto(extra: &[&str], out: &Path) -> std::process::Output {
     reflectrig(&args)
 }
 
+/// Every pixel of the `auto` field `auto` against the `mba` field `mba`: a full-depth one
+/// must be mba's, a lattice one goes to `lattice`, and a background one is empty in both.
+/// Returns how many were at the full depth and how many kept a lattice.
+fn against_mba(auto: &Path, mba: &Path, mut lattice: impl FnMut(&reflectrig::field::Sparse)) -> (usize, usize) {
+    use reflectrig::field::file::Reader;
+    let (mut a, mut m) = (Reader::open(auto).unwrap(), Reader::open(mba).unwrap());
+    let cells = a.header.grid_cols * a.header.grid_rows;
+    let (mut full, mut shallow) = (0, 0);
+    for t in 0..a.tiles() {
+        for (pa, pm) in a.tile(t).unwrap().iter().zip(m.tile(t).unwrap()) {
+            match pa.indices.first() {
+                Some(&i) if i as usize >= cells => {
+                    lattice(pa);
+                    shallow += 1;
+                }
+                Some(_) => {
+                    assert_eq!(*pa, pm, "a full-depth pixel differs from mba's");
+                    full += 1;
+                }
+                None => assert!(pm.indices.is_empty()),
+            }
+        }
+    }
+    (full, shallow)
+}
+
 #[test]
 fn auto_keeps_full_depth_pixels_exactly_as_mba_and_the_rest_as_lattices() {
     use reflectrig::field::file::Reader;
@@ -171,30 +197,17 @@ fn auto_keeps_full_depth_pixels_exactly_as_mba_and_the_rest_as_lattices() {
     assert!(said(&o).contains("pixels per model"), "{}", said(&o));
     let version = |p: &Path| u32::from_le_bytes(std::fs::read(p).unwrap()[8..12].try_into().unwrap());
     assert_eq!((version(&auto), version(&mba)), (5, 5), "both in the current version");
-    let (mut a, mut m) = (Reader::open(&auto).unwrap(), Reader::open(&mba).unwrap());
-    let lattices = a.header.lattice.expect("an auto field records its lattices");
-    assert_eq!(a.header.method, "auto:0.2");
-    let cells = a.header.grid_cols * a.header.grid_rows;
-    let (mut full, mut shallow) = (0, 0);
-    for t in 0..a.tiles() {
-        for (pa, pm) in a.tile(t).unwrap().iter().zip(m.tile(t).unwrap()) {
-            match pa.indices.first() {
-                Some(&i) if i as usize >= cells => {
-                    // One level's controls, all of them, in order.
-                    let level = lattices.level_of(i as usize - cells).unwrap();
-                    let first = cells + lattices.offset(level);
-                    assert!(level < lattices.levels && pa.indices.iter().enumerate().all(|(k, &i)| i as usize == first + k));
-                    assert_eq!(pa.indices.len(), lattices.controls(level));
-                    shallow += 1;
-                }
-                Some(_) => {
-                    assert_eq!(*pa, pm, "a full-depth pixel differs from mba's");
-                    full += 1;
-                }
-                None => assert!(pm.indices.is_empty()),
-            }
-        }
-    }
+    let header = Reader::open(&auto).unwrap().header;
+    let lattices = header.lattice.expect("an auto field records its lattices");
+    assert_eq!(header.method, "auto:0.2");
+    let cells = header.grid_cols * header.grid_rows;
+    let (full, shallow) = against_mba(&auto, &mba, |pa| {
+        // One level's controls, all of them, in order.
+        let level = lattices.level_of(pa.indices[0] as usize - cells).unwrap();
+        let first = cells + lattices.offset(level);
+        assert!(level < lattices.levels && pa.indices.iter().enumerate().all(|(k, &i)| i as usize == first + k));
+        assert_eq!(pa.indices.len(), lattices.controls(level));
+    });
     assert!(full > 0 && shallow > 0, "{full} full-depth and {shallow} lattice pixels");
     // The model map says the same: white for the full depth, colours for the lattices.
     let map = dir.path().join("models.png");
@@ -224,28 +237,13 @@ fn auto_keeps_full_depth_pixels_exactly_as_mba_and_the_rest_as_lattices() {
 /// blocks' samples with the lobes taken off): each must still be its own.
 #[test]
 fn auto_with_lobes_keeps_every_lobe_and_full_depth_pixel_exactly_as_mba_with_lobes() {
-    use reflectrig::field::file::Reader;
     let dir = tempfile::tempdir().unwrap();
     let (auto, mba) = (dir.path().join("auto.field"), dir.path().join("mba.field"));
     let o = process(dataset(), &["--lobes"], &mba);
     assert!(o.status.success(), "{}", said(&o));
     let o = process_auto(&["--lobes"], &auto);
     assert!(o.status.success(), "{}", said(&o));
-    let (mut a, mut m) = (Reader::open(&auto).unwrap(), Reader::open(&mba).unwrap());
-    let cells = a.header.grid_cols * a.header.grid_rows;
-    let (mut full, mut shallow) = (0, 0);
-    for t in 0..a.tiles() {
-        for (pa, pm) in a.tile(t).unwrap().iter().zip(m.tile(t).unwrap()) {
-            match pa.indices.first() {
-                Some(&i) if i as usize >= cells => shallow += 1,
-                Some(_) => {
-                    assert_eq!(*pa, pm, "a full-depth pixel differs from mba's");
-                    full += 1;
-                }
-                None => assert!(pm.indices.is_empty()),
-            }
-        }
-    }
+    let (full, shallow) = against_mba(&auto, &mba, |_| {});
     assert!(full > 16 && shallow > 0, "{full} full-depth and {shallow} lattice pixels");
     let lobes = |p: &Path| reflectrig::field::mapped::open(p).unwrap().lobes;
     let (with_auto, with_mba) = (lobes(&auto), lobes(&mba));
