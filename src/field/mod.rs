@@ -147,6 +147,48 @@ fn pixel_stride(n: usize) -> usize {
     n + 8
 }
 
+/// Appends to `above` the indices whose key is above `cut`, and to `at` those of positive
+/// weight whose key is `cut`, ascending. Keys are compared 32 at a time into bit masks
+/// (vector compares): the kept coefficients lie among the dropped with no pattern, and a
+/// branch per key was mispredicted often. A key above any cut is of a positive weight
+/// (a zero weight's key is 0), so only the key at the cut needs its weight checked.
+fn split_at_cut(key: &[u16], weight: &[f64], cut: usize, above: &mut Vec<usize>, at: &mut Vec<usize>) {
+    const WIDTH: usize = 32;
+    // Keys are below BINS, and a cut at most BINS, so both fit in u16.
+    let cut = cut.min(BINS) as u16;
+    let mut push = |mut bits: u32, first: usize| {
+        while bits != 0 {
+            above.push(first + bits.trailing_zeros() as usize);
+            bits &= bits - 1;
+        }
+    };
+    let chunks = key.chunks_exact(WIDTH);
+    let rest = chunks.remainder();
+    for (n, keys) in chunks.enumerate() {
+        let (mut greater, mut equal) = (0u32, 0u32);
+        for (j, &k) in keys.iter().enumerate() {
+            greater |= u32::from(k > cut) << j;
+            equal |= u32::from(k == cut) << j;
+        }
+        push(greater, n * WIDTH);
+        while equal != 0 {
+            let i = n * WIDTH + equal.trailing_zeros() as usize;
+            if weight[i] > 0.0 {
+                at.push(i);
+            }
+            equal &= equal - 1;
+        }
+    }
+    let first = key.len() - rest.len();
+    for (i, &k) in (first..).zip(rest) {
+        if k > cut {
+            above.push(i);
+        } else if k == cut && weight[i] > 0.0 {
+            at.push(i);
+        }
+    }
+}
+
 /// Merges `extra` into `kept`, both ascending and disjoint, in place from the back: the
 /// straddling bin's few indices join thousands already in order, which a sort would
 /// compare again.
@@ -318,15 +360,17 @@ impl Compressor {
                 bins.resize(BINS, 0.0);
                 key.clear();
                 key.extend(weight.iter().map(|&w| ((w as f32).to_bits() >> BIN_SHIFT) as u16));
-                let (mut total, mut lo, mut hi) = (0.0, BINS, 0);
+                let (mut lo, mut hi) = (BINS, 0);
                 for (&w, &k) in weight.iter().zip(key.iter()) {
                     if w > 0.0 {
                         let k = usize::from(k);
                         bins[k] += w;
-                        total += w;
                         (lo, hi) = (lo.min(k), hi.max(k));
                     }
                 }
+                // The total from the bins: a sum in the loop above was one chain of
+                // additions through every coefficient, which set that loop's pace.
+                let total: f64 = if lo <= hi { bins[lo..=hi].iter().sum() } else { 0.0 };
                 let allowed = t * t * (total + beyond.max(0.0));
                 let mut dropped = 0.0;
                 let cut = if lo <= hi { lo + straddling(&bins[lo..=hi], &mut dropped, allowed) } else { BINS };
@@ -335,15 +379,7 @@ impl Compressor {
                 }
                 let mut kept = Vec::new();
                 boundary.clear();
-                for (i, (&w, &k)) in weight.iter().zip(key.iter()).enumerate() {
-                    if w > 0.0 {
-                        match usize::from(k).cmp(&cut) {
-                            std::cmp::Ordering::Greater => kept.push(i),
-                            std::cmp::Ordering::Equal => boundary.push(i),
-                            std::cmp::Ordering::Less => {}
-                        }
-                    }
-                }
+                split_at_cut(key, weight, cut, &mut kept, boundary);
                 // A crowded straddling bin (the noise floor often is) is binned again by
                 // the next bits, so that only the sub-bin that straddles is sorted.
                 if boundary.len() > 64 {
@@ -563,6 +599,23 @@ mod tests {
             };
             merge_ascending(&mut kept, &extra);
             proptest::prop_assert_eq!(kept, set.keys().copied().collect::<Vec<_>>());
+        }
+
+        #[test]
+        fn splitting_at_the_cut_finds_what_a_scan_of_every_key_finds(
+            weights in proptest::collection::vec(proptest::prop_oneof![proptest::strategy::Just(0.0f64), 1e-300f64..1e-40, 1e-12f64..1e3], 0..200),
+            cut in 0usize..=BINS,
+            cut_at_a_key in proptest::arbitrary::any::<proptest::sample::Index>(),
+        ) {
+            // Lengths around the 32-key masks, zero weights (key 0), and weights too small
+            // for f32 (positive, yet key 0 as well); the cut anywhere, or at a key.
+            let key: Vec<u16> = weights.iter().map(|&w| ((w as f32).to_bits() >> BIN_SHIFT) as u16).collect();
+            let cut = if cut % 2 == 0 && !key.is_empty() { usize::from(key[cut_at_a_key.index(key.len())]) } else { cut };
+            let (mut above, mut at) = (Vec::new(), Vec::new());
+            split_at_cut(&key, &weights, cut, &mut above, &mut at);
+            let scan = |keep: &dyn Fn(usize) -> bool| (0..key.len()).filter(|&i| weights[i] > 0.0 && keep(i)).collect::<Vec<_>>();
+            proptest::prop_assert_eq!(above, scan(&|i| usize::from(key[i]) > cut));
+            proptest::prop_assert_eq!(at, scan(&|i| usize::from(key[i]) == cut));
         }
     }
 
