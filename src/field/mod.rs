@@ -325,9 +325,10 @@ impl Compressor {
     /// several rules on one ranking), in time linear in the grid. For a threshold, the
     /// contributions are binned by magnitude (monotone bins: the top bits of their f32
     /// form), whole bins are dropped from the smallest up while they fit the allowance,
-    /// and only the bin that straddles it is sorted. Sums run in index order rather than
-    /// in rank order, so a pixel whose cut falls within rounding of the allowance (about
-    /// 1e-15 of its energy) may keep one coefficient more or less than the sorted rule.
+    /// and only the bin that straddles it is sorted. Each bin sums in index order and the
+    /// total sums the bins, not all in rank order, so a pixel whose cut falls within
+    /// rounding of the allowance (about 1e-15 of its energy) may keep one coefficient more
+    /// or less than the sorted rule.
     fn select_with(&self, value: impl Fn(usize, usize) -> f32, scratch: &mut Selection, beyond: f64) -> Sparse {
         let mut weight = std::mem::take(&mut scratch.weight);
         weight.clear();
