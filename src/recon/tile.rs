@@ -41,26 +41,43 @@ impl SampleStack {
     /// Marks as invalid what no method may use: non-finite values, and negatives beyond
     /// noise (relative to the pixel's largest finite sample, so scale does not matter).
     /// Already-invalid samples (clipped) stay invalid.
+    ///
+    /// In parallel (a band's stack is hundreds of MB, and this ran on one core while the
+    /// other waited): each pixel's largest value a run of pixels per task, then the marks
+    /// a sample per task.
     pub fn validate(&mut self) {
+        /// Pixels per task of the first pass: a run of each sample's row.
+        const RUN: usize = 1024;
         let (n, p) = (self.samples(), self.pixels);
-        let mut largest = vec![0f32; p];
-        for s in 0..n {
-            for (px, l) in largest.iter_mut().enumerate() {
-                for v in self.rgb(s, px) {
-                    if v.is_finite() {
-                        *l = l.max(v);
+        if p == 0 {
+            return;
+        }
+        let values = &self.values;
+        let largest: Vec<f32> = (0..p.div_ceil(RUN))
+            .into_par_iter()
+            .map(|r| {
+                let (a, b) = (r * RUN, ((r + 1) * RUN).min(p));
+                let mut largest = vec![0f32; b - a];
+                for s in 0..n {
+                    for (l, rgb) in largest.iter_mut().zip(values[(s * p + a) * 3..(s * p + b) * 3].chunks_exact(3)) {
+                        for &v in rgb {
+                            if v.is_finite() {
+                                *l = l.max(v);
+                            }
+                        }
                     }
                 }
-            }
-        }
-        for s in 0..n {
-            for (px, &l) in largest.iter().enumerate() {
-                let rgb = self.rgb(s, px);
+                largest
+            })
+            .collect::<Vec<_>>()
+            .concat();
+        self.valid.par_chunks_mut(p).zip(self.values.par_chunks(3 * p)).for_each(|(valid, row)| {
+            for ((ok, rgb), &l) in valid.iter_mut().zip(row.chunks_exact(3)).zip(&largest) {
                 if rgb.iter().any(|v| !v.is_finite() || *v < -NEGATIVE_NOISE * l) {
-                    self.valid[s * p + px] = false;
+                    *ok = false;
                 }
             }
-        }
+        });
     }
 
     /// The stack of only `samples`, in that order.
@@ -253,4 +270,49 @@ pub fn reconstruct_tile_into(
         }
     }
     Ok(fallbacks)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn validation_marks_each_bad_sample_by_its_own_pixels_largest_across_runs_of_pixels() {
+        // More pixels than one task's run, and not a multiple of it.
+        let (n, p) = (7, 2 * 1024 + 37);
+        let mut values: Vec<f32> = (0..n * p * 3).map(|i| ((i * 7919) % 1000) as f32 / 100.0).collect();
+        let mut bad = Vec::new();
+        for (k, &px) in [0, 1023, 1024, 1500, 2047, 2048, p - 1].iter().enumerate() {
+            let s = k % n;
+            let i = (s * p + px) * 3 + k % 3;
+            values[i] = match k % 3 {
+                0 => f32::NAN,
+                1 => f32::NEG_INFINITY,
+                // Beyond the noise: this pixel's largest is at most 9.99.
+                _ => -1.0,
+            };
+            bad.push(s * p + px);
+        }
+        // Within the noise of a pixel whose largest is near 10: kept.
+        let (s, px) = (3, 1800);
+        values[(s * p + px) * 3] = 0.0;
+        values[(s * p + px) * 3 + 1] = -0.01;
+        // A dim pixel (largest 0.01) in the second run: the same -0.01 is beyond its noise,
+        // and -0.0004 within it.
+        for s in 0..n {
+            values[(s * p + 1100) * 3..(s * p + 1100) * 3 + 3].fill(0.01);
+        }
+        values[(2 * p + 1100) * 3 + 1] = -0.01;
+        bad.push(2 * p + 1100);
+        values[(4 * p + 1100) * 3] = -0.0004;
+        let mut valid = vec![true; n * p];
+        // Clipped stays invalid.
+        valid[5 * p + 77] = false;
+        bad.push(5 * p + 77);
+        let mut stack = SampleStack { directions: vec![[0.0, 0.0, 1.0]; n], pixels: p, values, valid };
+        stack.validate();
+        let invalid: Vec<usize> = (0..n * p).filter(|&i| !stack.valid[i]).collect();
+        bad.sort_unstable();
+        assert_eq!(invalid, bad);
+    }
 }
