@@ -140,6 +140,52 @@ fn contributions_by_pixel(data: &[f32], lanes: usize, pixels: usize, norms: &[f3
     }
 }
 
+/// [`contributions_by_pixel`] of the first `pixels` pixels with the noise-aware rule's drop
+/// folded in: a contribution is zero where the pixel's coefficient does not stand clear
+/// of its noise. Cell by cell for the tile's pixels at once, as the contributions are:
+/// one pixel's coefficients lie a whole cell of lanes apart.
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
+fn denoised_contributions_by_pixel<'a>(data: &[f32], lanes: usize, pixels: usize, norms: &[f32], noise: &noise::TileNoise<'a>, weights: &mut [f64]) {
+    // A group of pixels at a time, its lanes squared in vectors (the sums over a pixel's
+    // three lanes in the same order as `contribution`'s).
+    const GROUP: usize = 16;
+    let stride = pixel_stride(norms.len());
+    let inverse = noise.inverse();
+    let (mut squares, mut scaled) = ([0f64; 3 * GROUP], [0f64; 3 * GROUP]);
+    for (i, (row, &norm)) in data.chunks_exact(lanes).zip(norms).enumerate() {
+        let (norm, inverse_square) = (f64::from(norm).powi(2), noise.inverse_square(i));
+        for first in (0..pixels).step_by(GROUP) {
+            let n = GROUP.min(pixels - first);
+            let (values, inverse) = (&row[3 * first..3 * (first + n)], &inverse[3 * first..3 * (first + n)]);
+            for ((q, z), (&v, &s)) in squares.iter_mut().zip(&mut scaled).zip(values.iter().zip(inverse)) {
+                let v = f64::from(v);
+                *q = v * v;
+                *z = (v * s) * (v * s);
+            }
+            // Without a branch per coefficient; the few the product form is unsure of
+            // (none, or a pixel's every one where a channel has no noise) are decided after.
+            let mut unsure = false;
+            for j in 0..n {
+                let e = (squares[3 * j] + squares[3 * j + 1] + squares[3 * j + 2]) * norm;
+                let w = if e.is_finite() { e } else { 0.0 };
+                let (sure, clear) = noise.clear_if_sure((scaled[3 * j] + scaled[3 * j + 1] + scaled[3 * j + 2]) * inverse_square);
+                weights[(first + j) * stride + i] = if clear { w } else { 0.0 };
+                unsure |= !sure & (w > 0.0);
+            }
+            if unsure {
+                for j in 0..n {
+                    let rgb = [values[3 * j], values[3 * j + 1], values[3 * j + 2]];
+                    let w = contribution(rgb[0], rgb[1], rgb[2], norm);
+                    let (sure, _) = noise.clear_if_sure((scaled[3 * j] + scaled[3 * j + 1] + scaled[3 * j + 2]) * inverse_square);
+                    if w > 0.0 && !sure {
+                        weights[(first + j) * stride + i] = if noise.clear(i, first + j, rgb) { w } else { 0.0 };
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// How far apart each pixel's `n` contributions lie in [`contributions_by_pixel`]'s buffer:
 /// a cache line (8 values) more than `n`, since at a power-of-two stride every pixel's
 /// store of a cell went to the same cache set.
@@ -305,18 +351,20 @@ impl Compressor {
         debug_assert!(3 * pixels <= lanes);
         let mut weights = std::mem::take(&mut scratch.block);
         weights.resize(pixel_stride(n) * pixels, 0.0);
-        contributions_by_pixel(data, lanes, pixels, &self.norms, &mut weights);
-        let mut noise = std::mem::take(&mut scratch.noise);
+        match &self.denoise {
+            None => contributions_by_pixel(data, lanes, pixels, &self.norms, &mut weights),
+            Some((gain, sigmas)) => {
+                let noise = gain.of_tile(data, lanes, pixels, *sigmas, &mut scratch.noise);
+                denoised_contributions_by_pixel(data, lanes, pixels, &self.norms, &noise, &mut weights);
+            }
+        }
         let out = (0..pixels)
             .map(|j| {
                 let value = |i: usize, c: usize| data[i * lanes + 3 * j + c];
-                let weight = &mut weights[j * pixel_stride(n)..][..n];
-                self.drop_noise(weight, value, &mut noise);
-                self.choose(weight, value, scratch, beyond.get(j).copied().unwrap_or(0.0))
+                self.choose(&weights[j * pixel_stride(n)..][..n], value, scratch, beyond.get(j).copied().unwrap_or(0.0))
             })
             .collect();
         scratch.block = weights;
-        scratch.noise = noise;
         out
     }
 
@@ -617,6 +665,52 @@ mod tests {
             let scan = |keep: &dyn Fn(usize) -> bool| (0..key.len()).filter(|&i| weights[i] > 0.0 && keep(i)).collect::<Vec<_>>();
             proptest::prop_assert_eq!(above, scan(&|i| usize::from(key[i]) > cut));
             proptest::prop_assert_eq!(at, scan(&|i| usize::from(key[i]) == cut));
+        }
+    }
+
+    /// Magnitudes from subnormal to near f32's largest, and zero.
+    fn magnitude() -> impl proptest::strategy::Strategy<Value = f32> {
+        proptest::prop_oneof![proptest::strategy::Just(0.0f32), 1e-44f32..1e-36, 1e-3f32..1e3, 1e30f32..3e38]
+    }
+
+    proptest::proptest! {
+        /// The product form and its margin: channels without noise, gains of zero, a tiny
+        /// S, and S within rounding of a coefficient's z² (pixel 0's in cell `near`), all
+        /// dropped as the divisions drop them.
+        #[test]
+        fn the_denoised_contributions_drop_what_the_divisions_drop(
+            cells in proptest::collection::vec((magnitude(), proptest::collection::vec((magnitude(), proptest::bool::ANY), 9)), 1..40),
+            sigma in proptest::collection::vec([magnitude(), magnitude(), magnitude()], 3),
+            sigmas in proptest::prop_oneof![0.5f64..100.0, 1e-170f64..1e-95],
+            near in proptest::option::of((proptest::arbitrary::any::<proptest::sample::Index>(), -4e-16f64..4e-16)),
+        ) {
+            let (pixels, lanes) = (3, 10);
+            let gain = noise::NoiseGain::new(cells.iter().map(|c| c.0).collect(), Vec::new());
+            let mut data = vec![0f32; cells.len() * lanes];
+            for (k, (_, values)) in cells.iter().enumerate() {
+                for (l, &(v, negative)) in values.iter().enumerate() {
+                    data[k * lanes + l] = if negative { -v } else { v };
+                }
+            }
+            let mut sigmas = sigmas;
+            if let Some((cell, delta)) = near {
+                let k = cell.index(cells.len());
+                let z2: f64 = (0..3).map(|c| (f64::from(data[k * lanes + c]) / (f64::from(sigma[0][c]) * f64::from(cells[k].0))).powi(2)).sum();
+                if z2.is_finite() && z2 > 0.0 {
+                    sigmas = (z2 / 3.0).sqrt() * (1.0 + delta);
+                }
+            }
+            let norms = vec![1f32; cells.len()];
+            let mut weights = vec![f64::NAN; pixel_stride(cells.len()) * pixels];
+            denoised_contributions_by_pixel(&data, lanes, pixels, &norms, &gain.tile_noise(sigma.clone(), sigmas), &mut weights);
+            for k in 0..cells.len() {
+                for j in 0..pixels {
+                    let rgb = [data[k * lanes + 3 * j], data[k * lanes + 3 * j + 1], data[k * lanes + 3 * j + 2]];
+                    let w = contribution(rgb[0], rgb[1], rgb[2], 1.0);
+                    let want = if w > 0.0 && !gain.clear(k, rgb, sigma[j], sigmas) { 0.0 } else { w };
+                    proptest::prop_assert_eq!(weights[j * pixel_stride(cells.len()) + k].to_bits(), want.to_bits(), "cell {} pixel {}: {:?}", k, j, rgb);
+                }
+            }
         }
     }
 

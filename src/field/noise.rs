@@ -45,12 +45,65 @@ pub struct NoiseGain {
     pub gain: Vec<f32>,
     /// The coefficients the pixels' σ is estimated from.
     reference: Vec<usize>,
+    /// 1 / gₖ² in f64, NaN where gₖ is 0 (for [`TileNoise`]'s product form).
+    inverse_square: Vec<f64>,
+}
+
+/// The relative margin around 3 S² within which [`TileNoise`] leaves the decision to
+/// [`NoiseGain::clear`]: each computes z² within a few ulps (1e-15) of its exact value.
+/// Neither underflows: of f32 values, σ and gₖ, every product and quotient on the way is
+/// at least 1e-244 in f64.
+const MARGIN: f64 = 1e-12;
+
+/// The noise of a tile's pixels, to decide [`NoiseGain::clear`] for each of their
+/// coefficients with multiplications: z² = Σ_c (v_c / (σ_c gₖ))² by 1 / σ_c, known per pixel,
+/// and 1 / gₖ², per coefficient, in place of three divisions, with the same answer: where
+/// z² is within [`MARGIN`] of 3 S², the divisions decide.
+pub struct TileNoise<'a> {
+    gain: &'a NoiseGain,
+    sigmas: f64,
+    sigma: Vec<[f32; 3]>,
+    /// 1 / σ per pixel and channel; NaN for a pixel with a channel of no noise, which the
+    /// divisions decide.
+    inverse: Vec<f64>,
+    /// z² above which a coefficient stands clear for sure, and below which it does not.
+    above: f64,
+    below: f64,
+}
+
+impl TileNoise<'_> {
+    /// 1 / σ of every lane (three per pixel, as the tile's), NaN for a pixel the product
+    /// form cannot decide.
+    pub fn inverse(&self) -> &[f64] {
+        &self.inverse
+    }
+
+    /// 1 / gₖ² of coefficient k, NaN where gₖ is 0.
+    #[inline(always)]
+    pub fn inverse_square(&self, k: usize) -> f64 {
+        self.gain.inverse_square[k]
+    }
+
+    /// Whether a coefficient whose z² in product form is `z2` stands clear, if that form
+    /// is sure of it: (sure, clear). Without branches, since the answers follow no pattern.
+    #[inline(always)]
+    pub fn clear_if_sure(&self, z2: f64) -> (bool, bool) {
+        let (clear, not) = (z2 > self.above, z2 < self.below);
+        (clear | not, clear)
+    }
+
+    /// [`NoiseGain::clear`] for pixel `j`'s coefficient k of value `rgb`, by the divisions.
+    pub fn clear(&self, k: usize, j: usize, rgb: [f32; 3]) -> bool {
+        self.gain.clear(k, rgb, self.sigma[j], self.sigmas)
+    }
 }
 
 /// Buffers reused from pixel to pixel.
 #[derive(Default)]
 pub struct NoiseScratch {
     ratios: Vec<f32>,
+    /// [`NoiseGain::sigmas_of_tile`]'s ratios, one list per pixel and channel.
+    tile_ratios: Vec<Vec<f32>>,
 }
 
 impl NoiseGain {
@@ -82,7 +135,13 @@ impl NoiseGain {
         let finest = (1..=levels).find(|&l| rms[l] > 0.0 && rms[l] >= REFERENCE_LEVEL_GAIN * loudest).unwrap_or(1);
         let largest = gain.iter().fold(0f32, |a, &g| a.max(g));
         let reference = (0..gain.len()).filter(|&k| level[k] == finest && gain[k] > 0.0 && gain[k] >= REFERENCE_GAIN * largest).collect();
-        NoiseGain { gain, reference }
+        NoiseGain::new(gain, reference)
+    }
+
+    /// The gains `gain`, and the coefficients σ is estimated from.
+    pub(super) fn new(gain: Vec<f32>, reference: Vec<usize>) -> NoiseGain {
+        let inverse_square = gain.iter().map(|&g| if g > 0.0 { (1.0 / f64::from(g)).powi(2) } else { f64::NAN }).collect();
+        NoiseGain { gain, reference, inverse_square }
     }
 
     /// The pixel's σ per channel, from its coefficients `value(index, channel)`.
@@ -91,13 +150,41 @@ impl NoiseGain {
             let ratios = &mut scratch.ratios;
             ratios.clear();
             ratios.extend(self.reference.iter().map(|&k| (value(k, c) / self.gain[k]).abs()).filter(|r| r.is_finite()));
-            if ratios.is_empty() {
-                return 0.0;
-            }
-            let mid = ratios.len() / 2;
-            let (_, median, _) = ratios.select_nth_unstable_by(mid, f32::total_cmp);
-            (f64::from(*median) / MEDIAN_OF_NORMAL) as f32
+            median_sigma(ratios)
         })
+    }
+
+    /// The noise of the first `pixels` pixels of a transformed tile (`lanes` lanes, three
+    /// per pixel), to drop what stands less than `sigmas` clear of it.
+    pub fn of_tile(&self, data: &[f32], lanes: usize, pixels: usize, sigmas: f64, scratch: &mut NoiseScratch) -> TileNoise<'_> {
+        self.tile_noise(self.sigmas_of_tile(data, lanes, pixels, scratch), sigmas)
+    }
+
+    /// The noise of pixels of noise `sigma`.
+    pub(super) fn tile_noise(&self, sigma: Vec<[f32; 3]>, sigmas: f64) -> TileNoise<'_> {
+        let inverse = sigma.iter().flat_map(|s| if s.iter().all(|&s| s > 0.0) { s.map(|s| 1.0 / f64::from(s)) } else { [f64::NAN; 3] }).collect();
+        let threshold = 3.0 * sigmas * sigmas;
+        let (above, below) = (threshold * (1.0 + MARGIN), threshold * (1.0 - MARGIN));
+        TileNoise { gain: self, sigmas, sigma, inverse, above, below }
+    }
+
+    /// [`NoiseGain::sigma`] of each of the first `pixels` pixels of a transformed tile, the
+    /// same values: the reference coefficients are read cell by cell for all pixels at
+    /// once, since one pixel's lie a whole cell of lanes apart.
+    fn sigmas_of_tile(&self, data: &[f32], lanes: usize, pixels: usize, scratch: &mut NoiseScratch) -> Vec<[f32; 3]> {
+        let ratios = &mut scratch.tile_ratios;
+        ratios.resize_with(ratios.len().max(3 * pixels), Vec::new);
+        ratios.iter_mut().for_each(Vec::clear);
+        for &k in &self.reference {
+            let (row, g) = (&data[k * lanes..][..3 * pixels], self.gain[k]);
+            for (list, &v) in ratios.iter_mut().zip(row) {
+                let r = (v / g).abs();
+                if r.is_finite() {
+                    list.push(r);
+                }
+            }
+        }
+        (0..pixels).map(|j| std::array::from_fn(|c| median_sigma(&mut ratios[3 * j + c]))).collect()
     }
 
     /// Whether coefficient k, of value `rgb`, stands out of a pixel's noise `sigma` by at
@@ -116,6 +203,17 @@ impl NoiseGain {
         }
         z2 >= 3.0 * sigmas * sigmas
     }
+}
+
+/// σ from a channel's ratios |cₖ| / gₖ: their median over that of a unit normal's
+/// absolute value; 0 without any.
+fn median_sigma(ratios: &mut [f32]) -> f32 {
+    if ratios.is_empty() {
+        return 0.0;
+    }
+    let mid = ratios.len() / 2;
+    let (_, median, _) = ratios.select_nth_unstable_by(mid, f32::total_cmp);
+    (f64::from(*median) / MEDIAN_OF_NORMAL) as f32
 }
 
 #[cfg(test)]
@@ -173,6 +271,54 @@ mod tests {
                 assert!(kept * 200 < grid.len(), "{kernel:?}: {kept} noise coefficients of {} kept", grid.len());
                 let largest = (0..grid.len()).max_by(|&a, &b| noisy[0][a].abs().total_cmp(&noisy[0][b].abs())).unwrap();
                 assert!(gain.clear(largest, [noisy[0][largest], noisy[1][largest], noisy[2][largest]], estimate, 3.0));
+            }
+        }
+    }
+
+    #[test]
+    fn a_tiles_noise_aware_selection_keeps_what_each_pixel_alone_keeps() {
+        let grid = LatLong { cols: 64, rows: 16 };
+        let n = grid.len();
+        for kernel in Kernel::ALL {
+            let gain = NoiseGain::measure(&Identity(n), &Compressor::new(kernel, grid, Rule::Threshold(0.002)));
+            let denoiser = Compressor::new(kernel, grid, Rule::Threshold(0.002)).denoising(gain, 2.0);
+            // Pixels of their own noise levels (so that one pixel's σ on another's would
+            // change what it keeps), a noise-free channel, all zeros, and a NaN.
+            let pixel = |j: usize| -> [Vec<f32>; 3] {
+                let sigma = [1e-3f32, 0.05, 2.0, 0.3, 1e-2][j];
+                let r = [0, 1, 2].map(|c| {
+                    (0..n)
+                        .map(|i| {
+                            let lobe = (100.0 * sigma) * (-(((i % grid.cols) as f32 - 20.0 - j as f32) / 6.0).powi(2)).exp();
+                            let noise = if j == 3 && c == 2 { 0.0 } else { sigma * normal((j * 3 + c) as u64 * 1_000_003 + i as u64) };
+                            if j == 4 {
+                                0.0
+                            } else {
+                                lobe + noise
+                            }
+                        })
+                        .collect()
+                });
+                let mut coeffs = denoiser.transform(r);
+                if j == 1 {
+                    coeffs[0][9] = f32::NAN;
+                }
+                coeffs
+            };
+            let pixels: Vec<[Vec<f32>; 3]> = (0..5).map(pixel).collect();
+            // Two lanes of padding after them.
+            let lanes = 3 * pixels.len() + 2;
+            let mut tile = vec![0f32; n * lanes];
+            for (j, coeffs) in pixels.iter().enumerate() {
+                for (c, channel) in coeffs.iter().enumerate() {
+                    for (i, &v) in channel.iter().enumerate() {
+                        tile[i * lanes + 3 * j + c] = v;
+                    }
+                }
+            }
+            let together = denoiser.select_lanes(&tile, lanes, pixels.len(), &mut crate::field::Selection::default(), &[]);
+            for (j, coeffs) in pixels.iter().enumerate() {
+                assert_eq!(together[j], denoiser.select(coeffs), "{kernel:?} pixel {j}");
             }
         }
     }
