@@ -162,22 +162,25 @@ fn denoised_contributions_by_pixel<'a>(data: &[f32], lanes: usize, pixels: usize
                 *q = v * v;
                 *z = (v * s) * (v * s);
             }
+            // Pixel j's contribution, and (sure, clear) by the product form.
+            let decide = |j: usize| {
+                let e = (squares[3 * j] + squares[3 * j + 1] + squares[3 * j + 2]) * norm;
+                let w = if e.is_finite() { e } else { 0.0 };
+                (w, noise.clear_if_sure((scaled[3 * j] + scaled[3 * j + 1] + scaled[3 * j + 2]) * inverse_square))
+            };
             // Without a branch per coefficient; the few the product form is unsure of
             // (none, or a pixel's every one where a channel has no noise) are decided after.
             let mut unsure = false;
             for j in 0..n {
-                let e = (squares[3 * j] + squares[3 * j + 1] + squares[3 * j + 2]) * norm;
-                let w = if e.is_finite() { e } else { 0.0 };
-                let (sure, clear) = noise.clear_if_sure((scaled[3 * j] + scaled[3 * j + 1] + scaled[3 * j + 2]) * inverse_square);
+                let (w, (sure, clear)) = decide(j);
                 weights[(first + j) * stride + i] = if clear { w } else { 0.0 };
                 unsure |= !sure & (w > 0.0);
             }
             if unsure {
                 for j in 0..n {
-                    let rgb = [values[3 * j], values[3 * j + 1], values[3 * j + 2]];
-                    let w = contribution(rgb[0], rgb[1], rgb[2], norm);
-                    let (sure, _) = noise.clear_if_sure((scaled[3 * j] + scaled[3 * j + 1] + scaled[3 * j + 2]) * inverse_square);
+                    let (w, (sure, _)) = decide(j);
                     if w > 0.0 && !sure {
+                        let rgb = [values[3 * j], values[3 * j + 1], values[3 * j + 2]];
                         weights[(first + j) * stride + i] = if noise.clear(i, first + j, rgb) { w } else { 0.0 };
                     }
                 }

@@ -53,24 +53,19 @@ impl SampleStack {
             return;
         }
         let values = &self.values;
-        let largest: Vec<f32> = (0..p.div_ceil(RUN))
-            .into_par_iter()
-            .map(|r| {
-                let (a, b) = (r * RUN, ((r + 1) * RUN).min(p));
-                let mut largest = vec![0f32; b - a];
-                for s in 0..n {
-                    for (l, rgb) in largest.iter_mut().zip(values[(s * p + a) * 3..(s * p + b) * 3].chunks_exact(3)) {
-                        for &v in rgb {
-                            if v.is_finite() {
-                                *l = l.max(v);
-                            }
+        let mut largest = vec![0f32; p];
+        largest.par_chunks_mut(RUN).enumerate().for_each(|(r, largest)| {
+            let (a, b) = (r * RUN, r * RUN + largest.len());
+            for s in 0..n {
+                for (l, rgb) in largest.iter_mut().zip(values[(s * p + a) * 3..(s * p + b) * 3].chunks_exact(3)) {
+                    for &v in rgb {
+                        if v.is_finite() {
+                            *l = l.max(v);
                         }
                     }
                 }
-                largest
-            })
-            .collect::<Vec<_>>()
-            .concat();
+            }
+        });
         self.valid.par_chunks_mut(p).zip(self.values.par_chunks(3 * p)).for_each(|(valid, row)| {
             for ((ok, rgb), &l) in valid.iter_mut().zip(row.chunks_exact(3)).zip(&largest) {
                 if rgb.iter().any(|v| !v.is_finite() || *v < -NEGATIVE_NOISE * l) {
