@@ -389,7 +389,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         }
         Command::Study { study: cli::Study::Compression(args) } => {
             let spec = args.spec();
-            let report = jobs::study::compression::compression(&spec)?;
+            let report = jobs::study::compression::compression(&spec, &Bar::new())?;
             print!("{}", cli::report::compression(&report));
             println!("written to {}: {}", spec.out.display(), report.files.join(", "));
             Ok(ExitCode::SUCCESS)

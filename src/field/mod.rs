@@ -259,7 +259,6 @@ fn merge_ascending(kept: &mut Vec<usize>, extra: &[usize]) {
 #[derive(Default)]
 pub struct Selection {
     block: Vec<f64>,
-    weight: Vec<f64>,
     key: Vec<u16>,
     bins: Vec<f64>,
     boundary: Vec<usize>,
@@ -287,19 +286,6 @@ impl Compressor {
     /// that `gain` (measured for this compressor's transform) predicts.
     pub fn denoising(self, gain: noise::NoiseGain, sigmas: f64) -> Compressor {
         Compressor { denoise: Some((gain, sigmas)), ..self }
-    }
-
-    /// Zeroes the weight of every coefficient the pixel's noise explains, if this
-    /// compressor denoises.
-    fn drop_noise(&self, weight: &mut [f64], value: impl Fn(usize, usize) -> f32, scratch: &mut noise::NoiseScratch) {
-        if let Some((gain, sigmas)) = &self.denoise {
-            let sigma = gain.sigma(&value, scratch);
-            for (k, w) in weight.iter_mut().enumerate() {
-                if *w > 0.0 && !gain.clear(k, [value(k, 0), value(k, 1), value(k, 2)], sigma, *sigmas) {
-                    *w = 0.0;
-                }
-            }
-        }
     }
 
     /// The full coefficients of R given per channel (`rgb[c]` on the grid, row-major).
@@ -371,29 +357,16 @@ impl Compressor {
         out
     }
 
-    /// The rule applied without sorting every coefficient: the same choice as
-    /// [`Compressor::select_ranked`] on [`Compressor::rank`] (which the studies use, to try
-    /// several rules on one ranking), in time linear in the grid. For a threshold, the
-    /// contributions are binned by magnitude (monotone bins: the top bits of their f32
-    /// form), whole bins are dropped from the smallest up while they fit the allowance,
-    /// and only the bin that straddles it is sorted. Each bin sums in index order and the
-    /// total sums the bins, not all in rank order, so a pixel whose cut falls within
-    /// rounding of the allowance (about 1e-15 of its energy) may keep one coefficient more
-    /// or less than the sorted rule.
-    fn select_with(&self, value: impl Fn(usize, usize) -> f32, scratch: &mut Selection, beyond: f64) -> Sparse {
-        let mut weight = std::mem::take(&mut scratch.weight);
-        weight.clear();
-        weight.extend((0..self.grid.len()).map(|i| contribution(value(i, 0), value(i, 1), value(i, 2), f64::from(self.norms[i]).powi(2))));
-        let mut noise = std::mem::take(&mut scratch.noise);
-        self.drop_noise(&mut weight, &value, &mut noise);
-        scratch.noise = noise;
-        let out = self.choose(&weight, value, scratch, beyond);
-        scratch.weight = weight;
-        out
-    }
-
     /// The rule applied to one pixel's contributions `weight` (coefficient values from
-    /// `value(index, channel)`), `beyond` the energy of the pixel's function outside them.
+    /// `value(index, channel)`), `beyond` the energy of the pixel's function outside them,
+    /// without sorting every coefficient: the same choice as [`Compressor::select_ranked`]
+    /// on [`Compressor::rank`] (which the studies use, to try several rules on one
+    /// ranking), in time linear in the grid. For a threshold, the contributions are binned
+    /// by magnitude (monotone bins: the top bits of their f32 form), whole bins are dropped
+    /// from the smallest up while they fit the allowance, and only the bin that straddles it
+    /// is sorted. Each bin sums in index order and the total sums the bins, not all in rank
+    /// order, so a pixel whose cut falls within rounding of the allowance (about 1e-15 of
+    /// its energy) may keep one coefficient more or less than the sorted rule.
     fn choose(&self, weight: &[f64], value: impl Fn(usize, usize) -> f32, scratch: &mut Selection, beyond: f64) -> Sparse {
         let n = self.grid.len();
         let Selection { key, bins, boundary, extra, .. } = scratch;
@@ -510,7 +483,10 @@ impl Compressor {
     /// [`Compressor::select`] with `beyond` more energy kept apart, as
     /// [`Compressor::compress_beyond`] counts it.
     pub fn select_beyond(&self, coeffs: &[Vec<f32>; 3], beyond: f64) -> Sparse {
-        self.select_with(|i, c| coeffs[c][i], &mut Selection::default(), beyond)
+        // One pixel is a tile of three lanes: one way of selecting, the noise-aware rule's
+        // product form included.
+        let tile: Vec<f32> = (0..self.grid.len()).flat_map(|i| [coeffs[0][i], coeffs[1][i], coeffs[2][i]]).collect();
+        self.select_lanes(&tile, 3, 1, &mut Selection::default(), &[beyond]).pop().unwrap_or_default()
     }
 
     /// R on the grid from kept coefficients (for errors and tests).

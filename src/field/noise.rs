@@ -101,7 +101,6 @@ impl TileNoise<'_> {
 /// Buffers reused from pixel to pixel.
 #[derive(Default)]
 pub struct NoiseScratch {
-    ratios: Vec<f32>,
     /// [`NoiseGain::sigmas_of_tile`]'s ratios, one list per pixel and channel.
     tile_ratios: Vec<Vec<f32>>,
 }
@@ -144,16 +143,6 @@ impl NoiseGain {
         NoiseGain { gain, reference, inverse_square }
     }
 
-    /// The pixel's σ per channel, from its coefficients `value(index, channel)`.
-    pub fn sigma(&self, value: impl Fn(usize, usize) -> f32, scratch: &mut NoiseScratch) -> [f32; 3] {
-        std::array::from_fn(|c| {
-            let ratios = &mut scratch.ratios;
-            ratios.clear();
-            ratios.extend(self.reference.iter().map(|&k| (value(k, c) / self.gain[k]).abs()).filter(|r| r.is_finite()));
-            median_sigma(ratios)
-        })
-    }
-
     /// The noise of the first `pixels` pixels of a transformed tile (`lanes` lanes, three
     /// per pixel), to drop what stands less than `sigmas` clear of it.
     pub fn of_tile(&self, data: &[f32], lanes: usize, pixels: usize, sigmas: f64, scratch: &mut NoiseScratch) -> TileNoise<'_> {
@@ -168,9 +157,10 @@ impl NoiseGain {
         TileNoise { gain: self, sigmas, sigma, inverse, above, below }
     }
 
-    /// [`NoiseGain::sigma`] of each of the first `pixels` pixels of a transformed tile, the
-    /// same values: the reference coefficients are read cell by cell for all pixels at
-    /// once, since one pixel's lie a whole cell of lanes apart.
+    /// The σ per channel of each of the first `pixels` pixels of a transformed tile: the
+    /// median of |cₖ| / gₖ over the reference coefficients (see the module's comment),
+    /// read cell by cell for all pixels at once, since one pixel's lie a whole cell of
+    /// lanes apart.
     fn sigmas_of_tile(&self, data: &[f32], lanes: usize, pixels: usize, scratch: &mut NoiseScratch) -> Vec<[f32; 3]> {
         let ratios = &mut scratch.tile_ratios;
         ratios.resize_with(ratios.len().max(3 * pixels), Vec::new);
@@ -261,7 +251,8 @@ mod tests {
                 let noise = |c: usize| -> Vec<f32> { (0..grid.len()).map(|i| sigma * normal((trial * 3 + c) as u64 * 1_000_003 + i as u64)).collect() };
                 let lobe: Vec<f32> = (0..grid.len()).map(|i| (100.0 * sigma) * (-(((i % grid.cols) as f32 - 20.0) / 6.0).powi(2)).exp()).collect();
                 let noisy = compressor.transform([0, 1, 2].map(|c| lobe.iter().zip(noise(c)).map(|(s, n)| s * (1.0 + c as f32) / 3.0 + n).collect()));
-                let estimate = gain.sigma(|k, c| noisy[c][k], &mut NoiseScratch::default());
+                let tile: Vec<f32> = (0..grid.len()).flat_map(|k| [noisy[0][k], noisy[1][k], noisy[2][k]]).collect();
+                let estimate = gain.sigmas_of_tile(&tile, 3, 1, &mut NoiseScratch::default())[0];
                 for (c, e) in estimate.iter().enumerate() {
                     assert!((0.8..1.5).contains(&(e / sigma)), "{kernel:?} σ {sigma}: channel {c} estimated at {e}");
                 }

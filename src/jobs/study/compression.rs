@@ -9,9 +9,9 @@ use reflectrig_core::lighting::Lighting;
 use reflectrig_core::sphere::LatLong;
 
 use crate::dataset::read::Captured;
-use crate::eval::compression::{self, errors_over, Errors, Input, Row, Video, COEFFS, THRESHOLDS};
+use crate::eval::compression::{self, column_of, Column, ErrorSums, Errors, Lit, Pending, PerFrame, Row, Study, Video, COEFFS, THRESHOLDS};
 use crate::field::Rule;
-use crate::jobs::JobError;
+use crate::jobs::{JobError, ProgressSink};
 use crate::recon::{Method, Target};
 use crate::relight::LightSpec;
 
@@ -98,7 +98,7 @@ pub(crate) fn check_sliver(frames: usize, width_deg: f64) -> Result<(), JobError
     Ok(())
 }
 
-pub fn compression(spec: &CompressionSpec) -> Result<CompressionReport, JobError> {
+pub fn compression(spec: &CompressionSpec, progress: &dyn ProgressSink) -> Result<CompressionReport, JobError> {
     check_sliver(spec.frames, spec.width_deg)?;
     super::super::refuse_output_inside(&spec.dataset, &spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
@@ -106,10 +106,7 @@ pub fn compression(spec: &CompressionSpec) -> Result<CompressionReport, JobError
     let method = spec.method.reconstruction(&camera);
     let grid = LatLong::RIG;
     let pixels = captured.object_pixels();
-    let stack = captured.stack(&pixels)?;
-    tracing::info!("reconstructing {} pixels by {}", pixels.len(), method.name());
-    let shared = method.operator(&stack.directions, &Target::Grid(grid))?;
-    let grids = super::lobes::reconstruct(method.as_ref(), shared.as_ref(), &stack, grid)?;
+    let shared = method.operator(&captured.directions(), &Target::Grid(grid))?;
     let sliver = LightSpec::SliverAnimation { frames: spec.frames, width_deg: spec.width_deg };
     let lightings = sliver.lightings()?;
     let frames: Vec<[Vec<f64>; 3]> = lightings.iter().map(|l| l.on_grid(&grid)).collect();
@@ -117,23 +114,43 @@ pub fn compression(spec: &CompressionSpec) -> Result<CompressionReport, JobError
     if truth.is_none() {
         tracing::warn!("{}: not a simulated capture, so no ground truth; only the compression's own errors", spec.dataset.display());
     }
-    let input = Input {
-        width: captured.width,
-        height: captured.height,
-        pixels: &pixels,
-        grids: &grids,
-        grid,
-        frames: &frames,
-        truth: truth.as_ref().map(|t| &t.video),
-        operator: Some(shared.as_ref()),
+    let (width, height) = (captured.width, captured.height);
+    let mut study = Study::new(width, height, grid, &frames, truth.as_ref().map(|t| &t.video), Some(shared.as_ref()), Rule::Coeffs(256));
+    let mut by_class = match (&truth, &captured.classes) {
+        (Some(truth), Some(classes)) => Some(ByClass::new(width, &truth.video, classes)),
+        _ => None,
     };
+    let lit = Lit::new(&frames, &grid);
     tracing::info!(
-        "compressing and relighting: 3 bases × {} rules ({} of them denoised) × {} precisions",
+        "reconstructing {} pixels by {}, compressing and relighting them {} at a time: 3 bases × {} rules ({} of them denoised) × {} precisions",
+        pixels.len(),
+        method.name(),
+        compression::CHUNK_PIXELS,
         COEFFS.len() + 2 * THRESHOLDS.len(),
         THRESHOLDS.len(),
         compression::PRECISIONS.len()
     );
-    let (rows, shown, reference) = compression::study(&input, Rule::Coeffs(256));
+    progress.start(pixels.len() as u64, "pixels");
+    for chunk in pixels.chunks(compression::CHUNK_PIXELS) {
+        let stack = captured.stack(chunk)?;
+        let grids = super::lobes::reconstruct(method.as_ref(), shared.as_ref(), &stack, grid)?;
+        study.add(chunk, &grids);
+        // Where the error against the truth comes from: the uncompressed reconstruction,
+        // per class, beside the same with specular lobes and the world's exact reflectance
+        // on the same grid (the grid's own share).
+        if let (Some(by_class), Some(truth)) = (&mut by_class, &truth) {
+            let reference = lit.relight(&grids);
+            drop(grids);
+            let exact = lit.relight(&(truth.exact)(chunk, grid));
+            let lobed = super::lobes::smooth(method.as_ref(), shared.as_ref(), &stack, grid, camera.camera)?;
+            let within: Vec<usize> = (0..chunk.len()).collect();
+            let with_lobes = super::lobes::add_lobes(lit.relight(&lobed.grids), &super::lobes::by_image_pixel(&lobed.fits, &within), &lightings, &grid);
+            by_class.add(chunk, [reference, with_lobes, exact]);
+        }
+        progress.advance(chunk.len() as u64);
+    }
+    progress.finish();
+    let (rows, shown, reference) = study.finish();
 
     let out = &spec.out;
     std::fs::create_dir_all(out).map_err(JobError::write(out))?;
@@ -161,26 +178,9 @@ pub fn compression(spec: &CompressionSpec) -> Result<CompressionReport, JobError
     let json = serde_json::to_string_pretty(&rows).map_err(|e| JobError::Draw(e.to_string()))?;
     write("compression.json", json + "\n")?;
     plots(out, &rows)?;
-    // Where the error against the truth comes from: the uncompressed reconstruction, per
-    // class, beside the same with specular lobes and the world's exact reflectance on the
-    // same grid (the grid's own share).
-    let by_class = match (&truth, &captured.classes) {
-        (Some(truth), Some(classes)) => {
-            let exact = compression::uncompressed(&Input { grids: &(truth.exact)(&pixels, grid), ..input });
-            let lobed = super::lobes::smooth(method.as_ref(), shared.as_ref(), &stack, grid, camera.camera)?;
-            let lobes = super::lobes::by_image_pixel(&lobed.fits, &pixels);
-            let with_lobes = super::lobes::add_lobes(compression::uncompressed(&Input { grids: &lobed.grids, ..input }), &lobes, &lightings, &grid);
-            let over = |video: &Video, grey: u8| errors_over(video, &truth.video, captured.width, captured.height, &|p| classes.get(p) == Some(&grey));
-            // Every column by one measure, so that a class without pixels reads alike in all.
-            let rows: Vec<ClassError> = crate::eval::e_avg::CLASSES
-                .iter()
-                .map(|&(class, grey)| ClassError {
-                    class,
-                    reconstructed: over(&reference, grey),
-                    with_lobes: over(&with_lobes, grey),
-                    exact_on_grid: over(&exact, grey).l2,
-                })
-                .collect();
+    let by_class = match by_class {
+        Some(by_class) => {
+            let rows = by_class.finish();
             let mut csv =
                 String::from("class,l2_uncompressed,l2_exact_on_grid,h1_uncompressed,jitter_uncompressed,l2_with_lobes,h1_with_lobes,jitter_with_lobes\n");
             for r in &rows {
@@ -190,16 +190,16 @@ pub fn compression(spec: &CompressionSpec) -> Result<CompressionReport, JobError
             write("truth_by_class.csv", csv)?;
             rows
         }
-        _ => Vec::new(),
+        None => Vec::new(),
     };
 
     let mut columns = Vec::new();
     if let Some(t) = &truth {
-        columns.push(("truth".to_string(), t.video.clone()));
+        columns.push(("truth".to_string(), column_of(&t.video, width / 2, width)));
     }
     columns.push(("uncompressed".to_string(), reference));
     columns.extend(shown.into_iter().map(|(k, v)| (format!("{} k=256", k.name()), v)));
-    spacetime(&out.join("spacetime.png"), captured.width, captured.height, &columns)?;
+    spacetime(&out.join("spacetime.png"), height, &columns)?;
 
     let mut files: Vec<String> =
         ["compression.csv", "compression.json", "h1_vs_coeffs.png", "l2_vs_coeffs.png", "h1_by_threshold.png", "spacetime.png"].map(String::from).to_vec();
@@ -234,25 +234,24 @@ fn plots(out: &Path, rows: &[Row]) -> Result<(), JobError> {
 }
 
 /// The space-time images of the middle column (figure 12): for each video, the column over
-/// the frames (time to the right), side by side, each scaled to its own 99th percentile.
-fn spacetime(path: &Path, width: usize, height: usize, columns: &[(String, Video)]) -> Result<(), JobError> {
+/// the frames (time to the right), side by side, all at the first one's 99th percentile.
+fn spacetime(path: &Path, height: usize, columns: &[(String, Column)]) -> Result<(), JobError> {
     use crate::eval::chart::{text, text_width};
-    let x = width / 2;
     let frames = columns.first().map_or(0, |c| c.1.len());
     let (sx, sy) = (6usize, 4usize);
     let (cell_w, cell_h, pad, head) = (frames * sx, height * sy, 12usize, 20usize);
     let total_w = columns.len() * (cell_w.max(110) + pad) + pad;
     let mut img = image::RgbImage::from_pixel(total_w as u32, (cell_h + head + pad) as u32, image::Rgb([255, 255, 255]));
     // One exposure for all: the reference's 99th percentile.
-    let mut lum: Vec<f32> = columns[0].1.iter().flat_map(|f| (0..height).map(move |y| f[y * width + x].iter().sum::<f32>() / 3.0)).collect();
+    let mut lum: Vec<f32> = columns[0].1.iter().flat_map(|f| f.iter().map(|v| v.iter().sum::<f32>() / 3.0)).collect();
     lum.sort_by(f32::total_cmp);
     let white = lum.get(lum.len() * 99 / 100).copied().filter(|v| *v > 0.0).unwrap_or(1.0);
     for (k, (name, video)) in columns.iter().enumerate() {
         let x0 = pad + k * (cell_w.max(110) + pad);
         text(&mut img, x0 as i64 + (cell_w as i64 - text_width(name, 1)) / 2, 6, name, 1, image::Rgb([0, 0, 0]));
         for (f, frame) in video.iter().enumerate() {
-            for y in 0..height {
-                let v = frame[y * width + x].map(|c| {
+            for (y, value) in frame.iter().take(height).enumerate() {
+                let v = value.map(|c| {
                     let t = (c / white).clamp(0.0, 1.0);
                     (t.powf(1.0 / 2.2) * 255.0) as u8
                 });
@@ -265,4 +264,66 @@ fn spacetime(path: &Path, width: usize, height: usize, columns: &[(String, Video
         }
     }
     img.save_with_format(path, image::ImageFormat::Png).map_err(|e| JobError::Draw(format!("cannot write {}: {e}", path.display())))
+}
+
+/// The error against the truth per pixel class of the uncompressed reconstruction, the same
+/// with specular lobes, and the world's exact R on the grid, summed a chunk at a time as
+/// [`Study`] sums its rows.
+struct ByClass<'a> {
+    width: usize,
+    truth: &'a Video,
+    classes: &'a [u8],
+    videos: [Pending; 3],
+    /// Per class (as [`crate::eval::e_avg::CLASSES`]), per video.
+    sums: Vec<[ErrorSums; 3]>,
+}
+
+impl<'a> ByClass<'a> {
+    fn new(width: usize, truth: &'a Video, classes: &'a [u8]) -> ByClass<'a> {
+        let frames = truth.len();
+        ByClass {
+            width,
+            truth,
+            classes,
+            videos: std::array::from_fn(|_| Pending::new(width, frames)),
+            sums: crate::eval::e_avg::CLASSES.iter().map(|_| std::array::from_fn(|_| ErrorSums::new(width))).collect(),
+        }
+    }
+
+    /// A chunk's object pixels relit by each video (`[frame][pixel]`).
+    fn add(&mut self, pixels: &[usize], relit: [PerFrame; 3]) {
+        for (video, relit) in self.videos.iter_mut().zip(&relit) {
+            video.put(pixels, relit);
+        }
+        if let Some(&last) = pixels.last() {
+            self.flush(last / self.width.max(1));
+        }
+    }
+
+    fn flush(&mut self, until: usize) {
+        let w = self.width;
+        for (v, video) in self.videos.iter_mut().enumerate() {
+            let (y0, rows) = video.take(until);
+            let rows: Vec<&[[f32; 3]]> = rows.iter().map(Vec::as_slice).collect();
+            let truth: Vec<&[[f32; 3]]> = self.truth.iter().map(|f| &f[y0 * w..until.max(y0) * w]).collect();
+            for (sums, &(_, grey)) in self.sums.iter_mut().zip(&crate::eval::e_avg::CLASSES) {
+                let classes = self.classes;
+                sums[v].add(y0, &rows, &truth, &|p| classes.get(p) == Some(&grey));
+            }
+        }
+    }
+
+    fn finish(mut self) -> Vec<ClassError> {
+        self.flush(self.truth.first().map_or(0, |f| f.len() / self.width.max(1)));
+        let classes = self.classes;
+        // Every column by one measure, so that a class without pixels reads alike in all.
+        self.sums
+            .into_iter()
+            .zip(&crate::eval::e_avg::CLASSES)
+            .map(|([reconstructed, with_lobes, exact], &(class, grey))| {
+                let keep = |p: usize| classes.get(p) == Some(&grey);
+                ClassError { class, reconstructed: reconstructed.finish(&keep), with_lobes: with_lobes.finish(&keep), exact_on_grid: exact.finish(&keep).l2 }
+            })
+            .collect()
+    }
 }

@@ -102,6 +102,7 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
     let t = Instant::now();
     let plain = reconstruct(method.as_ref(), shared.as_ref(), &stack, grid)?;
     let reconstruct_seconds = t.elapsed().as_secs_f64();
+    tracing::info!("fitting lobes and reconstructing the pixels without them");
     let Smooth { fits, grids: smooth, fit_seconds } = smooth(method.as_ref(), shared.as_ref(), &stack, grid, camera.camera)?;
 
     let frames: Vec<[Vec<f64>; 3]> = lightings.iter().map(|l| l.on_grid(&grid)).collect();
@@ -212,11 +213,11 @@ pub(super) struct Smooth {
 
 /// Fits the lobes of every pixel of `stack` seen from `view` and reconstructs the rest.
 pub(super) fn smooth(method: &dyn Reconstruction, shared: &dyn Operator, stack: &SampleStack, grid: LatLong, view: [f64; 3]) -> Result<Smooth, JobError> {
-    tracing::info!("fitting lobes");
+    tracing::debug!("fitting lobes");
     let t = Instant::now();
     let (fits, rest) = lobe::take_off_all(stack, &stack.directions, view, &LobeRule::DEFAULT);
     let fit_seconds = t.elapsed().as_secs_f64();
-    tracing::info!("reconstructing the pixels without their lobes");
+    tracing::debug!("reconstructing the pixels without their lobes");
     let grids = reconstruct(method, shared, &rest, grid)?;
     Ok(Smooth { fits, grids, fit_seconds })
 }
