@@ -91,11 +91,8 @@ pub struct Errors {
 /// [`Errors`] of `video` against `reference` over the pixels `keep` accepts (a column's
 /// difference counts when both its pixels are kept).
 pub fn errors_over(video: &Video, reference: &Video, width: usize, height: usize, keep: &dyn Fn(usize) -> bool) -> Errors {
-    let n = width * height;
-    let video: Vec<&[[f32; 3]]> = video.iter().map(|f| &f[..n]).collect();
-    let reference: Vec<&[[f32; 3]]> = reference.iter().map(|f| &f[..n]).collect();
     let mut sums = ErrorSums::new(width);
-    sums.add(0, &video, &reference, keep);
+    sums.add(0, &rows_of(video, 0..height, width), &rows_of(reference, 0..height, width), keep);
     sums.finish(keep)
 }
 
@@ -248,6 +245,12 @@ impl Pending {
         self.y0 = y0.max(until);
         (y0, rows)
     }
+}
+
+/// Rows `rows` of every frame of a whole video, as [`ErrorSums::add`] takes them (none
+/// where the range is empty).
+pub fn rows_of(video: &Video, rows: std::ops::Range<usize>, width: usize) -> Vec<&[[f32; 3]]> {
+    video.iter().map(|f| &f[rows.start * width..rows.end.max(rows.start) * width]).collect()
 }
 
 /// Frames of whole rows as [`ErrorSums::add`] takes them.
@@ -538,8 +541,10 @@ impl<'a> Study<'a> {
     /// The next chunk: object pixels `pixels` (image indices, ascending, after the last
     /// chunk's; a whole number of field tiles but in the last chunk, as a field would
     /// group them) and their R on the grid.
-    pub fn add(&mut self, pixels: &[usize], grids: &[[Vec<f32>; 3]]) {
-        self.reference.put(pixels, &self.lit.relight(grids));
+    /// Hands back the chunk's uncompressed reconstruction relit (`[frame][pixel]`).
+    pub fn add(&mut self, pixels: &[usize], grids: &[[Vec<f32>; 3]]) -> PerFrame {
+        let reference = self.lit.relight(grids);
+        self.reference.put(pixels, &reference);
         for basis in &mut self.bases {
             // Every setting's coefficients, from one transform and ranking per pixel.
             let (compressor, settings) = (&basis.compressor, &basis.settings);
@@ -578,6 +583,12 @@ impl<'a> Study<'a> {
         if let Some(&last) = pixels.last() {
             self.flush(last / self.width.max(1));
         }
+        reference
+    }
+
+    /// What relights R on the grid uncompressed under the study's frames.
+    pub fn lit(&self) -> &Lit {
+        &self.lit
     }
 
     /// Every video's rows up to `until` into the errors.
@@ -586,7 +597,7 @@ impl<'a> Study<'a> {
         let (y0, reference) = self.reference.take(until);
         let reference = slices(&reference);
         extend_column(&mut self.reference_column, &reference, x, w);
-        let truth: Option<Vec<&[[f32; 3]]>> = self.truth.map(|t| t.iter().map(|f| &f[y0 * w..until.max(y0) * w]).collect());
+        let truth = self.truth.map(|t| rows_of(t, y0..until, w));
         for stored in self.bases.iter_mut().flat_map(|b| &mut b.settings).flat_map(|s| &mut s.stored) {
             let (_, rows) = stored.relit.take(until);
             let rows = slices(&rows);

@@ -9,7 +9,7 @@ use reflectrig_core::lighting::Lighting;
 use reflectrig_core::sphere::LatLong;
 
 use crate::dataset::read::Captured;
-use crate::eval::compression::{self, column_of, Column, ErrorSums, Errors, Lit, Pending, PerFrame, Row, Study, Video, COEFFS, THRESHOLDS};
+use crate::eval::compression::{self, column_of, rows_of, Column, ErrorSums, Errors, Pending, PerFrame, Row, Study, Video, COEFFS, THRESHOLDS};
 use crate::field::Rule;
 use crate::jobs::{JobError, ProgressSink};
 use crate::recon::{Method, Target};
@@ -120,7 +120,6 @@ pub fn compression(spec: &CompressionSpec, progress: &dyn ProgressSink) -> Resul
         (Some(truth), Some(classes)) => Some(ByClass::new(width, &truth.video, classes)),
         _ => None,
     };
-    let lit = Lit::new(&frames, &grid);
     tracing::info!(
         "reconstructing {} pixels by {}, compressing and relighting them {} at a time: 3 bases × {} rules ({} of them denoised) × {} precisions",
         pixels.len(),
@@ -134,13 +133,13 @@ pub fn compression(spec: &CompressionSpec, progress: &dyn ProgressSink) -> Resul
     for chunk in pixels.chunks(compression::CHUNK_PIXELS) {
         let stack = captured.stack(chunk)?;
         let grids = super::lobes::reconstruct(method.as_ref(), shared.as_ref(), &stack, grid)?;
-        study.add(chunk, &grids);
+        let reference = study.add(chunk, &grids);
         // Where the error against the truth comes from: the uncompressed reconstruction,
         // per class, beside the same with specular lobes and the world's exact reflectance
         // on the same grid (the grid's own share).
         if let (Some(by_class), Some(truth)) = (&mut by_class, &truth) {
-            let reference = lit.relight(&grids);
             drop(grids);
+            let lit = study.lit();
             let exact = lit.relight(&(truth.exact)(chunk, grid));
             let lobed = super::lobes::smooth(method.as_ref(), shared.as_ref(), &stack, grid, camera.camera)?;
             let within: Vec<usize> = (0..chunk.len()).collect();
@@ -305,7 +304,7 @@ impl<'a> ByClass<'a> {
         for (v, video) in self.videos.iter_mut().enumerate() {
             let (y0, rows) = video.take(until);
             let rows: Vec<&[[f32; 3]]> = rows.iter().map(Vec::as_slice).collect();
-            let truth: Vec<&[[f32; 3]]> = self.truth.iter().map(|f| &f[y0 * w..until.max(y0) * w]).collect();
+            let truth = rows_of(self.truth, y0..until, w);
             for (sums, &(_, grey)) in self.sums.iter_mut().zip(&crate::eval::e_avg::CLASSES) {
                 let classes = self.classes;
                 sums[v].add(y0, &rows, &truth, &|p| classes.get(p) == Some(&grey));
