@@ -10,6 +10,11 @@
 //! method on the same pixels (from the 320 regular samples). Targets: every operator at
 //! least 5 × its per-pixel form; MBA to the grid at a rate that does 1 megapixel in 60 s.
 //!
+//! Then the dense product of the global methods (PTM, SH, HSH, the wavelet interpolation's
+//! separable steps) against the kernel it replaced, one multiply-add of a weight over a
+//! row of lanes at a time, on SH25's projection over a tile: both rates, and the check
+//! that both give the same bits.
+//!
 //! `cargo bench --bench recon` (about 2 minutes on 2 cores); `REFLECTRIG_BENCH_METHODS=zoh,mba`
 //! runs only those.
 
@@ -17,6 +22,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 use reflectrig::eval::e_avg;
+use reflectrig::recon::operator::{Dense, Operator};
 use reflectrig::recon::tile::{apply_tiles, SampleStack};
 use reflectrig::recon::{self, Target};
 use reflectrig::rig::DirectionSet;
@@ -103,4 +109,55 @@ fn main() {
         }
         std::hint::black_box(checksum);
     }
+    dense_product(&stack);
+}
+
+/// The dense product before its register-blocked kernel: for each output row, one
+/// `out += w · x` over the lanes per weight (zeros skipped).
+fn dense_by_rows(m: &Dense, input: &[f32], lanes: usize, out: &mut [f32]) {
+    out.fill(0.0);
+    for (r, o) in out.chunks_exact_mut(lanes).enumerate() {
+        for c in 0..m.cols {
+            let w = m.get(r, c);
+            if w != 0.0 {
+                for (o, &x) in o.iter_mut().zip(&input[c * lanes..(c + 1) * lanes]) {
+                    *o += w * x;
+                }
+            }
+        }
+    }
+}
+
+/// A dense product: matrix, input, lanes, output.
+type Product<'a> = dyn Fn(&Dense, &[f32], usize, &mut [f32]) + Sync + 'a;
+
+/// SH25's projection (325 coefficients from the 1280 samples) over the stack's pixels a
+/// tile of 16 (48 lanes) at a time, by [`Dense`]'s kernel and by [`dense_by_rows`].
+fn dense_product(stack: &SampleStack) {
+    let terms = 325;
+    let m = Dense::from_fn(terms, stack.samples(), |r, c| ((r * 131 + c * 71) % 997) as f64 / 997.0 - 0.5);
+    let lanes = 48;
+    let tiles: Vec<Vec<f32>> =
+        (0..stack.pixels / 16).map(|t| (0..stack.samples()).flat_map(|s| (16 * t..16 * t + 16).flat_map(move |p| stack.rgb(s, p))).collect()).collect();
+    let run = |f: &Product<'_>| -> (f64, Vec<u32>) {
+        let t = Instant::now();
+        let outs: Vec<Vec<f32>> = tiles
+            .par_iter()
+            .map(|x| {
+                let mut out = vec![0f32; terms * lanes];
+                f(&m, x, lanes, &mut out);
+                out
+            })
+            .collect();
+        let seconds = t.elapsed().as_secs_f64().max(1e-9);
+        (16.0 * tiles.len() as f64 / seconds, outs.concat().iter().map(|v| v.to_bits()).collect())
+    };
+    let (blocked, bits) = run(&|m, x, lanes, out| m.apply(x, lanes, out));
+    let (by_rows, want) = run(&dense_by_rows);
+    assert_eq!(bits, want, "the kernels disagree");
+    println!(
+        "dense product, {terms} × {} over tiles of 16 pixels: {blocked:.0} px/s against {by_rows:.0} px/s one weight at a time ({:.2}×), the same bits",
+        stack.samples(),
+        blocked / by_rows
+    );
 }

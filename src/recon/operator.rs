@@ -186,15 +186,64 @@ impl Operator for Dense {
     fn outputs(&self) -> usize {
         self.rows
     }
+    /// Four output rows by 16 lanes at a time, summed in registers (see [`dense_apply`]).
     fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
-        out.fill(0.0);
-        for (r, o) in out.chunks_exact_mut(lanes).enumerate() {
-            for (c, &w) in self.values[r * self.cols..(r + 1) * self.cols].iter().enumerate() {
-                if w != 0.0 {
-                    axpy(o, w, &input[c * lanes..(c + 1) * lanes]);
+        dense_apply(&self.values, self.rows, self.cols, input, lanes, out);
+    }
+}
+
+/// [`Dense`]'s product: blocks of four output rows by 16 lanes (then 4, then 1), each
+/// summed over the inputs in registers, so that an input row is loaded once for four
+/// outputs and no output is stored until it is whole (one multiply-add of a weight over a
+/// row of lanes at a time read and wrote the row once per weight). Compiled for the SIMD
+/// widths the CPU may have; each lane's sum runs over the inputs in order, with no fused
+/// multiply-adds, so every width (and every blocking) gives the bits of a lone `Σ w·x`
+/// loop, and a field does not depend on the machine that made it.
+#[multiversion::multiversion(targets("x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
+fn dense_apply(values: &[f32], rows: usize, cols: usize, input: &[f32], lanes: usize, out: &mut [f32]) {
+    // Rows `first..first + R`, lanes `start..start + N`.
+    #[inline(always)]
+    fn block<const R: usize, const N: usize>(values: &[f32], cols: usize, input: &[f32], lanes: usize, first: usize, start: usize, out: &mut [f32]) {
+        let mut acc = [[0f32; N]; R];
+        for c in 0..cols {
+            let x: &[f32; N] = input[c * lanes + start..c * lanes + start + N].try_into().expect("N lanes");
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let w = values[(first + r) * cols + c];
+                for i in 0..N {
+                    acc[i] += w * x[i];
                 }
             }
         }
+        for (r, acc) in acc.iter().enumerate() {
+            out[(first + r) * lanes + start..(first + r) * lanes + start + N].copy_from_slice(acc);
+        }
+    }
+    let mut first = 0;
+    while first < rows {
+        let take = if first + 4 <= rows { 4 } else { 1 };
+        let mut start = 0;
+        while start + 16 <= lanes {
+            if take == 4 {
+                block::<4, 16>(values, cols, input, lanes, first, start, out);
+            } else {
+                block::<1, 16>(values, cols, input, lanes, first, start, out);
+            }
+            start += 16;
+        }
+        while start + 4 <= lanes {
+            if take == 4 {
+                block::<4, 4>(values, cols, input, lanes, first, start, out);
+            } else {
+                block::<1, 4>(values, cols, input, lanes, first, start, out);
+            }
+            start += 4;
+        }
+        for r in first..first + take {
+            for l in start..lanes {
+                out[r * lanes + l] = (0..cols).map(|c| values[r * cols + c] * input[c * lanes + l]).fold(0.0, |sum, v| sum + v);
+            }
+        }
+        first += take;
     }
 }
 
@@ -242,17 +291,8 @@ impl Operator for Kronecker {
             let x = &input[j * d * lanes..(j + 1) * d * lanes];
             self.right.apply(x, lanes, &mut t[j * c * lanes..(j + 1) * c * lanes]);
         }
-        // Then down the columns, whole rows of c·lanes at a time.
-        out.fill(0.0);
-        for r in 0..self.left.rows {
-            let o = &mut out[r * c * lanes..(r + 1) * c * lanes];
-            for j in 0..b {
-                let w = self.left.get(r, j);
-                if w != 0.0 {
-                    axpy(o, w, &t[j * c * lanes..(j + 1) * c * lanes]);
-                }
-            }
-        }
+        // Then down the columns: `left` applied to rows of c·lanes lanes.
+        self.left.apply(&t, c * lanes, out);
     }
 }
 
@@ -303,10 +343,25 @@ mod tests {
         let mut out = vec![0f32; m.rows * lanes];
         for r in 0..m.rows {
             for l in 0..lanes {
-                out[r * lanes + l] = (0..m.cols).map(|c| m.get(r, c) * x[c * lanes + l]).sum();
+                out[r * lanes + l] = (0..m.cols).map(|c| m.get(r, c) * x[c * lanes + l]).fold(0.0, |sum, v| sum + v);
             }
         }
         out
+    }
+
+    #[test]
+    fn the_dense_product_gives_the_bits_of_a_lone_sum_for_every_shape_and_lane_count() {
+        // Rows around the blocks of four, lanes around the groups of 16 and 4.
+        for (rows, cols) in [(1, 1), (3, 7), (4, 5), (9, 13), (12, 2)] {
+            let m = Dense::from_fn(rows, cols, |r, c| ((r * 31 + c * 17) % 23) as f64 / 7.0 - 1.5);
+            for lanes in [1, 3, 4, 15, 16, 17, 36, 48, 50] {
+                let x: Vec<f32> = (0..cols * lanes).map(|i| (i as f32 * 0.731).sin() * 1e3_f32.powi(i as i32 % 3 - 1)).collect();
+                let mut out = vec![f32::NAN; rows * lanes];
+                m.apply(&x, lanes, &mut out);
+                let want: Vec<u32> = naive(&m, &x, lanes).iter().map(|v| v.to_bits()).collect();
+                assert_eq!(out.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want, "{rows} × {cols}, {lanes} lanes");
+            }
+        }
     }
 
     #[test]

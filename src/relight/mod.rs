@@ -111,7 +111,6 @@ pub fn project(kernel: Kernel, grid: &LatLong, radiance: &[Vec<f64>; 3]) -> [Vec
     })
 }
 
-/// Pixels per parallel task of relighting.
 /// [`project`] for a field whose pixels may keep MBA lattices (`--method auto`): the
 /// wavelet coefficients' lighting, then each lattice control's, the lighting integrated
 /// against the control's B-spline on the grid. So a lattice pixel relights exactly as its
@@ -138,6 +137,7 @@ pub fn project_field(kernel: Kernel, lattice: Option<&Lattices>, grid: &LatLong,
     out
 }
 
+/// Pixels per parallel task of relighting.
 const CHUNK: usize = 4096;
 
 /// The relit image (RGB per pixel, row-major): Σ rᵢ lᵢ for every pixel of the field.
