@@ -201,43 +201,48 @@ impl Operator for Dense {
 /// loop, and a field does not depend on the machine that made it.
 #[multiversion::multiversion(targets("x86_64+avx512f+avx512bw+avx512cd+avx512dq+avx512vl+avx2+fma", "x86_64+avx2+fma", "x86_64+sse4.1"))]
 fn dense_apply(values: &[f32], rows: usize, cols: usize, input: &[f32], lanes: usize, out: &mut [f32]) {
+    struct Operands<'a> {
+        values: &'a [f32],
+        cols: usize,
+        input: &'a [f32],
+        lanes: usize,
+    }
     // Rows `first..first + R`, lanes `start..start + N`.
     #[inline(always)]
-    fn block<const R: usize, const N: usize>(values: &[f32], cols: usize, input: &[f32], lanes: usize, first: usize, start: usize, out: &mut [f32]) {
+    fn block<const R: usize, const N: usize>(m: &Operands<'_>, first: usize, start: usize, out: &mut [f32]) {
         let mut acc = [[0f32; N]; R];
-        for c in 0..cols {
-            let x: &[f32; N] = input[c * lanes + start..c * lanes + start + N].try_into().expect("N lanes");
+        for c in 0..m.cols {
+            let x: &[f32; N] = m.input[c * m.lanes + start..c * m.lanes + start + N].try_into().expect("N lanes");
             for (r, acc) in acc.iter_mut().enumerate() {
-                let w = values[(first + r) * cols + c];
+                let w = m.values[(first + r) * m.cols + c];
                 for i in 0..N {
                     acc[i] += w * x[i];
                 }
             }
         }
         for (r, acc) in acc.iter().enumerate() {
-            out[(first + r) * lanes + start..(first + r) * lanes + start + N].copy_from_slice(acc);
+            out[(first + r) * m.lanes + start..(first + r) * m.lanes + start + N].copy_from_slice(acc);
         }
     }
+    // Lanes from `start` on, N at a time, for `take` (4 or 1) rows from `first`.
+    #[inline(always)]
+    fn groups<const N: usize>(m: &Operands<'_>, first: usize, take: usize, start: &mut usize, out: &mut [f32]) {
+        while *start + N <= m.lanes {
+            if take == 4 {
+                block::<4, N>(m, first, *start, out);
+            } else {
+                block::<1, N>(m, first, *start, out);
+            }
+            *start += N;
+        }
+    }
+    let m = Operands { values, cols, input, lanes };
     let mut first = 0;
     while first < rows {
         let take = if first + 4 <= rows { 4 } else { 1 };
         let mut start = 0;
-        while start + 16 <= lanes {
-            if take == 4 {
-                block::<4, 16>(values, cols, input, lanes, first, start, out);
-            } else {
-                block::<1, 16>(values, cols, input, lanes, first, start, out);
-            }
-            start += 16;
-        }
-        while start + 4 <= lanes {
-            if take == 4 {
-                block::<4, 4>(values, cols, input, lanes, first, start, out);
-            } else {
-                block::<1, 4>(values, cols, input, lanes, first, start, out);
-            }
-            start += 4;
-        }
+        groups::<16>(&m, first, take, &mut start, out);
+        groups::<4>(&m, first, take, &mut start, out);
         for r in first..first + take {
             for l in start..lanes {
                 out[r * lanes + l] = (0..cols).map(|c| values[r * cols + c] * input[c * lanes + l]).fold(0.0, |sum, v| sum + v);
