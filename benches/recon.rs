@@ -12,8 +12,8 @@
 //!
 //! Then the dense product of the global methods (PTM, SH, HSH, the wavelet interpolation's
 //! separable steps) against the kernel it replaced, one multiply-add of a weight over a
-//! row of lanes at a time, on SH25's projection over a tile: both rates, and the check
-//! that both give the same bits.
+//! row of lanes at a time, on a matrix of the shape of SH25's projection over tiles: both
+//! rates, and the check that both give the same bits.
 //!
 //! `cargo bench --bench recon` (about 2 minutes on 2 cores); `REFLECTRIG_BENCH_METHODS=zoh,mba`
 //! runs only those.
@@ -131,8 +131,9 @@ fn dense_by_rows(m: &Dense, input: &[f32], lanes: usize, out: &mut [f32]) {
 /// A dense product: matrix, input, lanes, output.
 type Product<'a> = dyn Fn(&Dense, &[f32], usize, &mut [f32]) + Sync + 'a;
 
-/// SH25's projection (325 coefficients from the 1280 samples) over the stack's pixels a
-/// tile of 16 (48 lanes) at a time, by [`Dense`]'s kernel and by [`dense_by_rows`].
+/// A 325 × 1280 matrix (the shape of SH25's projection: 325 coefficients from the 1280
+/// samples; its weights made up) over the stack's pixels a tile of 16 (48 lanes) at a
+/// time, by [`Dense`]'s kernel and by [`dense_by_rows`].
 fn dense_product(stack: &SampleStack) {
     let terms = 325;
     let m = Dense::from_fn(terms, stack.samples(), |r, c| ((r * 131 + c * 71) % 997) as f64 / 997.0 - 0.5);
