@@ -254,7 +254,7 @@ pub fn rows_of(video: &Video, rows: std::ops::Range<usize>, width: usize) -> Vec
 }
 
 /// Frames of whole rows as [`ErrorSums::add`] takes them.
-fn slices(frames: &[Vec<[f32; 3]>]) -> Vec<&[[f32; 3]]> {
+pub fn slices(frames: &[Vec<[f32; 3]>]) -> Vec<&[[f32; 3]]> {
     frames.iter().map(Vec::as_slice).collect()
 }
 

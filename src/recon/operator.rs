@@ -192,7 +192,7 @@ impl Operator for Dense {
     }
 }
 
-/// [`Dense`]'s product: blocks of four output rows by 16 lanes (then 4, then 1), each
+/// [`Dense`]'s product: blocks of four output rows by 16 lanes (then 4, then 1 lane), each
 /// summed over the inputs in registers, so that an input row is loaded once for four
 /// outputs and no output is stored until it is whole (one multiply-add of a weight over a
 /// row of lanes at a time read and wrote the row once per weight). Compiled for the SIMD
@@ -243,11 +243,7 @@ fn dense_apply(values: &[f32], rows: usize, cols: usize, input: &[f32], lanes: u
         let mut start = 0;
         groups::<16>(&m, first, take, &mut start, out);
         groups::<4>(&m, first, take, &mut start, out);
-        for r in first..first + take {
-            for l in start..lanes {
-                out[r * lanes + l] = (0..cols).map(|c| values[r * cols + c] * input[c * lanes + l]).fold(0.0, |sum, v| sum + v);
-            }
-        }
+        groups::<1>(&m, first, take, &mut start, out);
         first += take;
     }
 }

@@ -9,7 +9,7 @@ use reflectrig_core::lighting::Lighting;
 use reflectrig_core::sphere::LatLong;
 
 use crate::dataset::read::Captured;
-use crate::eval::compression::{self, column_of, rows_of, Column, ErrorSums, Errors, Pending, PerFrame, Row, Study, Video, COEFFS, THRESHOLDS};
+use crate::eval::compression::{self, column_of, rows_of, slices, Column, ErrorSums, Errors, Pending, PerFrame, Row, Study, Video, COEFFS, THRESHOLDS};
 use crate::field::Rule;
 use crate::jobs::{JobError, ProgressSink};
 use crate::recon::{Method, Target};
@@ -303,7 +303,7 @@ impl<'a> ByClass<'a> {
         let w = self.width;
         for (v, video) in self.videos.iter_mut().enumerate() {
             let (y0, rows) = video.take(until);
-            let rows: Vec<&[[f32; 3]]> = rows.iter().map(Vec::as_slice).collect();
+            let rows = slices(&rows);
             let truth = rows_of(self.truth, y0..until, w);
             for (sums, &(_, grey)) in self.sums.iter_mut().zip(&crate::eval::e_avg::CLASSES) {
                 let classes = self.classes;
