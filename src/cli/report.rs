@@ -245,16 +245,6 @@ pub fn tradeoff(report: &reflectrig::jobs::study::tradeoff::TradeoffReport) -> S
     s
 }
 
-/// A field's size against another's, `ratio` being the other's over its own: "1.50×
-/// smaller", or "1.19× larger" where it is the larger (not "0.84× smaller").
-fn smaller_or_larger(ratio: f64) -> String {
-    if ratio > 0.0 && ratio < 1.0 {
-        format!("{:.2}× larger", 1.0 / ratio)
-    } else {
-        format!("{ratio:.2}× smaller")
-    }
-}
-
 /// `study auto`: mba and each auto side by side, then each auto's ratios to mba.
 pub fn auto(report: &reflectrig::jobs::study::auto::AutoReport) -> String {
     let mut s =
@@ -280,7 +270,7 @@ pub fn auto(report: &reflectrig::jobs::study::auto::AutoReport) -> String {
             "{} against mba: {:.2}× the speed, {}, E_avg {}, L2 against the truth {}, H1 {}\n",
             side.method,
             report.speedup(side),
-            smaller_or_larger(report.smaller(side)),
+            report.size_against_mba(side),
             change(side.e_avg, report.mba.e_avg),
             change(side.l2_truth, report.mba.l2_truth),
             change(side.h1_truth, report.mba.h1_truth)
@@ -348,16 +338,4 @@ pub fn lobes(report: &reflectrig::jobs::study::lobes::LobesReport) -> String {
         s += &format!("made worse (inspect --lobes --pixel X,Y draws them): {}\n", worst.join(", "));
     }
     s
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn a_field_larger_than_mbas_reads_larger_not_a_fraction_smaller() {
-        assert_eq!(smaller_or_larger(5.12), "5.12× smaller");
-        assert_eq!(smaller_or_larger(1.0), "1.00× smaller");
-        assert_eq!(smaller_or_larger(3941.0 / 4688.0), "1.19× larger");
-    }
 }

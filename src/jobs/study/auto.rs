@@ -76,6 +76,15 @@ impl AutoReport {
     pub fn smaller(&self, side: &Side) -> f64 {
         self.mba.bytes as f64 / side.bytes.max(1) as f64
     }
+
+    /// `side`'s field against `mba`'s in words: "1.50× smaller", or "1.19× larger" where
+    /// it is the larger (not "0.84× smaller").
+    pub fn size_against_mba(&self, side: &Side) -> String {
+        match self.smaller(side) {
+            r if r > 0.0 && r < 1.0 => format!("{:.2}× larger", 1.0 / r),
+            r => format!("{r:.2}× smaller"),
+        }
+    }
 }
 
 pub fn auto(spec: &AutoSpec, progress: &dyn ProgressSink) -> Result<AutoReport, JobError> {
@@ -159,4 +168,32 @@ pub fn auto(spec: &AutoSpec, progress: &dyn ProgressSink) -> Result<AutoReport, 
     let path = spec.out.join("auto.json");
     std::fs::write(&path, json).map_err(JobError::write(&path))?;
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn side(bytes: u64) -> Side {
+        Side {
+            method: "m".into(),
+            seconds: 1.0,
+            pixels_per_second: 1.0,
+            bytes,
+            bytes_per_pixel: 1.0,
+            models: Vec::new(),
+            e_avg: 0.1,
+            l2_truth: 0.1,
+            h1_truth: 0.1,
+            l2_by_class: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn a_field_larger_than_mbas_reads_larger_not_a_fraction_smaller() {
+        let report = AutoReport { pixels: 1, mba: side(3941), auto: Vec::new(), e_avg_from: 1, e_avg_of: 1, files: Vec::new() };
+        assert_eq!(report.size_against_mba(&side(3941)), "1.00× smaller");
+        assert_eq!(report.size_against_mba(&side(770)), "5.12× smaller");
+        assert_eq!(report.size_against_mba(&side(4688)), "1.19× larger");
+    }
 }
