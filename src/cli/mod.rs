@@ -642,6 +642,7 @@ impl TradeoffArgs {
             frames: self.sliver.frames,
             width_deg: self.sliver.width,
             lobes: self.lobes,
+            chunk_pixels: reflectrig::jobs::study::tradeoff::CHUNK_PIXELS,
             out: self.out.clone(),
         })
     }

@@ -247,6 +247,81 @@ impl Pending {
     }
 }
 
+/// A relit video that comes a chunk of object pixels at a time in image order, scored row
+/// by row against a reference held whole (the ground truth): over every pixel, and over
+/// each class of the simulator's mask. Holds only the rows a later chunk can still reach.
+pub struct Scored<'a> {
+    width: usize,
+    reference: &'a Video,
+    /// The class mask's grey of each image pixel, if there is a mask.
+    classes: Option<&'a [u8]>,
+    relit: Pending,
+    all: ErrorSums,
+    /// As [`crate::eval::e_avg::CLASSES`]; empty without a mask.
+    by_class: Vec<ErrorSums>,
+}
+
+/// One class's errors, and how many image pixels it has (0: the errors mean nothing).
+#[derive(Debug, Clone, Copy)]
+pub struct ClassErrors {
+    pub class: &'static str,
+    pub pixels: usize,
+    pub errors: Errors,
+}
+
+impl<'a> Scored<'a> {
+    pub fn new(width: usize, reference: &'a Video, classes: Option<&'a [u8]>) -> Scored<'a> {
+        let by_class = classes.map_or(0, |_| crate::eval::e_avg::CLASSES.len());
+        Scored {
+            width,
+            reference,
+            classes,
+            relit: Pending::new(width, reference.len()),
+            all: ErrorSums::new(width),
+            by_class: (0..by_class).map(|_| ErrorSums::new(width)).collect(),
+        }
+    }
+
+    /// Object pixels `pixels` (image indices, ascending, after the last call's) relit:
+    /// `relit[f][k]` is pixel k's value in frame f.
+    pub fn put(&mut self, pixels: &[usize], relit: &[Vec<[f32; 3]>]) {
+        self.relit.put(pixels, relit);
+        // The last pixel's row may have more pixels in the next chunk; the rows above it
+        // have all theirs.
+        if let Some(&last) = pixels.last() {
+            self.flush(last / self.width.max(1));
+        }
+    }
+
+    fn flush(&mut self, until: usize) {
+        let (y0, rows) = self.relit.take(until);
+        let (rows, reference) = (slices(&rows), rows_of(self.reference, y0..until, self.width));
+        self.all.add(y0, &rows, &reference, &|_| true);
+        if let Some(classes) = self.classes {
+            for (sums, &(_, grey)) in self.by_class.iter_mut().zip(&crate::eval::e_avg::CLASSES) {
+                sums.add(y0, &rows, &reference, &|p| classes.get(p) == Some(&grey));
+            }
+        }
+    }
+
+    /// The errors over every pixel, and per class (none without a mask).
+    pub fn finish(mut self) -> (Errors, Vec<ClassErrors>) {
+        self.flush(self.reference.first().map_or(0, |f| f.len() / self.width.max(1)));
+        let all = self.all.finish(&|_| true);
+        let classes = self.classes.unwrap_or(&[]);
+        let by_class = self
+            .by_class
+            .into_iter()
+            .zip(&crate::eval::e_avg::CLASSES)
+            .map(|(sums, &(class, grey))| {
+                let keep = |p: usize| classes.get(p) == Some(&grey);
+                ClassErrors { class, pixels: classes.iter().filter(|&&c| c == grey).count(), errors: sums.finish(&keep) }
+            })
+            .collect();
+        (all, by_class)
+    }
+}
+
 /// Rows `rows` of every frame of a whole video, as [`ErrorSums::add`] takes them (none
 /// where the range is empty).
 pub fn rows_of(video: &Video, rows: std::ops::Range<usize>, width: usize) -> Vec<&[[f32; 3]]> {

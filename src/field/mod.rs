@@ -189,6 +189,12 @@ fn denoised_contributions_by_pixel<'a>(data: &[f32], lanes: usize, pixels: usize
     }
 }
 
+/// Bytes of a field tile of `pixels` in a field file of `precision`, padded to 8 as the
+/// file lays it out (0 for a tile that cannot be laid out, which selection never makes).
+pub fn tile_size(pixels: &[Sparse], precision: file::Precision) -> usize {
+    by_coefficient::encode(pixels, precision).map_or(0, |b| b.len().next_multiple_of(8))
+}
+
 /// How far apart each pixel's `n` contributions lie in [`contributions_by_pixel`]'s buffer:
 /// a cache line (8 values) more than `n`, since at a power-of-two stride every pixel's
 /// store of a cell went to the same cache set.
@@ -581,7 +587,7 @@ impl Field {
             .par_iter()
             .map(|&first| {
                 let pixels: Vec<Sparse> = (first..(first + TILE_PIXELS).min(self.pixels())).map(|p| self.pixel(p)).collect();
-                by_coefficient::encode(&pixels, precision).map_or(0, |b| b.len().next_multiple_of(8))
+                tile_size(&pixels, precision)
             })
             .sum();
         bytes as f64 / self.pixels().max(1) as f64

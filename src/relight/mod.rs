@@ -137,8 +137,9 @@ pub fn project_field(kernel: Kernel, lattice: Option<&Lattices>, grid: &LatLong,
     out
 }
 
-/// Pixels per parallel task of relighting.
-const CHUNK: usize = 4096;
+/// Pixels per parallel task of relighting: small enough that a field of one tile (as
+/// `study tradeoff` relights a chunk at a time) keeps both cores busy.
+const CHUNK: usize = 256;
 
 /// The relit image (RGB per pixel, row-major): Σ rᵢ lᵢ for every pixel of the field.
 /// f16 values are widened a pixel at a time into a buffer that stays in L1 (F16C where

@@ -86,6 +86,48 @@ fn the_tradeoff_study_measures_every_setting_and_marks_exactly_the_undominated_o
     assert!(!out.join(".tradeoff-rig.toml").exists(), "the study's scratch config is removed");
 }
 
+/// The study holds R on the grid for one chunk of pixels at a time. Chunks that end in
+/// the middle of a 16-pixel tile and of an image row must find what one chunk of every
+/// pixel finds: the same E_avg, errors against the truth and field bytes, to the bit.
+#[test]
+fn the_tradeoff_study_fed_in_chunks_finds_what_it_finds_in_one() {
+    use reflectrig::jobs::study::tradeoff::{tradeoff, Capture, TradeoffSpec};
+    let dir = tempfile::tempdir().unwrap();
+    let run = |chunk_pixels: usize| {
+        let spec = TradeoffSpec {
+            dataset: sim_small_dataset().to_path_buf(),
+            captures: vec![Capture::All, Capture::Regular],
+            methods: vec!["mba".parse().unwrap()],
+            bases: vec![reflectrig::wavelet::Kernel::Cdf97],
+            rules: vec![reflectrig::field::Rule::Threshold(0.01)],
+            frames: 4,
+            width_deg: 11.25,
+            lobes: true,
+            chunk_pixels,
+            out: dir.path().join(format!("chunks-of-{chunk_pixels}")),
+        };
+        tradeoff(&spec, &reflectrig::jobs::Silent).unwrap()
+    };
+    let (whole, chunked) = (run(1 << 20), run(101));
+    assert!(whole.pixels > 4 * 101, "sim-small has {} object pixels: too few for chunks", whole.pixels);
+    assert_eq!(whole.rows.len(), 4);
+    assert_eq!(whole.rows.len(), chunked.rows.len());
+    for (a, b) in whole.rows.iter().zip(&chunked.rows) {
+        assert_eq!((&a.capture, &a.method), (&b.capture, &b.method));
+        for (what, x, y) in [
+            ("e_avg", a.e_avg, b.e_avg),
+            ("l2_truth", a.l2_truth, b.l2_truth),
+            ("h1_truth", a.h1_truth, b.h1_truth),
+            ("l2_diffuse", a.l2_diffuse, b.l2_diffuse),
+            ("l2_specular", a.l2_specular, b.l2_specular),
+            ("bytes_per_pixel", a.bytes_per_pixel, b.bytes_per_pixel),
+        ] {
+            assert!(x.is_finite() && x > 0.0, "{what} of {a:?}");
+            assert_eq!(x.to_bits(), y.to_bits(), "{what}: {x} in one chunk, {y} in chunks of 101");
+        }
+    }
+}
+
 #[test]
 fn bad_tradeoff_options_are_refused_before_anything_is_read() {
     for (flag, value, says) in

@@ -9,7 +9,7 @@ use reflectrig_core::lighting::Lighting;
 use reflectrig_core::sphere::LatLong;
 
 use crate::dataset::read::Captured;
-use crate::eval::compression::{self, column_of, rows_of, slices, Column, ErrorSums, Errors, Pending, PerFrame, Row, Study, Video, COEFFS, THRESHOLDS};
+use crate::eval::compression::{self, column_of, Column, Errors, PerFrame, Row, Scored, Study, Video, COEFFS, THRESHOLDS};
 use crate::field::Rule;
 use crate::jobs::{JobError, ProgressSink};
 use crate::recon::{Method, Target};
@@ -268,61 +268,28 @@ fn spacetime(path: &Path, height: usize, columns: &[(String, Column)]) -> Result
 /// The error against the truth per pixel class of the uncompressed reconstruction, the same
 /// with specular lobes, and the world's exact R on the grid, summed a chunk at a time as
 /// [`Study`] sums its rows.
-struct ByClass<'a> {
-    width: usize,
-    truth: &'a Video,
-    classes: &'a [u8],
-    videos: [Pending; 3],
-    /// Per class (as [`crate::eval::e_avg::CLASSES`]), per video.
-    sums: Vec<[ErrorSums; 3]>,
-}
+struct ByClass<'a>([Scored<'a>; 3]);
 
 impl<'a> ByClass<'a> {
     fn new(width: usize, truth: &'a Video, classes: &'a [u8]) -> ByClass<'a> {
-        let frames = truth.len();
-        ByClass {
-            width,
-            truth,
-            classes,
-            videos: std::array::from_fn(|_| Pending::new(width, frames)),
-            sums: crate::eval::e_avg::CLASSES.iter().map(|_| std::array::from_fn(|_| ErrorSums::new(width))).collect(),
-        }
+        ByClass(std::array::from_fn(|_| Scored::new(width, truth, Some(classes))))
     }
 
     /// A chunk's object pixels relit by each video (`[frame][pixel]`).
     fn add(&mut self, pixels: &[usize], relit: [PerFrame; 3]) {
-        for (video, relit) in self.videos.iter_mut().zip(&relit) {
-            video.put(pixels, relit);
-        }
-        if let Some(&last) = pixels.last() {
-            self.flush(last / self.width.max(1));
+        for (scored, relit) in self.0.iter_mut().zip(&relit) {
+            scored.put(pixels, relit);
         }
     }
 
-    fn flush(&mut self, until: usize) {
-        let w = self.width;
-        for (v, video) in self.videos.iter_mut().enumerate() {
-            let (y0, rows) = video.take(until);
-            let rows = slices(&rows);
-            let truth = rows_of(self.truth, y0..until, w);
-            for (sums, &(_, grey)) in self.sums.iter_mut().zip(&crate::eval::e_avg::CLASSES) {
-                let classes = self.classes;
-                sums[v].add(y0, &rows, &truth, &|p| classes.get(p) == Some(&grey));
-            }
-        }
-    }
-
-    fn finish(mut self) -> Vec<ClassError> {
-        self.flush(self.truth.first().map_or(0, |f| f.len() / self.width.max(1)));
-        let classes = self.classes;
+    fn finish(self) -> Vec<ClassError> {
+        let [reconstructed, with_lobes, exact] = self.0.map(|s| s.finish().1);
         // Every column by one measure, so that a class without pixels reads alike in all.
-        self.sums
+        reconstructed
             .into_iter()
-            .zip(&crate::eval::e_avg::CLASSES)
-            .map(|([reconstructed, with_lobes, exact], &(class, grey))| {
-                let keep = |p: usize| classes.get(p) == Some(&grey);
-                ClassError { class, reconstructed: reconstructed.finish(&keep), with_lobes: with_lobes.finish(&keep), exact_on_grid: exact.finish(&keep).l2 }
-            })
+            .zip(with_lobes)
+            .zip(exact)
+            .map(|((r, l), e)| ClassError { class: r.class, reconstructed: r.errors, with_lobes: l.errors, exact_on_grid: e.errors.l2 })
             .collect()
     }
 }

@@ -11,19 +11,20 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use rayon::prelude::*;
+use reflectrig_core::lighting::Lighting;
 use reflectrig_core::sphere::LatLong;
 
 use super::compression::truth;
-use crate::dataset::read::Captured;
-use crate::eval::compression::{errors, l2_by_class, video_of, Input};
+use crate::dataset::read::{Captured, TILE_PIXELS};
+use crate::eval::compression::{PerFrame, Scored, Video};
 use crate::eval::e_avg;
 use crate::eval::tradeoff::{mark_fronts, Row};
 use crate::field::file::Precision;
-use crate::field::{Compressor, Field, Rule, Sparse};
+use crate::field::{tile_size, Compressor, Field, Rule, Sparse};
 use crate::jobs::{JobError, ProgressSink};
 use crate::recon::lobe;
-use crate::recon::tile::{for_each_tile, pixel_channels};
-use crate::recon::{Method, ReconError, Target};
+use crate::recon::tile::{apply_tiles, pixel_channels, SampleStack};
+use crate::recon::{Method, Operator, ReconError, Reconstruction, Target};
 use crate::relight::{project, relight, LightSpec};
 use crate::rig::timing::hardware_time;
 use crate::wavelet::Kernel;
@@ -112,6 +113,10 @@ pub struct TradeoffSpec {
     /// the pixels: the lobes fitted to the capture's samples and taken off, the rest
     /// reconstructed and compressed, the lobes relit analytically.
     pub lobes: bool,
+    /// Object pixels reconstructed, compressed and relit at a time: R on the grid is held
+    /// for one chunk only, whatever the image size. The size changes nothing but the
+    /// timings.
+    pub chunk_pixels: usize,
     pub out: PathBuf,
 }
 
@@ -148,12 +153,26 @@ struct Basis {
     lights: Vec<[Vec<f32>; 3]>,
 }
 
-/// Pixels per chunk of the transform and selection: bounds the coefficients held at once.
-const CHUNK: usize = 256;
+/// Object pixels per chunk by default ([`TradeoffSpec::chunk_pixels`]): a field tile,
+/// whose R on the grid is 0.2 GB.
+pub const CHUNK_PIXELS: usize = TILE_PIXELS;
+
+/// Pixels per batch of the transform and selection within a chunk: bounds the
+/// coefficients held at once.
+const TRANSFORM_BATCH: usize = 256;
+
+/// Whether a method cannot run on a capture's subset (a lattice method on an irregular
+/// one): the setting is skipped and the study goes on.
+fn cannot_run(e: &ReconError) -> bool {
+    matches!(e, ReconError::Irregular { .. } | ReconError::Undetermined { .. } | ReconError::TooFewSamples { .. })
+}
 
 pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<TradeoffReport, JobError> {
     if spec.captures.is_empty() || spec.methods.is_empty() || spec.bases.is_empty() || spec.rules.is_empty() {
         return Err(JobError::Invalid("give at least one capture, method, basis and rule".into()));
+    }
+    if spec.chunk_pixels == 0 {
+        return Err(JobError::Invalid("a chunk of the study holds at least one pixel".into()));
     }
     super::compression::check_sliver(spec.frames, spec.width_deg)?;
     super::super::refuse_output_inside(&spec.dataset, &spec.out)?;
@@ -162,7 +181,7 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
     let subsets: Vec<(Capture, Vec<usize>)> = spec.captures.iter().map(|&c| Ok((c, c.indices(&captured)?))).collect::<Result<_, JobError>>()?;
     let grid = LatLong::RIG;
     let pixels = captured.object_pixels();
-    let stack = captured.stack(&pixels)?;
+    let directions = captured.directions();
     let lightings = LightSpec::SliverAnimation { frames: spec.frames, width_deg: spec.width_deg }.lightings()?;
     let frames: Vec<[Vec<f64>; 3]> = lightings.iter().map(|l| l.on_grid(&grid)).collect();
     let truth = truth(&captured, &lightings);
@@ -172,112 +191,84 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
     let config = crate::rig::RigConfig::parse(&spec.dataset.join("manifest.toml"), &captured.manifest.config_toml)
         .map_err(|e| tracing::warn!("no capture times: the manifest's config does not load ({e})"))
         .ok();
-    let bases: Vec<Basis> = spec
-        .bases
-        .iter()
-        .map(|&k| Basis {
-            compressors: spec.rules.iter().map(|&r| Compressor::new(k, grid, r)).collect(),
-            lights: frames.iter().map(|l| project(k, &grid, l)).collect(),
-        })
-        .collect();
+    let study = Study {
+        grid,
+        bases: spec
+            .bases
+            .iter()
+            .map(|&k| Basis {
+                compressors: spec.rules.iter().map(|&r| Compressor::new(k, grid, r)).collect(),
+                lights: frames.iter().map(|l| project(k, &grid, l)).collect(),
+            })
+            .collect(),
+        lightings: &lightings,
+        lobe_cells: lobe::grid_cells(&grid, camera.camera),
+        truth: truth.as_ref().map(|t| &t.video),
+        classes: captured.classes.as_deref(),
+        width: captured.width,
+    };
     let mut rows = Vec::new();
     let mut skipped = Vec::new();
-    progress.start((subsets.len() * spec.methods.len()) as u64, "capture × method");
+    tracing::info!(
+        "{} object pixels, {} at a time, through {} captures × {} methods{} × {} bases × {} rules",
+        pixels.len(),
+        spec.chunk_pixels,
+        subsets.len(),
+        spec.methods.len(),
+        if spec.lobes { " (each also with lobes)" } else { "" },
+        spec.bases.len(),
+        spec.rules.len()
+    );
+    progress.start((subsets.len() * pixels.len()) as u64, "pixels");
     for (capture, subset) in &subsets {
+        progress.message(&format!("capture {capture}"));
         let capture_seconds = config.as_ref().map_or(f64::NAN, |c| capture_time(c, &captured, subset));
-        let sub = stack.select(subset);
-        // The subset's lobes, fitted once for every method with lobes, and the seconds that
-        // took, which each of them is charged.
-        let fitted = spec.lobes.then(|| {
-            let t = Instant::now();
-            (e_avg::lobes_off(&stack, subset, camera.camera), t.elapsed().as_secs_f64())
-        });
-        for (method, lobes) in spec.methods.iter().flat_map(|m| std::iter::once((m, false)).chain(spec.lobes.then_some((m, true)))) {
+        // Each method's operators, built once for the capture (with lobes or without), and
+        // its runs; a method that cannot run on this subset is skipped, and said why.
+        let mut methods = Vec::new();
+        let mut runs = Vec::new();
+        for method in &spec.methods {
             let reconstruction = method.reconstruction(&camera);
-            let name = if lobes { format!("{}+lobes", reconstruction.name()) } else { reconstruction.name() };
-            progress.message(&format!("{capture} {name}"));
             let t = Instant::now();
-            let (lobed, fitting) = match &fitted {
-                Some((lobed, seconds)) if lobes => (Some(lobed), *seconds),
-                _ => (None, 0.0),
-            };
-            let from = lobed.map_or(&sub, |(_, rest)| rest);
-            let tiles = match for_each_tile(reconstruction.as_ref(), from, &Target::Grid(grid), |range, out| pixel_channels(out, range.len(), grid.len())) {
-                Ok((tiles, _)) => tiles,
-                Err(e @ (ReconError::Irregular { .. } | ReconError::Undetermined { .. } | ReconError::TooFewSamples { .. })) => {
-                    skipped.push(format!("{capture} {name}: {e}"));
-                    progress.step();
-                    continue;
+            let from: Vec<[f64; 3]> = subset.iter().map(|&s| directions[s]).collect();
+            let built = reconstruction
+                .operator(&from, &Target::Grid(grid))
+                .and_then(|on_grid| Ok((on_grid, e_avg::operator(reconstruction.as_ref(), &directions, subset)?)));
+            let build_seconds = t.elapsed().as_secs_f64();
+            let names = std::iter::once((reconstruction.name(), false)).chain(spec.lobes.then(|| (format!("{}+lobes", reconstruction.name()), true)));
+            match built {
+                Ok((on_grid, at_directions)) => {
+                    runs.extend(names.map(|(name, lobes)| Run::new(&study, name, methods.len(), lobes, build_seconds)));
+                    methods.push(Operators { reconstruction, on_grid, at_directions });
                 }
+                Err(e) if cannot_run(&e) => skipped.extend(names.map(|(name, _)| format!("{capture} {name}: {e}"))),
                 Err(e) => return Err(e.into()),
-            };
-            let reconstruct_seconds = t.elapsed().as_secs_f64() + fitting;
-            let grids: Vec<[Vec<f32>; 3]> = tiles.into_iter().flatten().collect();
-            let operator = e_avg::operator(reconstruction.as_ref(), &stack.directions, subset)?;
-            let (pixel_errors, _, _) = e_avg::pixel_errors_with(reconstruction.as_ref(), operator.as_ref(), &stack, subset, lobed)?;
-            let e_avg = e_avg::rows("", &pixel_errors, None, 0.0)[0].e_avg;
-            let input =
-                Input { width: captured.width, height: captured.height, pixels: &pixels, grids: &grids, grid, frames: &frames, truth: None, operator: None };
-            // With lobes: them by image pixel, and what they add to each pixel's energy on
-            // the grid, which a threshold's allowance counts (as process counts it).
-            let (image_lobes, beyond) = match lobed {
-                Some((fits, _)) => {
-                    let cells = lobe::grid_cells(&grid, camera.camera);
-                    let beyond: Vec<f64> = fits.par_iter().zip(&grids).map(|(f, rest)| lobe::energy_added(&f.lobes, |i, c| rest[c][i], &cells)).collect();
-                    (Some(super::lobes::by_image_pixel(fits, &pixels)), beyond)
-                }
-                None => (None, Vec::new()),
-            };
-            for Basis { compressors, lights } in &bases {
-                let (kept, compress_seconds) = compress(&grids, compressors, &beyond);
-                for (compressor, (kept, select_seconds)) in compressors.iter().zip(kept) {
-                    let mut field = Field::new(pixels.len(), 1, Precision::F16);
-                    kept.iter().for_each(|p| field.push(p));
-                    let t = Instant::now();
-                    let relit: Vec<Vec<[f32; 3]>> = lights.iter().map(|l| relight(&field, l)).collect();
-                    let mut relight_seconds = t.elapsed().as_secs_f64();
-                    let mut video = (truth.is_some() || image_lobes.is_some()).then(|| video_of(&input, |f, k| relit[f][k]));
-                    if let Some(lobes) = &image_lobes {
-                        let t = Instant::now();
-                        video = video.map(|plain| super::lobes::add_lobes(plain, lobes, &lightings, &grid));
-                        relight_seconds += t.elapsed().as_secs_f64();
-                    }
-                    let relight_seconds = relight_seconds / lights.len() as f64;
-                    let (l2_truth, h1_truth, by_class) = match (&truth, &video) {
-                        (Some(t), Some(video)) => {
-                            let (l2, h1) = errors(video, &t.video, captured.width, captured.height);
-                            let by_class = captured.classes.as_ref().map(|c| l2_by_class(video, &t.video, c));
-                            (l2, h1, by_class)
-                        }
-                        _ => (f64::NAN, f64::NAN, None),
-                    };
-                    let class = |name: &str| by_class.as_ref().and_then(|b| b.iter().find(|(n, _)| *n == name)).map_or(f64::NAN, |(_, e)| *e);
-                    let (rule_name, value) = compressor.rule.describe();
-                    rows.push(Row {
-                        capture: capture.to_string(),
-                        samples: subset.len(),
-                        held_out: stack.samples() - subset.len(),
-                        capture_seconds,
-                        method: name.clone(),
-                        basis: compressor.kernel.name().into(),
-                        rule: rule_name.into(),
-                        value,
-                        pixels_per_second: pixels.len() as f64 / (reconstruct_seconds + compress_seconds + select_seconds).max(1e-9),
-                        bytes_per_pixel: field.bytes_per_pixel(),
-                        relight_seconds,
-                        e_avg,
-                        l2_truth,
-                        h1_truth,
-                        l2_diffuse: class("diffuse"),
-                        l2_shadowed: class("shadowed"),
-                        l2_specular: class("specular"),
-                        front_time: false,
-                        front_bytes: false,
-                        front_capture: false,
-                    });
+            }
+        }
+        for chunk in pixels.chunks(spec.chunk_pixels) {
+            let stack = captured.stack(chunk)?;
+            let sub = stack.select(subset);
+            // The subset's lobes, fitted once for every method with lobes, and the seconds
+            // that took, which each of them is charged.
+            let lobed = spec.lobes.then(|| {
+                let t = Instant::now();
+                (e_avg::lobes_off(&stack, subset, camera.camera), t.elapsed().as_secs_f64())
+            });
+            for run in runs.iter_mut().filter(|r| r.skipped.is_none()) {
+                let lobed = lobed.as_ref().filter(|_| run.lobes).map(|(l, s)| (l, *s));
+                match run.add(&study, &methods[run.method], chunk, &stack, &sub, subset, lobed) {
+                    Ok(()) => {}
+                    Err(e) if cannot_run(&e) => run.skipped = Some(format!("{capture} {}: {e}", run.name)),
+                    Err(e) => return Err(e.into()),
                 }
             }
-            progress.step();
+            progress.advance(chunk.len() as u64);
+        }
+        for mut run in runs {
+            match run.skipped.take() {
+                Some(why) => skipped.push(why),
+                None => rows.extend(run.rows(&study, capture, subset.len(), directions.len(), capture_seconds, pixels.len())),
+            }
         }
     }
     progress.finish();
@@ -294,6 +285,173 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
         files.push("bracketing.csv".into());
     }
     Ok(TradeoffReport { pixels: pixels.len(), rows, bracketing, skipped, truth: truth.is_some(), files })
+}
+
+/// What every run of the study shares: the bases, the sliver, the lobes' view of the grid
+/// and the truth to score against.
+struct Study<'a> {
+    grid: LatLong,
+    bases: Vec<Basis>,
+    lightings: &'a [Lighting],
+    /// Each grid cell's direction and weight as the lobes' energy sums them.
+    lobe_cells: Vec<(Option<[f64; 3]>, f64)>,
+    truth: Option<&'a Video>,
+    classes: Option<&'a [u8]>,
+    width: usize,
+}
+
+/// A method's operators for one capture's subset: to the grid, and to every captured
+/// direction (for E_avg).
+struct Operators {
+    reconstruction: Box<dyn Reconstruction>,
+    on_grid: Box<dyn Operator>,
+    at_directions: Box<dyn Operator>,
+}
+
+/// One method of one capture, with its lobes or without, summed chunk by chunk.
+struct Run<'a> {
+    name: String,
+    /// Which of the capture's [`Operators`].
+    method: usize,
+    lobes: bool,
+    /// Building the operator, reconstructing every chunk and, with lobes, fitting them.
+    reconstruct_seconds: f64,
+    e_avg: e_avg::Sums,
+    /// Per basis: the transform's seconds, and each rule's setting.
+    bases: Vec<(f64, Vec<Setting<'a>>)>,
+    /// Why a chunk could not be reconstructed, if one could not.
+    skipped: Option<String>,
+}
+
+/// One row of the study as it sums up.
+struct Setting<'a> {
+    select_seconds: f64,
+    /// Relighting every frame of every chunk, lobes added.
+    relight_seconds: f64,
+    /// Of the field tiles filled so far.
+    bytes: usize,
+    /// The pixels of the field tile being filled: its bytes are counted once it is whole
+    /// (or at the end), so that they are one field's whatever the chunks.
+    tile: Vec<Sparse>,
+    /// The relit sliver against the ground truth, if there is one.
+    scored: Option<Scored<'a>>,
+}
+
+impl<'a> Run<'a> {
+    fn new(study: &Study<'a>, name: String, method: usize, lobes: bool, build_seconds: f64) -> Run<'a> {
+        let setting = || Setting {
+            select_seconds: 0.0,
+            relight_seconds: 0.0,
+            bytes: 0,
+            tile: Vec::new(),
+            scored: study.truth.map(|t| Scored::new(study.width, t, study.classes)),
+        };
+        let bases = study.bases.iter().map(|b| (0.0, b.compressors.iter().map(|_| setting()).collect())).collect();
+        Run { name, method, lobes, reconstruct_seconds: build_seconds, e_avg: e_avg::Sums::default(), bases, skipped: None }
+    }
+
+    /// The chunk of object pixels `chunk` (image indices), whose samples are `stack` (all
+    /// of them) and `sub` (the capture's `subset`), with its lobes and the seconds they
+    /// took if this run has lobes.
+    #[allow(clippy::too_many_arguments)]
+    fn add(
+        &mut self,
+        study: &Study<'a>,
+        operators: &Operators,
+        chunk: &[usize],
+        stack: &SampleStack,
+        sub: &SampleStack,
+        subset: &[usize],
+        lobed: Option<(&(Vec<lobe::Fit>, SampleStack), f64)>,
+    ) -> Result<(), ReconError> {
+        let grid = study.grid;
+        let t = Instant::now();
+        let from = lobed.map_or(sub, |((_, rest), _)| rest);
+        let (tiles, _) = apply_tiles(operators.reconstruction.as_ref(), operators.on_grid.as_ref(), from, &Target::Grid(grid), |range, out| {
+            pixel_channels(out, range.len(), grid.len())
+        })?;
+        let grids: Vec<[Vec<f32>; 3]> = tiles.into_iter().flatten().collect();
+        self.reconstruct_seconds += t.elapsed().as_secs_f64() + lobed.map_or(0.0, |(_, seconds)| seconds);
+        let (errors, _, _) =
+            e_avg::pixel_errors_with(operators.reconstruction.as_ref(), operators.at_directions.as_ref(), stack, subset, lobed.map(|(l, _)| l))?;
+        self.e_avg.add(&errors, None);
+        // With lobes: them by the chunk's pixels, and what they add to each pixel's energy
+        // on the grid, which a threshold's allowance counts (as process counts it).
+        let (lobes, beyond) = match lobed {
+            Some(((fits, _), _)) => {
+                let beyond: Vec<f64> =
+                    fits.par_iter().zip(&grids).map(|(f, rest)| lobe::energy_added(&f.lobes, |i, c| rest[c][i], &study.lobe_cells)).collect();
+                let within: Vec<usize> = (0..chunk.len()).collect();
+                (Some(super::lobes::by_image_pixel(fits, &within)), beyond)
+            }
+            None => (None, Vec::new()),
+        };
+        for (basis, (transform_seconds, settings)) in study.bases.iter().zip(&mut self.bases) {
+            let (kept, seconds) = compress(&grids, &basis.compressors, &beyond);
+            *transform_seconds += seconds;
+            for (setting, (kept, select_seconds)) in settings.iter_mut().zip(kept) {
+                setting.select_seconds += select_seconds;
+                let mut field = Field::new(kept.len(), 1, Precision::F16);
+                kept.iter().for_each(|p| field.push(p));
+                setting.tile.extend((0..field.pixels()).map(|p| field.pixel(p)));
+                while setting.tile.len() >= TILE_PIXELS {
+                    let rest = setting.tile.split_off(TILE_PIXELS);
+                    setting.bytes += tile_size(&setting.tile, Precision::F16);
+                    setting.tile = rest;
+                }
+                let t = Instant::now();
+                let mut relit: PerFrame = basis.lights.iter().map(|l| relight(&field, l)).collect();
+                if let Some(lobes) = &lobes {
+                    relit = super::lobes::add_lobes(relit, lobes, study.lightings, &grid);
+                }
+                setting.relight_seconds += t.elapsed().as_secs_f64();
+                if let Some(scored) = &mut setting.scored {
+                    scored.put(chunk, &relit);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The run's rows, a basis's rules after another's.
+    fn rows(self, study: &Study, capture: &Capture, samples: usize, directions: usize, capture_seconds: f64, pixels: usize) -> Vec<Row> {
+        let e_avg = self.e_avg.rows("", false, 0.0)[0].e_avg;
+        let mut rows = Vec::new();
+        for (basis, (transform_seconds, settings)) in study.bases.iter().zip(self.bases) {
+            for (compressor, setting) in basis.compressors.iter().zip(settings) {
+                let bytes = setting.bytes + if setting.tile.is_empty() { 0 } else { tile_size(&setting.tile, Precision::F16) };
+                let (l2_truth, h1_truth, by_class) = match setting.scored.map(Scored::finish) {
+                    Some((all, by_class)) => (all.l2, all.h1, by_class),
+                    None => (f64::NAN, f64::NAN, Vec::new()),
+                };
+                let class = |name: &str| by_class.iter().find(|c| c.class == name && c.pixels > 0).map_or(f64::NAN, |c| c.errors.l2);
+                let (rule_name, value) = compressor.rule.describe();
+                rows.push(Row {
+                    capture: capture.to_string(),
+                    samples,
+                    held_out: directions - samples,
+                    capture_seconds,
+                    method: self.name.clone(),
+                    basis: compressor.kernel.name().into(),
+                    rule: rule_name.into(),
+                    value,
+                    pixels_per_second: pixels as f64 / (self.reconstruct_seconds + transform_seconds + setting.select_seconds).max(1e-9),
+                    bytes_per_pixel: bytes as f64 / pixels.max(1) as f64,
+                    relight_seconds: setting.relight_seconds / basis.lights.len().max(1) as f64,
+                    e_avg,
+                    l2_truth,
+                    h1_truth,
+                    l2_diffuse: class("diffuse"),
+                    l2_shadowed: class("shadowed"),
+                    l2_specular: class("specular"),
+                    front_time: false,
+                    front_bytes: false,
+                    front_capture: false,
+                });
+            }
+        }
+        rows
+    }
 }
 
 /// Full against adaptive bracketing of the dataset's simulated rig, from its config
@@ -344,11 +502,11 @@ fn capture_time(config: &crate::rig::RigConfig, captured: &Captured, subset: &[u
 fn compress(grids: &[[Vec<f32>; 3]], compressors: &[Compressor], beyond: &[f64]) -> (Vec<(Vec<Sparse>, f64)>, f64) {
     let mut kept: Vec<(Vec<Sparse>, f64)> = compressors.iter().map(|_| (Vec::with_capacity(grids.len()), 0.0)).collect();
     let mut transform_seconds = 0.0;
-    for (k, chunk) in grids.chunks(CHUNK).enumerate() {
+    for (k, chunk) in grids.chunks(TRANSFORM_BATCH).enumerate() {
         let t = Instant::now();
         let coeffs: Vec<[Vec<f32>; 3]> = chunk.par_iter().map(|g| compressors[0].transform(g.clone())).collect();
         transform_seconds += t.elapsed().as_secs_f64();
-        let apart = |i: usize| beyond.get(k * CHUNK + i).copied().unwrap_or(0.0);
+        let apart = |i: usize| beyond.get(k * TRANSFORM_BATCH + i).copied().unwrap_or(0.0);
         for (compressor, (out, seconds)) in compressors.iter().zip(&mut kept) {
             let t = Instant::now();
             out.extend(coeffs.par_iter().enumerate().map(|(i, c)| compressor.select_beyond(c, apart(i))).collect::<Vec<_>>());
