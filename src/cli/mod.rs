@@ -244,6 +244,7 @@ impl LobesArgs {
             method: self.method,
             frames: self.sliver.frames,
             width_deg: self.sliver.width,
+            chunk_pixels: reflectrig::dataset::read::TILE_PIXELS,
             out: self.out.clone(),
         }
     }

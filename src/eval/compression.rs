@@ -388,19 +388,6 @@ pub struct Input<'a> {
     pub operator: Option<&'a dyn crate::recon::operator::Operator>,
 }
 
-/// A video of the object pixels (`per_pixel(frame, k)` for object pixel k), black elsewhere.
-pub fn video_of(input: &Input, per_pixel: impl Fn(usize, usize) -> [f32; 3]) -> Video {
-    (0..input.frames.len())
-        .map(|f| {
-            let mut img = vec![[0f32; 3]; input.width * input.height];
-            for (k, &p) in input.pixels.iter().enumerate() {
-                img[p] = per_pixel(f, k);
-            }
-            img
-        })
-        .collect()
-}
-
 /// Each frame's lit cells with radiance × solid angle: what relights R on the grid
 /// uncompressed, by the grid inner product.
 pub struct Lit(Vec<Vec<(usize, [f64; 3])>>);
@@ -438,12 +425,6 @@ impl Lit {
             })
             .collect()
     }
-}
-
-/// The uncompressed reconstruction relit: the grid inner product of R and each frame.
-pub fn uncompressed(input: &Input) -> Video {
-    let relit = Lit::new(input.frames, &input.grid).relight(input.grids);
-    video_of(input, |f, k| relit[f][k])
 }
 
 /// Pixels' `kept` coefficients encoded as a field file's tiles in `precision` and relit
@@ -485,18 +466,22 @@ fn relit_tiles(grid: LatLong, kernel: Kernel, rule: Rule, precision: Precision, 
     Some((relit, bytes, seconds))
 }
 
-/// The object pixels compressed by `kernel` and `rule` into a field's tiles in
-/// `precision`, relit under each frame from them: the video, bytes per object pixel and
-/// seconds per frame (as a row of [`study`] measures them). `beyond[k]`: the energy of
-/// object pixel k's specular lobes, kept apart from its grid (none if empty; see
-/// [`Compressor::compress_beyond`]).
-pub fn compressed(input: &Input, kernel: Kernel, rule: Rule, precision: Precision, beyond: &[f64]) -> Option<(Video, f64, f64)> {
-    let compressor = Compressor::new(kernel, input.grid, rule);
-    let kept: Vec<Sparse> =
-        input.grids.par_iter().enumerate().map(|(k, r)| compressor.compress_beyond(r.clone(), beyond.get(k).copied().unwrap_or(0.0))).collect();
-    let lights: Vec<[Vec<f32>; 3]> = input.frames.iter().map(|l| project(kernel, &input.grid, l)).collect();
-    let (relit, bytes, seconds) = relit_tiles(input.grid, kernel, rule, precision, &kept, &lights)?;
-    Some((video_of(input, |f, k| relit[f][k]), bytes as f64 / kept.len().max(1) as f64, seconds / lights.len().max(1) as f64))
+/// Pixels' R on the grid (`grids`, whole field tiles of them but for the last)
+/// compressed by `kernel` and `rule` into a field's tiles in `precision`, relit from them
+/// under each of `lights` (the frames projected onto `kernel`): `[frame][pixel]`, and the
+/// tiles' bytes. `beyond[k]`: the energy of pixel k's specular lobes, kept apart from its
+/// grid (none if empty; see [`Compressor::compress_beyond`]).
+pub fn compressed(
+    grids: &[[Vec<f32>; 3]],
+    grid: LatLong,
+    (kernel, rule, precision): (Kernel, Rule, Precision),
+    beyond: &[f64],
+    lights: &[[Vec<f32>; 3]],
+) -> Option<(PerFrame, usize)> {
+    let compressor = Compressor::new(kernel, grid, rule);
+    let kept: Vec<Sparse> = grids.par_iter().enumerate().map(|(k, r)| compressor.compress_beyond(r.clone(), beyond.get(k).copied().unwrap_or(0.0))).collect();
+    let (relit, bytes, _) = relit_tiles(grid, kernel, rule, precision, &kept, lights)?;
+    Some((relit, bytes))
 }
 
 /// Object pixels a chunk of [`Study::add`] holds at most: two field tiles, so that

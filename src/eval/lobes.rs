@@ -13,8 +13,9 @@ use crate::recon::tile::SampleStack;
 /// The relit video of the samples themselves: per frame, each sample weighted by the
 /// lighting over its Voronoi cell (the cells of `grid` nearest its direction), radiance ×
 /// solid angle. No reconstruction: a Light Stage's relighting. Invalid samples count as
-/// 0. `pixels[k]` is stack pixel k's image pixel.
-pub fn sample_sum(stack: &SampleStack, pixels: &[usize], frames: &[[Vec<f64>; 3]], grid: &LatLong, image_pixels: usize) -> Video {
+/// 0. Written into `video` (a frame per lighting, of whole images) at `pixels[k]`, stack
+/// pixel k's image pixel, so that a caller can fill it a chunk of pixels at a time.
+pub fn sample_sum(stack: &SampleStack, pixels: &[usize], frames: &[[Vec<f64>; 3]], grid: &LatLong, video: &mut Video) {
     let nearest: Vec<usize> = (0..grid.len())
         .into_par_iter()
         .map(|i| {
@@ -22,39 +23,34 @@ pub fn sample_sum(stack: &SampleStack, pixels: &[usize], frames: &[[Vec<f64>; 3]
             (0..stack.samples()).max_by(|&a, &b| dot(stack.directions[a], d).total_cmp(&dot(stack.directions[b], d))).unwrap_or(0)
         })
         .collect();
-    frames
-        .iter()
-        .map(|l| {
-            let mut weights = vec![[0f64; 3]; stack.samples()];
-            for (i, &j) in nearest.iter().enumerate() {
-                let omega = grid.solid_angle(i / grid.cols);
-                for c in 0..3 {
-                    weights[j][c] += l[c][i] * omega;
-                }
+    for (l, image) in frames.iter().zip(video.iter_mut()) {
+        let mut weights = vec![[0f64; 3]; stack.samples()];
+        for (i, &j) in nearest.iter().enumerate() {
+            let omega = grid.solid_angle(i / grid.cols);
+            for c in 0..3 {
+                weights[j][c] += l[c][i] * omega;
             }
-            let mut image = vec![[0f32; 3]; image_pixels];
-            let lit: Vec<usize> = (0..stack.samples()).filter(|&j| weights[j].iter().any(|&w| w != 0.0)).collect();
-            let relit: Vec<[f32; 3]> = (0..stack.pixels)
-                .into_par_iter()
-                .map(|k| {
-                    let mut acc = [0f64; 3];
-                    for &j in &lit {
-                        if stack.valid[j * stack.pixels + k] {
-                            let v = stack.rgb(j, k);
-                            for c in 0..3 {
-                                acc[c] += f64::from(v[c]) * weights[j][c];
-                            }
+        }
+        let lit: Vec<usize> = (0..stack.samples()).filter(|&j| weights[j].iter().any(|&w| w != 0.0)).collect();
+        let relit: Vec<[f32; 3]> = (0..stack.pixels)
+            .into_par_iter()
+            .map(|k| {
+                let mut acc = [0f64; 3];
+                for &j in &lit {
+                    if stack.valid[j * stack.pixels + k] {
+                        let v = stack.rgb(j, k);
+                        for c in 0..3 {
+                            acc[c] += f64::from(v[c]) * weights[j][c];
                         }
                     }
-                    acc.map(|v| v as f32)
-                })
-                .collect();
-            for (k, &p) in pixels.iter().enumerate() {
-                image[p] = relit[k];
-            }
-            image
-        })
-        .collect()
+                }
+                acc.map(|v| v as f32)
+            })
+            .collect();
+        for (k, &p) in pixels.iter().enumerate() {
+            image[p] = relit[k];
+        }
+    }
 }
 
 /// How much the pixels `candidates`' error against `truth` over all frames grew from
@@ -93,7 +89,8 @@ mod tests {
         let n = directions.len();
         let stack = SampleStack { directions, pixels: 1, values: vec![0.5; n * 3], valid: vec![true; n] };
         let sky = [vec![1.0; grid.len()], vec![1.0; grid.len()], vec![1.0; grid.len()]];
-        let v = sample_sum(&stack, &[1], &[sky], &grid, 2);
+        let mut v: Video = vec![vec![[0.0; 3]; 2]];
+        sample_sum(&stack, &[1], &[sky], &grid, &mut v);
         let hemisphere: f64 = (0..grid.len()).map(|i| grid.solid_angle(i / grid.cols)).sum();
         assert_eq!(v[0][0], [0.0; 3]);
         assert!((f64::from(v[0][1][0]) - 0.5 * hemisphere).abs() < 1e-4, "{:?}", v[0][1]);

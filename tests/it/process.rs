@@ -372,6 +372,38 @@ fn lobes_are_fitted_at_the_highlights_relit_alike_by_both_paths_drawn_by_inspect
     assert_merges_into(&parts, &dir.path().join("lobes.merged"), &std::fs::read(&lobed).unwrap(), "shards with lobes");
 }
 
+/// The lobe study holds R on the grid for one chunk of pixels at a time. Chunks that end in
+/// the middle of a 16-pixel tile and of an image row must find what one chunk of every
+/// pixel finds, to the bit: every variant's errors, the lobes and the pixels they made
+/// worse.
+#[test]
+fn the_lobe_study_fed_in_chunks_finds_what_it_finds_in_one() {
+    use reflectrig::jobs::study::lobes::{lobes, LobesSpec};
+    let dir = tempfile::tempdir().unwrap();
+    let run = |chunk_pixels: usize| {
+        let spec = LobesSpec {
+            dataset: dataset().to_path_buf(),
+            method: "mba".parse().unwrap(),
+            frames: 4,
+            width_deg: 11.25,
+            chunk_pixels,
+            out: dir.path().join(format!("chunks-of-{chunk_pixels}")),
+        };
+        lobes(&spec).unwrap()
+    };
+    let (whole, chunked) = (run(1 << 20), run(101));
+    assert_eq!(whole.rows.len(), 5 * 4);
+    assert!(whole.rows.iter().any(|r| r.pixels > 4 * 101), "too few pixels for chunks");
+    for (a, b) in whole.rows.iter().zip(&chunked.rows) {
+        assert_eq!((&a.variant, &a.class, a.pixels), (&b.variant, &b.class, b.pixels));
+        let bits = |e: &reflectrig::eval::compression::Errors| [e.l2, e.h1, e.jitter].map(f64::to_bits);
+        assert_eq!(bits(&a.errors), bits(&b.errors), "{a:?} in one chunk, {b:?} in chunks of 101");
+    }
+    assert!(whole.lobes > 0, "sim-small has highlights");
+    assert_eq!((whole.lobes, &whole.outcomes, whole.worst_growth.to_bits()), (chunked.lobes, &chunked.outcomes, chunked.worst_growth.to_bits()));
+    assert_eq!(whole.worst_pixels, chunked.worst_pixels);
+}
+
 #[test]
 fn the_lobe_study_measures_every_variant_and_lobes_do_not_worsen_the_specular_pixels() {
     let dir = tempfile::tempdir().unwrap();

@@ -17,14 +17,14 @@ use reflectrig_core::sphere::LatLong;
 use serde::Serialize;
 
 use crate::dataset::read::Captured;
-use crate::eval::compression::{self, errors_over, Errors, Input, Video};
+use crate::eval::compression::{self, errors_over, Errors, Video};
 use crate::field::file::Precision;
 use crate::field::Rule;
 use crate::jobs::JobError;
 use crate::recon::lobe::{self, Rule as LobeRule};
 use crate::recon::tile::{apply_tiles, SampleStack};
 use crate::recon::{Method, Operator, Reconstruction, Target};
-use crate::relight::LightSpec;
+use crate::relight::{project, LightSpec};
 use crate::wavelet::Kernel;
 
 #[derive(Debug, Clone)]
@@ -34,6 +34,11 @@ pub struct LobesSpec {
     pub method: Method,
     pub frames: usize,
     pub width_deg: f64,
+    /// Object pixels reconstructed and relit at a time (a field tile by default): R on
+    /// the grid is held for one chunk only, whatever the image size. The size changes
+    /// nothing but the timings and, unless it is a multiple of the field tile's pixels,
+    /// the fields' bytes (each chunk's field is laid out in its own tiles).
+    pub chunk_pixels: usize,
     pub out: PathBuf,
 }
 
@@ -83,6 +88,9 @@ type Keep<'a> = Box<dyn Fn(usize) -> bool + 'a>;
 
 pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
     super::compression::check_sliver(spec.frames, spec.width_deg)?;
+    if spec.chunk_pixels == 0 {
+        return Err(JobError::Invalid("a chunk of the study holds at least one pixel".into()));
+    }
     crate::jobs::refuse_output_inside(&spec.dataset, &spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     let camera = captured.camera_frame()?;
@@ -96,51 +104,61 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
             spec.dataset.display()
         )));
     };
-    let stack = captured.stack(&pixels)?;
-    let shared = method.operator(&stack.directions, &Target::Grid(grid))?;
-    tracing::info!("reconstructing {} pixels by {}, without lobes", pixels.len(), method.name());
-    let t = Instant::now();
-    let plain = reconstruct(method.as_ref(), shared.as_ref(), &stack, grid)?;
-    let reconstruct_seconds = t.elapsed().as_secs_f64();
-    tracing::info!("fitting lobes and reconstructing the pixels without them");
-    let Smooth { fits, grids: smooth, fit_seconds } = smooth(method.as_ref(), shared.as_ref(), &stack, grid, camera.camera)?;
-
+    let shared = method.operator(&captured.directions(), &Target::Grid(grid))?;
     let frames: Vec<[Vec<f64>; 3]> = lightings.iter().map(|l| l.on_grid(&grid)).collect();
-    let input = |grids| Input {
-        width: captured.width,
-        height: captured.height,
-        pixels: &pixels,
-        grids,
-        grid,
-        frames: &frames,
-        truth: Some(&truth.video),
-        operator: None,
-    };
-    let (plain_in, smooth_in) = (input(&plain), input(&smooth));
-    let image_lobes = by_image_pixel(&fits, &pixels);
-    let with_lobes = |video: Video| add_lobes(video, &image_lobes, &lightings, &grid);
-    tracing::info!("relighting {} frames: the samples, both reconstructions and both fields", frames.len());
-    let field = |input: &Input, beyond: &[f64]| {
-        compression::compressed(input, Kernel::Cdf97, Rule::Threshold(0.002), Precision::F16, beyond)
-            .ok_or_else(|| JobError::Invalid("the field's tiles could not be laid out".into()))
-    };
-    // The lobes' energy counts in the rule's allowance, as process counts it.
+    let lit = compression::Lit::new(&frames, &grid);
+    let field_setting = (Kernel::Cdf97, Rule::Threshold(0.002), Precision::F16);
+    let lights: Vec<[Vec<f32>; 3]> = frames.iter().map(|l| project(field_setting.0, &grid, l)).collect();
     let cells = lobe::grid_cells(&grid, camera.camera);
-    let beyond: Vec<f64> = fits.par_iter().zip(&smooth).map(|(f, rest)| lobe::energy_added(&f.lobes, |i, c| rest[c][i], &cells)).collect();
-    let (plain_field, plain_bytes, _) = field(&plain_in, &[])?;
-    let (smooth_field, smooth_bytes, _) = field(&smooth_in, &beyond)?;
-    let plain_video = compression::uncompressed(&plain_in);
-    let lobes_video = with_lobes(compression::uncompressed(&smooth_in));
+    // The variants' videos, filled a chunk of pixels at a time (R on the grid is held for
+    // one chunk only); the lobes are added once they are whole.
+    let [mut summed, mut plain_video, mut lobes_video, mut plain_field, mut lobes_field]: [Video; 5] =
+        std::array::from_fn(|_| vec![vec![[0f32; 3]; captured.width * captured.height]; frames.len()]);
+    let (mut fits, mut image_lobes) = (Vec::with_capacity(pixels.len()), Vec::new());
+    let (mut reconstruct_seconds, mut fit_seconds, mut bytes) = (0.0, 0.0, [0usize; 2]);
+    tracing::info!(
+        "reconstructing {} pixels by {}, without lobes and with, and relighting {} frames of the samples, both reconstructions and both fields, {} pixels at a time",
+        pixels.len(),
+        method.name(),
+        frames.len(),
+        spec.chunk_pixels
+    );
+    for chunk in pixels.chunks(spec.chunk_pixels) {
+        let stack = captured.stack(chunk)?;
+        let t = Instant::now();
+        let plain = reconstruct(method.as_ref(), shared.as_ref(), &stack, grid)?;
+        reconstruct_seconds += t.elapsed().as_secs_f64();
+        let smooth = smooth(method.as_ref(), shared.as_ref(), &stack, grid, camera.camera)?;
+        fit_seconds += smooth.fit_seconds;
+        // The lobes' energy counts in the rule's allowance, as process counts it.
+        let beyond: Vec<f64> = smooth.fits.par_iter().zip(&smooth.grids).map(|(f, rest)| lobe::energy_added(&f.lobes, |i, c| rest[c][i], &cells)).collect();
+        let field = |grids: &[[Vec<f32>; 3]], beyond: &[f64]| {
+            compression::compressed(grids, grid, field_setting, beyond, &lights)
+                .ok_or_else(|| JobError::Invalid("the field's tiles could not be laid out".into()))
+        };
+        let (plain_relit, plain_bytes) = field(&plain, &[])?;
+        let (lobes_relit, lobes_bytes) = field(&smooth.grids, &beyond)?;
+        bytes = [bytes[0] + plain_bytes, bytes[1] + lobes_bytes];
+        crate::eval::lobes::sample_sum(&stack, chunk, &frames, &grid, &mut summed);
+        put(&mut plain_video, chunk, &lit.relight(&plain));
+        put(&mut lobes_video, chunk, &lit.relight(&smooth.grids));
+        put(&mut plain_field, chunk, &plain_relit);
+        put(&mut lobes_field, chunk, &lobes_relit);
+        image_lobes.extend(by_image_pixel(&smooth.fits, chunk));
+        fits.extend(smooth.fits);
+    }
+    let lobes_video = add_lobes(lobes_video, &image_lobes, &lightings, &grid);
     let variants: Vec<(&str, Video)> = vec![
-        ("sample sum", crate::eval::lobes::sample_sum(&stack, &pixels, &frames, &grid, captured.width * captured.height)),
-        ("mba", plain_video.clone()),
-        ("mba + lobes", lobes_video.clone()),
+        ("sample sum", summed),
+        ("mba", plain_video),
+        ("mba + lobes", lobes_video),
         ("mba field", plain_field),
-        ("mba + lobes field", with_lobes(smooth_field)),
+        ("mba + lobes field", add_lobes(lobes_field, &image_lobes, &lightings, &grid)),
     ];
+    let (plain_video, lobes_video) = (&variants[1].1, &variants[2].1);
     let (worse, worst_growth) = crate::eval::lobes::worst_growth(
-        &plain_video,
-        &lobes_video,
+        plain_video,
+        lobes_video,
         &truth.video,
         &fits.iter().zip(&pixels).filter(|(f, _)| !f.lobes.is_empty()).map(|(_, &p)| p).collect::<Vec<_>>(),
         WORSE_LIMIT,
@@ -180,7 +198,7 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
         worst_growth,
         worse_than_limit: worse.len(),
         worst_pixels: worse.iter().take(WORST_LISTED).map(|&(p, g)| (p % captured.width, p / captured.width, g)).collect(),
-        bytes_per_pixel: [plain_bytes, smooth_bytes],
+        bytes_per_pixel: bytes.map(|b| b as f64 / pixels.len().max(1) as f64),
         reconstruct_seconds,
         fit_seconds,
         files: vec!["lobes.csv".into(), "lobes.json".into()],
@@ -194,6 +212,15 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
     write("lobes.csv", csv)?;
     write("lobes.json", serde_json::to_string_pretty(&report).map_err(|e| JobError::Draw(e.to_string()))? + "\n")?;
     Ok(report)
+}
+
+/// A chunk's relit values (`relit[f][k]` for image pixel `pixels[k]`) into `video`.
+fn put(video: &mut Video, pixels: &[usize], relit: &[Vec<[f32; 3]>]) {
+    for (frame, values) in video.iter_mut().zip(relit) {
+        for (&p, &v) in pixels.iter().zip(values) {
+            frame[p] = v;
+        }
+    }
 }
 
 /// R of every pixel of a stack on the grid, by `method` with its `shared` operator.

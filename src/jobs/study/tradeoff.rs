@@ -229,12 +229,12 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
         let mut runs = Vec::new();
         for method in &spec.methods {
             let reconstruction = method.reconstruction(&camera);
-            let t = Instant::now();
             let from: Vec<[f64; 3]> = subset.iter().map(|&s| directions[s]).collect();
-            let built = reconstruction
-                .operator(&from, &Target::Grid(grid))
-                .and_then(|on_grid| Ok((on_grid, e_avg::operator(reconstruction.as_ref(), &directions, subset)?)));
+            // Timed: the operator to the grid, which processing builds; not E_avg's.
+            let t = Instant::now();
+            let on_grid = reconstruction.operator(&from, &Target::Grid(grid));
             let build_seconds = t.elapsed().as_secs_f64();
+            let built = on_grid.and_then(|on_grid| Ok((on_grid, e_avg::operator(reconstruction.as_ref(), &directions, subset)?)));
             let names = std::iter::once((reconstruction.name(), false)).chain(spec.lobes.then(|| (format!("{}+lobes", reconstruction.name()), true)));
             match built {
                 Ok((on_grid, at_directions)) => {
