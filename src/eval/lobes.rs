@@ -12,43 +12,62 @@ use crate::recon::tile::SampleStack;
 
 /// The relit video of the samples themselves: per frame, each sample weighted by the
 /// lighting over its Voronoi cell (the cells of `grid` nearest its direction), radiance ×
-/// solid angle. No reconstruction: a Light Stage's relighting. Invalid samples count as
-/// 0. Written into `video` (a frame per lighting, of whole images) at `pixels[k]`, stack
-/// pixel k's image pixel, so that a caller can fill it a chunk of pixels at a time.
-pub fn sample_sum(stack: &SampleStack, pixels: &[usize], frames: &[[Vec<f64>; 3]], grid: &LatLong, video: &mut Video) {
-    let nearest: Vec<usize> = (0..grid.len())
-        .into_par_iter()
-        .map(|i| {
-            let d = grid.direction(i / grid.cols, i % grid.cols);
-            (0..stack.samples()).max_by(|&a, &b| dot(stack.directions[a], d).total_cmp(&dot(stack.directions[b], d))).unwrap_or(0)
-        })
-        .collect();
-    for (l, image) in frames.iter().zip(video.iter_mut()) {
-        let mut weights = vec![[0f64; 3]; stack.samples()];
-        for (i, &j) in nearest.iter().enumerate() {
-            let omega = grid.solid_angle(i / grid.cols);
-            for c in 0..3 {
-                weights[j][c] += l[c][i] * omega;
-            }
-        }
-        let lit: Vec<usize> = (0..stack.samples()).filter(|&j| weights[j].iter().any(|&w| w != 0.0)).collect();
-        let relit: Vec<[f32; 3]> = (0..stack.pixels)
+/// solid angle. No reconstruction: a Light Stage's relighting. Invalid samples count as 0.
+/// The weights are made once, for every chunk of pixels to relight.
+pub struct SampleSum {
+    /// Per frame, the samples it lights and their weights.
+    frames: Vec<Vec<(usize, [f64; 3])>>,
+}
+
+impl SampleSum {
+    /// The weights of samples in `directions` under each of `frames` (radiance on `grid`).
+    pub fn new(directions: &[[f64; 3]], frames: &[[Vec<f64>; 3]], grid: &LatLong) -> SampleSum {
+        let nearest: Vec<usize> = (0..grid.len())
             .into_par_iter()
-            .map(|k| {
-                let mut acc = [0f64; 3];
-                for &j in &lit {
-                    if stack.valid[j * stack.pixels + k] {
-                        let v = stack.rgb(j, k);
-                        for c in 0..3 {
-                            acc[c] += f64::from(v[c]) * weights[j][c];
-                        }
-                    }
-                }
-                acc.map(|v| v as f32)
+            .map(|i| {
+                let d = grid.direction(i / grid.cols, i % grid.cols);
+                (0..directions.len()).max_by(|&a, &b| dot(directions[a], d).total_cmp(&dot(directions[b], d))).unwrap_or(0)
             })
             .collect();
-        for (k, &p) in pixels.iter().enumerate() {
-            image[p] = relit[k];
+        let frames = frames
+            .iter()
+            .map(|l| {
+                let mut weights = vec![[0f64; 3]; directions.len()];
+                for (i, &j) in nearest.iter().enumerate() {
+                    let omega = grid.solid_angle(i / grid.cols);
+                    for c in 0..3 {
+                        weights[j][c] += l[c][i] * omega;
+                    }
+                }
+                weights.into_iter().enumerate().filter(|(_, w)| w.iter().any(|&w| w != 0.0)).collect()
+            })
+            .collect();
+        SampleSum { frames }
+    }
+
+    /// The pixels of `stack` (whose samples are in the directions this was made for)
+    /// relit into `video` (a frame per lighting, of whole images) at `pixels[k]`, stack
+    /// pixel k's image pixel.
+    pub fn relight(&self, stack: &SampleStack, pixels: &[usize], video: &mut Video) {
+        for (lit, image) in self.frames.iter().zip(video.iter_mut()) {
+            let relit: Vec<[f32; 3]> = (0..stack.pixels)
+                .into_par_iter()
+                .map(|k| {
+                    let mut acc = [0f64; 3];
+                    for &(j, w) in lit {
+                        if stack.valid[j * stack.pixels + k] {
+                            let v = stack.rgb(j, k);
+                            for c in 0..3 {
+                                acc[c] += f64::from(v[c]) * w[c];
+                            }
+                        }
+                    }
+                    acc.map(|v| v as f32)
+                })
+                .collect();
+            for (k, &p) in pixels.iter().enumerate() {
+                image[p] = relit[k];
+            }
         }
     }
 }
@@ -90,7 +109,7 @@ mod tests {
         let stack = SampleStack { directions, pixels: 1, values: vec![0.5; n * 3], valid: vec![true; n] };
         let sky = [vec![1.0; grid.len()], vec![1.0; grid.len()], vec![1.0; grid.len()]];
         let mut v: Video = vec![vec![[0.0; 3]; 2]];
-        sample_sum(&stack, &[1], &[sky], &grid, &mut v);
+        SampleSum::new(&stack.directions, &[sky], &grid).relight(&stack, &[1], &mut v);
         let hemisphere: f64 = (0..grid.len()).map(|i| grid.solid_angle(i / grid.cols)).sum();
         assert_eq!(v[0][0], [0.0; 3]);
         assert!((f64::from(v[0][1][0]) - 0.5 * hemisphere).abs() < 1e-4, "{:?}", v[0][1]);

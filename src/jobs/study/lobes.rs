@@ -104,12 +104,14 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
             spec.dataset.display()
         )));
     };
-    let shared = method.operator(&captured.directions(), &Target::Grid(grid))?;
+    let directions = captured.directions();
+    let shared = method.operator(&directions, &Target::Grid(grid))?;
     let frames: Vec<[Vec<f64>; 3]> = lightings.iter().map(|l| l.on_grid(&grid)).collect();
     let lit = compression::Lit::new(&frames, &grid);
     let field_setting = (Kernel::Cdf97, Rule::Threshold(0.002), Precision::F16);
     let lights: Vec<[Vec<f32>; 3]> = frames.iter().map(|l| project(field_setting.0, &grid, l)).collect();
     let cells = lobe::grid_cells(&grid, camera.camera);
+    let sample_sum = crate::eval::lobes::SampleSum::new(&directions, &frames, &grid);
     // The variants' videos, filled a chunk of pixels at a time (R on the grid is held for
     // one chunk only); the lobes are added once they are whole.
     let [mut summed, mut plain_video, mut lobes_video, mut plain_field, mut lobes_field]: [Video; 5] =
@@ -139,7 +141,7 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
         let (plain_relit, plain_bytes) = field(&plain, &[])?;
         let (lobes_relit, lobes_bytes) = field(&smooth.grids, &beyond)?;
         bytes = [bytes[0] + plain_bytes, bytes[1] + lobes_bytes];
-        crate::eval::lobes::sample_sum(&stack, chunk, &frames, &grid, &mut summed);
+        sample_sum.relight(&stack, chunk, &mut summed);
         put(&mut plain_video, chunk, &lit.relight(&plain));
         put(&mut lobes_video, chunk, &lit.relight(&smooth.grids));
         put(&mut plain_field, chunk, &plain_relit);
