@@ -429,7 +429,7 @@ impl<'a> Run<'a> {
                 rows.push(Row {
                     capture: capture.to_string(),
                     samples,
-                    held_out: directions - samples,
+                    held_out: directions.saturating_sub(samples),
                     capture_seconds,
                     method: self.name.clone(),
                     basis: compressor.kernel.name().into(),
