@@ -24,7 +24,8 @@ pub struct Row {
     pub pixels_per_second: f64,
     /// Of an f16 field file, per object pixel.
     pub bytes_per_pixel: f64,
-    /// Mean time to relight one frame of the sliver.
+    /// Mean time to relight one frame of the sliver, summed over the study's chunks (a
+    /// field tile at a time, each reading the frame's lighting afresh).
     pub relight_seconds: f64,
     /// E_avg over every captured direction, reconstructing from the subset's (for `all`
     /// the fit's own residual; a held-out error otherwise).
