@@ -244,7 +244,7 @@ impl LobesArgs {
             method: self.method,
             frames: self.sliver.frames,
             width_deg: self.sliver.width,
-            chunk_pixels: reflectrig::dataset::read::TILE_PIXELS,
+            chunk_pixels: reflectrig::jobs::study::CHUNK_PIXELS,
             out: self.out.clone(),
         }
     }
@@ -643,7 +643,7 @@ impl TradeoffArgs {
             frames: self.sliver.frames,
             width_deg: self.sliver.width,
             lobes: self.lobes,
-            chunk_pixels: reflectrig::jobs::study::tradeoff::CHUNK_PIXELS,
+            chunk_pixels: reflectrig::jobs::study::CHUNK_PIXELS,
             out: self.out.clone(),
         })
     }

@@ -34,10 +34,10 @@ pub struct LobesSpec {
     pub method: Method,
     pub frames: usize,
     pub width_deg: f64,
-    /// Object pixels reconstructed and relit at a time (a field tile by default): R on
-    /// the grid is held for one chunk only, whatever the image size. The size changes
-    /// nothing but the timings and, unless it is a multiple of the field tile's pixels,
-    /// the fields' bytes (each chunk's field is laid out in its own tiles).
+    /// Object pixels reconstructed and relit at a time ([`super::CHUNK_PIXELS`] by
+    /// default): R on the grid is held for one chunk only, whatever the image size. The
+    /// size changes nothing but the timings and, unless it is a multiple of the field
+    /// tile's pixels, the fields' bytes (each chunk's field is laid out in its own tiles).
     pub chunk_pixels: usize,
     pub out: PathBuf,
 }

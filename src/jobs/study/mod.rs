@@ -13,3 +13,9 @@ pub mod bracketing;
 pub mod compression;
 pub mod lobes;
 pub mod tradeoff;
+
+/// Object pixels that `study tradeoff` and `study lobes` reconstruct, compress and relight
+/// at a time by default: one field tile, whose R on the grid is 0.2 GB. (`study
+/// compression` takes two, [`crate::eval::compression::CHUNK_PIXELS`], since it relights
+/// from a mapped field a tile per core.)
+pub const CHUNK_PIXELS: usize = crate::dataset::read::TILE_PIXELS;

@@ -113,9 +113,9 @@ pub struct TradeoffSpec {
     /// the pixels: the lobes fitted to the capture's samples and taken off, the rest
     /// reconstructed and compressed, the lobes relit analytically.
     pub lobes: bool,
-    /// Object pixels reconstructed, compressed and relit at a time: R on the grid is held
-    /// for one chunk only, whatever the image size. The size changes nothing but the
-    /// timings.
+    /// Object pixels reconstructed, compressed and relit at a time ([`super::CHUNK_PIXELS`]
+    /// by default): R on the grid is held for one chunk only, whatever the image size. The
+    /// size changes nothing but the timings.
     pub chunk_pixels: usize,
     pub out: PathBuf,
 }
@@ -153,10 +153,6 @@ struct Basis {
     lights: Vec<[Vec<f32>; 3]>,
 }
 
-/// Object pixels per chunk by default ([`TradeoffSpec::chunk_pixels`]): a field tile,
-/// whose R on the grid is 0.2 GB.
-pub const CHUNK_PIXELS: usize = TILE_PIXELS;
-
 /// Pixels per batch of the transform and selection within a chunk: bounds the
 /// coefficients held at once.
 const TRANSFORM_BATCH: usize = 256;
@@ -191,7 +187,7 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
     let config = crate::rig::RigConfig::parse(&spec.dataset.join("manifest.toml"), &captured.manifest.config_toml)
         .map_err(|e| tracing::warn!("no capture times: the manifest's config does not load ({e})"))
         .ok();
-    let study = Study {
+    let shared = Shared {
         grid,
         bases: spec
             .bases
@@ -238,7 +234,7 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
             let names = std::iter::once((reconstruction.name(), false)).chain(spec.lobes.then(|| (format!("{}+lobes", reconstruction.name()), true)));
             match built {
                 Ok((on_grid, at_directions)) => {
-                    runs.extend(names.map(|(name, lobes)| Run::new(&study, name, methods.len(), lobes, build_seconds)));
+                    runs.extend(names.map(|(name, lobes)| Run::new(&shared, name, methods.len(), lobes, build_seconds)));
                     methods.push(Operators { reconstruction, on_grid, at_directions });
                 }
                 Err(e) if cannot_run(&e) => skipped.extend(names.map(|(name, _)| format!("{capture} {name}: {e}"))),
@@ -256,7 +252,7 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
             });
             for run in runs.iter_mut().filter(|r| r.skipped.is_none()) {
                 let lobed = lobed.as_ref().filter(|_| run.lobes).map(|(l, s)| (l, *s));
-                match run.add(&study, &methods[run.method], chunk, &stack, &sub, subset, lobed) {
+                match run.add(&shared, &methods[run.method], chunk, &stack, &sub, subset, lobed) {
                     Ok(()) => {}
                     Err(e) if cannot_run(&e) => run.skipped = Some(format!("{capture} {}: {e}", run.name)),
                     Err(e) => return Err(e.into()),
@@ -267,7 +263,7 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
         for mut run in runs {
             match run.skipped.take() {
                 Some(why) => skipped.push(why),
-                None => rows.extend(run.rows(&study, capture, subset.len(), directions.len(), capture_seconds, pixels.len())),
+                None => rows.extend(run.rows(&shared, capture, subset.len(), directions.len(), capture_seconds, pixels.len())),
             }
         }
     }
@@ -289,7 +285,7 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
 
 /// What every run of the study shares: the bases, the sliver, the lobes' view of the grid
 /// and the truth to score against.
-struct Study<'a> {
+struct Shared<'a> {
     grid: LatLong,
     bases: Vec<Basis>,
     lightings: &'a [Lighting],
@@ -338,15 +334,15 @@ struct Setting<'a> {
 }
 
 impl<'a> Run<'a> {
-    fn new(study: &Study<'a>, name: String, method: usize, lobes: bool, build_seconds: f64) -> Run<'a> {
+    fn new(shared: &Shared<'a>, name: String, method: usize, lobes: bool, build_seconds: f64) -> Run<'a> {
         let setting = || Setting {
             select_seconds: 0.0,
             relight_seconds: 0.0,
             bytes: 0,
             tile: Vec::new(),
-            scored: study.truth.map(|t| Scored::new(study.width, t, study.classes)),
+            scored: shared.truth.map(|t| Scored::new(shared.width, t, shared.classes)),
         };
-        let bases = study.bases.iter().map(|b| (0.0, b.compressors.iter().map(|_| setting()).collect())).collect();
+        let bases = shared.bases.iter().map(|b| (0.0, b.compressors.iter().map(|_| setting()).collect())).collect();
         Run { name, method, lobes, reconstruct_seconds: build_seconds, e_avg: e_avg::Sums::default(), bases, skipped: None }
     }
 
@@ -356,7 +352,7 @@ impl<'a> Run<'a> {
     #[allow(clippy::too_many_arguments)]
     fn add(
         &mut self,
-        study: &Study<'a>,
+        shared: &Shared<'a>,
         operators: &Operators,
         chunk: &[usize],
         stack: &SampleStack,
@@ -364,7 +360,7 @@ impl<'a> Run<'a> {
         subset: &[usize],
         lobed: Option<(&(Vec<lobe::Fit>, SampleStack), f64)>,
     ) -> Result<(), ReconError> {
-        let grid = study.grid;
+        let grid = shared.grid;
         let t = Instant::now();
         let from = lobed.map_or(sub, |((_, rest), _)| rest);
         let (tiles, _) = apply_tiles(operators.reconstruction.as_ref(), operators.on_grid.as_ref(), from, &Target::Grid(grid), |range, out| {
@@ -380,13 +376,13 @@ impl<'a> Run<'a> {
         let (lobes, beyond) = match lobed {
             Some(((fits, _), _)) => {
                 let beyond: Vec<f64> =
-                    fits.par_iter().zip(&grids).map(|(f, rest)| lobe::energy_added(&f.lobes, |i, c| rest[c][i], &study.lobe_cells)).collect();
+                    fits.par_iter().zip(&grids).map(|(f, rest)| lobe::energy_added(&f.lobes, |i, c| rest[c][i], &shared.lobe_cells)).collect();
                 let within: Vec<usize> = (0..chunk.len()).collect();
                 (Some(super::lobes::by_image_pixel(fits, &within)), beyond)
             }
             None => (None, Vec::new()),
         };
-        for (basis, (transform_seconds, settings)) in study.bases.iter().zip(&mut self.bases) {
+        for (basis, (transform_seconds, settings)) in shared.bases.iter().zip(&mut self.bases) {
             let (kept, seconds) = compress(&grids, &basis.compressors, &beyond);
             *transform_seconds += seconds;
             for (setting, (kept, select_seconds)) in settings.iter_mut().zip(kept) {
@@ -402,7 +398,7 @@ impl<'a> Run<'a> {
                 let t = Instant::now();
                 let mut relit: PerFrame = basis.lights.iter().map(|l| relight(&field, l)).collect();
                 if let Some(lobes) = &lobes {
-                    relit = super::lobes::add_lobes(relit, lobes, study.lightings, &grid);
+                    relit = super::lobes::add_lobes(relit, lobes, shared.lightings, &grid);
                 }
                 setting.relight_seconds += t.elapsed().as_secs_f64();
                 if let Some(scored) = &mut setting.scored {
@@ -414,10 +410,10 @@ impl<'a> Run<'a> {
     }
 
     /// The run's rows, a basis's rules after another's.
-    fn rows(self, study: &Study, capture: &Capture, samples: usize, directions: usize, capture_seconds: f64, pixels: usize) -> Vec<Row> {
+    fn rows(self, shared: &Shared, capture: &Capture, samples: usize, directions: usize, capture_seconds: f64, pixels: usize) -> Vec<Row> {
         let e_avg = self.e_avg.rows("", false, 0.0)[0].e_avg;
         let mut rows = Vec::new();
-        for (basis, (transform_seconds, settings)) in study.bases.iter().zip(self.bases) {
+        for (basis, (transform_seconds, settings)) in shared.bases.iter().zip(self.bases) {
             for (compressor, setting) in basis.compressors.iter().zip(settings) {
                 let bytes = setting.bytes + if setting.tile.is_empty() { 0 } else { tile_size(&setting.tile, Precision::F16) };
                 let (l2_truth, h1_truth, by_class) = match setting.scored.map(Scored::finish) {
