@@ -20,6 +20,7 @@ use crate::rig::{DirectionSet, RigConfig};
 
 pub mod fault_injection;
 pub mod import;
+pub mod inflate;
 pub mod journal;
 pub mod plan;
 pub mod read;

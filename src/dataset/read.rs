@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use rayon::prelude::*;
 use reflectrig_core::sphere::{direction_from_az_el, CameraFrame};
 
+use super::inflate::BlockInflater;
 use super::{Manifest, CLASSES};
 use crate::recon::tile::SampleStack;
 
@@ -250,8 +251,11 @@ fn read_sample_pixels(path: &Path, width: usize, height: usize, pixels: &[usize]
     let chunks = reader
         .filter_chunks(false, |_, _, block| block.layer == 0 && block.pixel_position.y() <= y1 && block.pixel_position.y() + block.pixel_size.height() > y0)
         .map_err(|e| e.to_string())?;
-    chunks
-        .decompress_sequential(true, |_, block| {
+    let meta = chunks.meta_data().clone();
+    let mut inflater = BlockInflater::default();
+    let read_lines = || -> exr::error::UnitResult {
+        for chunk in chunks {
+            let block = inflater.decompress(chunk?, &meta)?;
             for l in block.lines(&header.channels) {
                 let y = l.location.position.y();
                 let (Some(role), sample_type) = roles[l.location.channel] else { continue };
@@ -286,9 +290,11 @@ fn read_sample_pixels(path: &Path, width: usize, height: usize, pixels: &[usize]
                     }
                 }
             }
-            Ok(())
-        })
-        .map_err(|e| e.to_string())?;
+            inflater.recycle(block.data);
+        }
+        Ok(())
+    };
+    read_lines().map_err(|e| e.to_string())?;
     let rows = y1 + 1 - y0;
     if lines_read != 3 * rows {
         return Err(format!("{} of the {} colour lines of rows {y0}..={y1} are in the file", lines_read, 3 * rows));
