@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Every test of the project, as a newcomer and CI run them. It checks for what the tests
-# need and installs what is missing (from Debian's packages: Slurm and munge, for the
+# need and installs what is missing (from Debian's packages: a C compiler, for
+# libdeflate, which the build compiles; Slurm and munge, for the
 # Slurm runner's test against a real one-machine cluster; chromium and chromium-driver,
 # for the viewer's tests in a real browser), checks that the controller compiles without
 # the simulated rig, then runs the whole test suite with the
@@ -17,6 +18,8 @@ fi
 # System packages: Slurm's daemons and client (slurm-wlm brings munge).
 missing=()
 { command -v sbatch && [ -x /usr/sbin/slurmctld ] && [ -x /usr/sbin/slurmd ] && [ -x /usr/sbin/munged ]; } >/dev/null 2>&1 || missing+=(slurm-wlm)
+# A C compiler, for libdeflate (the samples' inflater, built from source by its crate).
+command -v cc >/dev/null 2>&1 || missing+=(gcc)
 # Headless Chromium and its WebDriver, for the viewer's tests in a real browser.
 [ -x /usr/bin/chromium ] || missing+=(chromium)
 [ -x /usr/bin/chromedriver ] || missing+=(chromium-driver)
@@ -29,7 +32,7 @@ if [ ${#missing[@]} -gt 0 ]; then
     echo "the tests need ${missing[*]} (Debian packages); install them as root: apt-get install -y ${missing[*]}" >&2
     exit 1
   fi
-  echo "installing ${missing[*]} (for the Slurm runner's and the viewer's tests)" >&2
+  echo "installing ${missing[*]} (for the build, and the Slurm runner's and the viewer's tests)" >&2
   "${sudo[@]}" apt-get update -qq
   DEBIAN_FRONTEND=noninteractive "${sudo[@]}" apt-get install -y -qq "${missing[@]}" >/dev/null
 fi
