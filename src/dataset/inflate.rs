@@ -65,8 +65,7 @@ impl BlockInflater {
     }
 
     /// Takes back a block's bytes once they are read, so that the next block is made in
-    /// them instead of in memory freshly mapped (a block is larger than what the allocator
-    /// keeps for reuse).
+    /// them instead of in a fresh allocation of some hundred kilobytes.
     pub fn recycle(&mut self, data: Vec<u8>) {
         self.spare = data;
     }
