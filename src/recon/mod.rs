@@ -76,6 +76,15 @@ pub enum ReconError {
     Factorisation { method: String, what: String },
 }
 
+impl ReconError {
+    /// Whether the method cannot take these directions (their layout, their number, or
+    /// what they determine), as opposed to a failure that would hit any directions: a
+    /// caller may fall back to another method or skip this one.
+    pub fn cannot_take_directions(&self) -> bool {
+        matches!(self, ReconError::Irregular { .. } | ReconError::TooFewSamples { .. } | ReconError::Undetermined { .. })
+    }
+}
+
 /// The method names `parse` accepts, for help and errors.
 pub const METHOD_NAMES: &[&str] = &[
     "zoh",

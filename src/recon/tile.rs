@@ -243,7 +243,7 @@ pub fn reconstruct_tile_into(
             if !cache.contains_key(&mask) {
                 let op = match method.operator(&dirs, target) {
                     Ok(op) => Some(op),
-                    Err(ReconError::Irregular { .. } | ReconError::TooFewSamples { .. } | ReconError::Undetermined { .. }) => None,
+                    Err(e) if e.cannot_take_directions() => None,
                     Err(e) => return Err(e),
                 };
                 cache.insert(mask.clone(), op);

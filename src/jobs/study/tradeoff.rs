@@ -157,12 +157,6 @@ struct Basis {
 /// coefficients held at once.
 const TRANSFORM_BATCH: usize = 256;
 
-/// Whether a method cannot run on a capture's subset (a lattice method on an irregular
-/// one): the setting is skipped and the study goes on.
-fn cannot_run(e: &ReconError) -> bool {
-    matches!(e, ReconError::Irregular { .. } | ReconError::Undetermined { .. } | ReconError::TooFewSamples { .. })
-}
-
 pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<TradeoffReport, JobError> {
     if spec.captures.is_empty() || spec.methods.is_empty() || spec.bases.is_empty() || spec.rules.is_empty() {
         return Err(JobError::Invalid("give at least one capture, method, basis and rule".into()));
@@ -237,7 +231,7 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
                     runs.extend(names.map(|(name, lobes)| Run::new(&shared, name, methods.len(), lobes, build_seconds)));
                     methods.push(Operators { reconstruction, on_grid, at_directions });
                 }
-                Err(e) if cannot_run(&e) => skipped.extend(names.map(|(name, _)| format!("{capture} {name}: {e}"))),
+                Err(e) if e.cannot_take_directions() => skipped.extend(names.map(|(name, _)| format!("{capture} {name}: {e}"))),
                 Err(e) => return Err(e.into()),
             }
         }
@@ -254,7 +248,7 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
                 let lobed = lobed.as_ref().filter(|_| run.lobes).map(|(l, s)| (l, *s));
                 match run.add(&shared, &methods[run.method], chunk, &stack, &sub, subset, lobed) {
                     Ok(()) => {}
-                    Err(e) if cannot_run(&e) => run.skipped = Some(format!("{capture} {}: {e}", run.name)),
+                    Err(e) if e.cannot_take_directions() => run.skipped = Some(format!("{capture} {}: {e}", run.name)),
                     Err(e) => return Err(e.into()),
                 }
             }
@@ -389,7 +383,7 @@ impl<'a> Run<'a> {
                 setting.select_seconds += select_seconds;
                 let mut field = Field::new(kept.len(), 1, Precision::F16);
                 kept.iter().for_each(|p| field.push(p));
-                setting.tile.extend((0..field.pixels()).map(|p| field.pixel(p)));
+                setting.tile.extend(kept);
                 while setting.tile.len() >= TILE_PIXELS {
                     let rest = setting.tile.split_off(TILE_PIXELS);
                     setting.bytes += tile_size(&setting.tile, Precision::F16);
