@@ -1,6 +1,6 @@
 //! Fuzzing of every parser and protocol, structured with proptest (stable Rust has no
 //! cargo-fuzz here): rig configs, `.lp` files, manifests, journals, sample EXRs, field
-//! files, light specs, environment maps, the daemon's requests, GRBL and brace replies,
+//! files, sample rows read block by block, light specs, environment maps, the daemon's requests, GRBL and brace replies,
 //! gphoto2's shutter text, RAW (DNG) camera files. Each harness mutates valid input (values swapped for extremes,
 //! bytes flipped, files cut short, and, for field files, checksums made to match) and
 //! asserts: no panic, no allocation beyond a stated bound on its own thread, and either a
@@ -340,6 +340,84 @@ fn fuzz_sample_exr_and_environment_map() {
 #[ignore = "10,000 cases: run with --ignored"]
 fn fuzz_sample_exr_and_environment_map_long() {
     sample_file(10_000);
+}
+
+/// A dataset of a 2 × 4 simulated rig whose samples are 24 × 40 pixels: three ZIP line
+/// blocks each, of smooth rows (which deflate) and noisy ones (which may be stored).
+fn small_dataset(dir: &Path) -> reflectrig::dataset::Manifest {
+    let text = common::sim_small_reduced(2, 4);
+    let config = reflectrig::rig::RigConfig::parse(Path::new("fuzz.toml"), &text).unwrap();
+    let (width, height) = (24, 40);
+    let manifest = reflectrig::dataset::Manifest::plan(&config, &text, width, height);
+    manifest.write(dir).unwrap();
+    std::fs::create_dir_all(dir.join("samples")).unwrap();
+    for planned in &manifest.sample {
+        let rgb = (0..3 * width * height)
+            .map(|i| {
+                let row = i / (3 * width);
+                if row % 3 == 2 {
+                    ((i * 7919 + planned.index * 104_729) % 1000) as f32 * 1e-3
+                } else {
+                    (row + planned.index) as f32 * 0.01
+                }
+            })
+            .collect();
+        let clipped = (0..width * height).map(|p| u8::from(p % 97 == 0)).collect();
+        let merged = reflectrig::dataset::Merged { width, height, rgb, clipped };
+        std::fs::write(dir.join(&planned.file), reflectrig::dataset::encode_sample(&merged, planned, &[0.01]).unwrap()).unwrap();
+    }
+    manifest
+}
+
+/// The streaming reader (`Captured::stack`: each sample's line blocks, inflated by
+/// `dataset::inflate`) on a dataset one of whose samples is damaged: its header and
+/// offset table, or anywhere. Rows 10 to 33 are asked for, which span all three blocks.
+fn sample_rows(cases: u32) {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = small_dataset(dir.path());
+    let victim = dir.path().join(&manifest.sample[3].file);
+    let valid = std::fs::read(&victim).unwrap();
+    // The header and the offset table end where the first block starts: at the table's
+    // first offset, which is the table's own place plus 8 bytes per block.
+    let u64_at = |at: usize| u64::from_le_bytes(valid[at..at + 8].try_into().unwrap()) as usize;
+    let head = (0..valid.len() - 8).find(|&at| [3, 40].iter().any(|blocks| u64_at(at) == at + 8 * blocks)).map(|at| u64_at(at)).expect("an offset table");
+    let (tables, rest) = (valid[..head].to_vec(), valid[head..].to_vec());
+    let strategy = prop_oneof![
+        mutated_bytes(valid.clone()),
+        mutated_bytes(tables).prop_map(move |mut b| {
+            b.extend(&rest);
+            b
+        }),
+    ];
+    let pixels: Vec<usize> = (10 * 24..34 * 24).step_by(5).collect();
+    let whole = reflectrig::dataset::read::Captured::open(dir.path()).and_then(|c| c.stack(&pixels)).expect("the undamaged dataset");
+    assert!(whole.valid.iter().any(|&ok| ok) && whole.valid.iter().any(|&ok| !ok));
+    fuzz(
+        cases,
+        strategy,
+        |b| exr_input_size(b),
+        |bytes| {
+            std::fs::write(&victim, bytes).unwrap();
+            let Ok(captured) = reflectrig::dataset::read::Captured::open(dir.path()) else { return };
+            if let Ok(stack) = captured.stack(&pixels) {
+                assert_eq!((stack.values.len(), stack.valid.len()), (3 * stack.valid.len(), manifest.sample.len() * pixels.len()));
+                for (rgb, &ok) in stack.values.chunks_exact(3).zip(&stack.valid) {
+                    assert!(!ok || rgb.iter().all(|v| v.is_finite()), "a valid sample of {rgb:?}");
+                }
+            }
+        },
+    );
+}
+
+#[test]
+fn fuzz_sample_rows_read_by_blocks() {
+    sample_rows(256);
+}
+
+#[test]
+#[ignore = "10,000 cases: run with --ignored"]
+fn fuzz_sample_rows_read_by_blocks_long() {
+    sample_rows(10_000);
 }
 
 /// A valid field file of 5 × 3 pixels in 2 tiles of 8.
