@@ -1,10 +1,11 @@
 //! Fuzzing of every parser and protocol, structured with proptest (stable Rust has no
-//! cargo-fuzz here): rig configs, `.lp` files, manifests, journals, sample EXRs, field
-//! files, sample rows read block by block, light specs, environment maps, the daemon's requests, GRBL and brace replies,
-//! gphoto2's shutter text, RAW (DNG) camera files. Each harness mutates valid input (values swapped for extremes,
-//! bytes flipped, files cut short, and, for field files, checksums made to match) and
-//! asserts: no panic, no allocation beyond a stated bound on its own thread, and either a
-//! typed error or a valid result.
+//! cargo-fuzz here): rig configs, `.lp` files, manifests, journals, sample EXRs whole and
+//! read row by row from their blocks, field files, light specs, environment maps, the
+//! daemon's requests, GRBL and brace replies, gphoto2's shutter text, RAW (DNG) camera
+//! files. Each harness mutates valid input (values swapped for extremes, bytes flipped,
+//! files cut short, and, for field files, checksums made to match) and asserts: no panic,
+//! no allocation beyond a stated bound on its own thread, and either a typed error or a
+//! valid result.
 //!
 //! Every harness runs 256 cases in the ordinary test run; `cargo test --release --features
 //! reflectrig/fault-injection --test fuzz -- --ignored` runs each 10,000 times.
