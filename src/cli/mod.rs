@@ -363,7 +363,7 @@ impl ProcessArgs {
             precision: self.precision,
             denoise: match self.denoise {
                 Some(s) if !(s.is_finite() && s > 0.0 && s <= 100.0) => {
-                    anyhow::bail!("--denoise {s}: give S, the noise levels a coefficient must stand out by, above 0 and at most 100 (2 is usual)")
+                    anyhow::bail!("--denoise {s:?}: give S, the noise levels a coefficient must stand out by, above 0 and at most 100 (2 is usual)")
                 }
                 s => s,
             },
@@ -524,7 +524,7 @@ fn with_target(method: Method, target: Option<f64>) -> anyhow::Result<Method> {
         (m, None) => Ok(m),
         (Method::Auto { .. }, Some(t)) => Ok(format!("auto:{t}")
             .parse::<Method>()
-            .map_err(|_| anyhow::anyhow!("--target {t}: a fraction from 0 to 10 (0.02 lets the held-out error grow by 2 %)"))?),
+            .map_err(|_| anyhow::anyhow!("--target {t:?}: a fraction from 0 to 10 (0.02 lets the held-out error grow by 2 %)"))?),
         (m, Some(_)) => anyhow::bail!("--target is for --method auto, not {m}"),
     }
 }

@@ -41,7 +41,7 @@ pub enum RuleError {
     #[error("--coeffs {0}: keep between 1 and the grid's cell count")]
     Coeffs(usize),
     /// T is not a fraction in (0, 1).
-    #[error("--threshold {0}: a fraction between 0 and 1 (0.002 is 0.2 %)")]
+    #[error("--threshold {0:?}: a fraction between 0 and 1 (0.002 is 0.2 %)")]
     Threshold(f64),
     /// Both were given.
     #[error("give one of --coeffs K or --threshold T, not both")]

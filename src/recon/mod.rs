@@ -61,6 +61,10 @@ pub enum ReconError {
     /// The method name is none of the known ones.
     #[error("unknown method `{name}`; the methods are {}", METHOD_NAMES.join(", "))]
     UnknownMethod { name: String },
+    /// A known method's parameter (`sh<BANDS>`, `idw<K>`, `auto:<TARGET>`, …) is out of
+    /// its range or not a number.
+    #[error("method `{name}`: {why}")]
+    Parameter { name: String, why: String },
     /// The method needs the rig's regular lattice of directions and this set is not one.
     #[error("{method} needs the rig's regular lattice of directions (evenly spaced azimuths × evenly spaced elevations, every pair present): {why}; use linear or mba for irregular directions")]
     Irregular { method: String, why: String },
@@ -165,25 +169,28 @@ impl std::str::FromStr for Method {
             "hsh9" => Method::Hsh { terms: 9 },
             "auto" => Method::Auto { target: auto::DEFAULT_TARGET },
             _ => {
+                let bad = |why: &str| ReconError::Parameter { name: name.to_string(), why: why.to_string() };
                 if let Some(t) = name.strip_prefix("auto:") {
-                    let target = t.parse::<f64>().ok().filter(|t| t.is_finite() && *t >= 0.0 && *t <= 10.0).ok_or_else(unknown)?;
+                    let target = t.parse::<f64>().ok().filter(|t| t.is_finite() && *t >= 0.0 && *t <= 10.0);
+                    let target = target.ok_or_else(|| bad("TARGET is the held-out error's relative growth a pixel may take, from 0 to 10 (0.02 is 2 %)"))?;
                     return Ok(Method::Auto { target });
                 }
-                if let Some(k) = name.strip_prefix("idw") {
-                    let k: usize = k.parse().map_err(|_| unknown())?;
-                    if k == 0 {
-                        return Err(unknown());
-                    }
+                let digits = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
+                if let Some(k) = name.strip_prefix("idw").filter(|k| digits(k)) {
+                    let k = k.parse::<usize>().ok().filter(|&k| k > 0).ok_or_else(|| bad("K, the nearest samples, is a whole number from 1 up"))?;
                     Method::Idw { nearest: Some(k) }
-                } else if let Some(spec) = name.strip_prefix("sh") {
+                } else if let Some(spec) = name.strip_prefix("sh").filter(|s| digits(s.split(':').next().unwrap_or(""))) {
                     let (bands, tikhonov) = match spec.split_once(':') {
-                        Some((b, t)) => (b, t.parse::<f64>().ok().filter(|t| t.is_finite() && *t >= 0.0).ok_or_else(unknown)?),
+                        Some((b, t)) => {
+                            (b, t.parse::<f64>().ok().filter(|t| t.is_finite() && *t >= 0.0).ok_or_else(|| bad("TIKHONOV is a weight of 0 or more"))?)
+                        }
                         None => (spec, sh::DEFAULT_TIKHONOV),
                     };
-                    let bands: usize = bands.parse().map_err(|_| unknown())?;
-                    if !(1..=sh::MAX_BANDS).contains(&bands) {
-                        return Err(unknown());
-                    }
+                    let bands = bands
+                        .parse::<usize>()
+                        .ok()
+                        .filter(|b| (1..=sh::MAX_BANDS).contains(b))
+                        .ok_or_else(|| bad(&format!("BANDS is a whole number from 1 to {}", sh::MAX_BANDS)))?;
                     Method::Sh { bands, tikhonov }
                 } else {
                     return Err(unknown());

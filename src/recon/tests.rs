@@ -107,9 +107,27 @@ fn method_names_parse_and_unknown_ones_are_refused_with_the_list() {
     }
     assert_eq!(parse("idw8").unwrap().name(), "idw8");
     assert_eq!(parse("sh25:0").unwrap().name(), "sh25:0");
-    for bad in ["sh0", "sh26", "idw0", "spline", "wavelet", "sh5:-1", "sh5:nan"] {
+    for bad in ["spline", "wavelet", "shadow", "idwx", "sh", "hsh5", "autox"] {
         let err = parse(bad).err().unwrap().to_string();
         assert!(err.contains("zoh") && err.contains("mba"), "{bad}: {err}");
+    }
+}
+
+#[test]
+fn a_known_method_with_its_parameter_out_of_range_is_refused_saying_the_range() {
+    for (bad, says) in [
+        ("sh0", "BANDS is a whole number from 1 to 25"),
+        ("sh26", "from 1 to 25"),
+        ("sh5:-1", "TIKHONOV is a weight of 0 or more"),
+        ("sh5:nan", "TIKHONOV"),
+        ("idw0", "K, the nearest samples"),
+        ("idw99999999999999999999999", "K, the nearest samples"),
+        ("auto:-1", "TARGET"),
+        ("auto:nan", "from 0 to 10"),
+        ("auto:1e300", "from 0 to 10"),
+    ] {
+        let err = parse(bad).err().unwrap();
+        assert!(matches!(err, ReconError::Parameter { .. }) && err.to_string().contains(says) && err.to_string().contains(bad), "{bad}: {err}");
     }
 }
 

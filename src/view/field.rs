@@ -116,8 +116,12 @@ impl FieldPages {
     fn lighting(&self, spec: &str) -> Result<Lighting, String> {
         if let Some(rest) = spec.strip_prefix("env:") {
             let (name, rotation) = rest.rsplit_once(':').unwrap_or((rest, "0"));
-            let rotation_deg =
-                rotation.parse::<f64>().ok().filter(|r| r.is_finite()).ok_or_else(|| format!("`{rotation}`: the rotation is a number of degrees"))?;
+            let rotation_deg = rotation
+                .parse::<f64>()
+                .ok()
+                .filter(|r| r.is_finite())
+                .ok_or_else(|| format!("`{rotation}`: the rotation is a number of degrees"))?
+                .rem_euclid(360.0);
             let map = self.0.env.iter().find(|(n, _)| n == name).map(|(_, m)| m.clone());
             let map = map.ok_or_else(|| format!("`{name}` is none of the environment maps `view` was started with ({})", self.names()))?;
             return Ok(Lighting::Env { map, rotation_deg });

@@ -258,7 +258,11 @@ fn target_is_refused_for_methods_other_than_auto_and_out_of_range() {
     let o = process(dataset(), &["--target", "0.1"], &out);
     assert!(!o.status.success() && said(&o).contains("--target is for --method auto"), "{}", said(&o));
     let o = reflectrig(&["process", dataset().to_str().unwrap(), "--method", "auto", "--target", "11", "--threshold", "0.002", "--out", out.to_str().unwrap()]);
-    assert!(!o.status.success() && said(&o).contains("--target 11: a fraction from 0 to 10"), "{}", said(&o));
+    assert!(!o.status.success() && said(&o).contains("--target 11.0: a fraction from 0 to 10"), "{}", said(&o));
+    // A huge value is echoed as given, not as its 301 digits.
+    let o =
+        reflectrig(&["process", dataset().to_str().unwrap(), "--method", "auto", "--target", "1e300", "--threshold", "0.002", "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success() && said(&o).contains("--target 1e300: a fraction"), "{}", said(&o));
     assert!(!out.exists());
 }
 
