@@ -475,6 +475,7 @@ impl EvalArgs {
 
 #[derive(Debug, Args)]
 pub struct InspectArgs {
+    /// The dataset whose pixels are drawn.
     #[arg(required_unless_present = "model_map")]
     pub dataset: Option<PathBuf>,
     /// A pixel to draw, as X,Y (repeat for more).
@@ -500,6 +501,8 @@ pub struct InspectArgs {
     /// go to lobes.csv.
     #[arg(long)]
     pub lobes: bool,
+    /// The folder the drawings go to (each pixel's disk per method, and
+    /// contact-sheet.png); with --model-map, the PNG file.
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -622,6 +625,8 @@ pub struct TradeoffArgs {
     /// Also each method with specular lobes (`METHOD+lobes`), as `process --lobes` does.
     #[arg(long)]
     pub lobes: bool,
+    /// The folder the drawings go to (each pixel's disk per method, and
+    /// contact-sheet.png); with --model-map, the PNG file.
     #[arg(long)]
     pub out: PathBuf,
 }

@@ -128,9 +128,9 @@ impl ExportSpec {
         let hsh_terms = |allowed: &[usize], who: &str| -> Result<usize, JobError> {
             let terms = self.terms.unwrap_or(hsh::MAX_TERMS);
             if !allowed.contains(&terms) {
-                return Err(JobError::Invalid(format!(
-                    "--terms {terms}: {who}; the hemispherical harmonics past H8 are read by no common viewer (RTIViewer's arrays hold 9 terms)"
-                )));
+                // Only more terms than H8's nine are beyond every viewer.
+                let beyond = if terms > hsh::MAX_TERMS { "; the hemispherical harmonics past H8 are read by no common viewer (RTIViewer's arrays hold 9 terms)" } else { "" };
+                return Err(JobError::Invalid(format!("--terms {terms}: {who}{beyond}")));
             }
             Ok(terms)
         };
