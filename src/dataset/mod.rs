@@ -89,6 +89,10 @@ pub enum DatasetError {
     /// Another process writes the dataset.
     #[error("{} is being written by process {pid}; wait for it to end (or stop it), then try again", dir.display())]
     Locked { dir: PathBuf, pid: String },
+    /// The path given as a dataset is none: missing, a file, or a folder without a
+    /// manifest.
+    #[error("{}: {why}; give a dataset: a capture's folder, or one made by `reflectrig import`", dir.display())]
+    NotADataset { dir: PathBuf, why: String },
     /// The journal holds a line that is not a finished sample of the plan.
     #[error("{}:{line}: {message}; the journal was damaged: restore it, or capture into a new folder", path.display())]
     Journal { path: PathBuf, line: usize, message: String },
@@ -288,6 +292,19 @@ impl Manifest {
 
     pub fn read(dir: &Path) -> Result<Manifest, DatasetError> {
         let path = dir.join(MANIFEST);
+        let not_a_dataset = |why: &str| Err(DatasetError::NotADataset { dir: dir.to_path_buf(), why: why.to_string() });
+        match std::fs::metadata(dir) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return not_a_dataset("no such folder"),
+            Ok(m) if m.is_file() => {
+                // A field file's first bytes, as a hint at the mix-up.
+                let mut head = [0u8; 8];
+                let field =
+                    std::fs::File::open(dir).and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head)).is_ok() && &head == crate::field::file::MAGIC;
+                return not_a_dataset(if field { "a field file (which `process` wrote), not a dataset" } else { "a file, not a dataset's folder" });
+            }
+            Ok(m) if m.is_dir() && !path.exists() => return not_a_dataset("a folder without a manifest.toml"),
+            _ => {}
+        }
         let text = read_manifest_text(&path)?;
         let manifest: Manifest = toml::from_str(&text).map_err(|e| DatasetError::Manifest { path: path.clone(), message: e.to_string() })?;
         if manifest.format != FORMAT || manifest.version != VERSION {
@@ -555,6 +572,28 @@ pub fn remove_leftovers(dir: &Path) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_path_that_is_no_dataset_is_refused_saying_what_it_is() {
+        let dir = tempfile::tempdir().unwrap();
+        let field = dir.path().join("f.field");
+        std::fs::write(&field, [crate::field::file::MAGIC.as_slice(), &[0; 16]].concat()).unwrap();
+        let other = dir.path().join("notes.txt");
+        std::fs::write(&other, "x").unwrap();
+        for (path, says) in [
+            (dir.path().join("none"), "no such folder"),
+            (field, "a field file"),
+            (other, "a file, not a dataset's folder"),
+            (dir.path().to_path_buf(), "without a manifest.toml"),
+        ] {
+            let e = Manifest::read(&path).unwrap_err();
+            assert!(
+                matches!(e, DatasetError::NotADataset { .. }) && e.to_string().contains(says) && e.to_string().contains("give a dataset"),
+                "{}: {e}",
+                path.display()
+            );
+        }
+    }
 
     #[test]
     fn a_sample_compressed_on_every_core_has_the_bytes_of_one_compressed_on_one() {

@@ -40,7 +40,7 @@ use sha2::{Digest, Sha256};
 use super::{by_coefficient, Field, Sparse};
 use crate::recon::mba::Lattices;
 
-const MAGIC: &[u8; 8] = b"RRFIELD\0";
+pub(crate) const MAGIC: &[u8; 8] = b"RRFIELD\0";
 /// The newest version this build writes: a field with lobes; one without is version 5
 /// ([`version_for`]).
 pub const VERSION: u32 = super::lobes::SINCE;

@@ -129,7 +129,11 @@ impl ExportSpec {
             let terms = self.terms.unwrap_or(hsh::MAX_TERMS);
             if !allowed.contains(&terms) {
                 // Only more terms than H8's nine are beyond every viewer.
-                let beyond = if terms > hsh::MAX_TERMS { "; the hemispherical harmonics past H8 are read by no common viewer (RTIViewer's arrays hold 9 terms)" } else { "" };
+                let beyond = if terms > hsh::MAX_TERMS {
+                    "; the hemispherical harmonics past H8 are read by no common viewer (RTIViewer's arrays hold 9 terms)"
+                } else {
+                    ""
+                };
                 return Err(JobError::Invalid(format!("--terms {terms}: {who}{beyond}")));
             }
             Ok(terms)

@@ -241,7 +241,7 @@ async fn frame(State(pages): State<FieldPages>, Query(q): Query<LightQuery>) -> 
                 e.parse::<f32>()
                     .ok()
                     .filter(|e| e.is_finite() && *e > 0.0)
-                    .ok_or((StatusCode::BAD_REQUEST, format!("exposure={e}: `auto` or a positive number")))?,
+                    .ok_or((StatusCode::BAD_REQUEST, format!("exposure={e}: `auto` or a positive number within f32's range (below 3.4e38)")))?,
             ),
         };
         let kept = pages.kept(&q.light, q.cut().map_err(|e| (StatusCode::BAD_REQUEST, e))?).map_err(|e| (StatusCode::BAD_REQUEST, e))?;
