@@ -17,11 +17,51 @@ pub enum ImageError {
     Write { path: PathBuf, why: String },
 }
 
+impl ImageError {
+    /// What went wrong, without the path: for a caller whose own error names it.
+    pub fn reason(&self) -> String {
+        match self {
+            ImageError::Read { why, .. } | ImageError::Write { why, .. } => why.clone(),
+            ImageError::Size { pixels, width, height, .. } => format!("an image of {pixels} pixels is not {width} × {height}"),
+        }
+    }
+}
+
 fn check_size(path: &Path, pixels: usize, width: usize, height: usize) -> Result<(), ImageError> {
     if pixels != width * height {
         return Err(ImageError::Size { path: path.to_path_buf(), pixels, width, height });
     }
     Ok(())
+}
+
+/// Writes `image` as a PNG (or another of `image`'s formats), encoded in memory first:
+/// `image`'s own `save` writes through a `BufWriter` it never flushes, so a write that
+/// fails when the buffer is dropped (a full disk, for any file under 8 KB) is lost and a
+/// truncated file is left as if written. A failed write here removes the regular file it
+/// left (never a device or anything else found at `path`).
+pub fn save_image<P>(path: &Path, image: &image::ImageBuffer<P, Vec<P::Subpixel>>, format: image::ImageFormat) -> Result<(), ImageError>
+where
+    P: image::Pixel + image::PixelWithColorType,
+    [P::Subpixel]: image::EncodableLayout,
+{
+    let failed = |why: String| ImageError::Write { path: path.to_path_buf(), why };
+    let mut bytes = std::io::Cursor::new(Vec::new());
+    image.write_to(&mut bytes, format).map_err(|e| failed(e.to_string()))?;
+    std::fs::write(path, bytes.into_inner()).map_err(|e| {
+        if std::fs::symlink_metadata(path).is_ok_and(|m| m.is_file()) {
+            let _ = std::fs::remove_file(path);
+        }
+        failed(e.to_string())
+    })
+}
+
+/// [`save_image`] as a PNG.
+pub fn save_png<P>(path: &Path, image: &image::ImageBuffer<P, Vec<P::Subpixel>>) -> Result<(), ImageError>
+where
+    P: image::Pixel + image::PixelWithColorType,
+    [P::Subpixel]: image::EncodableLayout,
+{
+    save_image(path, image, image::ImageFormat::Png)
 }
 
 /// Writes a linear RGB image as a 32-bit float EXR.
@@ -73,10 +113,9 @@ pub fn read_exr_rgb(path: &Path, max_pixels: usize) -> Result<(usize, usize, Vec
 /// Writes one 8-bit grey value per pixel as a PNG.
 pub fn write_grey_png(path: &Path, width: usize, height: usize, grey: Vec<u8>) -> Result<(), ImageError> {
     check_size(path, grey.len(), width, height)?;
-    image::GrayImage::from_raw(width as u32, height as u32, grey)
-        .ok_or_else(|| ImageError::Write { path: path.to_path_buf(), why: "size mismatch".into() })?
-        .save_with_format(path, image::ImageFormat::Png)
-        .map_err(|e| ImageError::Write { path: path.to_path_buf(), why: e.to_string() })
+    let image = image::GrayImage::from_raw(width as u32, height as u32, grey)
+        .ok_or_else(|| ImageError::Write { path: path.to_path_buf(), why: "size mismatch".into() })?;
+    save_png(path, &image)
 }
 
 /// The sRGB transfer function of a linear value, clamped to [0, 1].
@@ -113,15 +152,31 @@ pub fn display_bytes(image: &[[f32; 3]], white: f32, srgb: bool) -> Vec<u8> {
 pub fn write_preview(path: &Path, width: usize, height: usize, image: &[[f32; 3]]) -> Result<(), ImageError> {
     check_size(path, image.len(), width, height)?;
     let data = display_bytes(image, preview_white(image), true);
-    image::RgbImage::from_raw(width as u32, height as u32, data)
-        .ok_or_else(|| ImageError::Write { path: path.to_path_buf(), why: "size mismatch".into() })?
-        .save_with_format(path, image::ImageFormat::Png)
-        .map_err(|e| ImageError::Write { path: path.to_path_buf(), why: e.to_string() })
+    let image = image::RgbImage::from_raw(width as u32, height as u32, data)
+        .ok_or_else(|| ImageError::Write { path: path.to_path_buf(), why: "size mismatch".into() })?;
+    save_png(path, &image)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `image`'s own save reported success on a full disk for a small PNG, and left an
+    /// empty file: its buffer was flushed, and failed, only when it was dropped.
+    #[test]
+    fn a_png_written_to_a_full_device_is_an_error() {
+        let full = Path::new("/dev/full");
+        assert!(full.exists(), "this test needs Linux's /dev/full");
+        let e = write_preview(full, 2, 2, &[[0.5; 3]; 4]).unwrap_err().to_string();
+        assert!(e.contains("No space left"), "{e}");
+        assert!(write_grey_png(full, 3, 1, vec![1, 2, 3]).is_err());
+        assert!(full.exists(), "the device is left alone");
+        // And where it can be written, it is whole.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("p.png");
+        write_preview(&path, 2, 2, &[[0.5; 3]; 4]).unwrap();
+        assert_eq!(image::open(&path).unwrap().to_rgb8().dimensions(), (2, 2));
+    }
 
     #[test]
     fn an_exr_round_trips_odd_sizes_and_values_beyond_half_float() {

@@ -28,7 +28,7 @@ pub fn write_frame(frame: &Frame, format: &str, path: &Path) -> Result<(), Strin
         "tiff" => image::ImageFormat::Tiff,
         other => return Err(format!("unknown image format {other:?}: png or tiff")),
     };
-    image.save_with_format(path, format).map_err(|e| format!("cannot write {}: {e}", path.display()))
+    reflectrig_core::image_io::save_image(path, &image, format).map_err(|e| e.to_string())
 }
 
 /// Takes a mosaic frame and writes it as a DNG whose EXIF says what the camera took (or,

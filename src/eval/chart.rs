@@ -136,7 +136,7 @@ pub fn grouped_bars(path: &Path, title: &str, groups: &[String], series: &[Strin
         fill(&mut img, width - 140, y, 10, 10, Rgb(PALETTE[s % PALETTE.len()]));
         text(&mut img, width - 124, y + 1, name, 1, black);
     }
-    img.save_with_format(path, image::ImageFormat::Png).map_err(|e| format!("cannot write {}: {e}", path.display()))
+    reflectrig_core::image_io::save_png(path, &img).map_err(|e| e.to_string())
 }
 
 fn nice_ceiling(v: f64) -> f64 {
@@ -202,7 +202,7 @@ pub fn lines(path: &Path, title: &str, x_label: &str, xs: &[f64], series: &[(Str
         text(&mut img, width - right + 26, ly + 1, name, 1, black);
     }
     fill(&mut img, left, top + plot_h, plot_w, 1, black);
-    img.save_with_format(path, image::ImageFormat::Png).map_err(|e| format!("cannot write {}: {e}", path.display()))
+    reflectrig_core::image_io::save_png(path, &img).map_err(|e| e.to_string())
 }
 
 /// A scatter plot of error (percent, linear) against a cost on a log₁₀ axis, each point a
@@ -218,7 +218,7 @@ pub fn scatter(path: &Path, title: &str, x_label: &str, points: &[(f64, f64)], f
     text(&mut img, left, 14, title, 2, black);
     if shown.is_empty() {
         text(&mut img, left, top + plot_h / 2, "nothing measured on this axis", 1, black);
-        return img.save_with_format(path, image::ImageFormat::Png).map_err(|e| format!("cannot write {}: {e}", path.display()));
+        return reflectrig_core::image_io::save_png(path, &img).map_err(|e| e.to_string());
     }
     let top_pct = nice_ceiling(shown.iter().map(|p| p.1).fold(0.0, f64::max) * 100.0);
     let lx0 = shown.iter().map(|p| p.0.log10()).fold(f64::INFINITY, f64::min).floor();
@@ -248,7 +248,7 @@ pub fn scatter(path: &Path, title: &str, x_label: &str, points: &[(f64, f64)], f
         fill(&mut img, x - 4, y - 4, 8, 8, red);
     }
     fill(&mut img, left, top + plot_h, plot_w, 1, black);
-    img.save_with_format(path, image::ImageFormat::Png).map_err(|e| format!("cannot write {}: {e}", path.display()))
+    reflectrig_core::image_io::save_png(path, &img).map_err(|e| e.to_string())
 }
 
 #[cfg(test)]

@@ -178,7 +178,7 @@ fn outline(lobes: &[Lobe], dirs: &[[f64; 3]], at: &[usize]) -> Vec<(u32, u32)> {
 /// a row per pixel, a column per method); returns the sheet's path.
 pub fn write(dir: &Path, pixels: &[(usize, usize)], methods: &[String], disks: &[Vec<RgbImage>]) -> Result<PathBuf, String> {
     std::fs::create_dir_all(dir).map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
-    let save = |img: &RgbImage, path: &Path| img.save_with_format(path, image::ImageFormat::Png).map_err(|e| format!("cannot write {}: {e}", path.display()));
+    let save = |img: &RgbImage, path: &Path| reflectrig_core::image_io::save_png(path, img).map_err(|e| e.to_string());
     for (p, &(x, y)) in pixels.iter().enumerate() {
         for (m, name) in methods.iter().enumerate() {
             save(&disks[p][m], &dir.join(format!("x{x}_y{y}_{name}.png")))?;

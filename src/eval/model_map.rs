@@ -42,7 +42,7 @@ pub fn model_map(field: &Path, out: &Path) -> Result<Vec<(Option<Model>, usize)>
             image.put_pixel((p % header.width) as u32, (p / header.width) as u32, colour(m));
         }
     }
-    image.save_with_format(out, image::ImageFormat::Png).map_err(|e| ModelMapError::Write { path: out.to_path_buf(), why: e.to_string() })?;
+    reflectrig_core::image_io::save_png(out, &image).map_err(|e| ModelMapError::Write { path: out.to_path_buf(), why: e.reason() })?;
     Ok(counts.into_iter().collect())
 }
 

@@ -41,8 +41,9 @@ impl Coefficients {
         unit: f64,
         progress: &dyn crate::jobs::ProgressSink,
     ) -> Result<(Coefficients, FitReport), ExportError> {
-        let mut store = Coefficients::new(folder, captured.width, captured.height, basis.terms()).map_err(ExportError::write(folder))?;
-        let report = fit_each(captured, lights, basis, exposure, progress, |p, fit| store.put(p, fit, unit).map_err(ExportError::write(folder)))?;
+        let scratch = |e: std::io::Error| ExportError::Write { path: folder.to_path_buf(), message: format!("the fit's scratch file beside the output: {e}") };
+        let mut store = Coefficients::new(folder, captured.width, captured.height, basis.terms()).map_err(scratch)?;
+        let report = fit_each(captured, lights, basis, exposure, progress, |p, fit| store.put(p, fit, unit).map_err(scratch))?;
         Ok((store, report))
     }
 

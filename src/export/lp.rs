@@ -89,13 +89,13 @@ pub fn export(
         match images {
             Images::Exr => {
                 let rgb: Vec<[f32; 3]> = sample.rgb.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-                reflectrig_core::image_io::write_exr(&path, width, height, &rgb).map_err(|e| image_error(e.to_string()))?;
+                reflectrig_core::image_io::write_exr(&path, width, height, &rgb).map_err(|e| image_error(e.reason()))?;
             }
             Images::Png16 => {
                 let data: Vec<u16> = sample.rgb.iter().map(|&v| ((f64::from(v) / exposure).clamp(0.0, 1.0) * 65535.0).round() as u16).collect();
                 let img =
                     image::ImageBuffer::<image::Rgb<u16>, _>::from_raw(width as u32, height as u32, data).ok_or_else(|| image_error("image size".into()))?;
-                img.save_with_format(&path, image::ImageFormat::Png).map_err(|e| image_error(e.to_string()))?;
+                reflectrig_core::image_io::save_png(&path, &img).map_err(|e| image_error(e.reason()))?;
             }
             Images::Jpg => {
                 let data: Vec<u8> = sample.rgb.iter().map(|&v| (super::fit::display(v, exposure) * 255.0).round() as u8).collect();

@@ -262,7 +262,7 @@ fn spacetime(path: &Path, height: usize, columns: &[(String, Column)]) -> Result
             }
         }
     }
-    img.save_with_format(path, image::ImageFormat::Png).map_err(|e| JobError::Draw(format!("cannot write {}: {e}", path.display())))
+    reflectrig_core::image_io::save_png(path, &img).map_err(|e| JobError::Draw(e.to_string()))
 }
 
 /// The error against the truth per pixel class of the uncompressed reconstruction, the same
