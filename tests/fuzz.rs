@@ -381,7 +381,7 @@ fn sample_rows(cases: u32) {
     // The header and the offset table end where the first block starts: at the table's
     // first offset, which is the table's own place plus 8 bytes per block.
     let u64_at = |at: usize| u64::from_le_bytes(valid[at..at + 8].try_into().unwrap()) as usize;
-    let head = (0..valid.len() - 8).find(|&at| [3, 40].iter().any(|blocks| u64_at(at) == at + 8 * blocks)).map(|at| u64_at(at)).expect("an offset table");
+    let head = (0..valid.len() - 8).find(|&at| [3, 40].iter().any(|blocks| u64_at(at) == at + 8 * blocks)).map(u64_at).expect("an offset table");
     let (tables, rest) = (valid[..head].to_vec(), valid[head..].to_vec());
     let strategy = prop_oneof![
         mutated_bytes(valid.clone()),
