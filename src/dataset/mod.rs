@@ -83,6 +83,9 @@ pub enum DatasetError {
     /// The output folder holds files that are not a dataset's.
     #[error("{} is not empty (it holds {entry}); choose an empty or a new folder", dir.display())]
     FolderNotEmpty { dir: PathBuf, entry: String },
+    /// The output folder's name is taken by a file.
+    #[error("{} is a file, not a folder; choose an empty or a new folder", dir.display())]
+    NotAFolder { dir: PathBuf },
     /// The output folder is inside another dataset.
     #[error("{} is inside the dataset {}; choose a folder outside it", dir.display(), dataset.display())]
     InsideDataset { dir: PathBuf, dataset: PathBuf },
@@ -536,6 +539,9 @@ pub fn create(dir: &Path) -> Result<Lock, DatasetError> {
 /// Refuses a folder that cannot become a new dataset: one holding a dataset or other
 /// files, or one inside another dataset.
 pub fn check_new_folder(dir: &Path) -> Result<(), DatasetError> {
+    if std::fs::metadata(dir).is_ok_and(|m| !m.is_dir()) {
+        return Err(DatasetError::NotAFolder { dir: dir.to_path_buf() });
+    }
     if dir.join(MANIFEST).exists() || dir.join(JOURNAL).exists() {
         return Err(DatasetError::NotEmpty { dir: dir.to_path_buf() });
     }
@@ -593,6 +599,9 @@ mod tests {
                 path.display()
             );
         }
+        // Nor can a file become one.
+        let e = create(&dir.path().join("notes.txt")).unwrap_err();
+        assert!(matches!(e, DatasetError::NotAFolder { .. }) && e.to_string().contains("is a file, not a folder"), "{e}");
     }
 
     #[test]
