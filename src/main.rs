@@ -300,6 +300,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Field { command: cli::FieldCommand::Merge { parts, out } } => {
+            jobs::output_file("--out", &out)?;
             let merged = reflectrig::field::merge::merge(&parts, &out)?;
             println!("{}: {} parts, {} tiles, {} bytes", out.display(), merged.parts, merged.tiles, merged.bytes);
             Ok(ExitCode::SUCCESS)
@@ -363,6 +364,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Inspect(args) if args.model_map.is_some() => {
             let field = args.model_map.clone().unwrap_or_default();
             let method = reflectrig::field::file::Reader::open(&field)?.header.method;
+            jobs::output_file("--out", &args.out)?;
             let counts = reflectrig::eval::model_map::model_map(&field, &args.out)?;
             let object: usize = counts.iter().filter(|(m, _)| m.is_some()).map(|(_, n)| n).sum();
             let shares: Vec<String> =

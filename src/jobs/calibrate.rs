@@ -89,9 +89,7 @@ fn brightest(captured: &Captured, progress: &dyn ProgressSink) -> Result<Vec<Opt
 
 pub fn calibrate(spec: &CalibrateSpec, progress: &dyn ProgressSink) -> Result<CalibrateReport, JobError> {
     super::refuse_output_inside(&spec.dataset, &spec.out)?;
-    if spec.out.is_dir() {
-        return Err(JobError::Invalid(format!("--out {}: a folder is there; give the calibration file's name", spec.out.display())));
-    }
+    super::output_file("--out", &spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     let camera = captured.camera_frame()?;
     let (width, height) = (captured.width, captured.height);

@@ -121,6 +121,9 @@ pub struct EvalReport {
 
 pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, JobError> {
     let methods = spec.methods.methods();
+    if let Some(chart) = &spec.chart {
+        super::output_file("--chart", chart)?;
+    }
     let captured = Captured::open(&spec.dataset)?;
     let sub = spec.subset.indices(&captured)?;
     let pixels = captured.object_pixels();
@@ -248,6 +251,7 @@ pub struct Inspected {
 
 /// Runs `inspect`.
 pub fn inspect(spec: &InspectSpec) -> Result<Inspected, JobError> {
+    super::check_output_folder(&spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     let camera = captured.camera_frame()?;
     let methods: Vec<_> = spec.methods.iter().map(|m| m.reconstruction(&camera)).collect();
@@ -274,7 +278,7 @@ pub fn inspect(spec: &InspectSpec) -> Result<Inspected, JobError> {
             disks[p] = plain.into_iter().zip(with).flat_map(|(a, b)| [a, b]).collect();
         }
         names = names.into_iter().flat_map(|n| [n.clone(), format!("{n}+lobes")]).collect();
-        std::fs::create_dir_all(&spec.out).map_err(|e| JobError::Draw(format!("cannot create {}: {e}", spec.out.display())))?;
+        super::output_folder(&spec.out)?;
         write_lobes(&spec.out.join("lobes.csv"), &spec.pixels, &fitted)?;
         fits = fitted;
     }

@@ -203,8 +203,8 @@ pub fn export(spec: &ExportSpec, progress: &dyn super::ProgressSink) -> Result<E
     let basis = spec.basis()?;
     super::refuse_output_inside(&spec.dataset, &spec.out)?;
     let folder = spec.is_folder();
-    if !folder && spec.out.is_dir() {
-        return Err(JobError::Invalid(format!("--out {}: a folder is there; --format {} writes a file", spec.out.display(), spec.format)));
+    if !folder {
+        super::output_file("--out", &spec.out)?;
     }
     // Refused before the dataset is read, so that a wrong output costs nothing.
     let staged = if folder { Some(Staged::new(&spec.out, spec.force)?) } else { None };

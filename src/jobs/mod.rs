@@ -110,6 +110,33 @@ impl JobError {
     }
 }
 
+/// Refuses the output folder `out` where a file has its name, before any work is done.
+pub fn check_output_folder(out: &Path) -> Result<(), JobError> {
+    if std::fs::metadata(out).is_ok_and(|m| !m.is_dir()) {
+        return Err(JobError::Invalid(format!("--out {} is a file; this command writes a folder there: give a new or a folder's path", out.display())));
+    }
+    Ok(())
+}
+
+/// Makes the output folder `out` and its parents, or refuses a file of that name.
+pub fn output_folder(out: &Path) -> Result<(), JobError> {
+    check_output_folder(out)?;
+    std::fs::create_dir_all(out).map_err(JobError::write(out))
+}
+
+/// Refuses the output file `out` where a folder has its name or its folder is missing,
+/// before any work is done for it.
+pub fn output_file(option: &str, out: &Path) -> Result<(), JobError> {
+    if out.is_dir() {
+        return Err(JobError::Invalid(format!("{option} {} is a folder; this command writes a file: give the file's path", out.display())));
+    }
+    let folder = crate::dataset::folder_of(out);
+    if !folder.is_dir() {
+        return Err(JobError::Invalid(format!("{option} {}: the folder {} does not exist; make it first", out.display(), folder.display())));
+    }
+    Ok(())
+}
+
 /// `path` made absolute with every link resolved, as far as it exists (an output that is
 /// yet to be written resolves through its nearest existing folder).
 fn resolved(path: &Path) -> PathBuf {

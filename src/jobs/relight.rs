@@ -60,6 +60,7 @@ pub struct Relit {
 
 pub fn relight_frames(spec: &RelightSpec, progress: &dyn ProgressSink) -> Result<Relit, JobError> {
     super::refuse_output_inside(&spec.field, &spec.out)?;
+    super::check_output_folder(&spec.out)?;
     let lightings = spec.light.lightings()?;
     let reader = Reader::open(&spec.field)?;
     let h = reader.header.clone();
@@ -73,7 +74,7 @@ pub fn relight_frames(spec: &RelightSpec, progress: &dyn ProgressSink) -> Result
         Relighting::Cut(error) => Source::Cut { field: Box::new(MappedField::open(reader)?), error },
     };
     let mapped = matches!(&source, Source::Cut { field, .. } if field.mapped);
-    std::fs::create_dir_all(&spec.out).map_err(JobError::write(&spec.out))?;
+    super::output_folder(&spec.out)?;
     progress.start(lightings.len() as u64, "frames");
     let (mut busy, mut kept, mut shared, mut estimate) = (0.0, 0usize, 0usize, 0f64);
     for (f, lighting) in lightings.iter().enumerate() {

@@ -417,3 +417,38 @@ fn relighting_by_the_cut_stays_within_half_a_percent_of_exact_and_a_bad_cut_is_r
         assert!(!nowhere.exists());
     }
 }
+
+/// An output folder where a file is, an output file where a folder is, or a file in a
+/// missing folder: each was an OS error's bare text ("File exists (os error 17)", "Is a
+/// directory", a temporary file's name), some only after the work was done.
+#[test]
+fn an_output_of_the_wrong_kind_or_in_a_missing_folder_is_refused_saying_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let (folder, file) = (dir.path().join("folder"), dir.path().join("file"));
+    std::fs::create_dir(&folder).unwrap();
+    std::fs::write(&file, "kept").unwrap();
+    let missing = dir.path().join("missing").join("out");
+    let (data, field) = (small_dataset().to_str().unwrap(), small_field().to_str().unwrap());
+    let (folder_s, file_s, missing_s) = (folder.to_str().unwrap(), file.to_str().unwrap(), missing.to_str().unwrap());
+    let cases: [(Vec<&str>, &str); 11] = [
+        (vec!["process", data, "--coeffs", "8", "--out", folder_s], "is a folder; this command writes a file"),
+        (vec!["process", data, "--coeffs", "8", "--out", missing_s], "does not exist; make it first"),
+        (vec!["field", "merge", field, "--out", folder_s], "is a folder; this command writes a file"),
+        (vec!["eval", data, "--methods", "linear", "--chart", folder_s], "is a folder"),
+        (vec!["export", data, "--format", "ptm", "--out", missing_s], "does not exist"),
+        (vec!["inspect", "--model-map", field, "--out", folder_s], "is a folder"),
+        (vec!["relight", field, "--light", "dir:0:0", "--out", file_s], "is a file; this command writes a folder there"),
+        (vec!["inspect", data, "--pixel", "1,1", "--out", file_s], "is a file"),
+        (vec!["study", "compression", data, "--out", file_s], "is a file"),
+        (vec!["study", "lobes", data, "--out", file_s], "is a file"),
+        (vec!["study", "tradeoff", data, "--out", file_s], "is a file"),
+    ];
+    for (args, says) in cases {
+        let out = reflectrig(&args);
+        no_panic(&out);
+        assert!(!out.status.success() && said(&out).contains(says), "{args:?}: {}", said(&out));
+    }
+    assert_eq!(std::fs::read_to_string(&file).unwrap(), "kept");
+    assert_eq!(std::fs::read_dir(&folder).unwrap().count(), 0);
+    assert!(!missing.parent().unwrap().exists());
+}

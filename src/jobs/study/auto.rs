@@ -90,7 +90,7 @@ impl AutoReport {
 pub fn auto(spec: &AutoSpec, progress: &dyn ProgressSink) -> Result<AutoReport, JobError> {
     check_sliver(spec.frames, spec.width_deg)?;
     super::super::refuse_output_inside(&spec.dataset, &spec.out)?;
-    std::fs::create_dir_all(&spec.out).map_err(JobError::write(&spec.out))?;
+    crate::jobs::output_folder(&spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     if spec.targets.is_empty() {
         return Err(JobError::Invalid("--targets: give at least one target".into()));

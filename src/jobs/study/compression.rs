@@ -101,6 +101,7 @@ pub(crate) fn check_sliver(frames: usize, width_deg: f64) -> Result<(), JobError
 pub fn compression(spec: &CompressionSpec, progress: &dyn ProgressSink) -> Result<CompressionReport, JobError> {
     check_sliver(spec.frames, spec.width_deg)?;
     super::super::refuse_output_inside(&spec.dataset, &spec.out)?;
+    crate::jobs::check_output_folder(&spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     let camera = captured.camera_frame()?;
     let method = spec.method.reconstruction(&camera);
@@ -152,7 +153,7 @@ pub fn compression(spec: &CompressionSpec, progress: &dyn ProgressSink) -> Resul
     let (rows, shown, reference) = study.finish();
 
     let out = &spec.out;
-    std::fs::create_dir_all(out).map_err(JobError::write(out))?;
+    crate::jobs::output_folder(out)?;
     let write = |name: &str, text: String| std::fs::write(out.join(name), text).map_err(JobError::write(&out.join(name)));
     let mut csv = String::from("basis,rule,value,denoise,precision,l2,h1,l2_truth,h1_truth,avg_coeffs,bytes_per_pixel,ratio,relight_seconds\n");
     for r in &rows {

@@ -92,6 +92,7 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
         return Err(JobError::Invalid("a chunk of the study holds at least one pixel".into()));
     }
     crate::jobs::refuse_output_inside(&spec.dataset, &spec.out)?;
+    crate::jobs::check_output_folder(&spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     let camera = captured.camera_frame()?;
     let method = spec.method.reconstruction(&camera);
@@ -205,7 +206,7 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
         fit_seconds,
         files: vec!["lobes.csv".into(), "lobes.json".into()],
     };
-    std::fs::create_dir_all(&spec.out).map_err(JobError::write(&spec.out))?;
+    crate::jobs::output_folder(&spec.out)?;
     let mut csv = String::from("variant,class,pixels,l2,h1,jitter\n");
     for r in &report.rows {
         csv += &format!("{},{},{},{},{},{}\n", r.variant, r.class, r.pixels, r.errors.l2, r.errors.h1, r.errors.jitter);

@@ -166,6 +166,7 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
     }
     super::compression::check_sliver(spec.frames, spec.width_deg)?;
     super::super::refuse_output_inside(&spec.dataset, &spec.out)?;
+    crate::jobs::check_output_folder(&spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     let camera = captured.camera_frame()?;
     let subsets: Vec<(Capture, Vec<usize>)> = spec.captures.iter().map(|&c| Ok((c, c.indices(&captured)?))).collect::<Result<_, JobError>>()?;
@@ -508,7 +509,7 @@ fn compress(grids: &[[Vec<f32>; 3]], compressors: &[Compressor], beyond: &[f64])
 
 /// The CSV, the JSON and the three Pareto plots; returns their names.
 fn write(out: &Path, rows: &[Row]) -> Result<Vec<String>, JobError> {
-    std::fs::create_dir_all(out).map_err(JobError::write(out))?;
+    crate::jobs::output_folder(out)?;
     let put = |name: &str, text: String| std::fs::write(out.join(name), text).map_err(JobError::write(&out.join(name)));
     let mut csv = String::from(
         "capture,samples,held_out,capture_seconds,method,basis,rule,value,pixels_per_second,bytes_per_pixel,relight_seconds,e_avg,l2_truth,h1_truth,l2_diffuse,l2_shadowed,l2_specular,front_time,front_bytes,front_capture\n",
