@@ -625,8 +625,6 @@ pub struct TradeoffArgs {
     /// Also each method with specular lobes (`METHOD+lobes`), as `process --lobes` does.
     #[arg(long)]
     pub lobes: bool,
-    /// The folder the drawings go to (each pixel's disk per method, and
-    /// contact-sheet.png); with --model-map, the PNG file.
     #[arg(long)]
     pub out: PathBuf,
 }
