@@ -210,6 +210,7 @@ async fn open_with_backoff(device: Device, path: &str, baud: u32) -> Result<BoxP
     for _ in 0..9 {
         match serial::open(device, path, baud) {
             Ok(p) => return Ok(p),
+            Err(e @ DeviceError::NotAPort { .. }) => return Err(e),
             Err(e) => last = Some(e),
         }
         tokio::time::sleep(delay).await;
@@ -941,4 +942,28 @@ fn journaled_missing(dir: &Path, manifest: &Manifest) -> Result<Vec<usize>, Data
 /// The text of a panic's payload.
 fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
     panic.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| panic.downcast_ref::<String>().cloned()).unwrap_or_else(|| "a panic".into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A port path naming a file or a folder was retried for 14 s before its error.
+    #[tokio::test(start_paused = true)]
+    async fn a_port_that_is_a_file_or_a_folder_is_refused_at_once_and_a_missing_one_retried() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("port");
+        std::fs::write(&file, "").unwrap();
+        for (path, what) in [(file.to_str().unwrap(), "a regular file"), (dir.path().to_str().unwrap(), "a folder")] {
+            let started = tokio::time::Instant::now();
+            let e = open_with_backoff(Device::Turntable, path, 115_200).await.err().expect("opened");
+            assert!(matches!(e, DeviceError::NotAPort { .. }) && e.to_string().contains(what), "{e}");
+            assert_eq!(started.elapsed(), Duration::ZERO, "{path} was retried");
+        }
+        // A port that is not there (yet) may be a USB device coming back: retried.
+        let started = tokio::time::Instant::now();
+        let e = open_with_backoff(Device::Brace, dir.path().join("none").to_str().unwrap(), 115_200).await.err().expect("opened");
+        assert!(matches!(e, DeviceError::Open { .. }), "{e}");
+        assert!(started.elapsed() > Duration::from_secs(5));
+    }
 }

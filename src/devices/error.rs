@@ -32,6 +32,10 @@ pub enum DeviceError {
         #[source]
         source: std::io::Error,
     },
+    /// What the config names as the port is a file, a folder or another non-device: no
+    /// retry opens it.
+    #[error("{device}: {path} is {what}, not a serial port")]
+    NotAPort { device: Device, path: String, what: &'static str },
     /// The port failed or closed under us: the device was probably unplugged.
     #[error("{device}: port lost: {source}")]
     PortLost {
@@ -74,6 +78,7 @@ impl DeviceError {
     pub fn device(&self) -> Device {
         match self {
             DeviceError::Open { device, .. }
+            | DeviceError::NotAPort { device, .. }
             | DeviceError::PortLost { device, .. }
             | DeviceError::Timeout { device, .. }
             | DeviceError::Refused { device, .. }

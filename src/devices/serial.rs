@@ -15,7 +15,23 @@ pub type BoxPort = Box<dyn Port>;
 
 /// Opens a serial port (or a pty) for a device.
 pub fn open(device: Device, path: &str, baud: u32) -> Result<BoxPort, DeviceError> {
+    use std::os::unix::fs::FileTypeExt;
     use tokio_serial::SerialPortBuilderExt;
+    // A path that is there but no device will never open: said now, not after retries.
+    if let Ok(m) = std::fs::metadata(path) {
+        let what = if m.is_dir() {
+            "a folder"
+        } else if m.is_file() {
+            "a regular file"
+        } else if !m.file_type().is_char_device() {
+            "not a character device"
+        } else {
+            ""
+        };
+        if !what.is_empty() {
+            return Err(DeviceError::NotAPort { device, path: path.to_string(), what });
+        }
+    }
     let stream = tokio_serial::new(path, baud).timeout(Duration::from_millis(100)).open_native_async().map_err(|e| DeviceError::Open {
         device,
         path: path.to_string(),
