@@ -20,15 +20,15 @@ pub fn open(device: Device, path: &str, baud: u32) -> Result<BoxPort, DeviceErro
     // A path that is there but no device will never open: said now, not after retries.
     if let Ok(m) = std::fs::metadata(path) {
         let what = if m.is_dir() {
-            "a folder"
+            Some("a folder")
         } else if m.is_file() {
-            "a regular file"
+            Some("a regular file")
         } else if !m.file_type().is_char_device() {
-            "not a character device"
+            Some("a special file but no character device")
         } else {
-            ""
+            None
         };
-        if !what.is_empty() {
+        if let Some(what) = what {
             return Err(DeviceError::NotAPort { device, path: path.to_string(), what });
         }
     }
