@@ -35,10 +35,10 @@ fn check_size(path: &Path, pixels: usize, width: usize, height: usize) -> Result
 }
 
 /// Writes `image` as a PNG (or another of `image`'s formats), encoded in memory first:
-/// `image`'s own `save` writes through a `BufWriter` it never flushes, so a write that
-/// fails when the buffer is dropped (a full disk, for any file under 8 KB) is lost and a
-/// truncated file is left as if written. A failed write here removes the regular file it
-/// left (never a device or anything else found at `path`).
+/// `image`'s own `save` writes through a `BufWriter` it never flushes, so the failure of
+/// the last write, made as the buffer is dropped (a full disk), is lost: any file may lose
+/// its last 8 KB, and one smaller than that is left empty, as if written. A failed write
+/// here removes the regular file it left (never a device or anything else at `path`).
 pub fn save_image<P>(path: &Path, image: &image::ImageBuffer<P, Vec<P::Subpixel>>, format: image::ImageFormat) -> Result<(), ImageError>
 where
     P: image::Pixel + image::PixelWithColorType,
