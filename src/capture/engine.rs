@@ -159,7 +159,7 @@ pub enum CaptureError {
     #[error(transparent)]
     Dataset(#[from] DatasetError),
     /// A device could not be brought up at the start.
-    #[error("{0}; check the port and that the device is powered, then try again")]
+    #[error("{0}; {advice}", advice = device_advice(.0))]
     Device(#[from] DeviceError),
     /// The camera failed at the start (the dark frame).
     #[error("camera: {0}")]
@@ -168,6 +168,15 @@ pub enum CaptureError {
     /// fresh connection to the brace, unless `lights_off` says that failed too.
     #[error("the capture session failed unexpectedly ({message}); lights off: {}", if *.lights_off { "yes" } else { "FAILED, switch them off by hand" })]
     Panicked { message: String, lights_off: bool },
+}
+
+/// What to do about a device that did not come up: a path that is no port will never be
+/// one, whatever is plugged in.
+fn device_advice(e: &DeviceError) -> &'static str {
+    match e {
+        DeviceError::NotAPort { .. } => "give the device's port in the config",
+        _ => "check the port and that the device is powered, then try again",
+    }
 }
 
 #[derive(Debug)]
@@ -959,6 +968,9 @@ mod tests {
             let e = open_with_backoff(Device::Turntable, path, 115_200).await.err().expect("opened");
             assert!(matches!(e, DeviceError::NotAPort { .. }) && e.to_string().contains(what), "{e}");
             assert_eq!(started.elapsed(), Duration::ZERO, "{path} was retried");
+            // No advice to check that the device is powered: the path will never be one.
+            let said = CaptureError::from(e).to_string();
+            assert!(said.contains("give the device's port") && !said.contains("powered"), "{said}");
         }
         // A port that is not there (yet) may be a USB device coming back: retried.
         let started = tokio::time::Instant::now();

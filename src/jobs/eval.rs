@@ -157,6 +157,9 @@ pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, 
                 tracing::warn!("skipping {}: {e}", method.name());
                 operators.push(None);
             }
+            Err(e @ recon::ReconError::TooFewSamples { .. }) => {
+                return Err(JobError::Invalid(format!("{e}: --subset leaves {} of the {} samples; give a subset with more", sub.len(), directions.len())))
+            }
             Err(e) => return Err(e.into()),
         }
     }

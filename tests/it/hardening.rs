@@ -275,6 +275,8 @@ fn exports_and_studies_refuse_what_they_cannot_measure() {
         (vec!["study", "compression", data.to_str().unwrap(), "--frames", "0", "--out", study.to_str().unwrap()], "--frames"),
         (vec!["study", "compression", data.to_str().unwrap(), "--width", "0", "--out", study.to_str().unwrap()], "--width"),
         (vec!["study", "compression", data.to_str().unwrap(), "--width", "nan", "--out", study.to_str().unwrap()], "--width"),
+        // Too few samples left by the subset: said as the subset's doing.
+        (vec!["eval", data.to_str().unwrap(), "--methods", "linear", "--subset", "every:1000"], "--subset leaves 1 of the 8 samples"),
     ] {
         let out = reflectrig(&args);
         no_panic(&out);
