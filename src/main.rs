@@ -8,13 +8,12 @@ mod cli;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::Parser;
 use cli::{Bar, Cli, Command};
 use reflectrig::jobs;
 use reflectrig::rig::RigConfig;
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = Cli::parse_args();
     cli::logging::init(cli.log_format);
     match run(cli.command) {
         Ok(code) => code,

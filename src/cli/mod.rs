@@ -31,6 +31,25 @@ pub struct Cli {
     pub command: Command,
 }
 
+impl Cli {
+    /// Parses the process's arguments, exiting with clap's message on an error. A value
+    /// that is a negative number (`--denoise -1`, `--target -0.5`) is taken as the
+    /// option's value, so that the option's own check says what range it takes, rather
+    /// than as an unknown flag `-1`.
+    pub fn parse_args() -> Cli {
+        let matches = accept_negative_numbers(<Cli as clap::CommandFactory>::command()).get_matches();
+        <Cli as clap::FromArgMatches>::from_arg_matches(&matches).unwrap_or_else(|e| e.exit())
+    }
+}
+
+/// Every option that takes a value, in `command` and its subcommands, accepts a negative
+/// number as that value.
+fn accept_negative_numbers(command: clap::Command) -> clap::Command {
+    command
+        .mut_args(|arg| if arg.get_action().takes_values() { arg.allow_negative_numbers(true) } else { arg })
+        .mut_subcommands(accept_negative_numbers)
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum LogFormat {
     Human,
@@ -479,7 +498,7 @@ pub struct InspectArgs {
     #[arg(required_unless_present = "model_map")]
     pub dataset: Option<PathBuf>,
     /// A pixel to draw, as X,Y (repeat for more).
-    #[arg(long = "pixel", required_unless_present = "model_map", value_parser = parse_pixel)]
+    #[arg(long = "pixel", required_unless_present = "model_map", value_parser = parse_pixel, allow_hyphen_values = true)]
     pub pixels: Vec<(usize, usize)>,
     /// Instead: a PNG (--out) of the model each pixel of this field keeps (black: none;
     /// blue to red: MBA stopped after 1 to 8 levels, as `process --method auto` keeps it;

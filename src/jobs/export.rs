@@ -183,7 +183,7 @@ impl ExportSpec {
         self.basis()?;
         if let Some(e) = self.exposure {
             if !(e.is_finite() && e > 0.0) {
-                return Err(JobError::Invalid(format!("--exposure {e}: give the positive radiance per unit irradiance that is to show as white")));
+                return Err(JobError::Invalid(format!("--exposure {e:?}: give the positive radiance per unit irradiance that is to show as white")));
             }
         }
         if !self.is_folder() && self.force {

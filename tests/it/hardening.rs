@@ -454,3 +454,27 @@ fn an_output_of_the_wrong_kind_or_in_a_missing_folder_is_refused_saying_so() {
     assert_eq!(std::fs::read_dir(&folder).unwrap().count(), 0);
     assert!(!missing.parent().unwrap().exists());
 }
+
+/// A negative number given to an option (`--denoise -1`) was taken by clap for an unknown
+/// flag `-1`, whose message named no range; it now reaches the option's own check.
+#[test]
+fn a_negative_number_given_to_an_option_reaches_the_options_own_check() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_path = dir.path().join("out");
+    let (data, out_s) = (small_dataset().to_str().unwrap(), out_path.to_str().unwrap());
+    let cases: [(Vec<&str>, &str); 6] = [
+        (vec!["process", data, "--threshold", "-1", "--out", out_s], "--threshold -1.0: a fraction between 0 and 1"),
+        (vec!["process", data, "--threshold", "0.01", "--denoise", "-1", "--out", out_s], "--denoise -1.0: give S"),
+        (vec!["process", data, "--method", "auto", "--target", "-0.5", "--threshold", "0.01", "--out", out_s], "--target -0.5: a fraction from 0 to 10"),
+        (vec!["export", data, "--format", "lp", "--exposure", "-2", "--out", out_s], "--exposure -2.0: give the positive radiance"),
+        (vec!["inspect", data, "--pixel", "-1,2", "--out", out_s], "a pixel is X,Y with whole numbers, got `-1,2`"),
+        (vec!["study", "compression", data, "--width", "-3", "--out", out_s], "--width -3.0: give the sliver's width in degrees"),
+    ];
+    for (args, says) in cases {
+        let out = reflectrig(&args);
+        no_panic(&out);
+        let text = said(&out);
+        assert!(!out.status.success() && text.contains(says) && !text.contains("unexpected argument"), "{args:?}: {text}");
+    }
+    assert!(!out_path.exists());
+}

@@ -93,7 +93,7 @@ pub(crate) fn check_sliver(frames: usize, width_deg: f64) -> Result<(), JobError
         return Err(JobError::Invalid(format!("--frames {frames}: give the rotating sliver's frames, from 1 to 100000")));
     }
     if !(width_deg.is_finite() && width_deg > 0.0 && width_deg <= 360.0) {
-        return Err(JobError::Invalid(format!("--width {width_deg}: give the sliver's width in degrees, > 0 and at most 360")));
+        return Err(JobError::Invalid(format!("--width {width_deg:?}: give the sliver's width in degrees, > 0 and at most 360")));
     }
     Ok(())
 }
