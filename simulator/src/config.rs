@@ -290,10 +290,16 @@ impl SimConfig {
                 return Err(invalid(&format!("{s}.{key}"), v, "a finite number ≥ 0"));
             }
         }
-        // Far beyond these, waits overflow a Duration; well before, a dry run never ends.
-        for (key, v, max) in
-            [("time_scale", self.time_scale, 1000.0), ("faults.delay_s", self.faults.delay_s, 3600.0), ("faults.vanish_s", self.faults.vanish_s, 3600.0)]
-        {
+        // Far beyond the first three, waits overflow a Duration, and well before, a dry run
+        // never ends; noise beyond the 16-bit range or a light jittered beyond the
+        // horizon simulates no camera or brace.
+        for (key, v, max) in [
+            ("time_scale", self.time_scale, 1000.0),
+            ("faults.delay_s", self.faults.delay_s, 3600.0),
+            ("faults.vanish_s", self.faults.vanish_s, 3600.0),
+            ("read_noise_dn", self.read_noise_dn, 65535.0),
+            ("light_jitter_deg", self.light_jitter_deg, 90.0),
+        ] {
             if v > max {
                 return Err(invalid(&format!("{s}.{key}"), v, &format!("at most {max}")));
             }

@@ -83,8 +83,8 @@ impl Calibration {
             if l.index >= lights || std::mem::replace(&mut seen[l.index as usize], true) {
                 return Err(format!("{at}: each index below {lights} at most once"));
             }
-            if !(l.azimuth_deg.is_finite() && l.elevation_deg.is_finite() && l.elevation_deg > 0.0 && l.elevation_deg <= 90.0) {
-                return Err(format!("{at}: azimuth {}°, elevation {}° (an elevation in (0, 90])", l.azimuth_deg, l.elevation_deg));
+            if !((-360.0..=360.0).contains(&l.azimuth_deg) && l.elevation_deg.is_finite() && l.elevation_deg > 0.0 && l.elevation_deg <= 90.0) {
+                return Err(format!("{at}: azimuth {}°, elevation {}° (an azimuth within ±360°, an elevation in (0, 90])", l.azimuth_deg, l.elevation_deg));
             }
             if let Some(e) = l.irradiance {
                 if !(e.is_finite() && e > 0.0 && e < 100.0) {

@@ -651,8 +651,8 @@ fn validate_brace(raw: raw::Brace, rig: &Rig) -> Result<Brace, Invalid> {
             ));
         }
         if let (Some(az), Some(el)) = (cal.azimuth_deg, cal.elevation_deg) {
-            if !az.is_finite() {
-                return Err(Invalid::new(&key("azimuth_deg"), az, "a finite azimuth in degrees"));
+            if !azimuth_in_range(az) {
+                return Err(Invalid::new(&key("azimuth_deg"), az, AZIMUTH_RANGE));
             }
             if !(el.is_finite() && el > 0.0 && el <= 90.0) {
                 return Err(Invalid::new(&key("elevation_deg"), el, "an elevation above the horizon, in (0, 90] degrees"));
@@ -707,8 +707,8 @@ fn validate_camera(raw: raw::Camera) -> Result<Camera, Invalid> {
     if !(raw.elevation_deg.is_finite() && raw.elevation_deg > 0.0 && raw.elevation_deg <= 90.0) {
         return Err(Invalid::new("camera.elevation_deg", raw.elevation_deg, "an elevation above the horizon, in (0, 90] degrees"));
     }
-    if !raw.azimuth_deg.is_finite() {
-        return Err(Invalid::new("camera.azimuth_deg", raw.azimuth_deg, "a finite azimuth in degrees"));
+    if !azimuth_in_range(raw.azimuth_deg) {
+        return Err(Invalid::new("camera.azimuth_deg", raw.azimuth_deg, AZIMUTH_RANGE));
     }
     if !(raw.blocked_radius_deg.is_finite() && (0.0..45.0).contains(&raw.blocked_radius_deg)) {
         return Err(Invalid::new("camera.blocked_radius_deg", raw.blocked_radius_deg, "an angular radius in [0, 45) degrees"));
@@ -772,6 +772,14 @@ fn validate_camera(raw: raw::Camera) -> Result<Camera, Invalid> {
         format,
         develop: crate::capture::develop::Develop { demosaic, color_matrix, white_balance },
     })
+}
+
+/// What a config's azimuth may be. Beyond a turn either way it is no typing a lab does on
+/// purpose, and at 1e300 degrees the conversion to radians loses the angle.
+const AZIMUTH_RANGE: &str = "an azimuth in degrees, from -360 to 360";
+
+fn azimuth_in_range(azimuth_deg: f64) -> bool {
+    (-360.0..=360.0).contains(&azimuth_deg)
 }
 
 fn validate_capture(raw: raw::Capture) -> Result<Capture, Invalid> {
