@@ -536,6 +536,35 @@ pub fn create(dir: &Path) -> Result<Lock, DatasetError> {
     Ok(lock)
 }
 
+/// Removes a dataset that [`create`] made and into which no sample went: a session that
+/// failed before its first sample (a wrong port, no camera) leaves nothing, so the same
+/// command can be run again. The folder goes too when `made_folder`. A dataset with a
+/// journaled sample, a sample file or any file of its own is left as it is. Returns whether
+/// it was removed.
+pub fn discard_unstarted(dir: &Path, made_folder: bool) -> bool {
+    let Ok(lock) = lock(dir) else { return false };
+    let empty = |sub: &str| std::fs::read_dir(dir.join(sub)).map(|mut d| d.next().is_none()).unwrap_or(true);
+    let journal_empty = std::fs::metadata(dir.join(JOURNAL)).is_ok_and(|m| m.len() == 0);
+    let ours = |name: &str| [MANIFEST, JOURNAL, CLASSES, SAMPLES, RAW, LOCK].contains(&name);
+    let only_ours = std::fs::read_dir(dir).is_ok_and(|d| d.flatten().all(|e| ours(&e.file_name().to_string_lossy())));
+    if !(journal_empty && empty(SAMPLES) && empty(RAW) && only_ours) {
+        return false;
+    }
+    // The manifest first: without it, what is left is a folder that `create` takes again.
+    for name in [MANIFEST, JOURNAL, CLASSES] {
+        let _ = std::fs::remove_file(dir.join(name));
+    }
+    for sub in [SAMPLES, RAW] {
+        let _ = std::fs::remove_dir(dir.join(sub));
+    }
+    let _ = std::fs::remove_file(dir.join(LOCK));
+    drop(lock);
+    if made_folder {
+        let _ = std::fs::remove_dir(dir);
+    }
+    true
+}
+
 /// Refuses a folder that cannot become a new dataset: one holding a dataset or other
 /// files, or one inside another dataset.
 pub fn check_new_folder(dir: &Path) -> Result<(), DatasetError> {
@@ -578,6 +607,34 @@ pub fn remove_leftovers(dir: &Path) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn only_a_dataset_with_no_sample_and_no_file_of_its_own_is_discarded() {
+        let root = tempfile::tempdir().unwrap();
+        let made = |name: &str| {
+            let dir = root.path().join(name);
+            drop(create(&dir).unwrap());
+            std::fs::write(dir.join(MANIFEST), "planned").unwrap();
+            std::fs::write(dir.join(JOURNAL), "").unwrap();
+            dir
+        };
+        let journaled = made("journaled");
+        std::fs::write(journaled.join(JOURNAL), "{\"index\":0}\n").unwrap();
+        let with_sample = made("with-sample");
+        std::fs::write(with_sample.join(SAMPLES).join("s0000.exr"), "x").unwrap();
+        let with_notes = made("with-notes");
+        std::fs::write(with_notes.join("notes.txt"), "mine").unwrap();
+        for kept in [&journaled, &with_sample, &with_notes] {
+            assert!(!discard_unstarted(kept, true), "{}", kept.display());
+            assert!(kept.join(MANIFEST).is_file(), "{}", kept.display());
+        }
+        let unstarted = made("unstarted");
+        assert!(discard_unstarted(&unstarted, false));
+        assert_eq!(std::fs::read_dir(&unstarted).unwrap().count(), 0, "the folder stays, empty");
+        let made_here = made("made-here");
+        assert!(discard_unstarted(&made_here, true));
+        assert!(!made_here.exists());
+    }
 
     #[test]
     fn a_path_that_is_no_dataset_is_refused_saying_what_it_is() {

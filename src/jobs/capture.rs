@@ -86,17 +86,29 @@ pub async fn run(spec: &CaptureSpec, control_rx: watch::Receiver<Command>, progr
     if config.is_simulated() && !spec.dry_run {
         return Err(JobError::Invalid(format!("{}: the camera is simulated; add --dry-run to capture on the simulated rig", config.source.display())));
     }
-    let prepared = match &spec.start {
+    let folder_existed = dir.exists();
+    let (prepared, created) = match &spec.start {
         // Resuming a capture killed before its manifest was written is starting it.
-        Start::Resume { config: Some(_), .. } if !dir.join(crate::dataset::MANIFEST).exists() => Prepared::create(&config, &text, &dir)?,
-        Start::Resume { verify, .. } => Prepared::resume(&config, &dir, *verify)?,
-        Start::New { .. } => Prepared::create(&config, &text, &dir)?,
+        Start::Resume { config: Some(_), .. } if !dir.join(crate::dataset::MANIFEST).exists() => (Prepared::create(&config, &text, &dir)?, true),
+        Start::Resume { verify, .. } => (Prepared::resume(&config, &dir, *verify)?, false),
+        Start::New { .. } => (Prepared::create(&config, &text, &dir)?, true),
     };
     tracing::info!("{}: {} of {} samples to take", dir.display(), prepared.todo().len(), prepared.manifest.sample.len());
-    let outcome = if spec.dry_run {
-        dry_run(&config, &dir, prepared, control_rx, progress_tx.clone()).await?
+    let session = if spec.dry_run {
+        dry_run(&config, &dir, prepared, control_rx, progress_tx.clone()).await
     } else {
-        on_the_rig(&config, prepared, control_rx, progress_tx.clone()).await?
+        on_the_rig(&config, prepared, control_rx, progress_tx.clone()).await
+    };
+    let outcome = match session {
+        Ok(outcome) => outcome,
+        Err(e) => {
+            // A session that failed before its first sample leaves no dataset that would
+            // refuse the same command run again.
+            if created && crate::dataset::discard_unstarted(&dir, !folder_existed) {
+                tracing::info!("{}: no sample was taken, so the new dataset is removed", dir.display());
+            }
+            return Err(e);
+        }
     };
     if let (Outcome::Complete, Some(p)) = (&outcome, &config.processing) {
         let report = |h: HandOff| progress_tx.send_modify(|p| p.processing = Some(h));

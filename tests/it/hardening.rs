@@ -498,3 +498,31 @@ fn an_azimuth_beyond_a_turn_and_noise_or_jitter_no_rig_has_are_refused_naming_th
     let text = sim_small().replacen("azimuth_deg = 0.0", "azimuth_deg = -360.0", 1);
     assert!(RigConfig::parse(Path::new("test.toml"), &text).is_ok(), "a turn back is an azimuth");
 }
+
+/// A new capture whose turntable port was wrong left a manifest and an empty journal, so
+/// that the same command, run again once the port was mended, said "already holds a
+/// dataset" of a dataset with no sample. A session that fails before its first sample now
+/// removes what it made; a folder that was there before stays.
+#[test]
+fn a_new_capture_that_fails_before_its_first_sample_leaves_nothing_behind() {
+    let dir = tempfile::tempdir().unwrap();
+    let not_a_port = dir.path().join("not-a-port");
+    std::fs::write(&not_a_port, "").unwrap();
+    let text = std::fs::read_to_string(common::configs_dir().join("lightstage.toml")).unwrap();
+    let from = "port = \"/dev/serial/by-id/usb-Arduino_Uno-if00\"";
+    assert!(text.contains(from), "lightstage.toml has no `{from}`");
+    let config = dir.path().join("rig.toml");
+    std::fs::write(&config, text.replacen(from, &format!("port = {:?}", not_a_port.to_str().unwrap()), 1)).unwrap();
+    let (new_folder, empty_folder) = (dir.path().join("new"), dir.path().join("empty"));
+    std::fs::create_dir(&empty_folder).unwrap();
+    for out in [&new_folder, &empty_folder] {
+        for _ in 0..2 {
+            let run = reflectrig(&["capture", "--config", config.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+            no_panic(&run);
+            let text = said(&run);
+            assert!(!run.status.success() && text.contains("turntable") && !text.contains("already holds a dataset"), "{text}");
+        }
+    }
+    assert!(!new_folder.exists(), "the folder the capture made is removed");
+    assert_eq!(std::fs::read_dir(&empty_folder).unwrap().count(), 0, "the folder given stays, empty");
+}
