@@ -307,13 +307,17 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Process(args) => {
             let spec = args.spec()?;
             let p = jobs::process::process(&spec, &Bar::new())?;
+            // A shard may hold no pixel; it has no per-pixel figures.
+            let per_pixel = match p.pixels {
+                0 => String::new(),
+                n => format!(" ({:.1} per pixel)", p.bytes as f64 / n as f64),
+            };
             println!(
-                "{}: {} pixels, {:.1} coefficients per pixel on average, {} bytes ({:.1} per pixel), {:.1} s",
+                "{}: {} pixels, {:.1} coefficients per pixel on average, {} bytes{per_pixel}, {:.1} s",
                 spec.out.display(),
                 p.pixels,
                 p.average_coefficients,
                 p.bytes,
-                p.bytes as f64 / p.pixels.max(1) as f64,
                 p.seconds
             );
             let busy: f64 = p.stage_seconds.iter().sum::<f64>().max(1e-9);

@@ -221,6 +221,10 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
     let pixels = captured.width * captured.height;
     let all_tiles = pixels.div_ceil(TILE_PIXELS);
     let tiles = spec.shard.map_or(0..all_tiles, |s| s.tiles(all_tiles));
+    if let (Some(shard), true) = (spec.shard, tiles.is_empty()) {
+        // Harmless (merge takes the empty part), but more shards than tiles is likely a slip.
+        tracing::warn!("shard {shard} holds no tile: the image has {all_tiles} tiles of {TILE_PIXELS} pixels, fewer than {} shards", shard.count);
+    }
     let samples = captured.manifest.sample.len();
     let bands = Bands::new(&object, pixels, TILE_PIXELS, tiles.clone(), samples, spec.band_budget);
     let target = Target::Grid(grid);

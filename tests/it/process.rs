@@ -68,6 +68,10 @@ fn sharded_runs_merge_into_the_bytes_of_an_unsharded_run_for_1_2_3_and_7_shards(
         parts.reverse();
         assert_merges_into(&parts, &dir.path().join(format!("merged-{count}.field")), whole(), &format!("{count} shards"));
     }
+    // More shards than the image has tiles: the first holds none, which is said.
+    let o = process(dataset(), &["--shard", "1/99"], &dir.path().join("empty.part"));
+    let text = said(&o);
+    assert!(o.status.success() && text.contains("shard 1/99 holds no tile") && text.contains(" 0 pixels") && !text.contains("per pixel)"), "{text}");
 }
 
 #[test]
