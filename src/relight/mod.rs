@@ -55,6 +55,17 @@ impl std::str::FromStr for LightSpec {
         // An azimuth or a rotation within one turn: reduced here exactly (fmod is), where
         // a sum with a huge angle later would lose the grid's own φ to rounding.
         let angle = |s: &str| number(s).map(|v| v.rem_euclid(360.0));
+        if let Some(rest) = spec.strip_prefix("env:") {
+            // A file's name may hold colons: a rotation is what follows the last one.
+            let (file, rotation_deg) = match rest.rsplit_once(':') {
+                Some((file, r)) => (file, angle(r).map_err(|_| bad(&format!("the rotation `{r}` is not a number of degrees")))?),
+                None => (rest, 0.0),
+            };
+            if file.is_empty() {
+                return Err(bad("no FILE"));
+            }
+            return Ok(LightSpec::Env { path: PathBuf::from(file), rotation_deg });
+        }
         let (kind, rest) = spec.split_once(':').ok_or_else(|| bad("no `:`"))?;
         let parts: Vec<&str> = rest.split(':').collect();
         Ok(match (kind, parts.as_slice()) {
@@ -71,8 +82,6 @@ impl std::str::FromStr for LightSpec {
                     n.trim().parse::<usize>().ok().filter(|n| (1..=MAX_FRAMES).contains(n)).ok_or_else(|| bad("FRAMES is a whole number from 1 to 1000000"))?;
                 LightSpec::SliverAnimation { frames, width_deg: positive(number(w)?, &bad)? }
             }
-            ("env", [file]) => LightSpec::Env { path: PathBuf::from(file), rotation_deg: 0.0 },
-            ("env", [file, r]) => LightSpec::Env { path: PathBuf::from(file), rotation_deg: angle(r)? },
             _ => return Err(bad("unknown form")),
         })
     }
@@ -361,7 +370,10 @@ mod tests {
         assert_eq!(LightSpec::from_str("dir:30:45").unwrap(), LightSpec::Directional { theta_deg: 30.0, phi_deg: 45.0 });
         assert_eq!(LightSpec::from_str("sliver-anim:32:11.25").unwrap(), LightSpec::SliverAnimation { frames: 32, width_deg: 11.25 });
         assert_eq!(LightSpec::from_str("env:sky.exr:90").unwrap(), LightSpec::Env { path: "sky.exr".into(), rotation_deg: 90.0 });
-        for bad in ["sliver", "dir:100:0", "sliver:0:-1", "sliver-anim:0:10", "point:1:2", "dir:x:1"] {
+        assert_eq!(LightSpec::from_str("env:sky.exr").unwrap(), LightSpec::Env { path: "sky.exr".into(), rotation_deg: 0.0 });
+        // A map's name may hold colons; the rotation follows the last.
+        assert_eq!(LightSpec::from_str("env:maps:2026/sky.exr:45").unwrap(), LightSpec::Env { path: "maps:2026/sky.exr".into(), rotation_deg: 45.0 });
+        for bad in ["sliver", "dir:100:0", "sliver:0:-1", "sliver-anim:0:10", "point:1:2", "dir:x:1", "env:", "env::90", "env:sky.exr:east"] {
             let e = LightSpec::from_str(bad).unwrap_err().to_string();
             assert!(e.contains("sliver-anim:FRAMES:WIDTH"), "{bad}: {e}");
         }

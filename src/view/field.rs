@@ -114,19 +114,14 @@ impl FieldPages {
 
     /// The lighting `spec` names.
     fn lighting(&self, spec: &str) -> Result<Lighting, String> {
-        if let Some(rest) = spec.strip_prefix("env:") {
-            let (name, rotation) = rest.rsplit_once(':').unwrap_or((rest, "0"));
-            let rotation_deg = rotation
-                .parse::<f64>()
-                .ok()
-                .filter(|r| r.is_finite())
-                .ok_or_else(|| format!("`{rotation}`: the rotation is a number of degrees"))?
-                .rem_euclid(360.0);
-            let map = self.0.env.iter().find(|(n, _)| n == name).map(|(_, m)| m.clone());
-            let map = map.ok_or_else(|| format!("`{name}` is none of the environment maps `view` was started with ({})", self.names()))?;
-            return Ok(Lighting::Env { map, rotation_deg });
-        }
         match spec.parse::<LightSpec>().map_err(|e| e.to_string())? {
+            // The page names a map, never a path: only the maps `view` was started with.
+            LightSpec::Env { path, rotation_deg } => {
+                let name = path.to_string_lossy();
+                let map = self.0.env.iter().find(|(n, _)| *n == name).map(|(_, m)| m.clone());
+                let map = map.ok_or_else(|| format!("`{name}` is none of the environment maps `view` was started with ({})", self.names()))?;
+                Ok(Lighting::Env { map, rotation_deg })
+            }
             s @ (LightSpec::Directional { .. } | LightSpec::Sliver { .. }) => Ok(s.lightings().map_err(|e| e.to_string())?.remove(0)),
             _ => Err(format!("`{spec}`: the viewer takes dir:THETA:PHI, sliver:AZIMUTH:WIDTH or env:NAME:ROTATION")),
         }
