@@ -70,11 +70,19 @@ impl EnvMap {
 /// Whether azimuth `phi` (radians) is inside a sliver of `width_deg` centred on
 /// `azimuth_deg`: |φ − azimuth| < width / 2, azimuths wrapping at 360°.
 pub fn in_sliver(phi: f64, azimuth_deg: f64, width_deg: f64) -> bool {
-    let diff = (phi.to_degrees() - azimuth_deg + 180.0).rem_euclid(360.0) - 180.0;
+    let diff = (phi.to_degrees() - azimuth_deg.rem_euclid(360.0) + 180.0).rem_euclid(360.0) - 180.0;
     diff.abs() < width_deg / 2.0
 }
 
-/// One lighting of the upper hemisphere, angles in degrees.
+/// An azimuth or a rotation in radians, reduced within one turn first: the reduction is
+/// exact (and leaves an angle in [0°, 360°) as it is), where `to_radians` of a huge angle,
+/// or its sum with a grid's φ, would lose the angle to rounding.
+fn radians_within_one_turn(deg: f64) -> f64 {
+    deg.rem_euclid(360.0).to_radians()
+}
+
+/// One lighting of the upper hemisphere, angles in degrees; azimuths and rotations of any
+/// number of turns.
 #[derive(Debug, Clone)]
 pub enum Lighting {
     /// A distant light of unit irradiance from zenith angle θ, azimuth φ.
@@ -95,7 +103,7 @@ impl Lighting {
     pub fn on_grid(&self, grid: &LatLong) -> [Vec<f64>; 3] {
         match self {
             Lighting::Directional { theta_deg, phi_deg } => {
-                let d = direction_from_theta_phi(theta_deg.to_radians(), phi_deg.to_radians());
+                let d = direction_from_theta_phi(theta_deg.to_radians(), radians_within_one_turn(*phi_deg));
                 let (row, col) = grid.cell_of(d);
                 let mut l = vec![0f64; grid.len()];
                 // Unit irradiance: the cell's radiance times its solid angle is 1.
@@ -115,14 +123,14 @@ impl Lighting {
     pub fn weighted_directions(&self, grid: &LatLong) -> Vec<([f64; 3], [f64; 3])> {
         match self {
             Lighting::Directional { theta_deg, phi_deg } => {
-                vec![(direction_from_theta_phi(theta_deg.to_radians(), phi_deg.to_radians()), [1.0; 3])]
+                vec![(direction_from_theta_phi(theta_deg.to_radians(), radians_within_one_turn(*phi_deg)), [1.0; 3])]
             }
             Lighting::Sliver { azimuth_deg, width_deg } => (0..grid.cols)
                 .filter(|&c| in_sliver(grid.phi(c), *azimuth_deg, *width_deg))
                 .flat_map(|c| (0..grid.rows).map(move |r| (grid.direction(r, c), [grid.solid_angle(r); 3])))
                 .collect(),
             Lighting::Env { map, rotation_deg } => {
-                let rot = rotation_deg.to_radians();
+                let rot = radians_within_one_turn(*rotation_deg);
                 (0..grid.rows)
                     .flat_map(|r| (0..grid.cols).map(move |c| (r, c)))
                     .map(|(r, c)| (grid.direction(r, c), map.sample(grid.theta(r), grid.phi(c) - rot).map(|l| l * grid.solid_angle(r))))
@@ -137,7 +145,7 @@ impl Lighting {
 /// SUPERSAMPLE² bilinear samples; any map resolution.
 fn environment_on_grid(map: &EnvMap, grid: &LatLong, rotation_deg: f64) -> [Vec<f64>; 3] {
     let mut out = [vec![0f64; grid.len()], vec![0f64; grid.len()], vec![0f64; grid.len()]];
-    let rot = rotation_deg.to_radians();
+    let rot = radians_within_one_turn(rotation_deg);
     for r in 0..grid.rows {
         for c in 0..grid.cols {
             let (mut sum, mut wsum) = ([0f64; 3], 0f64);
@@ -185,6 +193,30 @@ mod tests {
         let omega: f64 = weighted.iter().map(|(_, w)| w[0]).sum();
         let cols = lit / grid.rows;
         assert!((omega - TAU * cols as f64 / grid.cols as f64).abs() < 1e-9, "{omega}");
+    }
+
+    /// A sliver at 1e300° lit the whole hemisphere or nothing, since the grid's φ was lost
+    /// in the sum with the azimuth; a directional light's φ lost its angle in `to_radians`.
+    #[test]
+    fn an_angle_of_many_turns_lights_what_the_same_angle_within_one_turn_lights() {
+        let grid = LatLong::RIG;
+        let data: Vec<[f32; 3]> = (0..32).map(|i| [i as f32, 0.0, 1.0]).collect();
+        let map = Arc::new(EnvMap { width: 8, height: 4, data });
+        let env = |rotation_deg: f64| Lighting::Env { map: map.clone(), rotation_deg };
+        let cases = [
+            (Lighting::Sliver { azimuth_deg: 1e300, width_deg: 20.0 }, Lighting::Sliver { azimuth_deg: 1e300f64.rem_euclid(360.0), width_deg: 20.0 }),
+            (Lighting::Sliver { azimuth_deg: -3570.0, width_deg: 20.0 }, Lighting::Sliver { azimuth_deg: 30.0, width_deg: 20.0 }),
+            (Lighting::Directional { theta_deg: 40.0, phi_deg: -1e20 }, Lighting::Directional { theta_deg: 40.0, phi_deg: (-1e20f64).rem_euclid(360.0) }),
+            (env(-7190.0), env(10.0)),
+        ];
+        for (many, one) in &cases {
+            assert_eq!(many.on_grid(&grid), one.on_grid(&grid), "{many:?}");
+            assert_eq!(many.weighted_directions(&grid), one.weighted_directions(&grid), "{many:?}");
+            let lit = many.on_grid(&grid)[0].iter().filter(|&&v| v > 0.0).count();
+            assert!(lit > 0, "{many:?}: nothing lit");
+        }
+        let sliver = Lighting::Sliver { azimuth_deg: 1e300, width_deg: 20.0 }.on_grid(&grid);
+        assert!(sliver[0].iter().filter(|&&v| v > 0.0).count() < grid.len(), "a sliver lights part of the hemisphere");
     }
 
     #[test]

@@ -52,13 +52,10 @@ impl std::str::FromStr for LightSpec {
     fn from_str(spec: &str) -> Result<LightSpec, RelightError> {
         let bad = |why: &str| RelightError::Spec { spec: spec.to_string(), why: why.to_string() };
         let number = |s: &str| s.trim().parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| bad(&format!("`{s}` is not a number")));
-        // An azimuth or a rotation within one turn: reduced here exactly (fmod is), where
-        // a sum with a huge angle later would lose the grid's own φ to rounding.
-        let angle = |s: &str| number(s).map(|v| v.rem_euclid(360.0));
         if let Some(rest) = spec.strip_prefix("env:") {
             // A file's name may hold colons: a rotation is what follows the last one.
             let (file, rotation_deg) = match rest.rsplit_once(':') {
-                Some((file, r)) => (file, angle(r).map_err(|_| bad(&format!("the rotation `{r}` is not a number of degrees")))?),
+                Some((file, r)) => (file, number(r).map_err(|_| bad(&format!("the rotation `{r}` is not a number of degrees")))?),
                 None => (rest, 0.0),
             };
             if file.is_empty() {
@@ -74,9 +71,9 @@ impl std::str::FromStr for LightSpec {
                 if !(0.0..=90.0).contains(&theta_deg) {
                     return Err(bad("THETA is a zenith angle from 0 to 90"));
                 }
-                LightSpec::Directional { theta_deg, phi_deg: angle(p)? }
+                LightSpec::Directional { theta_deg, phi_deg: number(p)? }
             }
-            ("sliver", [a, w]) => LightSpec::Sliver { azimuth_deg: angle(a)?, width_deg: positive(number(w)?, &bad)? },
+            ("sliver", [a, w]) => LightSpec::Sliver { azimuth_deg: number(a)?, width_deg: positive(number(w)?, &bad)? },
             ("sliver-anim", [n, w]) => {
                 let frames =
                     n.trim().parse::<usize>().ok().filter(|n| (1..=MAX_FRAMES).contains(n)).ok_or_else(|| bad("FRAMES is a whole number from 1 to 1000000"))?;
@@ -377,25 +374,6 @@ mod tests {
             let e = LightSpec::from_str(bad).unwrap_err().to_string();
             assert!(e.contains("sliver-anim:FRAMES:WIDTH"), "{bad}: {e}");
         }
-    }
-
-    /// A sliver at 1e300° was the whole hemisphere or nothing: the grid's φ was lost in the
-    /// sum with the azimuth before it was reduced.
-    #[test]
-    fn an_angle_of_many_turns_lights_what_the_same_angle_within_one_turn_lights() {
-        let grid = LatLong::RIG;
-        let cases = [
-            ("sliver:1e300:20", format!("sliver:{}:20", 1e300f64.rem_euclid(360.0))),
-            ("sliver:-3570:20", "sliver:30:20".into()),
-            ("dir:40:-1e20", format!("dir:40:{}", (-1e20f64).rem_euclid(360.0))),
-        ];
-        for (many, one) in &cases {
-            let (got, want) = (LightSpec::from_str(many).unwrap(), LightSpec::from_str(one).unwrap());
-            assert_eq!(got, want, "{many}");
-            let lit = got.frames(&grid).unwrap()[0][0].iter().filter(|&&v| v > 0.0).count();
-            assert!(lit > 0 && lit < grid.len(), "{many}: {lit} of {} cells lit", grid.len());
-        }
-        assert_eq!(LightSpec::from_str("env:sky.exr:-7190").unwrap(), LightSpec::Env { path: "sky.exr".into(), rotation_deg: 10.0 });
     }
 
     #[test]
