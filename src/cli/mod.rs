@@ -45,9 +45,7 @@ impl Cli {
 /// Every option that takes a value, in `command` and its subcommands, accepts a negative
 /// number as that value.
 fn accept_negative_numbers(command: clap::Command) -> clap::Command {
-    command
-        .mut_args(|arg| if arg.get_action().takes_values() { arg.allow_negative_numbers(true) } else { arg })
-        .mut_subcommands(accept_negative_numbers)
+    command.mut_args(|arg| if arg.get_action().takes_values() { arg.allow_negative_numbers(true) } else { arg }).mut_subcommands(accept_negative_numbers)
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]

@@ -774,12 +774,14 @@ fn validate_camera(raw: raw::Camera) -> Result<Camera, Invalid> {
     })
 }
 
-/// What a config's azimuth may be. Beyond a turn either way it is no typing a lab does on
-/// purpose, and at 1e300 degrees the conversion to radians loses the angle.
-const AZIMUTH_RANGE: &str = "an azimuth in degrees, from -360 to 360";
+/// What a config's azimuth may be: two turns either way hold a calibration file's azimuth
+/// (within one turn) plus its turntable offset (within half a turn), which its
+/// `[[brace.light]]` entries are. Far beyond, an azimuth is a slip, and at 1e300 degrees
+/// the conversion to radians loses the angle.
+const AZIMUTH_RANGE: &str = "an azimuth in degrees, from -720 to 720";
 
 fn azimuth_in_range(azimuth_deg: f64) -> bool {
-    (-360.0..=360.0).contains(&azimuth_deg)
+    (-720.0..=720.0).contains(&azimuth_deg)
 }
 
 fn validate_capture(raw: raw::Capture) -> Result<Capture, Invalid> {

@@ -483,10 +483,10 @@ fn a_negative_number_given_to_an_option_reaches_the_options_own_check() {
 /// `check-config`: the azimuth lost its angle in the conversion to radians, the noise read
 /// as ambient light and the jitter as dark lights, each only once the capture ran.
 #[test]
-fn an_azimuth_beyond_a_turn_and_noise_or_jitter_no_rig_has_are_refused_naming_the_range() {
+fn an_azimuth_beyond_two_turns_and_noise_or_jitter_no_rig_has_are_refused_naming_the_range() {
     for (from, to, says) in [
-        ("azimuth_deg = 0.0", "azimuth_deg = 1e300", "an azimuth in degrees, from -360 to 360"),
-        ("azimuth_deg = 0.0", "azimuth_deg = -361.0", "an azimuth in degrees, from -360 to 360"),
+        ("azimuth_deg = 0.0", "azimuth_deg = 1e300", "an azimuth in degrees, from -720 to 720"),
+        ("azimuth_deg = 0.0", "azimuth_deg = -721.0", "an azimuth in degrees, from -720 to 720"),
         ("read_noise_dn = 3.0", "read_noise_dn = 1e300", "at most 65535"),
         ("light_jitter_deg = 0.0", "light_jitter_deg = 1e300", "at most 90"),
     ] {
@@ -495,8 +495,8 @@ fn an_azimuth_beyond_a_turn_and_noise_or_jitter_no_rig_has_are_refused_naming_th
         let e = refused(&text.replacen(from, to, 1));
         assert!(e.contains(says), "{to}: {e}");
     }
-    let text = sim_small().replacen("azimuth_deg = 0.0", "azimuth_deg = -360.0", 1);
-    assert!(RigConfig::parse(Path::new("test.toml"), &text).is_ok(), "a turn back is an azimuth");
+    let text = sim_small().replacen("azimuth_deg = 0.0", "azimuth_deg = -720.0", 1);
+    assert!(RigConfig::parse(Path::new("test.toml"), &text).is_ok(), "two turns back is an azimuth");
 }
 
 /// A new capture whose turntable port was wrong left a manifest and an empty journal, so
