@@ -435,8 +435,18 @@ pub(crate) struct Rig<C> {
 
 impl<C: Camera> Rig<C> {
     pub(crate) async fn connect(config: Arc<RigConfig>, paths: PortPaths, camera: C) -> Result<Rig<C>, DeviceError> {
-        let turntable = Self::open_turntable(&config, &paths).await?;
-        let brace = Self::open_brace(&config, &paths).await?;
+        let ports = Self::open_ports(&config, &paths).await?;
+        Self::start(config, paths, ports, camera).await
+    }
+
+    /// Opens both ports, each retried while it is missing; nothing is sent, so this may be
+    /// abandoned at any point.
+    async fn open_ports(config: &RigConfig, paths: &PortPaths) -> Result<(Grbl<BoxPort>, Brace<BoxPort>), DeviceError> {
+        Ok((Self::open_turntable(config, paths).await?, Self::open_brace(config, paths).await?))
+    }
+
+    /// Starts the devices on their open ports: the brace (every light off), then the table.
+    async fn start(config: Arc<RigConfig>, paths: PortPaths, (turntable, brace): (Grbl<BoxPort>, Brace<BoxPort>), camera: C) -> Result<Rig<C>, DeviceError> {
         let mut rig = Rig { config, paths, turntable, brace, camera, at_deg: None };
         rig.brace.start().await?;
         rig.turntable.start().await?;
@@ -663,7 +673,15 @@ pub async fn run<C: Camera>(
         progress.send_modify(|p| p.state = SessionState::Aborted);
         return Ok(Outcome::Aborted);
     }
-    let mut rig = Rig::connect(config.clone(), paths, camera).await?;
+    // An abort while a missing port is retried (some 14 s) ends the session at once.
+    let ports = tokio::select! {
+        ports = Rig::<C>::open_ports(&config, &paths) => ports?,
+        () = abort_requested(&mut control) => {
+            progress.send_modify(|p| p.state = SessionState::Aborted);
+            return Ok(Outcome::Aborted);
+        }
+    };
+    let mut rig = Rig::start(config.clone(), paths, ports, camera).await?;
     let outcome = session(&config, &mut prepared, &mut rig, todo, &mut control, &progress).await;
     let off = rig.lights_off_retrying().await;
     let mut outcome = outcome?;
@@ -688,6 +706,15 @@ pub async fn run<C: Camera>(
         }
     });
     Ok(outcome)
+}
+
+/// Resolves once `control` says abort; never, if its sender is gone without saying so.
+async fn abort_requested(control: &mut watch::Receiver<Command>) {
+    while *control.borrow_and_update() != Command::Abort {
+        if control.changed().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    }
 }
 
 async fn session<C: Camera>(

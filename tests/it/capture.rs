@@ -634,3 +634,28 @@ fn a_capture_killed_at_random_moments_resumes_each_time_to_the_same_bytes() {
         assert!(files(&data) == reference, "kill {k} ({kill}, seed {seed}): the samples differ from the fault-free capture");
     }
 }
+
+/// An abort (Ctrl-C, the daemon's abort) while a missing port was retried waited out the
+/// retries, some 14 s, before the session ended; now it ends the session at once.
+#[tokio::test(start_paused = true)]
+async fn an_abort_while_a_missing_port_is_retried_ends_the_session_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = sim_small();
+    let config = RigConfig::parse(Path::new("test.toml"), &text).unwrap();
+    let dry = DryRun::start(&config).unwrap();
+    let data = dir.path().join("dataset");
+    let prepared = Prepared::create(&config, &text, &data).unwrap();
+    let missing = dir.path().join("no-such-port").to_str().unwrap().to_string();
+    let paths = engine::PortPaths { turntable: missing.clone(), brace: missing };
+    let (control_tx, control_rx) = watch::channel(Control::Run);
+    let (progress_tx, _progress_rx) = watch::channel(Progress::default());
+    tokio::spawn(async move {
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        let _ = control_tx.send(Control::Abort);
+    });
+    let started = tokio::time::Instant::now();
+    let outcome = engine::run(Arc::new(DryRun::scaled(&config)), prepared, dry.camera(), paths, control_rx, progress_tx).await.unwrap();
+    assert_eq!(outcome, Outcome::Aborted);
+    let took = started.elapsed();
+    assert!(took >= Duration::from_secs(1) && took < Duration::from_millis(1100), "the abort took {took:?}");
+}
