@@ -434,6 +434,9 @@ pub(crate) struct Rig<C> {
 }
 
 impl<C: Camera> Rig<C> {
+    /// Opens the ports and starts the devices (the bracketing study's dry run; a session
+    /// opens the ports apart, so that an abort may end their retries).
+    #[cfg(feature = "simulated-rig")]
     pub(crate) async fn connect(config: Arc<RigConfig>, paths: PortPaths, camera: C) -> Result<Rig<C>, DeviceError> {
         let ports = Self::open_ports(&config, &paths).await?;
         Self::start(config, paths, ports, camera).await
