@@ -672,17 +672,15 @@ pub async fn run<C: Camera>(
         p.total = total;
         p.done = total - todo.len();
     });
-    if *control.borrow() == Command::Abort {
-        progress.send_modify(|p| p.state = SessionState::Aborted);
-        return Ok(Outcome::Aborted);
-    }
-    // An abort while a missing port is retried (some 14 s) ends the session at once.
+    // An abort given before the session, or while a missing port is retried (some 14 s),
+    // ends it at once: the abort is looked at first (`biased`), then the ports.
     let ports = tokio::select! {
-        ports = Rig::<C>::open_ports(&config, &paths) => ports?,
+        biased;
         () = abort_requested(&mut control) => {
             progress.send_modify(|p| p.state = SessionState::Aborted);
             return Ok(Outcome::Aborted);
         }
+        ports = Rig::<C>::open_ports(&config, &paths) => ports?,
     };
     let mut rig = Rig::start(config.clone(), paths, ports, camera).await?;
     let outcome = session(&config, &mut prepared, &mut rig, todo, &mut control, &progress).await;

@@ -21,6 +21,11 @@ pub fn sim_small() -> String {
     std::fs::read_to_string(sim_small_path()).unwrap()
 }
 
+/// The gphoto2 template's config text (its ports are real devices, missing here).
+pub fn lightstage() -> String {
+    std::fs::read_to_string(configs_dir().join("lightstage.toml")).unwrap()
+}
+
 /// sim-small reduced to `steps` turntable steps × `lights` lights.
 pub fn sim_small_reduced(steps: u32, lights: u32) -> String {
     sim_small().replace("turntable_steps = 32", &format!("turntable_steps = {steps}")).replace("lights = 40", &format!("lights = {lights}"))

@@ -508,7 +508,7 @@ fn a_new_capture_that_fails_before_its_first_sample_leaves_nothing_behind() {
     let dir = tempfile::tempdir().unwrap();
     let not_a_port = dir.path().join("not-a-port");
     std::fs::write(&not_a_port, "").unwrap();
-    let text = std::fs::read_to_string(common::configs_dir().join("lightstage.toml")).unwrap();
+    let text = common::lightstage();
     let from = "port = \"/dev/serial/by-id/usb-Arduino_Uno-if00\"";
     assert!(text.contains(from), "lightstage.toml has no `{from}`");
     let config = dir.path().join("rig.toml");

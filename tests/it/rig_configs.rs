@@ -7,11 +7,7 @@ use std::path::Path;
 
 use reflectrig::rig::{ConfigError, DirectionSet, RigConfig};
 
-use common::{configs_dir, reflectrig, sim_small};
-
-fn lightstage() -> String {
-    std::fs::read_to_string(configs_dir().join("lightstage.toml")).unwrap()
-}
+use common::{configs_dir, lightstage, reflectrig, sim_small};
 
 /// `text` with the first line starting with `from` replaced by `to`.
 fn edit(text: &str, from: &str, to: &str) -> String {
