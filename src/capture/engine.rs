@@ -854,7 +854,15 @@ async fn session<C: Camera>(
                 Err(e) => {
                     tracing::warn!("sample {} (step {}, light {}), attempt {}: {e}", s.index, s.step, s.light, attempt + 1);
                     warnings.push(e.to_string());
-                    if let Err(r) = rig.recover(&e).await {
+                    // An abort while the rig is put back in order (a vanished port retried
+                    // for some 14 s, a table homed) ends the attempts at once; the lights
+                    // go off as the session ends, over a reopened port if need be.
+                    let recovered = tokio::select! {
+                        biased;
+                        () = abort_requested(control) => break,
+                        recovered = rig.recover(&e) => recovered,
+                    };
+                    if let Err(r) = recovered {
                         warnings.push(format!("recovery failed: {r}"));
                     }
                 }

@@ -216,6 +216,36 @@ async fn brace_errors_and_a_vanished_brace_port_are_retried() {
     assert_same_as_reference(dir.path());
 }
 
+/// An abort while a port that vanished mid-session was reopened waited out every attempt's
+/// retries of the port (some 14 s each, a minute in all); now it ends the session at once,
+/// with every light off.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_abort_while_a_vanished_port_is_reopened_ends_the_session_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    // The turntable's port vanishes for a minute at its 12th command, a few moves in.
+    let text = quick("[simulator.faults]\nvanish_at_command = [12]\nvanish_s = 60\n");
+    let config = RigConfig::parse(Path::new("test.toml"), &text).unwrap();
+    let dry = DryRun::start(&config).unwrap();
+    let prepared = Prepared::create(&config, &text, dir.path()).unwrap();
+    let paths = dry.paths();
+    let (control_tx, control_rx) = watch::channel(Control::Run);
+    let (progress_tx, _progress_rx) = watch::channel(Progress::default());
+    let link = PathBuf::from(&paths.turntable);
+    let aborted = tokio::spawn(async move {
+        while link.exists() {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        let at = std::time::Instant::now();
+        let _ = control_tx.send(Control::Abort);
+        at
+    });
+    let outcome = engine::run(Arc::new(DryRun::scaled(&config)), prepared, dry.camera(), paths, control_rx, progress_tx).await.unwrap();
+    let took = aborted.await.unwrap().elapsed();
+    assert_eq!(outcome, Outcome::Aborted);
+    assert!(took < Duration::from_secs(5), "the session ended {took:?} after the abort");
+    assert!(!dry.served.world.any_light_on());
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_busy_camera_a_wrong_exposure_and_a_dark_light_are_retried() {
     let dir = tempfile::tempdir().unwrap();
