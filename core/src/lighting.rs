@@ -67,11 +67,22 @@ impl EnvMap {
     }
 }
 
-/// Whether azimuth `phi` (radians) is inside a sliver of `width_deg` centred on
-/// `azimuth_deg`: |φ − azimuth| < width / 2, azimuths wrapping at 360°.
-pub fn in_sliver(phi: f64, azimuth_deg: f64, width_deg: f64) -> bool {
-    let diff = (phi.to_degrees() - azimuth_deg.rem_euclid(360.0) + 180.0).rem_euclid(360.0) - 180.0;
-    diff.abs() < width_deg / 2.0
+/// The share of grid column `col`'s azimuths (of `cols` columns from φ = 0) inside a
+/// sliver of `width_deg` centred on `azimuth_deg` (|φ − azimuth| < width / 2, wrapping
+/// at 360°): the column's mean radiance under the sliver. A sliver narrower than a column,
+/// or whose edges cut columns, so lights its exact solid angle. In degrees, in which the
+/// rotating sliver's edges (steps of 11.25°) fall exactly on the columns' edges.
+pub fn sliver_share(col: usize, cols: usize, azimuth_deg: f64, width_deg: f64) -> f64 {
+    if width_deg >= 360.0 {
+        return 1.0;
+    }
+    let step = 360.0 / cols as f64;
+    let (start, end) = (col as f64 * step, (col + 1) as f64 * step);
+    let centre = azimuth_deg.rem_euclid(360.0);
+    let (lo, hi) = (centre - width_deg / 2.0, centre + width_deg / 2.0);
+    // The sliver lies within [−180°, 540°): the column meets it, a turn before or after.
+    let overlap: f64 = [-360.0, 0.0, 360.0].iter().map(|turn| ((hi + turn).min(end) - (lo + turn).max(start)).max(0.0)).sum();
+    (overlap / step).min(1.0)
 }
 
 /// An azimuth or a rotation in radians, reduced within one turn first: the reduction is
@@ -87,7 +98,8 @@ fn radians_within_one_turn(deg: f64) -> f64 {
 pub enum Lighting {
     /// A distant light of unit irradiance from zenith angle θ, azimuth φ.
     Directional { theta_deg: f64, phi_deg: f64 },
-    /// Radiance 1 from every direction of the hemisphere with |φ − azimuth| < width / 2.
+    /// Radiance 1 from every direction of the hemisphere with |φ − azimuth| < width / 2
+    /// (on a grid, each cell's mean: [`sliver_share`]).
     Sliver { azimuth_deg: f64, width_deg: f64 },
     /// The upper hemisphere of a full-sphere environment map, turned about +z.
     Env { map: Arc<EnvMap>, rotation_deg: f64 },
@@ -111,7 +123,8 @@ impl Lighting {
                 [l.clone(), l.clone(), l]
             }
             Lighting::Sliver { azimuth_deg, width_deg } => {
-                let l: Vec<f64> = (0..grid.len()).map(|i| if in_sliver(grid.phi(i % grid.cols), *azimuth_deg, *width_deg) { 1.0 } else { 0.0 }).collect();
+                let share: Vec<f64> = (0..grid.cols).map(|c| sliver_share(c, grid.cols, *azimuth_deg, *width_deg)).collect();
+                let l: Vec<f64> = (0..grid.len()).map(|i| share[i % grid.cols]).collect();
                 [l.clone(), l.clone(), l]
             }
             Lighting::Env { map, rotation_deg } => environment_on_grid(map, grid, *rotation_deg),
@@ -126,8 +139,9 @@ impl Lighting {
                 vec![(direction_from_theta_phi(theta_deg.to_radians(), radians_within_one_turn(*phi_deg)), [1.0; 3])]
             }
             Lighting::Sliver { azimuth_deg, width_deg } => (0..grid.cols)
-                .filter(|&c| in_sliver(grid.phi(c), *azimuth_deg, *width_deg))
-                .flat_map(|c| (0..grid.rows).map(move |r| (grid.direction(r, c), [grid.solid_angle(r); 3])))
+                .map(|c| (c, sliver_share(c, grid.cols, *azimuth_deg, *width_deg)))
+                .filter(|&(_, share)| share > 0.0)
+                .flat_map(|(c, share)| (0..grid.rows).map(move |r| (grid.direction(r, c), [share * grid.solid_angle(r); 3])))
                 .collect(),
             Lighting::Env { map, rotation_deg } => {
                 let rot = radians_within_one_turn(*rotation_deg);
@@ -174,25 +188,31 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_sliver_test_matches_the_definition() {
-        assert!(in_sliver(0.0, 0.0, 11.25));
-        assert!(in_sliver(359.0f64.to_radians(), 0.0, 11.25));
-        assert!(!in_sliver(6.0f64.to_radians(), 0.0, 11.25));
-        assert!(in_sliver(185.0f64.to_radians(), 180.0, 11.25));
+    fn a_column_gets_the_share_of_its_azimuths_inside_the_sliver() {
+        // Columns of 45°: the sliver 0° ± 30° covers [0°, 30°) of the first, [330°, 360°) of the last.
+        let shares: Vec<f64> = (0..8).map(|c| sliver_share(c, 8, 0.0, 60.0)).collect();
+        assert_eq!(shares, [2.0 / 3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0 / 3.0]);
+        assert_eq!(sliver_share(4, 8, 202.5, 45.0), 1.0);
+        assert_eq!(sliver_share(3, 8, 202.5, 45.0), 0.0);
+        assert_eq!(sliver_share(2, 8, 100.0, 360.0), 1.0);
     }
 
+    /// A sliver lit the cells whose centres it held: one narrower than a column lit nothing
+    /// or a whole column, and one whose edges cut columns lit up to a column too much or too
+    /// little at each edge.
     #[test]
-    fn a_sliver_on_a_grid_and_as_weighted_directions_lights_the_same_cells() {
-        let grid = LatLong { cols: 64, rows: 16 };
-        let sliver = Lighting::Sliver { azimuth_deg: 33.0, width_deg: 45.0 };
-        let cells = sliver.on_grid(&grid);
-        let weighted = sliver.weighted_directions(&grid);
-        let lit = cells[0].iter().filter(|&&v| v > 0.0).count();
-        assert_eq!(lit, weighted.len());
-        // Radiance 1 over the sliver: the weights sum to its solid angle, w/360 of 2π.
-        let omega: f64 = weighted.iter().map(|(_, w)| w[0]).sum();
-        let cols = lit / grid.rows;
-        assert!((omega - TAU * cols as f64 / grid.cols as f64).abs() < 1e-9, "{omega}");
+    fn a_sliver_lights_its_exact_solid_angle_whatever_its_width_and_azimuth() {
+        let grid = LatLong::RIG;
+        for (azimuth_deg, width_deg) in [(0.0, 1.0), (0.7, 0.3), (359.9, 0.5), (33.0, 45.0), (100.3, 7.0), (-725.0, 11.25), (5.0, 359.0), (5.0, 360.0)] {
+            let sliver = Lighting::Sliver { azimuth_deg, width_deg };
+            let weighted = sliver.weighted_directions(&grid);
+            let lit = sliver.on_grid(&grid)[0].iter().filter(|&&v| v > 0.0).count();
+            assert_eq!(lit, weighted.len(), "{azimuth_deg}° ± {width_deg}°");
+            // Radiance 1 over the sliver: the weights sum to its solid angle, w/360 of 2π.
+            let omega: f64 = weighted.iter().map(|(_, w)| w[0]).sum();
+            let exact = TAU * width_deg.min(360.0) / 360.0;
+            assert!((omega - exact).abs() < 1e-12 * TAU, "{azimuth_deg}° ± {width_deg}°: {omega} against {exact}");
+        }
     }
 
     /// A sliver at 1e300° lit the whole hemisphere or nothing, since the grid's φ was lost

@@ -211,7 +211,6 @@ mod tests {
 
     use super::*;
     use crate::field::{Compressor, Rule};
-    use reflectrig_core::lighting::in_sliver;
 
     fn field_of(pixels: &[[Vec<f32>; 3]], kernel: Kernel, rule: Rule) -> Field {
         let c = Compressor::new(kernel, LatLong::RIG, rule);
@@ -382,10 +381,11 @@ mod tests {
         let frames = LightSpec::SliverAnimation { frames: 32, width_deg: 11.25 }.frames(&grid).unwrap();
         assert_eq!(frames.len(), 32);
         for (f, l) in frames.iter().enumerate() {
-            // 11.25° is 8 columns of 1.40625°, centred on f · 11.25°.
+            // 11.25° is 8 whole columns of 1.40625°, from 5.625° before f · 11.25°.
             let lit: Vec<usize> = (0..grid.cols).filter(|&c| l[0][c] > 0.0).collect();
-            assert_eq!(lit.len(), 8, "frame {f}");
-            assert!(lit.iter().all(|&c| in_sliver(grid.phi(c), f as f64 * 11.25, 11.25)));
+            let expected: Vec<usize> = (0..grid.cols).filter(|&c| (0..8).any(|k| (8 * f + grid.cols - 4 + k) % grid.cols == c)).collect();
+            assert_eq!(lit, expected, "frame {f}");
+            assert!(lit.iter().all(|&c| l[0][c] == 1.0), "frame {f}");
         }
     }
 }
