@@ -85,6 +85,25 @@ pub fn sliver_share(col: usize, cols: usize, azimuth_deg: f64, width_deg: f64) -
     (overlap / step).min(1.0)
 }
 
+/// The (row, column) of the four cell centres around (θ, φ) in radians, each with its
+/// bilinear weight (the weights sum to 1). Columns wrap; above the first row's centre and
+/// below the last's, the row is clamped, so that only φ is interpolated there.
+fn bilinear_cells(grid: &LatLong, theta: f64, phi: f64) -> [((usize, usize), f64); 4] {
+    let last = (grid.rows - 1) as f64;
+    let u = (theta / grid.delta_theta() - 0.5).clamp(0.0, last);
+    let (r0, fr) = (u.floor(), u - u.floor());
+    let v = phi / grid.delta_phi() - 0.5;
+    let (c0, fc) = (v.floor(), v - v.floor());
+    let row = |k: f64| (r0 + k).min(last) as usize;
+    let col = |k: f64| (c0 + k).rem_euclid(grid.cols as f64) as usize % grid.cols;
+    [
+        ((row(0.0), col(0.0)), (1.0 - fr) * (1.0 - fc)),
+        ((row(0.0), col(1.0)), (1.0 - fr) * fc),
+        ((row(1.0), col(0.0)), fr * (1.0 - fc)),
+        ((row(1.0), col(1.0)), fr * fc),
+    ]
+}
+
 /// An azimuth or a rotation in radians, reduced within one turn first: the reduction is
 /// exact (and leaves an angle in [0°, 360°) as it is), where `to_radians` of a huge angle,
 /// or its sum with a grid's φ, would lose the angle to rounding.
@@ -109,17 +128,18 @@ pub enum Lighting {
 const SUPERSAMPLE: usize = 4;
 
 impl Lighting {
-    /// The radiance of each cell of `grid`, per channel. A directional light lands in the
-    /// cell that holds its direction, with the radiance that gives unit irradiance; an
-    /// environment map is averaged over each cell with solid-angle weights.
+    /// The radiance of each cell of `grid`, per channel. A directional light is shared
+    /// among the four cell centres around its direction, bilinearly in (θ, φ), with the
+    /// radiances that give unit irradiance, so that relighting reads R interpolated at the
+    /// direction; an environment map is averaged over each cell with solid-angle weights.
     pub fn on_grid(&self, grid: &LatLong) -> [Vec<f64>; 3] {
         match self {
             Lighting::Directional { theta_deg, phi_deg } => {
-                let d = direction_from_theta_phi(theta_deg.to_radians(), radians_within_one_turn(*phi_deg));
-                let (row, col) = grid.cell_of(d);
                 let mut l = vec![0f64; grid.len()];
-                // Unit irradiance: the cell's radiance times its solid angle is 1.
-                l[row * grid.cols + col] = 1.0 / grid.solid_angle(row);
+                // Unit irradiance: the cells' radiances times their solid angles sum to 1.
+                for ((row, col), w) in bilinear_cells(grid, theta_deg.to_radians(), radians_within_one_turn(*phi_deg)) {
+                    l[row * grid.cols + col] += w / grid.solid_angle(row);
+                }
                 [l.clone(), l.clone(), l]
             }
             Lighting::Sliver { azimuth_deg, width_deg } => {
@@ -195,6 +215,33 @@ mod tests {
         assert_eq!(sliver_share(4, 8, 202.5, 45.0), 1.0);
         assert_eq!(sliver_share(3, 8, 202.5, 45.0), 0.0);
         assert_eq!(sliver_share(2, 8, 100.0, 360.0), 1.0);
+    }
+
+    /// A directional light lit the one cell that held its direction, so that relighting read
+    /// R up to half a cell away (0.7° on the rig's grid) and a moving light jumped from cell
+    /// to cell; now it reads R interpolated at the direction.
+    #[test]
+    fn a_directional_light_reads_the_grid_interpolated_at_its_direction() {
+        let grid = LatLong::RIG;
+        // R linear in θ and φ away from φ's seam: bilinear interpolation gives it exactly.
+        let r = |row: usize, col: usize| 0.3 + 2.0 * grid.theta(row) + 0.1 * grid.phi(col);
+        for (theta_deg, phi_deg) in [(0.0, 0.0), (0.3, 17.0), (12.34, 56.78), (45.0, 100.0), (89.99, 200.5), (90.0, 300.0), (33.3, 359.99), (20.0, -0.3)] {
+            let l = &Lighting::Directional { theta_deg, phi_deg }.on_grid(&grid)[0];
+            let irradiance: f64 = (0..grid.len()).map(|i| l[i] * grid.solid_angle(i / grid.cols)).sum();
+            assert!((irradiance - 1.0).abs() < 1e-12, "dir:{theta_deg}:{phi_deg}: irradiance {irradiance}");
+            assert!(l.iter().filter(|&&v| v != 0.0).count() <= 4, "dir:{theta_deg}:{phi_deg}");
+            let (theta, phi) = (theta_deg.to_radians(), phi_deg.rem_euclid(360.0).to_radians());
+            let inside = (grid.theta(0)..=grid.theta(grid.rows - 1)).contains(&theta) && (grid.phi(0)..=grid.phi(grid.cols - 1)).contains(&phi);
+            if inside {
+                let relit: f64 = (0..grid.len()).map(|i| l[i] * grid.solid_angle(i / grid.cols) * r(i / grid.cols, i % grid.cols)).sum();
+                let expected = 0.3 + 2.0 * theta + 0.1 * phi;
+                assert!((relit - expected).abs() < 1e-12, "dir:{theta_deg}:{phi_deg}: {relit} against {expected}");
+            }
+        }
+        // At a cell's centre, that cell alone.
+        let l = &Lighting::Directional { theta_deg: grid.theta(10).to_degrees(), phi_deg: grid.phi(20).to_degrees() }.on_grid(&grid)[0];
+        let lit: Vec<usize> = (0..grid.len()).filter(|&i| l[i] > 1e-12 * l[10 * grid.cols + 20]).collect();
+        assert_eq!(lit, [10 * grid.cols + 20]);
     }
 
     /// A sliver lit the cells whose centres it held: one narrower than a column lit nothing

@@ -64,6 +64,50 @@ mod tests {
         assert!((f64::from(image[p][0]) - 45.0 / 360.0).abs() < 1e-3, "{:?}", image[p]);
     }
 
+    /// Relighting under a directional light from the world's exact R on the rig's grid read
+    /// R at the nearest cell's centre: over sim-small's object pixels and these 200
+    /// directions, 7.0 % off R at the direction on average (relative L2, the highlights
+    /// most). The grid interpolated at the direction (`Lighting::on_grid`) is 3.6 % off.
+    #[test]
+    fn a_directional_light_on_the_grid_reads_the_exact_reflectance_closer_than_its_nearest_cell() {
+        let sim = crate::config::SimConfig::parse(include_str!("../../rig-configs/sim-small.toml")).unwrap().unwrap();
+        let optics = Optics::new(&sim);
+        let grid = LatLong::RIG;
+        let pixels: Vec<usize> = (0..optics.pixels()).filter(|&p| optics.view.surfaces[p].is_some()).collect();
+        let mut rng = crate::rng::Rng::new(12345);
+        let (mut nearest, mut on_grid) = (0.0, 0.0);
+        let directions = 200;
+        for _ in 0..directions {
+            let (theta_deg, phi_deg) = (5.0 + 75.0 * rng.uniform(), 360.0 * rng.uniform());
+            let d = reflectrig_core::sphere::direction_from_theta_phi(theta_deg.to_radians(), phi_deg.to_radians());
+            let l = Lighting::Directional { theta_deg, phi_deg }.on_grid(&grid);
+            let lit: Vec<usize> = (0..grid.len()).filter(|&i| l[0][i] != 0.0).collect();
+            let (row, col) = grid.cell_of(d);
+            let (mut off_nearest, mut off_grid, mut norm) = (0.0, 0.0, 0.0);
+            for &p in &pixels {
+                let exact = optics.reflectance(p, d);
+                let at_nearest = optics.reflectance(p, grid.direction(row, col));
+                let mut relit = [0.0; 3];
+                for &i in &lit {
+                    let (r, c) = (i / grid.cols, i % grid.cols);
+                    let reflectance = optics.reflectance(p, grid.direction(r, c));
+                    for k in 0..3 {
+                        relit[k] += l[k][i] * grid.solid_angle(r) * reflectance[k];
+                    }
+                }
+                for k in 0..3 {
+                    off_nearest += (at_nearest[k] - exact[k]).powi(2);
+                    off_grid += (relit[k] - exact[k]).powi(2);
+                    norm += exact[k].powi(2);
+                }
+            }
+            nearest += (off_nearest / norm).sqrt() / f64::from(directions);
+            on_grid += (off_grid / norm).sqrt() / f64::from(directions);
+        }
+        println!("relative L2 from R at the direction, mean of {directions}: nearest cell {:.2} %, on the grid {:.2} %", 100.0 * nearest, 100.0 * on_grid);
+        assert!(on_grid < 0.04 && on_grid < 0.65 * nearest, "nearest cell {nearest}, on the grid {on_grid}");
+    }
+
     #[test]
     fn directions_the_camera_blocks_are_dark_in_every_pixel() {
         let optics = floor_only(0.8, 5.0);
