@@ -37,7 +37,7 @@ enum Command {
     Render {
         #[arg(long)]
         config: PathBuf,
-        /// `sliver`, `dir:THETA,PHI` (degrees, object frame) or `env:FILE.exr`.
+        /// `sliver`, `dir:THETA:PHI` (degrees, object frame) or `env:FILE.exr`.
         #[arg(long)]
         light: String,
         /// For a sliver: this many frames, frame i at azimuth i · 360° / N.
@@ -132,8 +132,8 @@ fn parse_light(spec: &str, azimuth: f64, width: f64, azimuths: u32) -> Result<Ve
         });
     }
     if let Some(rest) = spec.strip_prefix("dir:") {
-        let parts: Vec<&str> = rest.split(',').collect();
-        let [t, p] = parts.as_slice() else { bail!("--light {spec}: expected dir:THETA,PHI in degrees") };
+        let parts: Vec<&str> = rest.split(':').collect();
+        let [t, p] = parts.as_slice() else { bail!("--light {spec}: expected dir:THETA:PHI in degrees") };
         let (theta, phi): (f64, f64) = (t.trim().parse()?, p.trim().parse()?);
         if !(0.0..=90.0).contains(&theta) || !phi.is_finite() {
             bail!("--light {spec}: THETA is a zenith angle from 0 to 90 degrees");
@@ -143,7 +143,7 @@ fn parse_light(spec: &str, azimuth: f64, width: f64, azimuths: u32) -> Result<Ve
     if let Some(file) = spec.strip_prefix("env:") {
         return Ok(vec![Lighting::Env { map: std::sync::Arc::new(EnvMap::read(Path::new(file))?), rotation_deg: 0.0 }]);
     }
-    bail!("--light {spec}: expected sliver, dir:THETA,PHI or env:FILE.exr")
+    bail!("--light {spec}: expected sliver, dir:THETA:PHI or env:FILE.exr")
 }
 
 fn render_cmd(config: &Path, light: &str, azimuths: u32, azimuth: f64, width: f64, out: &Path, preview: bool) -> Result<()> {

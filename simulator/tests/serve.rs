@@ -151,3 +151,26 @@ fn render_writes_one_exr_per_sliver_azimuth_and_the_class_mask() {
     assert_eq!(classes.dimensions(), (48, 36));
     assert!(classes.pixels().all(|p| [0, 85, 170, 255].contains(&p.0[0])));
 }
+
+/// `render` took `dir:THETA,PHI` where `relight` takes `dir:THETA:PHI`, so the ground truth
+/// of a relit frame needed its lighting written another way.
+#[test]
+fn render_takes_a_directional_light_as_relight_writes_it() {
+    let render = |light: &str, out: &std::path::Path| {
+        Command::new(env!("CARGO_BIN_EXE_reflectrig-sim"))
+            .args(["render", "--config"])
+            .arg(repo().join("rig-configs/sim-small.toml"))
+            .args(["--light", light, "--out"])
+            .arg(out)
+            .output()
+            .unwrap()
+    };
+    let out = tempfile::tempdir().unwrap();
+    let said = render("dir:30:45", out.path());
+    assert!(said.status.success(), "{}", String::from_utf8_lossy(&said.stderr));
+    assert!(out.path().join("frame_0000.exr").exists() && !out.path().join("frame_0001.exr").exists());
+    let refused = tempfile::tempdir().unwrap();
+    let said = render("dir:30,45", refused.path());
+    assert!(!said.status.success());
+    assert!(String::from_utf8_lossy(&said.stderr).contains("dir:THETA:PHI"), "{}", String::from_utf8_lossy(&said.stderr));
+}
