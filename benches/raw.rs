@@ -38,7 +38,7 @@ fn scene(supersample: u32) -> (usize, usize, Vec<PixelClass>, Vec<Vec<[f32; 3]>>
     let text = std::fs::read_to_string(configs().join("sim.toml")).expect("sim.toml");
     let mut sim = SimConfig::parse(&text).expect("sim.toml parses").expect("sim.toml has a [simulator]");
     let (w, h) = (sim.width as usize, sim.height as usize);
-    let classes = reflectrig_sim::optics::Optics::new(&sim).view.classes;
+    let classes = reflectrig_sim::optics::Optics::new(&sim).classes().to_vec();
     sim.width *= supersample;
     sim.height *= supersample;
     let optics = reflectrig_sim::optics::Optics::new(&sim);

@@ -36,7 +36,7 @@ fn stack() -> SampleStack {
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/rig-configs/sim.toml")).expect("rig-configs/sim.toml");
     let config = SimConfig::parse(&text).expect("valid").expect("a [simulator] section");
     let optics = Optics::new(&config);
-    let object: Vec<usize> = (0..optics.pixels()).filter(|&p| optics.view.classes[p].grey() != 0).collect();
+    let object: Vec<usize> = (0..optics.pixels()).filter(|&p| optics.view.surfaces[p].is_some()).collect();
     // A 64 × 64 block's worth of object pixels, spread over the object.
     let step = (object.len() / (SIDE * SIDE)).max(1);
     let pixels: Vec<usize> = object.iter().step_by(step).take(SIDE * SIDE).copied().collect();

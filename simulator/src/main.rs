@@ -152,7 +152,7 @@ fn render_cmd(config: &Path, light: &str, azimuths: u32, azimuth: f64, width: f6
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let optics = Optics::new(&config);
     let (w, h) = (optics.view.width, optics.view.height);
-    write_classes(&out.join("classes.png"), &optics.view)?;
+    write_classes(&out.join("classes.png"), &optics)?;
     for (i, lighting) in lightings.iter().enumerate() {
         let image = render(&optics, lighting);
         let path = out.join(format!("frame_{i:04}.exr"));

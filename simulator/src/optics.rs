@@ -6,11 +6,12 @@
 //! from ω makes radiance R(ω) E: the units in which the controller's samples are stated.
 
 use rayon::prelude::*;
+use std::sync::OnceLock;
 
 use crate::brdf::{dot, Rgb};
 use crate::config::SimConfig;
 use crate::rng::{key, Rng};
-use crate::scene::{Scene, View};
+use crate::scene::{PixelClass, Scene, View};
 
 /// The brace as it really is: each light's true direction and colour-irradiance.
 #[derive(Debug, Clone, PartialEq)]
@@ -49,6 +50,9 @@ pub struct Optics {
     pub lights: Lights,
     /// cos of the camera body's angular radius.
     cos_blocked: f64,
+    /// The view's pixel classes, made on first use: a capture writes them, the ground
+    /// truth of a study needs none (it reads the dataset's).
+    classes: OnceLock<Vec<PixelClass>>,
 }
 
 /// `d` turned by `deg` degrees about +z.
@@ -67,7 +71,12 @@ impl Optics {
     }
 
     pub fn with(scene: Scene, view: View, lights: Lights, blocked_radius_deg: f64) -> Optics {
-        Optics { scene, view, lights, cos_blocked: blocked_radius_deg.to_radians().cos() }
+        Optics { scene, view, lights, cos_blocked: blocked_radius_deg.to_radians().cos(), classes: OnceLock::new() }
+    }
+
+    /// Each pixel's class, row-major.
+    pub fn classes(&self) -> &[PixelClass] {
+        self.classes.get_or_init(|| self.view.classes(&self.scene))
     }
 
     pub fn pixels(&self) -> usize {

@@ -4,10 +4,10 @@ use std::path::Path;
 
 use reflectrig_core::image_io::{self, ImageError};
 
-use crate::scene::View;
+use crate::optics::Optics;
 
 /// Writes `classes.png`: one 8-bit grey value per pixel, see [`crate::scene::PixelClass`].
-pub fn write_classes(path: &Path, view: &View) -> Result<(), ImageError> {
-    let grey: Vec<u8> = view.classes.iter().map(|c| c.grey()).collect();
-    image_io::write_grey_png(path, view.width, view.height, grey)
+pub fn write_classes(path: &Path, optics: &Optics) -> Result<(), ImageError> {
+    let grey: Vec<u8> = optics.classes().iter().map(|c| c.grey()).collect();
+    image_io::write_grey_png(path, optics.view.width, optics.view.height, grey)
 }

@@ -271,7 +271,6 @@ pub struct View {
     pub camera: [f64; 3],
     /// Row-major, `None` for background.
     pub surfaces: Vec<Option<Surface>>,
-    pub classes: Vec<PixelClass>,
 }
 
 /// Width of the orthographic view, in scene units (the turntable is 2 across).
@@ -296,8 +295,13 @@ impl View {
                 }));
             }
         }
-        let classes = surfaces.par_iter().map(|s| classify(scene, s.as_ref())).collect();
-        View { width, height, camera, surfaces, classes }
+        View { width, height, camera, surfaces }
+    }
+
+    /// Each pixel's class, row-major. Some 2,300 shadow rays a diffuse pixel: seconds for
+    /// a large view, so the world makes them only when asked ([`crate::optics::Optics::classes`]).
+    pub fn classes(&self, scene: &Scene) -> Vec<PixelClass> {
+        self.surfaces.par_iter().map(|s| classify(scene, s.as_ref())).collect()
     }
 }
 
@@ -369,7 +373,7 @@ mod tests {
         let cam = [35f64.to_radians().cos(), 0.0, 35f64.to_radians().sin()];
         let view = View::new(&scene, 96, 72, cam);
         for class in [PixelClass::Background, PixelClass::Diffuse, PixelClass::Shadowed, PixelClass::Specular] {
-            let n = view.classes.iter().filter(|&&c| c == class).count();
+            let n = view.classes(&scene).iter().filter(|&&c| c == class).count();
             assert!(n > 20, "{class:?}: only {n} pixels");
         }
     }

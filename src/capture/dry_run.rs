@@ -56,7 +56,7 @@ impl DryRun {
     /// Stores the world's pixel classes in the dataset, for evaluation.
     pub fn write_classes(&self, dataset: &Path) -> Result<(), reflectrig_core::image_io::ImageError> {
         let path = dataset.join(crate::dataset::CLASSES);
-        reflectrig_sim::output::write_classes(&path, &self.served.world.optics.view)
+        reflectrig_sim::output::write_classes(&path, &self.served.world.optics)
     }
 }
 

@@ -21,7 +21,7 @@ use reflectrig_sim::optics::Optics;
 fn errors_fall_with_k_and_haar_flickers_most_at_256_coefficients() {
     let config = SimConfig::parse(&common::sim_small()).unwrap().unwrap();
     let optics = Optics::new(&config);
-    let pixels: Vec<usize> = (0..optics.pixels()).filter(|&p| optics.view.classes[p].grey() != 0).collect();
+    let pixels: Vec<usize> = (0..optics.pixels()).filter(|&p| optics.view.surfaces[p].is_some()).collect();
     let directions = DirectionSet::nominal(32, 40).directions().to_vec();
     let mut values = Vec::new();
     for &d in &directions {

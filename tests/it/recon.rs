@@ -16,7 +16,7 @@ use reflectrig_sim::optics::Optics;
 fn spheres() -> (SampleStack, Vec<u8>) {
     let config = SimConfig::parse(&common::sim_small()).unwrap().unwrap();
     let optics = Optics::new(&config);
-    let pixels: Vec<usize> = (0..optics.pixels()).filter(|&p| optics.view.classes[p].grey() != 0).collect();
+    let pixels: Vec<usize> = (0..optics.pixels()).filter(|&p| optics.view.surfaces[p].is_some()).collect();
     let directions = DirectionSet::nominal(32, 40).directions().to_vec();
     let mut values = Vec::with_capacity(directions.len() * pixels.len() * 3);
     for &d in &directions {
@@ -24,7 +24,7 @@ fn spheres() -> (SampleStack, Vec<u8>) {
             values.extend(optics.reflectance(p, d).map(|v| v as f32));
         }
     }
-    let classes = pixels.iter().map(|&p| optics.view.classes[p].grey()).collect();
+    let classes = pixels.iter().map(|&p| optics.classes()[p].grey()).collect();
     let n = directions.len() * pixels.len();
     (SampleStack { directions, pixels: pixels.len(), values, valid: vec![true; n] }, classes)
 }
