@@ -383,7 +383,8 @@ mod tests {
         for (f, l) in frames.iter().enumerate() {
             // 11.25° is 8 whole columns of 1.40625°, from 5.625° before f · 11.25°.
             let lit: Vec<usize> = (0..grid.cols).filter(|&c| l[0][c] > 0.0).collect();
-            let expected: Vec<usize> = (0..grid.cols).filter(|&c| (0..8).any(|k| (8 * f + grid.cols - 4 + k) % grid.cols == c)).collect();
+            let mut expected: Vec<usize> = (0..8).map(|k| (8 * f + grid.cols - 4 + k) % grid.cols).collect();
+            expected.sort();
             assert_eq!(lit, expected, "frame {f}");
             assert!(lit.iter().all(|&c| l[0][c] == 1.0), "frame {f}");
         }
