@@ -53,10 +53,15 @@ impl DryRun {
         scaled
     }
 
-    /// Stores the world's pixel classes in the dataset, for evaluation.
-    pub fn write_classes(&self, dataset: &Path) -> Result<(), reflectrig_core::image_io::ImageError> {
-        let path = dataset.join(crate::dataset::CLASSES);
-        reflectrig_sim::output::write_classes(&path, &self.served.world.optics)
+    /// Stores the world's pixel classes in the dataset, for evaluation. Classifying a
+    /// large view is seconds of rayon work (9 s for sim.toml's), so it runs on a blocking
+    /// thread, off the runtime's, which serve the daemon's API meanwhile.
+    pub async fn write_classes(&self, dataset: &Path) -> Result<(), reflectrig_core::image_io::ImageError> {
+        let (world, path) = (self.served.world.clone(), dataset.join(crate::dataset::CLASSES));
+        match tokio::task::spawn_blocking(move || reflectrig_sim::output::write_classes(&path, &world.optics)).await {
+            Ok(written) => written,
+            Err(e) => std::panic::resume_unwind(e.into_panic()),
+        }
     }
 }
 
