@@ -152,6 +152,15 @@ fn a_capture_killed_at_ten_points_resumes_to_the_same_bytes() {
     assert_eq!(indices.len(), 1280);
 }
 
+/// A rig config's simulated world and a new dataset for it in `dir`, for a session run
+/// in this process.
+fn new_dry_run(text: &str, dir: &Path) -> (RigConfig, DryRun, Prepared) {
+    let config = RigConfig::parse(Path::new("test.toml"), text).unwrap();
+    let dry = DryRun::start(&config).unwrap();
+    let prepared = Prepared::create(&config, text, dir).unwrap();
+    (config, dry, prepared)
+}
+
 /// A capture in this process, on a world whose lights can be looked at afterwards.
 async fn in_process(text: &str, dir: &Path, resume: bool, abort_after: Option<usize>) -> (Outcome, Arc<reflectrig_sim::world::World>) {
     let config = RigConfig::parse(Path::new("test.toml"), text).unwrap();
@@ -224,9 +233,7 @@ async fn an_abort_while_a_vanished_port_is_reopened_ends_the_session_at_once() {
     let dir = tempfile::tempdir().unwrap();
     // The turntable's port vanishes for a minute at its 12th command, a few moves in.
     let text = quick("[simulator.faults]\nvanish_at_command = [12]\nvanish_s = 60\n");
-    let config = RigConfig::parse(Path::new("test.toml"), &text).unwrap();
-    let dry = DryRun::start(&config).unwrap();
-    let prepared = Prepared::create(&config, &text, dir.path()).unwrap();
+    let (config, dry, prepared) = new_dry_run(&text, dir.path());
     let paths = dry.paths();
     let (control_tx, control_rx) = watch::channel(Control::Run);
     let (progress_tx, _progress_rx) = watch::channel(Progress::default());
@@ -400,9 +407,7 @@ impl reflectrig::devices::camera::Camera for PanickingCamera {
 async fn a_panic_in_the_session_still_switches_every_light_off() {
     let dir = tempfile::tempdir().unwrap();
     let text = sim_small();
-    let config = RigConfig::parse(Path::new("test.toml"), &text).unwrap();
-    let dry = DryRun::start(&config).unwrap();
-    let prepared = Prepared::create(&config, &text, dir.path()).unwrap();
+    let (config, dry, prepared) = new_dry_run(&text, dir.path());
     let world = dry.served.world.clone();
     // The dark bracket is 4 exposures; the 30th is inside a lit sample's bracket.
     let camera = PanickingCamera { inner: dry.camera(), world: world.clone(), exposures: 0, at: 30 };
@@ -498,9 +503,7 @@ impl reflectrig::devices::camera::Camera for ShortFrameCamera {
 async fn a_short_frame_is_retaken(short: usize) {
     let dir = tempfile::tempdir().unwrap();
     let text = sim_small();
-    let config = RigConfig::parse(Path::new("test.toml"), &text).unwrap();
-    let dry = DryRun::start(&config).unwrap();
-    let prepared = Prepared::create(&config, &text, dir.path()).unwrap();
+    let (config, dry, prepared) = new_dry_run(&text, dir.path());
     let camera = ShortFrameCamera { inner: dry.camera(), exposures: 0, short };
     let (_control, control_rx) = watch::channel(Control::Run);
     let (progress_tx, _progress) = watch::channel(Progress::default());
@@ -555,9 +558,7 @@ async fn a_pause_whose_lights_cannot_be_switched_off_says_so_and_the_session_goe
     // The brace's first two commands start it (ID?, OFF); it refuses the next twelve: every
     // try of the pause's lights-off (OFF, then a reopened brace's ID?) fails.
     let text = quick("[simulator.faults]\nbrace_error_at_command = [3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14]\n");
-    let config = RigConfig::parse(Path::new("test.toml"), &text).unwrap();
-    let dry = DryRun::start(&config).unwrap();
-    let prepared = Prepared::create(&config, &text, dir.path()).unwrap();
+    let (config, dry, prepared) = new_dry_run(&text, dir.path());
     // Paused from the start: the session stops before its first sample.
     let (control_tx, control_rx) = watch::channel(Control::Pause);
     let (progress_tx, mut progress_rx) = watch::channel(Progress::default());
@@ -671,10 +672,8 @@ fn a_capture_killed_at_random_moments_resumes_each_time_to_the_same_bytes() {
 async fn an_abort_while_a_missing_port_is_retried_ends_the_session_at_once() {
     let dir = tempfile::tempdir().unwrap();
     let text = sim_small();
-    let config = RigConfig::parse(Path::new("test.toml"), &text).unwrap();
-    let dry = DryRun::start(&config).unwrap();
     let data = dir.path().join("dataset");
-    let prepared = Prepared::create(&config, &text, &data).unwrap();
+    let (config, dry, prepared) = new_dry_run(&text, &data);
     let missing = dir.path().join("no-such-port").to_str().unwrap().to_string();
     let paths = engine::PortPaths { turntable: missing.clone(), brace: missing };
     let (control_tx, control_rx) = watch::channel(Control::Run);
