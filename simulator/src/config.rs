@@ -137,6 +137,8 @@ struct RawSimulator {
     #[serde(default)]
     intensity_spread: f64,
     #[serde(default)]
+    table_start_deg: f64,
+    #[serde(default)]
     faults: Faults,
 }
 
@@ -229,6 +231,10 @@ pub struct SimConfig {
     pub light_jitter_deg: f64,
     /// Relative spread of the lights' intensities and colours.
     pub intensity_spread: f64,
+    /// Where the table physically stands when the world powers on, in degrees from its
+    /// home switch: a session that ended mid-sweep leaves it there, and homing then takes
+    /// the move back (0, the default, makes homing instant).
+    pub table_start_deg: f64,
     pub faults: Faults,
 }
 
@@ -262,6 +268,7 @@ impl SimConfig {
             camera_blocked_radius_deg: raw.camera.blocked_radius_deg,
             light_jitter_deg: sim.light_jitter_deg,
             intensity_spread: sim.intensity_spread,
+            table_start_deg: sim.table_start_deg,
             faults: sim.faults,
         };
         config.validate()?;
@@ -309,6 +316,9 @@ impl SimConfig {
         }
         if !(self.electrons_per_dn.is_finite() && self.electrons_per_dn > 0.0) {
             return Err(invalid(&format!("{s}.electrons_per_dn"), self.electrons_per_dn, "a number > 0"));
+        }
+        if !(self.table_start_deg.is_finite() && self.table_start_deg.abs() <= 360.0) {
+            return Err(invalid(&format!("{s}.table_start_deg"), self.table_start_deg, "an angle from -360 to 360 degrees"));
         }
         if self.intensity_spread >= 0.5 {
             return Err(invalid(&format!("{s}.intensity_spread"), self.intensity_spread, "a relative spread below 0.5"));

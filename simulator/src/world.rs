@@ -62,7 +62,7 @@ impl World {
         let optics = Optics::new(&config);
         let n = config.lights as usize;
         let state = State {
-            grbl: Grbl::new(config.max_rate_deg_per_min, config.acceleration_deg_per_s2, config.time_scale, &config.faults),
+            grbl: Grbl::new(config.max_rate_deg_per_min, config.acceleration_deg_per_s2, config.time_scale, config.table_start_deg, &config.faults),
             line_brace: LineBrace::new(&config.faults.brace_error_at_command),
             dmx_brace: DmxBrace::default(),
             commanded: vec![0; n],

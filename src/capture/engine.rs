@@ -682,9 +682,22 @@ pub async fn run<C: Camera>(
         }
         ports = Rig::<C>::open_ports(&config, &paths) => ports?,
     };
-    let mut rig = Rig::start(config.clone(), paths, ports, camera).await?;
-    let outcome = session(&config, &mut prepared, &mut rig, todo, &mut control, &progress).await;
-    let off = rig.lights_off_retrying().await;
+    // An abort while the devices start (the table homing, up to its move timeout) ends the
+    // session too. The brace may have been cut short mid-command, so its lights go off over
+    // a fresh connection; the table finishes its homing on its own.
+    let brace_path = paths.brace.clone();
+    let started = tokio::select! {
+        biased;
+        () = abort_requested(&mut control) => None,
+        rig = Rig::start(config.clone(), paths, ports, camera) => Some(rig?),
+    };
+    let (outcome, off) = match started {
+        Some(mut rig) => {
+            let outcome = session(&config, &mut prepared, &mut rig, todo, &mut control, &progress).await;
+            (outcome, rig.lights_off_retrying().await)
+        }
+        None => (Ok(Outcome::Aborted), emergency_lights_off(&config, &brace_path).await),
+    };
     let mut outcome = outcome?;
     if let Err(e) = off {
         let reason = match outcome {

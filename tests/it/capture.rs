@@ -253,6 +253,34 @@ async fn an_abort_while_a_vanished_port_is_reopened_ends_the_session_at_once() {
     assert!(!dry.served.world.any_light_on());
 }
 
+/// A table left 170° from home takes some 7 s to home as the session starts; an abort
+/// meanwhile waited for the homing (and so for up to the move timeout); now it ends the
+/// session at once, with every light off.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_abort_while_the_table_homes_at_the_start_ends_the_session_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = quick("table_start_deg = 170.0\n").replace("time_scale = 0.0", "time_scale = 1.0");
+    let (config, dry, prepared) = new_dry_run(&text, dir.path());
+    let (control_tx, control_rx) = watch::channel(Control::Run);
+    let (progress_tx, _progress_rx) = watch::channel(Progress::default());
+    let world = dry.served.world.clone();
+    let aborted = tokio::spawn(async move {
+        while world.snapshot().0 > 160.0 {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        let at = std::time::Instant::now();
+        let _ = control_tx.send(Control::Abort);
+        at
+    });
+    let outcome = engine::run(Arc::new(DryRun::scaled(&config)), prepared, dry.camera(), dry.paths(), control_rx, progress_tx).await.unwrap();
+    let took = aborted.await.unwrap().elapsed();
+    assert_eq!(outcome, Outcome::Aborted);
+    assert!(took < Duration::from_secs(2), "the session ended {took:?} after the abort");
+    let (table_deg, _) = dry.served.world.snapshot();
+    assert!(table_deg > 20.0, "the session waited for the homing: the table is at {table_deg}°");
+    assert!(!dry.served.world.any_light_on());
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_busy_camera_a_wrong_exposure_and_a_dark_light_are_retried() {
     let dir = tempfile::tempdir().unwrap();

@@ -102,6 +102,7 @@ const BROKEN: &[(&str, &str, &str, &str)] = &[
     ("basis", "partition = \"a b\"\nrunner = \"slurm\"\nbasis = \"cdf97\"", "processing.partition", "a Slurm name"),
     ("time_scale", "time_scale = -1.0", "simulator.time_scale", "≥ 0"),
     ("width", "width = 0", "simulator.width", "image width"),
+    ("width", "table_start_deg = 1e9\nwidth = 48", "simulator.table_start_deg", "from -360 to 360"),
     ("scene", "scene = \"teapot\"", "simulator.scene", "spheres"),
     ("black_level", "blak_level = 1024", "camera.blak_level", "did you mean `black_level`"),
     ("read_noise_dn", "read_nose_dn = 3.0", "simulator.read_nose_dn", "did you mean `read_noise_dn`"),

@@ -101,17 +101,19 @@ fn progress(m: &Motion, t: f64, rate: f64, accel: f64) -> f64 {
 }
 
 impl Grbl {
-    /// A controller just powered on and announcing itself. Homing is enabled (`$22=1`, so
-    /// `$H` works) without the init lock, so it boots Idle, as GRBL built without
-    /// `HOMING_INIT_LOCK` does; alarms (a limit, a reset in motion) still lock it.
-    pub fn new(max_rate_deg_per_min: f64, accel_deg_per_s2: f64, time_scale: f64, faults: &Faults) -> Grbl {
+    /// A controller just powered on and announcing itself, its table standing at
+    /// `physical_deg` from the home switch. Homing is enabled (`$22=1`, so `$H` works)
+    /// without the init lock, so it boots Idle, as GRBL built without `HOMING_INIT_LOCK`
+    /// does; alarms (a limit, a reset in motion) still lock it.
+    pub fn new(max_rate_deg_per_min: f64, accel_deg_per_s2: f64, time_scale: f64, physical_deg: f64, faults: &Faults) -> Grbl {
         let mut g = Grbl {
             rate_deg_per_s: max_rate_deg_per_min / 60.0,
             accel_deg_per_s2,
             time_scale,
             state: State::Alarm,
-            physical: 0.0,
-            offset: 0.0,
+            physical: physical_deg,
+            // A controller that has just booted counts from wherever the table stands.
+            offset: physical_deg,
             absolute: true,
             motion: None,
             planner: VecDeque::new(),
@@ -501,7 +503,7 @@ mod tests {
     use super::*;
 
     fn grbl(time_scale: f64) -> Grbl {
-        Grbl::new(1800.0, 20.0, time_scale, &Faults::default())
+        Grbl::new(1800.0, 20.0, time_scale, 0.0, &Faults::default())
     }
 
     fn send(g: &mut Grbl, s: &str, now: f64) -> String {
@@ -615,7 +617,7 @@ mod tests {
     #[test]
     fn injected_alarm_stops_the_move_halfway() {
         let faults = Faults { alarm_at_move: vec![2], ..Faults::default() };
-        let mut g = Grbl::new(1800.0, 20.0, 1.0, &faults);
+        let mut g = Grbl::new(1800.0, 20.0, 1.0, 0.0, &faults);
         g.take_output();
         send(&mut g, "$X\n", 0.0);
         send(&mut g, "G0 X10\n", 0.0);
@@ -630,7 +632,7 @@ mod tests {
     #[test]
     fn injected_reset_reboots_before_the_move_and_loses_the_position() {
         let faults = Faults { reset_at_move: vec![2], ..Faults::default() };
-        let mut g = Grbl::new(1800.0, 20.0, 0.0, &faults);
+        let mut g = Grbl::new(1800.0, 20.0, 0.0, 0.0, &faults);
         g.take_output();
         send(&mut g, "$X\n", 0.0);
         send(&mut g, "G0 X5\n", 0.0);
@@ -641,5 +643,19 @@ mod tests {
         assert_eq!(g.physical_angle(0.0), 5.0);
         assert_eq!(send(&mut g, "$H\n", 0.0), "ok\r\n");
         assert_eq!(g.physical_angle(0.0), 0.0);
+    }
+
+    #[test]
+    fn a_table_left_off_home_reports_zero_at_boot_and_homing_takes_the_move_back() {
+        let mut g = Grbl::new(1800.0, 20.0, 1.0, 150.0, &Faults::default());
+        g.take_output();
+        assert!(send(&mut g, "?", 0.0).starts_with("<Idle|MPos:0.000"));
+        assert_eq!(send(&mut g, "$H\n", 0.0), "");
+        // 150° at 30°/s with 20°/s² ramps: 6.5 s.
+        g.advance(6.0);
+        assert!(g.take_output().is_empty() && g.physical_angle(6.0) > 0.0);
+        g.advance(6.6);
+        assert_eq!(g.take_output(), b"ok\r\n");
+        assert_eq!((g.physical_angle(6.6), g.reported_position(6.6)), (0.0, 0.0));
     }
 }
