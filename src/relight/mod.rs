@@ -73,11 +73,11 @@ impl std::str::FromStr for LightSpec {
                 }
                 LightSpec::Directional { theta_deg, phi_deg: number(p)? }
             }
-            ("sliver", [a, w]) => LightSpec::Sliver { azimuth_deg: number(a)?, width_deg: positive(number(w)?, &bad)? },
+            ("sliver", [a, w]) => LightSpec::Sliver { azimuth_deg: number(a)?, width_deg: width(number(w)?, &bad)? },
             ("sliver-anim", [n, w]) => {
                 let frames =
                     n.trim().parse::<usize>().ok().filter(|n| (1..=MAX_FRAMES).contains(n)).ok_or_else(|| bad("FRAMES is a whole number from 1 to 1000000"))?;
-                LightSpec::SliverAnimation { frames, width_deg: positive(number(w)?, &bad)? }
+                LightSpec::SliverAnimation { frames, width_deg: width(number(w)?, &bad)? }
             }
             _ => return Err(bad("unknown form")),
         })
@@ -103,11 +103,12 @@ impl LightSpec {
     }
 }
 
-fn positive(v: f64, bad: &dyn Fn(&str) -> RelightError) -> Result<f64, RelightError> {
-    if v > 0.0 {
+/// A sliver's width: a sliver wider than the whole ring would light it more than once.
+fn width(v: f64, bad: &dyn Fn(&str) -> RelightError) -> Result<f64, RelightError> {
+    if v > 0.0 && v <= 360.0 {
         Ok(v)
     } else {
-        Err(bad("WIDTH must be positive"))
+        Err(bad("WIDTH is in degrees, > 0 and at most 360"))
     }
 }
 

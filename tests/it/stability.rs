@@ -494,11 +494,12 @@ fn a_delta_light_a_hot_texel_and_a_map_of_1e30_relight_as_the_grids_inner_produc
 }
 
 #[test]
-fn a_sliver_of_zero_or_negative_width_is_refused_with_the_forms() {
-    for spec in ["sliver:30:0", "sliver:30:-5", "sliver-anim:16:0", "sliver:30:nan", "sliver:30:inf"] {
+fn a_sliver_of_no_width_or_wider_than_the_ring_is_refused_with_the_forms() {
+    for spec in ["sliver:30:0", "sliver:30:-5", "sliver-anim:16:0", "sliver:30:nan", "sliver:30:inf", "sliver:30:360.5", "sliver-anim:16:400"] {
         let e = spec.parse::<LightSpec>().err().unwrap_or_else(|| panic!("{spec} was accepted")).to_string();
         assert!(e.contains(spec) && e.contains("sliver:AZIMUTH:WIDTH"), "{spec}: {e}");
     }
+    assert!("sliver:30:360".parse::<LightSpec>().is_ok(), "the whole ring is a sliver");
 }
 
 /// A sensor like the simulated camera's: 12 bits, black at 256, a 10-DN noise floor.
