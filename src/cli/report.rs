@@ -203,22 +203,33 @@ pub fn tradeoff(report: &reflectrig::jobs::study::tradeoff::TradeoffReport) -> S
         report.pixels,
         front.len()
     );
+    // The named columns are as wide as their longest entry (`every:2000`, `idw-all+lobes`).
+    let rule =
+        |r: &reflectrig::eval::tradeoff::Row| if r.rule == "threshold" { format!("threshold {}%", r.value * 100.0) } else { format!("{} {}", r.rule, r.value) };
+    let capture_time = |r: &reflectrig::eval::tradeoff::Row| if r.capture_seconds.is_finite() { duration(r.capture_seconds) } else { "-".into() };
+    let width =
+        |head: &str, cell: &dyn Fn(&reflectrig::eval::tradeoff::Row) -> String| front.iter().map(|r| cell(r).chars().count()).fold(head.len(), usize::max);
+    let (wc, wm, wb, wr, wt) = (
+        width("capture", &|r| r.capture.clone()),
+        width("method", &|r| r.method.clone()),
+        width("basis", &|r| r.basis.clone()),
+        width("rule", &rule),
+        width("capture", &capture_time),
+    );
     s += &format!(
-        "{:<9} {:>7} {:<10} {:<9} {:<16} {:>9} {:>7} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8} {:>5}\n",
+        "{:<wc$} {:>7} {:<wm$} {:<wb$} {:<wr$} {:>wt$} {:>7} {:>9} {:>8} {:>8} {:>8} {:>8} {:>8} {:>5}\n",
         "capture", "samples", "method", "basis", "rule", "capture", "px/s", "B/px", "E_avg", "L2 tr", "H1 tr", "L2 diff", "L2 spec", "front"
     );
     for r in front {
-        let rule = if r.rule == "threshold" { format!("threshold {}%", r.value * 100.0) } else { format!("{} {}", r.rule, r.value) };
         let marks: String = [(r.front_time, 't'), (r.front_bytes, 'b'), (r.front_capture, 'c')].iter().map(|&(on, c)| if on { c } else { '.' }).collect();
-        let capture = if r.capture_seconds.is_finite() { duration(r.capture_seconds) } else { "-".into() };
         s += &format!(
-            "{:<9} {:>7} {:<10} {:<9} {:<16} {:>9} {:>7.0} {:>9.0} {:>7.2}% {:>7.2}% {:>7.2}% {:>7.2}% {:>7.2}% {:>5}\n",
+            "{:<wc$} {:>7} {:<wm$} {:<wb$} {:<wr$} {:>wt$} {:>7.0} {:>9.0} {:>7.2}% {:>7.2}% {:>7.2}% {:>7.2}% {:>7.2}% {:>5}\n",
             r.capture,
             r.samples,
             r.method,
             r.basis,
-            rule,
-            capture,
+            rule(r),
+            capture_time(r),
             r.pixels_per_second,
             r.bytes_per_pixel,
             r.e_avg * 100.0,

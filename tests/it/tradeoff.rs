@@ -78,6 +78,10 @@ fn the_tradeoff_study_measures_every_setting_and_marks_exactly_the_undominated_o
         }
     }
     assert!(text.contains("on a front"), "{text}");
+    // The table's columns line up, `wavelet97+lobes` wider than the other methods.
+    let table: Vec<&str> = text.lines().skip_while(|l| !l.starts_with("capture ")).take_while(|l| !l.starts_with("bracketing")).collect();
+    assert!(table.len() > 1 && table.iter().any(|l| l.contains("+lobes")), "{text}");
+    assert!(table.iter().all(|l| l.chars().count() == table[0].chars().count()), "{text}");
     // The simulated rig's bracketing, full against adaptive: less time, the same error to 1 %.
     let bracketing = csv_rows(&std::fs::read_to_string(out.join("bracketing.csv")).unwrap());
     let (full, adaptive) = (&bracketing[0], &bracketing[1]);
