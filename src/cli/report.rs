@@ -25,13 +25,15 @@ pub fn eval(report: &EvalReport, format: Format) -> anyhow::Result<String> {
 /// A row per method, a column per class, E_avg in percent.
 fn eval_table(rows: &[Row]) -> String {
     let (methods, classes) = methods_and_classes(rows);
-    let mut s = format!("{:<10}", "method");
+    // As wide as the longest method's name (`wavelet97+lobes`).
+    let wm = methods.iter().map(|m| m.chars().count()).fold(10, usize::max);
+    let mut s = format!("{:<wm$}", "method");
     for c in &classes {
         s += &format!(" {c:>10}");
     }
     s += &format!(" {:>9}\n", "seconds");
     for m in &methods {
-        s += &format!("{m:<10}");
+        s += &format!("{m:<wm$}");
         for c in &classes {
             match rows.iter().find(|r| &r.method == m && &r.class == c) {
                 Some(r) => s += &format!(" {:>9.3}%", r.e_avg * 100.0),

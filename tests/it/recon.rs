@@ -69,7 +69,7 @@ fn e_avg_of(rows: &[serde_json::Value], method: &str, class: &str) -> f64 {
 }
 
 #[test]
-fn eval_as_json_has_a_row_per_method_and_class_and_lobes_lower_the_specular_error() {
+fn eval_has_a_row_per_method_and_class_lobes_lower_the_specular_error_and_its_table_lines_up() {
     let dir = tempfile::tempdir().unwrap();
     let dataset = common::sim_small_dataset();
     let chart = dir.path().join("chart.png");
@@ -90,4 +90,10 @@ fn eval_as_json_has_a_row_per_method_and_class_and_lobes_lower_the_specular_erro
     assert_eq!(rows.len(), 8, "{rows:?}");
     assert!(e_avg_of(&rows, "mba+lobes", "specular") < 0.9 * e_avg_of(&rows, "mba", "specular"), "{rows:?}");
     assert_eq!(e_avg_of(&rows, "mba+lobes", "diffuse"), e_avg_of(&rows, "mba", "diffuse"), "{rows:?}");
+    // The table's columns line up, the longest method's name (`wavelet97+lobes`) included.
+    let out = reflectrig(&["eval", dataset.to_str().unwrap(), "--methods", "mba,wavelet97", "--lobes", "--chart", chart.to_str().unwrap()]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    let table: Vec<&str> = text.lines().take_while(|l| !l.starts_with("E_avg per pixel set")).collect();
+    assert!(table.len() == 5 && table[4].starts_with("wavelet97+lobes "), "{}", said(&out));
+    assert!(table.iter().all(|l| l.chars().count() == table[0].chars().count()), "{}", said(&out));
 }
