@@ -529,7 +529,37 @@ fn validate(path: &Path, raw: raw::File) -> Result<RigConfig, Invalid> {
         simulator: None,
     };
     check_distinct_directions(&config)?;
+    check_sample_range(&config)?;
     Ok(config)
+}
+
+/// How far from 1 a sample (radiance per unit irradiance) may lie: f32 holds 3.4e38 and
+/// 1.2e-38 without loss, and relighting sums and scales samples, so a margin either side.
+const SAMPLE_RANGE: f64 = 1e30;
+
+/// Refuses a gain that, with these exposures and irradiances, makes samples f32 cannot
+/// hold: a clipped pixel in the shortest exposure would overflow to infinity, or one
+/// digital number in the longest flush to zero (a gain of 1e-35 gave a dataset of
+/// infinities that still "completed").
+fn check_sample_range(config: &RigConfig) -> Result<(), Invalid> {
+    let cam = &config.camera;
+    let (Some(shortest), Some(longest)) = (cam.exposures.first(), cam.exposures.last()) else { return Ok(()) };
+    let irradiances = config.brace.lights.iter().flat_map(|l| l.colour.map(|c| c * l.irradiance));
+    let (dimmest, brightest) = irradiances.fold((f64::INFINITY, 0f64), |(lo, hi), e| (lo.min(e), hi.max(e)));
+    let full_scale = f64::from(cam.saturation_level.saturating_sub(cam.black_level).max(1));
+    let lowest = full_scale / (shortest.as_secs_f64() * dimmest * SAMPLE_RANGE);
+    let highest = SAMPLE_RANGE / (longest.as_secs_f64() * brightest);
+    if (lowest..=highest).contains(&cam.gain) {
+        return Ok(());
+    }
+    Err(Invalid::new(
+        "camera.gain",
+        cam.gain,
+        format!(
+            "a gain from {lowest:.3e} to {highest:.3e} digital numbers per unit radiance·second: beyond it, these exposures and the lights' irradiances give samples outside {:.0e} to {SAMPLE_RANGE:.0e} radiance per unit irradiance, beyond what f32 holds with room to relight",
+            1.0 / SAMPLE_RANGE
+        ),
+    ))
 }
 
 fn validate_rig(raw: raw::Rig) -> Result<Rig, Invalid> {
