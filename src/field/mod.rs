@@ -37,9 +37,9 @@ pub enum Rule {
 /// Why `--coeffs` / `--threshold` (or `[processing]`) name no rule.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum RuleError {
-    /// K is 0 or more than the grid has cells.
-    #[error("--coeffs {0}: keep between 1 and the grid's cell count")]
-    Coeffs(usize),
+    /// K is 0 or more than the grid has cells (`cells`).
+    #[error("--coeffs {k}: keep from 1 to {cells} coefficients per pixel (the grid's cells)")]
+    Coeffs { k: usize, cells: usize },
     /// T is not a fraction in (0, 1).
     #[error("--threshold {0:?}: a fraction between 0 and 1 (0.002 is 0.2 %)")]
     Threshold(f64),
@@ -65,7 +65,7 @@ impl Rule {
     pub fn from_options(coeffs: Option<usize>, threshold: Option<f64>, cells: usize) -> Result<Rule, RuleError> {
         match (coeffs, threshold) {
             (Some(k), None) if (1..=cells).contains(&k) => Ok(Rule::Coeffs(k)),
-            (Some(k), None) => Err(RuleError::Coeffs(k)),
+            (Some(k), None) => Err(RuleError::Coeffs { k, cells }),
             (None, Some(t)) if t.is_finite() && t > 0.0 && t < 1.0 => Ok(Rule::Threshold(t)),
             (None, Some(t)) => Err(RuleError::Threshold(t)),
             (Some(_), Some(_)) => Err(RuleError::Both),

@@ -846,7 +846,7 @@ fn validate_processing(raw: raw::Processing) -> Result<Processing, Invalid> {
     let selection = crate::field::Rule::from_options(raw.coeffs.map(|k| k as usize), raw.threshold, cells).map_err(|e| {
         use crate::field::RuleError;
         match e {
-            RuleError::Coeffs(k) => Invalid::new("processing.coeffs", k, format!("from 1 to {cells} coefficients per pixel")),
+            RuleError::Coeffs { k, cells } => Invalid::new("processing.coeffs", k, format!("from 1 to {cells} coefficients per pixel")),
             RuleError::Threshold(t) => Invalid::new("processing.threshold", t, "a relative L2 error in (0, 1), such as 0.002"),
             RuleError::Both => Invalid::new("processing.threshold", "both coeffs and threshold", "one of coeffs or threshold"),
             RuleError::Neither => Invalid::new("processing", "neither coeffs nor threshold", "coeffs = K or threshold = T"),

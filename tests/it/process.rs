@@ -306,7 +306,7 @@ fn k_coefficients_in_f32_and_the_noise_rule_in_q9_are_kept_and_relit_and_a_bad_n
     let out = reflectrig(&["process", data.to_str().unwrap(), "--basis", "haar", "--coeffs", "64", "--precision", "f32", "--out", small.to_str().unwrap()]);
     assert!(out.status.success() && String::from_utf8_lossy(&out.stdout).contains("64.0 coefficients per pixel"), "{}", said(&out));
     let out = reflectrig(&["process", data.to_str().unwrap(), "--coeffs", "0", "--out", small.to_str().unwrap()]);
-    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--coeffs 0"));
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--coeffs 0: keep from 1 to 16384"), "{}", said(&out));
     // The noise-aware rule, in q9: fewer coefficients than the rule alone, recorded in the
     // header, and relit; a nonsensical S is refused before anything is written.
     let denoised = dir.path().join("denoised.field");
