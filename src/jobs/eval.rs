@@ -23,6 +23,11 @@ pub enum Subset {
     Every(usize),
 }
 
+/// The K of a subset's name (`every:K`, `steps:K`): a whole number from 1 to `max`.
+pub fn whole_k(spec: &str, k: &str, max: usize) -> Result<usize, String> {
+    k.parse::<usize>().ok().filter(|k| (1..=max).contains(k)).ok_or_else(|| format!("`{spec}`: K is a whole number from 1 to {max}"))
+}
+
 impl std::str::FromStr for Subset {
     type Err = String;
 
@@ -31,8 +36,7 @@ impl std::str::FromStr for Subset {
             return Ok(Subset::All);
         }
         if let Some(k) = spec.strip_prefix("every:") {
-            let k: usize = k.parse().ok().filter(|&k| k > 0).ok_or_else(|| format!("every:K needs a whole K ≥ 1, got `{k}`"))?;
-            return Ok(Subset::Every(k));
+            return Ok(Subset::Every(whole_k(spec, k, usize::MAX)?));
         }
         spec.parse().map(Subset::Regular).map_err(|_| format!("the subsets are `320`, `all` and `every:K`, got `{spec}`"))
     }

@@ -21,6 +21,7 @@ use crate::eval::e_avg;
 use crate::eval::tradeoff::{mark_fronts, Row};
 use crate::field::file::Precision;
 use crate::field::{tile_size, Compressor, Field, Rule, Sparse};
+use crate::jobs::eval::whole_k;
 use crate::jobs::{JobError, ProgressSink};
 use crate::recon::lobe;
 use crate::recon::tile::{apply_tiles, pixel_channels, SampleStack};
@@ -46,13 +47,13 @@ impl std::str::FromStr for Capture {
     type Err = String;
 
     fn from_str(s: &str) -> Result<Capture, String> {
-        let whole = |k: &str| k.parse::<usize>().ok().filter(|&k| k >= 1).ok_or_else(|| format!("`{s}`: K is a whole number ≥ 1"));
         match s {
             "all" => Ok(Capture::All),
             "regular" => Ok(Capture::Regular),
             _ => match s.split_once(':') {
-                Some(("steps", k)) => Ok(Capture::Steps(u32::try_from(whole(k)?).map_err(|e| e.to_string())?)),
-                Some(("every", k)) => Ok(Capture::Every(whole(k)?)),
+                // A step is a u32, as the manifest counts them.
+                Some(("steps", k)) => Ok(Capture::Steps(whole_k(s, k, u32::MAX as usize)? as u32)),
+                Some(("every", k)) => Ok(Capture::Every(whole_k(s, k, usize::MAX)?)),
                 _ => Err(format!("`{s}`: the captures are all, steps:K, regular and every:K")),
             },
         }
@@ -566,6 +567,9 @@ mod tests {
         for bad in ["steps:0", "every:x", "half", "320"] {
             assert!(bad.parse::<Capture>().is_err(), "{bad}");
         }
+        // Beyond a step's u32 or a count's usize: the range, not a conversion's words.
+        assert_eq!("steps:5000000000".parse::<Capture>(), Err("`steps:5000000000`: K is a whole number from 1 to 4294967295".into()));
+        assert!("every:99999999999999999999999".parse::<Capture>().is_err_and(|e| e.contains("K is a whole number from 1 to")));
         assert_eq!(parse_rule("threshold:0.002", 16384), Ok(Rule::Threshold(0.002)));
         assert_eq!(parse_rule("coeffs:256", 16384), Ok(Rule::Coeffs(256)));
         for bad in ["threshold:2", "coeffs:0", "k:3", "coeffs"] {
