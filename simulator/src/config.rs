@@ -312,12 +312,13 @@ impl SimConfig {
             }
         }
         // Beyond these, every frame clips or its shot noise swamps the 16-bit range: no
-        // camera's sensor.
+        // camera's sensor. Many electrons per number is a sensor without shot noise, which
+        // the tests use.
         if !(self.gain.is_finite() && self.gain > 0.0 && self.gain <= 1e30) {
             return Err(invalid(&format!("{s}.gain"), self.gain, "a sensor gain > 0 and at most 1e30"));
         }
-        if !(self.electrons_per_dn.is_finite() && (1e-6..=1e6).contains(&self.electrons_per_dn)) {
-            return Err(invalid(&format!("{s}.electrons_per_dn"), self.electrons_per_dn, "from 1e-6 to 1e6 electrons per digital number"));
+        if !(self.electrons_per_dn.is_finite() && self.electrons_per_dn >= 1e-6) {
+            return Err(invalid(&format!("{s}.electrons_per_dn"), self.electrons_per_dn, "at least 1e-6 electrons per digital number"));
         }
         if !(self.table_start_deg.is_finite() && self.table_start_deg.abs() <= 360.0) {
             return Err(invalid(&format!("{s}.table_start_deg"), self.table_start_deg, "an angle from -360 to 360 degrees"));

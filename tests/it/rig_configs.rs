@@ -105,7 +105,7 @@ const BROKEN: &[(&str, &str, &str, &str)] = &[
     ("time_scale", "time_scale = -1.0", "simulator.time_scale", "≥ 0"),
     ("width", "width = 0", "simulator.width", "image width"),
     ("width", "table_start_deg = 1e9\nwidth = 48", "simulator.table_start_deg", "from -360 to 360"),
-    ("electrons_per_dn", "electrons_per_dn = 1e-300", "simulator.electrons_per_dn", "from 1e-6 to 1e6"),
+    ("electrons_per_dn", "electrons_per_dn = 1e-300", "simulator.electrons_per_dn", "at least 1e-6"),
     ("width", "gain = 1e300\nwidth = 48", "simulator.gain", "at most 1e30"),
     ("scene", "scene = \"teapot\"", "simulator.scene", "spheres"),
     ("black_level", "blak_level = 1024", "camera.blak_level", "did you mean `black_level`"),
