@@ -195,9 +195,10 @@ pub fn calibration(r: &reflectrig::jobs::calibrate::CalibrateReport) -> String {
 
 /// The trade-off study: the settings on any front, by error, then what was skipped.
 pub fn tradeoff(report: &reflectrig::jobs::study::tradeoff::TradeoffReport) -> String {
+    use reflectrig::eval::tradeoff::Row;
     let error = if report.truth { "H1 truth" } else { "E_avg" };
     let duration = |x: f64| reflectrig::rig::timing::human_duration(std::time::Duration::from_secs_f64(x));
-    let mut front: Vec<&reflectrig::eval::tradeoff::Row> = report.rows.iter().filter(|r| r.front_time || r.front_bytes || r.front_capture).collect();
+    let mut front: Vec<&Row> = report.rows.iter().filter(|r| r.front_time || r.front_bytes || r.front_capture).collect();
     front.sort_by(|a, b| a.error().total_cmp(&b.error()));
     let mut s = format!(
         "{} settings on {} object pixels; the {} on a front (t: error vs processing time, b: vs bytes, c: vs capture time), by {error}:\n",
@@ -206,11 +207,9 @@ pub fn tradeoff(report: &reflectrig::jobs::study::tradeoff::TradeoffReport) -> S
         front.len()
     );
     // The named columns are as wide as their longest entry (`every:2000`, `idw-all+lobes`).
-    let rule =
-        |r: &reflectrig::eval::tradeoff::Row| if r.rule == "threshold" { format!("threshold {}%", r.value * 100.0) } else { format!("{} {}", r.rule, r.value) };
-    let capture_time = |r: &reflectrig::eval::tradeoff::Row| if r.capture_seconds.is_finite() { duration(r.capture_seconds) } else { "-".into() };
-    let width =
-        |head: &str, cell: &dyn Fn(&reflectrig::eval::tradeoff::Row) -> String| front.iter().map(|r| cell(r).chars().count()).fold(head.len(), usize::max);
+    let rule = |r: &Row| if r.rule == "threshold" { format!("threshold {}%", r.value * 100.0) } else { format!("{} {}", r.rule, r.value) };
+    let capture_time = |r: &Row| if r.capture_seconds.is_finite() { duration(r.capture_seconds) } else { "-".into() };
+    let width = |head: &str, cell: &dyn Fn(&Row) -> String| front.iter().map(|r| cell(r).chars().count()).fold(head.len(), usize::max);
     let (wc, wm, wb, wr, wt) = (
         width("capture", &|r| r.capture.clone()),
         width("method", &|r| r.method.clone()),

@@ -103,7 +103,8 @@ impl LightSpec {
     }
 }
 
-/// A sliver's width: a sliver wider than the whole ring would light it more than once.
+/// A sliver's width, as the studies take it: a width beyond the whole ring (360°) is no
+/// sliver's, and lit the ring as 360° does without a word.
 fn width(v: f64, bad: &dyn Fn(&str) -> RelightError) -> Result<f64, RelightError> {
     if v > 0.0 && v <= 360.0 {
         Ok(v)
