@@ -90,6 +90,8 @@ pub struct Captured {
     /// The simulator's class mask (grey 0 background, 85 diffuse, 170 shadowed, 255
     /// specular), when the dataset has one.
     pub classes: Option<Vec<u8>>,
+    /// Whether non-finite samples were said in the log: once, not once per band.
+    non_finite_said: std::sync::atomic::AtomicBool,
 }
 
 impl Captured {
@@ -122,7 +124,7 @@ impl Captured {
         } else {
             None
         };
-        Ok(Captured { dir: dir.to_path_buf(), manifest, width, height, classes })
+        Ok(Captured { dir: dir.to_path_buf(), manifest, width, height, classes, non_finite_said: Default::default() })
     }
 
     /// The frame of the camera that took the samples: from the rig config the capture
@@ -191,16 +193,40 @@ impl Captured {
         Ok(SampleStack { directions: read.directions, pixels: pixels.len(), values, valid })
     }
 
+    /// Non-finite samples (a gain f32 could not hold, an import of such images) are dropped
+    /// from their pixels by [`SampleStack::validate`], as clipped ones are; this says so,
+    /// with the first file that holds them, once per dataset opened.
+    fn say_non_finite(&self, per_sample: &[usize]) {
+        let Some(first) = per_sample.iter().position(|&k| k > 0) else { return };
+        if self.non_finite_said.swap(true, std::sync::atomic::Ordering::Relaxed) {
+            return;
+        }
+        let files = per_sample.iter().filter(|&&k| k > 0).count();
+        tracing::warn!(
+            "{files} of {} sample files hold infinite or NaN values (the first: {}); those values are dropped from their pixels, as clipped ones are",
+            per_sample.len(),
+            self.dir.join(&self.manifest.sample[first].file).display()
+        );
+    }
+
     /// [`Captured::stack`] of pixels in ascending order.
     fn stack_ascending(&self, pixels: &[usize]) -> Result<SampleStack, ReadError> {
         let (n, p) = (self.manifest.sample.len(), pixels.len());
         let mut values = vec![0f32; n * p * 3];
         let mut valid = vec![true; n * p];
         if p > 0 {
-            values.par_chunks_mut(p * 3).zip(valid.par_chunks_mut(p)).zip(self.manifest.sample.par_iter()).try_for_each(|((rgb, ok), planned)| {
-                let path = self.dir.join(&planned.file);
-                read_sample_pixels(&path, self.width, self.height, pixels, rgb, ok).map_err(|message| ReadError::Sample { path, message })
-            })?;
+            // Per sample file, how many of its values are infinite or NaN.
+            let non_finite: Vec<usize> = values
+                .par_chunks_mut(p * 3)
+                .zip(valid.par_chunks_mut(p))
+                .zip(self.manifest.sample.par_iter())
+                .map(|((rgb, ok), planned)| {
+                    let path = self.dir.join(&planned.file);
+                    read_sample_pixels(&path, self.width, self.height, pixels, rgb, ok).map_err(|message| ReadError::Sample { path, message })?;
+                    Ok(rgb.iter().filter(|v| !v.is_finite()).count())
+                })
+                .collect::<Result<_, ReadError>>()?;
+            self.say_non_finite(&non_finite);
         }
         let mut stack = SampleStack { directions: self.directions(), pixels: p, values, valid };
         stack.validate();

@@ -108,6 +108,30 @@ fn imported(dir: &Path) -> std::path::PathBuf {
     out
 }
 
+/// A sample file that holds infinities or NaNs (an image so written, or a gain f32 could
+/// not hold) is read with those values dropped, and the log says so naming the file.
+#[test]
+fn non_finite_samples_are_dropped_and_said_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = imported(dir.path());
+    let eval = |data: &Path| reflectrig(&["eval", data.to_str().unwrap(), "--subset", "all", "--methods", "mba", "--format", "csv"]);
+    let clean = eval(&data);
+    assert!(clean.status.success() && !String::from_utf8_lossy(&clean.stderr).contains("NaN"), "{}", common::said(&clean));
+    let (w, h) = (6, 4);
+    let mut pixels = vec![[0.25f32; 3]; w * h];
+    pixels[3] = [f32::INFINITY, 0.1, 0.1];
+    pixels[9] = [f32::NAN; 3];
+    let damaged = data.join("samples").join("0005.exr");
+    reflectrig_core::image_io::write_exr(&damaged, w, h, &pixels).unwrap();
+    let o = eval(&data);
+    let said = common::said(&o);
+    assert!(o.status.success(), "{said}");
+    assert!(said.contains("1 of 120 sample files hold infinite or NaN values") && said.contains(damaged.to_str().unwrap()), "{said}");
+    assert_eq!(said.matches("infinite or NaN").count(), 1, "said once: {said}");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(!stdout.to_lowercase().contains("nan") && !stdout.contains("inf"), "no NaN escapes: {stdout}");
+}
+
 #[test]
 fn bands_split_tiles_by_the_memory_budget_and_read_the_same_samples_as_the_whole() {
     use reflectrig::dataset::read::{Bands, BAND_BYTES_PER_SAMPLE};
