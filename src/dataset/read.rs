@@ -193,9 +193,10 @@ impl Captured {
         Ok(SampleStack { directions: read.directions, pixels: pixels.len(), values, valid })
     }
 
-    /// Non-finite samples (a gain f32 could not hold, an import of such images) are dropped
-    /// from their pixels by [`SampleStack::validate`], as clipped ones are; this says so,
-    /// with the first file that holds them, once per dataset opened.
+    /// Non-finite samples (written before the config refused a gain f32 cannot hold, or
+    /// imported from such images) are dropped from their pixels by
+    /// [`SampleStack::validate`], as clipped ones are; this says so, with the first file
+    /// that holds them, once per dataset opened.
     fn say_non_finite(&self, per_sample: &[usize]) {
         let Some(first) = per_sample.iter().position(|&k| k > 0) else { return };
         if self.non_finite_said.swap(true, std::sync::atomic::Ordering::Relaxed) {
