@@ -7,6 +7,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rayon::prelude::*;
 
@@ -117,10 +118,25 @@ pub fn import(lp: &Path, out: &Path) -> Result<usize, ImportError> {
     // Read (and check) every image before writing anything.
     let first = read_image(&lights[0].file).map_err(|message| ImportError::Image { path: lights[0].file.clone(), message })?;
     let directions: Vec<[f64; 3]> = lights.iter().map(|l| l.direction).collect();
-    build(out, first.width, first.height, &directions, &lp.display().to_string(), |i| {
+    // Images that hold infinite or NaN values (an EXR can): how many, and the first.
+    let (non_finite, first_non_finite) = (AtomicUsize::new(0), AtomicUsize::new(usize::MAX));
+    let n = build(out, first.width, first.height, &directions, &lp.display().to_string(), |i| {
         let path = &lights[i].file;
-        read_image(path).map_err(|message| ImportError::Image { path: path.clone(), message })
-    })
+        let image = read_image(path).map_err(|message| ImportError::Image { path: path.clone(), message })?;
+        if image.rgb.iter().any(|v| !v.is_finite()) {
+            non_finite.fetch_add(1, Ordering::Relaxed);
+            first_non_finite.fetch_min(i, Ordering::Relaxed);
+        }
+        Ok(image)
+    })?;
+    if let Some(light) = lights.get(first_non_finite.into_inner()) {
+        tracing::warn!(
+            "{} of {n} images hold infinite or NaN values (the first: {}); processing drops those values from their pixels, as clipped ones",
+            non_finite.into_inner(),
+            light.file.display()
+        );
+    }
+    Ok(n)
 }
 
 /// Builds a dataset in `out` (which must not hold one) of `width` × `height` samples taken

@@ -132,6 +132,28 @@ fn non_finite_samples_are_dropped_and_said_naming_the_file() {
     assert!(!stdout.to_lowercase().contains("nan") && !stdout.contains("inf"), "no NaN escapes: {stdout}");
 }
 
+/// EXR images may hold infinities and NaNs: the import says how many images do, naming
+/// the first, and imports them (processing drops those values, as clipped ones).
+#[test]
+fn an_import_of_images_with_non_finite_values_says_so_naming_the_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut lp = String::from("4\n");
+    for (i, d) in [[0.0, 0.0, 1.0], [0.6, 0.0, 0.8], [0.0, 0.6, 0.8], [-0.6, 0.0, 0.8]].iter().enumerate() {
+        let mut pixels = vec![[0.5f32; 3]; 6];
+        if i >= 2 {
+            pixels[i] = [f32::NAN, f32::INFINITY, 0.5];
+        }
+        reflectrig_core::image_io::write_exr(&dir.path().join(format!("{i}.exr")), 3, 2, &pixels).unwrap();
+        lp += &format!("{i}.exr {} {} {}\n", d[0], d[1], d[2]);
+    }
+    std::fs::write(dir.path().join("l.lp"), lp).unwrap();
+    let out = dir.path().join("dataset");
+    let o = reflectrig(&["import", "--lp", dir.path().join("l.lp").to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let said = common::said(&o);
+    assert!(o.status.success(), "{said}");
+    assert!(said.contains("2 of 4 images hold infinite or NaN values") && said.contains(&format!("{}", dir.path().join("2.exr").display())), "{said}");
+}
+
 #[test]
 fn bands_split_tiles_by_the_memory_budget_and_read_the_same_samples_as_the_whole() {
     use reflectrig::dataset::read::{Bands, BAND_BYTES_PER_SAMPLE};
