@@ -216,21 +216,14 @@ impl Captured {
         let mut values = vec![0f32; n * p * 3];
         let mut valid = vec![true; n * p];
         if p > 0 {
-            // Per sample file, how many of its values are infinite or NaN.
-            let non_finite: Vec<usize> = values
-                .par_chunks_mut(p * 3)
-                .zip(valid.par_chunks_mut(p))
-                .zip(self.manifest.sample.par_iter())
-                .map(|((rgb, ok), planned)| {
-                    let path = self.dir.join(&planned.file);
-                    read_sample_pixels(&path, self.width, self.height, pixels, rgb, ok).map_err(|message| ReadError::Sample { path, message })?;
-                    Ok(rgb.iter().filter(|v| !v.is_finite()).count())
-                })
-                .collect::<Result<_, ReadError>>()?;
-            self.say_non_finite(&non_finite);
+            values.par_chunks_mut(p * 3).zip(valid.par_chunks_mut(p)).zip(self.manifest.sample.par_iter()).try_for_each(|((rgb, ok), planned)| {
+                let path = self.dir.join(&planned.file);
+                read_sample_pixels(&path, self.width, self.height, pixels, rgb, ok).map_err(|message| ReadError::Sample { path, message })
+            })?;
         }
         let mut stack = SampleStack { directions: self.directions(), pixels: p, values, valid };
-        stack.validate();
+        let non_finite = stack.validate();
+        self.say_non_finite(&non_finite);
         Ok(stack)
     }
 }

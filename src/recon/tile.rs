@@ -40,17 +40,19 @@ impl SampleStack {
 
     /// Marks as invalid what no method may use: non-finite values, and negatives beyond
     /// noise (relative to the pixel's largest finite sample, so scale does not matter).
-    /// Already-invalid samples (clipped) stay invalid.
+    /// Already-invalid samples (clipped) stay invalid. Returns, per sample, how many
+    /// pixels it holds a non-finite value for: what only a damaged file or import holds,
+    /// and the reader says.
     ///
     /// In parallel (a band's stack is hundreds of MB, and this ran on one core while the
     /// other waited): each pixel's largest value a run of pixels per task, then the marks
     /// a sample per task.
-    pub fn validate(&mut self) {
+    pub fn validate(&mut self) -> Vec<usize> {
         /// Pixels per task of the first pass: a run of each sample's row.
         const RUN: usize = 1024;
         let (n, p) = (self.samples(), self.pixels);
         if p == 0 {
-            return;
+            return vec![0; n];
         }
         let values = &self.values;
         let mut largest = vec![0f32; p];
@@ -66,13 +68,21 @@ impl SampleStack {
                 }
             }
         });
-        self.valid.par_chunks_mut(p).zip(self.values.par_chunks(3 * p)).for_each(|(valid, row)| {
-            for ((ok, rgb), &l) in valid.iter_mut().zip(row.chunks_exact(3)).zip(&largest) {
-                if rgb.iter().any(|v| !v.is_finite() || *v < -NEGATIVE_NOISE * l) {
-                    *ok = false;
+        self.valid
+            .par_chunks_mut(p)
+            .zip(self.values.par_chunks(3 * p))
+            .map(|(valid, row)| {
+                let mut non_finite = 0;
+                for ((ok, rgb), &l) in valid.iter_mut().zip(row.chunks_exact(3)).zip(&largest) {
+                    let finite = rgb.iter().all(|v| v.is_finite());
+                    non_finite += usize::from(!finite);
+                    if !finite || rgb.iter().any(|v| *v < -NEGATIVE_NOISE * l) {
+                        *ok = false;
+                    }
                 }
-            }
-        });
+                non_finite
+            })
+            .collect()
     }
 
     /// The stack of only `samples`, in that order.
