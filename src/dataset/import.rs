@@ -83,6 +83,15 @@ pub fn parse_lp(path: &Path, text: &str) -> Result<Vec<Light>, ImportError> {
     Ok(lights)
 }
 
+/// An image's width and height, from its header alone.
+fn image_size(path: &Path) -> Result<(usize, usize), String> {
+    if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("exr")) {
+        return reflectrig_core::image_io::exr_size(path).map_err(|e| e.reason());
+    }
+    let (w, h) = image::image_dimensions(path).map_err(|e| e.to_string())?;
+    Ok((w as usize, h as usize))
+}
+
 /// An image as linear RGB and its clipped mask.
 fn read_image(path: &Path) -> Result<Merged, String> {
     let ext = path.extension().map(|e| e.to_string_lossy().to_lowercase()).unwrap_or_default();
@@ -115,12 +124,13 @@ pub fn import(lp: &Path, out: &Path) -> Result<usize, ImportError> {
         },
     })?;
     let lights = parse_lp(lp, &text)?;
-    // Read (and check) every image before writing anything.
-    let first = read_image(&lights[0].file).map_err(|message| ImportError::Image { path: lights[0].file.clone(), message })?;
+    // The first image's header gives the dataset's size; every image, the first too, is
+    // read and checked once, as it is written.
+    let (width, height) = image_size(&lights[0].file).map_err(|message| ImportError::Image { path: lights[0].file.clone(), message })?;
     let directions: Vec<[f64; 3]> = lights.iter().map(|l| l.direction).collect();
     // Images that hold infinite or NaN values (an EXR can): how many, and the first.
     let (non_finite, first_non_finite) = (AtomicUsize::new(0), AtomicUsize::new(usize::MAX));
-    let n = build(out, first.width, first.height, &directions, &lp.display().to_string(), |i| {
+    let n = build(out, width, height, &directions, &lp.display().to_string(), |i| {
         let path = &lights[i].file;
         let image = read_image(path).map_err(|message| ImportError::Image { path: path.clone(), message })?;
         if image.rgb.iter().any(|v| !v.is_finite()) {

@@ -109,7 +109,7 @@ impl MappedField {
             (Bytes::Owned(owned), tiles, Coding::current(header.precision))
         };
         let mut field = MappedField::checked(bytes, header, tiles, coding).map_err(|(t, e)| match e {
-            by_coefficient::LayoutError::Checksum(_) => FieldError::Corrupted { path: path.to_path_buf(), what: format!("tile {t}: {e}") },
+            by_coefficient::LayoutError::Checksum(part) => FieldError::Corrupted { path: path.to_path_buf(), what: format!("tile {t}: {part}") },
             _ => FieldError::Invalid { path: path.to_path_buf(), what: format!("tile {t}: {e}") },
         })?;
         field.lobes = lobes;

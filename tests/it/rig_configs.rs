@@ -305,7 +305,9 @@ fn demo_captures_the_small_simulated_rig_and_says_where_the_dataset_is() {
     std::fs::write(&damaged, &bytes).unwrap();
     let out = reflectrig(&["relight", damaged.to_str().unwrap(), "--light", "dir:0:0", "--out", dir.path().join("no").to_str().unwrap()]);
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && stderr.contains("corrupted"), "{stderr}");
+    let tiles = reflectrig::field::file::Reader::open(&field).unwrap().table().len();
+    let said = format!("corrupted (tile {}: its directory: checksum mismatch); write it again", tiles - 1);
+    assert!(!out.status.success() && stderr.contains(&said), "{stderr}");
 
     // Bad input says what is wrong and what to do.
     let dataset = dir.path().join("dataset");
