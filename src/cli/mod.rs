@@ -267,6 +267,28 @@ impl LobesArgs {
     }
 }
 
+/// Which wavelet coefficients each pixel keeps: the K largest, or the fewest under a
+/// relative L2 error (0.2 % when neither is given).
+#[derive(Debug, Args)]
+pub struct RuleArgs {
+    /// Keep the K largest coefficients per pixel.
+    #[arg(long, conflicts_with = "threshold")]
+    pub coeffs: Option<usize>,
+    /// Keep per pixel the fewest that hold the relative L2 error under T (a fraction: 0.002 is 0.2 %) [default: 0.002].
+    #[arg(long)]
+    pub threshold: Option<f64>,
+}
+
+impl RuleArgs {
+    /// The threshold when neither option is given.
+    const DEFAULT_THRESHOLD: f64 = 0.002;
+
+    pub fn rule(&self) -> Result<Rule, reflectrig::field::RuleError> {
+        let threshold = if self.coeffs.is_none() { Some(self.threshold.unwrap_or(Self::DEFAULT_THRESHOLD)) } else { None };
+        Rule::from_options(self.coeffs, threshold, LatLong::RIG.len())
+    }
+}
+
 #[derive(Debug, Args)]
 pub struct AutoArgs {
     pub dataset: PathBuf,
@@ -277,12 +299,8 @@ pub struct AutoArgs {
     /// The wavelet basis of the full-depth pixels.
     #[arg(long, default_value = "cdf97")]
     pub basis: Kernel,
-    /// Keep the K largest coefficients per pixel.
-    #[arg(long, conflicts_with = "threshold")]
-    pub coeffs: Option<usize>,
-    /// Keep per pixel the fewest that hold the relative L2 error under T [default: 0.002].
-    #[arg(long)]
-    pub threshold: Option<f64>,
+    #[command(flatten)]
+    pub rule: RuleArgs,
     #[command(flatten)]
     pub sliver: SliverArgs,
     #[arg(long)]
@@ -291,12 +309,11 @@ pub struct AutoArgs {
 
 impl AutoArgs {
     pub fn spec(&self) -> anyhow::Result<reflectrig::jobs::study::auto::AutoSpec> {
-        let threshold = if self.coeffs.is_none() { Some(self.threshold.unwrap_or(0.002)) } else { None };
         Ok(reflectrig::jobs::study::auto::AutoSpec {
             dataset: self.dataset.clone(),
             targets: self.targets.clone(),
             basis: self.basis,
-            rule: Rule::from_options(self.coeffs, threshold, LatLong::RIG.len())?,
+            rule: self.rule.rule()?,
             frames: self.sliver.frames,
             width_deg: self.sliver.width,
             out: self.out.clone(),
@@ -331,12 +348,8 @@ pub struct ProcessArgs {
     /// The wavelet basis: haar, legall53 or cdf97.
     #[arg(long, default_value = "cdf97")]
     pub basis: Kernel,
-    /// Keep the K largest coefficients per pixel.
-    #[arg(long, conflicts_with = "threshold", required_unless_present = "threshold")]
-    pub coeffs: Option<usize>,
-    /// Keep per pixel the fewest that hold the relative L2 error under T (a fraction: 0.002 is 0.2 %).
-    #[arg(long)]
-    pub threshold: Option<f64>,
+    #[command(flatten)]
+    pub rule: RuleArgs,
     /// Drop first every coefficient within S times the noise the samples put in it (estimated per pixel), then apply the rule to the rest.
     #[arg(long, value_name = "S")]
     pub denoise: Option<f64>,
@@ -376,7 +389,7 @@ impl ProcessArgs {
             dataset: self.dataset.clone(),
             method: with_target(self.method, self.target)?,
             basis: self.basis,
-            rule: Rule::from_options(self.coeffs, self.threshold, LatLong::RIG.len())?,
+            rule: self.rule.rule()?,
             precision: self.precision,
             denoise: match self.denoise {
                 Some(s) if !(s.is_finite() && s > 0.0 && s <= 100.0) => {

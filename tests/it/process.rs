@@ -75,6 +75,18 @@ fn sharded_runs_merge_into_the_bytes_of_an_unsharded_run_for_1_2_3_and_7_shards(
 }
 
 #[test]
+fn without_a_rule_process_keeps_what_mba_9_7_and_the_0_2_percent_rule_keep_and_both_rules_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("default.field");
+    let o = reflectrig(&["process", dataset().to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", said(&o));
+    assert!(std::fs::read(&out).unwrap() == *whole(), "the defaults' field differs from --method mba --basis cdf97 --threshold 0.002's");
+    let both = dir.path().join("both.field");
+    let o = reflectrig(&["process", dataset().to_str().unwrap(), "--coeffs", "5", "--threshold", "0.002", "--out", both.to_str().unwrap()]);
+    assert!(!o.status.success() && said(&o).contains("cannot be used with") && !both.exists(), "{}", said(&o));
+}
+
+#[test]
 fn a_part_is_not_a_field_and_relight_says_to_merge_it() {
     let dir = tempfile::tempdir().unwrap();
     let parts = parts(dir.path(), 2, &[]);
