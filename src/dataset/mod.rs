@@ -72,7 +72,7 @@ pub enum DatasetError {
     Manifest { path: PathBuf, message: String },
     /// The rig config differs from the dataset's in something that changes the data.
     #[error("the rig config differs from the one {} was captured with:\n{}\n{}", dir.display(), differences.join("\n"), if *own {
-        "the config is the manifest's own, so manifest.toml was edited since the capture: restore it, or capture into a new folder"
+        "the config is the manifest's own, so manifest.toml was edited since the capture (or another version of reflectrig records it otherwise): restore it, or capture into a new folder"
     } else {
         "resume with the dataset's own config (leave out --config) or capture into a new folder"
     })]
@@ -220,13 +220,54 @@ pub fn fingerprint(config: &RigConfig) -> BTreeMap<String, String> {
     }
     #[cfg(feature = "simulated-rig")]
     if let Some(sim) = &config.simulator {
-        // Everything of the world but how fast it runs and what goes wrong on the way.
+        // The world's description; its parts in `NOT_DATA` are set to their defaults, so
+        // that they never differ, and left out when records are compared.
         let mut world = sim.clone();
         world.time_scale = 0.0;
+        world.table_start_deg = 0.0;
         world.faults = Default::default();
-        f.insert("simulator".into(), format!("{world:?}"));
+        f.insert(SIMULATOR.into(), format!("{world:?}"));
     }
     f
+}
+
+/// The fingerprint's key of the simulated world's description (its `Debug` text).
+const SIMULATOR: &str = "simulator";
+
+/// The parts of the world's description that do not change the data: how fast it runs,
+/// where the table stands at power-on (every session homes it first), and what goes wrong
+/// on the way. Records from before a part was added lack it, so parts are compared only
+/// without these: a dry run captured before `table_start_deg` existed still resumes.
+const NOT_DATA: [&str; 3] = ["time_scale", "table_start_deg", "faults"];
+
+/// The world's description split into its top-level `name: value` parts (commas inside
+/// a nested `{…}`, `[…]` or `(…)` do not split), without the parts in [`NOT_DATA`].
+fn world_parts(record: &str) -> Vec<&str> {
+    let inner = record.strip_prefix("SimConfig { ").and_then(|r| r.strip_suffix(" }")).unwrap_or(record);
+    let mut parts = Vec::new();
+    let (mut depth, mut start) = (0i32, 0);
+    for (i, b) in inner.bytes().enumerate() {
+        match b {
+            b'{' | b'[' | b'(' => depth += 1,
+            b'}' | b']' | b')' => depth -= 1,
+            b',' if depth == 0 => {
+                parts.push(inner[start..i].trim());
+                start = i + 1;
+            }
+            _ => {}
+        }
+    }
+    parts.push(inner[start..].trim());
+    parts.retain(|p| !NOT_DATA.iter().any(|n| p.strip_prefix(n).is_some_and(|r| r.starts_with(':'))));
+    parts
+}
+
+/// Whether a recorded fingerprint value and the config's describe the same data.
+fn same_data(key: &str, was: Option<&String>, is: Option<&String>) -> bool {
+    match (was, is) {
+        (Some(was), Some(is)) if key == SIMULATOR => world_parts(was) == world_parts(is),
+        _ => was == is,
+    }
 }
 
 /// File name of exposure `exposure` (its index in the bracket) of sample `index`, kept
@@ -374,7 +415,7 @@ impl Manifest {
         let mut differences = Vec::new();
         for key in self.data.keys().chain(now.keys().filter(|k| !self.data.contains_key(*k))) {
             let (was, is) = (self.data.get(key), now.get(key));
-            if was != is {
+            if !same_data(key, was, is) {
                 let (was, is) = (was.map(String::as_str).unwrap_or("(none)"), is.map(String::as_str).unwrap_or("(none)"));
                 differences.push(format!("  {key}: {}", difference(was, is)));
             }
@@ -391,16 +432,26 @@ impl Manifest {
 /// What a config read from a manifest is named in errors: `<DATASET>/manifest.toml#config_toml`.
 pub const MANIFEST_CONFIG: &str = "manifest.toml#config_toml";
 
-/// How a recorded value differs from the config's: whole when short, else only the
-/// `field: value` parts that differ (a world's description is long).
+/// How a recorded value differs from the config's: whole when short, else (a world's
+/// description is long) only the parts that differ, matched by name.
 fn difference(was: &str, is: &str) -> String {
     if was.len() + is.len() < 120 {
         return format!("dataset {was}, config {is}");
     }
-    let parts = |s: &str| s.split(", ").map(String::from).collect::<Vec<_>>();
-    let (a, b) = (parts(was), parts(is));
-    let changed: Vec<String> = a.iter().zip(&b).filter(|(x, y)| x != y).map(|(x, y)| format!("dataset {x}, config {y}")).collect();
-    if changed.is_empty() || a.len() != b.len() {
+    let name = |part: &str| part.split(':').next().unwrap_or(part).to_string();
+    let (a, b) = (world_parts(was), world_parts(is));
+    let mut names: Vec<String> = a.iter().chain(&b).map(|p| name(p)).collect();
+    let mut seen = std::collections::BTreeSet::new();
+    names.retain(|n| seen.insert(n.clone()));
+    let find = |parts: &[&str], n: &str| parts.iter().find(|p| name(p) == n).map(|p| p.to_string()).unwrap_or_else(|| format!("no {n}"));
+    let changed: Vec<String> = names
+        .iter()
+        .filter_map(|n| {
+            let (x, y) = (find(&a, n), find(&b, n));
+            (x != y).then(|| format!("dataset {x}, config {y}"))
+        })
+        .collect();
+    if changed.is_empty() {
         return format!("dataset {was}, config {is}");
     }
     changed.join("; ")
@@ -607,6 +658,42 @@ pub fn remove_leftovers(dir: &Path) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// What versions before `table_start_deg` recorded for sim-small's world.
+    const SIM_SMALL_RECORD_BEFORE_TABLE_START: &str = "SimConfig { scene: Spheres, seed: 1, width: 48, height: 36, time_scale: 0.0, turntable_steps: 32, sweep_deg: 180.0, lights: 40, max_rate_deg_per_min: 1800.0, acceleration_deg_per_s2: 20.0, irradiance: 1.0, brace_wire: Line, gain: 1000000.0, black_level: 1024, saturation_level: 65000, read_noise_dn: 3.0, electrons_per_dn: 0.5, readout_s: 0.05, ambient: 0.0, camera_azimuth_deg: 0.0, camera_elevation_deg: 35.0, camera_blocked_radius_deg: 5.0, light_jitter_deg: 0.0, intensity_spread: 0.02, faults: Faults { seed: 1, drop_rate: 0.0, garble_rate: 0.0, delay_rate: 0.0, delay_s: 5.0, alarm_at_move: [], reset_at_move: [], vanish_at_command: [], vanish_port: Turntable, vanish_s: 1.0, brace_error_at_command: [], camera_busy_at_capture: [], ignore_exposure_at_capture: [], exif_exposure_wrong_at_capture: [], iso_changed_at_capture: [], dark_lights: [], dark_light_tries: 1 } }";
+
+    #[cfg(feature = "simulated-rig")]
+    #[test]
+    fn a_dry_run_recorded_before_table_start_deg_existed_still_describes_the_same_data() {
+        let text = include_str!("../../rig-configs/sim-small.toml");
+        let config = RigConfig::parse(Path::new("sim-small.toml"), text).unwrap();
+        let now = fingerprint(&config).remove(SIMULATOR).unwrap();
+        assert!(now.contains("table_start_deg"), "{now}");
+        assert!(same_data(SIMULATOR, Some(&SIM_SMALL_RECORD_BEFORE_TABLE_START.to_string()), Some(&now)));
+        // Where the table starts does not change the data; the world's gain does, and is
+        // named alone.
+        let moved = text.replace("[simulator]", "[simulator]\ntable_start_deg = 90");
+        let moved = fingerprint(&RigConfig::parse(Path::new("moved.toml"), &moved).unwrap()).remove(SIMULATOR).unwrap();
+        assert_eq!(moved, now);
+        let brighter = text.replace("[simulator]", "[simulator]\ngain = 2e6");
+        let brighter = fingerprint(&RigConfig::parse(Path::new("brighter.toml"), &brighter).unwrap()).remove(SIMULATOR).unwrap();
+        assert!(!same_data(SIMULATOR, Some(&SIM_SMALL_RECORD_BEFORE_TABLE_START.to_string()), Some(&brighter)));
+        assert_eq!(difference(SIM_SMALL_RECORD_BEFORE_TABLE_START, &brighter), "dataset gain: 1000000.0, config gain: 2000000.0");
+    }
+
+    #[test]
+    fn a_worlds_parts_split_at_top_level_commas_only_and_leave_out_what_does_not_change_the_data() {
+        let parts = world_parts(SIM_SMALL_RECORD_BEFORE_TABLE_START);
+        assert_eq!(parts.len(), 23, "{parts:?}");
+        assert_eq!((parts[0], parts[22]), ("scene: Spheres", "intensity_spread: 0.02"));
+        assert!(!parts.iter().any(|p| p.starts_with("time_scale") || p.starts_with("faults") || p.contains("drop_rate")), "{parts:?}");
+        assert_eq!(world_parts("SimConfig { a: [1, 2], b: X { c: (3, 4), d: 5 }, e: 6 }"), ["a: [1, 2]", "b: X { c: (3, 4), d: 5 }", "e: 6"]);
+        // A part only one side has is named as missing on the other.
+        let long = "SimConfig { a: 1, b: [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0] }";
+        let longer = long.replace("a: 1", "a: 1, zeta: 2.5");
+        assert_eq!(difference(long, &longer), "dataset no zeta, config zeta: 2.5");
+        assert_eq!(difference(&longer, long), "dataset zeta: 2.5, config no zeta");
+    }
 
     #[test]
     fn only_a_dataset_with_no_sample_and_no_file_of_its_own_is_discarded() {

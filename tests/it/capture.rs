@@ -342,7 +342,7 @@ fn a_full_disk_pauses_with_a_clear_message_and_no_partial_sample_is_taken() {
 
 #[test]
 #[cfg_attr(not(feature = "fault-injection"), ignore = "needs the fault-injection feature: run ./test.sh")]
-fn a_resume_refuses_a_config_that_changes_the_data() {
+fn a_resume_refuses_a_config_that_changes_the_data_and_takes_one_that_does_not() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("dataset");
     let config = common::sim_small_path();
@@ -356,10 +356,16 @@ fn a_resume_refuses_a_config_that_changes_the_data() {
     let out = reflectrig_with(&["capture", "--resume", data.to_str().unwrap(), "--config", other.to_str().unwrap(), "--dry-run"], &[]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{stderr}");
-    assert!(stderr.contains("differs from the one") && stderr.contains("simulator"), "{stderr}");
+    assert!(stderr.contains("differs from the one") && stderr.contains("simulator: dataset seed: 1, config seed: 2\n"), "{stderr}");
     // A fresh capture into it is refused too.
     let out = reflectrig_with(&["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()], &[]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("already holds a dataset"));
+    // Where the table stands at power-on does not change the data: that config resumes,
+    // into the dataset an uninterrupted capture writes.
+    std::fs::write(&other, sim_small().replace("seed = 1", "seed = 1\ntable_start_deg = 45")).unwrap();
+    let out = reflectrig_with(&["capture", "--resume", data.to_str().unwrap(), "--config", other.to_str().unwrap(), "--dry-run"], &[]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_same_as_reference(&data);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
