@@ -1,7 +1,8 @@
 //! The `reflectrig` binary: parses the command line, hands each subcommand to its job in
 //! the library, and prints the job's report. Exit status: 0 done, 1 failed, 2 bad input or
 //! a subcommand this build leaves out, 3 a capture stopped but resumable, 4 a capture stopped with
-//! a light that may still be on.
+//! a light that may still be on, 128 + N a batch command ended by signal N (SIGINT, SIGTERM,
+//! SIGHUP), its unfinished outputs removed.
 
 mod cli;
 
@@ -15,7 +16,18 @@ use reflectrig::rig::RigConfig;
 fn main() -> ExitCode {
     let cli = Cli::parse_args();
     cli::logging::init(cli.log_format);
-    match run(cli.command) {
+    if is_batch(&cli.command) {
+        end_at_a_signal();
+    }
+    let ran = run(cli.command);
+    if ENDING.load(std::sync::atomic::Ordering::SeqCst) {
+        // The job failed because a signal's watcher is removing what it wrote; the
+        // watcher ends the program and says why.
+        loop {
+            std::thread::park();
+        }
+    }
+    match ran {
         Ok(code) => code,
         Err(e) => {
             eprintln!("error: {}", error_chain(e.as_ref()));
@@ -37,6 +49,59 @@ fn error_chain(e: &(dyn std::error::Error + 'static)) -> String {
         source = cause.source();
     }
     text
+}
+
+/// The commands that read and write files and nothing else. A signal ends them at once
+/// ([`end_at_a_signal`]); a capture finishes its exposure and switches the lights off
+/// first, and the servers shut down, each by its own handling.
+fn is_batch(command: &Command) -> bool {
+    matches!(
+        command,
+        Command::Import { .. }
+            | Command::Process(_)
+            | Command::Field { .. }
+            | Command::Relight(_)
+            | Command::Eval(_)
+            | Command::Inspect(_)
+            | Command::Export(_)
+            | Command::Remerge { .. }
+            | Command::Calibrate { .. }
+            | Command::Study { .. }
+    )
+}
+
+/// Set once a signal's watcher ends the program ([`end_at_a_signal`]).
+static ENDING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// On SIGINT, SIGTERM (what Slurm sends at a time limit) or SIGHUP: removes what the
+/// program was writing under a temporary name and ends it, with 128 + the signal's number
+/// as its status. Without this, the signal's default action would leave the temporaries
+/// (a field's can be as large as the field).
+fn end_at_a_signal() {
+    let watch = || {
+        use tokio::signal::unix::{signal, SignalKind};
+        let runtime = tokio::runtime::Builder::new_current_thread().enable_io().build().ok()?;
+        let (name, number) = runtime.block_on(async {
+            let (mut int, mut term, mut hup) =
+                (signal(SignalKind::interrupt()).ok()?, signal(SignalKind::terminate()).ok()?, signal(SignalKind::hangup()).ok()?);
+            Some(tokio::select! {
+                _ = int.recv() => ("SIGINT", 2),
+                _ = term.recv() => ("SIGTERM", 15),
+                _ = hup.recv() => ("SIGHUP", 1),
+            })
+        })?;
+        ENDING.store(true, std::sync::atomic::Ordering::SeqCst);
+        let removed = reflectrig::dataset::unfinished::remove_all();
+        let removed: Vec<String> = removed.iter().map(|p| p.display().to_string()).collect();
+        match removed.as_slice() {
+            [] => eprintln!("{name}: stopped"),
+            _ => eprintln!("{name}: stopped; removed the unfinished {}", removed.join(", ")),
+        }
+        std::process::exit(128 + number)
+    };
+    let _ = std::thread::Builder::new().name("signals".into()).spawn(move || {
+        let _: Option<()> = watch();
+    });
 }
 
 /// SIGTERM or SIGINT, logged with what the program does next.
@@ -132,6 +197,9 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
     if code != 0 {
         return Ok(ExitCode::from(code));
     }
+    // The capture's own handling of SIGINT and SIGTERM is over (and took their default
+    // action away); the rest of the demo is batch work.
+    end_at_a_signal();
     println!("\nthe dataset: {}", dataset.display());
     println!("  manifest.toml, journal.jsonl, samples/NNNN.exr (f32 RGB, radiance per unit irradiance), classes.png");
 

@@ -151,6 +151,9 @@ pub enum HandOff {
     Submitted { array_job: String, merge_job: String, field: std::path::PathBuf, parts: std::path::PathBuf },
     /// It failed; the dataset is complete and can be processed again.
     Failed { error: String },
+    /// An abort (or SIGINT, SIGTERM) stopped it; nothing was written, and the dataset is
+    /// complete and can be processed again.
+    Stopped,
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -19,7 +19,7 @@ pub const EXIT_LIGHTS_ON: u8 = 4;
 pub async fn run(spec: &CaptureSpec) -> anyhow::Result<(PathBuf, Outcome)> {
     let (control_tx, control_rx) = watch::channel(Command::Run);
     let (progress_tx, progress_rx) = watch::channel(Progress::default());
-    let signals = tokio::spawn(stop_on_signal(control_tx));
+    let signals = tokio::spawn(stop_on_signal(control_tx, progress_rx.clone()));
     let shown = tokio::spawn(show_progress(progress_rx));
     let result = reflectrig::jobs::capture::run(spec, control_rx, progress_tx).await;
     signals.abort();
@@ -27,13 +27,16 @@ pub async fn run(spec: &CaptureSpec) -> anyhow::Result<(PathBuf, Outcome)> {
     Ok(result?)
 }
 
-async fn stop_on_signal(control: watch::Sender<Command>) {
+async fn stop_on_signal(control: watch::Sender<Command>, progress: watch::Receiver<Progress>) {
     use tokio::signal::unix::{signal, SignalKind};
     let (Ok(mut term), Ok(mut int)) = (signal(SignalKind::terminate()), signal(SignalKind::interrupt())) else { return };
-    tokio::select! {
-        _ = term.recv() => tracing::warn!("SIGTERM: stopping after the exposure in flight"),
-        _ = int.recv() => tracing::warn!("SIGINT: stopping after the exposure in flight"),
-    }
+    let name = tokio::select! {
+        _ = term.recv() => "SIGTERM",
+        _ = int.recv() => "SIGINT",
+    };
+    // A complete capture's [processing] hand-off stops at its next block of pixels.
+    let processing = progress.borrow().processing.is_some();
+    tracing::warn!("{name}: stopping {}", if processing { "the processing" } else { "after the exposure in flight" });
     let _ = control.send(Command::Abort);
 }
 

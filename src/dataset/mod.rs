@@ -25,6 +25,7 @@ pub mod journal;
 pub mod plan;
 pub mod read;
 pub mod synthetic;
+pub mod unfinished;
 
 pub const MANIFEST: &str = "manifest.toml";
 pub const JOURNAL: &str = "journal.jsonl";
@@ -476,6 +477,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
     let dir = folder_of(path);
     let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
     let tmp = dir.join(format!(".{name}.tmp"));
+    let _unfinished = unfinished::Unfinished::register(&tmp);
     let result = (|| {
         let mut f = OpenOptions::new().write(true).create(true).truncate(true).open(&tmp)?;
         fault_injection::write_all(&mut f, bytes, fault_injection::Kind::FileWrite)?;

@@ -50,6 +50,7 @@ pub fn write_atomically(path: &Path, body: impl FnOnce(&mut BufWriter<&std::fs::
     let write_error = ExportError::write(path);
     let folder = crate::dataset::folder_of(path);
     let file = tempfile::NamedTempFile::new_in(folder).map_err(&write_error)?;
+    let _unfinished = crate::dataset::unfinished::Unfinished::register(file.path());
     let mut out = BufWriter::new(file.as_file());
     body(&mut out).map_err(&write_error)?;
     out.flush().map_err(&write_error)?;
@@ -65,6 +66,8 @@ pub fn write_atomically(path: &Path, body: impl FnOnce(&mut BufWriter<&std::fs::
 pub struct Staged {
     dir: tempfile::TempDir,
     out: PathBuf,
+    /// The folder, for a signal that ends the program to remove.
+    _unfinished: crate::dataset::unfinished::Unfinished,
 }
 
 impl Staged {
@@ -86,7 +89,8 @@ impl Staged {
         }
         let name = out.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
         let dir = tempfile::Builder::new().prefix(&format!(".{name}.")).tempdir_in(crate::dataset::folder_of(out)).map_err(ExportError::write(out))?;
-        Ok(Staged { dir, out: out.to_path_buf() })
+        let unfinished = crate::dataset::unfinished::Unfinished::register(dir.path());
+        Ok(Staged { dir, out: out.to_path_buf(), _unfinished: unfinished })
     }
 
     pub fn path(&self) -> &Path {

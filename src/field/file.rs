@@ -235,6 +235,8 @@ fn sha8(bytes: &[u8]) -> [u8; 8] {
 pub struct Writer {
     path: PathBuf,
     temp: tempfile::NamedTempFile,
+    /// The temporary, for a signal that ends the program to remove.
+    _unfinished: crate::dataset::unfinished::Unfinished,
     out: BufWriter<File>,
     header: Header,
     table_at: u64,
@@ -261,7 +263,10 @@ impl Writer {
             });
         }
         let dir = crate::dataset::folder_of(path);
-        let temp = tempfile::NamedTempFile::new_in(dir).map_err(io)?;
+        // Named after the field, so that one a SIGKILL left behind says whose it is.
+        let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+        let temp = tempfile::Builder::new().prefix(&format!(".{name}.")).suffix(".partial").tempfile_in(dir).map_err(io)?;
+        let unfinished = crate::dataset::unfinished::Unfinished::register(temp.path());
         let mut out = BufWriter::new(temp.reopen().map_err(io)?);
         let json = serde_json::to_vec(&header).map_err(|e| io(std::io::Error::other(e)))?;
         let expected_tiles = header.tiles_held().len();
@@ -273,7 +278,7 @@ impl Writer {
         let table_at = (8 + 4 + 4 + json.len() + 4) as u64;
         out.write_all(&vec![0u8; expected_tiles * TABLE_ENTRY + 32]).map_err(io)?;
         let position = table_at + (expected_tiles * TABLE_ENTRY + 32) as u64;
-        Ok(Writer { path: path.to_path_buf(), temp, out, header, table_at, tiles: Vec::new(), position, expected_tiles, unsynced: 0 })
+        Ok(Writer { path: path.to_path_buf(), temp, _unfinished: unfinished, out, header, table_at, tiles: Vec::new(), position, expected_tiles, unsynced: 0 })
     }
 
     /// Appends the next tile: its pixels' kept coefficients, in image order.

@@ -94,6 +94,7 @@ pub async fn run(spec: &CaptureSpec, control_rx: watch::Receiver<Command>, progr
         Start::New { .. } => (Prepared::create(&config, &text, &dir)?, true),
     };
     tracing::info!("{}: {} of {} samples to take", dir.display(), prepared.todo().len(), prepared.manifest.sample.len());
+    let steering = control_rx.clone();
     let session = if spec.dry_run {
         dry_run(&config, &dir, prepared, control_rx, progress_tx.clone()).await
     } else {
@@ -112,7 +113,7 @@ pub async fn run(spec: &CaptureSpec, control_rx: watch::Receiver<Command>, progr
     };
     if let (Outcome::Complete, Some(p)) = (&outcome, &config.processing) {
         let report = |h: HandOff| progress_tx.send_modify(|p| p.processing = Some(h));
-        hand_off(ProcessSpec::hand_off(&dir, p), &p.runner, report).await;
+        hand_off(ProcessSpec::hand_off(&dir, p), &p.runner, steering, report).await;
     }
     Ok((dir, outcome))
 }
@@ -150,10 +151,21 @@ async fn on_the_rig(
     Ok(engine::run_guarded(config.clone(), prepared, camera, paths, control_rx, progress_tx).await?)
 }
 
+/// The hand-off's progress: none reported, and a stop once the session's control says
+/// abort (the daemon's abort and shutdown, the foreground command's SIGINT and SIGTERM),
+/// which a long processing would otherwise hold up for as long as it runs.
+struct Steered(watch::Receiver<Command>);
+
+impl super::ProgressSink for Steered {
+    fn stopped(&self) -> bool {
+        *self.0.borrow() == Command::Abort
+    }
+}
+
 /// The built-in hand-off of a completed capture: `process` as the config's `[processing]`
 /// says, here (off the runtime's threads) or submitted to Slurm; each step goes to
-/// `report`. A failure leaves the dataset complete and says how to run it again.
-async fn hand_off(spec: ProcessSpec, runner: &Runner, report: impl Fn(HandOff)) {
+/// `report`. A failure or a stop leaves the dataset complete and says how to run it again.
+async fn hand_off(spec: ProcessSpec, runner: &Runner, steering: watch::Receiver<Command>, report: impl Fn(HandOff)) {
     let dir = spec.dataset.clone();
     tracing::info!("[processing]: {} reconstruction, {} compression ({}) into {}, {runner}", spec.method, spec.basis, spec.rule, spec.out.display());
     let out = spec.out.clone();
@@ -164,10 +176,18 @@ async fn hand_off(spec: ProcessSpec, runner: &Runner, report: impl Fn(HandOff)) 
     match runner.clone() {
         Runner::Local => {
             report(HandOff::Processing { field: out.clone() });
-            match tokio::task::spawn_blocking(move || process(&spec, &super::Silent)).await {
+            match tokio::task::spawn_blocking(move || process(&spec, &Steered(steering))).await {
                 Ok(Ok(done)) => {
                     tracing::info!("{}: {:.1} coefficients per pixel, {:.1} s", out.display(), done.average_coefficients, done.seconds);
                     report(HandOff::Processed { field: out, seconds: done.seconds });
+                }
+                Ok(Err(JobError::Stopped)) => {
+                    tracing::warn!(
+                        "[processing] stopped, {} not written; the dataset is complete: run `reflectrig process {} …` to process it",
+                        out.display(),
+                        dir.display()
+                    );
+                    report(HandOff::Stopped);
                 }
                 Ok(Err(e)) => again(e.to_string()),
                 Err(e) => again(e.to_string()),

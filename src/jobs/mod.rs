@@ -38,6 +38,11 @@ pub trait ProgressSink: Sync {
     }
     /// The job is over.
     fn finish(&self) {}
+    /// Whether the job is asked to stop: a job that asks ends at its next step with
+    /// [`JobError::Stopped`], its unfinished output removed.
+    fn stopped(&self) -> bool {
+        false
+    }
 }
 
 /// Reports nothing.
@@ -101,6 +106,9 @@ pub enum JobError {
     /// A chart or picture could not be drawn.
     #[error("{0}")]
     Draw(String),
+    /// The job was asked to stop ([`ProgressSink::stopped`]) and did, writing nothing.
+    #[error("stopped on request before the end; nothing was written")]
+    Stopped,
 }
 
 impl JobError {

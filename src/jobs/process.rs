@@ -300,6 +300,9 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
             for (b, range) in bands.bands.iter().enumerate() {
                 let stack = clock.time(0, || captured.stack(bands.band_pixels(b)))?;
                 for batch in batches(&bands, range.clone()) {
+                    if progress.stopped() {
+                        return Err(JobError::Stopped);
+                    }
                     // Every block of `step` pixels of the batch's tiles is one task, so
                     // that tiles of few object pixels do not leave a thread idle.
                     let blocks: Vec<(usize, std::ops::Range<usize>)> = batch
@@ -322,6 +325,9 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                         .map_init(
                             || (Vec::new(), Selection::default()),
                             |(values, selection), (_, sub)| -> Result<Block, JobError> {
+                                if progress.stopped() {
+                                    return Err(JobError::Stopped);
+                                }
                                 // With lobes, the block's samples are copied and the lobes
                                 // taken off them; the smooth rest goes on as any pixel.
                                 let (lobes, rest) = match &spec.lobes {

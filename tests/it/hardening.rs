@@ -526,3 +526,50 @@ fn a_new_capture_that_fails_before_its_first_sample_leaves_nothing_behind() {
     assert!(!new_folder.exists(), "the folder the capture made is removed");
     assert_eq!(std::fs::read_dir(&empty_folder).unwrap().count(), 0, "the folder given stays, empty");
 }
+
+/// Starts `reflectrig ARGS`, waits until `folder` holds an entry whose name starts with
+/// `prefix` (the output's temporary), sends `signal`, and returns how it ended.
+fn signalled_while_writing(args: &[&str], folder: &Path, prefix: &str, signal: nix::sys::signal::Signal) -> Output {
+    let child = std::process::Command::new(common::reflectrig_bin())
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    let writing = || std::fs::read_dir(folder).unwrap().any(|e| e.unwrap().file_name().to_string_lossy().starts_with(prefix));
+    while !writing() {
+        assert!(std::time::Instant::now() < deadline, "no temporary {prefix}… appeared in {}", folder.display());
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    // The temporary is registered for removal just after it is made.
+    std::thread::sleep(std::time::Duration::from_millis(50));
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), signal).unwrap();
+    child.wait_with_output().unwrap()
+}
+
+#[test]
+fn a_signal_ends_process_and_export_at_once_removing_their_unfinished_output() {
+    use nix::sys::signal::Signal;
+    let dir = tempfile::tempdir().unwrap();
+    // Every pixel an object pixel: 19,200 take `process` seconds here, so the signal comes
+    // while it writes.
+    let data = dir.path().join("synthetic");
+    reflectrig::dataset::synthetic::write(&data, 160, 120).unwrap();
+    let out = dir.path().join("out");
+    std::fs::create_dir(&out).unwrap();
+    let field = out.join("x.field");
+    let o =
+        signalled_while_writing(&["process", data.to_str().unwrap(), "--coeffs", "64", "--out", field.to_str().unwrap()], &out, ".x.field.", Signal::SIGTERM);
+    let text = said(&o);
+    assert_eq!(o.status.code(), Some(128 + 15), "{text}");
+    assert!(text.contains("SIGTERM: stopped; removed the unfinished") && text.contains(".x.field."), "{text}");
+    assert_eq!(std::fs::read_dir(&out).unwrap().count(), 0, "{text}");
+    // A folder being exported, with its writers still at work when the signal comes.
+    let o =
+        signalled_while_writing(&["export", data.to_str().unwrap(), "--format", "lp", "--out", out.join("lp").to_str().unwrap()], &out, ".lp.", Signal::SIGINT);
+    let text = said(&o);
+    assert_eq!(o.status.code(), Some(128 + 2), "{text}");
+    assert!(text.contains("SIGINT: stopped; removed the unfinished"), "{text}");
+    assert_eq!(std::fs::read_dir(&out).unwrap().count(), 0, "{text}");
+}

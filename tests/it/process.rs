@@ -86,6 +86,41 @@ fn without_a_rule_process_keeps_what_mba_9_7_and_the_0_2_percent_rule_keep_and_b
     assert!(!o.status.success() && said(&o).contains("cannot be used with") && !both.exists(), "{}", said(&o));
 }
 
+/// Asks to stop once `after` pixels are done.
+struct StopAfter {
+    after: u64,
+    done: std::sync::atomic::AtomicU64,
+}
+
+impl reflectrig::jobs::ProgressSink for StopAfter {
+    fn advance(&self, n: u64) {
+        self.done.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
+    }
+    fn stopped(&self) -> bool {
+        self.done.load(std::sync::atomic::Ordering::Relaxed) >= self.after
+    }
+}
+
+#[test]
+fn process_asked_to_stop_ends_at_its_next_block_and_leaves_nothing() {
+    use reflectrig::jobs::process::{process, ProcessSpec};
+    let dir = tempfile::tempdir().unwrap();
+    let processing = reflectrig::rig::RigConfig::parse(Path::new("sim-small.toml"), &common::sim_small()).unwrap().processing.unwrap();
+    let mut spec = ProcessSpec::hand_off(dataset(), &processing);
+    spec.out = dir.path().join("stopped.field");
+    let sink = StopAfter { after: 1, done: Default::default() };
+    let stopped = process(&spec, &sink);
+    assert!(matches!(stopped, Err(reflectrig::jobs::JobError::Stopped)), "{stopped:?}");
+    // Stopped after its first blocks: a few pixels of sim-small's 872 were done, not all.
+    let done = sink.done.into_inner();
+    assert!((1..872).contains(&done), "{done} pixels done");
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0, "the field's temporary is gone too");
+    // Not asked, it runs to the end.
+    let whole = process(&spec, &StopAfter { after: u64::MAX, done: Default::default() }).unwrap();
+    assert_eq!(whole.pixels, 872);
+    assert!(spec.out.is_file());
+}
+
 #[test]
 fn a_part_is_not_a_field_and_relight_says_to_merge_it() {
     let dir = tempfile::tempdir().unwrap();
