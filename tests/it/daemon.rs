@@ -175,3 +175,32 @@ async fn an_abort_while_the_session_starts_ends_it_aborted_at_once() {
     let _ = stop_tx.send(());
     server.await.unwrap().unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_abort_while_a_complete_capture_is_processed_stops_the_processing_and_writes_no_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let socket = dir.path().join("d.sock");
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(daemon::serve(daemon::bind(&socket).unwrap(), async move {
+        let _ = stop_rx.await;
+    }));
+    // Four times sim-small's pixels, so that its [processing] takes a while.
+    let config = dir.path().join("larger.toml");
+    std::fs::write(&config, common::sim_small().replace("width = 48", "width = 96").replace("height = 36", "height = 72")).unwrap();
+    let data = dir.path().join("dataset");
+    let (code, body) = request(&socket, "POST", "/sessions", Some(json!({"config": config, "out": data, "dry_run": true}))).await.unwrap();
+    assert_eq!(code, 201, "{body}");
+    wait_for(&socket, "the processing", |s| s["processing"]["state"] == "processing").await;
+    let (code, body) = request(&socket, "POST", "/sessions/current/abort", None).await.unwrap();
+    assert_eq!(code, 200, "{body}");
+    let t0 = Instant::now();
+    let status = wait_for(&socket, "the processing's end", |s| s["processing"]["state"] != "processing").await;
+    assert_eq!((status["state"].as_str(), status["processing"]["state"].as_str()), (Some("complete"), Some("stopped")), "{status}");
+    assert!(t0.elapsed() < Duration::from_secs(5), "the processing took {:?} to stop", t0.elapsed());
+    let field = reflectrig::jobs::process::processed_field(&data);
+    let beside: Vec<String> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().to_string()).collect();
+    assert!(!field.exists() && !beside.iter().any(|n| n.contains(".field")), "{beside:?}");
+    assert_eq!(std::fs::read_to_string(data.join("journal.jsonl")).unwrap().lines().count(), 1280);
+    let _ = stop_tx.send(());
+    server.await.unwrap().unwrap();
+}
