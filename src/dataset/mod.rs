@@ -418,7 +418,7 @@ impl Manifest {
             let (was, is) = (self.data.get(key), now.get(key));
             if !same_data(key, was, is) {
                 let (was, is) = (was.map(String::as_str).unwrap_or("(none)"), is.map(String::as_str).unwrap_or("(none)"));
-                differences.push(format!("  {key}: {}", difference(was, is)));
+                differences.push(format!("  {key}: {}", difference(key, was, is)));
             }
         }
         if differences.is_empty() {
@@ -433,10 +433,10 @@ impl Manifest {
 /// What a config read from a manifest is named in errors: `<DATASET>/manifest.toml#config_toml`.
 pub const MANIFEST_CONFIG: &str = "manifest.toml#config_toml";
 
-/// How a recorded value differs from the config's: whole when short, else (a world's
-/// description is long) only the parts that differ, matched by name.
-fn difference(was: &str, is: &str) -> String {
-    if was.len() + is.len() < 120 {
+/// How a recorded value differs from the config's: whole, but for a world's long
+/// description only the parts that differ, matched by name.
+fn difference(key: &str, was: &str, is: &str) -> String {
+    if key != SIMULATOR || was.len() + is.len() < 120 {
         return format!("dataset {was}, config {is}");
     }
     let name = |part: &str| part.split(':').next().unwrap_or(part).to_string();
@@ -680,7 +680,7 @@ mod tests {
         let brighter = text.replace("[simulator]", "[simulator]\ngain = 2e6");
         let brighter = fingerprint(&RigConfig::parse(Path::new("brighter.toml"), &brighter).unwrap()).remove(SIMULATOR).unwrap();
         assert!(!same_data(SIMULATOR, Some(&SIM_SMALL_RECORD_BEFORE_TABLE_START.to_string()), Some(&brighter)));
-        assert_eq!(difference(SIM_SMALL_RECORD_BEFORE_TABLE_START, &brighter), "dataset gain: 1000000.0, config gain: 2000000.0");
+        assert_eq!(difference(SIMULATOR, SIM_SMALL_RECORD_BEFORE_TABLE_START, &brighter), "dataset gain: 1000000.0, config gain: 2000000.0");
     }
 
     #[test]
@@ -693,8 +693,11 @@ mod tests {
         // A part only one side has is named as missing on the other.
         let long = "SimConfig { a: 1, b: [0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0] }";
         let longer = long.replace("a: 1", "a: 1, zeta: 2.5");
-        assert_eq!(difference(long, &longer), "dataset no zeta, config zeta: 2.5");
-        assert_eq!(difference(&longer, long), "dataset zeta: 2.5, config no zeta");
+        assert_eq!(difference(SIMULATOR, long, &longer), "dataset no zeta, config zeta: 2.5");
+        assert_eq!(difference(SIMULATOR, &longer, long), "dataset zeta: 2.5, config no zeta");
+        // Any other value is said whole, however long: a list of 40 irradiances.
+        let (was, is) = (["1"; 40].join(","), [["1"; 39].join(","), "0.98".into()].join(","));
+        assert_eq!(difference("brace.irradiance", &was, &is), format!("dataset {was}, config {is}"));
     }
 
     #[test]
