@@ -277,6 +277,11 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         bands.bands.len(),
         spec.band_budget >> 20
     );
+    // The operators can take seconds to build, and a band seconds to read: a stop is
+    // looked for after each, as well as before each block of pixels.
+    if progress.stopped() {
+        return Err(JobError::Stopped);
+    }
     let writer = Writer::create(&spec.out, header)?;
     progress.start(in_run as u64, "pixels");
     let clock = Clock::default();
@@ -298,6 +303,9 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         });
         let made = (|| -> Result<(), JobError> {
             for (b, range) in bands.bands.iter().enumerate() {
+                if progress.stopped() {
+                    return Err(JobError::Stopped);
+                }
                 let stack = clock.time(0, || captured.stack(bands.band_pixels(b)))?;
                 for batch in batches(&bands, range.clone()) {
                     if progress.stopped() {
