@@ -79,17 +79,8 @@ static ENDING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::ne
 /// (a field's can be as large as the field).
 fn end_at_a_signal() {
     let watch = || {
-        use tokio::signal::unix::{signal, SignalKind};
         let runtime = tokio::runtime::Builder::new_current_thread().enable_io().build().ok()?;
-        let (name, number) = runtime.block_on(async {
-            let (mut int, mut term, mut hup) =
-                (signal(SignalKind::interrupt()).ok()?, signal(SignalKind::terminate()).ok()?, signal(SignalKind::hangup()).ok()?);
-            Some(tokio::select! {
-                _ = int.recv() => ("SIGINT", 2),
-                _ = term.recv() => ("SIGTERM", 15),
-                _ = hup.recv() => ("SIGHUP", 1),
-            })
-        })?;
+        let (name, number) = runtime.block_on(cli::first_signal(true));
         ENDING.store(true, std::sync::atomic::Ordering::SeqCst);
         let removed = reflectrig::dataset::unfinished::remove_all();
         let removed: Vec<String> = removed.iter().map(|p| p.display().to_string()).collect();
@@ -106,16 +97,8 @@ fn end_at_a_signal() {
 
 /// SIGTERM or SIGINT, logged with what the program does next.
 async fn shutdown_signal(next: &'static str) {
-    use tokio::signal::unix::{signal, SignalKind};
-    match (signal(SignalKind::terminate()), signal(SignalKind::interrupt())) {
-        (Ok(mut term), Ok(mut int)) => {
-            tokio::select! {
-                _ = term.recv() => tracing::info!("SIGTERM: {next}"),
-                _ = int.recv() => tracing::info!("SIGINT: {next}"),
-            }
-        }
-        _ => std::future::pending().await,
-    }
+    let (name, _) = cli::first_signal(false).await;
+    tracing::info!("{name}: {next}");
 }
 
 /// One request to the daemon; prints its JSON answer. Exit 0 on 2xx, 1 otherwise.

@@ -28,12 +28,7 @@ pub async fn run(spec: &CaptureSpec) -> anyhow::Result<(PathBuf, Outcome)> {
 }
 
 async fn stop_on_signal(control: watch::Sender<Command>, progress: watch::Receiver<Progress>) {
-    use tokio::signal::unix::{signal, SignalKind};
-    let (Ok(mut term), Ok(mut int)) = (signal(SignalKind::terminate()), signal(SignalKind::interrupt())) else { return };
-    let name = tokio::select! {
-        _ = term.recv() => "SIGTERM",
-        _ = int.recv() => "SIGINT",
-    };
+    let (name, _) = super::first_signal(false).await;
     // A complete capture's [processing] hand-off stops at its next block of pixels.
     let processing = progress.borrow().processing.is_some();
     tracing::warn!("{name}: stopping {}", if processing { "the processing" } else { "after the exposure in flight" });

@@ -21,6 +21,28 @@ pub mod check_config;
 pub mod logging;
 pub mod report;
 
+/// The first of SIGINT, SIGTERM and, with `hangup`, SIGHUP to come: its name and number.
+/// Never, where they cannot be listened to. Once listened to, a signal no longer takes
+/// its default action, for the rest of the process.
+pub async fn first_signal(hangup: bool) -> (&'static str, i32) {
+    use tokio::signal::unix::{signal, SignalKind};
+    let (Ok(mut int), Ok(mut term)) = (signal(SignalKind::interrupt()), signal(SignalKind::terminate())) else {
+        return std::future::pending().await;
+    };
+    let mut hup = if hangup { signal(SignalKind::hangup()).ok() } else { None };
+    let hung_up = async {
+        match &mut hup {
+            Some(hup) => hup.recv().await,
+            None => std::future::pending().await,
+        }
+    };
+    tokio::select! {
+        _ = int.recv() => ("SIGINT", 2),
+        _ = term.recv() => ("SIGTERM", 15),
+        _ = hung_up => ("SIGHUP", 1),
+    }
+}
+
 #[derive(Debug, Parser)]
 #[command(name = "reflectrig", version, about = "Image-based-relighting rig: capture, reconstruct, compress, relight")]
 pub struct Cli {
