@@ -188,13 +188,12 @@ pub fn build(
         // What an import killed before its rename left.
         std::fs::remove_dir_all(&staging).map_err(|source| ImportError::Read { path: staging.clone(), source })?;
     }
-    let unfinished = dataset::unfinished::Unfinished::register(&staging);
+    let _unfinished = dataset::unfinished::Unfinished::register(&staging);
     let built = write_all(&staging, &manifest, image);
     let placed = built.and_then(|()| std::fs::rename(&staging, out).map_err(|source| ImportError::Read { path: out.to_path_buf(), source }));
     if placed.is_err() {
         let _ = std::fs::remove_dir_all(&staging);
     }
-    drop(unfinished);
     placed?;
     Ok(manifest.sample.len())
 }

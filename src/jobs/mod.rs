@@ -45,6 +45,16 @@ pub trait ProgressSink: Sync {
     }
 }
 
+/// `Err(JobError::Stopped)` once `progress` asks the job to stop: what a job calls
+/// between its steps.
+pub fn go_on(progress: &dyn ProgressSink) -> Result<(), JobError> {
+    if progress.stopped() {
+        Err(JobError::Stopped)
+    } else {
+        Ok(())
+    }
+}
+
 /// Reports nothing.
 pub struct Silent;
 

@@ -279,9 +279,7 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
     );
     // The operators can take seconds to build, and a band seconds to read: a stop is
     // looked for after each, as well as before each block of pixels.
-    if progress.stopped() {
-        return Err(JobError::Stopped);
-    }
+    super::go_on(progress)?;
     let writer = Writer::create(&spec.out, header)?;
     progress.start(in_run as u64, "pixels");
     let clock = Clock::default();
@@ -303,14 +301,10 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         });
         let made = (|| -> Result<(), JobError> {
             for (b, range) in bands.bands.iter().enumerate() {
-                if progress.stopped() {
-                    return Err(JobError::Stopped);
-                }
+                super::go_on(progress)?;
                 let stack = clock.time(0, || captured.stack(bands.band_pixels(b)))?;
                 for batch in batches(&bands, range.clone()) {
-                    if progress.stopped() {
-                        return Err(JobError::Stopped);
-                    }
+                    super::go_on(progress)?;
                     // Every block of `step` pixels of the batch's tiles is one task, so
                     // that tiles of few object pixels do not leave a thread idle.
                     let blocks: Vec<(usize, std::ops::Range<usize>)> = batch
@@ -333,9 +327,7 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                         .map_init(
                             || (Vec::new(), Selection::default()),
                             |(values, selection), (_, sub)| -> Result<Block, JobError> {
-                                if progress.stopped() {
-                                    return Err(JobError::Stopped);
-                                }
+                                super::go_on(progress)?;
                                 // With lobes, the block's samples are copied and the lobes
                                 // taken off them; the smooth rest goes on as any pixel.
                                 let (lobes, rest) = match &spec.lobes {

@@ -23,16 +23,22 @@ async fn wait_for(socket: &Path, what: &str, pred: impl Fn(&serde_json::Value) -
     }
 }
 
+/// Serves the daemon on `listener` until the returned sender sends (or is dropped).
+fn serve_until_stopped(listener: tokio::net::UnixListener) -> (tokio::sync::oneshot::Sender<()>, tokio::task::JoinHandle<std::io::Result<()>>) {
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(daemon::serve(listener, async move {
+        let _ = stop_rx.await;
+    }));
+    (stop_tx, server)
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_daemon_runs_one_session_at_a_time_and_refuses_bad_requests_without_harm() {
     let dir = tempfile::tempdir().unwrap();
     let socket = dir.path().join("d.sock");
     let listener = daemon::bind(&socket).unwrap();
     assert_eq!(std::fs::metadata(&socket).unwrap().permissions().mode() & 0o777, 0o600);
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(daemon::serve(listener, async move {
-        let _ = stop_rx.await;
-    }));
+    let (stop_tx, server) = serve_until_stopped(listener);
 
     let (code, body) = request(&socket, "GET", "/sessions/current", None).await.unwrap();
     assert_eq!(code, 404, "{body}");
@@ -109,10 +115,7 @@ async fn the_daemon_runs_one_session_at_a_time_and_refuses_bad_requests_without_
 async fn shutdown_stops_the_session_in_flight_and_leaves_it_resumable() {
     let dir = tempfile::tempdir().unwrap();
     let socket = dir.path().join("d.sock");
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(daemon::serve(daemon::bind(&socket).unwrap(), async move {
-        let _ = stop_rx.await;
-    }));
+    let (stop_tx, server) = serve_until_stopped(daemon::bind(&socket).unwrap());
     let data = dir.path().join("dataset");
     let (code, _) = request(&socket, "POST", "/sessions", Some(json!({"config": sim_small_path(), "out": data, "dry_run": true}))).await.unwrap();
     assert_eq!(code, 201);
@@ -123,10 +126,7 @@ async fn shutdown_stops_the_session_in_flight_and_leaves_it_resumable() {
     assert!(journaled > 50 && journaled < 1280, "{journaled}");
 
     // A new daemon resumes it.
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(daemon::serve(daemon::bind(&socket).unwrap(), async move {
-        let _ = stop_rx.await;
-    }));
+    let (stop_tx, server) = serve_until_stopped(daemon::bind(&socket).unwrap());
     let (code, body) = request(&socket, "POST", "/sessions", Some(json!({"resume": data, "dry_run": true}))).await.unwrap();
     assert_eq!(code, 201, "{body}");
     wait_for(&socket, "complete", |s| s["state"] == "complete").await;
@@ -158,10 +158,7 @@ async fn an_abort_while_the_session_starts_ends_it_aborted_at_once() {
     let dir = tempfile::tempdir().unwrap();
     let socket = dir.path().join("d.sock");
     let listener = daemon::bind(&socket).unwrap();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(daemon::serve(listener, async move {
-        let _ = stop_rx.await;
-    }));
+    let (stop_tx, server) = serve_until_stopped(listener);
     let data = dir.path().join("dataset");
     let (code, body) = request(&socket, "POST", "/sessions", Some(json!({"config": sim_small_path(), "out": data, "dry_run": true}))).await.unwrap();
     assert_eq!(code, 201, "{body}");
@@ -180,10 +177,7 @@ async fn an_abort_while_the_session_starts_ends_it_aborted_at_once() {
 async fn an_abort_while_a_complete_capture_is_processed_stops_the_processing_and_writes_no_field() {
     let dir = tempfile::tempdir().unwrap();
     let socket = dir.path().join("d.sock");
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(daemon::serve(daemon::bind(&socket).unwrap(), async move {
-        let _ = stop_rx.await;
-    }));
+    let (stop_tx, server) = serve_until_stopped(daemon::bind(&socket).unwrap());
     // Four times sim-small's pixels, so that its [processing] takes a while.
     let config = dir.path().join("larger.toml");
     std::fs::write(&config, common::sim_small().replace("width = 48", "width = 96").replace("height = 36", "height = 72")).unwrap();
