@@ -240,6 +240,16 @@ pub struct Prepared {
 }
 
 impl Prepared {
+    /// Resolves once the dataset's lock is released, by whichever thread then holds it.
+    fn released(&self) -> impl std::future::Future<Output = ()> + Send + 'static {
+        let journal = self.journal.as_ref().map(Journal::released);
+        async move {
+            if let Some(released) = journal {
+                released.await;
+            }
+        }
+    }
+
     /// A new dataset in an empty (or new) folder: manifest first.
     pub fn create(config: &RigConfig, config_toml: &str, dir: &Path) -> Result<Prepared, DatasetError> {
         let lock = dataset::create(dir)?;
@@ -642,6 +652,7 @@ pub async fn run_guarded<C: Camera + 'static>(
     progress: watch::Sender<Progress>,
 ) -> Result<Outcome, CaptureError> {
     let brace_path = paths.brace.clone();
+    let released = prepared.released();
     let session = tokio::spawn(run(config.clone(), prepared, camera, paths, control, progress));
     match session.await {
         Ok(result) => result,
@@ -654,6 +665,9 @@ pub async fn run_guarded<C: Camera + 'static>(
             if let Err(e) = &off {
                 tracing::error!("could not switch the lights off after the session failed: {e}");
             }
+            // The writer thread outlives the session: it still writes what was queued and
+            // holds the dataset's lock until then, so a resume at once would be refused.
+            released.await;
             Err(CaptureError::Panicked { message, lights_off: off.is_ok() })
         }
     }

@@ -36,7 +36,7 @@ pub struct Entry {
 pub struct Journal {
     path: PathBuf,
     file: File,
-    _lock: Lock,
+    lock: Lock,
 }
 
 /// What a journal holds: its entries by sample index (the last for an index wins), and the
@@ -71,6 +71,11 @@ fn read(path: &Path, manifest: &Manifest) -> Result<Read, DatasetError> {
 }
 
 impl Journal {
+    /// Resolves once this journal's lock is released: see [`Lock::released`].
+    pub fn released(&self) -> impl std::future::Future<Output = ()> + Send + 'static {
+        self.lock.released()
+    }
+
     /// Opens (or creates) the journal of the dataset in `dir` for its writer, the holder of
     /// `lock`, and returns what it holds by sample index. A torn last line is cut off; any
     /// other line that is not a finished sample of the plan is refused.
@@ -84,7 +89,7 @@ impl Journal {
             file.set_len(whole as u64).map_err(write_err)?;
             file.sync_all().map_err(write_err)?;
         }
-        Ok((Journal { path, file, _lock: lock }, entries))
+        Ok((Journal { path, file, lock }, entries))
     }
 
     /// What the journal of the dataset in `dir` holds, read without writing.

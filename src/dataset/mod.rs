@@ -113,7 +113,19 @@ const MAX_MANIFEST_BYTES: u64 = 256 << 20;
 /// kernel when the process ends however it ends, so a SIGKILL leaves no stale lock.
 #[derive(Debug)]
 pub struct Lock {
+    // Declared first, so dropped first: the flock is gone before `held` says so.
     _file: nix::fcntl::Flock<File>,
+    /// Never sent on; its receivers see it dropped once the lock is released.
+    held: tokio::sync::watch::Sender<()>,
+}
+
+impl Lock {
+    /// Resolves once this lock is released, wherever it then lives (the dataset writer's
+    /// thread holds it through its journal, and outlives a session that panicked).
+    pub fn released(&self) -> impl std::future::Future<Output = ()> + Send + 'static {
+        let mut held = self.held.subscribe();
+        async move { while held.changed().await.is_ok() {} }
+    }
 }
 
 /// Takes the write lock of the dataset in `dir` (which must exist), or names the process
@@ -124,10 +136,10 @@ pub fn lock(dir: &Path) -> Result<Lock, DatasetError> {
     let path = dir.join(LOCK);
     let file = OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path).map_err(write_error(&path))?;
     match Flock::lock(file, FlockArg::LockExclusiveNonblock) {
-        Ok(mut held) => {
-            held.set_len(0).map_err(write_error(&path))?;
-            writeln!(held, "{}", std::process::id()).map_err(write_error(&path))?;
-            Ok(Lock { _file: held })
+        Ok(mut locked) => {
+            locked.set_len(0).map_err(write_error(&path))?;
+            writeln!(locked, "{}", std::process::id()).map_err(write_error(&path))?;
+            Ok(Lock { _file: locked, held: tokio::sync::watch::channel(()).0 })
         }
         Err((_, nix::errno::Errno::EWOULDBLOCK)) => {
             let pid = std::fs::read_to_string(&path).map(|t| t.trim().to_string()).unwrap_or_default();
@@ -698,6 +710,26 @@ mod tests {
         // Any other value is said whole, however long: a list of 40 irradiances.
         let (was, is) = (["1"; 40].join(","), [["1"; 39].join(","), "0.98".into()].join(","));
         assert_eq!(difference("brace.irradiance", &was, &is), format!("dataset {was}, config {is}"));
+    }
+
+    #[tokio::test]
+    async fn a_locks_released_future_resolves_once_the_thread_holding_it_lets_go_and_not_before() {
+        let dir = tempfile::tempdir().unwrap();
+        let held = lock(dir.path()).unwrap();
+        let released = held.released();
+        let (go, wait) = std::sync::mpsc::channel::<()>();
+        let holder = std::thread::spawn(move || {
+            let _ = wait.recv();
+            drop(held);
+        });
+        tokio::pin!(released);
+        // Still held: the future waits, and another writer is refused.
+        assert!(tokio::time::timeout(std::time::Duration::from_millis(50), &mut released).await.is_err());
+        assert!(matches!(lock(dir.path()), Err(DatasetError::Locked { .. })));
+        go.send(()).unwrap();
+        released.await;
+        lock(dir.path()).unwrap();
+        holder.join().unwrap();
     }
 
     #[test]
