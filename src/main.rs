@@ -1,7 +1,8 @@
 //! The `reflectrig` binary: parses the command line, hands each subcommand to its job in
 //! the library, and prints the job's report. Exit status: 0 done, 1 failed, 2 bad input or
 //! a subcommand this build leaves out, 3 a capture stopped but resumable, 4 a capture stopped with
-//! a light that may still be on, 128 + N a batch command ended by signal N (SIGINT, SIGTERM,
+//! a light that may still be on, 5 a complete capture whose `[processing]` hand-off failed or
+//! was stopped, 128 + N a batch command ended by signal N (SIGINT, SIGTERM,
 //! SIGHUP), its unfinished outputs removed.
 
 mod cli;
@@ -174,9 +175,10 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
     println!();
     let spec = CaptureSpec::from_options(Some(config_path), Some(out.join("dataset")), None, true, false)?;
     let started = std::time::Instant::now();
-    let (dataset, outcome) = runtime()?.block_on(cli::capture::run(&spec))?;
-    let (message, code) = cli::capture::report(&dataset, &outcome, true);
+    let ended = runtime()?.block_on(cli::capture::run(&spec))?;
+    let (message, code) = cli::capture::report(&ended, true);
     println!("{message} ({:.1} s)", started.elapsed().as_secs_f64());
+    let dataset = ended.dir;
     if code != 0 {
         return Ok(ExitCode::from(code));
     }
@@ -297,8 +299,8 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
                     return Ok(ExitCode::from(2));
                 }
             };
-            let (dir, outcome) = runtime()?.block_on(cli::capture::run(&spec))?;
-            let (message, code) = cli::capture::report(&dir, &outcome, dry_run);
+            let ended = runtime()?.block_on(cli::capture::run(&spec))?;
+            let (message, code) = cli::capture::report(&ended, dry_run);
             println!("{message}");
             Ok(ExitCode::from(code))
         }

@@ -149,11 +149,11 @@ pub enum HandOff {
     Processed { field: std::path::PathBuf, seconds: f64 },
     /// Submitted to Slurm: the shards' job array and the merge's job.
     Submitted { array_job: String, merge_job: String, field: std::path::PathBuf, parts: std::path::PathBuf },
-    /// It failed; the dataset is complete and can be processed again.
-    Failed { error: String },
+    /// It failed; the dataset is complete and can be processed again, with `again`.
+    Failed { error: String, again: String },
     /// An abort (or SIGINT, SIGTERM) stopped it; nothing was written, and the dataset is
-    /// complete and can be processed again.
-    Stopped,
+    /// complete and can be processed again, with `again`.
+    Stopped { again: String },
 }
 
 #[derive(Debug, thiserror::Error)]

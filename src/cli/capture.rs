@@ -3,10 +3,10 @@
 //! terminal (a log line every 5 % otherwise), and what to tell the user at the end.
 
 use std::io::IsTerminal;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 
-use reflectrig::capture::engine::{Command, Outcome, Progress};
+use reflectrig::capture::engine::{Command, HandOff, Outcome, Progress};
 use reflectrig::jobs::capture::CaptureSpec;
 use tokio::sync::watch;
 
@@ -14,17 +14,29 @@ use tokio::sync::watch;
 pub const EXIT_RESUMABLE: u8 = 3;
 /// Exit status of a session that stopped with a light that may still be on.
 pub const EXIT_LIGHTS_ON: u8 = 4;
+/// Exit status of a complete capture whose `[processing]` hand-off failed or was stopped.
+pub const EXIT_NOT_PROCESSED: u8 = 5;
 
-/// Runs a session in the foreground; returns the dataset folder and the outcome.
-pub async fn run(spec: &CaptureSpec) -> anyhow::Result<(PathBuf, Outcome)> {
+/// How a session in the foreground ended.
+pub struct Ended {
+    pub dir: PathBuf,
+    pub outcome: Outcome,
+    /// What the `[processing]` hand-off of a complete capture did, if it has one.
+    pub processing: Option<HandOff>,
+}
+
+/// Runs a session in the foreground, until it and its hand-off end.
+pub async fn run(spec: &CaptureSpec) -> anyhow::Result<Ended> {
     let (control_tx, control_rx) = watch::channel(Command::Run);
     let (progress_tx, progress_rx) = watch::channel(Progress::default());
     let signals = tokio::spawn(stop_on_signal(control_tx, progress_rx.clone()));
-    let shown = tokio::spawn(show_progress(progress_rx));
+    let shown = tokio::spawn(show_progress(progress_rx.clone()));
     let result = reflectrig::jobs::capture::run(spec, control_rx, progress_tx).await;
     signals.abort();
     let _ = shown.await;
-    Ok(result?)
+    let (dir, outcome) = result?;
+    let processing = progress_rx.borrow().processing.clone();
+    Ok(Ended { dir, outcome, processing })
 }
 
 async fn stop_on_signal(control: watch::Sender<Command>, progress: watch::Receiver<Progress>) {
@@ -68,10 +80,30 @@ async fn show_progress(mut progress: watch::Receiver<Progress>) {
 }
 
 /// What to tell the user once a session has ended; the exit status goes with it.
-pub fn report(dir: &Path, outcome: &Outcome, dry_run: bool) -> (String, u8) {
+pub fn report(ended: &Ended, dry_run: bool) -> (String, u8) {
+    let dir = &ended.dir;
     let resume = format!("reflectrig capture --resume {}{}", dir.display(), if dry_run { " --dry-run" } else { "" });
-    match outcome {
-        Outcome::Complete => (format!("capture complete: {}", dir.display()), 0),
+    match &ended.outcome {
+        Outcome::Complete => match &ended.processing {
+            None => (format!("capture complete: {}", dir.display()), 0),
+            Some(HandOff::Processed { field, seconds }) => {
+                (format!("capture complete: {}, processed into {} in {seconds:.1} s", dir.display(), field.display()), 0)
+            }
+            Some(HandOff::Submitted { array_job, merge_job, field, .. }) => {
+                (format!("capture complete: {}, submitted to Slurm (job array {array_job}, merge job {merge_job}) into {}", dir.display(), field.display()), 0)
+            }
+            Some(HandOff::Failed { error, again }) => {
+                (format!("capture complete: {}, but its processing failed: {error}\nprocess it with: {again}", dir.display()), EXIT_NOT_PROCESSED)
+            }
+            Some(HandOff::Stopped { again }) => (
+                format!("capture complete: {}, but its processing was stopped; no field was written\nprocess it with: {again}", dir.display()),
+                EXIT_NOT_PROCESSED,
+            ),
+            // The hand-off reports how it ends before the session's end is seen.
+            Some(HandOff::Processing { field }) => {
+                (format!("capture complete: {}, but its processing into {} did not end", dir.display(), field.display()), EXIT_NOT_PROCESSED)
+            }
+        },
         Outcome::Paused(reason) => (format!("capture paused: {reason}\nthe dataset is safe; continue with: {resume}"), EXIT_RESUMABLE),
         Outcome::Aborted => (format!("capture stopped, lights off; the dataset is safe; continue with: {resume}"), EXIT_RESUMABLE),
         Outcome::LightsOn { reason, error } => (

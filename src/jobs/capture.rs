@@ -166,12 +166,12 @@ impl super::ProgressSink for Steered {
 /// says, here (off the runtime's threads) or submitted to Slurm; each step goes to
 /// `report`. A failure or a stop leaves the dataset complete and says how to run it again.
 async fn hand_off(spec: ProcessSpec, runner: &Runner, steering: watch::Receiver<Command>, report: impl Fn(HandOff)) {
-    let dir = spec.dataset.clone();
     tracing::info!("[processing]: {} reconstruction, {} compression ({}) into {}, {runner}", spec.method, spec.basis, spec.rule, spec.out.display());
     let out = spec.out.clone();
+    let command = process_command(&spec);
     let again = |e: String| {
-        tracing::error!("[processing] failed: {e}; the dataset is complete, run `reflectrig process {} …` again", dir.display());
-        report(HandOff::Failed { error: e });
+        tracing::error!("[processing] failed: {e}; the dataset is complete, process it with: {command}");
+        report(HandOff::Failed { error: e, again: command.clone() });
     };
     match runner.clone() {
         Runner::Local => {
@@ -182,12 +182,8 @@ async fn hand_off(spec: ProcessSpec, runner: &Runner, steering: watch::Receiver<
                     report(HandOff::Processed { field: out, seconds: done.seconds });
                 }
                 Ok(Err(JobError::Stopped)) => {
-                    tracing::warn!(
-                        "[processing] stopped, {} not written; the dataset is complete: run `reflectrig process {} …` to process it",
-                        out.display(),
-                        dir.display()
-                    );
-                    report(HandOff::Stopped);
+                    tracing::warn!("[processing] stopped, {} not written; the dataset is complete, process it with: {command}", out.display());
+                    report(HandOff::Stopped { again: command.clone() });
                 }
                 Ok(Err(e)) => again(e.to_string()),
                 Err(e) => again(e.to_string()),
@@ -208,6 +204,15 @@ async fn hand_off(spec: ProcessSpec, runner: &Runner, steering: watch::Receiver<
                 Err(e) => again(e.to_string()),
             }
         }
+    }
+}
+
+/// The `process` command that does what the hand-off `spec` does, quoted for sh.
+fn process_command(spec: &ProcessSpec) -> String {
+    match super::slurm::process_arguments(spec) {
+        Ok(arguments) => format!("reflectrig {arguments} --out {}", super::slurm::quote_path(&spec.out)),
+        // A method the command line cannot name: the dataset alone, the rest as the config says.
+        Err(_) => format!("reflectrig process {} …", super::slurm::quote_path(&spec.dataset)),
     }
 }
 

@@ -69,7 +69,7 @@ fn quote(text: &str) -> String {
     format!("'{}'", text.replace('\'', r"'\''"))
 }
 
-fn quote_path(p: &Path) -> String {
+pub(super) fn quote_path(p: &Path) -> String {
     quote(&p.display().to_string())
 }
 
@@ -84,7 +84,7 @@ pub fn part_file(parts: &Path, index: usize) -> PathBuf {
 }
 
 /// The `process` arguments of the run (without `--shard` and `--out`), quoted for sh.
-fn process_arguments(spec: &ProcessSpec) -> Result<String, SlurmError> {
+pub(super) fn process_arguments(spec: &ProcessSpec) -> Result<String, SlurmError> {
     let method = spec.method.to_string();
     if method.parse::<crate::recon::Method>().ok() != Some(spec.method) {
         return Err(SlurmError::Method(method));

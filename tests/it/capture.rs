@@ -485,6 +485,46 @@ fn sigint_stops_a_foreground_capture_resumably() {
 }
 
 #[test]
+fn sigint_during_the_hand_off_stops_the_processing_and_says_how_to_process_the_complete_capture() {
+    use std::io::BufRead as _;
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("dataset");
+    // Four times sim-small's pixels, so that its [processing] takes a while.
+    let config = dir.path().join("larger.toml");
+    std::fs::write(&config, sim_small().replace("width = 48", "width = 96").replace("height = 36", "height = 72")).unwrap();
+    let mut child = Command::new(common::reflectrig_bin())
+        .args(["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()])
+        .env("RUST_LOG", "info")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut log = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut line = String::new();
+    while !line.contains("[processing]:") {
+        line.clear();
+        assert!(log.read_line(&mut line).unwrap() > 0, "the capture ended before its hand-off");
+    }
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGINT).unwrap();
+    // The rest of the log, so that the child never blocks on a full pipe.
+    let rest = std::thread::spawn(move || std::io::read_to_string(log).unwrap());
+    let out = child.wait_with_output().unwrap();
+    let stderr = rest.join().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(5), "{stdout}\n{stderr}");
+    assert!(stdout.contains("capture complete") && stdout.contains("its processing was stopped"), "{stdout}");
+    let field = reflectrig::jobs::process::processed_field(&data);
+    assert!(!field.exists());
+    assert_eq!(std::fs::read_to_string(data.join("journal.jsonl")).unwrap().lines().count(), 1280);
+    // The command it gives processes the capture as its [processing] would have.
+    let again = stdout.lines().find_map(|l| l.strip_prefix("process it with: reflectrig ")).unwrap_or_else(|| panic!("{stdout}"));
+    let bin = common::reflectrig_bin();
+    let out = Command::new("sh").arg("-c").arg(format!("'{}' {again}", bin.display())).output().unwrap();
+    assert!(out.status.success(), "{again}: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(field.is_file());
+}
+
+#[test]
 fn lights_off_switches_off_what_a_killed_controller_left_on() {
     let dir = tempfile::tempdir().unwrap();
     let sim = RigConfig::parse(Path::new("sim-small.toml"), &sim_small()).unwrap().simulator.unwrap();
