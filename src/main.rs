@@ -346,6 +346,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
                 submitted.parts.display()
             );
             if args.wait {
+                println!("waiting for them; a signal ends the waiting, not the jobs (`scancel {} {}` ends those)", submitted.array_job, submitted.merge_job);
                 jobs::slurm::wait(&submitted, std::time::Duration::from_secs(1))?;
                 println!("{}: merged from {} shard(s)", submitted.out.display(), spec.shards);
             }
