@@ -7,7 +7,7 @@
 
 use std::path::{Path, PathBuf};
 
-use reflectrig_core::image_io::{write_exr, write_preview};
+use reflectrig_core::image_io::{write_exr, write_preview, ImageError};
 use reflectrig_core::sphere::LatLong;
 
 use super::{JobError, ProgressSink};
@@ -139,8 +139,45 @@ fn damaged(path: &Path, d: Damaged) -> JobError {
     })
 }
 
-fn write_frame(dir: &Path, f: usize, width: usize, height: usize, image: &[[f32; 3]]) -> Result<(), JobError> {
-    write_exr(&dir.join(format!("frame_{f:04}.exr")), width, height, image)?;
-    write_preview(&dir.join(format!("frame_{f:04}.png")), width, height, image)?;
-    Ok(())
+fn write_frame(dir: &Path, f: usize, width: usize, height: usize, image: &[[f32; 3]]) -> Result<(), ImageError> {
+    write_whole(&dir.join(format!("frame_{f:04}.exr")), |to| write_exr(to, width, height, image))?;
+    write_whole(&dir.join(format!("frame_{f:04}.png")), |to| write_preview(to, width, height, image))
+}
+
+/// Writes `path` through `write` under a temporary name beside it, renamed into place once
+/// whole: a signal mid-frame leaves the frames before it, never a truncated one.
+fn write_whole(path: &Path, write: impl FnOnce(&Path) -> Result<(), ImageError>) -> Result<(), ImageError> {
+    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+    let partial = crate::dataset::folder_of(path).join(format!(".{name}.partial"));
+    let _unfinished = crate::dataset::unfinished::Unfinished::register(&partial);
+    let written =
+        write(&partial).and_then(|()| std::fs::rename(&partial, path).map_err(|e| ImageError::Write { path: path.to_path_buf(), why: e.to_string() }));
+    if written.is_err() {
+        let _ = std::fs::remove_file(&partial);
+    }
+    written
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_frame_is_in_place_whole_or_not_at_all() {
+        let dir = tempfile::tempdir().unwrap();
+        let frame = dir.path().join("frame_0000.png");
+        // A write that fails half-way leaves neither the frame nor its temporary.
+        let failed = write_whole(&frame, |to| {
+            std::fs::write(to, b"half a frame").unwrap();
+            assert!(!frame.exists(), "the frame's name is taken only once it is whole");
+            Err(ImageError::Write { path: to.to_path_buf(), why: "No space left on device".into() })
+        });
+        assert!(failed.is_err());
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+        write_frame(dir.path(), 0, 2, 1, &[[0.5; 3], [1.0; 3]]).unwrap();
+        let names: Vec<String> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().to_string()).collect();
+        assert_eq!(names.len(), 2, "{names:?}");
+        assert_eq!(reflectrig_core::image_io::read_exr_rgb(&dir.path().join("frame_0000.exr"), 2).unwrap().2, vec![[0.5; 3], [1.0; 3]]);
+        assert_eq!(image::image_dimensions(&frame).unwrap(), (2, 1));
+    }
 }
