@@ -237,6 +237,9 @@ pub struct Writer {
     temp: tempfile::NamedTempFile,
     /// The temporary, for a signal that ends the program to remove.
     _unfinished: crate::dataset::unfinished::Unfinished,
+    /// Held on the temporary while it is written: one without it was left by a writer
+    /// that a SIGKILL (or a crash) ended, and the next writer of the field removes it.
+    _writing: nix::fcntl::Flock<File>,
     out: BufWriter<File>,
     header: Header,
     table_at: u64,
@@ -265,8 +268,10 @@ impl Writer {
         let dir = crate::dataset::folder_of(path);
         // Named after the field, so that one a SIGKILL left behind says whose it is.
         let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+        remove_abandoned(dir, &name);
         let temp = tempfile::Builder::new().prefix(&format!(".{name}.")).suffix(".partial").tempfile_in(dir).map_err(io)?;
         let unfinished = crate::dataset::unfinished::Unfinished::register(temp.path());
+        let writing = nix::fcntl::Flock::lock(temp.reopen().map_err(io)?, nix::fcntl::FlockArg::LockExclusiveNonblock).map_err(|(_, e)| io(e.into()))?;
         let mut out = BufWriter::new(temp.reopen().map_err(io)?);
         let json = serde_json::to_vec(&header).map_err(|e| io(std::io::Error::other(e)))?;
         let expected_tiles = header.tiles_held().len();
@@ -278,7 +283,19 @@ impl Writer {
         let table_at = (8 + 4 + 4 + json.len() + 4) as u64;
         out.write_all(&vec![0u8; expected_tiles * TABLE_ENTRY + 32]).map_err(io)?;
         let position = table_at + (expected_tiles * TABLE_ENTRY + 32) as u64;
-        Ok(Writer { path: path.to_path_buf(), temp, _unfinished: unfinished, out, header, table_at, tiles: Vec::new(), position, expected_tiles, unsynced: 0 })
+        Ok(Writer {
+            path: path.to_path_buf(),
+            temp,
+            _unfinished: unfinished,
+            _writing: writing,
+            out,
+            header,
+            table_at,
+            tiles: Vec::new(),
+            position,
+            expected_tiles,
+            unsynced: 0,
+        })
     }
 
     /// Appends the next tile: its pixels' kept coefficients, in image order.
@@ -290,6 +307,37 @@ impl Writer {
     /// What encodes tiles for this file, on any thread.
     pub fn encoder(&self) -> Encoder {
         Encoder { path: self.path.clone(), precision: self.header.precision, lobes: self.header.lobes.is_some() }
+    }
+}
+
+/// How long a temporary must have been left unwritten before it is taken for abandoned:
+/// longer than a writer takes between creating its temporary and locking it.
+const ABANDONED_AFTER: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// Removes the temporaries of field `name` in `dir` that no writer holds: what a writer
+/// that was killed outright left (a signal's own handler removes its temporary), at
+/// camera size as large as the field. Best effort: one that cannot be removed stays.
+fn remove_abandoned(dir: &Path, name: &str) {
+    use nix::fcntl::{Flock, FlockArg};
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    let prefix = format!(".{name}.");
+    for entry in entries.flatten() {
+        let file_name = entry.file_name().to_string_lossy().to_string();
+        if !(file_name.starts_with(&prefix) && file_name.ends_with(".partial")) {
+            continue;
+        }
+        let path = entry.path();
+        let idle = entry.metadata().ok().and_then(|m| m.modified().ok()).and_then(|t| t.elapsed().ok()).is_some_and(|age| age > ABANDONED_AFTER);
+        if !idle {
+            continue;
+        }
+        let Ok(file) = File::open(&path) else { continue };
+        // Held while it is removed, so that no other writer sweeping now counts it twice.
+        if let Ok(_unheld) = Flock::lock(file, FlockArg::LockExclusiveNonblock) {
+            if std::fs::remove_file(&path).is_ok() {
+                tracing::warn!("removed {}, the unfinished field of a writer that was killed", path.display());
+            }
+        }
     }
 }
 
@@ -642,6 +690,44 @@ mod tests {
             denoise: None,
             lobes: None,
         }
+    }
+
+    #[test]
+    fn a_new_writer_removes_the_temporaries_a_killed_writer_of_the_same_field_left_and_no_other() {
+        let dir = tempfile::tempdir().unwrap();
+        let left = |name: &str, age_s: u64| {
+            let path = dir.path().join(name);
+            let file = File::create(&path).unwrap();
+            file.set_modified(std::time::SystemTime::now() - std::time::Duration::from_secs(age_s)).unwrap();
+            path
+        };
+        let killed = left(".x.field.AbC123.partial", 3600);
+        let live = left(".x.field.DeF456.partial", 3600);
+        let _held = nix::fcntl::Flock::lock(File::open(&live).unwrap(), nix::fcntl::FlockArg::LockExclusiveNonblock).unwrap();
+        let just_made = left(".x.field.GhI789.partial", 0);
+        let other_field = left(".y.field.JkL012.partial", 3600);
+        let not_a_temporary = left(".x.field.notes", 3600);
+        let mut w = Writer::create(&dir.path().join("x.field"), header(Precision::F32)).unwrap();
+        assert!(!killed.exists());
+        for kept in [&live, &just_made, &other_field, &not_a_temporary] {
+            assert!(kept.exists(), "{} was removed", kept.display());
+        }
+        // Its own temporary is held while it writes: the next writer leaves it alone.
+        let own: Vec<PathBuf> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| ![&live, &just_made, &other_field, &not_a_temporary].contains(&p))
+            .collect();
+        assert_eq!(own.len(), 1, "{own:?}");
+        File::open(&own[0]).unwrap().set_modified(std::time::SystemTime::now() - std::time::Duration::from_secs(3600)).unwrap();
+        let second = Writer::create(&dir.path().join("x.field"), header(Precision::F32)).unwrap();
+        assert!(own[0].exists());
+        drop(second);
+        for tile in pixels().chunks(4) {
+            w.tile(tile).unwrap();
+        }
+        w.finish().unwrap();
+        Reader::open(&dir.path().join("x.field")).unwrap();
     }
 
     fn pixels() -> Vec<Sparse> {
