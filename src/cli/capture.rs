@@ -41,7 +41,7 @@ pub async fn run(spec: &CaptureSpec) -> anyhow::Result<Ended> {
 
 async fn stop_on_signal(control: watch::Sender<Command>, progress: watch::Receiver<Progress>) {
     let (name, _) = super::first_signal(false).await;
-    // A complete capture's [processing] hand-off stops at its next block of pixels.
+    // A complete capture's [processing] hand-off stops at its next block of pixels or sample file.
     let processing = progress.borrow().processing.is_some();
     tracing::warn!("{name}: stopping {}", if processing { "the processing" } else { "after the exposure in flight" });
     let _ = control.send(Command::Abort);

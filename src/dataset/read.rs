@@ -170,17 +170,24 @@ impl Captured {
     /// Every sample of `pixels` (image indices y·width + x, in any order), validated: only
     /// the rows they lie in are read from each sample file, in parallel over the files.
     pub fn stack(&self, pixels: &[usize]) -> Result<SampleStack, ReadError> {
+        Ok(self.stack_unless(pixels, &|| false)?.unwrap_or_else(|| unreachable!("never asked to stop")))
+    }
+
+    /// [`Captured::stack`], or `None` once `stopped` says so: it is asked before each
+    /// sample file is read, so that a band of a camera-size capture (seconds of reading)
+    /// does not hold up a stop.
+    pub fn stack_unless(&self, pixels: &[usize], stopped: &(dyn Fn() -> bool + Sync)) -> Result<Option<SampleStack>, ReadError> {
         if let Some(&p) = pixels.iter().find(|&&p| p >= self.width * self.height) {
             return Err(ReadError::Sample { path: self.dir.clone(), message: format!("pixel {p} is outside the {}×{} image", self.width, self.height) });
         }
         if pixels.windows(2).all(|w| w[0] < w[1]) {
-            return self.stack_ascending(pixels);
+            return self.stack_ascending(pixels, stopped);
         }
         // Read in image order, then put each pixel where it was asked for.
         let mut sorted = pixels.to_vec();
         sorted.sort_unstable();
         sorted.dedup();
-        let read = self.stack_ascending(&sorted)?;
+        let Some(read) = self.stack_ascending(&sorted, stopped)? else { return Ok(None) };
         let at: Vec<usize> = pixels.iter().map(|p| sorted.partition_point(|q| q < p)).collect();
         let mut values = Vec::with_capacity(read.samples() * pixels.len() * 3);
         let mut valid = Vec::with_capacity(read.samples() * pixels.len());
@@ -190,7 +197,7 @@ impl Captured {
                 valid.push(read.valid[s * read.pixels + k]);
             }
         }
-        Ok(SampleStack { directions: read.directions, pixels: pixels.len(), values, valid })
+        Ok(Some(SampleStack { directions: read.directions, pixels: pixels.len(), values, valid }))
     }
 
     /// Non-finite samples (written before the config refused a gain f32 cannot hold, or
@@ -211,20 +218,29 @@ impl Captured {
     }
 
     /// [`Captured::stack`] of pixels in ascending order.
-    fn stack_ascending(&self, pixels: &[usize]) -> Result<SampleStack, ReadError> {
+    fn stack_ascending(&self, pixels: &[usize], stopped: &(dyn Fn() -> bool + Sync)) -> Result<Option<SampleStack>, ReadError> {
         let (n, p) = (self.manifest.sample.len(), pixels.len());
         let mut values = vec![0f32; n * p * 3];
         let mut valid = vec![true; n * p];
         if p > 0 {
-            values.par_chunks_mut(p * 3).zip(valid.par_chunks_mut(p)).zip(self.manifest.sample.par_iter()).try_for_each(|((rgb, ok), planned)| {
+            // `Err(None)`: asked to stop.
+            let read = values.par_chunks_mut(p * 3).zip(valid.par_chunks_mut(p)).zip(self.manifest.sample.par_iter()).try_for_each(|((rgb, ok), planned)| {
+                if stopped() {
+                    return Err(None);
+                }
                 let path = self.dir.join(&planned.file);
-                read_sample_pixels(&path, self.width, self.height, pixels, rgb, ok).map_err(|message| ReadError::Sample { path, message })
-            })?;
+                read_sample_pixels(&path, self.width, self.height, pixels, rgb, ok).map_err(|message| Some(ReadError::Sample { path, message }))
+            });
+            match read {
+                Ok(()) => {}
+                Err(None) => return Ok(None),
+                Err(Some(e)) => return Err(e),
+            }
         }
         let mut stack = SampleStack { directions: self.directions(), pixels: p, values, valid };
         let non_finite = stack.validate();
         self.say_non_finite(&non_finite);
-        Ok(stack)
+        Ok(Some(stack))
     }
 }
 

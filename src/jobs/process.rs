@@ -278,7 +278,8 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         spec.band_budget >> 20
     );
     // The operators can take seconds to build, and a band seconds to read: a stop is
-    // looked for after each, as well as before each block of pixels.
+    // looked for after the first, before each sample file of a band is read, and before
+    // each block of pixels.
     super::go_on(progress)?;
     let writer = Writer::create(&spec.out, header)?;
     progress.start(in_run as u64, "pixels");
@@ -301,8 +302,7 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         });
         let made = (|| -> Result<(), JobError> {
             for (b, range) in bands.bands.iter().enumerate() {
-                super::go_on(progress)?;
-                let stack = clock.time(0, || captured.stack(bands.band_pixels(b)))?;
+                let stack = clock.time(0, || captured.stack_unless(bands.band_pixels(b), &|| progress.stopped()))?.ok_or(JobError::Stopped)?;
                 for batch in batches(&bands, range.clone()) {
                     super::go_on(progress)?;
                     // Every block of `step` pixels of the batch's tiles is one task, so

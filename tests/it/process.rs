@@ -122,6 +122,25 @@ fn process_asked_to_stop_ends_at_its_next_block_and_leaves_nothing() {
 }
 
 #[test]
+fn a_band_being_read_stops_before_its_next_sample_file_once_asked() {
+    use reflectrig::dataset::read::Captured;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let captured = Captured::open(dataset()).unwrap();
+    let pixels = captured.object_pixels();
+    let asked = AtomicUsize::new(0);
+    // Asked before each of the 1280 files; says stop at the tenth.
+    let stopped = captured.stack_unless(&pixels, &|| asked.fetch_add(1, Ordering::Relaxed) >= 10).unwrap();
+    assert!(stopped.is_none());
+    let asked = asked.into_inner();
+    // Each of the pool's threads asks once more at most after the stop.
+    assert!(asked < 10 + 2 * rayon::current_num_threads(), "asked {asked} times");
+    // Never asked to stop, it reads what `stack` reads.
+    let whole = captured.stack_unless(&pixels, &|| false).unwrap().unwrap();
+    let stack = captured.stack(&pixels).unwrap();
+    assert_eq!((whole.values, whole.valid), (stack.values, stack.valid));
+}
+
+#[test]
 fn a_part_is_not_a_field_and_relight_says_to_merge_it() {
     let dir = tempfile::tempdir().unwrap();
     let parts = parts(dir.path(), 2, &[]);
