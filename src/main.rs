@@ -422,6 +422,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             let field = args.model_map.clone().unwrap_or_default();
             let method = reflectrig::field::file::Reader::open(&field)?.header.method;
             jobs::output_file("--out", &args.out)?;
+            jobs::refuse_output_inside("--out", &field, &args.out)?;
             let counts = reflectrig::eval::model_map::model_map(&field, &args.out)?;
             let object: usize = counts.iter().filter(|(m, _)| m.is_some()).map(|(_, n)| n).sum();
             let shares: Vec<String> =

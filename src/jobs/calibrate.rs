@@ -88,7 +88,7 @@ fn brightest(captured: &Captured, progress: &dyn ProgressSink) -> Result<Vec<Opt
 }
 
 pub fn calibrate(spec: &CalibrateSpec, progress: &dyn ProgressSink) -> Result<CalibrateReport, JobError> {
-    super::refuse_output_inside(&spec.dataset, &spec.out)?;
+    super::refuse_output_inside("--out", &spec.dataset, &spec.out)?;
     super::output_file("--out", &spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     let camera = captured.camera_frame()?;

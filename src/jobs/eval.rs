@@ -127,6 +127,7 @@ pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, 
     let methods = spec.methods.methods();
     if let Some(chart) = &spec.chart {
         super::output_file("--chart", chart)?;
+        super::refuse_output_inside("--chart", &spec.dataset, chart)?;
     }
     let captured = Captured::open(&spec.dataset)?;
     let sub = spec.subset.indices(&captured)?;
@@ -259,6 +260,7 @@ pub struct Inspected {
 /// Runs `inspect`.
 pub fn inspect(spec: &InspectSpec) -> Result<Inspected, JobError> {
     super::check_output_folder(&spec.out)?;
+    super::refuse_output_inside("--out", &spec.dataset, &spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     let camera = captured.camera_frame()?;
     let methods: Vec<_> = spec.methods.iter().map(|m| m.reconstruction(&camera)).collect();

@@ -201,7 +201,7 @@ impl ExportSpec {
 pub fn export(spec: &ExportSpec, progress: &dyn super::ProgressSink) -> Result<Exported, JobError> {
     spec.check()?;
     let basis = spec.basis()?;
-    super::refuse_output_inside(&spec.dataset, &spec.out)?;
+    super::refuse_output_inside("--out", &spec.dataset, &spec.out)?;
     let folder = spec.is_folder();
     if !folder {
         super::output_file("--out", &spec.out)?;

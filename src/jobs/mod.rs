@@ -167,12 +167,13 @@ fn resolved(path: &Path) -> PathBuf {
     absolute
 }
 
-/// Refuses to write `out` inside (or over) the dataset or file `input`: no job writes
-/// over its own inputs.
-pub fn refuse_output_inside(input: &Path, out: &Path) -> Result<(), JobError> {
+/// Refuses to write `out` (given as `option`) inside (or over) the dataset or file
+/// `input`: no job writes over its own inputs.
+pub fn refuse_output_inside(option: &str, input: &Path, out: &Path) -> Result<(), JobError> {
     if resolved(out).starts_with(resolved(input)) {
+        let what = if input.is_dir() { "inside the dataset" } else { "the file" };
         return Err(JobError::Invalid(format!(
-            "--out {} is inside the dataset {} it reads; write it elsewhere (no command writes over its own inputs)",
+            "{option} {} is {what} {} it reads; write it elsewhere (no command writes over its own inputs)",
             out.display(),
             input.display()
         )));

@@ -209,7 +209,7 @@ impl Clock {
 }
 
 pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Processed, JobError> {
-    super::refuse_output_inside(&spec.dataset, &spec.out)?;
+    super::refuse_output_inside("--out", &spec.dataset, &spec.out)?;
     super::output_file("--out", &spec.out)?;
     let started = Instant::now();
     let grid = LatLong::RIG;

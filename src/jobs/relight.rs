@@ -59,7 +59,7 @@ pub struct Relit {
 }
 
 pub fn relight_frames(spec: &RelightSpec, progress: &dyn ProgressSink) -> Result<Relit, JobError> {
-    super::refuse_output_inside(&spec.field, &spec.out)?;
+    super::refuse_output_inside("--out", &spec.field, &spec.out)?;
     super::check_output_folder(&spec.out)?;
     let lightings = spec.light.lightings()?;
     let reader = Reader::open(&spec.field)?;

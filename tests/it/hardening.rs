@@ -193,6 +193,28 @@ fn no_command_writes_over_its_own_inputs() {
         assert!(said(&out).contains("inside the dataset"), "{args:?}: {}", said(&out));
         assert_eq!(std::fs::read(data.join("manifest.toml")).unwrap(), manifest);
     }
+    // Nor eval's chart, inspect's drawings, or a model map over the field it maps.
+    let (d, inside) = (data.to_str().unwrap(), data.join("samples"));
+    let chart = inside.join("e.png");
+    let samples = std::fs::read_dir(&inside).unwrap().count();
+    for args in [
+        vec!["eval", d, "--methods", "linear", "--chart", chart.to_str().unwrap()],
+        vec!["inspect", d, "--pixel", "20,20", "--methods", "linear", "--out", inside.to_str().unwrap()],
+    ] {
+        let out = reflectrig(&args);
+        no_panic(&out);
+        assert_ne!(out.status.code(), Some(0), "{args:?}");
+        assert!(said(&out).contains("inside the dataset"), "{args:?}: {}", said(&out));
+    }
+    assert_eq!(std::fs::read_dir(&inside).unwrap().count(), samples);
+    let field = data.with_file_name("small.field");
+    let out = reflectrig(&["process", d, "--coeffs", "8", "--out", field.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", said(&out));
+    let bytes = std::fs::read(&field).unwrap();
+    let out = reflectrig(&["inspect", "--model-map", field.to_str().unwrap(), "--out", field.to_str().unwrap()]);
+    assert_ne!(out.status.code(), Some(0));
+    assert!(said(&out).contains("is the file"), "{}", said(&out));
+    assert_eq!(std::fs::read(&field).unwrap(), bytes);
 }
 
 #[test]

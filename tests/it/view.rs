@@ -250,8 +250,7 @@ async fn the_daemon_page_shows_the_capture_and_its_buttons_steer_it() {
     let (_, status) = daemon::client::request(&socket, "GET", "/sessions/current", None).await.unwrap();
     assert_eq!(status["state"], "aborted");
     // Resumed to its end, the capture's [processing] hand-off shows on the page too.
-    let (code, body) =
-        daemon::client::request(&socket, "POST", "/sessions", Some(serde_json::json!({"resume": data_dir, "dry_run": true}))).await.unwrap();
+    let (code, body) = daemon::client::request(&socket, "POST", "/sessions", Some(serde_json::json!({"resume": data_dir, "dry_run": true}))).await.unwrap();
     assert_eq!(code, 201, "{body}");
     until(&client, "document.body.dataset.processing == 'processed'", "the processing's end").await;
     let shown = client.find(Locator::Id("processing")).await.unwrap().text().await.unwrap();

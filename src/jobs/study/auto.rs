@@ -89,7 +89,7 @@ impl AutoReport {
 
 pub fn auto(spec: &AutoSpec, progress: &dyn ProgressSink) -> Result<AutoReport, JobError> {
     check_sliver(spec.frames, spec.width_deg)?;
-    super::super::refuse_output_inside(&spec.dataset, &spec.out)?;
+    super::super::refuse_output_inside("--out", &spec.dataset, &spec.out)?;
     crate::jobs::output_folder(&spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     if spec.targets.is_empty() {

@@ -100,7 +100,7 @@ pub(crate) fn check_sliver(frames: usize, width_deg: f64) -> Result<(), JobError
 
 pub fn compression(spec: &CompressionSpec, progress: &dyn ProgressSink) -> Result<CompressionReport, JobError> {
     check_sliver(spec.frames, spec.width_deg)?;
-    super::super::refuse_output_inside(&spec.dataset, &spec.out)?;
+    super::super::refuse_output_inside("--out", &spec.dataset, &spec.out)?;
     crate::jobs::check_output_folder(&spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     let camera = captured.camera_frame()?;

@@ -91,7 +91,7 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
     if spec.chunk_pixels == 0 {
         return Err(JobError::Invalid("a chunk of the study holds at least one pixel".into()));
     }
-    crate::jobs::refuse_output_inside(&spec.dataset, &spec.out)?;
+    crate::jobs::refuse_output_inside("--out", &spec.dataset, &spec.out)?;
     crate::jobs::check_output_folder(&spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     let camera = captured.camera_frame()?;

@@ -166,7 +166,7 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
         return Err(JobError::Invalid("a chunk of the study holds at least one pixel".into()));
     }
     super::compression::check_sliver(spec.frames, spec.width_deg)?;
-    super::super::refuse_output_inside(&spec.dataset, &spec.out)?;
+    super::super::refuse_output_inside("--out", &spec.dataset, &spec.out)?;
     crate::jobs::check_output_folder(&spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     let camera = captured.camera_frame()?;
