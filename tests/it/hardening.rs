@@ -218,6 +218,28 @@ fn no_command_writes_over_its_own_inputs() {
 }
 
 #[test]
+fn fields_and_exports_are_made_with_the_users_umask_not_owner_only() {
+    use std::os::unix::fs::PermissionsExt;
+    let status = std::fs::read_to_string("/proc/self/status").unwrap();
+    let umask = status.lines().find_map(|l| l.strip_prefix("Umask:")).map(|m| u32::from_str_radix(m.trim(), 8).unwrap()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    // Export's PTM needs more directions than the small dataset's 8.
+    let (d, sim_small) = (small_dataset(), common::sim_small_dataset());
+    let (field, ptm) = (dir.path().join("small.field"), dir.path().join("sim-small.ptm"));
+    for args in [
+        vec!["process", d.to_str().unwrap(), "--coeffs", "8", "--out", field.to_str().unwrap()],
+        vec!["export", sim_small.to_str().unwrap(), "--out", ptm.to_str().unwrap()],
+    ] {
+        let out = reflectrig(&args);
+        assert!(out.status.success(), "{args:?}: {}", said(&out));
+    }
+    for made in [&field, &ptm] {
+        let mode = std::fs::metadata(made).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o666 & !umask, "{}: {mode:o} under umask {umask:o}", made.display());
+    }
+}
+
+#[test]
 fn import_refuses_the_root_non_empty_folders_and_folders_inside_a_dataset() {
     let dir = tempfile::tempdir().unwrap();
     let lp = dir.path().join("l.lp");
