@@ -484,6 +484,14 @@ pub fn folder_of(path: &Path) -> &Path {
     path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."))
 }
 
+/// A temporary file in `folder` (`{prefix}XXXXXX{suffix}`) for an output renamed into place
+/// once whole, made readable as any file the user makes is (the umask's), not tempfile's
+/// owner-only: a lab's colleagues, viewers and web servers read these outputs.
+pub fn output_temporary(folder: &Path, prefix: &str, suffix: &str) -> std::io::Result<tempfile::NamedTempFile> {
+    use std::os::unix::fs::PermissionsExt;
+    tempfile::Builder::new().prefix(prefix).suffix(suffix).permissions(std::fs::Permissions::from_mode(0o666)).tempfile_in(folder)
+}
+
 /// Writes `bytes` to `path` so that a crash leaves the old file or the new one.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
     let dir = folder_of(path);

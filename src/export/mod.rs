@@ -49,9 +49,7 @@ impl ExportError {
 pub fn write_atomically(path: &Path, body: impl FnOnce(&mut BufWriter<&std::fs::File>) -> std::io::Result<()>) -> Result<(), ExportError> {
     let write_error = ExportError::write(path);
     let folder = crate::dataset::folder_of(path);
-    // Readable as any file the user makes is (the umask's), not tempfile's owner-only: a
-    // lab's viewers and web servers read these.
-    let file = tempfile::Builder::new().permissions(std::os::unix::fs::PermissionsExt::from_mode(0o666)).tempfile_in(folder).map_err(&write_error)?;
+    let file = crate::dataset::output_temporary(folder, ".tmp", "").map_err(&write_error)?;
     let _unfinished = crate::dataset::unfinished::Unfinished::register(file.path());
     let mut out = BufWriter::new(file.as_file());
     body(&mut out).map_err(&write_error)?;

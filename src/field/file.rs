@@ -269,13 +269,7 @@ impl Writer {
         // Named after the field, so that one a SIGKILL left behind says whose it is.
         let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
         remove_abandoned(dir, &name);
-        // Readable as any file the user makes is (the umask's), not tempfile's owner-only.
-        let temp = tempfile::Builder::new()
-            .prefix(&format!(".{name}."))
-            .suffix(".partial")
-            .permissions(std::os::unix::fs::PermissionsExt::from_mode(0o666))
-            .tempfile_in(dir)
-            .map_err(io)?;
+        let temp = crate::dataset::output_temporary(dir, &format!(".{name}."), ".partial").map_err(io)?;
         let unfinished = crate::dataset::unfinished::Unfinished::register(temp.path());
         let writing = nix::fcntl::Flock::lock(temp.reopen().map_err(io)?, nix::fcntl::FlockArg::LockExclusiveNonblock).map_err(|(_, e)| io(e.into()))?;
         let mut out = BufWriter::new(temp.reopen().map_err(io)?);
