@@ -71,6 +71,8 @@ fn a_slurm_job_array_of_four_shards_and_its_merge_write_the_unsharded_field_and_
     let o = process(&cluster, &data, &["--slurm", "4", "--wait"], &sharded);
     assert!(o.status.success(), "{}", said(&o));
     assert!(said(&o).contains("Slurm job array") && said(&o).contains("merged from 4 shard(s)"), "{}", said(&o));
+    // Before it waits, it says that a signal would end the waiting and not the jobs.
+    assert!(said(&o).contains("not the jobs (`scancel "), "{}", said(&o));
     assert!(std::fs::read(&sharded).unwrap() == std::fs::read(&whole).unwrap(), "the Slurm-sharded field differs from the unsharded one");
     let parts = dir.path().join("sharded.field.parts");
     assert!((1..=4).all(|i| parts.join(format!("part-{i}.field")).is_file()));
