@@ -32,7 +32,8 @@ fn main() -> ExitCode {
         Ok(code) => code,
         Err(e) => {
             eprintln!("error: {}", error_chain(e.as_ref()));
-            ExitCode::from(1)
+            let bad_input = e.chain().any(|cause| cause.downcast_ref::<jobs::JobError>().is_some_and(jobs::JobError::is_bad_input));
+            ExitCode::from(if bad_input { 2 } else { 1 })
         }
     }
 }
@@ -124,7 +125,7 @@ fn view(args: cli::ViewArgs) -> anyhow::Result<ExitCode> {
             let pages = view::field::FieldPages::open(field, args.env_maps.as_deref())?;
             (pages.router(), field.display().to_string())
         }
-        (None, None) => anyhow::bail!("name a field, or --daemon"),
+        (None, None) => return Err(jobs::JobError::Invalid("name a field, or --daemon".into()).into()),
     };
     let token = view::random_token().map_err(|e| anyhow::anyhow!("cannot make a token from /dev/urandom: {e}"))?;
     runtime()?.block_on(async {

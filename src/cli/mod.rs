@@ -10,7 +10,7 @@ use reflectrig::field::file::Precision;
 use reflectrig::field::Rule;
 use reflectrig::jobs::eval::{Methods, Subset};
 use reflectrig::jobs::process::Shard;
-use reflectrig::jobs::ProgressSink;
+use reflectrig::jobs::{JobError, ProgressSink};
 use reflectrig::recon::Method;
 use reflectrig::relight::LightSpec;
 use reflectrig::wavelet::Kernel;
@@ -330,12 +330,12 @@ pub struct AutoArgs {
 }
 
 impl AutoArgs {
-    pub fn spec(&self) -> anyhow::Result<reflectrig::jobs::study::auto::AutoSpec> {
+    pub fn spec(&self) -> Result<reflectrig::jobs::study::auto::AutoSpec, JobError> {
         Ok(reflectrig::jobs::study::auto::AutoSpec {
             dataset: self.dataset.clone(),
             targets: self.targets.clone(),
             basis: self.basis,
-            rule: self.rule.rule()?,
+            rule: self.rule.rule().map_err(invalid)?,
             frames: self.sliver.frames,
             width_deg: self.sliver.width,
             out: self.out.clone(),
@@ -406,24 +406,26 @@ pub struct ProcessArgs {
 }
 
 impl ProcessArgs {
-    pub fn spec(&self) -> anyhow::Result<reflectrig::jobs::process::ProcessSpec> {
+    pub fn spec(&self) -> Result<reflectrig::jobs::process::ProcessSpec, JobError> {
         Ok(reflectrig::jobs::process::ProcessSpec {
             dataset: self.dataset.clone(),
             method: with_target(self.method, self.target)?,
             basis: self.basis,
-            rule: self.rule.rule()?,
+            rule: self.rule.rule().map_err(invalid)?,
             precision: self.precision,
             denoise: match self.denoise {
                 Some(s) if !(s.is_finite() && s > 0.0 && s <= 100.0) => {
-                    anyhow::bail!("--denoise {s:?}: give S, the noise levels a coefficient must stand out by, above 0 and at most 100 (2 is usual)")
+                    return Err(JobError::Invalid(format!(
+                        "--denoise {s:?}: give S, the noise levels a coefficient must stand out by, above 0 and at most 100 (2 is usual)"
+                    )))
                 }
                 s => s,
             },
             lobes: self.lobes.then_some(reflectrig::recon::lobe::Rule::DEFAULT),
             shard: match self.shard.as_deref() {
                 None => None,
-                Some("slurm") => Some(Shard::from_slurm(|k| std::env::var(k).ok())?),
-                Some(s) => Some(s.parse::<Shard>()?),
+                Some("slurm") => Some(Shard::from_slurm(|k| std::env::var(k).ok()).map_err(invalid)?),
+                Some(s) => Some(s.parse::<Shard>().map_err(invalid)?),
             },
             band_budget: (self.band_mb as usize) << 20,
             out: self.out.clone(),
@@ -574,14 +576,19 @@ impl InspectArgs {
 }
 
 /// `method` with `--target`'s value, which only `auto` takes.
-fn with_target(method: Method, target: Option<f64>) -> anyhow::Result<Method> {
+fn with_target(method: Method, target: Option<f64>) -> Result<Method, JobError> {
     match (method, target) {
         (m, None) => Ok(m),
-        (Method::Auto { .. }, Some(t)) => Ok(format!("auto:{t}")
+        (Method::Auto { .. }, Some(t)) => format!("auto:{t}")
             .parse::<Method>()
-            .map_err(|_| anyhow::anyhow!("--target {t:?}: a fraction from 0 to 10 (0.02 lets the held-out error grow by 2 %)"))?),
-        (m, Some(_)) => anyhow::bail!("--target is for --method auto, not {m}"),
+            .map_err(|_| JobError::Invalid(format!("--target {t:?}: a fraction from 0 to 10 (0.02 lets the held-out error grow by 2 %)"))),
+        (m, Some(_)) => Err(JobError::Invalid(format!("--target is for --method auto, not {m}"))),
     }
+}
+
+/// An option's own check failed: bad input, which the binary answers with exit status 2.
+fn invalid(e: impl std::fmt::Display) -> JobError {
+    JobError::Invalid(e.to_string())
 }
 
 fn parse_pixel(s: &str) -> Result<(usize, usize), String> {

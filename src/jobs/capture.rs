@@ -228,6 +228,6 @@ pub async fn lights_off(rig: &Path) -> Result<String, JobError> {
     }
     engine::emergency_lights_off(&config, &config.brace.port)
         .await
-        .map_err(|e| JobError::Invalid(format!("{e}; switch the lights off at the brace's power")))?;
+        .map_err(|e| JobError::Failed(format!("{e}; switch the lights off at the brace's power")))?;
     Ok(config.brace.port.clone())
 }

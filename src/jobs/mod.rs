@@ -104,8 +104,13 @@ pub enum JobError {
     #[error(transparent)]
     DryRun(#[from] crate::capture::dry_run::DryRunError),
     /// The request asks for something that cannot be done; the text says what to ask instead.
+    /// The binary exits 2 for it, as for a bad config ([`JobError::is_bad_input`]).
     #[error("{0}")]
     Invalid(String),
+    /// The job could not finish for a reason that is not the request's (a file that cannot
+    /// be read, a merge that fails, a device that does not answer); the text says what failed.
+    #[error("{0}")]
+    Failed(String),
     /// A file or folder the job writes could not be written.
     #[error("cannot write {}: {source}", path.display())]
     Write {
@@ -122,6 +127,12 @@ pub enum JobError {
 }
 
 impl JobError {
+    /// Whether the request itself is wrong (an option, a path, the rig config), so that
+    /// asking again differently is what the user must do: the binary's exit status 2.
+    pub fn is_bad_input(&self) -> bool {
+        matches!(self, JobError::Invalid(_) | JobError::Config(_))
+    }
+
     /// The error for a file that could not be written.
     pub fn write(path: &Path) -> impl FnOnce(std::io::Error) -> JobError + '_ {
         move |source| JobError::Write { path: path.to_path_buf(), source }

@@ -411,7 +411,7 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
             Ok(())
         })();
         drop(to_writer);
-        let wrote = written.join().unwrap_or_else(|_| Err(JobError::Invalid("the field writer stopped unexpectedly".into())));
+        let wrote = written.join().unwrap_or_else(|_| Err(JobError::Failed("the field writer stopped unexpectedly".into())));
         made.and(wrote)
     })?;
     progress.finish();

@@ -74,13 +74,13 @@ pub fn remerge(spec: &RemergeSpec, progress: &dyn ProgressSink) -> Result<Remerg
         }
         let mut frames = Vec::with_capacity(files.len());
         for (_, path) in &files {
-            let bytes = std::fs::read(path).map_err(|e| JobError::Invalid(format!("cannot read {}: {e}", path.display())))?;
-            frames.push(raw::decode(Arc::new(bytes), path).map_err(|e| JobError::Invalid(e.to_string()))?);
+            let bytes = std::fs::read(path).map_err(|e| JobError::Failed(format!("cannot read {}: {e}", path.display())))?;
+            frames.push(raw::decode(Arc::new(bytes), path).map_err(|e| JobError::Failed(e.to_string()))?);
         }
         let sensor = Sensor::with_noise_floor(&config, noise_floor_dn);
-        let merged = hdr::merge(&frames, &sensor, planned.channel_irradiance()).map_err(|e| JobError::Invalid(format!("sample {index}: {e}")))?;
+        let merged = hdr::merge(&frames, &sensor, planned.channel_irradiance()).map_err(|e| JobError::Failed(format!("sample {index}: {e}")))?;
         let used: Vec<f64> = frames.iter().map(|f| f.exposure_s).collect();
-        let bytes = dataset::encode_sample(&merged, planned, &used).map_err(|e| JobError::Invalid(format!("cannot encode sample {index}: {e}")))?;
+        let bytes = dataset::encode_sample(&merged, planned, &used).map_err(|e| JobError::Failed(format!("cannot encode sample {index}: {e}")))?;
         if dataset::sha256_hex(&bytes) != entry.sha256 {
             report.differing.push((index, "the rebuilt sample's bytes differ from the journal's".into()));
         } else {

@@ -189,7 +189,7 @@ fn no_command_writes_over_its_own_inputs() {
         args.extend(["--out", target.to_str().unwrap()]);
         let out = reflectrig(&args);
         no_panic(&out);
-        assert_ne!(out.status.code(), Some(0), "{args:?}");
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
         assert!(said(&out).contains("inside the dataset"), "{args:?}: {}", said(&out));
         assert_eq!(std::fs::read(data.join("manifest.toml")).unwrap(), manifest);
     }
@@ -203,7 +203,7 @@ fn no_command_writes_over_its_own_inputs() {
     ] {
         let out = reflectrig(&args);
         no_panic(&out);
-        assert_ne!(out.status.code(), Some(0), "{args:?}");
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
         assert!(said(&out).contains("inside the dataset"), "{args:?}: {}", said(&out));
     }
     assert_eq!(std::fs::read_dir(&inside).unwrap().count(), samples);
@@ -468,7 +468,7 @@ fn relighting_by_the_cut_stays_within_half_a_percent_of_exact_and_a_bad_cut_is_r
 /// missing folder: each was an OS error's bare text ("File exists (os error 17)", "Is a
 /// directory", a temporary file's name), some only after the work was done.
 #[test]
-fn an_output_of_the_wrong_kind_or_in_a_missing_folder_is_refused_saying_so() {
+fn an_output_of_the_wrong_kind_or_in_a_missing_folder_is_refused_saying_so_with_exit_status_2() {
     let dir = tempfile::tempdir().unwrap();
     let (folder, file) = (dir.path().join("folder"), dir.path().join("file"));
     std::fs::create_dir(&folder).unwrap();
@@ -492,7 +492,7 @@ fn an_output_of_the_wrong_kind_or_in_a_missing_folder_is_refused_saying_so() {
     for (args, says) in cases {
         let out = reflectrig(&args);
         no_panic(&out);
-        assert!(!out.status.success() && said(&out).contains(says), "{args:?}: {}", said(&out));
+        assert!(out.status.code() == Some(2) && said(&out).contains(says), "{args:?}: {:?} {}", out.status, said(&out));
     }
     assert_eq!(std::fs::read_to_string(&file).unwrap(), "kept");
     assert_eq!(std::fs::read_dir(&folder).unwrap().count(), 0);
@@ -502,7 +502,7 @@ fn an_output_of_the_wrong_kind_or_in_a_missing_folder_is_refused_saying_so() {
 /// A negative number given to an option (`--denoise -1`) was taken by clap for an unknown
 /// flag `-1`, whose message named no range; it now reaches the option's own check.
 #[test]
-fn a_negative_number_given_to_an_option_reaches_the_options_own_check() {
+fn a_negative_number_given_to_an_option_reaches_the_options_own_check_and_exits_2() {
     let dir = tempfile::tempdir().unwrap();
     let out_path = dir.path().join("out");
     let (data, out_s) = (small_dataset().to_str().unwrap(), out_path.to_str().unwrap());
@@ -518,7 +518,7 @@ fn a_negative_number_given_to_an_option_reaches_the_options_own_check() {
         let out = reflectrig(&args);
         no_panic(&out);
         let text = said(&out);
-        assert!(!out.status.success() && text.contains(says) && !text.contains("unexpected argument"), "{args:?}: {text}");
+        assert!(out.status.code() == Some(2) && text.contains(says) && !text.contains("unexpected argument"), "{args:?}: {:?} {text}", out.status);
     }
     assert!(!out_path.exists());
 }

@@ -164,7 +164,7 @@ pub fn auto(spec: &AutoSpec, progress: &dyn ProgressSink) -> Result<AutoReport, 
     files.extend(methods.iter().map(|m| format!("{}.field", m.to_string().replace(':', "-"))));
     let auto = sides.split_off(1);
     let report = AutoReport { pixels: captured.object_pixels().len(), mba: sides.remove(0), auto, e_avg_from: evaluated.from, e_avg_of: evaluated.of, files };
-    let json = serde_json::to_vec_pretty(&report).map_err(|e| JobError::Invalid(e.to_string()))?;
+    let json = serde_json::to_vec_pretty(&report).map_err(|e| JobError::Failed(e.to_string()))?;
     let path = spec.out.join("auto.json");
     std::fs::write(&path, json).map_err(JobError::write(&path))?;
     Ok(report)

@@ -70,7 +70,7 @@ pub async fn bracketing(spec: &BracketingSpec) -> Result<BracketingReport, JobEr
     let camera_error = |e| JobError::Capture(crate::capture::engine::CaptureError::Camera(e));
     let dark = rig.dark_bracket().await.map_err(camera_error)?;
     let black = f64::from(config.camera.black_level);
-    let stats = hdr::dark_stats(dark.last().ok_or_else(|| JobError::Invalid("the bracket has no exposure".into()))?, black);
+    let stats = hdr::dark_stats(dark.last().ok_or_else(|| JobError::Failed("the bracket has no exposure".into()))?, black);
     let sensor = Sensor::from_dark(&config, &stats);
     let manifest = Manifest::plan(&config, "", width, height);
     let (mut err_full, mut err_adaptive, mut norm, mut diff) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
@@ -94,8 +94,8 @@ pub async fn bracketing(spec: &BracketingSpec) -> Result<BracketingReport, JobEr
         time_full += exposures.iter().map(|t| t + readout).sum::<f64>();
         time_adaptive += taken.iter().map(|(j, _)| exposures[*j] + readout).sum::<f64>();
         let subset: Vec<Frame> = taken.into_iter().map(|(_, f)| f).collect();
-        let full = hdr::merge(&all, &sensor, planned.channel_irradiance()).map_err(|e| JobError::Invalid(e.to_string()))?;
-        let adaptive = hdr::merge(&subset, &sensor, planned.channel_irradiance()).map_err(|e| JobError::Invalid(e.to_string()))?;
+        let full = hdr::merge(&all, &sensor, planned.channel_irradiance()).map_err(|e| JobError::Failed(e.to_string()))?;
+        let adaptive = hdr::merge(&subset, &sensor, planned.channel_irradiance()).map_err(|e| JobError::Failed(e.to_string()))?;
         for p in 0..world.optics.pixels() {
             let truth = world.optics.reflectance(p, planned.direction);
             for (c, &t) in truth.iter().enumerate() {

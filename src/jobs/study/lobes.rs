@@ -137,7 +137,7 @@ pub fn lobes(spec: &LobesSpec) -> Result<LobesReport, JobError> {
         let beyond: Vec<f64> = smooth.fits.par_iter().zip(&smooth.grids).map(|(f, rest)| lobe::energy_added(&f.lobes, |i, c| rest[c][i], &cells)).collect();
         let field = |grids: &[[Vec<f32>; 3]], beyond: &[f64]| {
             compression::compressed(grids, grid, field_setting, beyond, &lights)
-                .ok_or_else(|| JobError::Invalid("the field's tiles could not be laid out".into()))
+                .ok_or_else(|| JobError::Failed("the field's tiles could not be laid out".into()))
         };
         let (plain_relit, plain_bytes) = field(&plain, &[])?;
         let (lobes_relit, lobes_bytes) = field(&smooth.grids, &beyond)?;
