@@ -145,10 +145,14 @@ fn write_frame(dir: &Path, f: usize, width: usize, height: usize, image: &[[f32;
 }
 
 /// Writes `path` through `write` under a temporary name beside it, renamed into place once
-/// whole: a signal mid-frame leaves the frames before it, never a truncated one.
+/// whole: a signal mid-frame leaves the frames before it, never a truncated one. The
+/// temporary's name is this writer's own (process id and a count), so that two relights
+/// into one folder never write into, or rename, each other's unfinished frame.
 fn write_whole(path: &Path, write: impl FnOnce(&Path) -> Result<(), ImageError>) -> Result<(), ImageError> {
+    static WRITTEN: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-    let partial = crate::dataset::folder_of(path).join(format!(".{name}.partial"));
+    let count = WRITTEN.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let partial = crate::dataset::folder_of(path).join(format!(".{name}.{}-{count}.partial", std::process::id()));
     let _unfinished = crate::dataset::unfinished::Unfinished::register(&partial);
     let written =
         write(&partial).and_then(|()| std::fs::rename(&partial, path).map_err(|e| ImageError::Write { path: path.to_path_buf(), why: e.to_string() }));
@@ -179,5 +183,22 @@ mod tests {
         assert_eq!(names.len(), 2, "{names:?}");
         assert_eq!(reflectrig_core::image_io::read_exr_rgb(&dir.path().join("frame_0000.exr"), 2).unwrap().2, vec![[0.5; 3], [1.0; 3]]);
         assert_eq!(image::image_dimensions(&frame).unwrap(), (2, 1));
+    }
+
+    #[test]
+    fn two_writers_of_one_frame_never_share_a_temporary() {
+        let dir = tempfile::tempdir().unwrap();
+        let frame = dir.path().join("frame_0000.exr");
+        let mut temporaries = Vec::new();
+        for _ in 0..2 {
+            write_whole(&frame, |to| {
+                temporaries.push(to.to_path_buf());
+                std::fs::write(to, b"a frame").map_err(|e| ImageError::Write { path: to.to_path_buf(), why: e.to_string() })
+            })
+            .unwrap();
+        }
+        assert_ne!(temporaries[0], temporaries[1]);
+        assert!(temporaries.iter().all(|t| t.parent() == Some(dir.path()) && t.to_string_lossy().ends_with(".partial")), "{temporaries:?}");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
     }
 }
