@@ -325,7 +325,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Import { lp, out } => {
-            let n = reflectrig::dataset::import::import(&lp, &out)?;
+            let n = reflectrig::dataset::import::import(&lp, &out).map_err(jobs::JobError::from)?;
             println!("imported {n} samples into {}; next: reflectrig eval {} --subset every:4", out.display(), out.display());
             Ok(ExitCode::SUCCESS)
         }

@@ -102,6 +102,22 @@ pub enum DatasetError {
     Journal { path: PathBuf, line: usize, message: String },
 }
 
+impl DatasetError {
+    /// Whether the request is what must change: an output folder that is taken, a file or
+    /// inside a dataset, or a rig config that differs from the dataset's. A damaged or
+    /// missing dataset, a lock or a disk is not.
+    pub fn is_bad_input(&self) -> bool {
+        matches!(
+            self,
+            DatasetError::NotEmpty { .. }
+                | DatasetError::FolderNotEmpty { .. }
+                | DatasetError::NotAFolder { .. }
+                | DatasetError::InsideDataset { .. }
+                | DatasetError::ConfigDiffers { own: false, .. }
+        )
+    }
+}
+
 /// The lock file a dataset's one writer holds, with its process id in it.
 pub const LOCK: &str = "writer.lock";
 

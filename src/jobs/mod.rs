@@ -127,10 +127,17 @@ pub enum JobError {
 }
 
 impl JobError {
-    /// Whether the request itself is wrong (an option, a path, the rig config), so that
-    /// asking again differently is what the user must do: the binary's exit status 2.
+    /// Whether the request itself is wrong (an option, an output's path, the rig config),
+    /// so that asking again differently is what the user must do: the binary's exit
+    /// status 2.
     pub fn is_bad_input(&self) -> bool {
-        matches!(self, JobError::Invalid(_) | JobError::Config(_))
+        use crate::capture::engine::CaptureError;
+        use crate::dataset::import::ImportError;
+        match self {
+            JobError::Invalid(_) | JobError::Config(_) => true,
+            JobError::Dataset(e) | JobError::Import(ImportError::Dataset(e)) | JobError::Capture(CaptureError::Dataset(e)) => e.is_bad_input(),
+            _ => false,
+        }
     }
 
     /// The error for a file that could not be written.

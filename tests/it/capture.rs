@@ -355,7 +355,7 @@ fn a_resume_refuses_a_config_that_changes_the_data_and_takes_one_that_does_not()
     std::fs::write(&other, sim_small().replace("seed = 1", "seed = 2")).unwrap();
     let out = reflectrig_with(&["capture", "--resume", data.to_str().unwrap(), "--config", other.to_str().unwrap(), "--dry-run"], &[]);
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
     assert!(stderr.contains("differs from the one") && stderr.contains("simulator: dataset seed: 1, config seed: 2\n"), "{stderr}");
     // A fresh capture into it is refused too.
     let out = reflectrig_with(&["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()], &[]);

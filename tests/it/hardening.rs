@@ -240,7 +240,7 @@ fn fields_and_exports_are_made_with_the_users_umask_not_owner_only() {
 }
 
 #[test]
-fn import_refuses_the_root_non_empty_folders_and_folders_inside_a_dataset() {
+fn import_refuses_the_root_non_empty_folders_and_folders_inside_a_dataset_with_exit_status_2() {
     let dir = tempfile::tempdir().unwrap();
     let lp = dir.path().join("l.lp");
     std::fs::write(&lp, "1\na.png 0 0 1\n").unwrap();
@@ -251,7 +251,7 @@ fn import_refuses_the_root_non_empty_folders_and_folders_inside_a_dataset() {
     for out in [PathBuf::from("/"), busy.clone(), inside.clone()] {
         let o = reflectrig(&["import", "--lp", lp.to_str().unwrap(), "--out", out.to_str().unwrap()]);
         no_panic(&o);
-        assert_ne!(o.status.code(), Some(0), "{}", out.display());
+        assert_eq!(o.status.code(), Some(2), "{}", out.display());
         let text = said(&o);
         assert!(text.contains("not empty") || text.contains("inside the dataset"), "{}: {text}", out.display());
     }
@@ -265,7 +265,8 @@ fn a_second_writer_of_one_dataset_is_refused_naming_the_first() {
     let lock = reflectrig::dataset::lock(&data).unwrap();
     let out = reflectrig(&["capture", "--resume", data.to_str().unwrap(), "--dry-run"]);
     no_panic(&out);
-    assert_ne!(out.status.code(), Some(0));
+    // Not bad input: the same request succeeds once the other writer is done.
+    assert_eq!(out.status.code(), Some(1));
     assert!(said(&out).contains(&format!("process {}", std::process::id())), "{}", said(&out));
     drop(lock);
     let out = reflectrig(&["capture", "--resume", data.to_str().unwrap(), "--dry-run"]);
@@ -476,7 +477,10 @@ fn an_output_of_the_wrong_kind_or_in_a_missing_folder_is_refused_saying_so_with_
     let missing = dir.path().join("missing").join("out");
     let (data, field) = (small_dataset().to_str().unwrap(), small_field().to_str().unwrap());
     let (folder_s, file_s, missing_s) = (folder.to_str().unwrap(), file.to_str().unwrap(), missing.to_str().unwrap());
-    let cases: [(Vec<&str>, &str); 11] = [
+    let config = common::sim_small_path();
+    let config_s = config.to_str().unwrap();
+    let cases: [(Vec<&str>, &str); 12] = [
+        (vec!["capture", "--config", config_s, "--dry-run", "--out", file_s], "is a file, not a folder"),
         (vec!["process", data, "--coeffs", "8", "--out", folder_s], "is a folder; this command writes a file"),
         (vec!["process", data, "--coeffs", "8", "--out", missing_s], "does not exist; make it first"),
         (vec!["field", "merge", field, "--out", folder_s], "is a folder; this command writes a file"),
