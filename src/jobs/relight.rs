@@ -146,20 +146,17 @@ fn write_frame(dir: &Path, f: usize, width: usize, height: usize, image: &[[f32;
 
 /// Writes `path` through `write` under a temporary name beside it, renamed into place once
 /// whole: a signal mid-frame leaves the frames before it, never a truncated one. The
-/// temporary's name is this writer's own (process id and a count), so that two relights
-/// into one folder never write into, or rename, each other's unfinished frame.
+/// temporary is [`crate::dataset::output_temporary`]'s, its name this writer's own, so that
+/// two relights into one folder never write into, or rename, each other's unfinished frame.
 fn write_whole(path: &Path, write: impl FnOnce(&Path) -> Result<(), ImageError>) -> Result<(), ImageError> {
-    static WRITTEN: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let failed = |e: std::io::Error| ImageError::Write { path: path.to_path_buf(), why: e.to_string() };
     let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-    let count = WRITTEN.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let partial = crate::dataset::folder_of(path).join(format!(".{name}.{}-{count}.partial", std::process::id()));
-    let _unfinished = crate::dataset::unfinished::Unfinished::register(&partial);
-    let written =
-        write(&partial).and_then(|()| std::fs::rename(&partial, path).map_err(|e| ImageError::Write { path: path.to_path_buf(), why: e.to_string() }));
-    if written.is_err() {
-        let _ = std::fs::remove_file(&partial);
-    }
-    written
+    // Dropped unpersisted (a failed write), the temporary is removed.
+    let temp = crate::dataset::output_temporary(crate::dataset::folder_of(path), &format!(".{name}."), ".partial").map_err(failed)?;
+    let _unfinished = crate::dataset::unfinished::Unfinished::register(temp.path());
+    write(temp.path())?;
+    temp.persist(path).map_err(|e| failed(e.error))?;
+    Ok(())
 }
 
 #[cfg(test)]
