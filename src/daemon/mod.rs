@@ -27,7 +27,7 @@ use tokio::net::UnixListener;
 use tokio::sync::watch;
 use tokio_stream::StreamExt;
 
-use crate::capture::engine::{Command, Current, Outcome, Progress, SessionState};
+use crate::capture::engine::{Command, Current, HandOff, Outcome, Progress, SessionState};
 use crate::jobs::capture::{run, CaptureSpec, Start};
 
 /// What `POST /sessions` takes.
@@ -62,7 +62,7 @@ pub struct Status {
     /// What the `[processing]` hand-off of a completed capture is doing or did: with
     /// `runner = "slurm"`, the submitted job ids.
     #[serde(default)]
-    pub processing: Option<crate::capture::engine::HandOff>,
+    pub processing: Option<HandOff>,
 }
 
 struct Session {
@@ -79,6 +79,20 @@ struct Session {
 impl Session {
     fn finished(&self) -> bool {
         self.end.lock().unwrap_or_else(|p| p.into_inner()).is_some()
+    }
+
+    /// Whether the session has said it ended (its lights are off) while its task still
+    /// runs: it releases the dataset (the writer may have samples queued) and closes the
+    /// rig, which takes a moment. A complete capture's `[processing]` hand-off is not this: it
+    /// may run for as long as processing does.
+    fn ending(&self) -> bool {
+        let p = self.progress.borrow();
+        let said_ended = matches!(p.state, SessionState::Complete | SessionState::Paused | SessionState::LightsOn | SessionState::Aborted);
+        said_ended && !self.processing() && !self.finished()
+    }
+
+    fn processing(&self) -> bool {
+        matches!(self.progress.borrow().processing, Some(HandOff::Processing { .. }))
     }
 
     fn status(&self) -> Status {
@@ -130,10 +144,15 @@ fn error(status: StatusCode, message: impl Into<String>) -> Response {
 fn start(app: &App, request: StartRequest) -> Result<Status, Response> {
     let mut slot = app.session.lock().unwrap_or_else(|p| p.into_inner());
     if let Some(s) = slot.as_ref().filter(|s| !s.finished()) {
-        return Err(error(
-            StatusCode::CONFLICT,
-            format!("a session is already running on {} ({}); abort it or wait for it to end", s.dataset.display(), s.status().state),
-        ));
+        let (dataset, state) = (s.dataset.display(), s.status().state);
+        let message = if s.ending() {
+            format!("the session on {dataset} ({state}) is still closing; try again in a moment")
+        } else if s.processing() {
+            format!("the session on {dataset} ({state}) is processing its capture; abort it to stop the processing, or wait for it to end")
+        } else {
+            format!("a session is already running on {dataset} ({state}); abort it or wait for it to end")
+        };
+        return Err(error(StatusCode::CONFLICT, message));
     }
     let dataset = match (&request.out, &request.resume) {
         (Some(d), None) | (None, Some(d)) => d.clone(),
@@ -217,6 +236,7 @@ async fn post_sessions(State(app): State<App>, body: Bytes) -> Response {
         Ok(r) => r,
         Err(e) => return error(StatusCode::BAD_REQUEST, format!("not a session request: {e}")),
     };
+    until_ended(&app).await;
     match start(&app, request) {
         Ok(status) => (StatusCode::CREATED, Json(status)).into_response(),
         Err(response) => response,
@@ -230,7 +250,24 @@ async fn get_current(State(app): State<App>) -> Response {
     }
 }
 
+/// How long a request to start a session waits for one that is [`Session::ending`].
+const ENDING_WAIT: std::time::Duration = std::time::Duration::from_secs(30);
+
+/// Waits, for up to [`ENDING_WAIT`], while the session in the slot is ending, so that a
+/// client that saw it paused, aborted or complete can start the next one at once rather
+/// than be refused in a window it cannot see.
+async fn until_ended(app: &App) {
+    let ending = |app: &App| app.session.lock().unwrap_or_else(|p| p.into_inner()).as_ref().is_some_and(Session::ending);
+    let t0 = Instant::now();
+    while ending(app) && t0.elapsed() < ENDING_WAIT {
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+}
+
 async fn steer(app: App, command: Command) -> Response {
+    if command == Command::Run {
+        until_ended(&app).await;
+    }
     let mut slot = app.session.lock().unwrap_or_else(|p| p.into_inner());
     let Some(s) = slot.as_ref() else { return error(StatusCode::NOT_FOUND, "no session to steer") };
     if s.finished() {
@@ -337,4 +374,84 @@ pub fn default_socket() -> PathBuf {
         return PathBuf::from(dir).join("reflectrig.sock");
     }
     PathBuf::from(format!("/tmp/reflectrig-{}.sock", nix::unistd::getuid()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    type End = Arc<Mutex<Option<Result<Outcome, String>>>>;
+
+    /// A daemon whose slot holds a session in `progress`'s state, whose end is `End`'s.
+    fn daemon_with(id: u64, progress: Progress) -> (App, End, watch::Sender<Progress>) {
+        let (control, _) = watch::channel(Command::Run);
+        let (progress_tx, progress) = watch::channel(progress);
+        let end: End = Arc::new(Mutex::new(None));
+        let app: App = Arc::new(Shared::default());
+        let session = Session {
+            id,
+            dataset: "/nowhere/dataset".into(),
+            dry_run: true,
+            control,
+            progress,
+            started: Instant::now(),
+            done_at_start: None,
+            end: end.clone(),
+        };
+        *app.session.lock().unwrap() = Some(session);
+        (app, end, progress_tx)
+    }
+
+    fn ends_after(end: &End, outcome: Outcome, after: std::time::Duration) {
+        let end = end.clone();
+        tokio::spawn(async move {
+            tokio::time::sleep(after).await;
+            *end.lock().unwrap() = Some(Ok(outcome));
+        });
+    }
+
+    async fn answer(response: Response) -> (StatusCode, String) {
+        let code = response.status();
+        let body = axum::body::to_bytes(response.into_body(), usize::MAX).await.unwrap();
+        (code, String::from_utf8_lossy(&body).into_owned())
+    }
+
+    fn resume_of_nothing() -> Bytes {
+        Bytes::from(r#"{"resume": "/nowhere/else"}"#)
+    }
+
+    #[tokio::test]
+    async fn a_start_waits_for_a_session_that_said_it_aborted_to_end_rather_than_refusing_it() {
+        let (app, end, _progress) = daemon_with(7, Progress { state: SessionState::Aborted, ..Progress::default() });
+        ends_after(&end, Outcome::Aborted, std::time::Duration::from_millis(300));
+        // Past the slot: the request's own check answers.
+        let (code, body) = answer(post_sessions(State(app), resume_of_nothing()).await).await;
+        assert_eq!(code, StatusCode::BAD_REQUEST, "{body}");
+        assert!(body.contains("holds no dataset to resume"), "{body}");
+    }
+
+    #[tokio::test]
+    async fn the_resume_button_on_a_session_that_said_it_paused_resumes_it_once_it_has_ended() {
+        let (app, end, _progress) = daemon_with(7, Progress { state: SessionState::Paused, ..Progress::default() });
+        ends_after(&end, Outcome::Paused("told to".into()), std::time::Duration::from_millis(300));
+        let (code, body) = answer(steer(app, Command::Run).await).await;
+        assert_eq!(code, StatusCode::OK, "{body}");
+        let status: Status = serde_json::from_str(&body).unwrap();
+        assert_ne!(status.id, 7, "the ended session was steered, not resumed: {body}");
+    }
+
+    #[tokio::test]
+    async fn a_start_beside_a_running_or_processing_session_is_refused_at_once_saying_which() {
+        let processing =
+            Progress { state: SessionState::Complete, processing: Some(HandOff::Processing { field: "/nowhere/dataset.field".into() }), ..Progress::default() };
+        for (progress, said) in
+            [(Progress { state: SessionState::Capturing, ..Progress::default() }, "already running"), (processing, "is processing its capture")]
+        {
+            let (app, _end, _progress) = daemon_with(7, progress);
+            let answered = tokio::time::timeout(std::time::Duration::from_secs(5), post_sessions(State(app), resume_of_nothing())).await;
+            let (code, body) = answer(answered.expect("a refusal without waiting")).await;
+            assert_eq!(code, StatusCode::CONFLICT, "{body}");
+            assert!(body.contains(said), "{body}");
+        }
+    }
 }
