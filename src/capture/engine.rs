@@ -137,6 +137,10 @@ pub struct Progress {
     pub lights_off_error: Option<String>,
     /// What the `[processing]` hand-off of a completed capture is doing or did.
     pub processing: Option<HandOff>,
+    /// The session has ended (`state` is its outcome's) and heeds no more commands; what
+    /// is left is closing: the dataset's release and the rig's. A commanded pause is not
+    /// an end: that session waits, lights off, for a resume.
+    pub ended: bool,
 }
 
 /// The `[processing]` hand-off of a completed capture, as the daemon reports it.
@@ -694,7 +698,10 @@ pub async fn run<C: Camera>(
     let ports = tokio::select! {
         biased;
         () = abort_requested(&mut control) => {
-            progress.send_modify(|p| p.state = SessionState::Aborted);
+            progress.send_modify(|p| {
+                p.state = SessionState::Aborted;
+                p.ended = true;
+            });
             return Ok(Outcome::Aborted);
         }
         ports = Rig::<C>::open_ports(&config, &paths) => ports?,
@@ -726,6 +733,7 @@ pub async fn run<C: Camera>(
     }
     progress.send_modify(|p| {
         p.state = outcome.state();
+        p.ended = true;
         p.current = None;
         match &outcome {
             Outcome::Paused(r) => p.paused_reason = Some(r.clone()),

@@ -81,14 +81,12 @@ impl Session {
         self.end.lock().unwrap_or_else(|p| p.into_inner()).is_some()
     }
 
-    /// Whether the session has said it ended (its lights are off) while its task still
-    /// runs: it releases the dataset (the writer may have samples queued) and closes the
-    /// rig, which takes a moment. A complete capture's `[processing]` hand-off is not this: it
-    /// may run for as long as processing does.
+    /// Whether the session has said it ended ([`Progress::ended`]: its lights are off)
+    /// while its task still runs: it releases the dataset (the writer may have samples
+    /// queued) and closes the rig, which takes a moment. A complete capture's
+    /// `[processing]` hand-off is not this: it may run for as long as processing does.
     fn ending(&self) -> bool {
-        let p = self.progress.borrow();
-        let said_ended = matches!(p.state, SessionState::Complete | SessionState::Paused | SessionState::LightsOn | SessionState::Aborted);
-        said_ended && !self.processing() && !self.finished()
+        self.progress.borrow().ended && !self.processing() && !self.finished()
     }
 
     fn processing(&self) -> bool {
@@ -383,8 +381,8 @@ mod tests {
     type End = Arc<Mutex<Option<Result<Outcome, String>>>>;
 
     /// A daemon whose slot holds a session in `progress`'s state, whose end is `End`'s.
-    fn daemon_with(id: u64, progress: Progress) -> (App, End, watch::Sender<Progress>) {
-        let (control, _) = watch::channel(Command::Run);
+    fn daemon_with(id: u64, progress: Progress) -> (App, End, watch::Sender<Progress>, watch::Receiver<Command>) {
+        let (control, control_rx) = watch::channel(Command::Run);
         let (progress_tx, progress) = watch::channel(progress);
         let end: End = Arc::new(Mutex::new(None));
         let app: App = Arc::new(Shared::default());
@@ -399,7 +397,7 @@ mod tests {
             end: end.clone(),
         };
         *app.session.lock().unwrap() = Some(session);
-        (app, end, progress_tx)
+        (app, end, progress_tx, control_rx)
     }
 
     fn ends_after(end: &End, outcome: Outcome, after: std::time::Duration) {
@@ -422,7 +420,7 @@ mod tests {
 
     #[tokio::test]
     async fn a_start_waits_for_a_session_that_said_it_aborted_to_end_rather_than_refusing_it() {
-        let (app, end, _progress) = daemon_with(7, Progress { state: SessionState::Aborted, ..Progress::default() });
+        let (app, end, _progress, _control) = daemon_with(7, Progress { state: SessionState::Aborted, ended: true, ..Progress::default() });
         ends_after(&end, Outcome::Aborted, std::time::Duration::from_millis(300));
         // Past the slot: the request's own check answers.
         let (code, body) = answer(post_sessions(State(app), resume_of_nothing()).await).await;
@@ -432,7 +430,7 @@ mod tests {
 
     #[tokio::test]
     async fn the_resume_button_on_a_session_that_said_it_paused_resumes_it_once_it_has_ended() {
-        let (app, end, _progress) = daemon_with(7, Progress { state: SessionState::Paused, ..Progress::default() });
+        let (app, end, _progress, _control) = daemon_with(7, Progress { state: SessionState::Paused, ended: true, ..Progress::default() });
         ends_after(&end, Outcome::Paused("told to".into()), std::time::Duration::from_millis(300));
         let (code, body) = answer(steer(app, Command::Run).await).await;
         assert_eq!(code, StatusCode::OK, "{body}");
@@ -444,14 +442,29 @@ mod tests {
     async fn a_start_beside_a_running_or_processing_session_is_refused_at_once_saying_which() {
         let processing =
             Progress { state: SessionState::Complete, processing: Some(HandOff::Processing { field: "/nowhere/dataset.field".into() }), ..Progress::default() };
-        for (progress, said) in
-            [(Progress { state: SessionState::Capturing, ..Progress::default() }, "already running"), (processing, "is processing its capture")]
-        {
-            let (app, _end, _progress) = daemon_with(7, progress);
+        for (progress, said) in [
+            (Progress { state: SessionState::Capturing, ..Progress::default() }, "already running"),
+            (Progress { state: SessionState::Paused, ..Progress::default() }, "already running"),
+            (processing, "is processing its capture"),
+        ] {
+            let (app, _end, _progress, _control) = daemon_with(7, progress);
             let answered = tokio::time::timeout(std::time::Duration::from_secs(5), post_sessions(State(app), resume_of_nothing())).await;
             let (code, body) = answer(answered.expect("a refusal without waiting")).await;
             assert_eq!(code, StatusCode::CONFLICT, "{body}");
             assert!(body.contains(said), "{body}");
         }
+    }
+
+    #[tokio::test]
+    async fn the_resume_button_on_a_session_paused_by_its_pause_button_reaches_it_at_once() {
+        // A commanded pause does not end the session: it waits, lights off, for this.
+        let (app, _end, _progress, mut control) = daemon_with(7, Progress { state: SessionState::Paused, ..Progress::default() });
+        control.mark_unchanged();
+        let answered = tokio::time::timeout(std::time::Duration::from_secs(5), steer(app.clone(), Command::Run)).await;
+        let (code, body) = answer(answered.expect("no wait for a session that has not ended")).await;
+        assert_eq!(code, StatusCode::OK, "{body}");
+        let status: Status = serde_json::from_str(&body).unwrap();
+        assert_eq!(status.id, 7, "{body}");
+        assert!(control.has_changed().unwrap() && *control.borrow() == Command::Run);
     }
 }
