@@ -89,6 +89,7 @@ impl Session {
         self.progress.borrow().ended && !self.processing() && !self.finished()
     }
 
+    /// Whether its complete capture's `[processing]` hand-off is processing here.
     fn processing(&self) -> bool {
         matches!(self.progress.borrow().processing, Some(HandOff::Processing { .. }))
     }
