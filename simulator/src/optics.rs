@@ -79,6 +79,15 @@ impl Optics {
         self.classes.get_or_init(|| self.view.classes(&self.scene))
     }
 
+    /// [`Optics::classes`], or `None` if `stop` said so before they were made.
+    pub fn classes_unless(&self, stop: &(dyn Fn() -> bool + Sync)) -> Option<&[PixelClass]> {
+        if let Some(made) = self.classes.get() {
+            return Some(made);
+        }
+        let made = self.view.classes_unless(&self.scene, stop)?;
+        Some(self.classes.get_or_init(|| made))
+    }
+
     pub fn pixels(&self) -> usize {
         self.view.surfaces.len()
     }

@@ -301,7 +301,15 @@ impl View {
     /// Each pixel's class, row-major. Some 2,300 shadow rays a diffuse pixel: seconds for
     /// a large view, so the world makes them only when asked ([`crate::optics::Optics::classes`]).
     pub fn classes(&self, scene: &Scene) -> Vec<PixelClass> {
-        self.surfaces.par_iter().map(|s| classify(scene, s.as_ref())).collect()
+        self.classes_unless(scene, &|| false).unwrap_or_default()
+    }
+
+    /// [`View::classes`], or `None` once `stop` says so: it is asked before each row, so
+    /// that a capture told to stop does not wait seconds for a mask it will not write.
+    pub fn classes_unless(&self, scene: &Scene, stop: &(dyn Fn() -> bool + Sync)) -> Option<Vec<PixelClass>> {
+        let rows: Option<Vec<Vec<PixelClass>>> =
+            self.surfaces.par_chunks(self.width.max(1)).map(|row| (!stop()).then(|| row.iter().map(|s| classify(scene, s.as_ref())).collect())).collect();
+        rows.map(|rows| rows.concat())
     }
 }
 
@@ -365,6 +373,19 @@ mod tests {
         let side = block.intersect([5.0, 0.0, 0.25], [-1.0, 0.0, 0.0]).unwrap();
         assert!((side.t - 4.0).abs() < 1e-12 && side.normal == [1.0, 0.0, 0.0]);
         assert!(block.intersect([5.0, 0.0, 0.75], [-1.0, 0.0, 0.0]).is_none());
+    }
+
+    #[test]
+    fn classifying_stops_when_told_and_otherwise_gives_the_same_classes() {
+        let scene = Scene::spheres();
+        let cam = [35f64.to_radians().cos(), 0.0, 35f64.to_radians().sin()];
+        let view = View::new(&scene, 37, 23, cam);
+        assert_eq!(view.classes_unless(&scene, &|| false), Some(view.classes(&scene)));
+        assert_eq!(view.classes_unless(&scene, &|| true), None);
+        // Told to stop part-way: no partial mask.
+        let rows = std::sync::atomic::AtomicUsize::new(0);
+        let stop = || rows.fetch_add(1, std::sync::atomic::Ordering::SeqCst) >= 5;
+        assert_eq!(view.classes_unless(&scene, &stop), None);
     }
 
     #[test]

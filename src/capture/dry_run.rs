@@ -6,7 +6,9 @@ use std::sync::Arc;
 
 use reflectrig_sim::serve::Served;
 
-use super::engine::PortPaths;
+use tokio::sync::watch;
+
+use super::engine::{Command, PortPaths};
 use crate::devices::camera::{check_exposure, Camera, CameraError, Frame, Readout};
 use crate::rig::RigConfig;
 
@@ -55,11 +57,16 @@ impl DryRun {
 
     /// Stores the world's pixel classes in the dataset, for evaluation. Classifying a
     /// large view is seconds of rayon work (9 s for sim.toml's), so it runs on a blocking
-    /// thread, off the runtime's, which serve the daemon's API meanwhile.
-    pub async fn write_classes(&self, dataset: &Path) -> Result<(), reflectrig_core::image_io::ImageError> {
-        let (world, path) = (self.served.world.clone(), dataset.join(crate::dataset::CLASSES));
-        match tokio::task::spawn_blocking(move || reflectrig_sim::output::write_classes(&path, &world.optics)).await {
-            Ok(written) => written,
+    /// thread, off the runtime's, which serve the daemon's API meanwhile. An abort on
+    /// `control` stops it, writing nothing: the session then ends at once, as it does when
+    /// aborted while its devices start, and a resumed dry run writes the classes.
+    pub async fn write_classes(&self, dataset: &Path, control: &watch::Receiver<Command>) -> Result<(), reflectrig_core::image_io::ImageError> {
+        let (world, path, control) = (self.served.world.clone(), dataset.join(crate::dataset::CLASSES), control.clone());
+        let pixels = world.optics.view.width * world.optics.view.height;
+        tracing::info!("classifying the simulated view's {pixels} pixels, for eval's pixel classes");
+        let stop = move || *control.borrow() == Command::Abort;
+        match tokio::task::spawn_blocking(move || reflectrig_sim::output::write_classes_unless(&path, &world.optics, &stop)).await {
+            Ok(written) => written.map(|_| ()),
             Err(e) => std::panic::resume_unwind(e.into_panic()),
         }
     }

@@ -128,7 +128,7 @@ async fn dry_run(
 ) -> Result<Outcome, JobError> {
     use crate::capture::dry_run::DryRun;
     let dry_run = DryRun::start(config)?;
-    dry_run.write_classes(dir).await?;
+    dry_run.write_classes(dir, &control_rx).await?;
     let scaled = Arc::new(DryRun::scaled(config));
     Ok(engine::run_guarded(scaled, prepared, dry_run.camera(), dry_run.paths(), control_rx, progress_tx).await?)
 }

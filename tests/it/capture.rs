@@ -485,6 +485,42 @@ fn sigint_stops_a_foreground_capture_resumably() {
 }
 
 #[test]
+fn sigint_while_a_large_simulated_view_is_classified_stops_the_dry_run_at_once() {
+    use std::io::BufRead as _;
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("dataset");
+    // sim.toml's view: classifying its pixels takes seconds of both cores (9 s here).
+    let config = dir.path().join("large.toml");
+    std::fs::write(&config, sim_small().replace("width = 48", "width = 256").replace("height = 36", "height = 192")).unwrap();
+    let mut child = Command::new(common::reflectrig_bin())
+        .args(["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()])
+        .env("RUST_LOG", "info")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut log = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut line = String::new();
+    while !line.contains("classifying the simulated view's 49152 pixels") {
+        line.clear();
+        assert!(log.read_line(&mut line).unwrap() > 0, "the capture ended before it classified its view");
+    }
+    let sent = std::time::Instant::now();
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGINT).unwrap();
+    let rest = std::thread::spawn(move || std::io::read_to_string(log).unwrap());
+    let out = child.wait_with_output().unwrap();
+    let took = sent.elapsed();
+    let stderr = rest.join().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(3), "{stdout}\n{stderr}");
+    assert!(took < Duration::from_secs(3), "the dry run ended {took:?} after SIGINT: it waited for the classification");
+    assert!(stdout.contains("capture stopped, lights off") && stdout.contains("--resume"), "{stdout}");
+    // Nothing half-made: no mask and no sample; the resume writes both.
+    assert!(!data.join("classes.png").exists());
+    assert_eq!(std::fs::read_to_string(data.join("journal.jsonl")).unwrap(), "");
+}
+
+#[test]
 fn sigint_during_the_hand_off_stops_the_processing_and_says_how_to_process_the_complete_capture() {
     use std::io::BufRead as _;
     let dir = tempfile::tempdir().unwrap();
