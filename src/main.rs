@@ -222,6 +222,7 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
         light: LightSpec::SliverAnimation { frames: 32, width_deg: 11.25 },
         out: out.join("relit"),
         relighting: reflectrig::jobs::relight::Relighting::Cut(reflectrig::jobs::relight::DEFAULT_CUT),
+        force: false,
     };
     let relit = jobs::relight::relight_frames(&relight, &Bar::new())?;
     println!(

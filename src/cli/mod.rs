@@ -451,6 +451,10 @@ pub struct RelightArgs {
     /// reference the cut is measured against.
     #[arg(long)]
     pub exact: bool,
+    /// Replace the frames an earlier relight left in --out (refused otherwise, since the
+    /// folder would mix two relights' frames).
+    #[arg(long)]
+    pub force: bool,
 }
 
 #[derive(Debug, Args)]
@@ -480,7 +484,7 @@ impl RelightArgs {
     pub fn spec(&self) -> reflectrig::jobs::relight::RelightSpec {
         use reflectrig::jobs::relight::{RelightSpec, Relighting};
         let relighting = if self.exact { Relighting::Exact } else { Relighting::Cut(self.cut) };
-        RelightSpec { field: self.field.clone(), light: self.light.clone(), out: self.out.clone(), relighting }
+        RelightSpec { field: self.field.clone(), light: self.light.clone(), out: self.out.clone(), relighting, force: self.force }
     }
 }
 

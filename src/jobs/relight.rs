@@ -41,6 +41,8 @@ pub struct RelightSpec {
     /// Where the frames go: `frame_NNNN.exr` (linear) and `frame_NNNN.png` (tone-mapped).
     pub out: PathBuf,
     pub relighting: Relighting,
+    /// Replace the frames an earlier relight left in `out` (which are refused otherwise).
+    pub force: bool,
 }
 
 /// What `relight` did.
@@ -61,6 +63,15 @@ pub struct Relit {
 pub fn relight_frames(spec: &RelightSpec, progress: &dyn ProgressSink) -> Result<Relit, JobError> {
     super::refuse_output_inside("--out", &spec.field, &spec.out)?;
     super::check_output_folder(&spec.out)?;
+    let earlier = earlier_frames(&spec.out)?;
+    if let (Some(first), Some(last), false) = (earlier.first(), earlier.last(), spec.force) {
+        let frames = earlier.len();
+        return Err(JobError::Invalid(format!(
+            "--out {} holds {frames} frame{} of an earlier relight (frame_{first:04} to frame_{last:04}), which this one would mix with its own: give --force to replace them, or another folder",
+            spec.out.display(),
+            if frames == 1 { "" } else { "s" }
+        )));
+    }
     let lightings = spec.light.lightings()?;
     let reader = Reader::open(&spec.field)?;
     let h = reader.header.clone();
@@ -75,6 +86,10 @@ pub fn relight_frames(spec: &RelightSpec, progress: &dyn ProgressSink) -> Result
     };
     let mapped = matches!(&source, Source::Cut { field, .. } if field.mapped);
     super::output_folder(&spec.out)?;
+    if !earlier.is_empty() {
+        remove_frames(&spec.out, &earlier)?;
+        tracing::info!("{}: removed the {} frames of an earlier relight (--force)", spec.out.display(), earlier.len());
+    }
     progress.start(lightings.len() as u64, "frames");
     let (mut busy, mut kept, mut shared, mut estimate) = (0.0, 0usize, 0usize, 0f64);
     for (f, lighting) in lightings.iter().enumerate() {
@@ -140,8 +155,50 @@ fn damaged(path: &Path, d: Damaged) -> JobError {
 }
 
 fn write_frame(dir: &Path, f: usize, width: usize, height: usize, image: &[[f32; 3]]) -> Result<(), ImageError> {
-    write_whole(&dir.join(format!("frame_{f:04}.exr")), |to| write_exr(to, width, height, image))?;
-    write_whole(&dir.join(format!("frame_{f:04}.png")), |to| write_preview(to, width, height, image))
+    for (extension, write) in FRAME_FILES {
+        write_whole(&dir.join(format!("frame_{f:04}.{extension}")), |to| write(to, width, height, image))?;
+    }
+    Ok(())
+}
+
+type WriteImage = fn(&Path, usize, usize, &[[f32; 3]]) -> Result<(), ImageError>;
+
+/// A frame's files: the linear EXR and the tone-mapped PNG.
+const FRAME_FILES: [(&str, WriteImage); 2] = [("exr", write_exr), ("png", write_preview)];
+
+/// The number of a frame's file name (`frame_NNNN.exr` or `.png`, four digits or more).
+fn frame_number(name: &str) -> Option<usize> {
+    let (digits, extension) = name.strip_prefix("frame_")?.split_once('.')?;
+    let is_frame = digits.len() >= 4 && digits.bytes().all(|b| b.is_ascii_digit()) && FRAME_FILES.iter().any(|(e, _)| *e == extension);
+    is_frame.then(|| digits.parse().ok()).flatten()
+}
+
+/// The numbers of the frames an earlier relight left in `dir`, ascending (none if `dir` is
+/// yet to be made).
+fn earlier_frames(dir: &Path) -> Result<Vec<usize>, JobError> {
+    let listing = match std::fs::read_dir(dir) {
+        Ok(listing) => listing,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(JobError::write(dir)(e)),
+    };
+    let mut numbers: Vec<usize> = listing.flatten().filter_map(|e| frame_number(&e.file_name().to_string_lossy())).collect();
+    numbers.sort_unstable();
+    numbers.dedup();
+    Ok(numbers)
+}
+
+/// Removes frames `numbers` from `dir`: each of their files there is.
+fn remove_frames(dir: &Path, numbers: &[usize]) -> Result<(), JobError> {
+    for f in numbers {
+        for (extension, _) in FRAME_FILES {
+            let path = dir.join(format!("frame_{f:04}.{extension}"));
+            match std::fs::remove_file(&path) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(JobError::write(&path)(e)),
+                _ => {}
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Writes `path` through `write` under a temporary name beside it, renamed into place once
@@ -162,6 +219,17 @@ fn write_whole(path: &Path, write: impl FnOnce(&Path) -> Result<(), ImageError>)
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn only_frame_files_count_as_an_earlier_relights_frames() {
+        assert_eq!(frame_number("frame_0000.exr"), Some(0));
+        assert_eq!(frame_number("frame_0031.png"), Some(31));
+        assert_eq!(frame_number("frame_12345.png"), Some(12345));
+        for other in ["frame_001.png", "frame_0001.txt", "frame_0001.exr.partial", ".frame_0001.png.ab12.partial", "frame_00a1.png", "frame_.png", "notes.txt"]
+        {
+            assert_eq!(frame_number(other), None, "{other}");
+        }
+    }
 
     #[test]
     fn a_frame_is_in_place_whole_or_not_at_all() {

@@ -634,6 +634,7 @@ mod tests {
             light: LightSpec::Directional { theta_deg: 10.0, phi_deg: 0.0 },
             out: dir.path().join("frames"),
             relighting: crate::jobs::relight::Relighting::Cut(0.001),
+            force: false,
         };
         let e = crate::jobs::relight::relight_frames(&spec, &crate::jobs::Silent).unwrap_err().to_string();
         assert!(e.contains("corrupted (tile 1"), "{e}");

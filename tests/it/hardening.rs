@@ -372,6 +372,39 @@ fn a_relit_animation_writes_each_frame_as_it_is_made() {
 }
 
 #[test]
+fn a_relight_into_an_earlier_relights_frames_is_refused_unless_forced_and_then_leaves_only_its_own() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames = dir.path().join("frames");
+    let field = small_field().to_str().unwrap();
+    let relight = |light: &str, force: bool| {
+        let mut args = vec!["relight", field, "--light", light, "--out", frames.to_str().unwrap()];
+        if force {
+            args.push("--force");
+        }
+        reflectrig(&args)
+    };
+    let listing = || {
+        let mut names: Vec<String> = std::fs::read_dir(&frames).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        names.sort();
+        names
+    };
+    let out = relight("sliver-anim:3:20", false);
+    assert!(out.status.success(), "{}", said(&out));
+    // The lab's own files in the folder are not frames.
+    std::fs::write(frames.join("notes.txt"), "turntable video").unwrap();
+    std::fs::write(frames.join("frame_0001.txt"), "not a frame").unwrap();
+    let before: Vec<Vec<u8>> = listing().iter().map(|n| std::fs::read(frames.join(n)).unwrap()).collect();
+    let out = relight("dir:30:0", false);
+    assert_eq!(out.status.code(), Some(2), "{}", said(&out));
+    assert!(said(&out).contains("holds 3 frames of an earlier relight (frame_0000 to frame_0002)") && said(&out).contains("--force"), "{}", said(&out));
+    let after: Vec<Vec<u8>> = listing().iter().map(|n| std::fs::read(frames.join(n)).unwrap()).collect();
+    assert_eq!(before, after, "a refused relight changed the folder");
+    let out = relight("dir:30:0", true);
+    assert!(out.status.success(), "{}", said(&out));
+    assert_eq!(listing(), ["frame_0000.exr", "frame_0000.png", "frame_0001.txt", "notes.txt"]);
+}
+
+#[test]
 fn a_field_whose_header_claims_a_huge_image_with_valid_hashes_is_refused_before_allocating() {
     use sha2::{Digest, Sha256};
     let bytes = std::fs::read(small_field()).unwrap();
