@@ -484,14 +484,14 @@ fn sigint_stops_a_foreground_capture_resumably() {
     assert_same_as_reference(&data);
 }
 
-#[test]
-fn sigint_while_a_large_simulated_view_is_classified_stops_the_dry_run_at_once() {
+/// A foreground dry run of sim-small's scene at `width` × `height` into `data`, sent
+/// SIGINT once its log has a line holding `at`: its exit status, stdout and log, and how
+/// long it took to end after the signal.
+fn sigint_at_a_log_line(dir: &Path, width: u32, height: u32, at: &str) -> (Option<i32>, String, String, Duration) {
     use std::io::BufRead as _;
-    let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("dataset");
-    // sim.toml's view: classifying its pixels takes seconds of both cores (9 s here).
-    let config = dir.path().join("large.toml");
-    std::fs::write(&config, sim_small().replace("width = 48", "width = 256").replace("height = 36", "height = 192")).unwrap();
+    let data = dir.join("dataset");
+    let config = dir.join("sized.toml");
+    std::fs::write(&config, sim_small().replace("width = 48", &format!("width = {width}")).replace("height = 36", &format!("height = {height}"))).unwrap();
     let mut child = Command::new(common::reflectrig_bin())
         .args(["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()])
         .env("RUST_LOG", "info")
@@ -501,18 +501,26 @@ fn sigint_while_a_large_simulated_view_is_classified_stops_the_dry_run_at_once()
         .unwrap();
     let mut log = std::io::BufReader::new(child.stderr.take().unwrap());
     let mut line = String::new();
-    while !line.contains("classifying the simulated view's 49152 pixels") {
+    while !line.contains(at) {
         line.clear();
-        assert!(log.read_line(&mut line).unwrap() > 0, "the capture ended before it classified its view");
+        assert!(log.read_line(&mut line).unwrap() > 0, "the capture ended before its log said `{at}`");
     }
     let sent = std::time::Instant::now();
     nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGINT).unwrap();
+    // The rest of the log, so that the child never blocks on a full pipe.
     let rest = std::thread::spawn(move || std::io::read_to_string(log).unwrap());
     let out = child.wait_with_output().unwrap();
     let took = sent.elapsed();
-    let stderr = rest.join().unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert_eq!(out.status.code(), Some(3), "{stdout}\n{stderr}");
+    (out.status.code(), String::from_utf8_lossy(&out.stdout).into_owned(), rest.join().unwrap(), took)
+}
+
+#[test]
+fn sigint_while_a_large_simulated_view_is_classified_stops_the_dry_run_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("dataset");
+    // sim.toml's view: classifying its pixels takes seconds of both cores (9 s here).
+    let (code, stdout, stderr, took) = sigint_at_a_log_line(dir.path(), 256, 192, "classifying the simulated view's 49152 pixels");
+    assert_eq!(code, Some(3), "{stdout}\n{stderr}");
     assert!(took < Duration::from_secs(3), "the dry run ended {took:?} after SIGINT: it waited for the classification");
     assert!(stdout.contains("capture stopped, lights off") && stdout.contains("--resume"), "{stdout}");
     // Nothing half-made: no mask and no sample; the resume writes both.
@@ -522,32 +530,11 @@ fn sigint_while_a_large_simulated_view_is_classified_stops_the_dry_run_at_once()
 
 #[test]
 fn sigint_during_the_hand_off_stops_the_processing_and_says_how_to_process_the_complete_capture() {
-    use std::io::BufRead as _;
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("dataset");
     // Four times sim-small's pixels, so that its [processing] takes a while.
-    let config = dir.path().join("larger.toml");
-    std::fs::write(&config, sim_small().replace("width = 48", "width = 96").replace("height = 36", "height = 72")).unwrap();
-    let mut child = Command::new(common::reflectrig_bin())
-        .args(["capture", "--config", config.to_str().unwrap(), "--dry-run", "--out", data.to_str().unwrap()])
-        .env("RUST_LOG", "info")
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut log = std::io::BufReader::new(child.stderr.take().unwrap());
-    let mut line = String::new();
-    while !line.contains("[processing]:") {
-        line.clear();
-        assert!(log.read_line(&mut line).unwrap() > 0, "the capture ended before its hand-off");
-    }
-    nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGINT).unwrap();
-    // The rest of the log, so that the child never blocks on a full pipe.
-    let rest = std::thread::spawn(move || std::io::read_to_string(log).unwrap());
-    let out = child.wait_with_output().unwrap();
-    let stderr = rest.join().unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert_eq!(out.status.code(), Some(5), "{stdout}\n{stderr}");
+    let (code, stdout, stderr, _) = sigint_at_a_log_line(dir.path(), 96, 72, "[processing]:");
+    assert_eq!(code, Some(5), "{stdout}\n{stderr}");
     assert!(stdout.contains("capture complete") && stdout.contains("its processing was stopped"), "{stdout}");
     let field = reflectrig::jobs::process::processed_field(&data);
     assert!(!field.exists());
