@@ -508,6 +508,37 @@ pub fn output_temporary(folder: &Path, prefix: &str, suffix: &str) -> std::io::R
     tempfile::Builder::new().prefix(prefix).suffix(suffix).permissions(std::fs::Permissions::from_mode(0o666)).tempfile_in(folder)
 }
 
+/// How long a temporary must have been left unwritten before it is taken for abandoned:
+/// longer than a writer takes between creating its temporary and locking it, and than a
+/// relight takes to write a frame.
+const ABANDONED_AFTER: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// Removes the temporaries in `dir` whose names `ours` takes that no writer holds (an
+/// exclusive `flock`) and none has written to for [`ABANDONED_AFTER`]: what a writer
+/// that was killed outright left (a signal's own handler removes its temporary). Each
+/// is logged as `what`. Best effort: one that cannot be removed stays.
+pub fn remove_abandoned(dir: &Path, ours: impl Fn(&str) -> bool, what: &str) {
+    use nix::fcntl::{Flock, FlockArg};
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    for entry in entries.flatten() {
+        if !ours(&entry.file_name().to_string_lossy()) {
+            continue;
+        }
+        let path = entry.path();
+        let idle = entry.metadata().ok().and_then(|m| m.modified().ok()).and_then(|t| t.elapsed().ok()).is_some_and(|age| age > ABANDONED_AFTER);
+        if !idle {
+            continue;
+        }
+        let Ok(file) = File::open(&path) else { continue };
+        // Held while it is removed, so that no other writer sweeping now counts it twice.
+        if let Ok(_unheld) = Flock::lock(file, FlockArg::LockExclusiveNonblock) {
+            if std::fs::remove_file(&path).is_ok() {
+                tracing::warn!("removed {}, {what}", path.display());
+            }
+        }
+    }
+}
+
 /// Writes `bytes` to `path` so that a crash leaves the old file or the new one.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
     let dir = folder_of(path);

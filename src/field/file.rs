@@ -268,7 +268,8 @@ impl Writer {
         let dir = crate::dataset::folder_of(path);
         // Named after the field, so that one a SIGKILL left behind says whose it is.
         let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-        remove_abandoned(dir, &name);
+        let prefix = format!(".{name}.");
+        crate::dataset::remove_abandoned(dir, |n| n.starts_with(&prefix) && n.ends_with(".partial"), "the unfinished field of a writer that was killed");
         let temp = crate::dataset::output_temporary(dir, &format!(".{name}."), ".partial").map_err(io)?;
         let unfinished = crate::dataset::unfinished::Unfinished::register(temp.path());
         let writing = nix::fcntl::Flock::lock(temp.reopen().map_err(io)?, nix::fcntl::FlockArg::LockExclusiveNonblock).map_err(|(_, e)| io(e.into()))?;
@@ -307,37 +308,6 @@ impl Writer {
     /// What encodes tiles for this file, on any thread.
     pub fn encoder(&self) -> Encoder {
         Encoder { path: self.path.clone(), precision: self.header.precision, lobes: self.header.lobes.is_some() }
-    }
-}
-
-/// How long a temporary must have been left unwritten before it is taken for abandoned:
-/// longer than a writer takes between creating its temporary and locking it.
-const ABANDONED_AFTER: std::time::Duration = std::time::Duration::from_secs(10);
-
-/// Removes the temporaries of field `name` in `dir` that no writer holds: what a writer
-/// that was killed outright left (a signal's own handler removes its temporary), at
-/// camera size as large as the field. Best effort: one that cannot be removed stays.
-fn remove_abandoned(dir: &Path, name: &str) {
-    use nix::fcntl::{Flock, FlockArg};
-    let Ok(entries) = std::fs::read_dir(dir) else { return };
-    let prefix = format!(".{name}.");
-    for entry in entries.flatten() {
-        let file_name = entry.file_name().to_string_lossy().to_string();
-        if !(file_name.starts_with(&prefix) && file_name.ends_with(".partial")) {
-            continue;
-        }
-        let path = entry.path();
-        let idle = entry.metadata().ok().and_then(|m| m.modified().ok()).and_then(|t| t.elapsed().ok()).is_some_and(|age| age > ABANDONED_AFTER);
-        if !idle {
-            continue;
-        }
-        let Ok(file) = File::open(&path) else { continue };
-        // Held while it is removed, so that no other writer sweeping now counts it twice.
-        if let Ok(_unheld) = Flock::lock(file, FlockArg::LockExclusiveNonblock) {
-            if std::fs::remove_file(&path).is_ok() {
-                tracing::warn!("removed {}, the unfinished field of a writer that was killed", path.display());
-            }
-        }
     }
 }
 

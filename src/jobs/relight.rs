@@ -86,6 +86,7 @@ pub fn relight_frames(spec: &RelightSpec, progress: &dyn ProgressSink) -> Result
     };
     let mapped = matches!(&source, Source::Cut { field, .. } if field.mapped);
     super::output_folder(&spec.out)?;
+    crate::dataset::remove_abandoned(&spec.out, is_frame_temporary, "an unfinished frame of a relight that was killed");
     if !earlier.is_empty() {
         remove_frames(&spec.out, &earlier)?;
         tracing::info!("{}: removed the {} frames of an earlier relight (--force)", spec.out.display(), earlier.len());
@@ -173,6 +174,12 @@ fn frame_number(name: &str) -> Option<usize> {
     is_frame.then(|| digits.parse().ok()).flatten()
 }
 
+/// Whether `name` is a frame's temporary ([`write_whole`]'s `.frame_NNNN.ext.XXXXXX.partial`).
+fn is_frame_temporary(name: &str) -> bool {
+    let unfinished = name.strip_prefix('.').and_then(|n| n.strip_suffix(".partial")).and_then(|n| n.rsplit_once('.'));
+    unfinished.is_some_and(|(frame, _)| frame_number(frame).is_some())
+}
+
 /// The numbers of the frames an earlier relight left in `dir`, ascending (none if `dir` is
 /// yet to be made).
 fn earlier_frames(dir: &Path) -> Result<Vec<usize>, JobError> {
@@ -228,6 +235,27 @@ mod tests {
         for other in ["frame_001.png", "frame_0001.txt", "frame_0001.exr.partial", ".frame_0001.png.ab12.partial", "frame_00a1.png", "frame_.png", "notes.txt"]
         {
             assert_eq!(frame_number(other), None, "{other}");
+        }
+        assert!(is_frame_temporary(".frame_0001.png.ab12Cd.partial") && is_frame_temporary(".frame_12345.exr.x.partial"));
+        for other in [".frame_0001.png.partial", ".x.field.ab12.partial", "frame_0001.png.ab12.partial", ".frame_0001.png.ab12", ".notes.txt.ab.partial"] {
+            assert!(!is_frame_temporary(other), "{other}");
+        }
+    }
+
+    #[test]
+    fn a_relight_removes_the_frames_temporaries_a_killed_relight_left_and_no_other() {
+        let dir = tempfile::tempdir().unwrap();
+        let left = |name: &str, age_s: u64| {
+            let path = dir.path().join(name);
+            std::fs::File::create(&path).unwrap().set_modified(std::time::SystemTime::now() - std::time::Duration::from_secs(age_s)).unwrap();
+            path
+        };
+        let killed = [left(".frame_0003.exr.AbC123.partial", 3600), left(".frame_0003.png.DeF456.partial", 60)];
+        let kept = [left(".frame_0004.png.GhI789.partial", 0), left(".x.field.JkL012.partial", 3600), left(".notes.txt.MnO345.partial", 3600)];
+        crate::dataset::remove_abandoned(dir.path(), is_frame_temporary, "an unfinished frame");
+        assert!(killed.iter().all(|p| !p.exists()));
+        for p in &kept {
+            assert!(p.exists(), "{} was removed", p.display());
         }
     }
 

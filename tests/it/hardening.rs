@@ -399,9 +399,13 @@ fn a_relight_into_an_earlier_relights_frames_is_refused_unless_forced_and_then_l
     assert!(said(&out).contains("holds 3 frames of an earlier relight (frame_0000 to frame_0002)") && said(&out).contains("--force"), "{}", said(&out));
     let after: Vec<Vec<u8>> = listing().iter().map(|n| std::fs::read(frames.join(n)).unwrap()).collect();
     assert_eq!(before, after, "a refused relight changed the folder");
+    // And the unfinished frame of a relight that was killed (SIGKILL) an hour ago.
+    let killed = frames.join(".frame_0003.png.AbC123.partial");
+    std::fs::File::create(&killed).unwrap().set_modified(std::time::SystemTime::now() - std::time::Duration::from_secs(3600)).unwrap();
     let out = relight("dir:30:0", true);
     assert!(out.status.success(), "{}", said(&out));
     assert_eq!(listing(), ["frame_0000.exr", "frame_0000.png", "frame_0001.txt", "notes.txt"]);
+    assert!(said(&out).contains("an unfinished frame of a relight that was killed"), "{}", said(&out));
 }
 
 #[test]
