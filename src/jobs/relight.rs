@@ -167,11 +167,12 @@ type WriteImage = fn(&Path, usize, usize, &[[f32; 3]]) -> Result<(), ImageError>
 /// A frame's files: the linear EXR and the tone-mapped PNG.
 const FRAME_FILES: [(&str, WriteImage); 2] = [("exr", write_exr), ("png", write_preview)];
 
-/// The number of a frame's file name (`frame_NNNN.exr` or `.png`, four digits or more).
+/// The number of a frame's file name: one [`write_frame`] gives (`frame_NNNN.exr` or
+/// `.png`, four digits or more, no other leading zero).
 fn frame_number(name: &str) -> Option<usize> {
     let (digits, extension) = name.strip_prefix("frame_")?.split_once('.')?;
-    let is_frame = digits.len() >= 4 && digits.bytes().all(|b| b.is_ascii_digit()) && FRAME_FILES.iter().any(|(e, _)| *e == extension);
-    is_frame.then(|| digits.parse().ok()).flatten()
+    let number: usize = digits.parse().ok().filter(|_| digits.bytes().all(|b| b.is_ascii_digit()))?;
+    (format!("{number:04}") == digits && FRAME_FILES.iter().any(|(e, _)| *e == extension)).then_some(number)
 }
 
 /// Whether `name` is a frame's temporary ([`write_whole`]'s `.frame_NNNN.ext.XXXXXX.partial`).
@@ -232,8 +233,17 @@ mod tests {
         assert_eq!(frame_number("frame_0000.exr"), Some(0));
         assert_eq!(frame_number("frame_0031.png"), Some(31));
         assert_eq!(frame_number("frame_12345.png"), Some(12345));
-        for other in ["frame_001.png", "frame_0001.txt", "frame_0001.exr.partial", ".frame_0001.png.ab12.partial", "frame_00a1.png", "frame_.png", "notes.txt"]
-        {
+        for other in [
+            "frame_001.png",
+            "frame_0001.txt",
+            "frame_0001.exr.partial",
+            ".frame_0001.png.ab12.partial",
+            "frame_00a1.png",
+            "frame_.png",
+            "frame_00012.png",
+            "frame_+012.png",
+            "notes.txt",
+        ] {
             assert_eq!(frame_number(other), None, "{other}");
         }
         assert!(is_frame_temporary(".frame_0001.png.ab12Cd.partial") && is_frame_temporary(".frame_12345.exr.x.partial"));
