@@ -513,10 +513,23 @@ pub fn output_temporary(folder: &Path, prefix: &str, suffix: &str) -> std::io::R
 /// relight takes to write a frame.
 const ABANDONED_AFTER: std::time::Duration = std::time::Duration::from_secs(10);
 
-/// Removes the temporaries in `dir` whose names `ours` takes that no writer holds (an
-/// exclusive `flock`) and none has written to for [`ABANDONED_AFTER`]: what a writer
-/// that was killed outright left (a signal's own handler removes its temporary). Each
-/// is logged as `what`. Best effort: one that cannot be removed stays.
+/// The start of the name of an output's temporary beside it (`.{name}.`, then random
+/// letters and `.partial`): named after the output, so that one a SIGKILL left says whose
+/// it is and its next writer finds it ([`remove_abandoned_of`]).
+pub fn temporary_prefix(path: &Path) -> String {
+    format!(".{}.", path.file_name().map(|n| n.to_string_lossy()).unwrap_or_default())
+}
+
+/// [`remove_abandoned`] for the temporaries of output `path` ([`temporary_prefix`]).
+pub fn remove_abandoned_of(path: &Path, what: &str) {
+    let prefix = temporary_prefix(path);
+    remove_abandoned(folder_of(path), |n| n.starts_with(&prefix) && n.ends_with(".partial"), what);
+}
+
+/// Removes the temporaries (files or folders) in `dir` whose names `ours` takes that no
+/// writer holds (an exclusive `flock`) and none has written to for [`ABANDONED_AFTER`]:
+/// what a writer that was killed outright left (a signal's own handler removes its
+/// temporary). Each is logged as `what`. Best effort: one that cannot be removed stays.
 pub fn remove_abandoned(dir: &Path, ours: impl Fn(&str) -> bool, what: &str) {
     use nix::fcntl::{Flock, FlockArg};
     let Ok(entries) = std::fs::read_dir(dir) else { return };
@@ -532,7 +545,8 @@ pub fn remove_abandoned(dir: &Path, ours: impl Fn(&str) -> bool, what: &str) {
         let Ok(file) = File::open(&path) else { continue };
         // Held while it is removed, so that no other writer sweeping now counts it twice.
         if let Ok(_unheld) = Flock::lock(file, FlockArg::LockExclusiveNonblock) {
-            if std::fs::remove_file(&path).is_ok() {
+            let removed = if entry.file_type().is_ok_and(|t| t.is_dir()) { std::fs::remove_dir_all(&path) } else { std::fs::remove_file(&path) };
+            if removed.is_ok() {
                 tracing::warn!("removed {}, {what}", path.display());
             }
         }
@@ -765,6 +779,32 @@ mod tests {
         // Any other value is said whole, however long: a list of 40 irradiances.
         let (was, is) = (["1"; 40].join(","), [["1"; 39].join(","), "0.98".into()].join(","));
         assert_eq!(difference("brace.irradiance", &was, &is), format!("dataset {was}, config {is}"));
+    }
+
+    #[test]
+    fn an_outputs_abandoned_temporaries_files_and_folders_go_and_held_fresh_or_other_ones_stay() {
+        let dir = tempfile::tempdir().unwrap();
+        let left = |name: &str, folder: bool, age_s: u64| {
+            let path = dir.path().join(name);
+            if folder {
+                std::fs::create_dir(&path).unwrap();
+                std::fs::write(path.join("plane_0.jpg"), b"half an export").unwrap();
+            } else {
+                std::fs::write(&path, b"half an export").unwrap();
+            }
+            File::open(&path).unwrap().set_modified(std::time::SystemTime::now() - std::time::Duration::from_secs(age_s)).unwrap();
+            path
+        };
+        let out = dir.path().join("web");
+        let abandoned = [left(".web.AbC123.partial", true, 3600), left(".web.DeF456.partial", false, 60)];
+        let held = left(".web.GhI789.partial", true, 3600);
+        let _held = nix::fcntl::Flock::lock(File::open(&held).unwrap(), nix::fcntl::FlockArg::LockExclusiveNonblock).unwrap();
+        let kept = [held.clone(), left(".web.JkL012.partial", true, 0), left(".webx.MnO345.partial", true, 3600), left(".web.notes", false, 3600)];
+        remove_abandoned_of(&out, "an unfinished export");
+        assert!(abandoned.iter().all(|p| !p.exists()));
+        for p in &kept {
+            assert!(p.exists(), "{} was removed", p.display());
+        }
     }
 
     #[tokio::test]

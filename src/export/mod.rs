@@ -44,13 +44,19 @@ impl ExportError {
     }
 }
 
+/// What a killed export left, as its next writer logs it.
+const ABANDONED: &str = "the unfinished export of a writer that was killed";
+
 /// Writes `path` whole or not at all: `body` writes into a temporary file beside it, which
-/// is synced and renamed over `path`.
+/// is synced and renamed over `path`. The temporary is held (`flock`) while it is written,
+/// and the next export of `path` removes one a killed export left.
 pub fn write_atomically(path: &Path, body: impl FnOnce(&mut BufWriter<&std::fs::File>) -> std::io::Result<()>) -> Result<(), ExportError> {
     let write_error = ExportError::write(path);
     let folder = crate::dataset::folder_of(path);
-    let file = crate::dataset::output_temporary(folder, ".tmp", "").map_err(&write_error)?;
+    crate::dataset::remove_abandoned_of(path, ABANDONED);
+    let file = crate::dataset::output_temporary(folder, &crate::dataset::temporary_prefix(path), ".partial").map_err(&write_error)?;
     let _unfinished = crate::dataset::unfinished::Unfinished::register(file.path());
+    let _held = held(file.reopen().map_err(&write_error)?).map_err(&write_error)?;
     let mut out = BufWriter::new(file.as_file());
     body(&mut out).map_err(&write_error)?;
     out.flush().map_err(&write_error)?;
@@ -68,6 +74,14 @@ pub struct Staged {
     out: PathBuf,
     /// The folder, for a signal that ends the program to remove.
     _unfinished: crate::dataset::unfinished::Unfinished,
+    /// Held while it is built, so that another export's sweep leaves it alone.
+    _held: nix::fcntl::Flock<std::fs::File>,
+}
+
+/// `file` held by an exclusive `flock`: a temporary being written, which
+/// [`crate::dataset::remove_abandoned`] leaves alone.
+fn held(file: std::fs::File) -> std::io::Result<nix::fcntl::Flock<std::fs::File>> {
+    nix::fcntl::Flock::lock(file, nix::fcntl::FlockArg::LockExclusiveNonblock).map_err(|(_, e)| e.into())
 }
 
 impl Staged {
@@ -87,10 +101,16 @@ impl Staged {
                 });
             }
         }
-        let name = out.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-        let dir = tempfile::Builder::new().prefix(&format!(".{name}.")).tempdir_in(crate::dataset::folder_of(out)).map_err(ExportError::write(out))?;
+        crate::dataset::remove_abandoned_of(out, ABANDONED);
+        let write_error = ExportError::write(out);
+        let dir = tempfile::Builder::new()
+            .prefix(&crate::dataset::temporary_prefix(out))
+            .suffix(".partial")
+            .tempdir_in(crate::dataset::folder_of(out))
+            .map_err(&write_error)?;
         let unfinished = crate::dataset::unfinished::Unfinished::register(dir.path());
-        Ok(Staged { dir, out: out.to_path_buf(), _unfinished: unfinished })
+        let held = held(std::fs::File::open(dir.path()).map_err(&write_error)?).map_err(&write_error)?;
+        Ok(Staged { dir, out: out.to_path_buf(), _unfinished: unfinished, _held: held })
     }
 
     pub fn path(&self) -> &Path {

@@ -266,11 +266,8 @@ impl Writer {
             });
         }
         let dir = crate::dataset::folder_of(path);
-        // Named after the field, so that one a SIGKILL left behind says whose it is.
-        let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-        let prefix = format!(".{name}.");
-        crate::dataset::remove_abandoned(dir, |n| n.starts_with(&prefix) && n.ends_with(".partial"), "the unfinished field of a writer that was killed");
-        let temp = crate::dataset::output_temporary(dir, &prefix, ".partial").map_err(io)?;
+        crate::dataset::remove_abandoned_of(path, "the unfinished field of a writer that was killed");
+        let temp = crate::dataset::output_temporary(dir, &crate::dataset::temporary_prefix(path), ".partial").map_err(io)?;
         let unfinished = crate::dataset::unfinished::Unfinished::register(temp.path());
         let writing = nix::fcntl::Flock::lock(temp.reopen().map_err(io)?, nix::fcntl::FlockArg::LockExclusiveNonblock).map_err(|(_, e)| io(e.into()))?;
         let mut out = BufWriter::new(temp.reopen().map_err(io)?);

@@ -215,9 +215,8 @@ fn remove_frames(dir: &Path, numbers: &[usize]) -> Result<(), JobError> {
 /// two relights into one folder never write into, or rename, each other's unfinished frame.
 fn write_whole(path: &Path, write: impl FnOnce(&Path) -> Result<(), ImageError>) -> Result<(), ImageError> {
     let failed = |e: std::io::Error| ImageError::Write { path: path.to_path_buf(), why: e.to_string() };
-    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
     // Dropped unpersisted (a failed write), the temporary is removed.
-    let temp = crate::dataset::output_temporary(crate::dataset::folder_of(path), &format!(".{name}."), ".partial").map_err(failed)?;
+    let temp = crate::dataset::output_temporary(crate::dataset::folder_of(path), &crate::dataset::temporary_prefix(path), ".partial").map_err(failed)?;
     let _unfinished = crate::dataset::unfinished::Unfinished::register(temp.path());
     write(temp.path())?;
     temp.persist(path).map_err(|e| failed(e.error))?;

@@ -409,6 +409,31 @@ fn a_relight_into_an_earlier_relights_frames_is_refused_unless_forced_and_then_l
 }
 
 #[test]
+fn an_export_removes_what_a_killed_export_of_the_same_output_left() {
+    let dir = tempfile::tempdir().unwrap();
+    let an_hour_ago = std::time::SystemTime::now() - std::time::Duration::from_secs(3600);
+    // A .ptm's temporary file and a web folder's temporary folder, as a SIGKILL leaves them.
+    let file = dir.path().join(".x.ptm.AbC123.partial");
+    std::fs::write(&file, b"half a ptm").unwrap();
+    std::fs::File::open(&file).unwrap().set_modified(an_hour_ago).unwrap();
+    let folder = dir.path().join(".web.DeF456.partial");
+    std::fs::create_dir(&folder).unwrap();
+    std::fs::write(folder.join("plane_0.jpg"), b"half a plane").unwrap();
+    std::fs::File::open(&folder).unwrap().set_modified(an_hour_ago).unwrap();
+    let data = common::sim_small_dataset();
+    let data = data.to_str().unwrap();
+    for (format, out) in [("ptm", "x.ptm"), ("web", "web")] {
+        let out = dir.path().join(out);
+        let o = reflectrig(&["export", data, "--format", format, "--out", out.to_str().unwrap()]);
+        assert!(o.status.success(), "{}", said(&o));
+        assert!(said(&o).contains("the unfinished export of a writer that was killed"), "{}", said(&o));
+    }
+    let mut names: Vec<String> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    names.sort();
+    assert_eq!(names, ["web", "x.ptm"]);
+}
+
+#[test]
 fn a_field_whose_header_claims_a_huge_image_with_valid_hashes_is_refused_before_allocating() {
     use sha2::{Digest, Sha256};
     let bytes = std::fs::read(small_field()).unwrap();
