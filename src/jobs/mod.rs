@@ -205,7 +205,17 @@ pub fn beside(dir: &Path, suffix: &str) -> PathBuf {
     dir.with_file_name(format!("{name}{suffix}"))
 }
 
-/// This process's peak resident memory so far, in MB.
+/// This process's peak resident memory so far, in MB: the kernel's high-water mark of this
+/// program's own memory (`VmHWM` in `/proc/self/status`). Not getrusage's `ru_maxrss`,
+/// which Linux carries over from before the exec: `process` started by a program that
+/// held 500 MB said 510 MB, where its own peak was 83 MB.
 pub fn peak_memory_mb() -> f64 {
-    nix::sys::resource::getrusage(nix::sys::resource::UsageWho::RUSAGE_SELF).map_or(f64::NAN, |u| u.max_rss() as f64 / 1024.0)
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let high_water_kb =
+        status.lines().find_map(|l| l.strip_prefix("VmHWM:")).and_then(|v| v.trim().strip_suffix("kB")).and_then(|kb| kb.trim().parse::<f64>().ok());
+    // Without /proc, the carried-over figure is the best there is.
+    high_water_kb.map_or_else(
+        || nix::sys::resource::getrusage(nix::sys::resource::UsageWho::RUSAGE_SELF).map_or(f64::NAN, |u| u.max_rss() as f64 / 1024.0),
+        |kb| kb / 1024.0,
+    )
 }

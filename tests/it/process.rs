@@ -223,6 +223,28 @@ fn peak_memory_stays_flat_when_the_image_grows_four_times() {
     assert!(large <= 1.10 * small, "peak memory {small:.0} MB at 96×64, {large:.0} MB at 192×128");
 }
 
+#[test]
+fn process_reports_its_own_peak_memory_not_that_of_the_program_that_started_it() {
+    let dir = tempfile::tempdir().unwrap();
+    // This test program holds 512 MB more, every page touched, while it starts `process`
+    // (a lab's pipeline, a notebook). Linux's getrusage carries a parent's high-water
+    // mark over the exec; `process`'s own peak on sim-small is under 100 MB.
+    // Spawning returns once the exec is done; then the memory goes.
+    let held = vec![1u8; 512 << 20];
+    let child = std::process::Command::new(common::reflectrig_bin())
+        .args(["process", dataset().to_str().unwrap(), "--out", dir.path().join("x.field").to_str().unwrap()])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn();
+    assert_eq!(held.iter().step_by(4096).map(|&b| usize::from(b)).sum::<usize>(), held.len() / 4096);
+    drop(held);
+    let o = child.unwrap().wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", said(&o));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let peak: f64 = stdout.split("peak memory ").nth(1).and_then(|s| s.split(' ').next()).and_then(|v| v.parse().ok()).unwrap_or_else(|| panic!("{stdout}"));
+    assert!(peak < 300.0, "process said its peak memory was {peak} MB");
+}
+
 /// `process --method auto --target 0.2` of [`dataset`] into `out` (`extra` added).
 fn process_auto(extra: &[&str], out: &Path) -> std::process::Output {
     let mut args = vec!["process", dataset().to_str().unwrap(), "--method", "auto", "--target", "0.2", "--threshold", "0.002", "--out", out.to_str().unwrap()];
