@@ -520,6 +520,12 @@ pub fn temporary_prefix(path: &Path) -> String {
     format!(".{}.", path.file_name().map(|n| n.to_string_lossy()).unwrap_or_default())
 }
 
+/// `file` held by an exclusive `flock`: a temporary being written, which
+/// [`remove_abandoned`] leaves alone.
+pub fn held(file: File) -> std::io::Result<nix::fcntl::Flock<File>> {
+    nix::fcntl::Flock::lock(file, nix::fcntl::FlockArg::LockExclusiveNonblock).map_err(|(_, e)| e.into())
+}
+
 /// [`remove_abandoned`] for the temporaries of output `path` ([`temporary_prefix`]).
 pub fn remove_abandoned_of(path: &Path, what: &str) {
     let prefix = temporary_prefix(path);

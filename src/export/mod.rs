@@ -56,7 +56,7 @@ pub fn write_atomically(path: &Path, body: impl FnOnce(&mut BufWriter<&std::fs::
     crate::dataset::remove_abandoned_of(path, ABANDONED);
     let file = crate::dataset::output_temporary(folder, &crate::dataset::temporary_prefix(path), ".partial").map_err(&write_error)?;
     let _unfinished = crate::dataset::unfinished::Unfinished::register(file.path());
-    let _held = held(file.reopen().map_err(&write_error)?).map_err(&write_error)?;
+    let _held = crate::dataset::held(file.reopen().map_err(&write_error)?).map_err(&write_error)?;
     let mut out = BufWriter::new(file.as_file());
     body(&mut out).map_err(&write_error)?;
     out.flush().map_err(&write_error)?;
@@ -76,12 +76,6 @@ pub struct Staged {
     _unfinished: crate::dataset::unfinished::Unfinished,
     /// Held while it is built, so that another export's sweep leaves it alone.
     _held: nix::fcntl::Flock<std::fs::File>,
-}
-
-/// `file` held by an exclusive `flock`: a temporary being written, which
-/// [`crate::dataset::remove_abandoned`] leaves alone.
-fn held(file: std::fs::File) -> std::io::Result<nix::fcntl::Flock<std::fs::File>> {
-    nix::fcntl::Flock::lock(file, nix::fcntl::FlockArg::LockExclusiveNonblock).map_err(|(_, e)| e.into())
 }
 
 impl Staged {
@@ -109,7 +103,7 @@ impl Staged {
             .tempdir_in(crate::dataset::folder_of(out))
             .map_err(&write_error)?;
         let unfinished = crate::dataset::unfinished::Unfinished::register(dir.path());
-        let held = held(std::fs::File::open(dir.path()).map_err(&write_error)?).map_err(&write_error)?;
+        let held = crate::dataset::held(std::fs::File::open(dir.path()).map_err(&write_error)?).map_err(&write_error)?;
         Ok(Staged { dir, out: out.to_path_buf(), _unfinished: unfinished, _held: held })
     }
 

@@ -269,7 +269,7 @@ impl Writer {
         crate::dataset::remove_abandoned_of(path, "the unfinished field of a writer that was killed");
         let temp = crate::dataset::output_temporary(dir, &crate::dataset::temporary_prefix(path), ".partial").map_err(io)?;
         let unfinished = crate::dataset::unfinished::Unfinished::register(temp.path());
-        let writing = nix::fcntl::Flock::lock(temp.reopen().map_err(io)?, nix::fcntl::FlockArg::LockExclusiveNonblock).map_err(|(_, e)| io(e.into()))?;
+        let writing = crate::dataset::held(temp.reopen().map_err(io)?).map_err(io)?;
         let mut out = BufWriter::new(temp.reopen().map_err(io)?);
         let json = serde_json::to_vec(&header).map_err(|e| io(std::io::Error::other(e)))?;
         let expected_tiles = header.tiles_held().len();
