@@ -66,7 +66,7 @@ impl DryRun {
         tracing::info!("classifying the simulated view's {pixels} pixels, for eval's pixel classes");
         let stop = move || *control.borrow() == Command::Abort;
         match tokio::task::spawn_blocking(move || reflectrig_sim::output::write_classes_unless(&path, &world.optics, &stop)).await {
-            Ok(written) => written.map(|_| ()),
+            Ok(written) => written,
             Err(e) => std::panic::resume_unwind(e.into_panic()),
         }
     }
