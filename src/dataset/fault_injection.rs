@@ -5,17 +5,21 @@
 //!
 //! `REFLECTRIG_KILL_AT=file-write:N` (or `journal-append:N`) makes the process SIGKILL
 //! itself halfway through its N-th file write (or journal append), so the tests can hit
-//! the two moments that matter exactly, not by luck. `REFLECTRIG_FAIL_WRITE_AT=N` makes
+//! the two moments that matter exactly, not by luck; `REFLECTRIG_KILL_AT=replace:N` once
+//! its N-th replaced output folder is put aside and the new one is in place. `REFLECTRIG_FAIL_WRITE_AT=N` makes
 //! the N-th file write fail as a full disk does (ENOSPC). `REFLECTRIG_PANIC_AT=writer:N`
 //! makes the dataset writer panic before its N-th sample, as a bug in the merge would.
 
 use std::io::Write;
 
-/// The writes a crash point can interrupt.
+/// The moments a crash point can interrupt.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kind {
     FileWrite,
     JournalAppend,
+    /// An output folder replaced (`export --force`), between putting the new one in place
+    /// and removing the old one.
+    Replace,
 }
 
 /// Writes `bytes` to `out`: in one piece, or with the fault-injection feature in two
@@ -40,6 +44,13 @@ pub fn write_all(out: &mut impl Write, bytes: &[u8], kind: Kind) -> std::io::Res
     }
 }
 
+/// Called once a replaced output folder is put aside and its replacement is in place:
+/// the crash point `replace:N`.
+pub fn replaced() {
+    #[cfg(feature = "fault-injection")]
+    injected::reached(Kind::Replace);
+}
+
 /// Called by the dataset writer before each sample it merges: panics at the one the
 /// fault-injection feature was told to.
 pub fn writer_sample() {
@@ -62,6 +73,7 @@ mod injected {
             let kind = match kind {
                 "file-write" => Kind::FileWrite,
                 "journal-append" => Kind::JournalAppend,
+                "replace" => Kind::Replace,
                 _ => return None,
             };
             Some((kind, n.parse().ok()?))
@@ -70,12 +82,14 @@ mod injected {
 
     static FILE_WRITES: AtomicU64 = AtomicU64::new(0);
     static JOURNAL_APPENDS: AtomicU64 = AtomicU64::new(0);
+    static REPLACES: AtomicU64 = AtomicU64::new(0);
 
     pub fn reached(kind: Kind) {
         let Some((target_kind, n)) = target() else { return };
         let counter = match kind {
             Kind::FileWrite => &FILE_WRITES,
             Kind::JournalAppend => &JOURNAL_APPENDS,
+            Kind::Replace => &REPLACES,
         };
         let count = counter.fetch_add(1, Ordering::Relaxed) + 1;
         if kind == target_kind && count == n {

@@ -526,10 +526,11 @@ pub fn held(file: File) -> std::io::Result<nix::fcntl::Flock<File>> {
     nix::fcntl::Flock::lock(file, nix::fcntl::FlockArg::LockExclusiveNonblock).map_err(|(_, e)| e.into())
 }
 
-/// [`remove_abandoned`] for the temporaries of output `path` ([`temporary_prefix`]).
+/// [`remove_abandoned`] for the temporaries of output `path` ([`temporary_prefix`]), and
+/// for a temporary folder whose removal a signal began (`….partial.removing`).
 pub fn remove_abandoned_of(path: &Path, what: &str) {
     let prefix = temporary_prefix(path);
-    remove_abandoned(folder_of(path), |n| n.starts_with(&prefix) && n.ends_with(".partial"), what);
+    remove_abandoned(folder_of(path), |n| n.starts_with(&prefix) && (n.ends_with(".partial") || n.ends_with(".partial.removing")), what);
 }
 
 /// Removes the temporaries (files or folders) in `dir` whose names `ours` takes that no
@@ -802,7 +803,7 @@ mod tests {
             path
         };
         let out = dir.path().join("web");
-        let abandoned = [left(".web.AbC123.partial", true, 3600), left(".web.DeF456.partial", false, 60)];
+        let abandoned = [left(".web.AbC123.partial", true, 3600), left(".web.DeF456.partial", false, 60), left(".web.PqR678.partial.removing", true, 3600)];
         let held = left(".web.GhI789.partial", true, 3600);
         let _held = nix::fcntl::Flock::lock(File::open(&held).unwrap(), nix::fcntl::FlockArg::LockExclusiveNonblock).unwrap();
         let kept = [held.clone(), left(".web.JkL012.partial", true, 0), left(".webx.MnO345.partial", true, 3600), left(".web.notes", false, 3600)];

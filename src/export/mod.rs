@@ -111,32 +111,46 @@ impl Staged {
         self.dir.path()
     }
 
-    /// Puts the finished folder in place, replacing what was there.
+    /// Puts the finished folder in place, replacing what was there. The folder replaced
+    /// is first renamed aside under a temporary's name (`.NAME.old-….partial`), so that,
+    /// should this program be killed before it is removed, the next export to `out`
+    /// removes it as it removes any other temporary of `out`.
     pub fn commit(self) -> Result<(), ExportError> {
         let write_error = ExportError::write(&self.out);
         let built = self.dir.keep();
+        // The folder replaced is held from before it is renamed until it is removed, so
+        // that another export's sweep never takes it while it may still be put back.
         let old = if self.out.exists() {
+            let held = crate::dataset::held(std::fs::File::open(&self.out).map_err(&write_error)?).map_err(&write_error)?;
+            let stamp = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or_default();
             let aside = crate::dataset::folder_of(&self.out).join(format!(
-                ".{}.old-{}",
-                self.out.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default(),
+                "{}old-{}-{stamp:09}.partial",
+                crate::dataset::temporary_prefix(&self.out),
                 std::process::id()
             ));
             std::fs::rename(&self.out, &aside).map_err(&write_error)?;
-            Some(aside)
+            Some((aside, held))
         } else {
             None
         };
         if let Err(e) = std::fs::rename(&built, &self.out) {
-            if let Some(aside) = &old {
+            if let Some((aside, _)) = &old {
                 let _ = std::fs::rename(aside, &self.out);
             }
             let _ = std::fs::remove_dir_all(&built);
             return Err(write_error(e));
         }
-        if let Some(aside) = old {
-            std::fs::remove_dir_all(&aside).map_err(&write_error)?;
-        }
         crate::dataset::sync_dir(crate::dataset::folder_of(&self.out)).map_err(|e| ExportError::Write { path: self.out.clone(), message: e.to_string() })?;
+        if let Some((aside, _held)) = old {
+            // The new folder is in place: the old one is a temporary now, which a signal
+            // removes too.
+            let _unfinished = crate::dataset::unfinished::Unfinished::register(&aside);
+            crate::dataset::fault_injection::replaced();
+            if let Err(e) = std::fs::remove_dir_all(&aside) {
+                // The export itself is done; only the folder it replaced stays.
+                tracing::warn!("could not remove {}, the folder this export replaced: {e}; remove it by hand", aside.display());
+            }
+        }
         Ok(())
     }
 }

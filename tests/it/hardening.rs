@@ -434,6 +434,36 @@ fn an_export_removes_what_a_killed_export_of_the_same_output_left() {
 }
 
 #[test]
+fn an_export_killed_while_it_removes_the_folder_it_replaced_leaves_it_for_the_next_export_to_remove() {
+    use std::os::unix::process::ExitStatusExt;
+    let dir = tempfile::tempdir().unwrap();
+    let data = common::sim_small_dataset();
+    let data = data.to_str().unwrap();
+    let out = dir.path().join("web");
+    let export = |env: &[(&str, &str)]| common::reflectrig_with(&["export", data, "--format", "web", "--out", out.to_str().unwrap(), "--force"], env);
+    let names = || {
+        let mut names: Vec<String> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        names.sort();
+        names
+    };
+    assert!(export(&[]).status.success());
+    // Killed with the new folder in place and the old one not yet removed.
+    let o = export(&[("REFLECTRIG_KILL_AT", "replace:1")]);
+    assert_eq!(o.status.signal(), Some(9), "{}", said(&o));
+    assert!(out.join("info.json").is_file());
+    let left = names();
+    assert_eq!(left.len(), 2, "{left:?}");
+    let aside = dir.path().join(left.iter().find(|n| *n != "web").unwrap());
+    assert!(aside.join("info.json").is_file(), "the folder replaced is what stays aside");
+    // An export of long ago, as the folder it replaced may be.
+    std::fs::File::open(&aside).unwrap().set_modified(std::time::SystemTime::now() - std::time::Duration::from_secs(3600)).unwrap();
+    let o = export(&[]);
+    assert!(o.status.success(), "{}", said(&o));
+    assert!(said(&o).contains("the unfinished export of a writer that was killed"), "{}", said(&o));
+    assert_eq!(names(), ["web"]);
+}
+
+#[test]
 fn a_field_whose_header_claims_a_huge_image_with_valid_hashes_is_refused_before_allocating() {
     use sha2::{Digest, Sha256};
     let bytes = std::fs::read(small_field()).unwrap();
