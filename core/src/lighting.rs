@@ -67,6 +67,12 @@ impl EnvMap {
     }
 }
 
+/// The narrowest sliver, in degrees. Its light on the rig's grid is at most 4e-24 per
+/// cell (its share of a column times the cell's solid angle), 14 orders above f32's
+/// smallest normal, so that its frames keep their precision over samples of any scale
+/// the chain is tested at (1e-20 and up); a narrower one would fade to a black frame.
+pub const NARROWEST_SLIVER_DEG: f64 = 1e-20;
+
 /// The share of grid column `col`'s azimuths (of `cols` columns from φ = 0) inside a
 /// sliver of `width_deg` centred on `azimuth_deg` (|φ − azimuth| < width / 2, wrapping
 /// at 360°): the column's mean radiance under the sliver. A sliver narrower than a column,
@@ -79,9 +85,18 @@ pub fn sliver_share(col: usize, cols: usize, azimuth_deg: f64, width_deg: f64) -
     let step = 360.0 / cols as f64;
     let (start, end) = (col as f64 * step, (col + 1) as f64 * step);
     let centre = azimuth_deg.rem_euclid(360.0);
-    let (lo, hi) = (centre - width_deg / 2.0, centre + width_deg / 2.0);
+    let half = width_deg / 2.0;
+    // The column's edges as offsets from the sliver's centre, so that a sliver inside the
+    // column overlaps it by its exact width: its edges, centre ± half, lost a width below
+    // the centre's rounding (1e-15° at 30°) and lit nothing.
     // The sliver lies within [−180°, 540°): the column meets it, a turn before or after.
-    let overlap: f64 = [-360.0, 0.0, 360.0].iter().map(|turn| ((hi + turn).min(end) - (lo + turn).max(start)).max(0.0)).sum();
+    let overlap: f64 = [-360.0, 0.0, 360.0]
+        .iter()
+        .map(|turn| {
+            let centre = centre + turn;
+            (half.min(end - centre) - (-half).max(start - centre)).max(0.0)
+        })
+        .sum();
     (overlap / step).min(1.0)
 }
 
@@ -259,6 +274,22 @@ mod tests {
             let omega: f64 = weighted.iter().map(|(_, w)| w[0]).sum();
             let exact = TAU * width_deg.min(360.0) / 360.0;
             assert!((omega - exact).abs() < 1e-12 * TAU, "{azimuth_deg}° ± {width_deg}°: {omega} against {exact}");
+        }
+    }
+
+    /// A sliver narrower than its centre's rounding (1e-15° at 30°) lit nothing: its edges,
+    /// the centre ± half its width, were the centre.
+    #[test]
+    fn a_sliver_of_any_width_down_to_1e_minus_20_degrees_lights_its_exact_solid_angle() {
+        let grid = LatLong::RIG;
+        let edge = 360.0 / grid.cols as f64;
+        for width_deg in [1e-20, 1e-15, 1e-9, 1e-3] {
+            for azimuth_deg in [30.0, 0.0, 359.999, 7.0 * edge, 1e300] {
+                let weighted = Lighting::Sliver { azimuth_deg, width_deg }.weighted_directions(&grid);
+                let omega: f64 = weighted.iter().map(|(_, w)| w[0]).sum();
+                let exact = TAU * width_deg / 360.0;
+                assert!((omega - exact).abs() < 1e-9 * exact, "{azimuth_deg}° ± {width_deg}°: {omega} against {exact}");
+            }
         }
     }
 

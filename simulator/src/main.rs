@@ -119,8 +119,8 @@ fn serve(config: &Path, dir: Option<PathBuf>) -> Result<()> {
 
 fn parse_light(spec: &str, azimuth: f64, width: f64, azimuths: u32) -> Result<Vec<Lighting>> {
     if spec == "sliver" {
-        if !(width > 0.0 && width <= 360.0) {
-            bail!("--width {width}: a sliver is from 0 to 360 degrees wide");
+        if !(reflectrig_core::lighting::NARROWEST_SLIVER_DEG..=360.0).contains(&width) {
+            bail!("--width {width}: a sliver is from 1e-20 to 360 degrees wide");
         }
         if azimuths == 0 {
             bail!("--azimuths 0: at least one frame");

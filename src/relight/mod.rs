@@ -11,7 +11,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use rayon::prelude::*;
-use reflectrig_core::lighting::{EnvMap, EnvMapError, Lighting};
+use reflectrig_core::lighting::{EnvMap, EnvMapError, Lighting, NARROWEST_SLIVER_DEG};
 
 use crate::field::{Field, Values};
 use crate::recon::mba::Lattices;
@@ -103,14 +103,20 @@ impl LightSpec {
     }
 }
 
-/// A sliver's width, as the studies take it: a width beyond the whole ring (360°) is no
-/// sliver's, and lit the ring as 360° does without a word.
+/// A sliver's width, as the studies take it ([`sliver_width_is_valid`]).
 fn width(v: f64, bad: &dyn Fn(&str) -> RelightError) -> Result<f64, RelightError> {
-    if v > 0.0 && v <= 360.0 {
+    if sliver_width_is_valid(v) {
         Ok(v)
     } else {
-        Err(bad("WIDTH is in degrees, > 0 and at most 360"))
+        Err(bad("WIDTH is in degrees, from 1e-20 to 360"))
     }
+}
+
+/// Whether a sliver of `width_deg` can be relit: a width beyond the whole ring (360°) is
+/// no sliver's, and lit the ring as 360° does without a word; one narrower than
+/// [`NARROWEST_SLIVER_DEG`] would relight to a black frame.
+pub fn sliver_width_is_valid(width_deg: f64) -> bool {
+    (NARROWEST_SLIVER_DEG..=360.0).contains(&width_deg)
 }
 
 /// The lighting's coefficients lᵢ per channel: Sᵀ (L · dω).

@@ -20,7 +20,8 @@
 //! - SH at 1 and 25 bands without regularisation, MBA at 1 and 8 levels, and every basis
 //!   at every level count a grid up to 256 × 64 allows;
 //! - lighting: a delta light, an environment map of one hot texel and one of 1e30; a
-//!   sliver of zero width is refused;
+//!   sliver down to 1e-20° wide relights in proportion to its width, and a narrower one
+//!   (zero too) is refused;
 //! - the HDR merge: irradiance from 1e−20 to 1e20, exposures from 1 µs to 1000 s, values
 //!   clipped or dark in every exposure or below black give finite samples, inverse to
 //!   the irradiance to 1e−6.
@@ -494,12 +495,44 @@ fn a_delta_light_a_hot_texel_and_a_map_of_1e30_relight_as_the_grids_inner_produc
 }
 
 #[test]
-fn a_sliver_of_no_width_or_wider_than_the_ring_is_refused_with_the_forms() {
-    for spec in ["sliver:30:0", "sliver:30:-5", "sliver-anim:16:0", "sliver:30:nan", "sliver:30:inf", "sliver:30:360.5", "sliver-anim:16:400"] {
+fn a_sliver_of_no_width_narrower_than_1e_minus_20_degrees_or_wider_than_the_ring_is_refused_with_the_forms() {
+    for spec in
+        ["sliver:30:0", "sliver:30:-5", "sliver:30:9e-21", "sliver-anim:16:0", "sliver:30:nan", "sliver:30:inf", "sliver:30:360.5", "sliver-anim:16:400"]
+    {
         let e = spec.parse::<LightSpec>().err().unwrap_or_else(|| panic!("{spec} was accepted")).to_string();
         assert!(e.contains(spec) && e.contains("sliver:AZIMUTH:WIDTH"), "{spec}: {e}");
     }
     assert!("sliver:30:360".parse::<LightSpec>().is_ok(), "the whole ring is a sliver");
+    assert!("sliver:30:1e-20".parse::<LightSpec>().is_ok(), "the narrowest sliver");
+}
+
+/// A sliver narrower than its centre's rounding (1e-15° at 30°) relit to a black frame:
+/// its edges were its centre, and it lit no cell.
+#[test]
+fn a_sliver_down_to_1e_minus_20_degrees_relights_in_proportion_to_its_width() {
+    let relit_per_degree = |field: &Field, kernel: Kernel, spec: &str, width_deg: f64| -> [f64; 3] {
+        let l = spec.parse::<LightSpec>().unwrap().frames(&GRID).unwrap().remove(0);
+        relight(field, &project(kernel, &GRID, &l))[0].map(|v| f64::from(v) / width_deg)
+    };
+    // On a column's edge too, where the sliver is split between two columns.
+    let edge = 21.0 * 360.0 / GRID.cols as f64;
+    for kernel in Kernel::ALL {
+        let (_, field) = exact_field(kernel);
+        for azimuth in [30.0, edge] {
+            let want = relit_per_degree(&field, kernel, &format!("sliver:{azimuth}:1e-3"), 1e-3);
+            for width_deg in [1e-15, 1e-20] {
+                let got = relit_per_degree(&field, kernel, &format!("sliver:{azimuth}:{width_deg}"), width_deg);
+                for c in 0..3 {
+                    assert!(
+                        (got[c] - want[c]).abs() <= 1e-4 * want[c].abs(),
+                        "{kernel:?}, a sliver of {width_deg}° at {azimuth}°: channel {c} relit to {} per degree, 1e-3° to {}",
+                        got[c],
+                        want[c]
+                    );
+                }
+            }
+        }
+    }
 }
 
 /// A sensor like the simulated camera's: 12 bits, black at 256, a 10-DN noise floor.

@@ -87,13 +87,13 @@ pub(super) fn truth(_: &Captured, _: &[Lighting]) -> Option<Truth> {
 }
 
 /// Refuses a rotating sliver the studies cannot relight: no frames, too many, or a width
-/// that is not in (0°, 360°].
+/// that relight refuses.
 pub(crate) fn check_sliver(frames: usize, width_deg: f64) -> Result<(), JobError> {
     if frames == 0 || frames > 100_000 {
         return Err(JobError::Invalid(format!("--frames {frames}: give the rotating sliver's frames, from 1 to 100000")));
     }
-    if !(width_deg.is_finite() && width_deg > 0.0 && width_deg <= 360.0) {
-        return Err(JobError::Invalid(format!("--width {width_deg:?}: give the sliver's width in degrees, > 0 and at most 360")));
+    if !crate::relight::sliver_width_is_valid(width_deg) {
+        return Err(JobError::Invalid(format!("--width {width_deg:?}: give the sliver's width in degrees, from 1e-20 to 360")));
     }
     Ok(())
 }
