@@ -129,11 +129,12 @@ pub fn srgb_encode(v: f32) -> f32 {
 }
 
 /// The white of a preview: the 99th percentile of the pixels' largest channel, over the
-/// pixels with light (1 for an image without any).
+/// pixels with light (1 for an image without any). Positive however dim the image, so
+/// that a preview is the same at any scale (a floor of 1e-12 made a dimmer one black).
 pub fn preview_white(image: &[[f32; 3]]) -> f32 {
     let mut lum: Vec<f32> = image.iter().map(|p| p.iter().copied().fold(0.0, f32::max)).filter(|&v| v > 0.0).collect();
     lum.sort_by(f32::total_cmp);
-    lum.get(lum.len() * 99 / 100).copied().unwrap_or(1.0).max(1e-12)
+    lum.get(lum.len() * 99 / 100).copied().unwrap_or(1.0)
 }
 
 /// 8-bit RGB for display: each value over `white`, clamped to [0, 1], sRGB-encoded or
@@ -176,6 +177,28 @@ mod tests {
         let path = dir.path().join("p.png");
         write_preview(&path, 2, 2, &[[0.5; 3]; 4]).unwrap();
         assert_eq!(image::open(&path).unwrap().to_rgb8().dimensions(), (2, 2));
+    }
+
+    #[test]
+    fn a_preview_is_the_same_whatever_the_images_scale_and_finite_whatever_its_values() {
+        let image: Vec<[f32; 3]> = (0..300).map(|i| [i as f32 / 300.0, (i % 7) as f32 / 9.0, 0.25]).collect();
+        let preview = |scale: f32| {
+            let scaled: Vec<[f32; 3]> = image.iter().map(|p| p.map(|v| v * scale)).collect();
+            display_bytes(&scaled, preview_white(&scaled), true)
+        };
+        let unit = preview(1.0);
+        // Powers of two scale exactly; 1e-20 rounds, by at most one level.
+        for scale in [2f32.powi(-100), 2f32.powi(-40), 2f32.powi(100)] {
+            assert_eq!(preview(scale), unit, "× {scale:e}");
+        }
+        assert!(preview(1e-20).iter().zip(&unit).all(|(a, b)| a.abs_diff(*b) <= 1), "× 1e-20");
+        // The smallest values f32 holds, and the largest, are still an image.
+        for v in [f32::from_bits(1), f32::MIN_POSITIVE, f32::MAX, f32::NAN] {
+            let white = preview_white(&[[v, 0.0, v]; 4]);
+            assert!(white > 0.0 && !white.is_nan(), "{v}: white {white}");
+            let bytes = display_bytes(&[[v, 0.0, v]; 4], white, true);
+            assert!(v.is_nan() || bytes[0] == 255, "{v}: {bytes:?}");
+        }
     }
 
     #[test]
