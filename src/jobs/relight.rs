@@ -98,6 +98,7 @@ pub fn relight_frames(spec: &RelightSpec, progress: &dyn ProgressSink) -> Result
         let light = project_field(kernel, h.lattice.as_ref(), &grid, &lighting.on_grid(&grid));
         let (mut image, cut) = source.frame(&light, &spec.field)?;
         crate::relight::add_lobes(&mut image, source.lobes(), lighting, &grid);
+        crate::relight::check_relit(&image, h.width).map_err(|why| JobError::Invalid(format!("frame {f}: {why}")))?;
         busy += t.elapsed().as_secs_f64();
         if let Some((k, s, e)) = cut {
             (kept, shared, estimate) = (kept + k, shared + s, estimate.max(e));

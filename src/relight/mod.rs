@@ -196,6 +196,21 @@ pub fn relight(field: &Field, light: &[Vec<f32>; 3]) -> Vec<[f32; 3]> {
     out
 }
 
+/// Refuses a relit `image` (`width` pixels a row) that f32 could not hold: the lighting's
+/// radiance times the field's overflowed (an environment map near f32's largest value,
+/// or a bright one on a field of very bright samples), which would otherwise be written
+/// as infinities and NaN.
+pub fn check_relit(image: &[[f32; 3]], width: usize) -> Result<(), String> {
+    match image.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
+        None => Ok(()),
+        Some(i) => Err(format!(
+            "pixel {},{} relit beyond f32's range (3.4e38), the lighting's radiance times the field's: the lighting is too bright for this field; scale it down",
+            i % width.max(1),
+            i / width.max(1)
+        )),
+    }
+}
+
 /// Adds each of a field's specular `lobes` ((image pixel, lobe), as [`Field::lobes`] and
 /// [`crate::field::mapped::MappedField::lobes`] hold them) into its pixel of `image`,
 /// integrated against `lighting` ([`crate::recon::lobe::relit`]): exactly for a

@@ -140,6 +140,10 @@ impl FieldPages {
         let lighting = self.lighting(spec)?;
         let i = &self.0;
         let light = project_field(i.kernel, i.field.header.lattice.as_ref(), &i.grid, &lighting.on_grid(&i.grid));
+        // The page relights with these in f32 too: one f32 cannot hold relights to NaN.
+        if light.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(format!("`{spec}`: the lighting is too bright for f32 (3.4e38) once integrated over the grid; scale it down"));
+        }
         Ok(i.field.cut(&light, error))
     }
 }
@@ -247,6 +251,7 @@ async fn frame(State(pages): State<FieldPages>, Query(q): Query<LightQuery>) -> 
             let lighting = pages.lighting(&q.light).map_err(|e| (StatusCode::BAD_REQUEST, e))?;
             crate::relight::add_lobes(&mut image, &field.lobes, &lighting, &pages.0.grid);
         }
+        crate::relight::check_relit(&image, field.header.width).map_err(|e| (StatusCode::BAD_REQUEST, e))?;
         let white = exposure.map_or_else(|| preview_white(&image), f32::recip);
         png(field.header.width, field.header.height, display_bytes(&image, white, srgb)).map_err(|e| (StatusCode::INTERNAL_SERVER_ERROR, e))
     });
@@ -275,6 +280,7 @@ mod tests {
         let maps = dir.join("maps");
         std::fs::create_dir_all(&maps).unwrap();
         reflectrig_core::image_io::write_exr(&maps.join("sky.exr"), 8, 4, &[[1.0, 2.0, 3.0]; 32]).unwrap();
+        reflectrig_core::image_io::write_exr(&maps.join("blinding.exr"), 8, 4, &[[3e38; 3]; 32]).unwrap();
         std::fs::write(maps.join("notes.txt"), "not a map").unwrap();
         FieldPages::open(&path, Some(&maps)).unwrap()
     }
@@ -283,7 +289,7 @@ mod tests {
     fn lightings_are_relights_forms_and_maps_by_name_only() {
         let dir = tempfile::tempdir().unwrap();
         let pages = pages(dir.path());
-        assert_eq!(pages.0.meta["env_maps"], serde_json::json!(["sky.exr"]));
+        assert_eq!(pages.0.meta["env_maps"], serde_json::json!(["blinding.exr", "sky.exr"]));
         assert!(matches!(pages.lighting("dir:30:45"), Ok(Lighting::Directional { .. })));
         assert!(matches!(pages.lighting("sliver:10:20"), Ok(Lighting::Sliver { .. })));
         assert!(matches!(pages.lighting("env:sky.exr:90"), Ok(Lighting::Env { rotation_deg, .. }) if rotation_deg == 90.0));
@@ -302,6 +308,17 @@ mod tests {
         // Every kept coefficient is one the field holds.
         let kept = pages.kept("env:sky.exr:0", 0.0).unwrap();
         assert!(!kept.coefficients.is_empty() && kept.coefficients.iter().all(|(i, _)| [0, 300].contains(i) || (1..=15).contains(i)));
+    }
+
+    /// A map near f32's largest value gave the page infinite coefficients, which it relit
+    /// to NaN.
+    #[test]
+    fn a_lighting_too_bright_for_f32_is_refused_not_sent() {
+        let dir = tempfile::tempdir().unwrap();
+        let pages = pages(dir.path());
+        let e = pages.kept("env:blinding.exr:0", 0.0).err().expect("a map of 3e38 was projected");
+        assert!(e.contains("too bright for f32"), "{e}");
+        assert!(pages.kept("env:sky.exr:0", 0.0).is_ok());
     }
 
     #[test]

@@ -371,6 +371,30 @@ fn a_relit_animation_writes_each_frame_as_it_is_made() {
     let _ = child.wait();
 }
 
+/// A map near f32's largest value relit to a frame of infinities and NaN (a black PNG),
+/// with exit status 0.
+#[test]
+fn a_lighting_too_bright_for_f32_is_refused_and_writes_no_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let (bright, dim) = (dir.path().join("blinding.exr"), dir.path().join("bright.exr"));
+    reflectrig_core::image_io::write_exr(&bright, 64, 32, &vec![[3e38; 3]; 64 * 32]).unwrap();
+    reflectrig_core::image_io::write_exr(&dim, 64, 32, &vec![[1e30; 3]; 64 * 32]).unwrap();
+    let field = small_field().to_str().unwrap();
+    let out = dir.path().join("frames");
+    let light = format!("env:{}", bright.display());
+    let o = reflectrig(&["relight", field, "--light", &light, "--out", out.to_str().unwrap()]);
+    no_panic(&o);
+    assert_eq!(o.status.code(), Some(2), "{}", said(&o));
+    assert!(said(&o).contains("frame 0: pixel") && said(&o).contains("too bright for this field"), "{}", said(&o));
+    assert_eq!(std::fs::read_dir(&out).map(|d| d.count()).unwrap_or(0), 0, "a frame was written");
+    // A map of 1e30 is still relit, finite.
+    let light = format!("env:{}", dim.display());
+    let o = reflectrig(&["relight", field, "--light", &light, "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", said(&o));
+    let (_, _, frame) = reflectrig_core::image_io::read_exr_rgb(&out.join("frame_0000.exr"), 1 << 20).unwrap();
+    assert!(frame.iter().flatten().all(|v| v.is_finite()) && frame.iter().flatten().any(|&v| v > 1e28));
+}
+
 #[test]
 fn a_relight_into_an_earlier_relights_frames_is_refused_unless_forced_and_then_leaves_only_its_own() {
     let dir = tempfile::tempdir().unwrap();
