@@ -56,6 +56,10 @@ pub enum SlurmError {
     /// The scripts could not be written.
     #[error("{}: {source}", path.display())]
     Io { path: PathBuf, source: std::io::Error },
+    /// The shards were submitted, and then their merge was refused; the shards' job array
+    /// was cancelled.
+    #[error("the shards went to Slurm as job array {array_job}, now cancelled, but their merge was refused: {source}; remove {} before running again", parts.display())]
+    MergeRefused { array_job: String, parts: PathBuf, source: Box<SlurmError> },
     /// A job of the run failed.
     #[error("Slurm job {job} {state}; its log: {}", log.display())]
     Failed { job: String, state: String, log: PathBuf },
@@ -182,9 +186,24 @@ pub fn submit(spec: &SlurmSpec) -> Result<Submitted, SlurmError> {
     std::fs::write(&merge_path, merge).map_err(io(&merge_path))?;
     let here = std::env::current_dir().map_err(io(Path::new(".")))?;
     let chdir = format!("--chdir={}", here.display());
-    let array_job = job_id(&run("sbatch", &["--parsable", &chdir, &array_path.display().to_string()])?);
+    let array_job = match run("sbatch", &["--parsable", &chdir, &array_path.display().to_string()]) {
+        Ok(out) => job_id(&out),
+        Err(e) => {
+            // Nothing was submitted: the folder holds only the two scripts, and left in
+            // place it would refuse the next run (a partition or time limit corrected).
+            let _ = std::fs::remove_dir_all(&parts);
+            return Err(e);
+        }
+    };
     let dependency = format!("--dependency=afterok:{array_job}");
-    let merge_job = job_id(&run("sbatch", &["--parsable", &chdir, &dependency, &merge_path.display().to_string()])?);
+    let merge_job = match run("sbatch", &["--parsable", &chdir, &dependency, &merge_path.display().to_string()]) {
+        Ok(out) => job_id(&out),
+        Err(e) => {
+            // Shards without their merge would only fill the cluster.
+            let _ = run("scancel", &[&array_job]);
+            return Err(SlurmError::MergeRefused { array_job, parts, source: Box::new(e) });
+        }
+    };
     tracing::info!("submitted {} shard(s) as Slurm job array {array_job} and the merge as job {merge_job}", spec.shards);
     Ok(Submitted { array_job, merge_job, parts, out: spec.process.out.clone() })
 }

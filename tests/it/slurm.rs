@@ -67,7 +67,12 @@ fn a_slurm_job_array_of_four_shards_and_its_merge_write_the_unsharded_field_and_
     let o = process(&cluster, &data, &[], &whole);
     assert!(o.status.success(), "{}", said(&o));
 
+    // A submission Slurm refuses leaves nothing that would refuse the next one: the
+    // parts folder held only the scripts, and refused every later run under the name.
     let sharded = dir.path().join("sharded.field");
+    let o = process(&cluster, &data, &["--slurm", "4", "--partition", "nosuch"], &sharded);
+    assert!(!o.status.success() && said(&o).contains("nosuch"), "{}", said(&o));
+    assert!(!dir.path().join("sharded.field.parts").exists(), "{}", said(&o));
     let o = process(&cluster, &data, &["--slurm", "4", "--wait"], &sharded);
     assert!(o.status.success(), "{}", said(&o));
     assert!(said(&o).contains("Slurm job array") && said(&o).contains("merged from 4 shard(s)"), "{}", said(&o));
