@@ -60,6 +60,9 @@ pub fn parse_lp(path: &Path, text: &str) -> Result<Vec<Light>, ImportError> {
         return Err(syntax(first, format!("{count} images: more than the {MAX_IMAGES} an import takes")));
     }
     let mut lights = Vec::with_capacity(count);
+    // Each image's line, so that one listed twice (a copy-paste slip, which would give
+    // one image two directions and leave another out) is named with both lines.
+    let mut named: std::collections::HashMap<PathBuf, usize> = std::collections::HashMap::new();
     for (line, l) in lines {
         let fields: Vec<&str> = l.split_whitespace().collect();
         if fields.len() != 4 {
@@ -75,7 +78,11 @@ pub fn parse_lp(path: &Path, text: &str) -> Result<Vec<Light>, ImportError> {
         if direction[2] < -1e-6 {
             return Err(syntax(line, format!("the light is below the horizon (z = {})", direction[2])));
         }
-        lights.push(Light { file: base.join(fields[0]), direction });
+        let file = base.join(fields[0]);
+        if let Some(earlier) = named.insert(file.clone(), line) {
+            return Err(syntax(line, format!("`{}` is listed already, on line {earlier}: each image once", fields[0])));
+        }
+        lights.push(Light { file, direction });
     }
     if lights.len() != count {
         return Err(syntax(first, format!("says {count} images but lists {}", lights.len())));
@@ -236,6 +243,7 @@ mod tests {
             ("1\na.png 0 0 0\n", "the direction is zero"),
             ("1\na.png 0 0 -1\n", "below the horizon"),
             ("3\na.png 0 0 1\n", "says 3 images but lists 1"),
+            ("3\na.png 0 0 1\nb.png 0 1 1\na.png 1 0 1\n", "l.lp:4: `a.png` is listed already, on line 2"),
         ] {
             let e = parse_lp(p, text).unwrap_err().to_string();
             assert!(e.contains(want), "{text:?}: {e}");
