@@ -129,8 +129,8 @@ pub fn srgb_encode(v: f32) -> f32 {
 }
 
 /// The white of a preview: the 99th percentile of the pixels' largest channel, over the
-/// pixels with light (1 for an image without any). Positive however dim the image, so
-/// that a preview is the same at any scale (a floor of 1e-12 made a dimmer one black).
+/// pixels with light (1 for an image without any). No floor, however dim the image, so
+/// that a preview is the same at any scale (one of 1e-12 made a dimmer image black).
 pub fn preview_white(image: &[[f32; 3]]) -> f32 {
     let mut lum: Vec<f32> = image.iter().map(|p| p.iter().copied().fold(0.0, f32::max)).filter(|&v| v > 0.0).collect();
     lum.sort_by(f32::total_cmp);

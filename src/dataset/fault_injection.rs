@@ -5,10 +5,11 @@
 //!
 //! `REFLECTRIG_KILL_AT=file-write:N` (or `journal-append:N`) makes the process SIGKILL
 //! itself halfway through its N-th file write (or journal append), so the tests can hit
-//! the two moments that matter exactly, not by luck; `REFLECTRIG_KILL_AT=replace:N` once
-//! its N-th replaced output folder is put aside and the new one is in place. `REFLECTRIG_FAIL_WRITE_AT=N` makes
-//! the N-th file write fail as a full disk does (ENOSPC). `REFLECTRIG_PANIC_AT=writer:N`
-//! makes the dataset writer panic before its N-th sample, as a bug in the merge would.
+//! the two moments that matter exactly, not by luck; `REFLECTRIG_KILL_AT=replace:N`, once
+//! its N-th replaced output folder is put aside and the new one is in place.
+//! `REFLECTRIG_FAIL_WRITE_AT=N` makes the N-th file write fail as a full disk does
+//! (ENOSPC). `REFLECTRIG_PANIC_AT=writer:N` makes the dataset writer panic before its
+//! N-th sample, as a bug in the merge would.
 
 use std::io::Write;
 

@@ -113,8 +113,8 @@ fn width(v: f64, bad: &dyn Fn(&str) -> RelightError) -> Result<f64, RelightError
 }
 
 /// Whether a sliver of `width_deg` can be relit: a width beyond the whole ring (360°) is
-/// no sliver's, and lit the ring as 360° does without a word; one narrower than
-/// [`NARROWEST_SLIVER_DEG`] would relight to a black frame.
+/// no sliver's (it would light the ring as 360° does, without a word), and one narrower
+/// than [`NARROWEST_SLIVER_DEG`] would relight to a black frame.
 pub fn sliver_width_is_valid(width_deg: f64) -> bool {
     (NARROWEST_SLIVER_DEG..=360.0).contains(&width_deg)
 }

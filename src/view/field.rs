@@ -140,7 +140,8 @@ impl FieldPages {
         let lighting = self.lighting(spec)?;
         let i = &self.0;
         let light = project_field(i.kernel, i.field.header.lattice.as_ref(), &i.grid, &lighting.on_grid(&i.grid));
-        // The page relights with these in f32 too: one f32 cannot hold relights to NaN.
+        // The page relights with these coefficients in f32: one f32 cannot hold would
+        // relight to NaN.
         if light.iter().flatten().any(|v| !v.is_finite()) {
             return Err(format!("`{spec}`: the lighting is too bright for f32 (3.4e38) once integrated over the grid; scale it down"));
         }
@@ -316,7 +317,7 @@ mod tests {
     fn a_lighting_too_bright_for_f32_is_refused_not_sent() {
         let dir = tempfile::tempdir().unwrap();
         let pages = pages(dir.path());
-        let e = pages.kept("env:blinding.exr:0", 0.0).err().expect("a map of 3e38 was projected");
+        let e = pages.kept("env:blinding.exr:0", 0.0).err().unwrap_or_else(|| panic!("a map of 3e38 was projected"));
         assert!(e.contains("too bright for f32"), "{e}");
         assert!(pages.kept("env:sky.exr:0", 0.0).is_ok());
     }
