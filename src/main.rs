@@ -327,7 +327,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         }
         Command::Import { lp, out } => {
             let n = reflectrig::dataset::import::import(&lp, &out).map_err(jobs::JobError::from)?;
-            println!("imported {n} samples into {}; next: reflectrig eval {} --subset every:4", out.display(), out.display());
+            println!("imported {n} samples into {}; next: reflectrig eval {} --subset {}", out.display(), out.display(), jobs::eval::suggested_subset(n));
             Ok(ExitCode::SUCCESS)
         }
         Command::Process(args) if args.slurm.is_some() => {

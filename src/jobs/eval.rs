@@ -59,7 +59,11 @@ impl Subset {
             && lights % 2 == 0;
         if !regular {
             return Err(JobError::Invalid(format!(
-                "--subset {want} needs the rig's plan of turntable steps × lights, which this dataset does not have; use --subset every:4 or --subset all"
+                "--subset {want} needs the rig's plan of turntable steps × lights, which this dataset does not have; use --subset {}",
+                match suggested_subset(n).as_str() {
+                    "all" => "all".to_string(),
+                    every => format!("{every} or --subset all"),
+                }
             )));
         }
         let sub = DirectionSet::nominal(steps, lights).regular_subset();
@@ -67,6 +71,17 @@ impl Subset {
             return Err(JobError::Invalid(format!("this dataset's regular subset has {} samples, not {want}; use --subset {}", sub.len(), sub.len())));
         }
         Ok(sub)
+    }
+}
+
+/// The `--subset` to suggest for a dataset of this many samples with no plan of the rig's
+/// (an import): every 4th, or fewer left out where that would leave hsh9 (the most
+/// demanding fit that `all` runs on any direction set) fewer than its 9 samples.
+pub fn suggested_subset(samples: usize) -> String {
+    const LEAST: usize = 9;
+    match [4, 3, 2].into_iter().find(|&k| samples.div_ceil(k) >= LEAST) {
+        Some(k) => format!("every:{k}"),
+        None => "all".to_string(),
     }
 }
 
@@ -151,15 +166,20 @@ pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, 
     // lobes, so built once) and the seconds that took; None if it cannot run here.
     let directions = captured.directions();
     let mut operators: Vec<Option<(Box<dyn recon::Operator>, f64)>> = Vec::with_capacity(methods.len());
+    let mut skipped: Vec<String> = Vec::new();
     for method in &methods {
         let t = std::time::Instant::now();
         match e_avg::operator(method.as_ref(), &directions, &sub) {
             Ok(op) => operators.push(Some((op, t.elapsed().as_secs_f64()))),
             // `all` on a calibrated or imported direction set: the lattice methods cannot
-            // run (nor global fits the directions do not determine), the others can; say
-            // so and go on. Asked for by name, it is an error.
-            Err(e @ (recon::ReconError::Irregular { .. } | recon::ReconError::Undetermined { .. })) if spec.methods == Methods::All => {
+            // run (nor global fits the directions do not determine, nor fits with more
+            // terms than a small subset has samples), the others can; say so and go on.
+            // Asked for by name, it is an error.
+            Err(e @ (recon::ReconError::Irregular { .. } | recon::ReconError::Undetermined { .. } | recon::ReconError::TooFewSamples { .. }))
+                if spec.methods == Methods::All =>
+            {
                 tracing::warn!("skipping {}: {e}", method.name());
+                skipped.push(format!("{}: {e}", method.name()));
                 operators.push(None);
             }
             Err(e @ recon::ReconError::TooFewSamples { .. }) => {
@@ -167,6 +187,14 @@ pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, 
             }
             Err(e) => return Err(e.into()),
         }
+    }
+    if operators.iter().all(Option::is_none) {
+        return Err(JobError::Invalid(format!(
+            "no method can run on the {} of the {} samples --subset leaves ({}); give a subset with more",
+            sub.len(),
+            directions.len(),
+            skipped.join("; ")
+        )));
     }
     // Per variant: its error sums and its seconds, the operator's building counted in each.
     let mut runs: Vec<Option<(e_avg::Sums, f64)>> =
@@ -309,4 +337,16 @@ fn write_lobes(path: &Path, pixels: &[(usize, usize)], fits: &[Fit]) -> Result<(
         }
     }
     std::fs::write(path, csv).map_err(|e| JobError::Draw(format!("cannot write {}: {e}", path.display())))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_suggested_subset_of_a_small_import_leaves_hsh9_its_samples() {
+        for (samples, want) in [(1, "all"), (16, "all"), (17, "every:2"), (27, "every:3"), (33, "every:4"), (1280, "every:4")] {
+            assert_eq!(suggested_subset(samples), want, "{samples} samples");
+        }
+    }
 }

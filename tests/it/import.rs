@@ -10,8 +10,12 @@ use common::reflectrig;
 /// 120 irregular directions (a spiral over the hemisphere) and Lambertian pixels of
 /// different normals, as 16-bit PNGs; one light clips pixel (0, 0).
 fn write_rti_folder(dir: &Path) {
+    write_rti_folder_of(dir, 120)
+}
+
+/// [`write_rti_folder`] with `n` directions.
+fn write_rti_folder_of(dir: &Path, n: usize) {
     let (w, h) = (6u32, 4u32);
-    let n = 120;
     let mut lp = format!("{n}\n");
     for i in 0..n {
         let z = 0.05 + 0.95 * (i as f64 + 0.5) / n as f64;
@@ -85,6 +89,37 @@ fn an_lp_folder_imports_and_evaluates_with_the_methods_that_take_irregular_direc
     // Importing over a dataset is refused, and changes nothing.
     let o = reflectrig(&["import", "--lp", lp.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("already holds a dataset"));
+}
+
+/// A small import was told to evaluate `--subset every:4`, which leaves ptm and hsh9 too
+/// few samples, and `--methods all` then refused the whole evaluation for them.
+#[test]
+fn a_small_import_is_told_a_subset_it_can_evaluate_and_all_skips_the_fits_it_cannot_make() {
+    let dir = tempfile::tempdir().unwrap();
+    write_rti_folder_of(dir.path(), 20);
+    let out = dir.path().join("dataset");
+    let o = reflectrig(&["import", "--lp", dir.path().join("lights.lp").to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && stdout.contains("imported 20 samples") && stdout.ends_with("--subset every:2\n"), "{}", common::said(&o));
+    let chart = dir.path().join("e.png");
+    let eval = |subset: &str, methods: &str| {
+        reflectrig(&["eval", out.to_str().unwrap(), "--subset", subset, "--methods", methods, "--format", "csv", "--chart", chart.to_str().unwrap()])
+    };
+    // The suggested subset runs every method that takes irregular directions.
+    let o = eval("every:2", "all");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && stdout.contains("ptm,all") && stdout.contains("hsh9,all"), "{}", common::said(&o));
+    // Every 4th leaves 5 samples: `all` skips the fits that need more, and says so.
+    let o = eval("every:4", "all");
+    let (stdout, said) = (String::from_utf8_lossy(&o.stdout), common::said(&o));
+    assert!(o.status.success() && stdout.contains("mba,all") && !stdout.contains("ptm") && !stdout.contains("hsh9"), "{said}");
+    assert!(said.contains("skipping ptm") && said.contains("skipping hsh9"), "{said}");
+    // Asked for by name, it is refused.
+    let o = eval("every:4", "ptm");
+    assert!(!o.status.success() && common::said(&o).contains("give a subset with more"), "{}", common::said(&o));
+    // The regular subset is refused with the same suggestion.
+    let o = reflectrig(&["eval", out.to_str().unwrap(), "--chart", chart.to_str().unwrap()]);
+    assert!(!o.status.success() && common::said(&o).contains("use --subset every:2 or --subset all"), "{}", common::said(&o));
 }
 
 #[test]
