@@ -26,9 +26,18 @@ pub enum EnvMapError {
     /// The file cannot be read as an EXR image.
     #[error("cannot read as an EXR environment map: {0}")]
     Read(#[from] ImageError),
-    /// The map holds a value that is not a finite number.
-    #[error("{}: the environment map holds NaN or infinite values", .0.display())]
-    NotFinite(std::path::PathBuf),
+    /// The map holds a value that is not a finite number (the first such pixel, x and y).
+    #[error("{path}: pixel {x},{y} of the environment map is NaN or infinite: radiance is a finite number", path = .0.display(), x = .1, y = .2)]
+    NotFinite(std::path::PathBuf, usize, usize),
+    /// The map holds a negative radiance, which no light emits and which would relight
+    /// the object darker than unlit (the first such pixel, x and y, its value, and how
+    /// many pixels are negative).
+    #[error(
+        "{path}: pixel {x},{y} of the environment map is negative ({value:e}), {which}: no light is negative; clamp the map's values to 0 or more",
+        path = .0.display(), x = .1, y = .2, value = .3,
+        which = if *.4 == 1 { "its only negative pixel".to_string() } else { format!("the first of its {} negative pixels", .4) }
+    )]
+    Negative(std::path::PathBuf, usize, usize, f32, usize),
     /// The map has no pixels.
     #[error("{}: the environment map is empty", .0.display())]
     Empty(std::path::PathBuf),
@@ -43,8 +52,17 @@ impl EnvMap {
         if width == 0 || height == 0 {
             return Err(EnvMapError::Empty(path.to_path_buf()));
         }
-        if data.iter().flatten().any(|v| !v.is_finite()) {
-            return Err(EnvMapError::NotFinite(path.to_path_buf()));
+        let at = |i: usize| (i % width, i / width);
+        if let Some(i) = data.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+            let (x, y) = at(i);
+            return Err(EnvMapError::NotFinite(path.to_path_buf(), x, y));
+        }
+        // -0.0 is no light, and is kept.
+        let negative = |p: &[f32; 3]| p.iter().any(|&v| v < 0.0);
+        if let Some(i) = data.iter().position(negative) {
+            let (x, y) = at(i);
+            let value = data[i].iter().copied().fold(0.0f32, f32::min);
+            return Err(EnvMapError::Negative(path.to_path_buf(), x, y, value, data.iter().filter(|p| negative(p)).count()));
         }
         Ok(EnvMap { width, height, data })
     }
@@ -315,6 +333,30 @@ mod tests {
         }
         let sliver = Lighting::Sliver { azimuth_deg: 1e300, width_deg: 20.0 }.on_grid(&grid);
         assert!(sliver[0].iter().filter(|&&v| v > 0.0).count() < grid.len(), "a sliver lights part of the hemisphere");
+    }
+
+    /// A map with a negative texel was relit as a light that darkens; one with a NaN was
+    /// refused without saying where.
+    #[test]
+    fn an_environment_map_with_a_negative_or_non_finite_pixel_is_refused_naming_the_first() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("map.exr");
+        let mut data = vec![[1.0f32, 2.0, 0.5]; 8 * 4];
+        data[0] = [-0.0; 3];
+        image_io::write_exr(&path, 8, 4, &data).unwrap();
+        assert_eq!(EnvMap::read(&path).unwrap().data, data, "-0.0 is no light, not a negative one");
+        data[8 * 3 + 1] = [-1.0, 1.0, 1.0];
+        image_io::write_exr(&path, 8, 4, &data).unwrap();
+        let said = EnvMap::read(&path).unwrap_err().to_string();
+        assert!(said.contains("pixel 1,3") && said.contains("its only negative pixel"), "{said}");
+        data[8 * 2 + 5] = [1.0, -0.25, 0.5];
+        image_io::write_exr(&path, 8, 4, &data).unwrap();
+        let said = EnvMap::read(&path).unwrap_err().to_string();
+        assert!(said.contains("pixel 5,2") && said.contains("-2.5e-1") && said.contains("the first of its 2 negative pixels"), "{said}");
+        data[8 * 3 + 7] = [1.0, 1.0, f32::NAN];
+        image_io::write_exr(&path, 8, 4, &data).unwrap();
+        let said = EnvMap::read(&path).unwrap_err().to_string();
+        assert!(said.contains("pixel 7,3") && said.contains("NaN or infinite"), "{said}");
     }
 
     #[test]
