@@ -115,11 +115,11 @@ fn client(socket: Option<PathBuf>, method: &str, uri: &str) -> anyhow::Result<Ex
 /// SIGINT or SIGTERM.
 fn view(args: cli::ViewArgs) -> anyhow::Result<ExitCode> {
     use reflectrig::view;
-    let (pages, what) = match (&args.daemon, &args.field) {
+    let socket = args.daemon.as_ref().map(|s| s.clone().unwrap_or_else(reflectrig::daemon::default_socket));
+    let (pages, what) = match (&socket, &args.field) {
         (Some(socket), _) => {
-            let socket = socket.clone().unwrap_or_else(reflectrig::daemon::default_socket);
             let what = format!("the daemon's capture at {}", socket.display());
-            (view::daemon::DaemonPages::new(socket).router(), what)
+            (view::daemon::DaemonPages::new(socket.clone()).router(), what)
         }
         (None, Some(field)) => {
             let pages = view::field::FieldPages::open(field, args.env_maps.as_deref())?;
@@ -132,6 +132,13 @@ fn view(args: cli::ViewArgs) -> anyhow::Result<ExitCode> {
         let listener =
             tokio::net::TcpListener::bind(("127.0.0.1", args.port)).await.map_err(|e| anyhow::anyhow!("cannot listen on 127.0.0.1:{}: {e}", args.port))?;
         let port = listener.local_addr()?.port();
+        // The page waits for a daemon that starts later, but a mistyped socket should not
+        // look like a daemon with nothing to say.
+        if let Some(socket) = &socket {
+            if let Err(e) = reflectrig::daemon::client::request(socket, "GET", "/sessions/current", None).await {
+                tracing::warn!("{e} The page shows the capture once it is.");
+            }
+        }
         println!("{what}: open http://127.0.0.1:{port}/{token}/");
         use std::io::Write;
         std::io::stdout().flush()?;

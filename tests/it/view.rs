@@ -274,3 +274,27 @@ fn view_refuses_a_missing_field_or_maps_folder_before_serving() {
     let out = reflectrig(&["view", missing.to_str().unwrap(), "--daemon"]);
     assert!(!out.status.success() && said(&out).contains("cannot be used with"), "{}", said(&out));
 }
+
+/// `view --daemon` with a mistyped socket served a page that only said, in the browser,
+/// that nothing answers.
+#[test]
+fn view_of_a_daemon_that_does_not_answer_says_so_and_still_serves() {
+    let dir = tempfile::tempdir().unwrap();
+    let socket = dir.path().join("no-daemon.sock");
+    let mut child = Command::new(common::reflectrig_bin())
+        .args(["view", "--daemon", socket.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let mut stderr = child.stderr.take().unwrap();
+    let mut running = Running(child);
+    assert!(line.contains("http://127.0.0.1:"), "it serves: {line}");
+    let _ = running.0.kill();
+    let _ = running.0.wait();
+    let mut said = String::new();
+    stderr.read_to_string(&mut said).unwrap();
+    assert!(said.contains(&format!("cannot reach the daemon at {}", socket.display())) && said.contains("once it is"), "{said}");
+}
