@@ -7,6 +7,7 @@
 
 mod cli;
 
+use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -31,7 +32,8 @@ fn main() -> ExitCode {
     match ran {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {}", error_chain(e.as_ref()));
+            // Its status says it failed even where stderr is gone (eprintln! would panic).
+            let _ = writeln!(std::io::stderr(), "error: {}", error_chain(e.as_ref()));
             let bad_input = e.chain().any(|cause| cause.downcast_ref::<jobs::JobError>().is_some_and(jobs::JobError::is_bad_input));
             ExitCode::from(if bad_input { 2 } else { 1 })
         }
@@ -86,10 +88,12 @@ fn end_at_a_signal() {
         ENDING.store(true, std::sync::atomic::Ordering::SeqCst);
         let removed = reflectrig::dataset::unfinished::remove_all();
         let removed: Vec<String> = removed.iter().map(|p| p.display().to_string()).collect();
-        match removed.as_slice() {
-            [] => eprintln!("{name}: stopped"),
-            _ => eprintln!("{name}: stopped; removed the unfinished {}", removed.join(", ")),
-        }
+        // Not eprintln!, which panics when stderr is gone (a closed pipe, a terminal that
+        // hung up): that ended this thread, and the program ran on deaf to every signal.
+        let _ = match removed.as_slice() {
+            [] => writeln!(std::io::stderr(), "{name}: stopped"),
+            _ => writeln!(std::io::stderr(), "{name}: stopped; removed the unfinished {}", removed.join(", ")),
+        };
         std::process::exit(128 + number)
     };
     let _ = std::thread::Builder::new().name("signals".into()).spawn(move || {
@@ -140,7 +144,6 @@ fn view(args: cli::ViewArgs) -> anyhow::Result<ExitCode> {
             }
         }
         println!("{what}: open http://127.0.0.1:{port}/{token}/");
-        use std::io::Write;
         std::io::stdout().flush()?;
         view::serve(listener, view::site(&token, pages), shutdown_signal("stopping")).await?;
         anyhow::Ok(())

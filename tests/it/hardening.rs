@@ -712,6 +712,40 @@ fn signalled_while_writing(args: &[&str], folder: &Path, prefix: &str, signal: n
     child.wait_with_output().unwrap()
 }
 
+/// With its stderr a closed pipe (`… 2>&1 | head`, a terminal that hung up), the signal
+/// watcher's message panicked its thread, and the command ran on, deaf to every signal.
+#[test]
+fn a_signal_ends_a_batch_command_whose_stderr_is_gone() {
+    use std::os::unix::process::ExitStatusExt;
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("frames");
+    let mut child = std::process::Command::new(common::reflectrig_bin())
+        .args(["relight", small_field().to_str().unwrap(), "--light", "sliver-anim:100000:5", "--out", out.to_str().unwrap()])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stderr.take());
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    while !out.join("frame_0000.png").is_file() {
+        assert!(std::time::Instant::now() < deadline, "no frame was written");
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGTERM).unwrap();
+    let mut status = None;
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    while status.is_none() && std::time::Instant::now() < deadline {
+        status = child.try_wait().unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    let Some(status) = status else {
+        let _ = child.kill();
+        let _ = child.wait();
+        panic!("relight ran on 30 s after SIGTERM");
+    };
+    assert_eq!((status.code(), status.signal()), (Some(128 + 15), None));
+}
+
 #[test]
 fn a_signal_ends_process_and_export_at_once_removing_their_unfinished_output() {
     use nix::sys::signal::Signal;
