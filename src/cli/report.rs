@@ -140,6 +140,15 @@ pub fn export(spec: &reflectrig::jobs::export::ExportSpec, done: &reflectrig::jo
     text += &format!("  {verb} {} lights in front of the camera; {} behind the image plane left out\n", done.lights, done.behind);
     if let Some(fit) = done.fit {
         text += &format!("  fit error on those samples: RMS {:.4} of white ({:.2} %) over {} object pixels\n", fit.rms, 100.0 * fit.rms, fit.pixels);
+        if let Some(first) = fit.first_underdetermined {
+            text += &format!(
+                "  note: {} (the first: {}, {}) {} fewer valid samples than the fit's terms, the rest clipped or dropped: each is the smallest fit through its samples (black with none)\n",
+                if fit.underdetermined == 1 { "1 object pixel".to_string() } else { format!("{} object pixels", fit.underdetermined) },
+                first % done.width,
+                first / done.width,
+                if fit.underdetermined == 1 { "has" } else { "have" }
+            );
+        }
     }
     if spec.format == Format::Lp && done.lights > reflectrig::export::lp::RELIGHT_MAX_LIGHTS {
         text += &format!("  note: relight's .lp reader refuses more than {} lights; give --subset 320 for it\n", reflectrig::export::lp::RELIGHT_MAX_LIGHTS);

@@ -94,6 +94,11 @@ pub struct FitReport {
     /// Root mean square of the residuals over every fitted value, in display units
     /// (1 = white).
     pub rms: f64,
+    /// Object pixels with fewer valid samples than the basis has terms (the rest clipped
+    /// or dropped), each fitted as the smallest fit through the samples it has (black
+    /// with none), and the first of them.
+    pub underdetermined: usize,
+    pub first_underdetermined: Option<usize>,
 }
 
 /// At most this many object pixels are read for the exposure's percentile.
@@ -140,6 +145,7 @@ pub fn fit_each(
     let image = captured.width * captured.height;
     let bands = Bands::new(&pixels, image, TILE_PIXELS, 0..image.div_ceil(TILE_PIXELS), captured.manifest.sample.len(), BAND_BUDGET);
     let (mut squares, mut values) = (0f64, 0usize);
+    let (mut underdetermined, mut first_underdetermined) = (0usize, None);
     progress.start(pixels.len() as u64, "pixels");
     for b in 0..bands.bands.len() {
         let stack = captured.stack(bands.band_pixels(b))?;
@@ -156,8 +162,14 @@ pub fn fit_each(
                 } else if used.len() >= t {
                     own = pseudo_inverse(&design(&used), used.len(), t, 0.0).map_err(|what| ExportError::Fit { pixel: p, what })?;
                     &own
+                } else if !used.is_empty() {
+                    // Too few samples left to determine the basis (a highlight clipped
+                    // under most lights): the smallest fit through those there are, said
+                    // in the report, rather than no export at all.
+                    own = pseudo_inverse(&design(&used), used.len(), t, 0.0).map_err(|what| ExportError::Fit { pixel: p, what })?;
+                    &own
                 } else {
-                    return Err(ExportError::Fit { pixel: p, what: format!("{} valid samples in front of the camera for {t} terms", used.len()) });
+                    &[]
                 };
                 let m = used.len();
                 let mut fit = [[0f64; MAX_TERMS]; 3];
@@ -178,11 +190,15 @@ pub fn fit_each(
         for (p, fit, s, count) in &fitted {
             squares += s;
             values += count;
+            if *count < 3 * t {
+                underdetermined += 1;
+                first_underdetermined.get_or_insert(*p);
+            }
             sink(*p, fit)?;
         }
         progress.advance(fitted.len() as u64);
     }
     progress.finish();
     let rms = if values > 0 { (squares / values as f64).sqrt() } else { 0.0 };
-    Ok(FitReport { pixels: pixels.len(), lights: n, behind: lights.behind, rms })
+    Ok(FitReport { pixels: pixels.len(), lights: n, behind: lights.behind, rms, underdetermined, first_underdetermined })
 }

@@ -103,4 +103,27 @@ mod tests {
             assert!((got - 1.0).abs() < 1e-12);
         }
     }
+
+    /// What `export` gives a pixel with fewer valid samples than terms: the fit through
+    /// every sample, and of those the smallest (a combination of the rows).
+    #[test]
+    fn fewer_rows_than_columns_get_the_smallest_solution_through_every_row() {
+        let (rows, cols) = (2, 5);
+        let a: Vec<f64> = (0..rows * cols).map(|i| ((i * 5 + 2) % 7) as f64 - 3.0).collect();
+        let s = [0.75, -1.25];
+        let p = pseudo_inverse(&a, rows, cols, 0.0).unwrap();
+        let x: Vec<f64> = (0..cols).map(|c| (0..rows).map(|r| p[c * rows + r] * s[r]).sum()).collect();
+        for r in 0..rows {
+            let fitted: f64 = (0..cols).map(|c| a[r * cols + c] * x[c]).sum();
+            assert!((fitted - s[r]).abs() < 1e-12, "row {r}: {fitted} vs {}", s[r]);
+        }
+        // Smallest: in the rows' span, x = Aᵀ (A Aᵀ)⁻¹ s.
+        let aat = [0, 1].map(|i| [0, 1].map(|j| (0..cols).map(|c| a[i * cols + c] * a[j * cols + c]).sum::<f64>()));
+        let det = aat[0][0] * aat[1][1] - aat[0][1] * aat[1][0];
+        let y = [(aat[1][1] * s[0] - aat[0][1] * s[1]) / det, (aat[0][0] * s[1] - aat[1][0] * s[0]) / det];
+        for c in 0..cols {
+            let smallest = a[c] * y[0] + a[cols + c] * y[1];
+            assert!((x[c] - smallest).abs() < 1e-12, "column {c}: {} vs {smallest}", x[c]);
+        }
+    }
 }

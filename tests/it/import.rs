@@ -10,11 +10,12 @@ use common::reflectrig;
 /// 120 irregular directions (a spiral over the hemisphere) and Lambertian pixels of
 /// different normals, as 16-bit PNGs; one light clips pixel (0, 0).
 fn write_rti_folder(dir: &Path) {
-    write_rti_folder_of(dir, 120)
+    write_rti_folder_of(dir, 120, 1)
 }
 
-/// [`write_rti_folder`] with `n` directions.
-fn write_rti_folder_of(dir: &Path, n: usize) {
+/// [`write_rti_folder`] with `n` directions, of which `clipping` (from the 8th on, round
+/// to the first) clip pixel (0, 0).
+fn write_rti_folder_of(dir: &Path, n: usize, clipping: usize) {
     let (w, h) = (6u32, 4u32);
     let mut lp = format!("{n}\n");
     for i in 0..n {
@@ -27,7 +28,7 @@ fn write_rti_folder_of(dir: &Path, n: usize) {
             let ny = (y as f64 - 1.5) * 0.15;
             let nz = (1.0 - nx * nx - ny * ny).sqrt();
             let v = 0.8 * (nx * d[0] + ny * d[1] + nz * d[2]).max(0.0);
-            let v = if i == 7 && x == 0 && y == 0 { 1.0 } else { v };
+            let v = if (i + n - 7) % n < clipping && x == 0 && y == 0 { 1.0 } else { v };
             image::Rgb([(v * 65535.0) as u16, (v * 0.5 * 65535.0) as u16, (v * 0.25 * 65535.0) as u16])
         });
         let name = format!("img_{i:03}.png");
@@ -96,7 +97,7 @@ fn an_lp_folder_imports_and_evaluates_with_the_methods_that_take_irregular_direc
 #[test]
 fn a_small_import_is_told_a_subset_it_can_evaluate_and_all_skips_the_fits_it_cannot_make() {
     let dir = tempfile::tempdir().unwrap();
-    write_rti_folder_of(dir.path(), 20);
+    write_rti_folder_of(dir.path(), 20, 1);
     let out = dir.path().join("dataset");
     let o = reflectrig(&["import", "--lp", dir.path().join("lights.lp").to_str().unwrap(), "--out", out.to_str().unwrap()]);
     let stdout = String::from_utf8_lossy(&o.stdout);
@@ -120,6 +121,24 @@ fn a_small_import_is_told_a_subset_it_can_evaluate_and_all_skips_the_fits_it_can
     // The regular subset is refused with the same suggestion.
     let o = reflectrig(&["eval", out.to_str().unwrap(), "--chart", chart.to_str().unwrap()]);
     assert!(!o.status.success() && common::said(&o).contains("use --subset every:2 or --subset all"), "{}", common::said(&o));
+}
+
+/// A pixel clipped under all but 4 of 20 lights failed the whole export ("pixel 0: 4
+/// valid samples in front of the camera for 9 terms").
+#[test]
+fn an_export_fits_a_pixel_clipped_under_most_lights_through_the_samples_it_has_and_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    write_rti_folder_of(dir.path(), 20, 16);
+    let data = dir.path().join("dataset");
+    let o = reflectrig(&["import", "--lp", dir.path().join("lights.lp").to_str().unwrap(), "--out", data.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", common::said(&o));
+    for (format, out) in [("rti", "x.rti"), ("ptm", "x.ptm"), ("web", "web")] {
+        let out = dir.path().join(out);
+        let o = reflectrig(&["export", data.to_str().unwrap(), "--format", format, "--out", out.to_str().unwrap()]);
+        let stdout = String::from_utf8_lossy(&o.stdout);
+        assert!(o.status.success() && out.exists(), "{format}: {}", common::said(&o));
+        assert!(stdout.contains("note: 1 object pixel (the first: 0, 0) has fewer valid samples than the fit's terms"), "{format}: {stdout}");
+    }
 }
 
 #[test]
