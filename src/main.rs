@@ -211,7 +211,7 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
     let inspect = InspectSpec {
         dataset: dataset.clone(),
         pixels: pixels.clone(),
-        methods: "zoh,linear,ptm,sh5,sh15,wavelet97,mba".parse::<Methods>()?.methods(),
+        methods: "zoh,linear,ptm,sh5,sh15,wavelet97,mba".parse::<Methods>()?,
         subset: Subset::All,
         false_colour: false,
         lobes: None,

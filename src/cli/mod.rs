@@ -570,7 +570,7 @@ impl InspectArgs {
         reflectrig::jobs::eval::InspectSpec {
             dataset: self.dataset.clone().unwrap_or_default(),
             pixels: self.pixels.clone(),
-            methods: self.methods.methods(),
+            methods: self.methods.clone(),
             subset: self.subset,
             false_colour: self.false_colour,
             lobes: self.lobes.then_some(reflectrig::recon::lobe::Rule::DEFAULT),

@@ -264,7 +264,8 @@ pub struct InspectSpec {
     pub dataset: PathBuf,
     /// The pixels to draw, as (x, y).
     pub pixels: Vec<(usize, usize)>,
-    pub methods: Vec<Method>,
+    /// As for eval: `all` leaves out, with a warning, the methods the dataset cannot take.
+    pub methods: Methods,
     pub subset: Subset,
     /// Luminance in false colour instead of the pixel's own colour.
     pub false_colour: bool,
@@ -291,7 +292,7 @@ pub fn inspect(spec: &InspectSpec) -> Result<Inspected, JobError> {
     super::refuse_output_inside("--out", &spec.dataset, &spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     let camera = captured.camera_frame()?;
-    let methods: Vec<_> = spec.methods.iter().map(|m| m.reconstruction(&camera)).collect();
+    let mut methods: Vec<_> = spec.methods.methods().iter().map(|m| m.reconstruction(&camera)).collect();
     for &(x, y) in &spec.pixels {
         if x >= captured.width || y >= captured.height {
             return Err(JobError::Invalid(format!("--pixel {x},{y} is outside the {}×{} image", captured.width, captured.height)));
@@ -302,7 +303,33 @@ pub fn inspect(spec: &InspectSpec) -> Result<Inspected, JobError> {
     let stack = captured.stack(&pixels)?.select(&sub);
     let palette = if spec.false_colour { inspect::Palette::FalseColour } else { inspect::Palette::Colour };
     let scale = inspect::scales(&stack);
-    let mut disks = inspect::disks(&methods, &stack, palette, &scale, &[])?;
+    let mut disks = vec![Vec::new(); pixels.len()];
+    let (mut skipped, mut failed) = (Vec::new(), None);
+    methods.retain(|method| match inspect::disks(std::slice::from_ref(method), &stack, palette, &scale, &[]) {
+        Ok(drawn) => {
+            disks.iter_mut().zip(drawn).for_each(|(all, drawn)| all.extend(drawn));
+            true
+        }
+        // As eval's `all` does: the lattice methods on irregular directions, global fits
+        // the directions do not determine, and fits with more terms than samples.
+        Err(e @ (recon::ReconError::Irregular { .. } | recon::ReconError::Undetermined { .. } | recon::ReconError::TooFewSamples { .. }))
+            if spec.methods == Methods::All =>
+        {
+            tracing::warn!("skipping {}: {e}", method.name());
+            skipped.push(format!("{}: {e}", method.name()));
+            false
+        }
+        Err(e) => {
+            failed.get_or_insert(e);
+            false
+        }
+    });
+    if let Some(e) = failed {
+        return Err(e.into());
+    }
+    if methods.is_empty() {
+        return Err(JobError::Invalid(format!("no method can draw from the {} samples --subset leaves ({})", sub.len(), skipped.join("; "))));
+    }
     let mut names: Vec<String> = methods.iter().map(|m| m.name()).collect();
     let mut fits = Vec::new();
     if let Some(rule) = &spec.lobes {

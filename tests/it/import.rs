@@ -123,6 +123,40 @@ fn a_small_import_is_told_a_subset_it_can_evaluate_and_all_skips_the_fits_it_can
     assert!(!o.status.success() && common::said(&o).contains("use --subset every:2 or --subset all"), "{}", common::said(&o));
 }
 
+/// `inspect` of an import with its default `--methods all` failed on the first lattice
+/// method ("wavelet53 needs the rig's regular lattice of directions").
+#[test]
+fn inspect_of_an_import_draws_every_method_the_directions_take_and_skips_the_rest() {
+    let dir = tempfile::tempdir().unwrap();
+    write_rti_folder(dir.path());
+    let data = dir.path().join("dataset");
+    let o = reflectrig(&["import", "--lp", dir.path().join("lights.lp").to_str().unwrap(), "--out", data.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", common::said(&o));
+    let out = dir.path().join("inspect");
+    let o = reflectrig(&["inspect", data.to_str().unwrap(), "--pixel", "2,1", "--out", out.to_str().unwrap()]);
+    let said = common::said(&o);
+    assert!(o.status.success() && said.contains("skipping wavelet53") && said.contains("skipping wavelet97"), "{said}");
+    let mut drawn: Vec<String> = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    drawn.sort();
+    let want = [
+        "contact-sheet",
+        "x2_y1_hsh4",
+        "x2_y1_hsh9",
+        "x2_y1_idw",
+        "x2_y1_linear",
+        "x2_y1_mba",
+        "x2_y1_ptm",
+        "x2_y1_sh15",
+        "x2_y1_sh25",
+        "x2_y1_sh5",
+        "x2_y1_zoh",
+    ];
+    assert_eq!(drawn, want.map(|n| format!("{n}.png")), "{said}");
+    // Asked for by name, a lattice method is refused.
+    let o = reflectrig(&["inspect", data.to_str().unwrap(), "--pixel", "2,1", "--methods", "mba,wavelet53", "--out", dir.path().join("i2").to_str().unwrap()]);
+    assert!(!o.status.success() && common::said(&o).contains("wavelet53 needs the rig's regular lattice"), "{}", common::said(&o));
+}
+
 /// A pixel clipped under all but 4 of 20 lights failed the whole export ("pixel 0: 4
 /// valid samples in front of the camera for 9 terms").
 #[test]
