@@ -159,13 +159,10 @@ pub fn fit_each(
                 let own;
                 let inverse: &[f64] = if used.len() == n {
                     &shared
-                } else if used.len() >= t {
-                    own = pseudo_inverse(&design(&used), used.len(), t, 0.0).map_err(|what| ExportError::Fit { pixel: p, what })?;
-                    &own
                 } else if !used.is_empty() {
-                    // Too few samples left to determine the basis (a highlight clipped
-                    // under most lights): the smallest fit through those there are, said
-                    // in the report, rather than no export at all.
+                    // Fewer left than terms (a highlight clipped under most lights): the
+                    // smallest fit through them, said in the report, rather than no
+                    // export at all.
                     own = pseudo_inverse(&design(&used), used.len(), t, 0.0).map_err(|what| ExportError::Fit { pixel: p, what })?;
                     &own
                 } else {

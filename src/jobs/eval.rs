@@ -85,6 +85,13 @@ pub fn suggested_subset(samples: usize) -> String {
     }
 }
 
+/// Whether `e` says that a method cannot take these samples, which `--methods all` then
+/// skips: a lattice method on irregular directions, a global fit they do not determine, a
+/// fit with more terms than samples.
+fn cannot_take(e: &recon::ReconError) -> bool {
+    matches!(e, recon::ReconError::Irregular { .. } | recon::ReconError::Undetermined { .. } | recon::ReconError::TooFewSamples { .. })
+}
+
 /// Which methods `eval` runs: a list, or `all` (which skips, with a warning, the lattice
 /// methods that an irregular direction set cannot take).
 #[derive(Debug, Clone, PartialEq)]
@@ -175,9 +182,7 @@ pub fn eval(spec: &EvalSpec, progress: &dyn ProgressSink) -> Result<EvalReport, 
             // run (nor global fits the directions do not determine, nor fits with more
             // terms than a small subset has samples), the others can; say so and go on.
             // Asked for by name, it is an error.
-            Err(e @ (recon::ReconError::Irregular { .. } | recon::ReconError::Undetermined { .. } | recon::ReconError::TooFewSamples { .. }))
-                if spec.methods == Methods::All =>
-            {
+            Err(e) if spec.methods == Methods::All && cannot_take(&e) => {
                 tracing::warn!("skipping {}: {e}", method.name());
                 skipped.push(format!("{}: {e}", method.name()));
                 operators.push(None);
@@ -310,11 +315,7 @@ pub fn inspect(spec: &InspectSpec) -> Result<Inspected, JobError> {
             disks.iter_mut().zip(drawn).for_each(|(all, drawn)| all.extend(drawn));
             true
         }
-        // As eval's `all` does: the lattice methods on irregular directions, global fits
-        // the directions do not determine, and fits with more terms than samples.
-        Err(e @ (recon::ReconError::Irregular { .. } | recon::ReconError::Undetermined { .. } | recon::ReconError::TooFewSamples { .. }))
-            if spec.methods == Methods::All =>
-        {
+        Err(e) if spec.methods == Methods::All && cannot_take(&e) => {
             tracing::warn!("skipping {}: {e}", method.name());
             skipped.push(format!("{}: {e}", method.name()));
             false
