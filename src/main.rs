@@ -15,6 +15,35 @@ use cli::{Bar, Cli, Command};
 use reflectrig::jobs;
 use reflectrig::rig::RigConfig;
 
+/// `println!` to stdout, which a closed pipe (`reflectrig … | head`) does not panic: the
+/// reader has all it wants, and the command goes on to the end of its work. Any other
+/// error of stdout (a full disk under `> FILE`) is the command's error.
+macro_rules! say {
+    () => { to_stdout(format_args!("\n"))? };
+    ($($arg:tt)*) => { to_stdout(format_args!("{}\n", format_args!($($arg)*)))? };
+}
+
+/// [`say!`] without the line's end.
+macro_rules! say_part {
+    ($($arg:tt)*) => { to_stdout(format_args!($($arg)*))? };
+}
+
+/// `eprintln!` that never panics: where stderr is gone (a closed pipe, a terminal that
+/// hung up) the message has nowhere to go, and the command goes on.
+macro_rules! esay {
+    ($($arg:tt)*) => {{
+        let _ = writeln!(std::io::stderr(), $($arg)*);
+    }};
+}
+
+/// Writes `text` to stdout now; a closed pipe is no error ([`say!`]).
+fn to_stdout(text: std::fmt::Arguments) -> std::io::Result<()> {
+    match std::io::stdout().write_fmt(text).and_then(|()| std::io::stdout().flush()) {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        done => done,
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse_args();
     cli::logging::init(cli.log_format);
@@ -32,8 +61,8 @@ fn main() -> ExitCode {
     match ran {
         Ok(code) => code,
         Err(e) => {
-            // Its status says it failed even where stderr is gone (eprintln! would panic).
-            let _ = writeln!(std::io::stderr(), "error: {}", error_chain(e.as_ref()));
+            // Its status says it failed even where stderr is gone.
+            esay!("error: {}", error_chain(e.as_ref()));
             let bad_input = e.chain().any(|cause| cause.downcast_ref::<jobs::JobError>().is_some_and(jobs::JobError::is_bad_input));
             ExitCode::from(if bad_input { 2 } else { 1 })
         }
@@ -88,12 +117,12 @@ fn end_at_a_signal() {
         ENDING.store(true, std::sync::atomic::Ordering::SeqCst);
         let removed = reflectrig::dataset::unfinished::remove_all();
         let removed: Vec<String> = removed.iter().map(|p| p.display().to_string()).collect();
-        // Not eprintln!, which panics when stderr is gone (a closed pipe, a terminal that
-        // hung up): that ended this thread, and the program ran on deaf to every signal.
-        let _ = match removed.as_slice() {
-            [] => writeln!(std::io::stderr(), "{name}: stopped"),
-            _ => writeln!(std::io::stderr(), "{name}: stopped; removed the unfinished {}", removed.join(", ")),
-        };
+        // Not eprintln!, which panics when stderr is gone: that ended this thread, and
+        // the program ran on deaf to every signal.
+        match removed.as_slice() {
+            [] => esay!("{name}: stopped"),
+            _ => esay!("{name}: stopped; removed the unfinished {}", removed.join(", ")),
+        }
         std::process::exit(128 + number)
     };
     let _ = std::thread::Builder::new().name("signals".into()).spawn(move || {
@@ -111,7 +140,7 @@ async fn shutdown_signal(next: &'static str) {
 fn client(socket: Option<PathBuf>, method: &str, uri: &str) -> anyhow::Result<ExitCode> {
     let socket = socket.unwrap_or_else(reflectrig::daemon::default_socket);
     let (status, body) = runtime()?.block_on(reflectrig::daemon::client::request(&socket, method, uri, None))?;
-    println!("{}", serde_json::to_string_pretty(&body)?);
+    say!("{}", serde_json::to_string_pretty(&body)?);
     Ok(if (200..300).contains(&status) { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
 
@@ -143,8 +172,7 @@ fn view(args: cli::ViewArgs) -> anyhow::Result<ExitCode> {
                 tracing::warn!("{e} The page shows the capture once it is.");
             }
         }
-        println!("{what}: open http://127.0.0.1:{port}/{token}/");
-        std::io::stdout().flush()?;
+        say!("{what}: open http://127.0.0.1:{port}/{token}/");
         view::serve(listener, view::site(&token, pages), shutdown_signal("stopping")).await?;
         anyhow::Ok(())
     })?;
@@ -181,14 +209,14 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
     let config_path = dir.path().join("sim-small.toml");
     std::fs::write(&config_path, SIM_SMALL)?;
     let config = RigConfig::parse(Path::new("rig-configs/sim-small.toml"), SIM_SMALL)?;
-    println!("reflectrig demo: a dry-run capture on the simulated rig\n");
-    print!("{}", cli::check_config::summary(&config));
-    println!();
+    say!("reflectrig demo: a dry-run capture on the simulated rig\n");
+    say_part!("{}", cli::check_config::summary(&config));
+    say!();
     let spec = CaptureSpec::from_options(Some(config_path), Some(out.join("dataset")), None, true, false)?;
     let started = std::time::Instant::now();
     let ended = runtime()?.block_on(cli::capture::run(&spec))?;
     let (message, code) = cli::capture::report(&ended, true);
-    println!("{message} ({:.1} s)", started.elapsed().as_secs_f64());
+    say!("{message} ({:.1} s)", started.elapsed().as_secs_f64());
     let dataset = ended.dir;
     if code != 0 {
         return Ok(ExitCode::from(code));
@@ -196,14 +224,14 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
     // The capture's own handling of SIGINT and SIGTERM is over (and took their default
     // action away); the rest of the demo is batch work.
     end_at_a_signal();
-    println!("\nthe dataset: {}", dataset.display());
-    println!("  manifest.toml, journal.jsonl, samples/NNNN.exr (f32 RGB, radiance per unit irradiance), classes.png");
+    say!("\nthe dataset: {}", dataset.display());
+    say!("  manifest.toml, journal.jsonl, samples/NNNN.exr (f32 RGB, radiance per unit irradiance), classes.png");
 
-    println!("\nreflectrig eval: E_avg of every method, reconstructed from the 320 regular samples, against all 1280\n");
+    say!("\nreflectrig eval: E_avg of every method, reconstructed from the 320 regular samples, against all 1280\n");
     let eval = EvalSpec { dataset: dataset.clone(), methods: Methods::All, subset: Subset::Regular(320), chart: Some(out.join("e_avg.png")), lobes: false };
     let report = jobs::eval::eval(&eval, &Bar::new())?;
-    print!("{}", cli::report::eval(&report, cli::Format::Table)?);
-    println!("the chart: {}", report.chart.display());
+    say_part!("{}", cli::report::eval(&report, cli::Format::Table)?);
+    say!("the chart: {}", report.chart.display());
 
     // A glossy pixel (the highlight's lobe) and a shadowed one, for the pictures.
     let captured = Captured::open(&dataset)?;
@@ -219,14 +247,14 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
     };
     let sheet = jobs::eval::inspect(&inspect)?.sheet;
     let listed: Vec<String> = pixels.iter().map(|(x, y)| format!("{x},{y}")).collect();
-    println!("\nreflectrig inspect: reconstructed functions of pixels {} on the paraboloid disk", listed.join(" and "));
-    println!("the contact sheet: {}", sheet.display());
+    say!("\nreflectrig inspect: reconstructed functions of pixels {} on the paraboloid disk", listed.join(" and "));
+    say!("the contact sheet: {}", sheet.display());
 
     let field = jobs::process::processed_field(&dataset);
     if let Some(p) = &config.processing {
-        println!("\nthe capture's [processing] hand-off: {} reconstruction, {} coefficients, {}", p.method, p.basis, p.selection);
+        say!("\nthe capture's [processing] hand-off: {} reconstruction, {} coefficients, {}", p.method, p.basis, p.selection);
     }
-    println!("the field: {}", field.display());
+    say!("the field: {}", field.display());
     let relight = RelightSpec {
         field,
         light: LightSpec::SliverAnimation { frames: 32, width_deg: 11.25 },
@@ -235,25 +263,21 @@ fn demo(out: Option<PathBuf>) -> anyhow::Result<ExitCode> {
         force: false,
     };
     let relit = jobs::relight::relight_frames(&relight, &Bar::new())?;
-    println!(
-        "\nreflectrig relight: a light sliver 11.25° wide turning around the object, {} frames, {:.2} ms each",
-        relit.frames,
-        relit.seconds_per_frame * 1e3
-    );
-    println!("the frames: {} (frame_NNNN.exr linear, frame_NNNN.png tone-mapped)", relight.out.display());
-    println!("\nreflectrig export: the object for the RTI viewers, fitted in the camera's frame on display values");
+    say!("\nreflectrig relight: a light sliver 11.25° wide turning around the object, {} frames, {:.2} ms each", relit.frames, relit.seconds_per_frame * 1e3);
+    say!("the frames: {} (frame_NNNN.exr linear, frame_NNNN.png tone-mapped)", relight.out.display());
+    say!("\nreflectrig export: the object for the RTI viewers, fitted in the camera's frame on display values");
     for (format, name) in [(Format::Ptm, "object.ptm"), (Format::Rti, "object.rti"), (Format::Web, "web")] {
         let spec = ExportSpec::new(&dataset, format, &out.join(name));
         let done = jobs::export::export(&spec, &jobs::Silent)?;
-        print!("{}", cli::report::export(&spec, &done));
+        say_part!("{}", cli::report::export(&spec, &done));
     }
-    println!("(RTIViewer opens object.ptm and object.rti; OpenLIME and relight's viewer open web/info.json)");
+    say!("(RTIViewer opens object.ptm and object.rti; OpenLIME and relight's viewer open web/info.json)");
     Ok(ExitCode::SUCCESS)
 }
 
 #[cfg(not(feature = "simulated-rig"))]
 fn demo(_: Option<PathBuf>) -> anyhow::Result<ExitCode> {
-    eprintln!("reflectrig demo runs on the simulated rig, which this build leaves out (the `simulated-rig` feature). Nothing was done.");
+    esay!("reflectrig demo runs on the simulated rig, which this build leaves out (the `simulated-rig` feature). Nothing was done.");
     Ok(ExitCode::from(2))
 }
 
@@ -281,13 +305,13 @@ fn demo_pixels(captured: &reflectrig::dataset::read::Captured) -> Vec<(usize, us
 fn bracketing(config: PathBuf, every: usize) -> anyhow::Result<ExitCode> {
     let spec = jobs::study::bracketing::BracketingSpec { config, every };
     let report = runtime()?.block_on(jobs::study::bracketing::bracketing(&spec))?;
-    print!("{}", cli::report::bracketing(&report));
+    say_part!("{}", cli::report::bracketing(&report));
     Ok(ExitCode::SUCCESS)
 }
 
 #[cfg(not(feature = "simulated-rig"))]
 fn bracketing(_: PathBuf, _: usize) -> anyhow::Result<ExitCode> {
-    eprintln!("reflectrig study bracketing runs on the simulated rig, which this build leaves out (the `simulated-rig` feature). Nothing was done.");
+    esay!("reflectrig study bracketing runs on the simulated rig, which this build leaves out (the `simulated-rig` feature). Nothing was done.");
     Ok(ExitCode::from(2))
 }
 
@@ -295,11 +319,11 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
     match command {
         Command::CheckConfig { file } => Ok(match RigConfig::load(&file) {
             Ok(config) => {
-                print!("{}", cli::check_config::summary(&config));
+                say_part!("{}", cli::check_config::summary(&config));
                 ExitCode::SUCCESS
             }
             Err(e) => {
-                eprintln!("error: {e}");
+                esay!("error: {e}");
                 ExitCode::from(2)
             }
         }),
@@ -307,13 +331,13 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             let spec = match jobs::capture::CaptureSpec::from_options(config, out, resume, dry_run, verify) {
                 Ok(spec) => spec,
                 Err(e) => {
-                    eprintln!("error: {e}");
+                    esay!("error: {e}");
                     return Ok(ExitCode::from(2));
                 }
             };
             let ended = runtime()?.block_on(cli::capture::run(&spec))?;
             let (message, code) = cli::capture::report(&ended, dry_run);
-            println!("{message}");
+            say!("{message}");
             Ok(ExitCode::from(code))
         }
         Command::Demo { out } => demo(out),
@@ -332,12 +356,12 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Study { study: cli::Study::Bracketing { config, every } } => bracketing(config, every),
         Command::LightsOff { rig } => {
             let port = runtime()?.block_on(jobs::capture::lights_off(&rig))?;
-            println!("every light of the brace on {port} is off");
+            say!("every light of the brace on {port} is off");
             Ok(ExitCode::SUCCESS)
         }
         Command::Import { lp, out } => {
             let n = reflectrig::dataset::import::import(&lp, &out).map_err(jobs::JobError::from)?;
-            println!("imported {n} samples into {}; next: reflectrig eval {} --subset {}", out.display(), out.display(), jobs::eval::suggested_subset(n));
+            say!("imported {n} samples into {}; next: reflectrig eval {} --subset {}", out.display(), out.display(), jobs::eval::suggested_subset(n));
             Ok(ExitCode::SUCCESS)
         }
         Command::Process(args) if args.slurm.is_some() => {
@@ -349,7 +373,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
                 program: std::env::current_exe()?,
             };
             let submitted = jobs::slurm::submit(&spec)?;
-            println!(
+            say!(
                 "submitted {} shard(s) as Slurm job array {} and the merge into {} as job {} (parts and logs in {})",
                 spec.shards,
                 submitted.array_job,
@@ -358,16 +382,16 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
                 submitted.parts.display()
             );
             if args.wait {
-                println!("waiting for them; a signal ends the waiting, not the jobs (`scancel {} {}` ends those)", submitted.array_job, submitted.merge_job);
+                say!("waiting for them; a signal ends the waiting, not the jobs (`scancel {} {}` ends those)", submitted.array_job, submitted.merge_job);
                 jobs::slurm::wait(&submitted, std::time::Duration::from_secs(1))?;
-                println!("{}: merged from {} shard(s)", submitted.out.display(), spec.shards);
+                say!("{}: merged from {} shard(s)", submitted.out.display(), spec.shards);
             }
             Ok(ExitCode::SUCCESS)
         }
         Command::Field { command: cli::FieldCommand::Merge { parts, out } } => {
             jobs::output_file("--out", &out)?;
             let merged = reflectrig::field::merge::merge(&parts, &out)?;
-            println!("{}: {} parts, {} tiles, {} bytes", out.display(), merged.parts, merged.tiles, merged.bytes);
+            say!("{}: {} parts, {} tiles, {} bytes", out.display(), merged.parts, merged.tiles, merged.bytes);
             Ok(ExitCode::SUCCESS)
         }
         Command::Process(args) => {
@@ -378,7 +402,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
                 0 => String::new(),
                 n => format!(" ({:.1} per pixel)", p.bytes as f64 / n as f64),
             };
-            println!(
+            say!(
                 "{}: {} pixels, {:.1} coefficients per pixel on average, {} bytes{per_pixel}, {:.1} s",
                 spec.out.display(),
                 p.pixels,
@@ -393,14 +417,14 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
                 .filter(|&(s, t)| *s != "lobes" || t > 0.0)
                 .map(|(s, t)| format!("{s} {:.0} %", 100.0 * t / busy))
                 .collect();
-            println!("{:.0} object pixels per second; time by stage: {}; peak memory {:.0} MB", p.pixels_per_second(), shares.join(", "), p.peak_memory_mb);
+            say!("{:.0} object pixels per second; time by stage: {}; peak memory {:.0} MB", p.pixels_per_second(), shares.join(", "), p.peak_memory_mb);
             if p.models.len() > 1 || matches!(spec.method, reflectrig::recon::Method::Auto { .. }) {
                 let models: Vec<String> = p.models.iter().map(|(m, n)| format!("{m} {:.1} %", 100.0 * *n as f64 / p.pixels.max(1) as f64)).collect();
-                println!("pixels per model (mbaL: MBA stopped after L levels, kept as its lattice): {}", models.join(", "));
+                say!("pixels per model (mbaL: MBA stopped after L levels, kept as its lattice): {}", models.join(", "));
             }
             if let Some((outcomes, lobes)) = &p.lobes {
                 let shares: Vec<String> = outcomes.iter().map(|(m, n)| format!("{m} {:.1} %", 100.0 * *n as f64 / p.pixels.max(1) as f64)).collect();
-                println!("specular lobes: {lobes} kept; pixels by the fit's outcome: {}", shares.join(", "));
+                say!("specular lobes: {lobes} kept; pixels by the fit's outcome: {}", shares.join(", "));
             }
             Ok(ExitCode::SUCCESS)
         }
@@ -408,26 +432,21 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Relight(args) => {
             let spec = args.spec();
             let relit = jobs::relight::relight_frames(&spec, &Bar::new())?;
-            println!(
-                "{} frames in {} (frame_NNNN.exr, frame_NNNN.png), {:.4} s per frame to relight",
-                relit.frames,
-                spec.out.display(),
-                relit.seconds_per_frame
-            );
+            say!("{} frames in {} (frame_NNNN.exr, frame_NNNN.png), {:.4} s per frame to relight", relit.frames, spec.out.display(), relit.seconds_per_frame);
             match relit.kept {
-                Some((kept, shared)) => println!(
+                Some((kept, shared)) => say!(
                     "lighting cut: {kept:.0} of the {shared:.0} coefficients the lighting and the field share kept per frame, estimated error at most {:.3} %{}",
                     100.0 * relit.estimate,
                     if relit.mapped { "" } else { " (an older field, laid out in memory: `reflectrig process` it again to map it)" }
                 ),
-                None => println!("exact: every kept coefficient of every pixel"),
+                None => say!("exact: every kept coefficient of every pixel"),
             }
             Ok(ExitCode::SUCCESS)
         }
         Command::Eval(args) => {
             let report = jobs::eval::eval(&args.spec(), &Bar::new())?;
-            print!("{}", cli::report::eval(&report, args.format)?);
-            eprintln!("chart: {}", report.chart.display());
+            say_part!("{}", cli::report::eval(&report, args.format)?);
+            esay!("chart: {}", report.chart.display());
             Ok(ExitCode::SUCCESS)
         }
         Command::Inspect(args) if args.model_map.is_some() => {
@@ -439,7 +458,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
             let object: usize = counts.iter().filter(|(m, _)| m.is_some()).map(|(_, n)| n).sum();
             let shares: Vec<String> =
                 counts.iter().filter_map(|(m, n)| m.map(|m| format!("{} {:.1} %", m.name_in(&method), 100.0 * *n as f64 / object.max(1) as f64))).collect();
-            println!("model map: {} ({} pixels kept: {})", args.out.display(), object, shares.join(", "));
+            say!("model map: {} ({} pixels kept: {})", args.out.display(), object, shares.join(", "));
             Ok(ExitCode::SUCCESS)
         }
         Command::Inspect(args) => {
@@ -454,43 +473,43 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
                     })
                     .collect();
                 let lobes = if lobes.is_empty() { String::new() } else { format!(": {}", lobes.join("; ")) };
-                println!("pixel {x},{y}: {}{lobes}", fit.outcome.name());
+                say!("pixel {x},{y}: {}{lobes}", fit.outcome.name());
             }
-            println!("contact sheet: {}", inspected.sheet.display());
+            say!("contact sheet: {}", inspected.sheet.display());
             Ok(ExitCode::SUCCESS)
         }
         Command::Study { study: cli::Study::Compression(args) } => {
             let spec = args.spec();
             let report = jobs::study::compression::compression(&spec, &Bar::new())?;
-            print!("{}", cli::report::compression(&report));
-            println!("written to {}: {}", spec.out.display(), report.files.join(", "));
+            say_part!("{}", cli::report::compression(&report));
+            say!("written to {}: {}", spec.out.display(), report.files.join(", "));
             Ok(ExitCode::SUCCESS)
         }
         Command::Study { study: cli::Study::Lobes(args) } => {
             let spec = args.spec();
             let report = jobs::study::lobes::lobes(&spec)?;
-            print!("{}", cli::report::lobes(&report));
-            println!("written to {}: {}", spec.out.display(), report.files.join(", "));
+            say_part!("{}", cli::report::lobes(&report));
+            say!("written to {}: {}", spec.out.display(), report.files.join(", "));
             Ok(ExitCode::SUCCESS)
         }
         Command::Study { study: cli::Study::Auto(args) } => {
             let spec = args.spec()?;
             let report = jobs::study::auto::auto(&spec, &Bar::new())?;
-            print!("{}", cli::report::auto(&report));
-            println!("written to {}: {}", spec.out.display(), report.files.join(", "));
+            say_part!("{}", cli::report::auto(&report));
+            say!("written to {}: {}", spec.out.display(), report.files.join(", "));
             Ok(ExitCode::SUCCESS)
         }
         Command::Study { study: cli::Study::Tradeoff(args) } => {
             let spec = match args.spec() {
                 Ok(spec) => spec,
                 Err(e) => {
-                    eprintln!("error: {e}");
+                    esay!("error: {e}");
                     return Ok(ExitCode::from(2));
                 }
             };
             let report = jobs::study::tradeoff::tradeoff(&spec, &Bar::new())?;
-            print!("{}", cli::report::tradeoff(&report));
-            println!("written to {}: {}", spec.out.display(), report.files.join(", "));
+            say_part!("{}", cli::report::tradeoff(&report));
+            say!("written to {}: {}", spec.out.display(), report.files.join(", "));
             Ok(ExitCode::SUCCESS)
         }
         Command::Status { socket } => client(socket, "GET", "/sessions/current"),
@@ -499,35 +518,35 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Abort { socket } => client(socket, "POST", "/sessions/current/abort"),
         Command::Remerge { dataset } => {
             let report = jobs::remerge::remerge(&jobs::remerge::RemergeSpec { dataset: dataset.clone() }, &Bar::new())?;
-            println!("{}: {} samples rebuilt from their RAW files byte for byte", dataset.display(), report.identical + report.restored.len());
+            say!("{}: {} samples rebuilt from their RAW files byte for byte", dataset.display(), report.identical + report.restored.len());
             if !report.restored.is_empty() {
-                println!("  written again (missing or damaged on disk): {:?}", report.restored);
+                say!("  written again (missing or damaged on disk): {:?}", report.restored);
             }
             for (index, why) in &report.differing {
-                eprintln!("  sample {index}: {why}; left as it was");
+                esay!("  sample {index}: {why}; left as it was");
             }
             if report.differing.is_empty() {
                 Ok(ExitCode::SUCCESS)
             } else {
-                eprintln!("{} samples could not be rebuilt as the capture wrote them", report.differing.len());
+                esay!("{} samples could not be rebuilt as the capture wrote them", report.differing.len());
                 Ok(ExitCode::FAILURE)
             }
         }
         Command::Calibrate { dataset, mirror_sphere, grey_target, out } => {
             let spec = jobs::calibrate::CalibrateSpec { dataset, mirror_sphere, grey_target, out };
             let report = jobs::calibrate::calibrate(&spec, &Bar::new())?;
-            print!("{}", cli::report::calibration(&report));
-            println!("written: {} (name it in a rig config as [rig] calibration = \"…\")", spec.out.display());
+            say_part!("{}", cli::report::calibration(&report));
+            say!("written: {} (name it in a rig config as [rig] calibration = \"…\")", spec.out.display());
             Ok(ExitCode::SUCCESS)
         }
         Command::Export(args) => {
             let spec = args.spec();
             if let Err(e) = spec.check() {
-                eprintln!("error: {e}");
+                esay!("error: {e}");
                 return Ok(ExitCode::from(2));
             }
             let done = jobs::export::export(&spec, &Bar::new())?;
-            print!("{}", cli::report::export(&spec, &done));
+            say_part!("{}", cli::report::export(&spec, &done));
             Ok(ExitCode::SUCCESS)
         }
     }

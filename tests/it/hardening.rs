@@ -712,6 +712,24 @@ fn signalled_while_writing(args: &[&str], folder: &Path, prefix: &str, signal: n
     child.wait_with_output().unwrap()
 }
 
+/// A command whose stdout was a closed pipe (`reflectrig … | head`) did its work and then
+/// panicked printing its summary: "failed printing to stdout: Broken pipe", exit 101.
+#[test]
+fn a_command_whose_stdout_is_a_closed_pipe_does_its_work_and_succeeds() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("frames");
+    let mut child = std::process::Command::new(common::reflectrig_bin())
+        .args(["relight", small_field().to_str().unwrap(), "--light", "dir:30:0", "--out", out.to_str().unwrap()])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let o = child.wait_with_output().unwrap();
+    assert!(o.status.success() && !said(&o).contains("panicked"), "{}", said(&o));
+    assert!(out.join("frame_0000.exr").is_file() && out.join("frame_0000.png").is_file());
+}
+
 /// With its stderr a closed pipe (`… 2>&1 | head`, a terminal that hung up), the signal
 /// watcher's message panicked its thread, and the command ran on, deaf to every signal.
 #[test]
