@@ -712,18 +712,24 @@ fn signalled_while_writing(args: &[&str], folder: &Path, prefix: &str, signal: n
     child.wait_with_output().unwrap()
 }
 
+/// `reflectrig relight` of `small_field` under `light` into `out`, with its stdout and
+/// stderr piped; the caller closes the one it tests.
+fn relight_piped(light: &str, out: &Path) -> std::process::Child {
+    std::process::Command::new(common::reflectrig_bin())
+        .args(["relight", small_field().to_str().unwrap(), "--light", light, "--out", out.to_str().unwrap()])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
 /// A command whose stdout was a closed pipe (`reflectrig … | head`) did its work and then
 /// panicked printing its summary: "failed printing to stdout: Broken pipe", exit 101.
 #[test]
 fn a_command_whose_stdout_is_a_closed_pipe_does_its_work_and_succeeds() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("frames");
-    let mut child = std::process::Command::new(common::reflectrig_bin())
-        .args(["relight", small_field().to_str().unwrap(), "--light", "dir:30:0", "--out", out.to_str().unwrap()])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut child = relight_piped("dir:30:0", &out);
     drop(child.stdout.take());
     let o = child.wait_with_output().unwrap();
     assert!(o.status.success() && !said(&o).contains("panicked"), "{}", said(&o));
@@ -737,12 +743,7 @@ fn a_signal_ends_a_batch_command_whose_stderr_is_gone() {
     use std::os::unix::process::ExitStatusExt;
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("frames");
-    let mut child = std::process::Command::new(common::reflectrig_bin())
-        .args(["relight", small_field().to_str().unwrap(), "--light", "sliver-anim:100000:5", "--out", out.to_str().unwrap()])
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut child = relight_piped("sliver-anim:100000:5", &out);
     drop(child.stderr.take());
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
     while !out.join("frame_0000.png").is_file() {

@@ -38,6 +38,13 @@ fn write_rti_folder_of(dir: &Path, n: usize, clipping: usize) {
     std::fs::write(dir.join("lights.lp"), lp).unwrap();
 }
 
+/// Imports `dir`'s `lights.lp` (as [`write_rti_folder_of`] writes it) into `dir/dataset`.
+fn import_folder(dir: &Path) -> (std::path::PathBuf, std::process::Output) {
+    let data = dir.join("dataset");
+    let o = reflectrig(&["import", "--lp", dir.join("lights.lp").to_str().unwrap(), "--out", data.to_str().unwrap()]);
+    (data, o)
+}
+
 #[test]
 fn an_lp_folder_imports_and_evaluates_with_the_methods_that_take_irregular_directions() {
     let dir = tempfile::tempdir().unwrap();
@@ -98,8 +105,7 @@ fn an_lp_folder_imports_and_evaluates_with_the_methods_that_take_irregular_direc
 fn a_small_import_is_told_a_subset_it_can_evaluate_and_all_skips_the_fits_it_cannot_make() {
     let dir = tempfile::tempdir().unwrap();
     write_rti_folder_of(dir.path(), 20, 1);
-    let out = dir.path().join("dataset");
-    let o = reflectrig(&["import", "--lp", dir.path().join("lights.lp").to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let (out, o) = import_folder(dir.path());
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success() && stdout.contains("imported 20 samples") && stdout.ends_with("--subset every:2\n"), "{}", common::said(&o));
     let chart = dir.path().join("e.png");
@@ -129,8 +135,7 @@ fn a_small_import_is_told_a_subset_it_can_evaluate_and_all_skips_the_fits_it_can
 fn inspect_of_an_import_draws_every_method_the_directions_take_and_skips_the_rest() {
     let dir = tempfile::tempdir().unwrap();
     write_rti_folder(dir.path());
-    let data = dir.path().join("dataset");
-    let o = reflectrig(&["import", "--lp", dir.path().join("lights.lp").to_str().unwrap(), "--out", data.to_str().unwrap()]);
+    let (data, o) = import_folder(dir.path());
     assert!(o.status.success(), "{}", common::said(&o));
     let out = dir.path().join("inspect");
     let o = reflectrig(&["inspect", data.to_str().unwrap(), "--pixel", "2,1", "--out", out.to_str().unwrap()]);
@@ -163,8 +168,7 @@ fn inspect_of_an_import_draws_every_method_the_directions_take_and_skips_the_res
 fn an_export_fits_a_pixel_clipped_under_most_lights_through_the_samples_it_has_and_says_so() {
     let dir = tempfile::tempdir().unwrap();
     write_rti_folder_of(dir.path(), 20, 16);
-    let data = dir.path().join("dataset");
-    let o = reflectrig(&["import", "--lp", dir.path().join("lights.lp").to_str().unwrap(), "--out", data.to_str().unwrap()]);
+    let (data, o) = import_folder(dir.path());
     assert!(o.status.success(), "{}", common::said(&o));
     for (format, out) in [("rti", "x.rti"), ("ptm", "x.ptm"), ("web", "web")] {
         let out = dir.path().join(out);
