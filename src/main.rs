@@ -390,6 +390,7 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
         }
         Command::Field { command: cli::FieldCommand::Merge { parts, out } } => {
             jobs::output_file("--out", &out)?;
+            jobs::refuse_output_in_dataset("--out", &out)?;
             let merged = reflectrig::field::merge::merge(&parts, &out)?;
             say!("{}: {} parts, {} tiles, {} bytes", out.display(), merged.parts, merged.tiles, merged.bytes);
             Ok(ExitCode::SUCCESS)

@@ -706,6 +706,12 @@ pub fn discard_unstarted(dir: &Path, made_folder: bool) -> bool {
     true
 }
 
+/// The dataset whose folder is `path` or holds it, if any: the nearest folder on the way up
+/// with a manifest. Only the capture that owns a dataset writes in its folder.
+pub fn dataset_holding(path: &Path) -> Option<PathBuf> {
+    path.ancestors().find(|a| a.join(MANIFEST).is_file()).map(Path::to_path_buf)
+}
+
 /// Refuses a folder that cannot become a new dataset: one holding a dataset or other
 /// files, or one inside another dataset.
 pub fn check_new_folder(dir: &Path) -> Result<(), DatasetError> {
@@ -716,8 +722,8 @@ pub fn check_new_folder(dir: &Path) -> Result<(), DatasetError> {
         return Err(DatasetError::NotEmpty { dir: dir.to_path_buf() });
     }
     let absolute = std::path::absolute(dir).unwrap_or_else(|_| dir.to_path_buf());
-    if let Some(dataset) = absolute.ancestors().skip(1).find(|a| a.join(MANIFEST).is_file()) {
-        return Err(DatasetError::InsideDataset { dir: dir.to_path_buf(), dataset: dataset.to_path_buf() });
+    if let Some(dataset) = absolute.parent().and_then(dataset_holding) {
+        return Err(DatasetError::InsideDataset { dir: dir.to_path_buf(), dataset });
     }
     let Ok(entries) = std::fs::read_dir(dir) else { return Ok(()) };
     for e in entries.flatten() {

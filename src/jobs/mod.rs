@@ -179,14 +179,17 @@ fn resolved(path: &Path) -> PathBuf {
     let absolute = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
     for base in absolute.ancestors() {
         if let Ok(real) = base.canonicalize() {
-            return real.join(absolute.strip_prefix(base).unwrap_or(Path::new("")));
+            // Not `real.join("")`, which ends in a separator.
+            let rest = absolute.strip_prefix(base).unwrap_or(Path::new(""));
+            return if rest.as_os_str().is_empty() { real } else { real.join(rest) };
         }
     }
     absolute
 }
 
 /// Refuses to write `out` (given as `option`) inside (or over) the dataset or file
-/// `input`: no job writes over its own inputs.
+/// `input`: no job writes over its own inputs. Nor inside another dataset
+/// ([`refuse_output_in_dataset`]).
 pub fn refuse_output_inside(option: &str, input: &Path, out: &Path) -> Result<(), JobError> {
     if resolved(out).starts_with(resolved(input)) {
         let what = if input.is_dir() { "inside the dataset" } else { "the file" };
@@ -196,7 +199,22 @@ pub fn refuse_output_inside(option: &str, input: &Path, out: &Path) -> Result<()
             input.display()
         )));
     }
-    Ok(())
+    refuse_output_in_dataset(option, out)
+}
+
+/// Refuses to write `out` (given as `option`) in a dataset's folder, or as it: that folder
+/// is its capture's alone (the manifest, the journal and the samples, which a resume and
+/// `remerge` write), and a relit frame or a field among them is copied and archived as
+/// part of the capture.
+pub fn refuse_output_in_dataset(option: &str, out: &Path) -> Result<(), JobError> {
+    match crate::dataset::dataset_holding(&resolved(out)) {
+        Some(dataset) => Err(JobError::Invalid(format!(
+            "{option} {} is inside the dataset {}, whose folder holds its capture alone; write it elsewhere",
+            out.display(),
+            dataset.display()
+        ))),
+        None => Ok(()),
+    }
 }
 
 /// `<dir><suffix>` beside `dir`: where a dataset's field (`.field`) and chart go.

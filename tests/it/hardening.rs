@@ -217,6 +217,47 @@ fn no_command_writes_over_its_own_inputs() {
     assert_eq!(std::fs::read(&field).unwrap(), bytes);
 }
 
+/// Every file under `dir`, sorted.
+fn files_under(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap().flatten() {
+        if e.file_type().unwrap().is_dir() {
+            out.extend(files_under(&e.path()));
+        } else {
+            out.push(e.path());
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn no_command_writes_into_another_datasets_folder() {
+    let (dir, data) = copy_of_small_dataset();
+    let (_other, victim) = copy_of_small_dataset();
+    let before = files_under(&victim);
+    let field = dir.path().join("small.field");
+    let out = reflectrig(&["process", data.to_str().unwrap(), "--coeffs", "8", "--out", field.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", said(&out));
+    let (d, f) = (data.to_str().unwrap(), field.to_str().unwrap());
+    let into = |name: &str| victim.join(name).to_str().unwrap().to_string();
+    let (v, frames, x_field, chart, lp) = (into(""), into("samples/relit"), into("x.field"), into("e.png"), into("lp"));
+    for args in [
+        vec!["relight", f, "--light", "dir:30:0", "--out", &v],
+        vec!["relight", f, "--light", "dir:30:0", "--out", &frames],
+        vec!["process", d, "--coeffs", "8", "--out", &x_field],
+        vec!["eval", d, "--methods", "linear", "--subset", "all", "--chart", &chart],
+        vec!["export", d, "--format", "lp", "--out", &lp],
+        vec!["field", "merge", f, "--out", &x_field],
+    ] {
+        let out = reflectrig(&args);
+        no_panic(&out);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {}", said(&out));
+        assert!(said(&out).contains(&format!("is inside the dataset {}", victim.display())), "{args:?}: {}", said(&out));
+    }
+    assert_eq!(files_under(&victim), before, "the other dataset's folder is as it was");
+}
+
 #[test]
 fn fields_and_exports_are_made_with_the_users_umask_not_owner_only() {
     use std::os::unix::fs::PermissionsExt;
