@@ -707,9 +707,10 @@ pub fn discard_unstarted(dir: &Path, made_folder: bool) -> bool {
 }
 
 /// The dataset whose folder is `path` or holds it, if any: the nearest folder on the way up
-/// with a manifest. Only the capture that owns a dataset writes in its folder.
+/// with a manifest and a journal (a `manifest.toml` alone may be another tool's). Only the
+/// capture that owns a dataset writes in its folder.
 pub fn dataset_holding(path: &Path) -> Option<PathBuf> {
-    path.ancestors().find(|a| a.join(MANIFEST).is_file()).map(Path::to_path_buf)
+    path.ancestors().find(|a| a.join(MANIFEST).is_file() && a.join(JOURNAL).is_file()).map(Path::to_path_buf)
 }
 
 /// Refuses a folder that cannot become a new dataset: one holding a dataset or other
@@ -866,6 +867,22 @@ mod tests {
         let made_here = made("made-here");
         assert!(discard_unstarted(&made_here, true));
         assert!(!made_here.exists());
+    }
+
+    #[test]
+    fn the_dataset_holding_a_path_is_the_nearest_folder_with_a_manifest_and_a_journal() {
+        let dir = tempfile::tempdir().unwrap();
+        let (outer, inner) = (dir.path().join("project"), dir.path().join("project/ds"));
+        std::fs::create_dir_all(inner.join(SAMPLES)).unwrap();
+        // Another tool's manifest is no dataset.
+        std::fs::write(outer.join(MANIFEST), "[package]").unwrap();
+        assert_eq!(dataset_holding(&inner.join("samples/frame.exr")), None);
+        std::fs::write(inner.join(MANIFEST), "").unwrap();
+        std::fs::write(inner.join(JOURNAL), "").unwrap();
+        for path in [inner.clone(), inner.join("x.field"), inner.join("samples/relit/frame.exr")] {
+            assert_eq!(dataset_holding(&path), Some(inner.clone()), "{}", path.display());
+        }
+        assert_eq!(dataset_holding(&outer.join("ds.field")), None);
     }
 
     #[test]
