@@ -670,10 +670,12 @@ pub struct SliverArgs {
 #[derive(Debug, Args)]
 pub struct TradeoffArgs {
     pub dataset: PathBuf,
-    /// The captures to compare, as subsets of the dataset's samples: all, steps:K (every
-    /// light at every K-th step), regular (every other step and light) and every:K.
-    #[arg(long, value_delimiter = ',', default_value = "all,steps:2,regular,every:4")]
-    pub captures: Vec<reflectrig::jobs::study::tradeoff::Capture>,
+    /// The captures to compare, as subsets of the dataset's samples, comma-separated: all,
+    /// steps:K (every light at every K-th step), regular (every other step and light) and
+    /// every:K [default: all,steps:2,regular,every:4; of an import, which has no turntable
+    /// steps, all,every:4].
+    #[arg(long)]
+    pub captures: Option<reflectrig::jobs::study::tradeoff::Captures>,
     /// The methods (as for eval; `all` for every one).
     #[arg(long, default_value = "all")]
     pub methods: String,
@@ -697,7 +699,7 @@ impl TradeoffArgs {
         let cells = reflectrig_core::sphere::LatLong::RIG.len();
         Ok(reflectrig::jobs::study::tradeoff::TradeoffSpec {
             dataset: self.dataset.clone(),
-            captures: self.captures.clone(),
+            captures: self.captures.clone().unwrap_or(reflectrig::jobs::study::tradeoff::Captures::Default),
             methods: Method::parse_list(&self.methods).map_err(|e| format!("--methods: {e}"))?,
             bases: self.bases.clone(),
             rules: self

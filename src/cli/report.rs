@@ -218,6 +218,8 @@ pub fn tradeoff(report: &reflectrig::jobs::study::tradeoff::TradeoffReport) -> S
     // The named columns are as wide as their longest entry (`every:2000`, `idw-all+lobes`).
     let rule = |r: &Row| if r.rule == "threshold" { format!("threshold {}%", r.value * 100.0) } else { format!("{} {}", r.rule, r.value) };
     let capture_time = |r: &Row| if r.capture_seconds.is_finite() { duration(r.capture_seconds) } else { "-".into() };
+    // Without a ground truth (or pixels of a class) an error is not measured: `-`, not NaN.
+    let percent = |x: f64| if x.is_finite() { format!("{:.2}%", x * 100.0) } else { "-".into() };
     let width = |head: &str, cell: &dyn Fn(&Row) -> String| front.iter().map(|r| cell(r).chars().count()).fold(head.len(), usize::max);
     let (wc, wm, wb, wr, wt) = (
         width("capture", &|r| r.capture.clone()),
@@ -233,7 +235,7 @@ pub fn tradeoff(report: &reflectrig::jobs::study::tradeoff::TradeoffReport) -> S
     for r in front {
         let marks: String = [(r.front_time, 't'), (r.front_bytes, 'b'), (r.front_capture, 'c')].iter().map(|&(on, c)| if on { c } else { '.' }).collect();
         s += &format!(
-            "{:<wc$} {:>7} {:<wm$} {:<wb$} {:<wr$} {:>wt$} {:>7.0} {:>9.0} {:>7.2}% {:>7.2}% {:>7.2}% {:>7.2}% {:>7.2}% {:>5}\n",
+            "{:<wc$} {:>7} {:<wm$} {:<wb$} {:<wr$} {:>wt$} {:>7.0} {:>9.0} {:>8} {:>8} {:>8} {:>8} {:>8} {:>5}\n",
             r.capture,
             r.samples,
             r.method,
@@ -242,11 +244,11 @@ pub fn tradeoff(report: &reflectrig::jobs::study::tradeoff::TradeoffReport) -> S
             capture_time(r),
             r.pixels_per_second,
             r.bytes_per_pixel,
-            r.e_avg * 100.0,
-            r.l2_truth * 100.0,
-            r.h1_truth * 100.0,
-            r.l2_diffuse * 100.0,
-            r.l2_specular * 100.0,
+            percent(r.e_avg),
+            percent(r.l2_truth),
+            percent(r.h1_truth),
+            percent(r.l2_diffuse),
+            percent(r.l2_specular),
             marks
         );
     }

@@ -51,13 +51,7 @@ impl Subset {
             Subset::Every(k) => return Ok((0..n).step_by(k).collect()),
             Subset::Regular(want) => want,
         };
-        let steps = captured.manifest.sample.iter().map(|s| s.step).max().unwrap_or(0) + 1;
-        let lights = captured.manifest.sample.iter().map(|s| s.light).max().unwrap_or(0) + 1;
-        let regular = !captured.manifest.data.contains_key(crate::dataset::import::IMPORTED_FROM)
-            && steps as usize * lights as usize == n
-            && captured.manifest.sample.iter().enumerate().all(|(i, s)| (s.step * lights + s.light) as usize == i)
-            && lights % 2 == 0;
-        if !regular {
+        let Some((steps, lights)) = rig_plan(captured) else {
             return Err(JobError::Invalid(format!(
                 "--subset {want} needs the rig's plan of turntable steps × lights, which this dataset does not have; use --subset {}",
                 match suggested_subset(n).as_str() {
@@ -65,13 +59,27 @@ impl Subset {
                     every => format!("{every} or --subset all"),
                 }
             )));
-        }
+        };
         let sub = DirectionSet::nominal(steps, lights).regular_subset();
         if sub.len() != want {
             return Err(JobError::Invalid(format!("this dataset's regular subset has {} samples, not {want}; use --subset {}", sub.len(), sub.len())));
         }
         Ok(sub)
     }
+}
+
+/// The rig's plan of the dataset's samples, (turntable steps, lights), if it has one: a
+/// capture's samples are every light at every step, in that order, of a brace with a light
+/// on each side; an import's directions come from another rig and have none.
+pub fn rig_plan(captured: &Captured) -> Option<(u32, u32)> {
+    let samples = &captured.manifest.sample;
+    let steps = samples.iter().map(|s| s.step).max().unwrap_or(0) + 1;
+    let lights = samples.iter().map(|s| s.light).max().unwrap_or(0) + 1;
+    let planned = !captured.manifest.data.contains_key(crate::dataset::import::IMPORTED_FROM)
+        && steps as usize * lights as usize == samples.len()
+        && samples.iter().enumerate().all(|(i, s)| (s.step * lights + s.light) as usize == i)
+        && lights % 2 == 0;
+    planned.then_some((steps, lights))
 }
 
 /// The `--subset` to suggest for a dataset of this many samples with no plan of the rig's

@@ -129,6 +129,43 @@ fn a_small_import_is_told_a_subset_it_can_evaluate_and_all_skips_the_fits_it_can
     assert!(!o.status.success() && common::said(&o).contains("use --subset every:2 or --subset all"), "{}", common::said(&o));
 }
 
+/// `study tradeoff` of an import with its default captures failed on `regular` (exit 2),
+/// and `steps:2` ran on every sample (an import's are all step 0) under the name of half.
+#[test]
+fn the_tradeoff_study_of_an_import_compares_the_captures_it_has_and_skips_the_rigs_plan() {
+    let dir = tempfile::tempdir().unwrap();
+    write_rti_folder_of(dir.path(), 40, 1);
+    let (data, o) = import_folder(dir.path());
+    assert!(o.status.success(), "{}", common::said(&o));
+    let study = |out: &str, captures: Option<&str>| {
+        let out = dir.path().join(out);
+        let mut args = vec!["study", "tradeoff", data.to_str().unwrap(), "--methods", "mba", "--bases", "cdf97", "--rules", "coeffs:64", "--frames", "2"];
+        if let Some(c) = captures {
+            args.extend(["--captures", c]);
+        }
+        args.extend(["--out", out.to_str().unwrap()]);
+        (reflectrig(&args), out)
+    };
+    let (o, out) = study("default", None);
+    let said = common::said(&o);
+    assert!(o.status.success(), "{said}");
+    for capture in ["steps:2", "regular"] {
+        assert!(said.contains(&format!("skipped {capture}: needs the rig's plan")) && said.contains("an import"), "{said}");
+    }
+    assert!(said.contains("no capture times: an import records no rig") && !said.contains("rig: missing"), "{said}");
+    // No truth: the errors it cannot measure are `-`, not NaN.
+    assert!(!String::from_utf8_lossy(&o.stdout).contains("NaN"), "{said}");
+    let csv = std::fs::read_to_string(out.join("tradeoff.csv")).unwrap();
+    let captures: Vec<&str> = csv.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(captures, ["all", "every:4"], "{csv}");
+    // Asked for by name, a part of the plan is refused.
+    for capture in ["steps:2", "regular"] {
+        let (o, _) = study(capture, Some(capture));
+        assert_eq!(o.status.code(), Some(2), "{capture}: {}", common::said(&o));
+        assert!(common::said(&o).contains(&format!("--captures {capture}: needs the rig's plan")), "{}", common::said(&o));
+    }
+}
+
 /// `inspect` of an import with its default `--methods all` failed on the first lattice
 /// method ("wavelet53 needs the rig's regular lattice of directions").
 #[test]

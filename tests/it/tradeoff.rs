@@ -95,12 +95,12 @@ fn the_tradeoff_study_measures_every_setting_and_marks_exactly_the_undominated_o
 /// pixel finds: the same E_avg, errors against the truth and field bytes, to the bit.
 #[test]
 fn the_tradeoff_study_fed_in_chunks_finds_what_it_finds_in_one() {
-    use reflectrig::jobs::study::tradeoff::{tradeoff, Capture, TradeoffSpec};
+    use reflectrig::jobs::study::tradeoff::{tradeoff, Capture, Captures, TradeoffSpec};
     let dir = tempfile::tempdir().unwrap();
     let run = |chunk_pixels: usize| {
         let spec = TradeoffSpec {
             dataset: sim_small_dataset().to_path_buf(),
-            captures: vec![Capture::All, Capture::Regular],
+            captures: Captures::List(vec![Capture::All, Capture::Regular]),
             methods: vec!["mba".parse().unwrap()],
             bases: vec![reflectrig::wavelet::Kernel::Cdf97],
             rules: vec![reflectrig::field::Rule::Threshold(0.01)],

@@ -72,20 +72,54 @@ impl std::fmt::Display for Capture {
 }
 
 impl Capture {
+    /// Whether this capture is a part of the rig's plan (turntable steps × lights), which
+    /// a dataset without one (an import) cannot give.
+    fn needs_plan(self) -> bool {
+        matches!(self, Capture::Steps(_) | Capture::Regular)
+    }
+
     /// The sample indices of this capture of `captured`.
     fn indices(self, captured: &Captured) -> Result<Vec<usize>, JobError> {
         let samples = &captured.manifest.sample;
         use crate::jobs::eval::Subset;
+        if self.needs_plan() && crate::jobs::eval::rig_plan(captured).is_none() {
+            return Err(JobError::Invalid(format!("--captures {self}: {}; use every:K or all", no_plan(captured))));
+        }
         match self {
             Capture::All => Subset::All.indices(captured),
             Capture::Steps(k) => Ok((0..samples.len()).filter(|&i| samples[i].step.is_multiple_of(k)).collect()),
-            Capture::Regular => Subset::Regular(samples.len() / 4).indices(captured).map_err(|_| {
-                JobError::Invalid(
-                    "--captures regular needs the rig's plan of turntable steps × lights, which this dataset does not have; use every:K or all".into(),
-                )
-            }),
+            Capture::Regular => Subset::Regular(samples.len() / 4).indices(captured),
             Capture::Every(k) => Subset::Every(k).indices(captured),
         }
+    }
+}
+
+/// Why the steps and the regular subset are not there to compare.
+fn no_plan(captured: &Captured) -> String {
+    let import = if captured.manifest.data.contains_key(crate::dataset::import::IMPORTED_FROM) { " (an import from another rig)" } else { "" };
+    format!("needs the rig's plan of turntable steps × lights, which this dataset{import} does not have")
+}
+
+/// The captures the study compares unless told: the whole capture, half of its turntable
+/// steps, the rig's regular subset (a quarter) and every 4th sample.
+pub const DEFAULT_CAPTURES: [Capture; 4] = [Capture::All, Capture::Steps(2), Capture::Regular, Capture::Every(4)];
+
+/// Which captures the study compares.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Captures {
+    /// [`DEFAULT_CAPTURES`], but for those a dataset without the rig's plan (an import)
+    /// cannot give, which are skipped and said so.
+    Default,
+    /// As named: one the dataset cannot give is refused.
+    List(Vec<Capture>),
+}
+
+impl std::str::FromStr for Captures {
+    type Err = String;
+
+    /// A comma-separated list of captures.
+    fn from_str(list: &str) -> Result<Captures, String> {
+        list.split(',').map(|c| c.trim().parse()).collect::<Result<_, _>>().map(Captures::List)
     }
 }
 
@@ -102,7 +136,7 @@ pub fn parse_rule(s: &str, cells: usize) -> Result<Rule, String> {
 #[derive(Debug, Clone)]
 pub struct TradeoffSpec {
     pub dataset: PathBuf,
-    pub captures: Vec<Capture>,
+    pub captures: Captures,
     pub methods: Vec<Method>,
     pub bases: Vec<Kernel>,
     pub rules: Vec<Rule>,
@@ -159,7 +193,7 @@ struct Basis {
 const TRANSFORM_BATCH: usize = 256;
 
 pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<TradeoffReport, JobError> {
-    if spec.captures.is_empty() || spec.methods.is_empty() || spec.bases.is_empty() || spec.rules.is_empty() {
+    if spec.captures == Captures::List(Vec::new()) || spec.methods.is_empty() || spec.bases.is_empty() || spec.rules.is_empty() {
         return Err(JobError::Invalid("give at least one capture, method, basis and rule".into()));
     }
     if spec.chunk_pixels == 0 {
@@ -170,7 +204,17 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
     crate::jobs::check_output_folder(&spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     let camera = captured.camera_frame()?;
-    let subsets: Vec<(Capture, Vec<usize>)> = spec.captures.iter().map(|&c| Ok((c, c.indices(&captured)?))).collect::<Result<_, JobError>>()?;
+    let mut skipped = Vec::new();
+    let captures = match &spec.captures {
+        Captures::List(list) => list.clone(),
+        Captures::Default => {
+            let planned = crate::jobs::eval::rig_plan(&captured).is_some();
+            let (kept, left): (Vec<Capture>, Vec<Capture>) = DEFAULT_CAPTURES.into_iter().partition(|c| planned || !c.needs_plan());
+            skipped.extend(left.iter().map(|c| format!("{c}: {}", no_plan(&captured))));
+            kept
+        }
+    };
+    let subsets: Vec<(Capture, Vec<usize>)> = captures.iter().map(|&c| Ok((c, c.indices(&captured)?))).collect::<Result<_, JobError>>()?;
     let grid = LatLong::RIG;
     let pixels = captured.object_pixels();
     let directions = captured.directions();
@@ -180,9 +224,15 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
     if truth.is_none() {
         tracing::warn!("{}: not a simulated capture, so no ground truth; the fronts use E_avg", spec.dataset.display());
     }
-    let config = crate::rig::RigConfig::parse(&spec.dataset.join("manifest.toml"), &captured.manifest.config_toml)
-        .map_err(|e| tracing::warn!("no capture times: the manifest's config does not load ({e})"))
-        .ok();
+    // An import has no rig config: its capture times are not known, which is no fault.
+    let config = if captured.manifest.data.contains_key(crate::dataset::import::IMPORTED_FROM) {
+        tracing::warn!("no capture times: an import records no rig to time its captures with");
+        None
+    } else {
+        crate::rig::RigConfig::parse(&spec.dataset.join("manifest.toml"), &captured.manifest.config_toml)
+            .map_err(|e| tracing::warn!("no capture times: the manifest's config does not load ({e})"))
+            .ok()
+    };
     let shared = Shared {
         grid,
         bases: spec
@@ -200,7 +250,6 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
         width: captured.width,
     };
     let mut rows = Vec::new();
-    let mut skipped = Vec::new();
     tracing::info!(
         "{} object pixels, {} at a time, through {} captures × {} methods{} × {} bases × {} rules",
         pixels.len(),
