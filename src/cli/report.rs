@@ -7,6 +7,16 @@ use reflectrig::jobs::study::compression::CompressionReport;
 
 use super::Format;
 
+/// `x` as a percentage with `decimals` places, or `-` where it was not measured (NaN: no
+/// ground truth, or no pixel of a class).
+fn percent(x: f64, decimals: usize) -> String {
+    if x.is_finite() {
+        format!("{:.decimals$}%", x * 100.0)
+    } else {
+        "-".into()
+    }
+}
+
 /// An `eval` report in the chosen format.
 pub fn eval(report: &EvalReport, format: Format) -> anyhow::Result<String> {
     Ok(match format {
@@ -60,15 +70,15 @@ pub fn compression(report: &CompressionReport) -> String {
             value += &format!(" d{s}");
         }
         s += &format!(
-            "{:<9} {:<9} {:>7} {:<4} {:>7.3}% {:>7.3}% {:>8.3}% {:>8.3}% {:>8.1} {:>7.0} {:>7.1} {:>9.5}\n",
+            "{:<9} {:<9} {:>7} {:<4} {:>8} {:>8} {:>9} {:>9} {:>8.1} {:>7.0} {:>7.1} {:>9.5}\n",
             r.basis,
             r.rule,
             value,
             r.precision,
-            r.l2 * 100.0,
-            r.h1 * 100.0,
-            r.l2_truth * 100.0,
-            r.h1_truth * 100.0,
+            percent(r.l2, 3),
+            percent(r.h1, 3),
+            percent(r.l2_truth, 3),
+            percent(r.h1_truth, 3),
             r.avg_coeffs,
             r.bytes_per_pixel,
             r.ratio,
@@ -218,8 +228,6 @@ pub fn tradeoff(report: &reflectrig::jobs::study::tradeoff::TradeoffReport) -> S
     // The named columns are as wide as their longest entry (`every:2000`, `idw-all+lobes`).
     let rule = |r: &Row| if r.rule == "threshold" { format!("threshold {}%", r.value * 100.0) } else { format!("{} {}", r.rule, r.value) };
     let capture_time = |r: &Row| if r.capture_seconds.is_finite() { duration(r.capture_seconds) } else { "-".into() };
-    // Without a ground truth (or pixels of a class) an error is not measured: `-`, not NaN.
-    let percent = |x: f64| if x.is_finite() { format!("{:.2}%", x * 100.0) } else { "-".into() };
     let width = |head: &str, cell: &dyn Fn(&Row) -> String| front.iter().map(|r| cell(r).chars().count()).fold(head.len(), usize::max);
     let (wc, wm, wb, wr, wt) = (
         width("capture", &|r| r.capture.clone()),
@@ -244,11 +252,11 @@ pub fn tradeoff(report: &reflectrig::jobs::study::tradeoff::TradeoffReport) -> S
             capture_time(r),
             r.pixels_per_second,
             r.bytes_per_pixel,
-            percent(r.e_avg),
-            percent(r.l2_truth),
-            percent(r.h1_truth),
-            percent(r.l2_diffuse),
-            percent(r.l2_specular),
+            percent(r.e_avg, 2),
+            percent(r.l2_truth, 2),
+            percent(r.h1_truth, 2),
+            percent(r.l2_diffuse, 2),
+            percent(r.l2_specular, 2),
             marks
         );
     }
@@ -270,34 +278,37 @@ pub fn tradeoff(report: &reflectrig::jobs::study::tradeoff::TradeoffReport) -> S
 
 /// `study auto`: mba and each auto side by side, then each auto's ratios to mba.
 pub fn auto(report: &reflectrig::jobs::study::auto::AutoReport) -> String {
-    let mut s =
-        format!("{} object pixels; E_avg from {} of {} samples; relit errors against the ground truth\n", report.pixels, report.e_avg_from, report.e_avg_of);
+    let truth = report.mba.l2_truth.is_finite();
+    let relit = if truth { "relit errors against the ground truth" } else { "no ground truth (not a simulated capture), so no relit errors" };
+    let mut s = format!("{} object pixels; E_avg from {} of {} samples; {relit}\n", report.pixels, report.e_avg_from, report.e_avg_of);
     s += &format!("{:<10} {:>8} {:>7} {:>9} {:>8} {:>8} {:>8}  pixels per model\n", "method", "process", "px/s", "B/px", "E_avg", "L2 tr", "H1 tr");
     for side in std::iter::once(&report.mba).chain(&report.auto) {
         let models: Vec<String> = side.models.iter().map(|(m, n)| format!("{m} {:.1} %", 100.0 * *n as f64 / report.pixels.max(1) as f64)).collect();
         s += &format!(
-            "{:<10} {:>7.1}s {:>7.0} {:>9.0} {:>7.2}% {:>7.2}% {:>7.2}%  {}\n",
+            "{:<10} {:>7.1}s {:>7.0} {:>9.0} {:>8} {:>8} {:>8}  {}\n",
             side.method,
             side.seconds,
             side.pixels_per_second,
             side.bytes_per_pixel,
-            side.e_avg * 100.0,
-            side.l2_truth * 100.0,
-            side.h1_truth * 100.0,
+            percent(side.e_avg, 2),
+            percent(side.l2_truth, 2),
+            percent(side.h1_truth, 2),
             models.join(", ")
         );
     }
     let change = |a: f64, b: f64| format!("{:+.1} %", 100.0 * (a / b - 1.0));
     for side in &report.auto {
         s += &format!(
-            "{} against mba: {:.2}× the speed, {}, E_avg {}, L2 against the truth {}, H1 {}\n",
+            "{} against mba: {:.2}× the speed, {}, E_avg {}",
             side.method,
             report.speedup(side),
             report.size_against_mba(side),
-            change(side.e_avg, report.mba.e_avg),
-            change(side.l2_truth, report.mba.l2_truth),
-            change(side.h1_truth, report.mba.h1_truth)
+            change(side.e_avg, report.mba.e_avg)
         );
+        if truth {
+            s += &format!(", L2 against the truth {}, H1 {}", change(side.l2_truth, report.mba.l2_truth), change(side.h1_truth, report.mba.h1_truth));
+        }
+        s += "\n";
     }
     s
 }

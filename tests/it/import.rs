@@ -166,6 +166,26 @@ fn the_tradeoff_study_of_an_import_compares_the_captures_it_has_and_skips_the_ri
     }
 }
 
+/// With no ground truth to score against, `study compression` and `study auto` printed
+/// "NaN%" for the relit errors, and `auto` claimed "relit errors against the ground truth".
+#[test]
+fn the_studies_of_an_import_print_the_errors_they_cannot_measure_as_a_dash() {
+    let dir = tempfile::tempdir().unwrap();
+    write_rti_folder_of(dir.path(), 40, 1);
+    let (data, o) = import_folder(dir.path());
+    assert!(o.status.success(), "{}", common::said(&o));
+    for study in ["compression", "auto"] {
+        let out = dir.path().join(study);
+        let o = reflectrig(&["study", study, data.to_str().unwrap(), "--frames", "2", "--out", out.to_str().unwrap()]);
+        let stdout = String::from_utf8_lossy(&o.stdout);
+        assert!(o.status.success(), "{study}: {}", common::said(&o));
+        assert!(!stdout.contains("NaN") && stdout.contains(" - "), "{study}: {stdout}");
+        if study == "auto" {
+            assert!(stdout.contains("no ground truth") && !stdout.contains("against the truth"), "{stdout}");
+        }
+    }
+}
+
 /// `inspect` of an import with its default `--methods all` failed on the first lattice
 /// method ("wavelet53 needs the rig's regular lattice of directions").
 #[test]
