@@ -91,6 +91,8 @@ pub fn calibrate(spec: &CalibrateSpec, progress: &dyn ProgressSink) -> Result<Ca
     super::refuse_output_inside("--out", &spec.dataset, &spec.out)?;
     super::output_file("--out", &spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
+    // The lights to measure are this rig's: an import's come with their directions.
+    super::capture::refuse_import(&spec.dataset, &captured.manifest, "calibrate measures this rig's lights from its own capture of a mirror sphere")?;
     let camera = captured.camera_frame()?;
     let (width, height) = (captured.width, captured.height);
     let planned = &captured.manifest.sample;

@@ -58,18 +58,42 @@ impl CaptureSpec {
     }
 }
 
-/// The rig config a dataset's manifest holds, and its text.
-pub fn dataset_config(dir: &Path) -> Result<(RigConfig, String), JobError> {
+/// The rig config a dataset's manifest holds, and its text. An import has none, and is
+/// refused saying what the job (`lacks`, as for [`refuse_import`]) therefore cannot find.
+pub fn dataset_config(dir: &Path, lacks: &str) -> Result<(RigConfig, String), JobError> {
     let manifest = Manifest::read(dir)?;
+    refuse_import(dir, &manifest, lacks)?;
     let source = dir.join(crate::dataset::MANIFEST_CONFIG);
     Ok((RigConfig::parse(&source, &manifest.config_toml)?, manifest.config_toml))
 }
 
+/// Refuses a dataset made by `import` where a job needs the rig that captured it: an
+/// import holds another rig's images and lights, and no rig config. `lacks` says what the
+/// job therefore cannot find.
+pub fn refuse_import(dir: &Path, manifest: &Manifest, lacks: &str) -> Result<(), JobError> {
+    match manifest.data.get(crate::dataset::import::IMPORTED_FROM) {
+        Some(from) => Err(JobError::Invalid(format!(
+            "{} was made by `reflectrig import` from {from}, another rig's images and lights, so it holds no rig config: {lacks}",
+            dir.display()
+        ))),
+        None => Ok(()),
+    }
+}
+
 /// The config of a session and its text, from a file or (resuming) the dataset's manifest.
 fn load_config(start: &Start) -> Result<(RigConfig, String), JobError> {
+    const RESUME: &str = "there is no capture of this rig to resume";
     let path = match start {
-        Start::New { config, .. } | Start::Resume { config: Some(config), .. } => config,
-        Start::Resume { dataset, config: None, .. } => return dataset_config(dataset),
+        Start::New { config, .. } => config,
+        Start::Resume { dataset, config: Some(config), .. } => {
+            // No manifest yet is a capture killed before it, started again from the config;
+            // a damaged one is for the resume to report.
+            if let Ok(manifest) = Manifest::read(dataset) {
+                refuse_import(dataset, &manifest, RESUME)?;
+            }
+            config
+        }
+        Start::Resume { dataset, config: None, .. } => return dataset_config(dataset, RESUME),
     };
     let text = crate::rig::config::read_text(path)?;
     let config = RigConfig::parse(path, &text)?;
@@ -219,7 +243,7 @@ fn process_command(spec: &ProcessSpec) -> String {
 /// `lights-off`: switches every light of the brace of `rig` (a config, or a dataset whose
 /// manifest holds one) off over a fresh connection; returns the brace's port.
 pub async fn lights_off(rig: &Path) -> Result<String, JobError> {
-    let config = if rig.is_dir() { dataset_config(rig)?.0 } else { RigConfig::load(rig)? };
+    let config = if rig.is_dir() { dataset_config(rig, "it names no brace to switch off; give the rig's config")?.0 } else { RigConfig::load(rig)? };
     if config.brace.port == "simulated" {
         return Err(JobError::Invalid(format!(
             "{}: the brace is simulated; a dry run's lights end with its simulator, so there is nothing to switch off",

@@ -52,6 +52,7 @@ fn raw_files(dir: &Path, index: usize) -> Result<Vec<(usize, PathBuf)>, JobError
 pub fn remerge(spec: &RemergeSpec, progress: &dyn ProgressSink) -> Result<Remerged, JobError> {
     let dir = &spec.dataset;
     let manifest = Manifest::read(dir)?;
+    super::capture::refuse_import(dir, &manifest, "it has no RAW files of a capture to rebuild its samples from")?;
     let config = RigConfig::parse(&dir.join(dataset::MANIFEST_CONFIG), &manifest.config_toml)?;
     // The writer's lock: no capture may write while samples are rewritten.
     let (_journal, entries) = Journal::open(dir, &manifest, dataset::lock(dir)?)?;

@@ -217,25 +217,11 @@ fn no_command_writes_over_its_own_inputs() {
     assert_eq!(std::fs::read(&field).unwrap(), bytes);
 }
 
-/// Every file under `dir`, sorted.
-fn files_under(dir: &Path) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    for e in std::fs::read_dir(dir).unwrap().flatten() {
-        if e.file_type().unwrap().is_dir() {
-            out.extend(files_under(&e.path()));
-        } else {
-            out.push(e.path());
-        }
-    }
-    out.sort();
-    out
-}
-
 #[test]
 fn no_command_writes_into_another_datasets_folder() {
     let (dir, data) = copy_of_small_dataset();
     let (_other, victim) = copy_of_small_dataset();
-    let before = files_under(&victim);
+    let before = common::files_under(&victim);
     let field = dir.path().join("small.field");
     let out = reflectrig(&["process", data.to_str().unwrap(), "--coeffs", "8", "--out", field.to_str().unwrap()]);
     assert!(out.status.success(), "{}", said(&out));
@@ -255,7 +241,7 @@ fn no_command_writes_into_another_datasets_folder() {
         assert_eq!(out.status.code(), Some(2), "{args:?}: {}", said(&out));
         assert!(said(&out).contains(&format!("is inside the dataset {}", victim.display())), "{args:?}: {}", said(&out));
     }
-    assert_eq!(files_under(&victim), before, "the other dataset's folder is as it was");
+    assert_eq!(common::files_under(&victim), before, "the other dataset's folder is as it was");
 }
 
 #[test]

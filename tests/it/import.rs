@@ -186,6 +186,33 @@ fn the_studies_of_an_import_print_the_errors_they_cannot_measure_as_a_dash() {
     }
 }
 
+/// An import has no rig config: resuming it failed with "rig: missing; add it", or with a
+/// page of config differences under --config, and calibrate searched it for a sphere.
+#[test]
+fn the_jobs_that_need_the_rig_that_captured_a_dataset_refuse_an_import_saying_so() {
+    let dir = tempfile::tempdir().unwrap();
+    write_rti_folder_of(dir.path(), 20, 1);
+    let (data, o) = import_folder(dir.path());
+    assert!(o.status.success(), "{}", common::said(&o));
+    // The writer's lock holds the last writer's process id: a refusal must not take it.
+    let before = common::files_under(&data);
+    let (d, config, cal) = (data.to_str().unwrap(), common::sim_small_path(), dir.path().join("cal.toml"));
+    for (args, lacks) in [
+        (vec!["capture", "--resume", d, "--dry-run"], "no capture of this rig to resume"),
+        (vec!["capture", "--resume", d, "--config", config.to_str().unwrap(), "--dry-run"], "no capture of this rig to resume"),
+        (vec!["remerge", d], "no RAW files"),
+        (vec!["calibrate", d, "--out", cal.to_str().unwrap()], "this rig's lights"),
+        (vec!["lights-off", d], "no brace to switch off"),
+    ] {
+        let o = reflectrig(&args);
+        let said = common::said(&o);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {said}");
+        assert!(said.contains("was made by `reflectrig import`") && said.contains(lacks), "{args:?}: {said}");
+    }
+    assert_eq!(common::files_under(&data), before, "the import is as it was");
+    assert!(!cal.exists());
+}
+
 /// `inspect` of an import with its default `--methods all` failed on the first lattice
 /// method ("wavelet53 needs the rig's regular lattice of directions").
 #[test]
