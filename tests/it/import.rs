@@ -134,9 +134,7 @@ fn a_small_import_is_told_a_subset_it_can_evaluate_and_all_skips_the_fits_it_can
 #[test]
 fn the_tradeoff_study_of_an_import_compares_the_captures_it_has_and_skips_the_rigs_plan() {
     let dir = tempfile::tempdir().unwrap();
-    write_rti_folder_of(dir.path(), 40, 1);
-    let (data, o) = import_folder(dir.path());
-    assert!(o.status.success(), "{}", common::said(&o));
+    let data = imported_of(dir.path(), 40);
     let study = |out: &str, captures: Option<&str>| {
         let out = dir.path().join(out);
         let mut args = vec!["study", "tradeoff", data.to_str().unwrap(), "--methods", "mba", "--bases", "cdf97", "--rules", "coeffs:64", "--frames", "2"];
@@ -171,9 +169,7 @@ fn the_tradeoff_study_of_an_import_compares_the_captures_it_has_and_skips_the_ri
 #[test]
 fn the_studies_of_an_import_print_the_errors_they_cannot_measure_as_a_dash() {
     let dir = tempfile::tempdir().unwrap();
-    write_rti_folder_of(dir.path(), 40, 1);
-    let (data, o) = import_folder(dir.path());
-    assert!(o.status.success(), "{}", common::said(&o));
+    let data = imported_of(dir.path(), 40);
     for study in ["compression", "auto"] {
         let out = dir.path().join(study);
         let o = reflectrig(&["study", study, data.to_str().unwrap(), "--frames", "2", "--out", out.to_str().unwrap()]);
@@ -191,9 +187,7 @@ fn the_studies_of_an_import_print_the_errors_they_cannot_measure_as_a_dash() {
 #[test]
 fn the_jobs_that_need_the_rig_that_captured_a_dataset_refuse_an_import_saying_so() {
     let dir = tempfile::tempdir().unwrap();
-    write_rti_folder_of(dir.path(), 20, 1);
-    let (data, o) = import_folder(dir.path());
-    assert!(o.status.success(), "{}", common::said(&o));
+    let data = imported_of(dir.path(), 20);
     // The writer's lock holds the last writer's process id: a refusal must not take it.
     let before = common::files_under(&data);
     let (d, config, cal) = (data.to_str().unwrap(), common::sim_small_path(), dir.path().join("cal.toml"));
@@ -277,11 +271,16 @@ fn an_8_bit_image_is_refused_before_anything_is_written() {
 
 /// The RTI folder of [`write_rti_folder`] imported into `dir/dataset`.
 fn imported(dir: &Path) -> std::path::PathBuf {
-    write_rti_folder(dir);
-    let out = dir.join("dataset");
-    let o = reflectrig(&["import", "--lp", dir.join("lights.lp").to_str().unwrap(), "--out", out.to_str().unwrap()]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    out
+    imported_of(dir, 120)
+}
+
+/// The RTI folder of [`write_rti_folder_of`] with `n` directions (one clipping pixel (0, 0))
+/// imported into `dir/dataset`.
+fn imported_of(dir: &Path, n: usize) -> std::path::PathBuf {
+    write_rti_folder_of(dir, n, 1);
+    let (data, o) = import_folder(dir);
+    assert!(o.status.success(), "{}", common::said(&o));
+    data
 }
 
 /// A sample file that holds infinities or NaNs (an image so written, or a gain f32 could
