@@ -311,6 +311,12 @@ pub fn sample_file(index: usize) -> String {
 }
 
 impl Manifest {
+    /// Where an import's images and lights came from (its `.lp`); `None` for a capture.
+    /// An import holds no rig config and no plan of turntable steps × lights.
+    pub fn imported_from(&self) -> Option<&str> {
+        self.data.get(import::IMPORTED_FROM).map(String::as_str)
+    }
+
     pub fn plan(config: &RigConfig, config_toml: &str, width: usize, height: usize) -> Manifest {
         let set = DirectionSet::from_config(config);
         let level = f64::from(config.brace.level) / 255.0;
@@ -420,7 +426,7 @@ impl Manifest {
         let mut by_index: Vec<&PlannedSample> = self.sample.iter().collect();
         by_index.sort_by_key(|s| s.index);
         let directions: Vec<[f64; 3]> = by_index.iter().map(|s| s.direction).collect();
-        let hash = if self.data.contains_key(import::IMPORTED_FROM) {
+        let hash = if self.imported_from().is_some() {
             crate::rig::geometry::hash_directions(&directions)
         } else {
             let steps = self.sample.iter().map(|s| s.step).max().unwrap_or(0) + 1;

@@ -71,7 +71,7 @@ pub fn dataset_config(dir: &Path, lacks: &str) -> Result<(RigConfig, String), Jo
 /// import holds another rig's images and lights, and no rig config. `lacks` says what the
 /// job therefore cannot find.
 pub fn refuse_import(dir: &Path, manifest: &Manifest, lacks: &str) -> Result<(), JobError> {
-    match manifest.data.get(crate::dataset::import::IMPORTED_FROM) {
+    match manifest.imported_from() {
         Some(from) => Err(JobError::Invalid(format!(
             "{} was made by `reflectrig import` from {from}, another rig's images and lights, so it holds no rig config: {lacks}",
             dir.display()

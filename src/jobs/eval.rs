@@ -75,7 +75,7 @@ pub fn rig_plan(captured: &Captured) -> Option<(u32, u32)> {
     let samples = &captured.manifest.sample;
     let steps = samples.iter().map(|s| s.step).max().unwrap_or(0) + 1;
     let lights = samples.iter().map(|s| s.light).max().unwrap_or(0) + 1;
-    let planned = !captured.manifest.data.contains_key(crate::dataset::import::IMPORTED_FROM)
+    let planned = captured.manifest.imported_from().is_none()
         && steps as usize * lights as usize == samples.len()
         && samples.iter().enumerate().all(|(i, s)| (s.step * lights + s.light) as usize == i)
         && lights % 2 == 0;

@@ -96,7 +96,7 @@ impl Capture {
 
 /// Why the steps and the regular subset are not there to compare.
 fn no_plan(captured: &Captured) -> String {
-    let import = if captured.manifest.data.contains_key(crate::dataset::import::IMPORTED_FROM) { " (an import from another rig)" } else { "" };
+    let import = if captured.manifest.imported_from().is_some() { " (an import from another rig)" } else { "" };
     format!("needs the rig's plan of turntable steps × lights, which this dataset{import} does not have")
 }
 
@@ -225,7 +225,7 @@ pub fn tradeoff(spec: &TradeoffSpec, progress: &dyn ProgressSink) -> Result<Trad
         tracing::warn!("{}: not a simulated capture, so no ground truth; the fronts use E_avg", spec.dataset.display());
     }
     // An import has no rig config: its capture times are not known, which is no fault.
-    let config = if captured.manifest.data.contains_key(crate::dataset::import::IMPORTED_FROM) {
+    let config = if captured.manifest.imported_from().is_some() {
         tracing::warn!("no capture times: an import records no rig to time its captures with");
         None
     } else {
