@@ -178,6 +178,8 @@ fn start(app: &App, request: StartRequest) -> Result<Status, Response> {
         }
     } else if !dataset.join(crate::dataset::MANIFEST).exists() {
         return Err(error(StatusCode::BAD_REQUEST, format!("{} holds no dataset to resume", dataset.display())));
+    } else if let Err(e) = crate::jobs::capture::refuse_resuming_import(&dataset) {
+        return Err(error(StatusCode::BAD_REQUEST, e.to_string()));
     }
     let spec = CaptureSpec::from_options(request.config, request.out, request.resume, request.dry_run, request.verify)
         .map_err(|e| error(StatusCode::BAD_REQUEST, e.to_string()))?;

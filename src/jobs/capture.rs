@@ -80,20 +80,27 @@ pub fn refuse_import(dir: &Path, manifest: &Manifest, lacks: &str) -> Result<(),
     }
 }
 
+/// What an import lacks to be resumed.
+const NO_CAPTURE_TO_RESUME: &str = "there is no capture of this rig to resume";
+
+/// Refuses to resume an import ([`refuse_import`]). No manifest yet is a capture killed
+/// before it, started again from its config; a damaged one is for the resume to report.
+pub fn refuse_resuming_import(dir: &Path) -> Result<(), JobError> {
+    match Manifest::read(dir) {
+        Ok(manifest) => refuse_import(dir, &manifest, NO_CAPTURE_TO_RESUME),
+        Err(_) => Ok(()),
+    }
+}
+
 /// The config of a session and its text, from a file or (resuming) the dataset's manifest.
 fn load_config(start: &Start) -> Result<(RigConfig, String), JobError> {
-    const RESUME: &str = "there is no capture of this rig to resume";
     let path = match start {
         Start::New { config, .. } => config,
         Start::Resume { dataset, config: Some(config), .. } => {
-            // No manifest yet is a capture killed before it, started again from the config;
-            // a damaged one is for the resume to report.
-            if let Ok(manifest) = Manifest::read(dataset) {
-                refuse_import(dataset, &manifest, RESUME)?;
-            }
+            refuse_resuming_import(dataset)?;
             config
         }
-        Start::Resume { dataset, config: None, .. } => return dataset_config(dataset, RESUME),
+        Start::Resume { dataset, config: None, .. } => return dataset_config(dataset, NO_CAPTURE_TO_RESUME),
     };
     let text = crate::rig::config::read_text(path)?;
     let config = RigConfig::parse(path, &text)?;

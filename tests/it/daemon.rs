@@ -24,7 +24,7 @@ async fn wait_for(socket: &Path, what: &str, pred: impl Fn(&serde_json::Value) -
 }
 
 /// Serves the daemon on `listener` until the returned sender sends (or is dropped).
-fn serve_until_stopped(listener: tokio::net::UnixListener) -> (tokio::sync::oneshot::Sender<()>, tokio::task::JoinHandle<std::io::Result<()>>) {
+pub(crate) fn serve_until_stopped(listener: tokio::net::UnixListener) -> (tokio::sync::oneshot::Sender<()>, tokio::task::JoinHandle<std::io::Result<()>>) {
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(daemon::serve(listener, async move {
         let _ = stop_rx.await;

@@ -203,6 +203,20 @@ fn the_jobs_that_need_the_rig_that_captured_a_dataset_refuse_an_import_saying_so
         assert_eq!(o.status.code(), Some(2), "{args:?}: {said}");
         assert!(said.contains("was made by `reflectrig import`") && said.contains(lacks), "{args:?}: {said}");
     }
+    // The daemon refuses the resume at once, rather than start a session that fails.
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    runtime.block_on(async {
+        let socket = dir.path().join("d.sock");
+        let (stop, server) = crate::daemon::serve_until_stopped(reflectrig::daemon::bind(&socket).unwrap());
+        let (code, body) =
+            reflectrig::daemon::client::request(&socket, "POST", "/sessions", Some(serde_json::json!({"resume": data, "dry_run": true}))).await.unwrap();
+        assert_eq!(code, 400, "{body}");
+        assert!(body["error"].as_str().unwrap().contains("no capture of this rig to resume"), "{body}");
+        let (code, _) = reflectrig::daemon::client::request(&socket, "GET", "/sessions/current", None).await.unwrap();
+        assert_eq!(code, 404, "no session was started");
+        let _ = stop.send(());
+        server.await.unwrap().unwrap();
+    });
     assert_eq!(common::files_under(&data), before, "the import is as it was");
     assert!(!cal.exists());
 }
