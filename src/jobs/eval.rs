@@ -305,7 +305,7 @@ pub fn inspect(spec: &InspectSpec) -> Result<Inspected, JobError> {
     super::refuse_output_inside("--out", &spec.dataset, &spec.out)?;
     let captured = Captured::open(&spec.dataset)?;
     let camera = captured.camera_frame()?;
-    let mut methods: Vec<_> = spec.methods.methods().iter().map(|m| m.reconstruction(&camera)).collect();
+    let wanted: Vec<_> = spec.methods.methods().iter().map(|m| m.reconstruction(&camera)).collect();
     for &(x, y) in &spec.pixels {
         if x >= captured.width || y >= captured.height {
             return Err(JobError::Invalid(format!("--pixel {x},{y} is outside the {}×{} image", captured.width, captured.height)));
@@ -317,24 +317,19 @@ pub fn inspect(spec: &InspectSpec) -> Result<Inspected, JobError> {
     let palette = if spec.false_colour { inspect::Palette::FalseColour } else { inspect::Palette::Colour };
     let scale = inspect::scales(&stack);
     let mut disks = vec![Vec::new(); pixels.len()];
-    let (mut skipped, mut failed) = (Vec::new(), None);
-    methods.retain(|method| match inspect::disks(std::slice::from_ref(method), &stack, palette, &scale, &[]) {
-        Ok(drawn) => {
-            disks.iter_mut().zip(drawn).for_each(|(all, drawn)| all.extend(drawn));
-            true
+    let (mut methods, mut skipped) = (Vec::new(), Vec::new());
+    for method in wanted {
+        match inspect::disks(std::slice::from_ref(&method), &stack, palette, &scale, &[]) {
+            Ok(drawn) => {
+                disks.iter_mut().zip(drawn).for_each(|(all, drawn)| all.extend(drawn));
+                methods.push(method);
+            }
+            Err(e) if spec.methods == Methods::All && cannot_take(&e) => {
+                tracing::warn!("skipping {}: {e}", method.name());
+                skipped.push(format!("{}: {e}", method.name()));
+            }
+            Err(e) => return Err(e.into()),
         }
-        Err(e) if spec.methods == Methods::All && cannot_take(&e) => {
-            tracing::warn!("skipping {}: {e}", method.name());
-            skipped.push(format!("{}: {e}", method.name()));
-            false
-        }
-        Err(e) => {
-            failed.get_or_insert(e);
-            false
-        }
-    });
-    if let Some(e) = failed {
-        return Err(e.into());
     }
     if methods.is_empty() {
         return Err(JobError::Invalid(format!("no method can draw from the {} samples --subset leaves ({})", sub.len(), skipped.join("; "))));
