@@ -341,7 +341,9 @@ impl Compressor {
     /// by cell, which keeps its reads sequential. `beyond[j]` (if given) is energy of pixel
     /// j's function that these coefficients do not hold — its specular lobes' — which a
     /// threshold's allowance counts too (see [`Compressor::compress_beyond`]).
-    pub fn select_lanes(&self, data: &[f32], lanes: usize, pixels: usize, scratch: &mut Selection, beyond: &[f64]) -> Vec<Sparse> {
+    /// `loosened[j]` (if given) is a threshold pixel j may take where it is looser than the
+    /// rule's (`auto`'s, by the pixel's held-out error); a rule of K coefficients keeps K.
+    pub fn select_lanes(&self, data: &[f32], lanes: usize, pixels: usize, scratch: &mut Selection, beyond: &[f64], loosened: &[f64]) -> Vec<Sparse> {
         let n = self.grid.len();
         debug_assert!(3 * pixels <= lanes);
         let mut weights = std::mem::take(&mut scratch.block);
@@ -356,7 +358,13 @@ impl Compressor {
         let out = (0..pixels)
             .map(|j| {
                 let value = |i: usize, c: usize| data[i * lanes + 3 * j + c];
-                self.choose(&weights[j * pixel_stride(n)..][..n], value, scratch, beyond.get(j).copied().unwrap_or(0.0))
+                self.choose(
+                    &weights[j * pixel_stride(n)..][..n],
+                    value,
+                    scratch,
+                    beyond.get(j).copied().unwrap_or(0.0),
+                    loosened.get(j).copied().unwrap_or(0.0),
+                )
             })
             .collect();
         scratch.block = weights;
@@ -372,8 +380,9 @@ impl Compressor {
     /// from the smallest up while they fit the allowance, and only the bin that straddles it
     /// is sorted. Each bin sums in index order and the total sums the bins, not all in rank
     /// order, so a pixel whose cut falls within rounding of the allowance (about 1e-15 of
-    /// its energy) may keep one coefficient more or less than the sorted rule.
-    fn choose(&self, weight: &[f64], value: impl Fn(usize, usize) -> f32, scratch: &mut Selection, beyond: f64) -> Sparse {
+    /// its energy) may keep one coefficient more or less than the sorted rule. `loosened`
+    /// replaces a threshold that is tighter.
+    fn choose(&self, weight: &[f64], value: impl Fn(usize, usize) -> f32, scratch: &mut Selection, beyond: f64, loosened: f64) -> Sparse {
         let n = self.grid.len();
         let Selection { key, bins, boundary, extra, .. } = scratch;
         let kept: Vec<usize> = match self.rule {
@@ -402,6 +411,7 @@ impl Compressor {
                 // The total from the bins: a sum in the loop above was one chain of
                 // additions through every coefficient, which set that loop's pace.
                 let total: f64 = if lo <= hi { bins[lo..=hi].iter().sum() } else { 0.0 };
+                let t = if loosened < 1.0 { t.max(loosened) } else { t };
                 let allowed = t * t * (total + beyond.max(0.0));
                 let mut dropped = 0.0;
                 let cut = if lo <= hi { lo + straddling(&bins[lo..=hi], &mut dropped, allowed) } else { BINS };
@@ -492,7 +502,7 @@ impl Compressor {
         // One pixel is a tile of three lanes: one way of selecting, the noise-aware rule's
         // product form included.
         let tile: Vec<f32> = (0..self.grid.len()).flat_map(|i| [coeffs[0][i], coeffs[1][i], coeffs[2][i]]).collect();
-        self.select_lanes(&tile, 3, 1, &mut Selection::default(), &[beyond]).pop().unwrap_or_default()
+        self.select_lanes(&tile, 3, 1, &mut Selection::default(), &[beyond], &[]).pop().unwrap_or_default()
     }
 
     /// R on the grid from kept coefficients (for errors and tests).
@@ -785,12 +795,45 @@ mod tests {
                             tile[i * lanes + 6 + ch] = 2.0 * coeffs[ch][i];
                         }
                     }
-                    let both = c.select_lanes(&tile, lanes, 2, &mut Selection::default(), &[]);
+                    let both = c.select_lanes(&tile, lanes, 2, &mut Selection::default(), &[], &[]);
                     assert_eq!(both.len(), 2, "{kernel:?} {rule:?}: the padding pixel was selected");
                     assert_eq!(both[1], c.select(&coeffs), "{kernel:?} {rule:?}: the tile's second pixel");
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_loosened_threshold_replaces_only_a_tighter_rule_and_never_a_number_of_coefficients() {
+        let grid = LatLong::RIG;
+        let r = lobe(&grid);
+        let lanes = 9;
+        let tile_of = |c: &Compressor| {
+            let coeffs = c.transform(r.clone());
+            let mut tile = vec![0f32; grid.len() * lanes];
+            for i in 0..grid.len() {
+                for p in 0..3 {
+                    for ch in 0..3 {
+                        tile[i * lanes + 3 * p + ch] = coeffs[ch][i];
+                    }
+                }
+            }
+            (coeffs, tile)
+        };
+        let c = Compressor::new(Kernel::Cdf97, grid, Rule::Threshold(0.002));
+        let (coeffs, tile) = tile_of(&c);
+        // Pixel 0 as the rule has it, pixel 1 loosened to 5 %, pixel 2 "loosened" to less
+        // than the rule, and NaN and 1 (which would drop everything) are ignored.
+        let got = c.select_lanes(&tile, lanes, 3, &mut Selection::default(), &[], &[0.0, 0.05, 0.001]);
+        let at = |t: f64| Compressor::new(Kernel::Cdf97, grid, Rule::Threshold(t)).select(&coeffs);
+        assert_eq!((&got[0], &got[1], &got[2]), (&at(0.002), &at(0.05), &at(0.002)));
+        assert!(got[1].indices.len() < got[0].indices.len());
+        let ignored = c.select_lanes(&tile, lanes, 2, &mut Selection::default(), &[], &[f64::NAN, 1.0]);
+        assert_eq!((&ignored[0], &ignored[1]), (&at(0.002), &at(0.002)));
+        let k = Compressor::new(Kernel::Cdf97, grid, Rule::Coeffs(100));
+        let (_, tile) = tile_of(&k);
+        let kept = k.select_lanes(&tile, lanes, 1, &mut Selection::default(), &[], &[0.05]);
+        assert_eq!(kept[0].indices.len(), 100);
     }
 
     #[test]

@@ -307,7 +307,7 @@ mod tests {
                     }
                 }
             }
-            let together = denoiser.select_lanes(&tile, lanes, pixels.len(), &mut crate::field::Selection::default(), &[]);
+            let together = denoiser.select_lanes(&tile, lanes, pixels.len(), &mut crate::field::Selection::default(), &[], &[]);
             for (j, coeffs) in pixels.iter().enumerate() {
                 assert_eq!(together[j], denoiser.select(coeffs), "{kernel:?} pixel {j}");
             }

@@ -315,12 +315,17 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                         })
                         .collect();
                     // `lobes`: those of the range's pixels (none without --lobes).
-                    let full = |stack: &SampleStack, range: std::ops::Range<usize>, values: &mut Vec<f32>, selection: &mut Selection, lobes: &[&[Lobe]]| {
+                    let full = |stack: &SampleStack,
+                                range: std::ops::Range<usize>,
+                                values: &mut Vec<f32>,
+                                selection: &mut Selection,
+                                lobes: &[&[Lobe]],
+                                loosened: &[f64]| {
                         let lanes = padded_lanes(range.len());
                         clock.time(1, || reconstruct_tile_into(method.as_ref(), shared.as_ref(), stack, &target, range.clone(), lanes, values))?;
                         let beyond = if lobes.is_empty() { Vec::new() } else { clock.time(5, || lobe_energy(values, lanes, lobes, &grid_cells)) };
                         clock.time(2, || compressor.transform_lanes(values, lanes));
-                        Ok::<_, JobError>(clock.time(3, || compressor.select_lanes(values, lanes, range.len(), selection, &beyond)))
+                        Ok::<_, JobError>(clock.time(3, || compressor.select_lanes(values, lanes, range.len(), selection, &beyond, loosened)))
                     };
                     let mut done: Vec<Block> = blocks
                         .par_iter()
@@ -345,14 +350,22 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                                 let block = match &auto {
                                     None => {
                                         let lobes_of: Vec<&[Lobe]> = lobes.iter().map(Vec::as_slice).collect();
-                                        let pixels = full(from, within, values, selection, &lobes_of)?;
+                                        let pixels = full(from, within, values, selection, &lobes_of, &[])?;
                                         progress.advance(sub.len() as u64);
-                                        Block { pixels, lobes, rest: None, deep: Vec::new(), input: Vec::new(), whole: Vec::new() }
+                                        Block { pixels, lobes, rest: None, deep: Vec::new(), input: Vec::new(), whole: Vec::new(), loosened: Vec::new() }
                                     }
                                     Some(auto) => {
                                         let chosen = clock.time(1, || lattice_pixels(auto, from, within.clone(), grid.len(), &models));
                                         progress.advance((sub.len() - chosen.deep.len()) as u64);
-                                        Block { pixels: chosen.pixels, lobes, rest, deep: chosen.deep, input: chosen.input, whole: chosen.whole }
+                                        Block {
+                                            pixels: chosen.pixels,
+                                            lobes,
+                                            rest,
+                                            deep: chosen.deep,
+                                            input: chosen.input,
+                                            whole: chosen.whole,
+                                            loosened: chosen.loosened,
+                                        }
                                     }
                                 };
                                 Ok(block)
@@ -375,7 +388,8 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                                     })
                                 });
                                 let lobes: Vec<&[Lobe]> = part.iter().filter_map(|&(i, k)| done[i].lobes.get(k).map(Vec::as_slice)).collect();
-                                let pixels = full(&gathered, 0..part.len(), values, selection, &lobes)?;
+                                let loosened: Vec<f64> = part.iter().map(|&(i, k)| done[i].loosened[k]).collect();
+                                let pixels = full(&gathered, 0..part.len(), values, selection, &lobes, &loosened)?;
                                 progress.advance(part.len() as u64);
                                 Ok(pixels)
                             },
@@ -446,6 +460,8 @@ struct Block {
     input: Vec<f32>,
     /// Whether each pixel has every sample valid.
     whole: Vec<bool>,
+    /// Each pixel's threshold loosened by its held-out error (see [`Chosen`]).
+    loosened: Vec<f64>,
 }
 
 /// The samples of the pixels `part` (`(block, index in it)`) of `blocks`, copied from each
@@ -517,6 +533,9 @@ struct Chosen {
     input: Vec<f32>,
     /// Whether each pixel has every sample valid.
     whole: Vec<bool>,
+    /// Each pixel's threshold loosened by its full depth's held-out error
+    /// ([`AutoOperator::loosened_threshold`]); 0 for a pixel not tested.
+    loosened: Vec<f64>,
 }
 
 /// `auto` on the pixels `range` of `stack`: each one's model by its held-out test (the full
@@ -525,13 +544,18 @@ struct Chosen {
 fn lattice_pixels(auto: &AutoOperator, stack: &SampleStack, range: std::ops::Range<usize>, cells: usize, models: &Models) -> Chosen {
     let lanes = padded_lanes(range.len());
     let input = stack.tile_in(range.clone(), lanes);
-    let mut chosen = auto.choose(&input, lanes);
+    let verdict = auto.choose(&input, lanes);
+    let (mut chosen, mut loosened) = (verdict.models, verdict.held_out);
     chosen.truncate(range.len());
+    loosened.truncate(range.len());
     let whole = stack.whole(range.clone());
-    for (m, &whole) in chosen.iter_mut().zip(&whole) {
+    for ((m, t), &whole) in chosen.iter_mut().zip(&mut loosened).zip(&whole) {
+        // A pixel with samples missing was tested on zeros in their place.
         if !whole {
             *m = Model::Full;
+            *t = 0.0;
         }
+        *t = auto.loosened_threshold(*t);
         models.count(*m);
     }
     let mut pixels = vec![Sparse::default(); range.len()];
@@ -555,7 +579,7 @@ fn lattice_pixels(auto: &AutoOperator, stack: &SampleStack, range: std::ops::Ran
         });
     }
     let deep = (0..range.len()).filter(|&j| chosen[j] == Model::Full).collect();
-    Chosen { pixels, deep, input, whole }
+    Chosen { pixels, deep, input, whole, loosened }
 }
 
 #[cfg(test)]

@@ -8,10 +8,11 @@
 //! fit their own samples as closely as the full depth predicts the left-out ones (or whose
 //! held-out error is under a tenth of `target` relative to the left-out samples), plus one
 //! ([`DEEPER`]). That is where the held-out error stops falling: the finer levels would fit
-//! the samples' noise, or nothing. A pixel that needs the full depth is exactly the `mba`
-//! method's; one that stops earlier keeps its control lattice, refitted from all its
-//! samples, which needs no grid, transform or selection and is smaller than the full
-//! depth's wavelet coefficients.
+//! the samples' noise, or nothing. A pixel that needs the full depth is the `mba` method's,
+//! but for the coefficients it keeps: as few as its own held-out error allows
+//! ([`loosened_threshold`]), never more than the rule's. One that stops earlier keeps its
+//! control lattice, refitted from all its samples, which needs no grid, transform or
+//! selection.
 //!
 //! As a [`Reconstruction`] (for `eval`, `inspect` and the studies) the chosen spline is
 //! evaluated at the target; `process` stores the lattice itself (see `jobs::process`).
@@ -104,8 +105,9 @@ impl Chooser {
         Ok(Some(Chooser { train, test, fit, at_test, target: auto.target }))
     }
 
-    /// The model of each pixel of `input` (samples × `lanes`, three lanes a pixel).
-    pub fn choose(&self, input: &[f32], lanes: usize) -> Vec<Model> {
+    /// The model of each pixel of `input` (samples × `lanes`, three lanes a pixel), and its
+    /// full depth's held-out error.
+    pub fn choose(&self, input: &[f32], lanes: usize) -> Verdict {
         let levels = self.at_test.len();
         let pixels = lanes / 3;
         let rows = |set: &[usize]| -> Vec<f32> { set.iter().flat_map(|&s| input[s * lanes..(s + 1) * lanes].iter().copied()).collect() };
@@ -140,7 +142,17 @@ impl Chooser {
             }
         }
         let (allowed, floor) = ((1.0 + self.target).powi(2), (FLOOR * self.target).powi(2));
-        (0..pixels)
+        let held_out = (0..pixels)
+            .map(|j| {
+                let e = (error[(levels - 1) * pixels + j] / energy[j]).sqrt();
+                if e.is_finite() {
+                    e
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let models = (0..pixels)
             .map(|j| {
                 let at = |level: usize| error[(level - 1) * pixels + j];
                 let full = at(levels);
@@ -163,9 +175,50 @@ impl Chooser {
                     .filter(|&l| l < levels)
                     .map_or(Model::Full, Model::Lattice)
             })
-            .collect()
+            .collect();
+        Verdict { models, held_out }
     }
 }
+
+/// The held-out test's verdict on the pixels of a tile.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Verdict {
+    /// Each pixel's model.
+    pub models: Vec<Model>,
+    /// Each pixel's relative error on the left-out samples at the full depth (0 where it
+    /// was not measured): how far off its reconstruction is between its samples.
+    pub held_out: Vec<f64>,
+}
+
+impl Verdict {
+    /// The full depth for every one of `pixels`, nothing measured.
+    fn untested(pixels: usize) -> Verdict {
+        Verdict { models: vec![Model::Full; pixels], held_out: vec![0.0; pixels] }
+    }
+}
+
+/// The coefficients a full-depth pixel keeps are its model too. A pixel whose
+/// reconstruction is `held_out` off between its samples (relative) gains nothing from
+/// coefficients far under that: dropping a relative `t` of it, unrelated to the
+/// reconstruction's own error, makes the error √(e² + t²), which `target` bounds by
+/// (1 + target)·e when t = e·√((1 + target)² − 1) (0.2·e at the default 2 %). Never above
+/// [`CEILING`]: the held-out error counts the samples' noise too, which is no error of the
+/// reconstruction, and a highlight that a few samples catch is unpredictable between them
+/// while its coefficients still hold it where it was seen.
+pub fn loosened_threshold(target: f64, held_out: f64) -> f64 {
+    let t = held_out * ((1.0 + target).powi(2) - 1.0).sqrt();
+    if t.is_finite() {
+        t.clamp(0.0, CEILING)
+    } else {
+        0.0
+    }
+}
+
+/// The loosest threshold [`loosened_threshold`] gives. Measured on `sim.toml`'s capture
+/// (`study auto`, relit L2 against the ground truth, `mba` 12.83 %): `auto` 13.06 % at
+/// 1 %, 13.09 % at 2 % and 13.46 % at 5 %, its field 2.98×, 4.27× and 5.02× smaller than
+/// `mba`'s; 1 % keeps it within 2 % of `mba`'s error.
+pub const CEILING: f64 = 0.01;
 
 impl Reconstruction for Auto {
     fn name(&self) -> String {
@@ -187,6 +240,7 @@ pub struct AutoOperator {
     chooser: Option<Chooser>,
     fit: MbaOperator,
     at_target: Vec<Sparse>,
+    target: f64,
 }
 
 impl AutoOperator {
@@ -195,7 +249,7 @@ impl AutoOperator {
         let lattices = fit.lattices();
         let directions = target.directions();
         let at_target = (1..=lattices.levels).map(|l| lattices.evaluation(l, &directions)).collect();
-        Ok(AutoOperator { chooser: Chooser::new(auto, samples)?, fit, at_target })
+        Ok(AutoOperator { chooser: Chooser::new(auto, samples)?, fit, at_target, target: auto.target })
     }
 
     /// The lattices a pixel's [`Model::Lattice`] is one of.
@@ -204,11 +258,16 @@ impl AutoOperator {
     }
 
     /// Each pixel's model; the full depth for all if the samples are too few to test.
-    pub fn choose(&self, input: &[f32], lanes: usize) -> Vec<Model> {
+    pub fn choose(&self, input: &[f32], lanes: usize) -> Verdict {
         match &self.chooser {
             Some(c) => c.choose(input, lanes),
-            None => vec![Model::Full; lanes / 3],
+            None => Verdict::untested(lanes / 3),
         }
+    }
+
+    /// The threshold a full-depth pixel may take, by [`loosened_threshold`].
+    pub fn loosened_threshold(&self, held_out: f64) -> f64 {
+        loosened_threshold(self.target, held_out)
     }
 
     /// Fits the pixels of `input` whose model is a lattice, up to their level, and hands
@@ -237,7 +296,7 @@ impl Operator for AutoOperator {
     }
 
     fn apply(&self, input: &[f32], lanes: usize, out: &mut [f32]) {
-        let models = self.choose(input, lanes);
+        let models = self.choose(input, lanes).models;
         let levels = self.at_target.len();
         let outputs = self.outputs();
         self.fit.fit(input, lanes, levels, |level, control, mean, _| {
@@ -285,7 +344,7 @@ mod tests {
         let input = samples(&directions, &[&smooth, &highlight, &|_| 0.0]);
         let choose = |target: f64| {
             let auto = Auto { target, mba: Multilevel::PAPER };
-            AutoOperator::new(&auto, &directions, &Target::Points(directions.clone())).unwrap().choose(&input, 9)
+            AutoOperator::new(&auto, &directions, &Target::Points(directions.clone())).unwrap().choose(&input, 9).models
         };
         let (strict, loose) = (choose(0.2), choose(1.0));
         let Model::Lattice(l) = strict[0] else { panic!("{strict:?}") };
@@ -304,7 +363,7 @@ mod tests {
         let target = Target::Points(crate::rig::DirectionSet::nominal(7, 9).directions().to_vec());
         let auto = Auto { target: DEFAULT_TARGET, mba: Multilevel::PAPER };
         let op = AutoOperator::new(&auto, &directions, &target).unwrap();
-        let models = op.choose(&input, 6);
+        let models = op.choose(&input, 6).models;
         let Model::Lattice(level) = models[1] else { panic!("{models:?}") };
         assert_eq!(models[0], Model::Full);
         let mut got = vec![0f32; target.len() * 6];
@@ -328,11 +387,36 @@ mod tests {
     }
 
     #[test]
+    fn the_verdict_gives_each_pixel_its_full_depths_held_out_error() {
+        let directions = rig();
+        let smooth = |d: [f64; 3]| 0.4 + 0.3 * d[2];
+        // 10 % noise, a fixed pattern over the samples.
+        let noisy = |d: [f64; 3]| 0.5 * (1.0 + 0.1 * (1e4 * (d[0] + 2.0 * d[1])).sin().signum());
+        let input = samples(&directions, &[&smooth, &noisy, &|_| 0.0]);
+        let auto = Auto { target: DEFAULT_TARGET, mba: Multilevel::PAPER };
+        let verdict = AutoOperator::new(&auto, &directions, &Target::Points(directions.clone())).unwrap().choose(&input, 9);
+        let e = &verdict.held_out;
+        assert!(e[0] < 0.01 && (0.05..0.5).contains(&e[1]) && e[2] == 0.0, "{e:?}");
+    }
+
+    #[test]
+    fn a_full_depth_pixel_drops_what_grows_its_error_by_the_target_and_at_most_the_ceiling() {
+        for (target, e) in [(0.02, 0.04), (0.2, 0.01), (1.0, 0.003)] {
+            let t = loosened_threshold(target, e);
+            assert!(((e * e + t * t).sqrt() - (1.0 + target) * e).abs() < 1e-12, "{target} {e}: {t}");
+        }
+        assert_eq!(loosened_threshold(DEFAULT_TARGET, 10.0), CEILING);
+        for nothing in [0.0, f64::NAN, f64::INFINITY] {
+            assert_eq!(loosened_threshold(DEFAULT_TARGET, nothing), 0.0, "{nothing}");
+        }
+    }
+
+    #[test]
     fn too_few_samples_to_test_give_the_full_depth() {
         let directions = crate::rig::DirectionSet::nominal(3, 4).directions().to_vec();
         let auto = Auto { target: DEFAULT_TARGET, mba: Multilevel::PAPER };
         let op = AutoOperator::new(&auto, &directions, &Target::Points(directions.clone())).unwrap();
         let input = samples(&directions, &[&|d| d[2]]);
-        assert_eq!(op.choose(&input, 3), vec![Model::Full]);
+        assert_eq!(op.choose(&input, 3), Verdict { models: vec![Model::Full], held_out: vec![0.0] });
     }
 }

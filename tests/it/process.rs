@@ -252,34 +252,57 @@ fn process_auto(extra: &[&str], out: &Path) -> std::process::Output {
     reflectrig(&args)
 }
 
+/// How the pixels of an `auto` field compare with `mba`'s ([`against_mba`]).
+struct Against {
+    /// At the full depth.
+    full: usize,
+    /// Of those, how many kept fewer coefficients than `mba`'s.
+    fewer: usize,
+    /// Of those, how many kept none (with lobes, a smooth rest under the loosened rule's
+    /// allowance), which a background pixel is too.
+    emptied: usize,
+    /// Keeping a lattice.
+    shallow: usize,
+}
+
 /// Every pixel of the `auto` field `auto` against the `mba` field `mba`: a full-depth one
-/// must be mba's, a lattice one goes to `lattice`, and a background one is empty in both.
-/// Returns how many were at the full depth and how many kept a lattice.
-fn against_mba(auto: &Path, mba: &Path, mut lattice: impl FnMut(&reflectrig::field::Sparse)) -> (usize, usize) {
+/// must keep mba's coefficients, or fewer of them where its held-out error loosened the
+/// rule, with the same values; a lattice one goes to `lattice`, and a background one is
+/// empty in both.
+fn against_mba(auto: &Path, mba: &Path, mut lattice: impl FnMut(&reflectrig::field::Sparse)) -> Against {
     use reflectrig::field::file::Reader;
     let (mut a, mut m) = (Reader::open(auto).unwrap(), Reader::open(mba).unwrap());
     let cells = a.header.grid_cols * a.header.grid_rows;
-    let (mut full, mut shallow) = (0, 0);
+    let mut seen = Against { full: 0, fewer: 0, emptied: 0, shallow: 0 };
     for t in 0..a.tiles() {
         for (pa, pm) in a.tile(t).unwrap().iter().zip(m.tile(t).unwrap()) {
             match pa.indices.first() {
                 Some(&i) if i as usize >= cells => {
                     lattice(pa);
-                    shallow += 1;
+                    seen.shallow += 1;
                 }
                 Some(_) => {
-                    assert_eq!(*pa, pm, "a full-depth pixel differs from mba's");
-                    full += 1;
+                    for (k, i) in pa.indices.iter().enumerate() {
+                        let at = pm.indices.binary_search(i).unwrap_or_else(|_| panic!("a full-depth pixel keeps {i}, which mba's does not"));
+                        assert_eq!(pa.values[3 * k..3 * k + 3], pm.values[3 * at..3 * at + 3], "coefficient {i}");
+                    }
+                    seen.fewer += usize::from(pa.indices.len() < pm.indices.len());
+                    seen.full += 1;
                 }
-                None => assert!(pm.indices.is_empty()),
+                None if pm.indices.is_empty() => {}
+                None => {
+                    seen.emptied += 1;
+                    seen.fewer += 1;
+                    seen.full += 1;
+                }
             }
         }
     }
-    (full, shallow)
+    seen
 }
 
 #[test]
-fn auto_keeps_full_depth_pixels_exactly_as_mba_and_the_rest_as_lattices() {
+fn auto_keeps_full_depth_pixels_as_mba_cut_by_their_held_out_error_and_the_rest_as_lattices() {
     use reflectrig::field::file::Reader;
     let dir = tempfile::tempdir().unwrap();
     let (auto, mba) = (dir.path().join("auto.field"), dir.path().join("mba.field"));
@@ -293,14 +316,15 @@ fn auto_keeps_full_depth_pixels_exactly_as_mba_and_the_rest_as_lattices() {
     let lattices = header.lattice.expect("an auto field records its lattices");
     assert_eq!(header.method, "auto:0.2");
     let cells = header.grid_cols * header.grid_rows;
-    let (full, shallow) = against_mba(&auto, &mba, |pa| {
+    let Against { full, fewer, emptied, shallow } = against_mba(&auto, &mba, |pa| {
         // One level's controls, all of them, in order.
         let level = lattices.level_of(pa.indices[0] as usize - cells).unwrap();
         let first = cells + lattices.offset(level);
         assert!(level < lattices.levels && pa.indices.iter().enumerate().all(|(k, &i)| i as usize == first + k));
         assert_eq!(pa.indices.len(), lattices.controls(level));
     });
-    assert!(full > 0 && shallow > 0, "{full} full-depth and {shallow} lattice pixels");
+    assert!(full > 0 && fewer > 0 && shallow > 0, "{full} full-depth ({fewer} of them with fewer coefficients) and {shallow} lattice pixels");
+    assert_eq!(emptied, 0, "without lobes, no object pixel may keep nothing");
     // The model map says the same: white for the full depth, colours for the lattices.
     let map = dir.path().join("models.png");
     let o = reflectrig(&["inspect", "--model-map", auto.to_str().unwrap(), "--out", map.to_str().unwrap()]);
@@ -328,15 +352,15 @@ fn auto_keeps_full_depth_pixels_exactly_as_mba_and_the_rest_as_lattices() {
 /// `auto` makes its full-depth pixels pooled from many blocks (and, with lobes, from the
 /// blocks' samples with the lobes taken off): each must still be its own.
 #[test]
-fn auto_with_lobes_keeps_every_lobe_and_full_depth_pixel_exactly_as_mba_with_lobes() {
+fn auto_with_lobes_keeps_every_lobe_and_full_depth_pixel_as_mba_with_lobes() {
     let dir = tempfile::tempdir().unwrap();
     let (auto, mba) = (dir.path().join("auto.field"), dir.path().join("mba.field"));
     let o = process(dataset(), &["--lobes"], &mba);
     assert!(o.status.success(), "{}", said(&o));
     let o = process_auto(&["--lobes"], &auto);
     assert!(o.status.success(), "{}", said(&o));
-    let (full, shallow) = against_mba(&auto, &mba, |_| {});
-    assert!(full > 16 && shallow > 0, "{full} full-depth and {shallow} lattice pixels");
+    let Against { full, fewer, shallow, .. } = against_mba(&auto, &mba, |_| {});
+    assert!(full > 16 && fewer > 0 && shallow > 0, "{full} full-depth ({fewer} of them with fewer coefficients) and {shallow} lattice pixels");
     let lobes = |p: &Path| reflectrig::field::mapped::open(p).unwrap().lobes;
     let (with_auto, with_mba) = (lobes(&auto), lobes(&mba));
     assert!(!with_mba.is_empty());
