@@ -397,6 +397,17 @@ mod tests {
         let verdict = AutoOperator::new(&auto, &directions, &Target::Points(directions.clone())).unwrap().choose(&input, 9);
         let e = &verdict.held_out;
         assert!(e[0] < 0.01 && (0.05..0.5).contains(&e[1]) && e[2] == 0.0, "{e:?}");
+        // A relative error: samples scaled to either end of f32's range give the same
+        // verdict, and so the same loosened threshold.
+        for scale in [1e-20f32, 1e20] {
+            let scaled: Vec<f32> = input.iter().map(|v| v * scale).collect();
+            let op = AutoOperator::new(&auto, &directions, &Target::Points(directions.clone())).unwrap();
+            let at_scale = op.choose(&scaled, 9);
+            assert_eq!(at_scale.models, verdict.models, "{scale}");
+            for (a, b) in at_scale.held_out.iter().zip(e) {
+                assert!((a - b).abs() <= 1e-5 * b, "{scale}: {a} against {b}");
+            }
+        }
     }
 
     #[test]
