@@ -423,6 +423,14 @@ fn run(command: Command) -> anyhow::Result<ExitCode> {
                 let models: Vec<String> = p.models.iter().map(|(m, n)| format!("{m} {:.1} %", 100.0 * *n as f64 / p.pixels.max(1) as f64)).collect();
                 say!("pixels per model (mbaL: MBA stopped after L levels, kept as its lattice): {}", models.join(", "));
             }
+            if let Some((pixels, mean)) = p.loosened {
+                say!(
+                    "{pixels} full-depth pixels ({:.1} % of all) took a threshold looser than the rule's, {:.2} % on average, by their held-out error (at most {} %)",
+                    100.0 * pixels as f64 / p.pixels.max(1) as f64,
+                    100.0 * mean,
+                    100.0 * reflectrig::recon::auto::CEILING
+                );
+            }
             if let Some((outcomes, lobes)) = &p.lobes {
                 let shares: Vec<String> = outcomes.iter().map(|(m, n)| format!("{m} {:.1} %", 100.0 * *n as f64 / p.pixels.max(1) as f64)).collect();
                 say!("specular lobes: {lobes} kept; pixels by the fit's outcome: {}", shares.join(", "));

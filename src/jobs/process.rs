@@ -154,6 +154,9 @@ pub struct Processed {
     /// With `--lobes`: pixels per outcome of the lobe fit ([`lobe::Tally`]), and the
     /// lobes kept.
     pub lobes: Option<(Vec<(String, usize)>, usize)>,
+    /// With `auto` at a threshold: how many full-depth pixels took a looser one by their
+    /// held-out error ([`AutoOperator::loosened_threshold`]), and its mean.
+    pub loosened: Option<(usize, f64)>,
 }
 
 impl Processed {
@@ -264,7 +267,7 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         denoise: spec.denoise,
         lobes: spec.lobes.map(|rule| crate::recon::lobe::Model { view, rule }),
     };
-    let models = Models::new(auto.as_ref().map_or(0, |a| a.lattices().levels));
+    let models = Models::new(auto.as_ref().map_or(0, |a| a.lattices().levels), spec.rule);
     let tally = lobe::Tally::default();
     let directions = captured.directions();
     // The grid's cells as the lobes' share of each pixel's energy needs them.
@@ -433,6 +436,7 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
     let peak_memory_mb = super::peak_memory_mb();
     let seconds = started.elapsed().as_secs_f64();
     tracing::info!("peak memory {peak_memory_mb:.0} MB");
+    let loosened = models.loosened();
     let models = models.shares(in_run, &spec.method.to_string());
     Ok(Processed {
         pixels: in_run,
@@ -443,6 +447,7 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
         stage_seconds: clock.seconds(),
         models,
         lobes: spec.lobes.map(|_| tally.shares()),
+        loosened,
     })
 }
 
@@ -490,26 +495,55 @@ fn pooled<'a>(blocks: &[Block], part: &[(usize, usize)], directions: &[[f64; 3]]
 }
 
 /// How many pixels `auto` gave each model: MBA stopped after 1, 2, … levels, then the full
-/// depth (the last).
-struct Models(Vec<AtomicU64>);
+/// depth (the last); and how many of the full depth's took a threshold looser than the
+/// rule's, and its sum in units of [`LOOSENED_UNIT`] (an integer, so that the sum is the
+/// same in whatever order the threads add to it).
+struct Models {
+    counts: Vec<AtomicU64>,
+    /// The rule's threshold (None: a number of coefficients, which nothing loosens).
+    rule: Option<f64>,
+    loosened: AtomicU64,
+    loosened_units: AtomicU64,
+}
+
+/// The unit [`Models`] sums loosened thresholds in.
+const LOOSENED_UNIT: f64 = 1e-12;
 
 impl Models {
-    fn new(levels: usize) -> Models {
-        Models((0..levels.max(1)).map(|_| AtomicU64::new(0)).collect())
+    fn new(levels: usize, rule: Rule) -> Models {
+        let rule = match rule {
+            Rule::Threshold(t) => Some(t),
+            Rule::Coeffs(_) => None,
+        };
+        Models { counts: (0..levels.max(1)).map(|_| AtomicU64::new(0)).collect(), rule, loosened: AtomicU64::new(0), loosened_units: AtomicU64::new(0) }
     }
 
-    fn count(&self, model: Model) {
+    /// A pixel of `model` whose threshold may be loosened to `threshold`.
+    fn count(&self, model: Model, threshold: f64) {
         let k = match model {
             Model::Lattice(l) => l - 1,
-            Model::Full => self.0.len() - 1,
+            Model::Full => self.counts.len() - 1,
         };
-        self.0[k].fetch_add(1, Ordering::Relaxed);
+        self.counts[k].fetch_add(1, Ordering::Relaxed);
+        if let Some(rule) = self.rule {
+            if model == Model::Full && threshold > rule && threshold < 1.0 {
+                self.loosened.fetch_add(1, Ordering::Relaxed);
+                self.loosened_units.fetch_add((threshold / LOOSENED_UNIT).round() as u64, Ordering::Relaxed);
+            }
+        }
+    }
+
+    /// How many full-depth pixels took a looser threshold than the rule's, and its mean;
+    /// None if none did.
+    fn loosened(&self) -> Option<(usize, f64)> {
+        let n = self.loosened.load(Ordering::Relaxed);
+        (n > 0).then(|| (n as usize, self.loosened_units.load(Ordering::Relaxed) as f64 * LOOSENED_UNIT / n as f64))
     }
 
     /// Each model's name and pixels, those of none left out; all `pixels` under `method`
     /// when nothing was counted (every method but `auto`).
     fn shares(&self, pixels: usize, method: &str) -> Vec<(String, usize)> {
-        let counted: Vec<usize> = self.0.iter().map(|c| c.load(Ordering::Relaxed) as usize).collect();
+        let counted: Vec<usize> = self.counts.iter().map(|c| c.load(Ordering::Relaxed) as usize).collect();
         if counted.iter().sum::<usize>() == 0 {
             return vec![(method.to_string(), pixels)];
         }
@@ -556,7 +590,7 @@ fn lattice_pixels(auto: &AutoOperator, stack: &SampleStack, range: std::ops::Ran
             *t = 0.0;
         }
         *t = auto.loosened_threshold(*t);
-        models.count(*m);
+        models.count(*m, *t);
     }
     let mut pixels = vec![Sparse::default(); range.len()];
     let shallow: Vec<usize> = (0..range.len()).filter(|&j| chosen[j] != Model::Full).collect();
@@ -598,6 +632,21 @@ mod tests {
             assert_eq!(ranges[count - 1].end, tiles);
             assert!(ranges.windows(2).all(|w| w[0].end == w[1].start), "{ranges:?}");
         }
+    }
+
+    #[test]
+    fn only_full_depth_pixels_past_a_threshold_rule_count_as_loosened() {
+        let models = Models::new(6, Rule::Threshold(0.002));
+        for (model, t) in [(Model::Full, 0.01), (Model::Full, 0.004), (Model::Full, 0.002), (Model::Full, 0.0), (Model::Lattice(5), 0.01)] {
+            models.count(model, t);
+        }
+        let (n, mean) = models.loosened().unwrap();
+        assert_eq!(n, 2);
+        assert!((mean - 0.007).abs() < 1e-12, "{mean}");
+        assert_eq!(models.shares(5, "auto"), vec![("mba5".to_string(), 1), ("mba".to_string(), 4)]);
+        let by_count = Models::new(6, Rule::Coeffs(256));
+        by_count.count(Model::Full, 0.01);
+        assert_eq!(by_count.loosened(), None);
     }
 
     #[test]

@@ -325,6 +325,13 @@ fn auto_keeps_full_depth_pixels_as_mba_cut_by_their_held_out_error_and_the_rest_
     });
     assert!(full > 0 && fewer > 0 && shallow > 0, "{full} full-depth ({fewer} of them with fewer coefficients) and {shallow} lattice pixels");
     assert_eq!(emptied, 0, "without lobes, no object pixel may keep nothing");
+    // process says how many took a looser threshold: at least every one that kept fewer.
+    let loosened: usize = said(&o)
+        .lines()
+        .find_map(|l| l.split_once(" full-depth pixels (").filter(|(_, rest)| rest.contains("took a threshold looser than the rule's")))
+        .and_then(|(n, _)| n.trim().parse().ok())
+        .unwrap_or_else(|| panic!("{}", said(&o)));
+    assert!((fewer..=full).contains(&loosened), "{loosened} loosened, {fewer} of {full} with fewer coefficients");
     // The model map says the same: white for the full depth, colours for the lattices.
     let map = dir.path().join("models.png");
     let o = reflectrig(&["inspect", "--model-map", auto.to_str().unwrap(), "--out", map.to_str().unwrap()]);
