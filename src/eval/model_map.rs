@@ -35,9 +35,21 @@ pub fn model_map(field: &Path, out: &Path) -> Result<Vec<(Option<Model>, usize)>
     let mut image = RgbImage::new(header.width as u32, header.height as u32);
     let mut counts: std::collections::BTreeMap<Option<Model>, usize> = Default::default();
     for t in 0..reader.tiles() {
-        for (k, pixel) in reader.tile(t)?.iter().enumerate() {
+        let (pixels, lobes) = reader.tile_with_lobes(t)?;
+        let mut lobed = vec![false; pixels.len()];
+        for &(at, _) in &lobes {
+            if let Some(l) = lobed.get_mut(at) {
+                *l = true;
+            }
+        }
+        for (k, pixel) in pixels.iter().enumerate() {
             let p = t * header.tile_pixels + k;
-            let m = model(pixel);
+            // A pixel of lobes alone (with --lobes, its smooth rest under the rule's
+            // allowance) is an object pixel modelled in full, not background.
+            let m = match model(pixel) {
+                None if lobed[k] => Some(Model::Full),
+                m => m,
+            };
             *counts.entry(m).or_default() += 1;
             image.put_pixel((p % header.width) as u32, (p / header.width) as u32, colour(m));
         }

@@ -366,8 +366,21 @@ fn auto_with_lobes_keeps_every_lobe_and_full_depth_pixel_as_mba_with_lobes() {
     assert!(o.status.success(), "{}", said(&o));
     let o = process_auto(&["--lobes"], &auto);
     assert!(o.status.success(), "{}", said(&o));
-    let Against { full, fewer, shallow, .. } = against_mba(&auto, &mba, |_| {});
+    let Against { full, fewer, emptied, shallow } = against_mba(&auto, &mba, |_| {});
     assert!(full > 16 && fewer > 0 && shallow > 0, "{full} full-depth ({fewer} of them with fewer coefficients) and {shallow} lattice pixels");
+    // A pixel of lobes alone is no background on the model map: both maps have the same
+    // object pixels, white in mba's.
+    assert!(emptied > 0, "no pixel kept its lobes alone");
+    let map = |field: &Path| {
+        let map = dir.path().join("models.png");
+        let o = reflectrig(&["inspect", "--model-map", field.to_str().unwrap(), "--out", map.to_str().unwrap()]);
+        assert!(o.status.success(), "{}", said(&o));
+        let image = image::open(&map).unwrap().to_rgb8();
+        let white = image.pixels().filter(|p| p.0 == [255, 255, 255]).count();
+        (white, image.pixels().filter(|p| p.0 != [255, 255, 255] && p.0 != [0, 0, 0]).count())
+    };
+    let ((white, coloured), (mba_white, mba_coloured)) = (map(&auto), map(&mba));
+    assert_eq!((white + coloured, coloured, mba_coloured), (mba_white, shallow, 0), "{emptied} of lobes alone");
     let lobes = |p: &Path| reflectrig::field::mapped::open(p).unwrap().lobes;
     let (with_auto, with_mba) = (lobes(&auto), lobes(&mba));
     assert!(!with_mba.is_empty());
