@@ -21,7 +21,7 @@ use super::{JobError, ProgressSink};
 use crate::dataset::read::{Bands, Captured, BAND_BUDGET, TILE_PIXELS};
 use crate::field::file::{Header, Part, Precision, Writer};
 use crate::field::{Compressor, Rule, Selection, Sparse};
-use crate::recon::auto::{AutoOperator, Model};
+use crate::recon::auto::{AutoOperator, Model, Verdict};
 use crate::recon::lobe::{self, Lobe, Rule as LobeRule};
 use crate::recon::mba::Multilevel;
 use crate::recon::tile::{padded_lanes, reconstruct_tile_into, SampleStack};
@@ -578,19 +578,19 @@ struct Chosen {
 fn lattice_pixels(auto: &AutoOperator, stack: &SampleStack, range: std::ops::Range<usize>, cells: usize, models: &Models) -> Chosen {
     let lanes = padded_lanes(range.len());
     let input = stack.tile_in(range.clone(), lanes);
-    let verdict = auto.choose(&input, lanes);
-    let (mut chosen, mut loosened) = (verdict.models, verdict.held_out);
+    let Verdict { models: mut chosen, held_out } = auto.choose(&input, lanes);
     chosen.truncate(range.len());
-    loosened.truncate(range.len());
     let whole = stack.whole(range.clone());
-    for ((m, t), &whole) in chosen.iter_mut().zip(&mut loosened).zip(&whole) {
-        // A pixel with samples missing was tested on zeros in their place.
+    let mut loosened = Vec::with_capacity(range.len());
+    for ((m, &e), &whole) in chosen.iter_mut().zip(&held_out).zip(&whole) {
+        // A pixel with samples missing was tested on zeros in their place: the full depth,
+        // at the rule's threshold.
         if !whole {
             *m = Model::Full;
-            *t = 0.0;
         }
-        *t = auto.loosened_threshold(*t);
-        models.count(*m, *t);
+        let t = if whole { auto.loosened_threshold(e) } else { 0.0 };
+        models.count(*m, t);
+        loosened.push(t);
     }
     let mut pixels = vec![Sparse::default(); range.len()];
     let shallow: Vec<usize> = (0..range.len()).filter(|&j| chosen[j] != Model::Full).collect();
