@@ -355,20 +355,12 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                                         let lobes_of: Vec<&[Lobe]> = lobes.iter().map(Vec::as_slice).collect();
                                         let pixels = full(from, within, values, selection, &lobes_of, &[])?;
                                         progress.advance(sub.len() as u64);
-                                        Block { pixels, lobes, rest: None, deep: Vec::new(), input: Vec::new(), whole: Vec::new(), loosened: Vec::new() }
+                                        Block { made: Chosen { pixels, ..Chosen::default() }, lobes, rest: None }
                                     }
                                     Some(auto) => {
                                         let chosen = clock.time(1, || lattice_pixels(auto, from, within.clone(), grid.len(), &models));
                                         progress.advance((sub.len() - chosen.deep.len()) as u64);
-                                        Block {
-                                            pixels: chosen.pixels,
-                                            lobes,
-                                            rest,
-                                            deep: chosen.deep,
-                                            input: chosen.input,
-                                            whole: chosen.whole,
-                                            loosened: chosen.loosened,
-                                        }
+                                        Block { made: chosen, lobes, rest }
                                     }
                                 };
                                 Ok(block)
@@ -378,7 +370,7 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                     // `auto`'s pixels at the full depth, pooled from the batch's blocks into
                     // whole blocks: a block's few of them alone would be padded to a whole
                     // one (see `padded_lanes`) and cost as much as `mba`'s block.
-                    let pool: Vec<(usize, usize)> = done.iter().enumerate().flat_map(|(i, block)| block.deep.iter().map(move |&k| (i, k))).collect();
+                    let pool: Vec<(usize, usize)> = done.iter().enumerate().flat_map(|(i, block)| block.made.deep.iter().map(move |&k| (i, k))).collect();
                     let pooled: Vec<Vec<Sparse>> = pool
                         .par_chunks(step)
                         .map_init(
@@ -391,7 +383,7 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                                     })
                                 });
                                 let lobes: Vec<&[Lobe]> = part.iter().filter_map(|&(i, k)| done[i].lobes.get(k).map(Vec::as_slice)).collect();
-                                let loosened: Vec<f64> = part.iter().map(|&(i, k)| done[i].loosened[k]).collect();
+                                let loosened: Vec<f64> = part.iter().map(|&(i, k)| done[i].made.loosened[k]).collect();
                                 let pixels = full(&gathered, 0..part.len(), values, selection, &lobes, &loosened)?;
                                 progress.advance(part.len() as u64);
                                 Ok(pixels)
@@ -399,14 +391,14 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                         )
                         .collect::<Result<_, _>>()?;
                     for (&(i, k), pixel) in pool.iter().zip(pooled.into_iter().flatten()) {
-                        done[i].pixels[k] = pixel;
+                        done[i].made.pixels[k] = pixel;
                     }
                     // Into tiles of image pixels (background pixels keep nothing).
                     let mut cells: Vec<Vec<Sparse>> =
                         batch.clone().map(|t| vec![Sparse::default(); ((t + 1) * TILE_PIXELS).min(pixels) - t * TILE_PIXELS]).collect();
                     let mut lobe_cells: Vec<Vec<Vec<Lobe>>> =
                         if spec.lobes.is_some() { cells.iter().map(|c| vec![Vec::new(); c.len()]).collect() } else { vec![Vec::new(); cells.len()] };
-                    for ((t, sub), Block { pixels: block, lobes, .. }) in blocks.iter().zip(done) {
+                    for ((t, sub), Block { made: Chosen { pixels: block, .. }, lobes, .. }) in blocks.iter().zip(done) {
                         let (image, within) = (bands.tile_pixels(*t), bands.in_band(b, *t));
                         for (i, (k, pixel)) in sub.clone().zip(block).enumerate() {
                             kept += pixel.indices.len();
@@ -451,22 +443,15 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
     })
 }
 
-/// A block of a batch once its pixels are made, but for `auto`'s at the full depth: every
-/// pixel's coefficients (those at the full depth still empty), its lobes (with --lobes),
-/// and, with `auto`, what [`pooled`] makes those pixels' samples from.
+/// A block of a batch once its pixels are made, but for `auto`'s at the full depth: its
+/// pixels as [`lattice_pixels`] left them (every one made, for any other method), its lobes
+/// (with --lobes), and, with `auto`, the samples with the lobes taken off, which [`pooled`]
+/// makes the full-depth pixels' samples from.
 struct Block {
-    pixels: Vec<Sparse>,
+    made: Chosen,
     lobes: Vec<Vec<Lobe>>,
     /// The block's samples with the lobes taken off (with --lobes and `auto`).
     rest: Option<SampleStack>,
-    /// The pixels at the full depth (indices into the block).
-    deep: Vec<usize>,
-    /// The held-out test's input: the block as [`SampleStack::tile_in`] lays it out.
-    input: Vec<f32>,
-    /// Whether each pixel has every sample valid.
-    whole: Vec<bool>,
-    /// Each pixel's threshold loosened by its held-out error (see [`Chosen`]).
-    loosened: Vec<f64>,
 }
 
 /// The samples of the pixels `part` (`(block, index in it)`) of `blocks`, copied from each
@@ -481,10 +466,10 @@ fn pooled<'a>(blocks: &[Block], part: &[(usize, usize)], directions: &[[f64; 3]]
     for s in 0..samples {
         for &(b, k) in part {
             let block = &blocks[b];
-            let lanes = block.input.len() / samples;
-            values.extend_from_slice(&block.input[s * lanes + 3 * k..s * lanes + 3 * k + 3]);
+            let lanes = block.made.input.len() / samples;
+            values.extend_from_slice(&block.made.input[s * lanes + 3 * k..s * lanes + 3 * k + 3]);
             valid.push(
-                block.whole[k] || {
+                block.made.whole[k] || {
                     let (stack, start) = source(b);
                     stack.valid[s * stack.pixels + start + k]
                 },
@@ -526,7 +511,7 @@ impl Models {
         };
         self.counts[k].fetch_add(1, Ordering::Relaxed);
         if let Some(rule) = self.rule {
-            if model == Model::Full && threshold > rule && threshold < 1.0 {
+            if model == Model::Full && threshold > rule {
                 self.loosened.fetch_add(1, Ordering::Relaxed);
                 self.loosened_units.fetch_add((threshold / LOOSENED_UNIT).round() as u64, Ordering::Relaxed);
             }
@@ -557,13 +542,15 @@ impl Models {
     }
 }
 
-/// What [`lattice_pixels`] made of a block.
+/// What [`lattice_pixels`] made of a block (for any other method than `auto`, its
+/// pixels alone, the rest empty).
+#[derive(Default)]
 struct Chosen {
     /// Every pixel's coefficients, the full depth's still empty.
     pixels: Vec<Sparse>,
     /// The pixels at the full depth (indices into the block).
     deep: Vec<usize>,
-    /// The held-out test's input (see [`Block`]).
+    /// The held-out test's input: the block as [`SampleStack::tile_in`] lays it out.
     input: Vec<f32>,
     /// Whether each pixel has every sample valid.
     whole: Vec<bool>,

@@ -63,7 +63,6 @@ pub fn reflectrig(args: &[&str]) -> Output {
     reflectrig_with(args, &[])
 }
 
-/// A command's stdout and stderr, for assertion messages.
 /// Every file under `dir` with its bytes, sorted by path: what a refused command must leave
 /// as it was.
 pub fn files_under(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
@@ -79,6 +78,7 @@ pub fn files_under(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
     out
 }
 
+/// A command's stdout and stderr, for assertion messages.
 pub fn said(out: &Output) -> String {
     format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
 }
