@@ -1,10 +1,11 @@
 //! `reflectrig process` at three image sizes, on synthetic datasets (a matte sphere with a
 //! glossy lobe at the rig's 1280 directions, every pixel an object pixel): about 0.05 and
-//! 0.25 megapixels, and 1 megapixel with `REFLECTRIG_BENCH_1MP=1` (about 20 GB of samples).
+//! 0.25 megapixels, and 1 megapixel with `REFLECTRIG_BENCH_1MP=1` (11.4 GB of samples, about 6 minutes to write here).
 //! For each it prints object pixels per second, peak memory, the temporary disk the run
 //! took beside its field (none: the samples are read in place), and the share of thread
-//! time in each stage, beside the MBA operator alone on the same directions in the same
-//! run. Time should grow with the pixels and memory should not.
+//! time in each stage, beside the MBA operator alone on the same directions and the 9/7
+//! transform alone in the same run (and the rate of both in turn, which bounds
+//! `process`'s). Time should grow with the pixels and memory should not.
 //!
 //! `cargo bench --bench process` (about 6 minutes on 2 cores without the 1 MP size).
 //! The datasets go to a temporary folder (`TMPDIR`), one at a time.
@@ -46,6 +47,26 @@ fn mba_alone(pixels: usize) -> f64 {
             let mut out = vec![0f32; target.len() * lanes];
             op.apply(&input, lanes, &mut out);
             f64::from(out[lanes + 1])
+        })
+        .sum();
+    assert!(sum.is_finite());
+    pixels as f64 / t.elapsed().as_secs_f64()
+}
+
+/// The 9/7 transform alone, on `pixels` pixels of made-up grid values, a tile of lanes
+/// at a time on every thread, as `process` runs it after the operator; pixels per second.
+fn transform_alone(pixels: usize) -> f64 {
+    let grid = LatLong::RIG;
+    let compressor = reflectrig::field::Compressor::new(reflectrig::wavelet::Kernel::Cdf97, grid, reflectrig::field::Rule::Threshold(0.002));
+    let lanes = 3 * reflectrig::recon::tile::tile_pixels(grid.len());
+    let values: Vec<f32> = (0..grid.len() * lanes).map(|i| ((i * 7919) % 1000) as f32 / 1000.0).collect();
+    let t = Instant::now();
+    let sum: f64 = (0..pixels.div_ceil(lanes / 3))
+        .into_par_iter()
+        .map(|_| {
+            let mut data = values.clone();
+            compressor.transform_lanes(&mut data, lanes);
+            f64::from(data[lanes + 1])
         })
         .sum();
     assert!(sum.is_finite());
@@ -100,7 +121,10 @@ fn main() {
     if std::env::var("REFLECTRIG_BENCH_1MP").is_ok_and(|v| v == "1") {
         sizes.push((1152, 864));
     }
-    println!("MBA operator alone: {:.0} px/s", mba_alone(16_384));
+    // The two stages every pixel of `--method mba` goes through, alone: together they bound
+    // what `process` can reach, were reading, selection and writing free.
+    let (mba, transform) = (mba_alone(16_384), transform_alone(16_384));
+    println!("MBA operator alone: {mba:.0} px/s; 9/7 transform alone: {transform:.0} px/s; both: {:.0} px/s", 1.0 / (1.0 / mba + 1.0 / transform));
     println!(
         "{:>9} {:>8} {:>9} {:>9} {:>9} {:>10}  thread time by stage (read, reconstruct, transform, select, write)",
         "image", "pixels", "seconds", "px/s", "peak MB", "temp disk"
