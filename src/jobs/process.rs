@@ -358,7 +358,7 @@ pub fn process(spec: &ProcessSpec, progress: &dyn ProgressSink) -> Result<Proces
                                         Block { made: Chosen { pixels, ..Chosen::default() }, lobes, rest: None }
                                     }
                                     Some(auto) => {
-                                        let chosen = clock.time(1, || lattice_pixels(auto, from, within.clone(), grid.len(), &models));
+                                        let chosen = clock.time(1, || lattice_pixels(auto, from, within.clone(), grid.len(), spec.rule, &models));
                                         progress.advance((sub.len() - chosen.deep.len()) as u64);
                                         Block { made: chosen, lobes, rest }
                                     }
@@ -561,8 +561,10 @@ struct Chosen {
 
 /// `auto` on the pixels `range` of `stack`: each one's model by its held-out test (the full
 /// depth for a pixel with samples to leave out, which `mba` handles); the pixels that stop
-/// short keep their lattice, its controls indexed after the grid's `cells`.
-fn lattice_pixels(auto: &AutoOperator, stack: &SampleStack, range: std::ops::Range<usize>, cells: usize, models: &Models) -> Chosen {
+/// short keep their lattice, its controls indexed after the grid's `cells`, unless `rule`
+/// keeps K coefficients and the lattice has more controls than K: such a pixel would
+/// hold more than `mba`'s, so it takes the full depth, cut to K as `mba`'s is.
+fn lattice_pixels(auto: &AutoOperator, stack: &SampleStack, range: std::ops::Range<usize>, cells: usize, rule: Rule, models: &Models) -> Chosen {
     let lanes = padded_lanes(range.len());
     let input = stack.tile_in(range.clone(), lanes);
     let Verdict { models: mut chosen, held_out } = auto.choose(&input, lanes);
@@ -574,6 +576,11 @@ fn lattice_pixels(auto: &AutoOperator, stack: &SampleStack, range: std::ops::Ran
         // at the rule's threshold.
         if !whole {
             *m = Model::Full;
+        }
+        if let (Model::Lattice(level), Rule::Coeffs(k)) = (*m, rule) {
+            if auto.lattices().controls(level) > k {
+                *m = Model::Full;
+            }
         }
         let t = if whole { auto.loosened_threshold(e) } else { 0.0 };
         models.count(*m, t);

@@ -356,6 +356,30 @@ fn auto_keeps_full_depth_pixels_as_mba_cut_by_their_held_out_error_and_the_rest_
     assert_merges_into(&parts, &auto_merged, &std::fs::read(&auto).unwrap(), "auto shards");
 }
 
+/// Under a rule of K coefficients, `auto` keeps a lattice only where it has at most K
+/// controls: a pixel whose lattice has more takes the full depth, cut to K as `mba`'s is,
+/// so the field holds no more than `mba`'s (on sim-small at this target, lattices of
+/// 1225 and 361 controls would otherwise make it twice `mba`'s size).
+#[test]
+fn auto_under_a_number_of_coefficients_keeps_no_lattice_of_more_controls_than_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let (auto, mba) = (dir.path().join("auto.field"), dir.path().join("mba.field"));
+    let o = reflectrig(&["process", dataset().to_str().unwrap(), "--method", "auto", "--target", "0.2", "--coeffs", "256", "--out", auto.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", said(&o));
+    let o = process(dataset(), &["--coeffs", "256"], &mba);
+    assert!(o.status.success(), "{}", said(&o));
+    let mut largest = 0;
+    let Against { full, fewer, shallow, .. } = against_mba(&auto, &mba, |pa| largest = largest.max(pa.indices.len()));
+    assert!(full > 0 && shallow > 0, "{full} full-depth and {shallow} lattice pixels");
+    assert!(largest <= 256, "a lattice of {largest} controls under a rule of 256 coefficients");
+    assert_eq!(fewer, 0, "a rule of K keeps K at the full depth");
+    let kept = |path: &Path| {
+        let mut reader = reflectrig::field::file::Reader::open(path).unwrap();
+        (0..reader.tiles()).map(|t| reader.tile(t).unwrap().iter().map(|p| p.indices.len()).sum::<usize>()).sum::<usize>()
+    };
+    assert!(kept(&auto) <= kept(&mba), "auto keeps {} values, mba {}", kept(&auto), kept(&mba));
+}
+
 /// `auto` makes its full-depth pixels pooled from many blocks (and, with lobes, from the
 /// blocks' samples with the lobes taken off): each must still be its own.
 #[test]
