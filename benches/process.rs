@@ -1,7 +1,7 @@
 //! `reflectrig process` at three image sizes, on synthetic datasets (a matte sphere with a
 //! glossy lobe at the rig's 1280 directions, every pixel an object pixel): about 0.05 and
-//! 0.25 megapixels, and 1 megapixel with `REFLECTRIG_BENCH_1MP=1` (11.4 GB of samples, about 6 minutes to write here).
-//! For each it prints object pixels per second, peak memory, the temporary disk the run
+//! 0.25 megapixels, and 1 megapixel with `REFLECTRIG_BENCH_1MP=1` (11.4 GB of samples,
+//! about 6 minutes to write here). For each it prints object pixels per second, peak memory, the temporary disk the run
 //! took beside its field (none: the samples are read in place), and the share of thread
 //! time in each stage, beside the MBA operator alone on the same directions and the 9/7
 //! transform alone in the same run (and the rate of both in turn, which bounds
