@@ -1,11 +1,11 @@
 //! `reflectrig process` at three image sizes, on synthetic datasets (a matte sphere with a
 //! glossy lobe at the rig's 1280 directions, every pixel an object pixel): about 0.05 and
 //! 0.25 megapixels, and 1 megapixel with `REFLECTRIG_BENCH_1MP=1` (11.4 GB of samples,
-//! about 6 minutes to write here). For each it prints object pixels per second, peak memory, the temporary disk the run
-//! took beside its field (none: the samples are read in place), and the share of thread
-//! time in each stage, beside the MBA operator alone on the same directions and the 9/7
-//! transform alone in the same run (and the rate of both in turn, which bounds
-//! `process`'s). Time should grow with the pixels and memory should not.
+//! about 6 minutes to write here). For each it prints object pixels per second, peak
+//! memory, the temporary disk the run took beside its field (none: the samples are read
+//! in place), and the share of thread time in each stage, beside the MBA operator alone on
+//! the same directions and the 9/7 transform alone in the same run (and the rate of both in
+//! turn, which bounds `process`'s). Time should grow with the pixels and memory should not.
 //!
 //! `cargo bench --bench process` (about 6 minutes on 2 cores without the 1 MP size).
 //! The datasets go to a temporary folder (`TMPDIR`), one at a time.
@@ -31,6 +31,16 @@ fn size_of(dir: &Path) -> u64 {
         .unwrap_or(0)
 }
 
+/// `pixels` pixels a tile of `tile` at a time on every thread, as `process` runs its
+/// stages, each tile through `stage` (which returns a value of its result, so that the work
+/// is not left out); pixels per second.
+fn per_second(pixels: usize, tile: usize, stage: impl Fn() -> f32 + Sync) -> f64 {
+    let t = Instant::now();
+    let sum: f64 = (0..pixels.div_ceil(tile)).into_par_iter().map(|_| f64::from(stage())).sum();
+    assert!(sum.is_finite());
+    pixels as f64 / t.elapsed().as_secs_f64()
+}
+
 /// MBA alone: its shared operator applied to `pixels` pixels of made-up samples, tile by
 /// tile on every thread, as `process` applies it; pixels per second.
 fn mba_alone(pixels: usize) -> f64 {
@@ -40,37 +50,26 @@ fn mba_alone(pixels: usize) -> f64 {
     let tile = reflectrig::recon::tile::tile_pixels(target.len());
     let lanes = 3 * tile;
     let input: Vec<f32> = (0..directions.len() * lanes).map(|i| ((i * 7919) % 1000) as f32 / 1000.0).collect();
-    let t = Instant::now();
-    let sum: f64 = (0..pixels.div_ceil(tile))
-        .into_par_iter()
-        .map(|_| {
-            let mut out = vec![0f32; target.len() * lanes];
-            op.apply(&input, lanes, &mut out);
-            f64::from(out[lanes + 1])
-        })
-        .sum();
-    assert!(sum.is_finite());
-    pixels as f64 / t.elapsed().as_secs_f64()
+    per_second(pixels, tile, || {
+        let mut out = vec![0f32; target.len() * lanes];
+        op.apply(&input, lanes, &mut out);
+        out[lanes + 1]
+    })
 }
 
-/// The 9/7 transform alone, on `pixels` pixels of made-up grid values, a tile of lanes
-/// at a time on every thread, as `process` runs it after the operator; pixels per second.
+/// The 9/7 transform alone, on `pixels` pixels of made-up grid values, tile by tile on
+/// every thread, as `process` runs it after the operator; pixels per second.
 fn transform_alone(pixels: usize) -> f64 {
     let grid = LatLong::RIG;
     let compressor = reflectrig::field::Compressor::new(reflectrig::wavelet::Kernel::Cdf97, grid, reflectrig::field::Rule::Threshold(0.002));
-    let lanes = 3 * reflectrig::recon::tile::tile_pixels(grid.len());
+    let tile = reflectrig::recon::tile::tile_pixels(grid.len());
+    let lanes = 3 * tile;
     let values: Vec<f32> = (0..grid.len() * lanes).map(|i| ((i * 7919) % 1000) as f32 / 1000.0).collect();
-    let t = Instant::now();
-    let sum: f64 = (0..pixels.div_ceil(lanes / 3))
-        .into_par_iter()
-        .map(|_| {
-            let mut data = values.clone();
-            compressor.transform_lanes(&mut data, lanes);
-            f64::from(data[lanes + 1])
-        })
-        .sum();
-    assert!(sum.is_finite());
-    pixels as f64 / t.elapsed().as_secs_f64()
+    per_second(pixels, tile, || {
+        let mut data = values.clone();
+        compressor.transform_lanes(&mut data, lanes);
+        data[lanes + 1]
+    })
 }
 
 /// `process` of `dataset` into `field`, with `extra` arguments: its wall time and its
