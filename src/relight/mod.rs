@@ -216,16 +216,21 @@ pub fn check_relit(image: &[[f32; 3]], width: usize) -> Result<(), String> {
 /// integrated against `lighting` ([`crate::recon::lobe::relit`]): exactly for a
 /// directional light, on `grid`'s lit cells otherwise.
 pub fn add_lobes(image: &mut [[f32; 3]], lobes: &[(usize, crate::recon::lobe::Lobe)], lighting: &Lighting, grid: &LatLong) {
-    if lobes.is_empty() {
-        return;
-    }
-    let weighted = lighting.weighted_directions(grid);
-    let values: Vec<[f32; 3]> = lobes.par_iter().map(|(_, lobe)| crate::recon::lobe::relit(std::slice::from_ref(lobe), &weighted)).collect();
-    for ((p, _), v) in lobes.iter().zip(values) {
+    for ((p, _), v) in lobes.iter().zip(lobe_values(lobes, lighting, grid)) {
         if let Some(px) = image.get_mut(*p) {
             *px = std::array::from_fn(|c| px[c] + v[c]);
         }
     }
+}
+
+/// What each of `lobes` adds to its pixel under `lighting`, in their order (see
+/// [`add_lobes`]): the values `view`'s page adds on the GPU.
+pub fn lobe_values(lobes: &[(usize, crate::recon::lobe::Lobe)], lighting: &Lighting, grid: &LatLong) -> Vec<[f32; 3]> {
+    if lobes.is_empty() {
+        return Vec::new();
+    }
+    let weighted = lighting.weighted_directions(grid);
+    lobes.par_iter().map(|(_, lobe)| crate::recon::lobe::relit(std::slice::from_ref(lobe), &weighted)).collect()
 }
 
 #[cfg(test)]

@@ -1,6 +1,7 @@
 //! The field viewer's pages: the page and its script, the field's textures
-//! ([`super::gpu`]), and per lighting the cut coefficients the shader multiplies with
-//! (`lighting`) or, for a browser without WebGL2, the frame relit here (`frame.png`).
+//! ([`super::gpu`]), and per lighting the cut coefficients the shader multiplies with and
+//! the specular lobes' values it adds (`lighting`) or, for a browser without WebGL2, the
+//! frame relit here (`frame.png`).
 //!
 //! A lighting is asked for in `relight --light`'s words (`dir:THETA:PHI`,
 //! `sliver:AZIMUTH:WIDTH`), except that an environment map is named by its file name
@@ -20,7 +21,7 @@ use reflectrig_core::lighting::{EnvMap, EnvMapError, Lighting};
 use reflectrig_core::sphere::LatLong;
 use serde::Deserialize;
 
-use super::gpu::{GpuError, GpuField, LAYER_WIDTH};
+use super::gpu::{slot_values, GpuError, GpuField, LAYER_WIDTH, LOBE_WIDTH};
 use super::{embedded, png, refusal};
 use crate::field::file::{FieldError, Reader};
 use crate::field::mapped::MappedField;
@@ -65,6 +66,8 @@ struct Inner {
     grid: LatLong,
     pixels: Bytes,
     coefficients: Bytes,
+    /// Per slot of the lobes' texture, the positions of its pixel's lobes in the field's.
+    lobe_slots: Vec<std::ops::Range<usize>>,
     meta: serde_json::Value,
     env: Vec<(String, Arc<EnvMap>)>,
 }
@@ -94,10 +97,11 @@ impl FieldPages {
             "lighting": { "indices": indices, "width": LIGHTING_WIDTH, "rows": indices.div_ceil(LIGHTING_WIDTH) },
             "env_maps": env.iter().map(|(name, _)| name).collect::<Vec<_>>(),
             "cut": DEFAULT_CUT,
-            "lobes": field.lobes.len(),
+            "lobes": { "count": field.lobes.len(), "pixels": gpu.lobe_slots.len(), "width": LOBE_WIDTH, "rows": gpu.lobe_rows() },
         });
         let grid = LatLong { cols: h.grid_cols, rows: h.grid_rows };
-        Ok(FieldPages(Arc::new(Inner { field, kernel, grid, pixels: gpu.pixels.into(), coefficients: gpu.coefficients.into(), meta, env })))
+        let (pixels, coefficients) = (gpu.pixels.into(), gpu.coefficients.into());
+        Ok(FieldPages(Arc::new(Inner { field, kernel, grid, pixels, coefficients, lobe_slots: gpu.lobe_slots, meta, env })))
     }
 
     pub fn router(self) -> Router {
@@ -135,8 +139,8 @@ impl FieldPages {
         }
     }
 
-    /// The lighting projected and cut against the field.
-    fn kept(&self, spec: &str, error: f64) -> Result<Kept, String> {
+    /// The lighting `spec` names, and it projected and cut against the field.
+    fn kept(&self, spec: &str, error: f64) -> Result<(Lighting, Kept), String> {
         let lighting = self.lighting(spec)?;
         let i = &self.0;
         let light = project_field(i.kernel, i.field.header.lattice.as_ref(), &i.grid, &lighting.on_grid(&i.grid));
@@ -145,7 +149,28 @@ impl FieldPages {
         if light.iter().flatten().any(|v| !v.is_finite()) {
             return Err(format!("`{spec}`: the lighting is too bright for f32 (3.4e38) once integrated over the grid; scale it down"));
         }
-        Ok(i.field.cut(&light, error))
+        let kept = i.field.cut(&light, error);
+        Ok((lighting, kept))
+    }
+
+    /// The `lighting` answer's body (see [`lighting`]) and the cut it holds.
+    fn lighting_body(&self, spec: &str, error: f64) -> Result<(Kept, Vec<u8>), String> {
+        let (lighting, kept) = self.kept(spec, error)?;
+        let i = &self.0;
+        let slots = slot_values(&i.lobe_slots, &crate::relight::lobe_values(&i.field.lobes, &lighting, &i.grid));
+        let mut body = Vec::with_capacity(8 + 16 * kept.coefficients.len() + 12 * slots.len());
+        body.extend_from_slice(&(kept.coefficients.len() as u32).to_le_bytes());
+        for (index, rgb) in &kept.coefficients {
+            body.extend_from_slice(&u32::from(*index).to_le_bytes());
+            for v in rgb {
+                body.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        body.extend_from_slice(&(slots.len() as u32).to_le_bytes());
+        for v in slots.iter().flatten() {
+            body.extend_from_slice(&v.to_le_bytes());
+        }
+        Ok((kept, body))
     }
 }
 
@@ -195,21 +220,11 @@ impl LightQuery {
     }
 }
 
-/// The cut lighting: a little-endian u32 count, then per kept coefficient its index (u32)
-/// and RGB (f32); the estimate and counts in headers.
+/// The cut lighting, little-endian: a u32 count, then per kept coefficient its index (u32)
+/// and RGB (f32); then a u32 count of the pixels with lobes, and each one's RGB (f32), by
+/// slot: what its lobes add under the lighting. The estimate and counts in headers.
 async fn lighting(State(pages): State<FieldPages>, Query(q): Query<LightQuery>) -> Response {
-    let work = tokio::task::spawn_blocking(move || {
-        let kept = pages.kept(&q.light, q.cut()?)?;
-        let mut body = Vec::with_capacity(4 + 16 * kept.coefficients.len());
-        body.extend_from_slice(&(kept.coefficients.len() as u32).to_le_bytes());
-        for (index, rgb) in &kept.coefficients {
-            body.extend_from_slice(&u32::from(*index).to_le_bytes());
-            for v in rgb {
-                body.extend_from_slice(&v.to_le_bytes());
-            }
-        }
-        Ok::<_, String>((kept, body))
-    });
+    let work = tokio::task::spawn_blocking(move || pages.lighting_body(&q.light, q.cut()?));
     match work.await {
         Ok(Ok((kept, body))) => (
             [
@@ -244,14 +259,11 @@ async fn frame(State(pages): State<FieldPages>, Query(q): Query<LightQuery>) -> 
                     .ok_or((StatusCode::BAD_REQUEST, format!("exposure={e}: `auto` or a positive number within f32's range (below 3.4e38)")))?,
             ),
         };
-        let kept = pages.kept(&q.light, q.cut().map_err(|e| (StatusCode::BAD_REQUEST, e))?).map_err(|e| (StatusCode::BAD_REQUEST, e))?;
+        let (lighting, kept) = pages.kept(&q.light, q.cut().map_err(|e| (StatusCode::BAD_REQUEST, e))?).map_err(|e| (StatusCode::BAD_REQUEST, e))?;
         let field = &pages.0.field;
         let mut image =
             relight_mapped(field, &kept.coefficients).map_err(|d| (StatusCode::INTERNAL_SERVER_ERROR, format!("tile {} of the field is damaged", d.tile)))?;
-        if !field.lobes.is_empty() {
-            let lighting = pages.lighting(&q.light).map_err(|e| (StatusCode::BAD_REQUEST, e))?;
-            crate::relight::add_lobes(&mut image, &field.lobes, &lighting, &pages.0.grid);
-        }
+        crate::relight::add_lobes(&mut image, &field.lobes, &lighting, &pages.0.grid);
         crate::relight::check_relit(&image, field.header.width).map_err(|e| (StatusCode::BAD_REQUEST, e))?;
         let white = exposure.map_or_else(|| preview_white(&image), f32::recip);
         png(field.header.width, field.header.height, display_bytes(&image, white, srgb)).map_err(|e| (StatusCode::INTERNAL_SERVER_ERROR, e))
@@ -266,7 +278,7 @@ async fn frame(State(pages): State<FieldPages>, Query(q): Query<LightQuery>) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::field::file::{Precision, Writer};
+    use crate::field::file::{Header, Precision, Writer};
     use crate::field::Sparse;
 
     /// A 5 × 3 field of a few coefficients per pixel, and a folder with one map.
@@ -307,7 +319,7 @@ mod tests {
             assert!(e.contains(says), "{bad}: {e}");
         }
         // Every kept coefficient is one the field holds.
-        let kept = pages.kept("env:sky.exr:0", 0.0).unwrap();
+        let (_, kept) = pages.kept("env:sky.exr:0", 0.0).unwrap();
         assert!(!kept.coefficients.is_empty() && kept.coefficients.iter().all(|(i, _)| [0, 300].contains(i) || (1..=15).contains(i)));
     }
 
@@ -320,6 +332,66 @@ mod tests {
         let e = pages.kept("env:blinding.exr:0", 0.0).err().unwrap_or_else(|| panic!("a map of 3e38 was projected"));
         assert!(e.contains("too bright for f32"), "{e}");
         assert!(pages.kept("env:sky.exr:0", 0.0).is_ok());
+    }
+
+    /// The page once showed a field with lobes only by the server's frames; now the
+    /// `lighting` answer carries what each pixel's lobes add, and the textures say which
+    /// pixel takes which. Relit from them as the shader does, every pixel is the server's
+    /// frame's, lobes included.
+    #[test]
+    fn the_lighting_carries_the_lobes_and_relights_as_the_servers_frame() {
+        use crate::recon::lobe::{Lobe, Model, Rule};
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("lobed.field");
+        let model = Model { view: [0.0, 0.0, 1.0], rule: Rule::DEFAULT };
+        // Toward dir:30:45, where the test lights it.
+        let centre = reflectrig_core::sphere::direction_from_theta_phi(30f64.to_radians(), 45f64.to_radians());
+        let lobe = |alpha: f64, rgb: [f64; 3]| Lobe { centre, view: model.view, alpha, rgb };
+        let header = Header { lobes: Some(model), ..crate::view::gpu::tests::header(5, 3, Precision::F16) };
+        let pixels: Vec<Sparse> = (0..15).map(|p| Sparse { indices: vec![0, 1 + p as u16], values: vec![1.0, 0.5, 0.25, 0.1 * p as f32, 0.0, 1.0] }).collect();
+        // Pixel 1 has two lobes, pixel 14 one; the others none.
+        let lobes: Vec<Vec<Lobe>> = (0..15)
+            .map(|p| match p {
+                1 => vec![lobe(0.02, [2.0, 1.0, 0.5]), lobe(0.08, [0.5, 0.5, 3.0])],
+                14 => vec![lobe(0.1, [4.0, 0.0, 1.0])],
+                _ => vec![],
+            })
+            .collect();
+        let mut w = Writer::create(&path, header).unwrap();
+        let bytes = w.encoder().encode_with_lobes(&pixels, &lobes).unwrap();
+        w.append(bytes).unwrap();
+        w.finish().unwrap();
+        let pages = FieldPages::open(&path, None).unwrap();
+        assert_eq!(pages.0.meta["lobes"], serde_json::json!({ "count": 3, "pixels": 2, "width": LOBE_WIDTH, "rows": 1 }));
+        let gpu = GpuField::of(&pages.0.field).unwrap();
+        let slot = |p: usize| u32::from_le_bytes(gpu.pixels[16 * p + 12..16 * p + 16].try_into().unwrap());
+        assert_eq!((0..15).map(slot).collect::<Vec<_>>(), [0, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 2]);
+
+        let (lighting, kept) = pages.kept("dir:30:45", 0.0).unwrap();
+        let (_, body) = pages.lighting_body("dir:30:45", 0.0).unwrap();
+        let word = |at: usize| u32::from_le_bytes(body[at..at + 4].try_into().unwrap());
+        let float = |at: usize| f32::from_le_bytes(body[at..at + 4].try_into().unwrap());
+        let n = word(0) as usize;
+        let mut light = vec![[0f32; 3]; 16384];
+        for k in 0..n {
+            light[word(4 + 16 * k) as usize] = std::array::from_fn(|c| float(8 + 16 * k + 4 * c));
+        }
+        let after = 4 + 16 * n;
+        assert_eq!((word(after), body.len()), (2, after + 4 + 2 * 12));
+        let slots: Vec<[f32; 3]> = (0..2).map(|k| std::array::from_fn(|c| float(after + 4 + 12 * k + 4 * c))).collect();
+
+        let mut frame = relight_mapped(&pages.0.field, &kept.coefficients).unwrap();
+        let without = frame.clone();
+        crate::relight::add_lobes(&mut frame, &pages.0.field.lobes, &lighting, &pages.0.grid);
+        for (p, want) in frame.iter().enumerate() {
+            let got = gpu.relight_pixel(p, &light, &slots);
+            for c in 0..3 {
+                // f16 coefficients against the pixel's scale, as the shader reads them.
+                assert!((got[c] - want[c]).abs() <= 1e-3 * want[c].abs().max(1.0), "pixel {p} channel {c}: {} vs {}", got[c], want[c]);
+            }
+        }
+        // The lobes matter here: lit at their centre, they add at least their peak.
+        assert!(frame[1][2] - without[1][2] >= 3.0 && frame[14][0] - without[14][0] >= 4.0, "{:?} {:?}", frame[1], frame[14]);
     }
 
     #[test]

@@ -1,11 +1,17 @@
-//! A field as the viewer's shader reads it: two textures' bytes, made once per field.
+//! A field as the viewer's shader reads it: two textures' bytes, made once per field, and
+//! the layout of a third that each lighting fills.
 //!
 //! - The pixels: one RGBA32UI texel per image pixel, row-major (first index of its
-//!   coefficients, their count, its scale's f32 bits, 0).
+//!   coefficients, their count, its scale's f32 bits, and 1 + its slot among the pixels
+//!   with specular lobes, or 0 without).
 //! - The coefficients: one RGBA16UI texel each (index, then R, G, B as f16 against the
 //!   pixel's scale), pixel after pixel, in a 2D array texture of [`LAYER_WIDTH`]-texel
 //!   rows, at most [`LAYER_ROWS`] rows a layer (WebGL2 guarantees sides of 2048 and 256
 //!   layers; this machine's software renderer has 8192).
+//! - Per lighting, the lobes' values by slot go to a third, RGBA32F texture of
+//!   [`LOBE_WIDTH`]-texel rows, which the shader adds to the pixel's sum: a lobe is
+//!   integrated against the lighting on the server ([`crate::relight::lobe_values`]), so
+//!   the page's frame is the server's to the f16 of the coefficients.
 //!
 //! The scale is the pixel's largest |value| over its coefficients and channels, so every
 //! stored value is in [−1, 1] and f16's 11-bit mantissa is relative to the pixel's own
@@ -19,6 +25,8 @@ use crate::field::mapped::MappedField;
 pub const LAYER_WIDTH: usize = 2048;
 /// The most rows a layer of the coefficients' texture has.
 pub const LAYER_ROWS: usize = 2048;
+/// Texels per row of the lobes' texture.
+pub const LOBE_WIDTH: usize = 2048;
 
 /// The textures' bytes, little-endian as WebGL reads typed arrays on every platform it
 /// runs on.
@@ -34,6 +42,9 @@ pub struct GpuField {
     /// Rows per layer and layers of the coefficients' texture.
     pub rows: usize,
     pub layers: usize,
+    /// Per slot, the positions in the field's `lobes` of its pixel's lobes (consecutive:
+    /// the field holds them by pixel).
+    pub lobe_slots: Vec<std::ops::Range<usize>>,
 }
 
 /// Why a field cannot go to the GPU.
@@ -45,6 +56,16 @@ pub enum GpuError {
     /// More coefficients than a u32 texel index reaches.
     #[error("{0} coefficients: more than the viewer's textures address (2³² − 1)")]
     TooLarge(usize),
+    /// More pixels with lobes than a u32 slot reaches.
+    #[error("{0} pixels with specular lobes: more than the viewer's textures address (2³² − 1)")]
+    TooManyLobes(usize),
+}
+
+/// Each slot's value under a lighting (`slots` as [`GpuField::lobe_slots`]), from each
+/// lobe's (`values`, in the field's order, as [`crate::relight::lobe_values`] gives them):
+/// a pixel's lobes summed.
+pub fn slot_values(slots: &[std::ops::Range<usize>], values: &[[f32; 3]]) -> Vec<[f32; 3]> {
+    slots.iter().map(|r| values[r.clone()].iter().fold([0f32; 3], |acc, v| std::array::from_fn(|c| acc[c] + v[c]))).collect()
 }
 
 impl GpuField {
@@ -78,16 +99,39 @@ impl GpuField {
         let rows = rows_needed.min(LAYER_ROWS);
         let layers = rows_needed.div_ceil(rows);
         coefficients.resize(8 * LAYER_WIDTH * rows * layers, 0);
-        Ok(GpuField { width, height, pixels, coefficients, count, rows, layers })
+        let mut lobe_slots: Vec<std::ops::Range<usize>> = Vec::new();
+        let mut at = 0;
+        while at < field.lobes.len() {
+            let p = field.lobes[at].0;
+            let end = at + field.lobes[at..].iter().take_while(|(q, _)| *q == p).count();
+            // A lobe outside the image adds to no pixel, as in `relight::add_lobes`.
+            if p < width * height {
+                lobe_slots.push(at..end);
+                let slot = u32::try_from(lobe_slots.len()).map_err(|_| GpuError::TooManyLobes(lobe_slots.len()))?;
+                pixels[16 * p + 12..16 * p + 16].copy_from_slice(&slot.to_le_bytes());
+            }
+            at = end;
+        }
+        Ok(GpuField { width, height, pixels, coefficients, count, rows, layers, lobe_slots })
+    }
+
+    /// Rows of the lobes' texture (one, empty, for a field without lobes).
+    pub fn lobe_rows(&self) -> usize {
+        self.lobe_slots.len().div_ceil(LOBE_WIDTH).max(1)
     }
 
     /// Pixel p's relit value under `light` (the lighting's coefficients per index, RGB),
     /// computed from the textures' bytes exactly as the shader does: the tests' check
     /// that the layout says what the shader reads.
+    /// `lobes` holds the slots' values under the same lighting.
     #[cfg(test)]
-    fn relight_pixel(&self, p: usize, light: &[[f32; 3]]) -> [f32; 3] {
+    pub(crate) fn relight_pixel(&self, p: usize, light: &[[f32; 3]], lobes: &[[f32; 3]]) -> [f32; 3] {
         let word = |i: usize| u32::from_le_bytes(self.pixels[16 * p + 4 * i..16 * p + 4 * i + 4].try_into().unwrap_or_default());
         let (start, n, scale) = (word(0) as usize, word(1) as usize, f32::from_bits(word(2)));
+        let lobe = match word(3) {
+            0 => [0.0; 3],
+            slot => lobes[slot as usize - 1],
+        };
         let mut acc = [0f32; 3];
         for k in start..start + n {
             let half = |i: usize| u16::from_le_bytes([self.coefficients[8 * k + 2 * i], self.coefficients[8 * k + 2 * i + 1]]);
@@ -96,7 +140,7 @@ impl GpuField {
                 acc[c] += f16::from_bits(half(1 + c)).to_f32() * l[c];
             }
         }
-        acc.map(|v| v * scale)
+        std::array::from_fn(|c| acc[c] * scale + lobe[c])
     }
 }
 
@@ -149,7 +193,7 @@ pub(crate) mod tests {
             let light: Vec<[f32; 3]> = (0..16384).map(|i| [1.0 + (i % 13) as f32, 0.25, -(i as f32) / 16384.0]).collect();
             let decoded: Vec<Sparse> = (0..field.tiles().len()).flat_map(|t| field.tile(t).unwrap().decode().unwrap()).collect();
             for (p, pixel) in decoded.iter().enumerate() {
-                let got = gpu.relight_pixel(p, &light);
+                let got = gpu.relight_pixel(p, &light, &[]);
                 for c in 0..3 {
                     let terms = pixel.indices.iter().zip(pixel.values.chunks_exact(3)).map(|(&i, v)| f64::from(v[c]) * f64::from(light[usize::from(i)][c]));
                     let (want, size): (f64, f64) = terms.fold((0.0, 0.0), |(s, a), t| (s + t, a + t.abs()));
@@ -175,7 +219,7 @@ pub(crate) mod tests {
         assert_eq!((gpu.rows, gpu.layers), (LAYER_ROWS, 2));
         let light = vec![[1.0f32; 3]; 16384];
         let want: f32 = (0..n).map(|k| (3 * k % 5) as f32 + 1.0).sum();
-        let got = gpu.relight_pixel(1023, &light)[0];
+        let got = gpu.relight_pixel(1023, &light, &[])[0];
         assert!((got / want - 1.0).abs() < 1e-3, "{got} vs {want}");
     }
 }

@@ -1,8 +1,9 @@
 //! `reflectrig view` in a real headless Chromium (Debian's `chromium` and
 //! `chromium-driver`, which `./test.sh` installs), driven over WebDriver: the shader's
-//! frame against `reflectrig relight` for the same light and display mapping, a drag on
-//! the hemisphere that changes the image, the server's frames where WebGL is off, the
-//! token's refusal, and the daemon's page steering a capture.
+//! frame against `reflectrig relight` for the same light and display mapping (with
+//! specular lobes too), a drag on the hemisphere that changes the image, the server's
+//! frames where WebGL is off, the token's refusal, and the daemon's page steering a
+//! capture.
 
 use crate::common;
 
@@ -195,6 +196,55 @@ async fn the_browsers_frame_matches_relight_and_a_drag_relights_it() {
     assert_eq!((sw as usize, sh as usize), (w, h));
     let (largest, _) = differences(&served, &want);
     assert!(largest <= 1, "the server's frame is {largest} levels off relight's");
+    client.close().await.unwrap();
+}
+
+/// A field with specular lobes was shown only by the server's frames: the shader did not
+/// add them. Now it does, with the values the server integrates per lighting.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_browser_relights_a_field_with_lobes_on_the_gpu_as_relight_does() {
+    use reflectrig::field::{file::Reader, mapped::MappedField};
+    use reflectrig_core::lighting::Lighting;
+    use reflectrig_core::sphere::{theta_phi, LatLong};
+    let dir = tempfile::tempdir().unwrap();
+    let field = dir.path().join("lobed.field");
+    let out = reflectrig(&["process", common::sim_small_dataset().to_str().unwrap(), "--threshold", "0.002", "--lobes", "--out", field.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", said(&out));
+    // Lit at the centre of its brightest lobe, so that the lobe shows.
+    let mapped = MappedField::open(Reader::open(&field).unwrap()).unwrap();
+    let brightest = |l: &reflectrig::recon::lobe::Lobe| l.rgb.iter().copied().fold(0.0, f64::max);
+    let (p, lobe) = mapped
+        .lobes
+        .iter()
+        .filter(|(_, l)| theta_phi(l.centre).0 < 89f64.to_radians())
+        .max_by(|a, b| brightest(&a.1).total_cmp(&brightest(&b.1)))
+        .expect("sim-small has lobes");
+    let (theta, phi) = theta_phi(lobe.centre);
+    let light = format!("dir:{:.3}:{:.3}", theta.to_degrees(), phi.to_degrees());
+    let relit = dir.path().join("relit");
+    let out = reflectrig(&["relight", field.to_str().unwrap(), "--light", &light, "--out", relit.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", said(&out));
+    let (w, h, image) = read_exr_rgb(&relit.join("frame_0000.exr"), 1 << 24).unwrap();
+    // The brightest value white, so that no pixel clips, the lobe's neither.
+    let white = image.iter().flatten().copied().fold(0f32, f32::max);
+    let want = display_bytes(&image, white, true);
+    let lighting = Lighting::Directional { theta_deg: theta.to_degrees(), phi_deg: phi.to_degrees() };
+    let grid = LatLong { cols: mapped.header.grid_cols, rows: mapped.header.grid_rows };
+    let added = reflectrig::relight::lobe_values(&[(*p, *lobe)], &lighting, &grid)[0];
+    let without: [f32; 3] = std::array::from_fn(|c| image[*p][c] - added[c]);
+    let lobe_levels = display_bytes(&[image[*p]], white, true).iter().zip(display_bytes(&[without], white, true)).map(|(a, b)| a.abs_diff(b)).max().unwrap();
+    assert!(lobe_levels >= 16, "the lobe adds only {lobe_levels} levels to pixel {p}: this test would not see it left out");
+
+    let (_view, url, _) = view(&field);
+    let (_driver, client) = browser(&[]).await;
+    client.goto(&format!("{url}#light={light}&exposure={}&zoom=1", 1.0 / white)).await.unwrap();
+    until(&client, "document.body.dataset.frames >= 1", "the first frame").await;
+    assert_eq!(data(&client, "mode").await, "webgl", "a field with lobes relit on the GPU");
+    let (sw, sh, shot) = pixels(&client, "#frame").await;
+    assert_eq!((sw as usize, sh as usize), (w, h));
+    let (largest, share) = differences(&shot, &want);
+    eprintln!("the shader's frame of a field with {} lobes against relight's: largest difference {largest} levels, {:.3} % of values over one level; the brightest lobe adds {lobe_levels} levels", mapped.lobes.len(), 100.0 * share);
+    assert!(largest <= 2 && share <= 0.005, "largest difference {largest}, {:.2} % over one level", 100.0 * share);
     client.close().await.unwrap();
 }
 

@@ -1,6 +1,7 @@
 // reflectrig view: relights a field in the browser. The server sends the field once as two
-// textures (see src/view/gpu.rs) and, for each lighting, its cut wavelet coefficients; a
-// fragment shader sums each pixel's coefficients times the lighting's into a float frame,
+// textures (see src/view/gpu.rs) and, for each lighting, its cut wavelet coefficients and
+// what the specular lobes add to their pixels (integrated on the server); a fragment shader
+// sums each pixel's coefficients times the lighting's, plus its lobes, into a float frame,
 // and a second pass applies the exposure and the display's transfer function. Without
 // WebGL2 (or float render targets) the page shows frames relit by the server instead.
 "use strict";
@@ -74,7 +75,8 @@ precision highp float; precision highp int;
 uniform highp usampler2D pixels;
 uniform highp usampler2DArray coefficients;
 uniform highp sampler2D lighting;
-uniform uint layerWidth, layerRows, lightingWidth;
+uniform highp sampler2D lobes;
+uniform uint layerWidth, layerRows, lightingWidth, lobeWidth;
 out vec4 result;
 void main() {
   uvec4 px = texelFetch(pixels, ivec2(gl_FragCoord.xy), 0);
@@ -88,7 +90,9 @@ void main() {
     vec3 v = vec3(unpackHalf2x16(c.y).x, unpackHalf2x16(c.z).x, unpackHalf2x16(c.w).x);
     acc += v * texelFetch(lighting, ivec2(int(c.x % lightingWidth), int(c.x / lightingWidth)), 0).rgb;
   }
-  result = vec4(acc * uintBitsToFloat(px.z), 1.0);
+  vec3 lobe = vec3(0.0);
+  if (px.w > 0u) lobe = texelFetch(lobes, ivec2(int((px.w - 1u) % lobeWidth), int((px.w - 1u) / lobeWidth)), 0).rgb;
+  result = vec4(acc * uintBitsToFloat(px.z) + lobe, 1.0);
 }`;
 
 const SHOW = `#version 300 es
@@ -140,6 +144,7 @@ class Gpu {
     const side = gl.getParameter(gl.MAX_TEXTURE_SIZE), layers = gl.getParameter(gl.MAX_ARRAY_TEXTURE_LAYERS);
     if (width > side || height > side) throw new Error(`the image is ${width} × ${height}; this GPU's textures have sides of at most ${side}`);
     if (meta.texture.layers > layers) throw new Error(`the coefficients need ${meta.texture.layers} texture layers; this GPU has ${layers}`);
+    if (meta.lobes.rows > side) throw new Error(`the ${meta.lobes.pixels} pixels with specular lobes need a texture of ${meta.lobes.rows} rows; this GPU's textures have sides of at most ${side}`);
     gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
     texture(gl, gl.TEXTURE_2D, 0);
     gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA32UI, width, height, 0, gl.RGBA_INTEGER, gl.UNSIGNED_INT, new Uint32Array(pixels));
@@ -151,6 +156,10 @@ class Gpu {
     this.onePixel = new Uint8Array(4);
     this.lightingTexture = texture(gl, gl.TEXTURE_2D, 2);
     gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA32F, l.width, l.rows, 0, gl.RGBA, gl.FLOAT, this.light);
+    const b = meta.lobes;
+    this.lobes = new Float32Array(4 * b.width * b.rows);
+    this.lobeTexture = texture(gl, gl.TEXTURE_2D, 4);
+    gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA32F, b.width, b.rows, 0, gl.RGBA, gl.FLOAT, this.lobes);
     this.frameTexture = texture(gl, gl.TEXTURE_2D, 3);
     gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA32F, width, height, 0, gl.RGBA, gl.FLOAT, null);
     this.fbo = gl.createFramebuffer();
@@ -163,6 +172,8 @@ class Gpu {
     gl.uniform1i(gl.getUniformLocation(this.sum, "pixels"), 0);
     gl.uniform1i(gl.getUniformLocation(this.sum, "coefficients"), 1);
     gl.uniform1i(gl.getUniformLocation(this.sum, "lighting"), 2);
+    gl.uniform1i(gl.getUniformLocation(this.sum, "lobes"), 4);
+    gl.uniform1ui(gl.getUniformLocation(this.sum, "lobeWidth"), b.width);
     gl.uniform1ui(gl.getUniformLocation(this.sum, "layerWidth"), t.width);
     gl.uniform1ui(gl.getUniformLocation(this.sum, "layerRows"), t.rows);
     gl.uniform1ui(gl.getUniformLocation(this.sum, "lightingWidth"), l.width);
@@ -175,7 +186,8 @@ class Gpu {
     if (error !== gl.NO_ERROR) throw new Error(error === gl.OUT_OF_MEMORY ? "the GPU has no memory for the field's textures" : `WebGL error ${error}`);
   }
 
-  // Relights into the float frame under the cut lighting (the server's bytes).
+  // Relights into the float frame under the cut lighting and the lobes' values (the
+  // server's bytes: see `lighting` in src/view/field.rs).
   relight(bytes) {
     const gl = this.gl;
     const view = new DataView(bytes);
@@ -189,6 +201,17 @@ class Gpu {
     gl.activeTexture(gl.TEXTURE2);
     gl.bindTexture(gl.TEXTURE_2D, this.lightingTexture);
     gl.texSubImage2D(gl.TEXTURE_2D, 0, 0, 0, l.width, l.rows, gl.RGBA, gl.FLOAT, this.light);
+    const after = 4 + 16 * n, m = view.getUint32(after, true);
+    if (m !== this.meta.lobes.pixels) throw new Error(`the server sent ${m} pixels' lobes for a field of ${this.meta.lobes.pixels}`);
+    if (m > 0) {
+      for (let k = 0; k < m; k++) {
+        for (let c = 0; c < 3; c++) this.lobes[4 * k + c] = view.getFloat32(after + 4 + 12 * k + 4 * c, true);
+      }
+      const b = this.meta.lobes;
+      gl.activeTexture(gl.TEXTURE4);
+      gl.bindTexture(gl.TEXTURE_2D, this.lobeTexture);
+      gl.texSubImage2D(gl.TEXTURE_2D, 0, 0, 0, b.width, b.rows, gl.RGBA, gl.FLOAT, this.lobes);
+    }
     gl.bindFramebuffer(gl.FRAMEBUFFER, this.fbo);
     gl.viewport(0, 0, this.meta.width, this.meta.height);
     gl.useProgram(this.sum);
@@ -349,7 +372,7 @@ function wire() {
 
 async function main() {
   meta = await (await fetchOk("field.json")).json();
-  $("title").textContent = `${meta.width} × ${meta.height} pixels, ${meta.method}, ${meta.basis}, ${meta.rule} ${meta.value}, ${meta.precision}: ${meta.coefficients} coefficients`;
+  $("title").textContent = `${meta.width} × ${meta.height} pixels, ${meta.method}, ${meta.basis}, ${meta.rule} ${meta.value}, ${meta.precision}: ${meta.coefficients} coefficients${meta.lobes.count ? `, ${meta.lobes.count} specular lobes` : ""}`;
   const envs = $("env-map");
   for (const name of meta.env_maps) envs.add(new Option(name, name));
   if (meta.env_maps.length === 0) { $("kind-env").disabled = true; if (state.kind === "env") state.kind = "dir"; }
@@ -357,11 +380,9 @@ async function main() {
   envs.value = state.map ?? "";
   zoom = state.zoom ?? Math.max(1, Math.floor(720 / Math.max(meta.width, meta.height)));
   const canvas = $("frame");
-  const gl = hash.has("server") || meta.lobes > 0 ? null : canvas.getContext("webgl2", { preserveDrawingBuffer: true, antialias: false });
+  const gl = hash.has("server") ? null : canvas.getContext("webgl2", { preserveDrawingBuffer: true, antialias: false });
   const floats = gl && gl.getExtension("EXT_color_buffer_float");
-  if (meta.lobes > 0) {
-    message(`This field has ${meta.lobes} specular lobes, which the shader does not evaluate: showing frames relit by the server instead, which is slower.`);
-  } else if (gl && floats) {
+  if (gl && floats) {
     canvas.width = meta.width * zoom;
     canvas.height = meta.height * zoom;
     const pixels = await download("pixels.bin", "the pixels");
