@@ -169,3 +169,53 @@ fn a_daemon_capture_with_the_slurm_runner_reports_its_job_ids_and_the_cluster_wr
     assert!(o.status.success(), "{}", said(&o));
     assert!(std::fs::read(&field).unwrap() == std::fs::read(&whole).unwrap(), "the hand-off's field differs from an unsharded run's");
 }
+
+/// When Slurm took the shards' job array but refused their merge, the shards would have
+/// run on with nothing to join them. The array is cancelled, and the error says so and
+/// names the parts folder to remove. Slurm is the real one; only the second `sbatch` is
+/// made to fail, by a wrapper ahead of it on PATH that also holds the first submission
+/// (`--hold`), so that the array is still pending when it is cancelled.
+#[test]
+fn a_merge_that_slurm_refuses_cancels_the_shards_job_array_and_names_the_parts_folder() {
+    use std::os::unix::fs::PermissionsExt;
+    let cluster = Cluster::start();
+    let dir = tempfile::tempdir().unwrap();
+    let real = String::from_utf8(Command::new("sh").args(["-c", "command -v sbatch"]).output().unwrap().stdout).unwrap().trim().to_string();
+    assert!(!real.is_empty(), "sbatch is not on PATH");
+    let bin = dir.path().join("bin");
+    std::fs::create_dir_all(&bin).unwrap();
+    let calls = dir.path().join("calls");
+    let wrapper = bin.join("sbatch");
+    std::fs::write(
+        &wrapper,
+        format!(
+            "#!/bin/sh\necho x >> '{calls}'\nif [ \"$(wc -l < '{calls}')\" -ge 2 ]; then\n  echo 'sbatch: error: Batch job submission failed: injected by the test' >&2\n  exit 1\nfi\nexec '{real}' --hold \"$@\"\n",
+            calls = calls.display()
+        ),
+    )
+    .unwrap();
+    std::fs::set_permissions(&wrapper, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let path = format!("{}:{}", bin.display(), std::env::var("PATH").unwrap_or_default());
+    let out = dir.path().join("refused.field");
+    let data = common::sim_small_dataset();
+    let args = ["process", data.to_str().unwrap(), "--threshold", "0.002", "--slurm", "2", "--out", out.to_str().unwrap()];
+    let o = reflectrig_with(&args, &[("SLURM_CONF", &cluster.conf), ("PATH", &path)]);
+    assert!(!o.status.success(), "{}", said(&o));
+    let parts = dir.path().join("refused.field.parts");
+    let text = said(&o);
+    assert!(text.contains("now cancelled, but their merge was refused") && text.contains("injected by the test"), "{text}");
+    assert!(text.contains(&format!("remove {} before running again", parts.display())), "{text}");
+    let array = text.split("as job array ").nth(1).and_then(|s| s.split(',').next()).expect("the array's id").trim().to_string();
+    // The array is cancelled, every task of it, before any ran.
+    let show = Command::new("scontrol").args(["show", "job", "-o", &array]).env("SLURM_CONF", &cluster.conf).output().unwrap();
+    let shown = String::from_utf8_lossy(&show.stdout);
+    assert!(
+        !shown.trim().is_empty() && shown.lines().all(|l| l.contains("JobState=CANCELLED")),
+        "job array {array}: {shown}{}",
+        String::from_utf8_lossy(&show.stderr)
+    );
+    assert!(!out.exists() && !parts.join("part-1.field").exists(), "{}", said(&o));
+    // The folder it names refuses the next run until it is removed.
+    let o = reflectrig_with(&args, &[("SLURM_CONF", &cluster.conf)]);
+    assert!(!o.status.success() && said(&o).contains("exists (the parts of an earlier run?)"), "{}", said(&o));
+}
