@@ -581,6 +581,42 @@ pub fn energy_added(lobes: &[Lobe], smooth: impl Fn(usize, usize) -> f32, cells:
     added
 }
 
+/// A lighting's weighted directions with their half vectors seen from one view, computed
+/// once for every lobe seen from it (a field's lobes all are): each lobe then costs a dot
+/// product per direction instead of two normalisations, with the same bits as [`relit`].
+pub struct HalfVectors<'a> {
+    view: [f64; 3],
+    weighted: &'a [([f64; 3], [f64; 3])],
+    halves: Vec<Option<[f64; 3]>>,
+}
+
+impl<'a> HalfVectors<'a> {
+    pub fn new(view: [f64; 3], weighted: &'a [([f64; 3], [f64; 3])]) -> HalfVectors<'a> {
+        HalfVectors { view, weighted, halves: weighted.iter().map(|&(d, _)| half(d, view)).collect() }
+    }
+
+    /// [`relit`] of one lobe, to the bit: the same terms in the same order (a lobe seen
+    /// from another view takes [`relit`] itself).
+    pub fn relit(&self, lobe: &Lobe) -> [f32; 3] {
+        if lobe.view != self.view {
+            return relit(std::slice::from_ref(lobe), self.weighted);
+        }
+        let axis = half(lobe.centre, lobe.view);
+        let mut acc = [0f64; 3];
+        for (&(_, w), h) in self.weighted.iter().zip(&self.halves) {
+            let s = match (axis, h) {
+                (Some(axis), Some(h)) => shape_of_half(axis, lobe.alpha, *h),
+                _ => 0.0,
+            };
+            let v = lobe.rgb.map(|a| a * s);
+            for c in 0..3 {
+                acc[c] += v[c] * w[c];
+            }
+        }
+        acc.map(|v| v as f32)
+    }
+}
+
 /// The lobes' share of a relit pixel: Σ over the lighting's directions of the lobe's
 /// value × the direction's radiance × solid angle ([`Lighting::weighted_directions`]:
 /// exact for a directional light, the grid's lit cells otherwise, as the simulator's
@@ -801,5 +837,39 @@ mod tests {
         let values: Vec<f32> = (0..100).map(|k| at(0.4 - 0.05 + k as f64 * 0.001)[0]).collect();
         let largest_step = values.windows(2).map(|w| (w[1] - w[0]).abs()).fold(0.0, f32::max);
         assert!(largest_step < 0.1, "{largest_step}");
+    }
+
+    #[test]
+    fn half_vectors_computed_once_relight_every_lobe_to_the_bit() {
+        use reflectrig_core::lighting::Lighting;
+        use reflectrig_core::sphere::LatLong;
+        let grid = LatLong::RIG;
+        // A whole sphere of directions, some opposite the view (no half vector), weighted
+        // unevenly; a sliver's lit cells; and a lone light.
+        let mut sphere: Vec<([f64; 3], [f64; 3])> = (0..2000)
+            .map(|k| {
+                (direction_from_theta_phi(std::f64::consts::PI * (k as f64 + 0.5) / 2000.0, k as f64 * 2.399), [1.0 + (k % 7) as f64, 0.5, 1e-3 * k as f64])
+            })
+            .collect();
+        sphere.push((VIEW.map(|v| -v), [1.0; 3]));
+        let lightings = [
+            sphere,
+            Lighting::Sliver { azimuth_deg: 30.0, width_deg: 11.25 }.weighted_directions(&grid),
+            Lighting::Directional { theta_deg: 35.0, phi_deg: 0.0 }.weighted_directions(&grid),
+        ];
+        let lobes = [
+            lobe(direction_from_theta_phi(0.3, 1.0), 0.02, [2.0, 1.0, 0.5]),
+            lobe(direction_from_theta_phi(0.61, 0.0), 0.15, [1e6, 0.0, 1e-6]),
+            lobe(direction_from_theta_phi(1.5, 4.0), 0.05, [0.3, 0.3, 0.3]),
+            // Seen from elsewhere: the lighting's half vectors are not its own.
+            Lobe { view: [0.0, 0.0, 1.0], ..lobe(direction_from_theta_phi(0.2, 2.0), 0.08, [1.0, 2.0, 3.0]) },
+        ];
+        for weighted in &lightings {
+            let halves = HalfVectors::new(VIEW, weighted);
+            for l in &lobes {
+                let (got, want) = (halves.relit(l), relit(std::slice::from_ref(l), weighted));
+                assert_eq!(got.map(f32::to_bits), want.map(f32::to_bits), "{l:?}: {got:?} vs {want:?}");
+            }
+        }
     }
 }

@@ -213,7 +213,8 @@ pub fn check_relit(image: &[[f32; 3]], width: usize) -> Result<(), String> {
 
 /// Adds each of a field's specular `lobes` ((image pixel, lobe), as [`Field::lobes`] and
 /// [`crate::field::mapped::MappedField::lobes`] hold them) into its pixel of `image`,
-/// integrated against `lighting` ([`crate::recon::lobe::relit`]): exactly for a
+/// integrated against `lighting` ([`crate::recon::lobe::relit`], through the half vectors
+/// of its directions computed once, [`crate::recon::lobe::HalfVectors`]): exactly for a
 /// directional light, on `grid`'s lit cells otherwise.
 pub fn add_lobes(image: &mut [[f32; 3]], lobes: &[(usize, crate::recon::lobe::Lobe)], lighting: &Lighting, grid: &LatLong) {
     for ((p, _), v) in lobes.iter().zip(lobe_values(lobes, lighting, grid)) {
@@ -230,7 +231,8 @@ pub fn lobe_values(lobes: &[(usize, crate::recon::lobe::Lobe)], lighting: &Light
         return Vec::new();
     }
     let weighted = lighting.weighted_directions(grid);
-    lobes.par_iter().map(|(_, lobe)| crate::recon::lobe::relit(std::slice::from_ref(lobe), &weighted)).collect()
+    let halves = crate::recon::lobe::HalfVectors::new(lobes[0].1.view, &weighted);
+    lobes.par_iter().map(|(_, lobe)| halves.relit(lobe)).collect()
 }
 
 #[cfg(test)]
