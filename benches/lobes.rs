@@ -10,8 +10,9 @@
 //!
 //! `cargo bench --bench lobes`.
 
-use std::time::Instant;
+mod common;
 
+use common::{time, uniform};
 use rayon::prelude::*;
 use reflectrig::recon::lobe::{relit, Lobe};
 use reflectrig::relight::lobe_values;
@@ -20,14 +21,6 @@ use reflectrig_core::sphere::{direction_from_theta_phi, LatLong};
 
 const LOBES: usize = 2000;
 const RUNS: usize = 15;
-
-/// A fixed stream of numbers in [0, 1) (splitmix64), so that every run times the same lobes.
-fn uniform(k: u64) -> f64 {
-    let mut z = k.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-}
 
 fn lobes() -> Vec<(usize, Lobe)> {
     let view = direction_from_theta_phi(35f64.to_radians(), 0.0);
@@ -38,19 +31,6 @@ fn lobes() -> Vec<(usize, Lobe)> {
             (p, Lobe { centre, view, alpha: 0.01 + 0.14 * u(2), rgb: [u(3), u(4), u(5)] })
         })
         .collect()
-}
-
-fn median_ms(mut f: impl FnMut() -> Vec<[f32; 3]>) -> (f64, Vec<[f32; 3]>) {
-    let mut out = Vec::new();
-    let mut t: Vec<f64> = (0..RUNS)
-        .map(|_| {
-            let t0 = Instant::now();
-            out = std::hint::black_box(f());
-            t0.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    t.sort_by(f64::total_cmp);
-    (t[RUNS / 2], out)
 }
 
 fn main() {
@@ -66,11 +46,12 @@ fn main() {
     println!("{LOBES} lobes on {} threads, median of {RUNS} frames each:", rayon::current_num_threads());
     for (name, lighting) in &lightings {
         let directions = lighting.weighted_directions(&grid).len();
-        let (before, want) = median_ms(|| {
+        let (before, want) = time(RUNS, || {
             let weighted = lighting.weighted_directions(&grid);
-            lobes.par_iter().map(|(_, l)| relit(std::slice::from_ref(l), &weighted)).collect()
+            lobes.par_iter().map(|(_, l)| relit(std::slice::from_ref(l), &weighted)).collect::<Vec<_>>()
         });
-        let (now, got) = median_ms(|| lobe_values(&lobes, lighting, &grid));
+        let (now, got) = time(RUNS, || lobe_values(&lobes, lighting, &grid));
+        let (before, now) = (before * 1e3, now * 1e3);
         let same = got.iter().flatten().map(|v| v.to_bits()).eq(want.iter().flatten().map(|v| v.to_bits()));
         assert!(same, "{name}: the lobes' values changed");
         println!(

@@ -14,6 +14,8 @@
 //! `--lobes` against without, in turns (three rounds), and prints the ratio of the
 //! medians: what specular lobes cost (issue 18 asks for at most 1.5 times).
 
+mod common;
+
 use std::path::Path;
 use std::process::Command;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -102,11 +104,7 @@ fn lobes_against_none(dataset: &str) {
         without.push(plain);
         with.push(lobed);
     }
-    let median = |v: &mut Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
-    let (a, b) = (median(&mut with), median(&mut without));
+    let (a, b) = (common::median(with), common::median(without));
     println!("process --lobes: {a:.1} s against {b:.1} s without (medians of 3): {:.2} times", a / b);
 }
 

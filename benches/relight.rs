@@ -17,8 +17,11 @@
 //! `cargo bench --bench relight`; `REFLECTRIG_BENCH_PIXELS=N` for another size;
 //! `REFLECTRIG_BENCH_FIELD=FILE` relights a field file (`process`'s) the same way too.
 
+mod common;
+
 use std::time::Instant;
 
+use common::{median, splitmix, time, uniform};
 use rayon::prelude::*;
 use reflectrig::field::by_coefficient::Coding;
 use reflectrig::field::file::{Header, Precision};
@@ -33,17 +36,6 @@ use reflectrig_core::sphere::LatLong;
 const TILE: usize = 1024;
 const DISTINCT: usize = 4096;
 const CUTS: [f64; 5] = [0.0005, 0.001, 0.002, 0.003, 0.005];
-
-fn splitmix(mut x: u64) -> u64 {
-    x = x.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    x ^ (x >> 31)
-}
-
-fn uniform(seed: u64) -> f64 {
-    (splitmix(seed) >> 11) as f64 / (1u64 << 53) as f64
-}
 
 /// Pixel k's reflectance on the grid: texture-modulated Lambert plus a GGX lobe about a
 /// random normal seen from the zenith.
@@ -70,23 +62,6 @@ fn pixel(grid: &LatLong, k: u64) -> [Vec<f32>; 3] {
         }
     }
     out
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
-
-fn time<T>(runs: usize, mut f: impl FnMut() -> T) -> (f64, T) {
-    let mut out = None;
-    let t: Vec<f64> = (0..runs)
-        .map(|_| {
-            let t = Instant::now();
-            out = Some(std::hint::black_box(f()));
-            t.elapsed().as_secs_f64()
-        })
-        .collect();
-    (median(t), out.expect("runs > 0"))
 }
 
 fn relative_l2(a: &[[f32; 3]], b: &[[f32; 3]]) -> f64 {
